@@ -62,5 +62,6 @@ class FrameSet:
         return all(v.depth is not None for v in self.views)
 
     def without_depth(self) -> FrameSet:
-        return FrameSet([View(v.cam_id, v.camera, v.rgb, None, v.timestamp_us, v.image_ref)
-                         for v in self.views])
+        return FrameSet(
+            [View(v.cam_id, v.camera, v.rgb, None, v.timestamp_us, v.image_ref) for v in self.views]
+        )

@@ -92,7 +92,9 @@ class Camera:
             out = cv2.undistortPoints(pts, self.K, self.dist, R=None, P=self.K, criteria=criteria)
         return out.reshape(-1, 2)
 
-    def undistort_image(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+    def undistort_image(
+        self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR
+    ) -> np.ndarray:
         """Resample an image of this camera to the ideal pinhole image with the same K."""
         if not self.has_distortion:
             return image.copy()

@@ -50,7 +50,7 @@ def R_cam_from_obj_looking_at(direction: np.ndarray) -> np.ndarray:
     up = np.tile([0.0, 0.0, 1.0], (len(z), 1))
     near_pole = np.abs(z[:, 2]) > 0.99
     up[near_pole] = [0.0, 1.0, 0.0]
-    x = np.cross(z, -up)
+    x = np.cross(z, up)
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     y = np.cross(z, x)
     R_obj_from_cam = np.stack([x, y, z], axis=2)

@@ -79,7 +79,7 @@ def look_at(eye: np.ndarray, target: np.ndarray, up: np.ndarray) -> np.ndarray:
     z = np.asarray(target, dtype=np.float64) - eye
     z /= np.linalg.norm(z)
     up = np.asarray(up, dtype=np.float64)
-    x = np.cross(z, -up)
+    x = np.cross(z, up)
     if np.linalg.norm(x) < 1e-9:  # looking along `up`: pick any perpendicular
         x = np.cross(z, np.array([1.0, 0.0, 0.0]))
         if np.linalg.norm(x) < 1e-9:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -58,23 +59,26 @@ class ModelInfo:
         return out
 
     @classmethod
-    def from_bop_dict(cls, entry: dict[str, object], where: str = "models_info") -> ModelInfo:
+    def from_bop_dict(cls, entry: dict[str, Any], where: str = "models_info") -> ModelInfo:
         """Parse a BOP `models_info.json` entry; `where` names it in error messages."""
         try:
-            diameter = float(entry["diameter"])  # type: ignore[arg-type]
+            diameter = float(entry["diameter"])
         except (KeyError, TypeError, ValueError):
             raise ValueError(f"{where}: 'diameter' (mm) is required") from None
+
         def _get(k: str) -> float:
-            v = entry.get(k, 0.0)
-            return float(v)  # type: ignore[arg-type]
+            return float(entry.get(k, 0.0))
+
         disc = []
-        for i, S in enumerate(entry.get("symmetries_discrete", []) or []):  # type: ignore[union-attr]
+        for i, S in enumerate(entry.get("symmetries_discrete", []) or []):
             arr = np.asarray(S, dtype=np.float64).reshape(-1)
             if arr.size != 16:
-                raise ValueError(f"{where}: symmetries_discrete[{i}] needs 16 values, got {arr.size}")
+                raise ValueError(
+                    f"{where}: symmetries_discrete[{i}] needs 16 values, got {arr.size}"
+                )
             disc.append(arr.reshape(4, 4))
         cont = []
-        for i, s in enumerate(entry.get("symmetries_continuous", []) or []):  # type: ignore[union-attr]
+        for i, s in enumerate(entry.get("symmetries_continuous", []) or []):
             try:
                 axis = tuple(float(a) for a in s["axis"])
                 offset = tuple(float(o) for o in s.get("offset", (0.0, 0.0, 0.0)))
@@ -82,7 +86,7 @@ class ModelInfo:
                 raise ValueError(f"{where}: symmetries_continuous[{i}] needs 'axis' (3)") from None
             if len(axis) != 3 or len(offset) != 3:
                 raise ValueError(f"{where}: symmetries_continuous[{i}] axis/offset need 3 values")
-            cont.append(ContinuousSymmetry(axis, offset))  # type: ignore[arg-type]
+            cont.append(ContinuousSymmetry(axis, offset))
         return cls(
             diameter=diameter,
             min_xyz=(_get("min_x"), _get("min_y"), _get("min_z")),

@@ -1,0 +1,36 @@
+#!/usr/bin/env bash
+# Sets up toolsight on a fresh Debian/Ubuntu machine: system libraries for headless EGL rendering
+# and Redis (when missing and we may install them), then a virtualenv at .venv with the package,
+# its service and ONNX extras and the dev tools. Safe to run again: it only installs what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+need_apt=()
+have_lib() { ldconfig -p 2>/dev/null | grep -q "$1"; }
+have_lib "libEGL.so.1" || need_apt+=(libegl1)
+have_lib "libEGL_mesa.so.0" || need_apt+=(libegl-mesa0)
+have_lib "libgbm.so.1" || need_apt+=(libgbm1)
+[ -e /usr/lib/x86_64-linux-gnu/dri/swrast_dri.so ] || [ -e /usr/lib/aarch64-linux-gnu/dri/swrast_dri.so ] \
+  || ls /usr/lib/*/dri/*swrast* >/dev/null 2>&1 || need_apt+=(libgl1-mesa-dri)
+command -v redis-server >/dev/null 2>&1 || need_apt+=(redis-server)
+if [ ${#need_apt[@]} -gt 0 ]; then
+  echo "[setup] installing system packages: ${need_apt[*]}"
+  SUDO=""
+  [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends "${need_apt[@]}"
+fi
+
+PY=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  echo "[setup] creating .venv"
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.toolsight-installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  echo "[setup] installing toolsight[services,onnx,dev] into .venv"
+  .venv/bin/python -m pip install -q --upgrade pip
+  .venv/bin/python -m pip install -q -e ".[services,onnx,dev]"
+  touch "$stamp"
+fi
+echo "[setup] ready: .venv/bin/toolsight"
