@@ -7,6 +7,8 @@ from enum import Enum
 
 import numpy as np
 
+from toolsight.geometry.camera import Camera
+
 
 class PoseStatus(str, Enum):
     """Outcome of pose estimation for one instance; never report a pose without one."""
@@ -44,3 +46,23 @@ class PoseResult:
     status: PoseStatus
     message: str = ""
     timings_s: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class PoseView:
+    """What the pose stage sees of one instance in one view.
+
+    Attributes:
+        cam_id: camera id.
+        camera: calibrated camera (`T_cam_from_world`, K, size; distortion allowed — the pose
+            stage works on ideal pixels, see `Camera.undistort_points`).
+        mask: (H, W) bool modal masklet of the instance in this view.
+        rgb: (H, W, 3) uint8 or None.
+        depth: (H, W) float32 mm (0 = missing) or None for RGB only.
+    """
+
+    cam_id: int
+    camera: Camera
+    mask: np.ndarray
+    rgb: np.ndarray | None = None
+    depth: np.ndarray | None = None
