@@ -92,16 +92,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
     dataset = _open_dataset(args.dataset, args.split)
     out: dict[str, object] = {}
     if args.results:
-        from toolsight.eval.bop_results import read_bop_results
+        from toolsight.eval.bop_results import read_bop_csv
 
-        results = read_bop_results(Path(args.results))
+        results = read_bop_csv(Path(args.results))
         pose_report = evaluate_poses(dataset, results, cams=args.cams)
         print(format_report(pose_report))
         out["poses"] = report_to_json(pose_report)
     if args.detections:
-        from toolsight.eval.coco_results import read_coco_detections
+        from toolsight.eval.coco_results import read_coco_json
 
-        dets = read_coco_detections(Path(args.detections))
+        dets = read_coco_json(Path(args.detections))
         det_report = evaluate_detections(dataset, dets, cams=args.cams)
         print(format_report(det_report))
         out["detections"] = report_to_json(det_report)

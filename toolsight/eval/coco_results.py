@@ -33,20 +33,50 @@ def encode_rle(mask: np.ndarray) -> RLE:
 def decode_rle(rle: Mapping[str, Any]) -> np.ndarray:
     """COCO RLE (counts str or bytes) -> (H, W) bool mask."""
     r = _check_rle(rle, "rle")
-    return np.asarray(mask_utils.decode({"size": r["size"], "counts": r["counts"].encode()}), bool)
+    h, w = r["size"]
+    runs = _counts_from_string(r["counts"])
+    if sum(runs) != h * w:
+        raise ValueError(f"rle: counts cover {sum(runs)} pixels, size {h}x{w} needs {h * w}")
+    values = np.arange(len(runs)) % 2 == 1  # runs alternate, starting with zeros
+    flat = np.repeat(values, runs)
+    return np.ascontiguousarray(flat.reshape(w, h).T)  # COCO RLE is column-major
+
+
+def _counts_from_string(s: str) -> list[int]:
+    """Run lengths of a compressed COCO RLE string (pycocotools `rleFrString`; decoded here
+    because `pycocotools.mask.decode` warns under NumPy 2)."""
+    counts: list[int] = []
+    p = 0
+    while p < len(s):
+        x, k, more = 0, 0, True
+        while more:
+            c = ord(s[p]) - 48
+            x |= (c & 0x1F) << (5 * k)
+            more = bool(c & 0x20)
+            p += 1
+            k += 1
+            if not more and (c & 0x10):
+                x |= -1 << (5 * k)
+        if len(counts) > 2:
+            x += counts[-2]
+        counts.append(x)
+    return counts
 
 
 def bbox_from_mask(mask: np.ndarray) -> tuple[float, float, float, float]:
-    """Tight [x, y, w, h] (pixels, COCO: w = x_max - x_min + 1) of a (H, W) bool mask;
-    (0, 0, 0, 0) when it is empty."""
+    """[x, y, w, h] (pixels) of a (H, W) bool mask in the BOP convention of `bbox_obj` /
+    `bbox_visib` (bop_toolkit `calc_2d_bbox`: w = x_max - x_min, so a 1-pixel mask has w = 0);
+    (0, 0, 0, 0) when the mask is empty. Use it for detection boxes so that they are comparable
+    with the dataset's GT boxes."""
     m = np.asarray(mask, dtype=bool)
     if m.ndim != 2:
         raise ValueError(f"mask must have shape (H, W), got {m.shape}")
-    ys, xs = np.nonzero(m)
-    if len(xs) == 0:
+    rows = np.flatnonzero(m.any(axis=1))
+    if rows.size == 0:
         return (0.0, 0.0, 0.0, 0.0)
-    x0, y0 = float(xs.min()), float(ys.min())
-    return (x0, y0, float(xs.max()) + 1.0 - x0, float(ys.max()) + 1.0 - y0)
+    cols = np.flatnonzero(m.any(axis=0))
+    x0, y0 = float(cols[0]), float(rows[0])
+    return (x0, y0, float(cols[-1]) - x0, float(rows[-1]) - y0)
 
 
 def _check_rle(rle: Mapping[str, Any], where: str) -> RLE:

@@ -120,7 +120,6 @@ def detection_ap(
         else sorted({g.obj_id for objs in gts.values() for g in objs})
     )
     cat_set = set(cats)
-    images: list[dict[str, Any]] = []
     annotations: list[dict[str, Any]] = []
     ignore_ids: set[int] = set()
     sizes: dict[int, tuple[int, int]] = {}
@@ -156,11 +155,8 @@ def detection_ap(
             else:
                 n_gt += 1
             annotations.append(ann)
-        img: dict[str, Any] = {"id": img_id}
         if hw is not None:
-            img["height"], img["width"] = hw
             sizes[img_id] = hw
-        images.append(img)
 
     results: list[dict[str, Any]] = []
     for d in detections:
@@ -182,11 +178,11 @@ def detection_ap(
                     f"detection of obj_id {d.obj_id} in image {(d.scene_id, d.im_id)} has no "
                     "mask, needed for mask AP"
                 )
-            size = sizes.get(img_id_d)
-            if size is not None and tuple(d_rle["size"]) != size:
+            size = sizes.setdefault(img_id_d, (int(d_rle["size"][0]), int(d_rle["size"][1])))
+            if tuple(d_rle["size"]) != size:
                 raise ValueError(
                     f"detection mask of obj_id {d.obj_id} in image {(d.scene_id, d.im_id)} has "
-                    f"size {tuple(d_rle['size'])}, the GT masks {size}"
+                    f"size {tuple(d_rle['size'])}, other masks of that image {size}"
                 )
             res["segmentation"] = {"size": d_rle["size"], "counts": d_rle["counts"].encode()}
             res["area"] = float(mask_utils.area(res["segmentation"]))
@@ -200,6 +196,11 @@ def detection_ap(
             iou_type, nan, nan, nan, nan, {c: nan for c in cats}, 0, len(ignore_ids), len(results)
         )
 
+    # pycocotools' annToRLE reads every image's height/width, even for RLE annotations.
+    images = [
+        {"id": i, "height": sizes.get(i, (0, 0))[0], "width": sizes.get(i, (0, 0))[1]}
+        for i in img_index.values()
+    ]
     categories = [{"id": c, "name": str(c)} for c in cats]
     with contextlib.redirect_stdout(io.StringIO()):
         coco_gt = _make_coco(

@@ -1,0 +1,163 @@
+"""Descriptor interface: masked square crops in, L2-normalised vectors out (ARCHITECTURE step 3).
+
+A `MaskedCrop` is what both sides of CNOS scoring describe: a rendered template crop and a
+masklet cut out of a camera image. `crop_masklet` builds the query side.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
+
+import cv2
+import numpy as np
+
+from toolsight.geometry.camera import Camera
+
+
+@dataclass(frozen=True, eq=False)
+class MaskedCrop:
+    """A square crop of one object (or object proposal).
+
+    Attributes:
+        rgb: (S, S, 3) uint8, RGB order. Pixels outside `mask` are ignored by the descriptors.
+        mask: (S, S) bool, the object's pixels.
+        mm_per_px: metric size of one crop pixel at the object's distance (mm per pixel), or None
+            when the distance is unknown (RGB only, no triangulated distance).
+    """
+
+    rgb: np.ndarray
+    mask: np.ndarray
+    mm_per_px: float | None = None
+
+    def __post_init__(self) -> None:
+        rgb = np.asarray(self.rgb)
+        mask = np.asarray(self.mask)
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be (S, S, 3) uint8, got {rgb.dtype} {rgb.shape}")
+        if rgb.shape[0] != rgb.shape[1]:
+            raise ValueError(f"rgb must be square, got {rgb.shape[:2]}")
+        if mask.shape != rgb.shape[:2]:
+            raise ValueError(f"mask must have shape {rgb.shape[:2]}, got {mask.shape}")
+        if self.mm_per_px is not None and not (
+            np.isfinite(self.mm_per_px) and self.mm_per_px > 0
+        ):
+            raise ValueError(f"mm_per_px must be positive and finite or None, got {self.mm_per_px}")
+        object.__setattr__(self, "rgb", rgb)
+        object.__setattr__(self, "mask", mask.astype(bool, copy=False))
+
+    @property
+    def size(self) -> int:
+        """Side length S of the crop, pixels."""
+        return int(self.rgb.shape[0])
+
+
+@runtime_checkable
+class Descriptor(Protocol):
+    """A descriptor backend.
+
+    Attributes:
+        name: registry name (e.g. "classical", "dinov2").
+        version: changes whenever the vectors for the same input change (settings, weights); part
+            of the template cache key.
+    """
+
+    name: str
+    version: str
+
+    def describe(self, crops: Sequence[MaskedCrop]) -> np.ndarray:
+        """(N, D) float32, each row L2-normalised (an all-zero row only for an empty mask)."""
+        ...
+
+
+def median_masked_depth(depth: np.ndarray, mask: np.ndarray, min_valid: int = 10) -> float | None:
+    """Median of the valid (> 0, finite) depth values under `mask`, mm; None if fewer than
+    `min_valid` pixels are valid. depth: (H, W) float mm, 0 = missing; mask: (H, W) bool."""
+    d = np.asarray(depth)[np.asarray(mask, dtype=bool)]
+    d = d[np.isfinite(d) & (d > 0)]
+    if d.size < max(int(min_valid), 1):
+        return None
+    return float(np.median(d))
+
+
+def square_window(
+    bbox_xywh: tuple[int, int, int, int], margin: float
+) -> tuple[int, int, int]:
+    """Integer square window (left, top, side) around a bbox, `margin` of the longer side added
+    on each side; the window may extend outside the image."""
+    x, y, w, h = bbox_xywh
+    side = max(int(np.ceil(max(w, h) * (1.0 + 2.0 * margin))), 2)
+    cx = x + w / 2.0
+    cy = y + h / 2.0
+    return int(np.floor(cx - side / 2.0)), int(np.floor(cy - side / 2.0)), side
+
+
+def cut_square(image: np.ndarray, left: int, top: int, side: int) -> np.ndarray:
+    """The window [left, left+side) x [top, top+side) of `image` (H, W[, C]), zero-padded where
+    it leaves the image."""
+    h, w = image.shape[:2]
+    out = np.zeros((side, side) + image.shape[2:], dtype=image.dtype)
+    x0, y0 = max(left, 0), max(top, 0)
+    x1, y1 = min(left + side, w), min(top + side, h)
+    if x1 > x0 and y1 > y0:
+        out[y0 - top : y1 - top, x0 - left : x1 - left] = image[y0:y1, x0:x1]
+    return out
+
+
+def crop_masklet(
+    view_rgb: np.ndarray,
+    masklet_mask: np.ndarray,
+    depth: np.ndarray | None,
+    camera: Camera,
+    *,
+    crop_size: int = 128,
+    margin: float = 0.08,
+    distance_mm: float | None = None,
+) -> MaskedCrop:
+    """Cut a masklet out of a view as a square `MaskedCrop` (the query side of CNOS).
+
+    Args:
+        view_rgb: (H, W, 3) uint8 image of the view.
+        masklet_mask: (H, W) bool, the masklet.
+        depth: (H, W) float mm (0 = missing) or None. The median masked depth sets `mm_per_px`.
+        camera: the view's camera (its focal lengths convert pixels to mm).
+        crop_size: side S of the output crop, pixels.
+        margin: border added around the mask's bbox on each side, fraction of its longer side.
+        distance_mm: known camera-frame depth z of the object (e.g. from the triangulated 3D
+            instance), mm; takes precedence over `depth`.
+    Returns:
+        MaskedCrop with `mm_per_px` = z / (f * scale), or None when no distance is known.
+    """
+    mask = np.asarray(masklet_mask, dtype=bool)
+    rgb = np.asarray(view_rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"view_rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
+    if mask.shape != rgb.shape[:2]:
+        raise ValueError(f"masklet_mask must have shape {rgb.shape[:2]}, got {mask.shape}")
+    if depth is not None and np.asarray(depth).shape != mask.shape:
+        raise ValueError(f"depth must have shape {mask.shape}, got {np.asarray(depth).shape}")
+    if int(crop_size) < 8:
+        raise ValueError(f"crop_size must be >= 8, got {crop_size}")
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        raise ValueError("masklet_mask is empty")
+    x0, y0 = int(xs.min()), int(ys.min())
+    bbox = (x0, y0, int(xs.max()) - x0 + 1, int(ys.max()) - y0 + 1)
+    left, top, side = square_window(bbox, margin)
+    rgb_win = cut_square(rgb, left, top, side)
+    mask_win = cut_square(mask.astype(np.uint8), left, top, side)
+    S = int(crop_size)
+    interp = cv2.INTER_AREA if side > S else cv2.INTER_LINEAR
+    rgb_c = cv2.resize(rgb_win, (S, S), interpolation=interp)
+    mask_c = cv2.resize(mask_win.astype(np.float32), (S, S), interpolation=interp) >= 0.5
+    if not mask_c.any():  # tiny masks: keep at least the nearest pixels
+        mask_c = cv2.resize(mask_win, (S, S), interpolation=cv2.INTER_NEAREST) > 0
+    z = distance_mm
+    if z is None and depth is not None:
+        z = median_masked_depth(depth, mask)
+    mm_per_px = None
+    if z is not None and z > 0:
+        f = float(np.sqrt(camera.K[0, 0] * camera.K[1, 1]))
+        mm_per_px = float(z) / f * (side / S)
+    return MaskedCrop(np.ascontiguousarray(rgb_c), mask_c, mm_per_px)

@@ -1,0 +1,317 @@
+"""Classical, training-free descriptor of a masked crop (the `classical` backend).
+
+The crop is put into a canonical frame first: the mask's principal axes (PCA of the mask pixels)
+give the in-plane rotation, the signs of the third moments along both axes fix the 180-degree and
+mirror ambiguities, and the mask's extent along the major axis fixes the scale. Blocks, each
+L2-normalised and weighted, then concatenated and L2-normalised (cosine similarity = weighted
+mean of per-block cosines):
+
+- silhouette: the canonical mask on a coarse grid, blurred and mean-centred;
+- profile: along the major axis, the mask's width, centre line and spread per bin (scale-free);
+- shape scalars: elongation and fill ratio, RBF-encoded;
+- hog: unsigned gradient orientations of the photometrically normalised grey crop inside the
+  (slightly dilated) mask, on a grid of cells aligned with the major axis;
+- hue: a weak hue / achromatic histogram of the masked pixels;
+- size (only when `MaskedCrop.mm_per_px` is known): the physical length, width and sqrt(area) in
+  mm, log-RBF-encoded. Without a metric scale the block is zero (all templates lose the same
+  share of similarity, so rankings do not change, absolute scores do).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+from toolsight.detection.descriptors.base import MaskedCrop
+
+#: Bump when the computation changes for the same configuration.
+_ALGORITHM_VERSION = "1"
+
+
+@dataclass(frozen=True)
+class ClassicalConfig:
+    """Settings of the classical descriptor (block weights are relative, >= 0).
+
+    Attributes:
+        canon_len: canonical image length along the major axis, pixels.
+        canon_aspect: canonical image height / length (the band across the major axis).
+        sil_grid: (along, across) cells of the silhouette block.
+        profile_bins: bins along the major axis of the profile block.
+        hog_cells: (along, across) HOG cells; hog_bins: unsigned orientation bins.
+        hue_bins: hue bins (plus one achromatic bin).
+        size_range_mm: range of the log-RBF size code, mm; size_bins: its bins (sigma = 1 bin).
+        w_*: block weights.
+    """
+
+    canon_len: int = 64
+    canon_aspect: float = 0.625
+    sil_grid: tuple[int, int] = (16, 10)
+    profile_bins: int = 24
+    hog_cells: tuple[int, int] = (8, 4)
+    hog_bins: int = 9
+    hue_bins: int = 12
+    size_range_mm: tuple[float, float] = (4.0, 500.0)
+    size_bins: int = 28
+    w_silhouette: float = 1.0
+    w_profile: float = 1.0
+    w_scalars: float = 0.5
+    w_hog: float = 1.0
+    w_hue: float = 0.15
+    w_size: float = 1.5
+
+    def __post_init__(self) -> None:
+        for k, v in asdict(self).items():
+            if k.startswith("w_") and not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"{k} must be finite and >= 0, got {v}")
+        if self.canon_len < 16:
+            raise ValueError(f"canon_len must be >= 16, got {self.canon_len}")
+        if not 0.1 <= self.canon_aspect <= 1.0:
+            raise ValueError(f"canon_aspect must be in [0.1, 1], got {self.canon_aspect}")
+        lo, hi = self.size_range_mm
+        if not 0 < lo < hi:
+            raise ValueError(f"size_range_mm must satisfy 0 < lo < hi, got {self.size_range_mm}")
+
+
+@dataclass(frozen=True)
+class CanonicalFrame:
+    """The crop's canonical frame: centre (x, y) crop px, unit axes e1 (major) and e2, and the
+    mask's extents along them (px)."""
+
+    center: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    length_px: float
+    width_px: float
+    area_px: float
+
+
+def canonical_frame(mask: np.ndarray) -> CanonicalFrame | None:
+    """PCA frame of a mask (H, W) bool, sign-normalised by third moments; None if < 3 pixels."""
+    ys, xs = np.nonzero(mask)
+    if xs.size < 3:
+        return None
+    p = np.stack([xs, ys], axis=1).astype(np.float64)
+    mu = p.mean(axis=0)
+    q = p - mu
+    cov = q.T @ q / len(q)
+    _, vecs = np.linalg.eigh(cov)
+    e1 = vecs[:, 1].copy()
+    e2 = np.array([-e1[1], e1[0]])
+    u = q @ e1
+    v = q @ e2
+    if np.mean(u**3) < 0:
+        e1, u = -e1, -u
+    if np.mean(v**3) < 0:
+        e2, v = -e2, -v
+    u0, u1 = float(u.min()), float(u.max())
+    v0, v1 = float(v.min()), float(v.max())
+    center = mu + e1 * 0.5 * (u0 + u1) + e2 * 0.5 * (v0 + v1)
+    return CanonicalFrame(center, e1, e2, u1 - u0 + 1.0, v1 - v0 + 1.0, float(xs.size))
+
+
+def _rbf_code(x: float, lo: float, hi: float, bins: int) -> np.ndarray:
+    """Soft one-hot (bins,) of x in [lo, hi] with Gaussian sigma = one bin spacing."""
+    centers = np.linspace(lo, hi, bins)
+    sigma = (hi - lo) / max(bins - 1, 1)
+    return np.exp(-0.5 * ((centers - np.clip(x, lo, hi)) / sigma) ** 2)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-12 else np.zeros_like(v)
+
+
+class ClassicalDescriptor:
+    """Silhouette + profile + HOG + weak hue + metric size; see the module docstring.
+
+    `describe(crops) -> (N, D) float32`, rows L2-normalised; `dim` gives D.
+    """
+
+    name = "classical"
+
+    def __init__(self, config: ClassicalConfig | None = None) -> None:
+        self.config = config or ClassicalConfig()
+        digest = hashlib.sha256(
+            json.dumps(asdict(self.config), sort_keys=True).encode()
+        ).hexdigest()[:10]
+        self.version = f"{_ALGORITHM_VERSION}+{digest}"
+        c = self.config
+        self._gl = c.canon_len
+        self._gw = max(int(round(c.canon_len * c.canon_aspect)), 8)
+        self._sizes = {
+            "silhouette": c.sil_grid[0] * c.sil_grid[1],
+            "profile": 3 * c.profile_bins,
+            "scalars": 24,
+            "hog": c.hog_cells[0] * c.hog_cells[1] * c.hog_bins,
+            "hue": c.hue_bins + 1,
+            "size": 3 * c.size_bins,
+        }
+        self._weights = {
+            "silhouette": c.w_silhouette,
+            "profile": c.w_profile,
+            "scalars": c.w_scalars,
+            "hog": c.w_hog,
+            "hue": c.w_hue,
+            "size": c.w_size,
+        }
+
+    @property
+    def dim(self) -> int:
+        """Descriptor length D."""
+        return int(sum(self._sizes.values()))
+
+    @property
+    def block_slices(self) -> dict[str, slice]:
+        """Block name -> its slice of the descriptor vector."""
+        out, i = {}, 0
+        for k, n in self._sizes.items():
+            out[k] = slice(i, i + n)
+            i += n
+        return out
+
+    def describe(self, crops: Sequence[MaskedCrop]) -> np.ndarray:
+        """(N, D) float32 L2-normalised descriptors of `crops` (zero rows for empty masks)."""
+        out = np.zeros((len(crops), self.dim), dtype=np.float32)
+        for i, crop in enumerate(crops):
+            if not isinstance(crop, MaskedCrop):
+                raise ValueError(f"crops[{i}] must be a MaskedCrop, got {type(crop).__name__}")
+            out[i] = self._describe_one(crop)
+        return out
+
+    # --- one crop ---------------------------------------------------------------------------
+
+    def _describe_one(self, crop: MaskedCrop) -> np.ndarray:
+        frame = canonical_frame(crop.mask)
+        if frame is None:
+            return np.zeros(self.dim, dtype=np.float32)
+        blocks = {
+            "silhouette": self._silhouette(crop, frame),
+            "profile": self._profile(crop, frame),
+            "scalars": self._scalars(frame),
+            "hog": self._hog(crop, frame),
+            "hue": self._hue(crop),
+            "size": self._size(crop, frame),
+        }
+        parts = [np.sqrt(self._weights[k]) * _unit(b) for k, b in blocks.items()]
+        return _unit(np.concatenate(parts)).astype(np.float32)
+
+    def _canon_affine(self, frame: CanonicalFrame) -> np.ndarray:
+        """(2, 3) affine: canonical pixel (a, b) -> crop pixel (x, y); isotropic, the major
+        extent spans 1/1.1 of the canonical length."""
+        s = 1.1 * frame.length_px / self._gl
+        A = np.stack([frame.e1 * s, frame.e2 * s], axis=1)
+        a0 = (self._gl - 1) / 2.0
+        b0 = (self._gw - 1) / 2.0
+        t = frame.center - A @ np.array([a0, b0])
+        return np.hstack([A, t[:, None]])
+
+    def _warp(self, img: np.ndarray, M: np.ndarray, interp: int) -> np.ndarray:
+        return cv2.warpAffine(
+            img,
+            M,
+            (self._gl, self._gw),
+            flags=interp | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        )
+
+    def _silhouette(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
+        M = self._canon_affine(frame)
+        m = self._warp(crop.mask.astype(np.float32), M, cv2.INTER_LINEAR)
+        ga, gb = self.config.sil_grid
+        g = cv2.resize(m, (ga, gb), interpolation=cv2.INTER_AREA)
+        g = cv2.GaussianBlur(g, (3, 3), 0.7)
+        return (g - g.mean()).reshape(-1)
+
+    def _profile(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
+        ys, xs = np.nonzero(crop.mask)
+        q = np.stack([xs, ys], axis=1) - frame.center
+        u = q @ frame.e1 / frame.length_px + 0.5  # [0, 1] along the major extent
+        v = q @ frame.e2 / frame.length_px
+        nb = self.config.profile_bins
+        idx = np.clip((u * nb).astype(np.int64), 0, nb - 1)
+        cnt = np.bincount(idx, minlength=nb).astype(np.float64)
+        sv = np.bincount(idx, weights=v, minlength=nb)
+        svv = np.bincount(idx, weights=v * v, minlength=nb)
+        safe = np.maximum(cnt, 1.0)
+        mean_v = sv / safe
+        std_v = np.sqrt(np.maximum(svv / safe - mean_v**2, 0.0))
+        width = cnt / (frame.length_px / nb) / frame.length_px  # mask width / length per bin
+        prof = np.concatenate([4.0 * width, 2.0 * mean_v, 4.0 * std_v])
+        return prof - prof.mean()
+
+    def _scalars(self, frame: CanonicalFrame) -> np.ndarray:
+        elong = np.log(frame.length_px / max(frame.width_px, 1.0))
+        fill = frame.area_px / (frame.length_px * frame.width_px)
+        return np.concatenate(
+            [_rbf_code(elong, 0.0, np.log(40.0), 12), _rbf_code(fill, 0.0, 1.0, 12)]
+        )
+
+    def _hog(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
+        c = self.config
+        M = self._canon_affine(frame)
+        grey = cv2.cvtColor(crop.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        g = self._warp(grey, M, cv2.INTER_LINEAR)
+        m = self._warp(crop.mask.astype(np.float32), M, cv2.INTER_LINEAR) > 0.5
+        if not m.any():
+            return np.zeros(self._sizes["hog"])
+        vals = g[m]
+        g = (g - vals.mean()) / (vals.std() + 4.0)
+        g[~m] = 0.0  # background at the object's mean: boundary edges come from the object only
+        gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+        gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+        mag = np.sqrt(gx * gx + gy * gy)
+        wmask = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        w = (mag / (mag + 0.5)) * wmask
+        ang = np.mod(np.arctan2(gy, gx), np.pi) / np.pi * c.hog_bins  # unsigned, in bins
+        b0 = np.floor(ang).astype(np.int64)
+        frac = ang - b0
+        b0 %= c.hog_bins
+        b1 = (b0 + 1) % c.hog_bins
+        ca, cb = c.hog_cells
+        ia = (np.arange(self._gl) * ca // self._gl)[None, :]
+        ib = (np.arange(self._gw) * cb // self._gw)[:, None]
+        cell = (ib * ca + ia) * c.hog_bins
+        n = ca * cb * c.hog_bins
+        h = np.bincount((cell + b0).ravel(), weights=(w * (1 - frac)).ravel(), minlength=n)
+        h += np.bincount((cell + b1).ravel(), weights=(w * frac).ravel(), minlength=n)
+        h = _unit(h)
+        return np.minimum(h, 0.2)  # Dalal-Triggs L2-Hys clipping
+
+    def _hue(self, crop: MaskedCrop) -> np.ndarray:
+        nb = self.config.hue_bins
+        hsv = cv2.cvtColor(crop.rgb, cv2.COLOR_RGB2HSV_FULL)[crop.mask].astype(np.float64)
+        if len(hsv) == 0:
+            return np.zeros(nb + 1)
+        hue = hsv[:, 0] / 256.0 * nb
+        sat = hsv[:, 1] / 255.0
+        val = hsv[:, 2] / 255.0
+        chroma = sat * np.minimum(val * 2.0, 1.0)
+        h = np.bincount(np.floor(hue).astype(np.int64) % nb, weights=chroma, minlength=nb)
+        return np.concatenate([h, [np.sum(1.0 - chroma)]]) / len(hsv)
+
+    def _size(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
+        c = self.config
+        if crop.mm_per_px is None:
+            return np.zeros(self._sizes["size"])
+        s = crop.mm_per_px
+        lo, hi = np.log(c.size_range_mm[0]), np.log(c.size_range_mm[1])
+        dims = (frame.length_px * s, frame.width_px * s, np.sqrt(frame.area_px) * s)
+        weights = (1.0, 0.6, 0.8)
+        return np.concatenate(
+            [wt * _rbf_code(np.log(d), lo, hi, c.size_bins) for d, wt in zip(dims, weights)]
+        )
+
+
+def metric_extents_mm(crop: MaskedCrop) -> tuple[float, float] | None:
+    """(length, width) of the crop's mask along its principal axes in mm, or None without a
+    metric scale or with an empty mask."""
+    frame = canonical_frame(crop.mask)
+    if frame is None or crop.mm_per_px is None:
+        return None
+    return frame.length_px * crop.mm_per_px, frame.width_px * crop.mm_per_px

@@ -1,0 +1,189 @@
+"""Swept-surface building blocks with UVs for the procedurally generated instruments.
+
+Every part is a superellipse cross-section swept along a 3D path (a tube, a flat bar, a blade,
+a ring), closed with caps, with texture coordinates in millimetres: u along the cross-section
+perimeter, v along the path ("turned" parts use a constant u so their colour depends on v only,
+which keeps a surface of revolution rotationally symmetric in appearance too).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Part:
+    """One closed surface. vertices (N, 3) mm; faces (M, 3) int64 outward CCW; uv_mm (N, 2)
+    texture coordinates in mm; material: index into `PART_NAMES`; uv: (N, 2) atlas UVs once
+    placed (trimesh convention, v up), else None."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv_mm: np.ndarray
+    material: int
+    uv: np.ndarray | None = None
+
+    def transformed(self, T: np.ndarray) -> Part:
+        """A rigidly moved copy sharing the UVs (so the texture moves with it)."""
+        R, t = T[:3, :3], T[:3, 3]
+        v = self.vertices @ R.T + t
+        faces = self.faces if np.linalg.det(R) > 0 else self.faces[:, ::-1]
+        uv = None if self.uv is None else self.uv.copy()
+        return Part(v, faces.copy(), self.uv_mm.copy(), self.material, uv)
+
+
+def bezier(ctrl: np.ndarray | list[list[float]], n: int) -> np.ndarray:
+    """(n, 3) points on the Bezier curve with control points ctrl (K, 3) (de Casteljau)."""
+    c = np.asarray(ctrl, dtype=np.float64)
+    t = np.linspace(0.0, 1.0, n)[:, None, None]
+    pts = np.broadcast_to(c[None], (n,) + c.shape).copy()
+    while pts.shape[1] > 1:
+        pts = (1 - t) * pts[:, :-1] + t * pts[:, 1:]
+    return pts[:, 0]
+
+
+def polyline(points: np.ndarray | list[list[float]], n: int) -> np.ndarray:
+    """(n, 3) points evenly spaced by arc length along the polyline through `points`."""
+    p = np.asarray(points, dtype=np.float64)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    q = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(q, s, p[:, j]) for j in range(3)], axis=1)
+
+
+def arc_length(path: np.ndarray) -> np.ndarray:
+    """(N,) cumulative arc length of an (N, 3) path, mm."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+
+
+def dome(s: np.ndarray, length: float, r_end: float, r_full: float, where: str) -> np.ndarray:
+    """Quarter-ellipse radius profile rising from r_end to r_full over `length` mm at the
+    'start' or 'end' of arc-length samples s (N,); r_full elsewhere."""
+    total = float(s[-1])
+    d = s if where == "start" else total - s
+    x = np.clip(d / max(length, 1e-9), 0.0, 1.0)
+    return r_end + (r_full - r_end) * np.sqrt(1.0 - (1.0 - x) ** 2)
+
+
+def _superellipse(theta: np.ndarray, power: float) -> tuple[np.ndarray, np.ndarray]:
+    c, s = np.cos(theta), np.sin(theta)
+    e = 2.0 / power
+    return np.sign(c) * np.abs(c) ** e, np.sign(s) * np.abs(s) ** e
+
+
+def _frames(path: np.ndarray, up: np.ndarray, closed: bool) -> tuple[np.ndarray, np.ndarray]:
+    if closed:
+        tang = np.roll(path, -1, axis=0) - np.roll(path, 1, axis=0)
+    else:
+        tang = np.gradient(path, axis=0)
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    b = up[None, :] - (tang @ up)[:, None] * tang
+    nb = np.linalg.norm(b, axis=1, keepdims=True)
+    if np.any(nb < 1e-6):
+        raise ValueError("sweep path is parallel to `up` somewhere; pick another up vector")
+    b /= nb
+    n = np.cross(b, tang)
+    return n, b
+
+
+def sweep(
+    path: np.ndarray,
+    radii: np.ndarray | tuple[float, float] | float,
+    *,
+    material: int,
+    segments: int = 24,
+    up: tuple[float, float, float] = (0.0, 0.0, 1.0),
+    power: float = 2.0,
+    closed: bool = False,
+    turned: bool = False,
+) -> Part:
+    """Sweep a superellipse cross-section along `path`.
+
+    path: (N, 3) mm; for a closed loop do not repeat the first point.
+    radii: scalar, (2,) or (N, 2) semi-axes (a, b) in mm: a along n = b_dir x tangent, b along
+        b_dir = `up` made orthogonal to the tangent (for a path in the xy-plane and up = z:
+        a is the in-plane half-width, b the half-thickness).
+    power: superellipse exponent (2 = ellipse, larger = boxier).
+    closed: a loop (a ring); otherwise the ends get flat caps.
+    turned: constant u (colour varies along the path only: for surfaces of revolution).
+    """
+    path = np.asarray(path, dtype=np.float64)
+    n_ring = len(path)
+    r_in = np.asarray(radii, dtype=np.float64)
+    if r_in.ndim == 0:
+        r = np.full((n_ring, 2), float(r_in))
+    elif r_in.shape == (2,):
+        r = np.tile(r_in, (n_ring, 1))
+    elif r_in.shape == (n_ring,):
+        r = np.stack([r_in, r_in], axis=1)
+    elif r_in.shape == (n_ring, 2):
+        r = r_in.copy()
+    else:
+        raise ValueError(f"radii must be a scalar, (2,), ({n_ring},) or ({n_ring}, 2), got {r_in.shape}")
+    S = int(segments)
+    nrm, bin_ = _frames(path, np.asarray(up, dtype=np.float64), closed)
+    theta = np.linspace(0.0, 2.0 * np.pi, S, endpoint=False)
+    cx, cy = _superellipse(theta, power)
+    # seam column duplicated (S + 1 columns) so u can run 0..perimeter without wrapping
+    cols = S if turned else S + 1
+    cxx = np.concatenate([cx, cx[:1]])[:cols]
+    cyy = np.concatenate([cy, cy[:1]])[:cols]
+    ring_pts = path if not closed else np.concatenate([path, path[:1]])
+    rr = r if not closed else np.concatenate([r, r[:1]])
+    nn = nrm if not closed else np.concatenate([nrm, nrm[:1]])
+    bb = bin_ if not closed else np.concatenate([bin_, bin_[:1]])
+    R = len(ring_pts)
+    off_a = rr[:, 0:1] * cxx[None, :]
+    off_b = rr[:, 1:2] * cyy[None, :]
+    verts = ring_pts[:, None, :] + off_a[..., None] * nn[:, None, :] + off_b[..., None] * bb[:, None, :]
+    v_mm = arc_length(ring_pts)
+    if turned:
+        u_mm = np.zeros((R, cols))
+    else:
+        seg = np.linalg.norm(np.diff(verts, axis=1), axis=2)
+        u_mm = np.concatenate([np.zeros((R, 1)), np.cumsum(seg, axis=1)], axis=1)
+    uv = np.stack([u_mm, np.broadcast_to(v_mm[:, None], (R, cols))], axis=2)
+    idx = np.arange(R * cols).reshape(R, cols)
+    i0 = idx[:-1, :S]
+    i1 = idx[1:, :S]
+    j = (np.arange(S) + 1) % cols
+    i0n = idx[:-1, j]
+    i1n = idx[1:, j]
+    faces = np.concatenate(
+        [np.stack([i0, i0n, i1n], -1).reshape(-1, 3), np.stack([i0, i1n, i1], -1).reshape(-1, 3)]
+    )
+    V = [verts.reshape(-1, 3)]
+    U = [uv.reshape(-1, 2)]
+    F = [faces]
+    n_v = R * cols
+    if not closed:
+        for end, sign in ((0, -1.0), (R - 1, 1.0)):
+            ring = verts[end, :S]
+            centre = ring_pts[end]
+            if turned:
+                rad = np.linalg.norm(ring - centre, axis=1)
+                cap_uv = np.stack([np.zeros(S + 1), v_mm[end] + np.concatenate([[0.0], rad])], 1)
+            else:
+                local = np.stack([off_a[end, :S], off_b[end, :S]], axis=1)
+                cap_uv = np.concatenate([[[0.0, 0.0]], local]) + rr[end].max()
+            k = np.arange(S)
+            fan = np.stack([np.zeros(S, np.int64), 1 + k, 1 + (k + 1) % S], axis=1)
+            if sign < 0:
+                fan = fan[:, ::-1]
+            V.append(np.concatenate([centre[None], ring]))
+            U.append(cap_uv)
+            F.append(fan + n_v)
+            n_v += S + 1
+    part = Part(np.concatenate(V), np.concatenate(F).astype(np.int64), np.concatenate(U), material)
+    return _orient_outward(part)
+
+
+def _orient_outward(part: Part) -> Part:
+    """Flip the winding if the closed part's signed volume is negative."""
+    t = part.vertices[part.faces]
+    vol = np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum()
+    if vol < 0:
+        part.faces = part.faces[:, ::-1].copy()
+    return part

@@ -1,0 +1,146 @@
+"""Coarse-pose backends behind one interface, chosen by name (`create_coarse_backend`).
+
+A backend turns the views of one instance into a `CoarseSession` that the multi-view driver
+(`toolsight.pose.coarse`) calls with batches of hypotheses:
+
+- `prescore(T_cam_from_obj (N, V, 4, 4))` -> (N, V) cheap scores of every hypothesis in every
+  view, or None when the backend has no cheap score (then every hypothesis is refined);
+- `refine(view_index, T_cam_from_obj (N, 4, 4))` -> `RefineOutput`: N hypotheses refined in
+  that view's camera frame (one batched call per view; FoundationPose: the refiner network on
+  160x160 crops);
+- `score(T_cam_from_obj (N, V, 4, 4))` -> (N, V): one call over all N*V (hypothesis, view)
+  pairs (FoundationPose: one scorer pass over the whole sequence); higher is better.
+
+Factories import their heavy dependencies lazily, so importing this package is cheap.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from toolsight.pose.types import PoseView
+from toolsight.render.base import Renderer
+
+if TYPE_CHECKING:
+    from toolsight.instruments.instrument import Instrument
+
+
+@dataclass
+class RefineOutput:
+    """Result of refining N hypotheses in one view.
+
+    Attributes:
+        T_cam_from_obj: (N, 4, 4) float64 refined poses in that view's camera frame, mm.
+        weight: (N,) float64 >= 0 confidence of each refined pose in this view (used as the
+            averaging weight), or None for equal weights.
+        information: (N, 6, 6) float64 information matrix of the refined pose in this camera's
+            frame, for the perturbation (rotation vector about the object origin in camera axes,
+            rad; translation in camera axes, mm), or None. When every view provides it the driver
+            can fuse views by information-weighted averaging.
+    """
+
+    T_cam_from_obj: np.ndarray
+    weight: np.ndarray | None = None
+    information: np.ndarray | None = None
+
+
+class CoarseSession(Protocol):
+    """Per-instance state of a backend (crops, distance maps, observed point clouds, ...)."""
+
+    @property
+    def n_views(self) -> int: ...
+
+    def prescore(self, T_cam_from_obj: np.ndarray) -> np.ndarray | None:
+        """(N, V, 4, 4) hypotheses per view -> (N, V) float64 cheap scores, or None."""
+        ...
+
+    def refine(self, view_index: int, T_cam_from_obj: np.ndarray) -> RefineOutput:
+        """Refine (N, 4, 4) hypotheses in view `view_index`'s camera frame."""
+        ...
+
+    def score(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
+        """(N, V, 4, 4) -> (N, V) float64 scores of all (hypothesis, view) pairs in one call."""
+        ...
+
+
+class CoarseBackend(Protocol):
+    """A coarse-pose backend; `open_session` is called once per instance."""
+
+    name: str
+
+    def open_session(
+        self,
+        renderer: Renderer,
+        mesh_key: str,
+        instrument: Instrument,
+        views: Sequence[PoseView],
+        use_depth: bool,
+    ) -> CoarseSession:
+        """Prepare the views of one instance (masks, optional RGB / depth) for refinement."""
+        ...
+
+
+def _create_classical(**kwargs: Any) -> CoarseBackend:
+    from toolsight.pose.backends.classical import ClassicalBackend
+
+    return ClassicalBackend(**kwargs)
+
+
+def _create_foundationpose(**kwargs: Any) -> CoarseBackend:
+    try:
+        from toolsight.models.foundationpose import (  # type: ignore[import-not-found]
+            create_coarse_backend as _factory,
+        )
+    except ImportError as err:
+        raise ValueError(
+            "the 'foundationpose' coarse backend needs toolsight.models.foundationpose and "
+            "onnxruntime (`pip install toolsight[onnx]`), plus the refiner/scorer ONNX files; "
+            f"import failed: {err}"
+        ) from err
+    backend: CoarseBackend = _factory(**kwargs)
+    return backend
+
+
+_BACKENDS: dict[str, Callable[..., CoarseBackend]] = {
+    "classical": _create_classical,
+    "foundationpose": _create_foundationpose,
+}
+
+
+def available_coarse_backends() -> list[str]:
+    """Names accepted by `create_coarse_backend`."""
+    return sorted(_BACKENDS)
+
+
+def create_coarse_backend(name: str = "classical", **kwargs: Any) -> CoarseBackend:
+    """Create a coarse-pose backend by name.
+
+    Args:
+        name: "classical" (training-free silhouette / depth alignment, no weights) or
+            "foundationpose" (ONNX refiner + scorer from `toolsight.models.foundationpose`).
+        **kwargs: backend options, e.g. `config=ClassicalBackendConfig(...)` for "classical".
+
+    Raises:
+        ValueError: unknown name (the message lists the known backends) or a backend whose
+            optional dependency is missing.
+    """
+    try:
+        factory = _BACKENDS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown coarse pose backend {name!r}; known backends: {available_coarse_backends()}"
+        ) from None
+    return factory(**kwargs)
+
+
+__all__ = [
+    "CoarseBackend",
+    "CoarseSession",
+    "RefineOutput",
+    "available_coarse_backends",
+    "create_coarse_backend",
+]

@@ -1,0 +1,512 @@
+"""Training-free coarse-pose backend: silhouette (+ depth) alignment without learned weights.
+
+Three levels of cost, used by `toolsight.pose.coarse` in that order:
+
+- `prescore`: no rendering. Model surface points are projected with every hypothesis into every
+  view's mask crop; score = precision x coverage, where precision is the mean tolerant
+  closeness 1 / (1 + (d / tol)^2) of the projected points to the mask (d from the mask's
+  distance transform) and coverage is the fraction of coarse mask cells hit by a projected point.
+  Thin instruments have silhouettes a few pixels wide, so raw IoU would be ~0 for every
+  hypothesis that is a few degrees off; the tolerance is a fraction of the mask's size.
+- `refine`: per view, a few damped Gauss-Newton (Levenberg-Marquardt) steps on a robust 2D
+  chamfer between projected model points and the mask (points outside the mask are pulled in
+  along the distance-transform gradient; every sampled mask pixel pulls its nearest projected
+  point), plus point-to-plane alignment of the model to the masked, back-projected depth when
+  depth is present. All hypotheses of a view are solved in one batch. The final Gauss-Newton
+  matrix is returned as the view's information for multi-view fusion.
+- `score`: render-and-compare. The rendered silhouette of each (hypothesis, view) is compared to
+  the mask with a tolerant F-measure (precision / recall within ~1.5 px by distance transforms)
+  and, with depth, the fraction of mask pixels whose rendered and observed depth agree.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from toolsight.geometry.camera import Camera
+from toolsight.instruments.instrument import Instrument
+from toolsight.pose.backends import RefineOutput
+from toolsight.pose.types import PoseView
+from toolsight.render.base import RenderItem, RenderOutput, Renderer
+
+
+@dataclass(frozen=True)
+class ClassicalBackendConfig:
+    """Options of the classical backend (pixels are crop pixels, see `max_crop_px`).
+
+    Attributes:
+        n_points: model surface points projected per hypothesis (pre-score and refinement).
+        n_mask_points: mask pixels sampled per view for the coverage term of the refinement.
+        n_depth_points: masked depth pixels back-projected per view for the depth term.
+        max_crop_px: longest side of a view's working crop; larger crops are downscaled.
+        crop_margin: crop margin around the mask bbox, as a fraction of its longest side.
+        prescore_tolerance: tolerance of the pre-score as a fraction of the mask bbox diagonal.
+        coverage_cell_px: cell size (crop px) of the coverage grid of the pre-score.
+        gn_steps: Gauss-Newton steps per `refine` call.
+        refine_tolerance_px: robust (Cauchy) scale of the 2D residuals, crop px.
+        depth_tolerance_mm: robust (Cauchy) scale of the point-to-plane depth residuals, mm.
+        depth_weight: weight of the depth term relative to the silhouette terms.
+        damping: Levenberg-Marquardt damping (relative to the Gauss-Newton diagonal).
+        max_step_deg, max_step_frac: largest rotation (deg) and translation (fraction of the
+            diameter) of one Gauss-Newton step.
+        score_tolerance_px: distance (crop px) within which a rendered / mask pixel counts as
+            matched in the render-and-compare score.
+        score_depth_tolerance_mm: depth difference (mm) within which depths agree.
+        score_depth_weight: weight of depth agreement in the score (when depth is present).
+        model_seed: seed of the (deterministic) model surface sampling.
+        cache_size: instruments whose sampled points are kept.
+    """
+
+    n_points: int = 160
+    n_mask_points: int = 96
+    n_depth_points: int = 96
+    max_crop_px: int = 192
+    crop_margin: float = 0.2
+    prescore_tolerance: float = 0.06
+    coverage_cell_px: float = 4.0
+    gn_steps: int = 3
+    refine_tolerance_px: float = 4.0
+    depth_tolerance_mm: float = 5.0
+    depth_weight: float = 1.0
+    damping: float = 1e-2
+    max_step_deg: float = 20.0
+    max_step_frac: float = 0.2
+    score_tolerance_px: float = 1.5
+    score_depth_tolerance_mm: float = 5.0
+    score_depth_weight: float = 0.4
+    model_seed: int = 0
+    cache_size: int = 16
+
+    def __post_init__(self) -> None:
+        for name in ("n_points", "n_mask_points", "n_depth_points", "max_crop_px", "cache_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.gn_steps < 0:
+            raise ValueError(f"gn_steps must be >= 0, got {self.gn_steps}")
+        for name in (
+            "prescore_tolerance",
+            "coverage_cell_px",
+            "refine_tolerance_px",
+            "depth_tolerance_mm",
+            "score_tolerance_px",
+            "score_depth_tolerance_mm",
+            "max_step_deg",
+            "max_step_frac",
+        ):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("depth_weight", "damping", "crop_margin"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.score_depth_weight <= 1.0:
+            raise ValueError(f"score_depth_weight must be in [0, 1], got {self.score_depth_weight}")
+
+
+@dataclass
+class _Model:
+    points: np.ndarray  # (P, 3) float64 mm, object frame
+    normals: np.ndarray  # (P, 3) unit
+    diameter: float
+
+
+@dataclass
+class _ViewData:
+    """One view prepared for alignment; everything in crop pixels of `camera`."""
+
+    camera: Camera  # crop camera (ideal pinhole, crop K, crop size)
+    T_cam_from_world: np.ndarray
+    mask: np.ndarray  # (h, w) bool
+    dt: np.ndarray  # (h, w) float32 distance to the mask (0 inside), crop px
+    gx: np.ndarray  # (h, w) float32 d dt / du
+    gy: np.ndarray  # (h, w) float32 d dt / dv
+    mask_points: np.ndarray  # (M, 2) float64 crop px
+    cell: float  # coverage cell size, crop px
+    cell_shape: tuple[int, int]  # (rows, cols) of the coverage grid
+    mask_cells: np.ndarray  # (C,) int64 flat indices of coverage cells touched by the mask
+    tol_px: float  # pre-score tolerance, crop px
+    depth: np.ndarray | None  # (h, w) float32 mm, 0 = missing (ideal pixels), masked to the mask
+    depth_points: np.ndarray | None  # (L, 3) float64 camera-frame mm
+    area_px: float  # mask area in full-image pixels
+    dt_mask_fine: np.ndarray  # (h, w) float32, same as dt (kept for clarity in scoring)
+
+
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of (h, w) `img` at float pixel coordinates (any shape), clamped."""
+    h, w = img.shape
+    u = np.clip(u, 0.0, w - 1.000001)
+    v = np.clip(v, 0.0, h - 1.000001)
+    u0 = u.astype(np.intp)
+    v0 = v.astype(np.intp)
+    fu = u - u0
+    fv = v - v0
+    flat = img.reshape(-1)
+    i00 = v0 * w + u0
+    a = flat[i00]
+    b = flat[i00 + 1]
+    c = flat[i00 + w]
+    d = flat[i00 + w + 1]
+    return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
+
+
+def _project(K: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera points (..., 3) mm -> pixels (..., 2) with z clamped to >= 1 mm, and z."""
+    z = np.maximum(X[..., 2], 1.0)
+    u = K[0, 0] * X[..., 0] / z + K[0, 2]
+    v = K[1, 1] * X[..., 1] / z + K[1, 2]
+    return np.stack([u, v], axis=-1), z
+
+
+def _transform(T: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) poses applied to (P, 3) points -> (N, P, 3)."""
+    return np.einsum("nij,pj->npi", T[:, :3, :3], P) + T[:, None, :3, 3]
+
+
+def _dt_lookup(vd: _ViewData, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the mask (crop px) at `uv` (..., 2) and its gradient (..., 2); points outside
+    the crop get the distance at the clamped point plus the distance to the crop."""
+    h, w = vd.dt.shape
+    u, v = uv[..., 0], uv[..., 1]
+    uc = np.clip(u, 0.0, w - 1.0)
+    vc = np.clip(v, 0.0, h - 1.0)
+    du, dv = u - uc, v - vc
+    out = np.hypot(du, dv)
+    d = _bilinear(vd.dt, uc, vc) + out
+    gx = _bilinear(vd.gx, uc, vc)
+    gy = _bilinear(vd.gy, uc, vc)
+    outside = out > 0
+    safe = np.where(outside, out, 1.0)
+    gx = np.where(outside, du / safe, gx)
+    gy = np.where(outside, dv / safe, gy)
+    return d, np.stack([gx, gy], axis=-1)
+
+
+def _proj_jacobian(K: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """d uv / d X for camera points (..., 3) -> (..., 2, 3)."""
+    z = np.maximum(X[..., 2], 1.0)
+    J = np.zeros(X.shape[:-1] + (2, 3))
+    J[..., 0, 0] = K[0, 0] / z
+    J[..., 0, 2] = -K[0, 0] * X[..., 0] / z**2
+    J[..., 1, 1] = K[1, 1] / z
+    J[..., 1, 2] = -K[1, 1] * X[..., 1] / z**2
+    return J
+
+
+def _twist_rows(g: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """Jacobian rows for a residual with gradient g (..., 3) w.r.t. the point X = a + t, under
+    the perturbation X' = exp(w) a + t + v: d r / d(w, v) = (a x g, g), (..., 6)."""
+    return np.concatenate([np.cross(a, g), g], axis=-1)
+
+
+def _cauchy(r: np.ndarray, c: float) -> np.ndarray:
+    return 1.0 / (1.0 + (r / c) ** 2)
+
+
+def _apply_update(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Left update about the object origin: R <- exp(w) R, t <- t + v; delta (N, 6)."""
+    from toolsight.geometry.se3 import rotation_exp
+
+    out = T.copy()
+    Rw = rotation_exp(delta[:, :3])
+    out[:, :3, :3] = np.einsum("nij,njk->nik", Rw, T[:, :3, :3])
+    out[:, :3, 3] = T[:, :3, 3] + delta[:, 3:]
+    return out
+
+
+class ClassicalBackend:
+    """Training-free coarse-pose backend (see the module docstring).
+
+    Keeps a small cache of per-instrument surface samples keyed by `Instrument.mesh_hash`.
+    """
+
+    name = "classical"
+
+    def __init__(self, config: ClassicalBackendConfig | None = None) -> None:
+        self.config = config or ClassicalBackendConfig()
+        self._models: OrderedDict[str, _Model] = OrderedDict()
+
+    def _model(self, instrument: Instrument) -> _Model:
+        key = instrument.mesh_hash
+        m = self._models.get(key)
+        if m is None:
+            rng = np.random.default_rng(self.config.model_seed)
+            pts, nrm = instrument.points_with_normals(self.config.n_points, rng)
+            m = _Model(np.asarray(pts, np.float64), np.asarray(nrm, np.float64),
+                       float(instrument.diameter))
+            self._models[key] = m
+            while len(self._models) > self.config.cache_size:
+                self._models.popitem(last=False)
+        else:
+            self._models.move_to_end(key)
+        return m
+
+    def open_session(
+        self,
+        renderer: Renderer,
+        mesh_key: str,
+        instrument: Instrument,
+        views: Sequence[PoseView],
+        use_depth: bool,
+    ) -> ClassicalSession:
+        if not renderer.has_mesh(mesh_key):
+            renderer.add_mesh(mesh_key, instrument.render_mesh)
+        model = self._model(instrument)
+        data = [_prepare_view(v, self.config, use_depth) for v in views]
+        return ClassicalSession(self.config, renderer, mesh_key, model, data)
+
+
+def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) -> _ViewData:
+    cam = view.camera
+    mask = np.asarray(view.mask, dtype=bool)
+    depth = view.depth if use_depth else None
+    if cam.has_distortion:
+        mask = cam.undistort_image(mask.astype(np.uint8), cv2.INTER_NEAREST) > 0
+        if depth is not None:
+            depth = cam.undistort_image(np.asarray(depth, np.float32), cv2.INTER_NEAREST)
+        cam = cam.undistorted()
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        raise ValueError(f"view {view.cam_id}: mask is empty")
+    x0, x1, y0, y1 = int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
+    side = max(x1 - x0 + 1, y1 - y0 + 1)
+    pad = int(np.ceil(cfg.crop_margin * side)) + 6
+    left, top = x0 - pad, y0 - pad
+    W, H = x1 - x0 + 1 + 2 * pad, y1 - y0 + 1 + 2 * pad
+    scale = min(1.0, cfg.max_crop_px / max(W, H))
+    w, h = max(8, int(np.ceil(W * scale))), max(8, int(np.ceil(H * scale)))
+    crop_cam = cam.crop(left, top, w, h, scale)
+    # crop pixel i <-> image pixel left + (i + 0.5) / scale - 0.5
+    A = np.array([[scale, 0.0, -left * scale + 0.5 * scale - 0.5],
+                  [0.0, scale, -top * scale + 0.5 * scale - 0.5]])
+    if scale < 1.0:
+        mc = cv2.warpAffine(mask.astype(np.float32), A, (w, h), flags=cv2.INTER_AREA)
+        mask_c = mc > 0.3
+        if not mask_c.any():
+            mask_c = mc >= mc.max()
+    else:
+        mask_c = cv2.warpAffine(mask.astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST) > 0
+    dt = cv2.distanceTransform((~mask_c).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dt = dt.astype(np.float32)
+    gy, gx = np.gradient(dt)
+    mv, mu = np.nonzero(mask_c)
+    step = max(1, len(mu) // cfg.n_mask_points)
+    mask_points = np.stack([mu[::step], mv[::step]], axis=1).astype(np.float64)
+    diag = float(np.hypot(x1 - x0 + 1, y1 - y0 + 1)) * scale
+    tol = max(2.0, cfg.prescore_tolerance * diag)
+    cell = max(cfg.coverage_cell_px, 1.0)
+    rows, cols = int(np.ceil(h / cell)), int(np.ceil(w / cell))
+    mask_cells = np.unique((mv // cell).astype(np.int64) * cols + (mu // cell).astype(np.int64))
+    depth_c = None
+    depth_points = None
+    if depth is not None:
+        d = np.asarray(depth, np.float32)
+        if d.shape != mask.shape:
+            raise ValueError(f"view {view.cam_id}: depth shape {d.shape} != mask {mask.shape}")
+        dc = cv2.warpAffine(np.where(mask, d, 0.0).astype(np.float32), A, (w, h),
+                            flags=cv2.INTER_NEAREST)
+        dc[~mask_c] = 0.0
+        pv, pu = np.nonzero(dc > 0)
+        if len(pu) >= 10:
+            depth_c = dc
+            stepd = max(1, len(pu) // cfg.n_depth_points)
+            pu, pv = pu[::stepd], pv[::stepd]
+            z = dc[pv, pu].astype(np.float64)
+            Kc = crop_cam.K
+            x = (pu - Kc[0, 2]) / Kc[0, 0] * z
+            y = (pv - Kc[1, 2]) / Kc[1, 1] * z
+            depth_points = np.stack([x, y, z], axis=1)
+    return _ViewData(
+        camera=crop_cam,
+        T_cam_from_world=cam.T_cam_from_world,
+        mask=mask_c,
+        dt=dt,
+        gx=gx.astype(np.float32),
+        gy=gy.astype(np.float32),
+        mask_points=mask_points,
+        cell=cell,
+        cell_shape=(rows, cols),
+        mask_cells=mask_cells,
+        tol_px=tol,
+        depth=depth_c,
+        depth_points=depth_points,
+        area_px=float(xs.size),
+        dt_mask_fine=dt,
+    )
+
+
+class ClassicalSession:
+    """Prepared views of one instance; see `toolsight.pose.backends.CoarseSession`."""
+
+    def __init__(
+        self,
+        config: ClassicalBackendConfig,
+        renderer: Renderer,
+        mesh_key: str,
+        model: _Model,
+        views: list[_ViewData],
+    ) -> None:
+        self.config = config
+        self.renderer = renderer
+        self.mesh_key = mesh_key
+        self.model = model
+        self.views = views
+
+    @property
+    def n_views(self) -> int:
+        return len(self.views)
+
+    @property
+    def has_depth(self) -> list[bool]:
+        return [v.depth_points is not None for v in self.views]
+
+    # -- pre-score ----------------------------------------------------------------------------
+
+    def _point_score(self, vi: int, T: np.ndarray, tol: float | None = None) -> np.ndarray:
+        """Precision x coverage of projected model points in view `vi`; T (N, 4, 4) -> (N,)."""
+        vd = self.views[vi]
+        tol = vd.tol_px if tol is None else tol
+        X = _transform(T, self.model.points)
+        uv, _ = _project(vd.camera.K, X)
+        behind = X[..., 2] <= 1.0
+        d, _ = _dt_lookup(vd, uv)
+        d = np.where(behind, 1e6, d)
+        precision = np.mean(1.0 / (1.0 + (d / tol) ** 2), axis=1)
+        rows, cols = vd.cell_shape
+        cu = np.floor(uv[..., 0] / vd.cell).astype(np.int64)
+        cv = np.floor(uv[..., 1] / vd.cell).astype(np.int64)
+        ok = (cu >= 0) & (cu < cols) & (cv >= 0) & (cv < rows) & ~behind
+        n = len(T)
+        flat = np.where(ok, np.arange(n)[:, None] * (rows * cols) + cv * cols + cu, n * rows * cols)
+        hit = np.bincount(flat.reshape(-1), minlength=n * rows * cols + 1)[:-1] > 0
+        coverage = hit.reshape(n, rows * cols)[:, vd.mask_cells].mean(axis=1)
+        return np.asarray(precision * coverage, dtype=np.float64)
+
+    def prescore(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
+        """(N, V, 4, 4) -> (N, V) precision x coverage in [0, 1] (no rendering)."""
+        T = np.asarray(T_cam_from_obj, dtype=np.float64)
+        return np.stack([self._point_score(v, T[:, v]) for v in range(self.n_views)], axis=1)
+
+    # -- refinement ---------------------------------------------------------------------------
+
+    def refine(self, view_index: int, T_cam_from_obj: np.ndarray) -> RefineOutput:
+        """Damped Gauss-Newton on the robust 2D chamfer (+ depth point-to-plane), batched over
+        the N hypotheses; see the module docstring."""
+        cfg = self.config
+        vd = self.views[view_index]
+        T = np.array(T_cam_from_obj, dtype=np.float64)
+        n = len(T)
+        K = vd.camera.K
+        P, Nrm = self.model.points, self.model.normals
+        c = cfg.refine_tolerance_px
+        max_rot = np.radians(cfg.max_step_deg)
+        max_t = cfg.max_step_frac * self.model.diameter
+        H = np.zeros((n, 6, 6))
+        for step in range(max(cfg.gn_steps, 1)):
+            H = np.zeros((n, 6, 6))
+            g = np.zeros((n, 6))
+            X = _transform(T, P)  # (n, P, 3)
+            a = X - T[:, None, :3, 3]
+            uv, z = _project(K, X)
+            Jp = _proj_jacobian(K, X)  # (n, P, 2, 3)
+            # (A) projected points outside the mask move towards it
+            d, grad = _dt_lookup(vd, uv)
+            gA = np.einsum("npk,npkj->npj", grad, Jp)
+            JA = _twist_rows(gA, a)  # (n, P, 6)
+            wA = _cauchy(d, c) / len(P)
+            H += np.einsum("np,npi,npj->nij", wA, JA, JA)
+            g += np.einsum("np,npi->ni", wA * d, JA)
+            # (B) every sampled mask pixel pulls its nearest projected point
+            q = vd.mask_points
+            diff = uv[:, None, :, :] - q[None, :, None, :]  # (n, M, P, 2)
+            d2 = np.einsum("nmpk,nmpk->nmp", diff, diff)
+            nn = np.argmin(d2, axis=2)  # (n, M)
+            rB = np.take_along_axis(diff, nn[:, :, None, None], axis=2)[:, :, 0, :]  # (n, M, 2)
+            JpB = np.take_along_axis(Jp, nn[:, :, None, None], axis=1)  # (n, M, 2, 3)
+            aB = np.take_along_axis(a, nn[:, :, None], axis=1)  # (n, M, 3)
+            JB = _twist_rows(JpB, aB[:, :, None, :])  # (n, M, 2, 6)
+            wB = _cauchy(np.linalg.norm(rB, axis=2), c) / len(q)
+            H += np.einsum("nm,nmki,nmkj->nij", wB, JB, JB)
+            g += np.einsum("nm,nmk,nmki->ni", wB, rB, JB)
+            # (C) model points onto the masked depth (point-to-plane), residual scaled to px
+            if vd.depth_points is not None and cfg.depth_weight > 0:
+                Q = vd.depth_points
+                dq = X[:, None, :, :] - Q[None, :, None, :]  # (n, L, P, 3)
+                nn3 = np.argmin(np.einsum("nlpk,nlpk->nlp", dq, dq), axis=2)
+                Xn = np.take_along_axis(X, nn3[:, :, None], axis=1)  # (n, L, 3)
+                an = np.take_along_axis(a, nn3[:, :, None], axis=1)
+                nrm = np.einsum("nij,nlj->nli", T[:, :3, :3], Nrm[nn3])
+                rC = np.einsum("nlk,nlk->nl", nrm, Xn - Q[None])
+                s = K[0, 0] / np.maximum(Q[None, :, 2], 1.0)  # mm -> px at the point's depth
+                JC = _twist_rows(nrm, an) * s[..., None]
+                wC = cfg.depth_weight * _cauchy(rC, cfg.depth_tolerance_mm) / len(Q)
+                H += np.einsum("nl,nli,nlj->nij", wC, JC, JC)
+                g += np.einsum("nl,nl,nli->ni", wC, rC * s, JC)
+            if step >= cfg.gn_steps:
+                break
+            diag = np.einsum("nii->ni", H)
+            A = H + cfg.damping * (diag[:, :, None] * np.eye(6)) + 1e-9 * np.eye(6)
+            delta = -np.linalg.solve(A, g[..., None])[..., 0]
+            rn = np.linalg.norm(delta[:, :3], axis=1)
+            tn = np.linalg.norm(delta[:, 3:], axis=1)
+            f = np.minimum(1.0, np.minimum(max_rot / np.maximum(rn, 1e-12),
+                                           max_t / np.maximum(tn, 1e-12)))
+            T = _apply_update(T, delta * f[:, None])
+        weight = np.full(n, np.sqrt(vd.area_px))
+        return RefineOutput(T_cam_from_obj=T, weight=weight, information=H)
+
+    # -- render-and-compare -------------------------------------------------------------------
+
+    def score(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
+        """(N, V, 4, 4) -> (N, V) tolerant silhouette F-measure (x depth agreement) in [0, 1]
+        from renders of every (hypothesis, view) pair (one batched render call)."""
+        cfg = self.config
+        T = np.asarray(T_cam_from_obj, dtype=np.float64)
+        n, V = T.shape[:2]
+        items = [[RenderItem(self.mesh_key, T[i, v], 1)] for i in range(n) for v in range(V)]
+        cams = [self.views[v].camera for _ in range(n) for v in range(V)]
+        outs = _render_many(self.renderer, items, cams)
+        out = np.zeros((n, V))
+        tol = cfg.score_tolerance_px
+        for i in range(n):
+            for v in range(V):
+                out[i, v] = _compare(outs[i * V + v], self.views[v], tol, cfg)
+        return out
+
+
+def _render_many(
+    renderer: Renderer, items: list[list[RenderItem]], cams: list[Camera]
+) -> list[RenderOutput]:
+    many = getattr(renderer, "render_many", None)
+    if callable(many):
+        result: list[RenderOutput] = many(items, cams, rgb=False, normals=False)
+        return result
+    return [renderer.render(it, c, rgb=False, normals=False) for it, c in zip(items, cams,
+                                                                           strict=True)]
+
+
+def _compare(r: RenderOutput, vd: _ViewData, tol: float, cfg: ClassicalBackendConfig) -> float:
+    rm = r.mask
+    n_r = int(rm.sum())
+    if n_r == 0:
+        return 0.0
+    precision = float(np.mean(vd.dt[rm] <= tol))
+    dt_r = cv2.distanceTransform((~rm).astype(np.uint8), cv2.DIST_L2, 3)
+    recall = float(np.mean(dt_r[vd.mask] <= tol))
+    f = 0.0 if precision + recall == 0 else 2 * precision * recall / (precision + recall)
+    if vd.depth is None or cfg.score_depth_weight == 0:
+        return f
+    obs = vd.depth > 0
+    n_obs = int(obs.sum())
+    if n_obs == 0:
+        return f
+    both = obs & rm
+    agree = np.abs(r.depth[both] - vd.depth[both]) <= cfg.score_depth_tolerance_mm
+    depth_score = float(agree.sum()) / n_obs
+    return (1.0 - cfg.score_depth_weight) * f + cfg.score_depth_weight * depth_score
+
+
+__all__ = ["ClassicalBackend", "ClassicalBackendConfig", "ClassicalSession"]

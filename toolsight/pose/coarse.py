@@ -1,0 +1,458 @@
+"""Multi-view coarse pose of one 3D instance (ARCHITECTURE step 5).
+
+Rotation hypotheses from an icosphere (42 x 6 = 252 by default) deduplicated under the
+instrument's symmetries, placed at the instance centre (world frame). A backend (chosen by name,
+see `toolsight.pose.backends`) pre-scores them cheaply when it can; the best `top_k` are refined
+per view in that camera's frame, mapped back to the world and made to agree across views
+(rotations by SVD averaging, translations by the mean, or both by information-weighted
+averaging when the backend reports per-view information), `iterations` times. Finally all
+(hypothesis, view) pairs are scored in one backend call and averaged per hypothesis; the best
+wins and the margin to the best *different* hypothesis (modulo symmetry) is reported.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from toolsight.geometry.rotations import average_rotations
+from toolsight.geometry.se3 import rotation_exp, rotation_log
+from toolsight.instruments.instrument import Instrument
+from toolsight.pose.backends import CoarseBackend, RefineOutput, create_coarse_backend
+from toolsight.pose.hypotheses import (
+    pose_hypotheses_world,
+    rotation_hypotheses_dedup,
+    symmetric_angle_matrix_deg,
+)
+from toolsight.pose.types import PoseView
+from toolsight.render.base import Renderer
+
+_FUSIONS = ("information", "svd")
+
+
+@dataclass(frozen=True)
+class CoarsePoseConfig:
+    """Coarse-pose settings.
+
+    Attributes:
+        n_views: icosphere viewing directions of the rotation hypotheses (12, 42, 162, ...).
+        n_inplane: in-plane rotations per direction.
+        dedup_deg: hypotheses closer than this modulo symmetry are merged (0 = keep all).
+        symmetry_step: discretisation of continuous symmetries for deduplication and the
+            runner-up test (`Instrument.symmetries(max_step)`).
+        backend: backend name (`toolsight.pose.backends.available_coarse_backends()`).
+        iterations: refine-in-every-view / fuse rounds.
+        top_k: hypotheses kept after the pre-score for refinement (0 = all).
+        score_k: distinct refined hypotheses passed to the final multi-view score (0 = all).
+        use_depth: use depth where views have it (False: RGB / masks only).
+        recenter: move each hypothesis so that the model's centroid sits at the point
+            triangulated from the masks' centroids (and masked depth), instead of the
+            association's centre (bbox-centre rays miss the object centre by 10-20 mm).
+        fusion: "information" (views weighted by the backend's per-view information matrices,
+            falls back to "svd" when a backend reports none) or "svd" (SVD rotation averaging +
+            weighted mean translation).
+        runner_up_deg: a hypothesis counts as different from the best when its rotation is
+            at least this far from it modulo symmetry (or its translation differs by more than
+            a tenth of the diameter).
+        min_mask_px: views whose mask has fewer pixels are ignored.
+        model_points: surface points used for centring (deterministic sample).
+    """
+
+    n_views: int = 42
+    n_inplane: int = 6
+    dedup_deg: float = 10.0
+    symmetry_step: float = 0.04
+    backend: str = "classical"
+    iterations: int = 3
+    top_k: int = 12
+    score_k: int = 4
+    use_depth: bool = True
+    recenter: bool = True
+    fusion: str = "information"
+    runner_up_deg: float = 15.0
+    min_mask_px: int = 10
+    model_points: int = 500
+
+    def __post_init__(self) -> None:
+        if self.n_inplane < 1:
+            raise ValueError(f"n_inplane must be >= 1, got {self.n_inplane}")
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+        if self.top_k < 0 or self.score_k < 0:
+            raise ValueError(f"top_k and score_k must be >= 0, got {self.top_k}, {self.score_k}")
+        if self.fusion not in _FUSIONS:
+            raise ValueError(f"fusion must be one of {_FUSIONS}, got {self.fusion!r}")
+        if self.dedup_deg < 0 or self.runner_up_deg < 0:
+            raise ValueError("dedup_deg and runner_up_deg must be >= 0")
+        if not self.symmetry_step > 0:
+            raise ValueError(f"symmetry_step must be > 0, got {self.symmetry_step}")
+        if self.model_points < 1:
+            raise ValueError(f"model_points must be >= 1, got {self.model_points}")
+
+
+@dataclass
+class CoarsePoseResult:
+    """Coarse pose of one instance.
+
+    Attributes:
+        T_world_from_obj: (4, 4) float64, mm, the best hypothesis.
+        score: its final multi-view score (mean over views; backend scale, higher is better).
+        runner_up_margin: score minus the score of the best hypothesis that differs from it
+            modulo symmetry (= score when no scored hypothesis differs).
+        n_hypotheses: rotation hypotheses after symmetry deduplication.
+        per_view_scores: cam_id -> final score of the best hypothesis in that view.
+        T_cam_from_obj: cam_id -> (4, 4) the best pose in that camera's frame.
+        candidates_T_world_from_obj: (C, 4, 4) scored candidates, best first.
+        candidate_scores: (C,) their scores.
+        timings_s: stage -> seconds ("prepare", "prescore", "refine", "score", "total").
+        cam_ids: the views used (views with too small masks are dropped).
+    """
+
+    T_world_from_obj: np.ndarray
+    score: float
+    runner_up_margin: float
+    n_hypotheses: int
+    per_view_scores: dict[int, float]
+    T_cam_from_obj: dict[int, np.ndarray]
+    candidates_T_world_from_obj: np.ndarray
+    candidate_scores: np.ndarray
+    timings_s: dict[str, float] = field(default_factory=dict)
+    cam_ids: list[int] = field(default_factory=list)
+
+
+def fuse_view_estimates(
+    T_world_from_obj: np.ndarray,
+    weights: np.ndarray | None = None,
+) -> np.ndarray:
+    """Make per-view estimates agree: SVD rotation averaging + weighted mean translation.
+
+    Args:
+        T_world_from_obj: (N, V, 4, 4) per-view estimates of N hypotheses, mm.
+        weights: (N, V) non-negative weights or None (equal).
+    Returns:
+        (N, 4, 4) fused poses.
+    """
+    T = np.asarray(T_world_from_obj, dtype=np.float64)
+    if T.ndim != 4 or T.shape[2:] != (4, 4):
+        raise ValueError(f"T_world_from_obj must have shape (N, V, 4, 4), got {T.shape}")
+    n, V = T.shape[:2]
+    w = np.ones((n, V)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if w.shape != (n, V) or np.any(w < 0):
+        raise ValueError(f"weights must be non-negative with shape {(n, V)}, got {w.shape}")
+    w = np.where(w.sum(axis=1, keepdims=True) > 0, w, 1.0)
+    out = np.tile(np.eye(4), (n, 1, 1))
+    out[:, :3, :3] = average_rotations(T[:, :, :3, :3], w)
+    out[:, :3, 3] = np.einsum("nv,nvi->ni", w, T[:, :, :3, 3]) / w.sum(axis=1, keepdims=True)
+    return out
+
+
+def fuse_view_estimates_information(
+    T_ref: np.ndarray,
+    T_world_from_obj: np.ndarray,
+    information: np.ndarray,
+    R_world_from_cam: np.ndarray,
+) -> np.ndarray:
+    """Information-weighted fusion of per-view estimates around a reference pose.
+
+    Each view's estimate is expressed as a perturbation of `T_ref` (rotation vector about the
+    object origin in world axes, translation in mm) and the perturbations are averaged with
+    the views' information matrices (their Gauss-Newton matrices rotated to world axes):
+    delta = (sum_v H_v)^-1 sum_v H_v delta_v. With equal isotropic information this is the
+    plain mean (what SVD averaging gives to first order); with anisotropic information each
+    view decides only what it observes (a silhouette barely constrains depth along its ray).
+
+    Args:
+        T_ref: (N, 4, 4) current world poses.
+        T_world_from_obj: (N, V, 4, 4) per-view refined poses in the world frame.
+        information: (N, V, 6, 6) per-view information in each camera's frame.
+        R_world_from_cam: (V, 3, 3) camera orientations.
+    Returns:
+        (N, 4, 4) fused poses.
+    """
+    T0 = np.asarray(T_ref, dtype=np.float64)
+    T = np.asarray(T_world_from_obj, dtype=np.float64)
+    Hc = np.asarray(information, dtype=np.float64)
+    n, V = T.shape[:2]
+    R_rel = np.einsum("nvij,nkj->nvik", T[:, :, :3, :3], T0[:, :3, :3])  # R_v R_0^T
+    dw = rotation_log(R_rel)  # (n, V, 3) world axes
+    dt = T[:, :, :3, 3] - T0[:, None, :3, 3]
+    delta = np.concatenate([dw, dt], axis=-1)  # (n, V, 6)
+    # camera perturbation xi_c = blockdiag(R_cw, R_cw) xi_w -> H_w = A^T H_c A
+    A = np.zeros((V, 6, 6))
+    R_cw = np.swapaxes(np.asarray(R_world_from_cam, dtype=np.float64), 1, 2)
+    A[:, :3, :3] = R_cw
+    A[:, 3:, 3:] = R_cw
+    Hw = np.einsum("vki,nvkl,vlj->nvij", A, Hc, A)
+    Hs = Hw.sum(axis=1)
+    scale = np.maximum(np.einsum("nii->n", Hs) / 6.0, 1e-12)
+    Hs = Hs + 1e-6 * scale[:, None, None] * np.eye(6)
+    b = np.einsum("nvij,nvj->ni", Hw, delta)
+    d = np.linalg.solve(Hs, b[..., None])[..., 0]
+    out = T0.copy()
+    out[:, :3, :3] = np.einsum("nij,njk->nik", rotation_exp(d[:, :3]), T0[:, :3, :3])
+    out[:, :3, 3] = T0[:, :3, 3] + d[:, 3:]
+    return out
+
+
+def _check_views(views: Sequence[PoseView], min_px: int) -> list[PoseView]:
+    if len(views) == 0:
+        raise ValueError("views must contain at least one PoseView")
+    used = []
+    for v in views:
+        m = np.asarray(v.mask)
+        if m.shape != (v.camera.height, v.camera.width):
+            raise ValueError(
+                f"view {v.cam_id}: mask shape {m.shape} != image size "
+                f"{(v.camera.height, v.camera.width)}"
+            )
+        if v.depth is not None and np.asarray(v.depth).shape != m.shape:
+            raise ValueError(f"view {v.cam_id}: depth shape {np.asarray(v.depth).shape} != {m.shape}")
+        if int(np.count_nonzero(m)) >= min_px:
+            used.append(v)
+    if not used:
+        raise ValueError(f"no view has a mask with at least {min_px} pixels (views: "
+                         f"{[v.cam_id for v in views]})")
+    return used
+
+
+def _triangulate_mask_centroids(
+    views: Sequence[PoseView], x0: np.ndarray, use_depth: bool
+) -> np.ndarray | None:
+    """3D point (3,) mm whose projections best match the masks' centroids (plus, with depth,
+    whose camera depths match the masked depths' medians); Gauss-Newton from `x0`."""
+    rows: list[tuple[PoseView, np.ndarray, float | None]] = []
+    for v in views:
+        cam = v.camera
+        ys, xs = np.nonzero(v.mask)
+        uv = cam.undistort_points(np.stack([xs, ys], axis=1).astype(np.float64))
+        z_med = None
+        if use_depth and v.depth is not None:
+            dz = np.asarray(v.depth)[ys, xs]
+            dz = dz[dz > 0]
+            if dz.size >= 10:
+                z_med = float(np.median(dz))
+        rows.append((v, uv.mean(axis=0), z_med))
+    if len(rows) < 2 and rows[0][2] is None:
+        return None
+    X = np.asarray(x0, dtype=np.float64).copy()
+    for _ in range(5):
+        H = np.zeros((3, 3))
+        g = np.zeros(3)
+        for v, m, z_med in rows:
+            K = v.camera.K
+            R = v.camera.T_cam_from_world[:3, :3]
+            Xc = R @ X + v.camera.T_cam_from_world[:3, 3]
+            if Xc[2] <= 1.0:
+                return None
+            uv = K[:2, :2] @ (Xc[:2] / Xc[2]) + K[:2, 2]
+            J = np.array([[K[0, 0] / Xc[2], 0.0, -K[0, 0] * Xc[0] / Xc[2] ** 2],
+                          [0.0, K[1, 1] / Xc[2], -K[1, 1] * Xc[1] / Xc[2] ** 2]]) @ R
+            r = uv - m
+            H += J.T @ J
+            g += J.T @ r
+            if z_med is not None:
+                s = K[0, 0] / Xc[2]  # mm -> px
+                Jz = s * R[2]
+                H += 0.25 * np.outer(Jz, Jz)
+                g += 0.25 * Jz * s * (Xc[2] - z_med)
+        if np.linalg.cond(H) > 1e10:
+            return None
+        step = np.linalg.solve(H, -g)
+        X = X + step
+        if np.linalg.norm(step) < 1e-3:
+            break
+    return X
+
+
+class CoarsePoseEstimator:
+    """Coarse-pose estimator holding the backend and per-instrument caches (hypotheses,
+    centroids); one per thread, like the renderer it uses."""
+
+    def __init__(
+        self,
+        renderer: Renderer,
+        config: CoarsePoseConfig | None = None,
+        backend: CoarseBackend | None = None,
+    ) -> None:
+        self.renderer = renderer
+        self.config = config or CoarsePoseConfig()
+        self.backend = backend if backend is not None else create_coarse_backend(
+            self.config.backend
+        )
+        self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
+
+    def _instrument_data(self, instrument: Instrument) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(R_ref_from_obj hypotheses (M, 3, 3), symmetries (K, 4, 4), centroid (3,))."""
+        cfg = self.config
+        key = instrument.mesh_hash
+        hit = self._cache.get(key)
+        if hit is not None:
+            self._cache.move_to_end(key)
+            return hit
+        syms = instrument.symmetries(cfg.symmetry_step)
+        R = rotation_hypotheses_dedup(cfg.n_views, cfg.n_inplane, syms, cfg.dedup_deg)
+        pts = instrument.points(cfg.model_points, np.random.default_rng(0))
+        data = (R, syms, pts.mean(axis=0))
+        self._cache[key] = data
+        while len(self._cache) > 32:
+            self._cache.popitem(last=False)
+        return data
+
+    def estimate(
+        self,
+        mesh_key: str,
+        instrument: Instrument,
+        views: Sequence[PoseView],
+        center_world: np.ndarray,
+    ) -> CoarsePoseResult:
+        """Coarse pose of one instance; see `estimate_coarse_pose`."""
+        cfg = self.config
+        t_start = time.perf_counter()
+        timings: dict[str, float] = {}
+        used = _check_views(views, cfg.min_mask_px)
+        c = np.asarray(center_world, dtype=np.float64).reshape(-1)
+        if c.shape != (3,) or not np.all(np.isfinite(c)):
+            raise ValueError(f"center_world must be a finite (3,) vector, got {center_world}")
+        R_hyp, syms, centroid = self._instrument_data(instrument)
+        V = len(used)
+        T_cw = np.stack([v.camera.T_cam_from_world for v in used])  # (V, 4, 4)
+        T_wc = np.linalg.inv(T_cw)
+        T_hyp = pose_hypotheses_world(R_hyp, T_wc[0], c)
+        if cfg.recenter:
+            X = _triangulate_mask_centroids(used, c, cfg.use_depth)
+            if X is not None and np.linalg.norm(X - c) <= instrument.diameter:
+                T_hyp[:, :3, 3] = X[None] - np.einsum("nij,j->ni", T_hyp[:, :3, :3], centroid)
+        session = self.backend.open_session(
+            self.renderer, mesh_key, instrument, used, cfg.use_depth
+        )
+        t1 = time.perf_counter()
+        timings["prepare"] = t1 - t_start
+
+        def to_cams(Tw: np.ndarray) -> np.ndarray:
+            return np.einsum("vij,njk->nvik", T_cw, Tw)
+
+        pre = session.prescore(to_cams(T_hyp))
+        if pre is not None and 0 < cfg.top_k < len(T_hyp):
+            order = np.argsort(-pre.mean(axis=1), kind="stable")[: cfg.top_k]
+            T_cur = T_hyp[order]
+        else:
+            T_cur = T_hyp.copy()
+        t2 = time.perf_counter()
+        timings["prescore"] = t2 - t1
+
+        for _ in range(cfg.iterations):
+            Tc = to_cams(T_cur)
+            outs: list[RefineOutput] = [session.refine(v, Tc[:, v]) for v in range(V)]
+            Tw_v = np.einsum("vij,vnjk->nvik", T_wc, np.stack([o.T_cam_from_obj for o in outs]))
+            infos = [o.information for o in outs]
+            if cfg.fusion == "information" and all(i is not None for i in infos):
+                H = np.stack([np.asarray(i) for i in infos], axis=1)
+                T_cur = fuse_view_estimates_information(T_cur, Tw_v, H, T_wc[:, :3, :3])
+            else:
+                w = np.stack(
+                    [np.ones(len(T_cur)) if o.weight is None else o.weight for o in outs], axis=1
+                )
+                T_cur = fuse_view_estimates(Tw_v, w)
+        t3 = time.perf_counter()
+        timings["refine"] = t3 - t2
+
+        # distinct candidates for the final score: NMS modulo symmetry on the cheap score
+        if pre is not None:
+            cheap = session.prescore(to_cams(T_cur))
+            order = np.argsort(-(cheap.mean(axis=1) if cheap is not None else 0.0), kind="stable")
+        else:
+            order = np.arange(len(T_cur))
+        cand = self._distinct(T_cur[order], syms, instrument.diameter, cfg.score_k)
+        T_cand = T_cur[order][cand]
+        scores_nv = session.score(to_cams(T_cand))
+        scores = scores_nv.mean(axis=1)
+        best_order = np.argsort(-scores, kind="stable")
+        T_cand, scores, scores_nv = T_cand[best_order], scores[best_order], scores_nv[best_order]
+        t4 = time.perf_counter()
+        timings["score"] = t4 - t3
+        different = self._different_from(T_cand[0], T_cand[1:], syms, instrument.diameter)
+        runner = float(scores[1:][different].max()) if different.any() else 0.0
+        best = T_cand[0]
+        timings["total"] = time.perf_counter() - t_start
+        return CoarsePoseResult(
+            T_world_from_obj=best,
+            score=float(scores[0]),
+            runner_up_margin=float(scores[0]) - runner,
+            n_hypotheses=len(R_hyp),
+            per_view_scores={v.cam_id: float(scores_nv[0, i]) for i, v in enumerate(used)},
+            T_cam_from_obj={v.cam_id: T_cw[i] @ best for i, v in enumerate(used)},
+            candidates_T_world_from_obj=T_cand,
+            candidate_scores=scores,
+            timings_s=timings,
+            cam_ids=[v.cam_id for v in used],
+        )
+
+    def _different_from(
+        self, T: np.ndarray, others: np.ndarray, syms: np.ndarray, diameter: float
+    ) -> np.ndarray:
+        if len(others) == 0:
+            return np.zeros(0, dtype=bool)
+        ang = symmetric_angle_matrix_deg(T[None, :3, :3], others[:, :3, :3], syms)[0]
+        dt = np.linalg.norm(others[:, :3, 3] - T[:3, 3], axis=1)
+        return (ang >= self.config.runner_up_deg) | (dt > 0.1 * diameter)
+
+    def _distinct(
+        self, T_sorted: np.ndarray, syms: np.ndarray, diameter: float, k: int
+    ) -> np.ndarray:
+        """Indices of up to k mutually different poses (greedy, in order); at least 2 when
+        possible (a near-duplicate is taken last so that a margin can be computed)."""
+        limit = len(T_sorted) if k <= 0 else k
+        kept: list[int] = []
+        for i in range(len(T_sorted)):
+            if len(kept) >= limit:
+                break
+            if not kept or self._different_from(T_sorted[i], T_sorted[kept], syms, diameter).all():
+                kept.append(i)
+        return np.asarray(kept, dtype=np.int64)
+
+
+def estimate_coarse_pose(
+    renderer: Renderer,
+    mesh_key: str,
+    instrument: Instrument,
+    views: Sequence[PoseView],
+    center_world: np.ndarray,
+    config: CoarsePoseConfig | None = None,
+    *,
+    backend: CoarseBackend | None = None,
+) -> CoarsePoseResult:
+    """Coarse pose of one 3D instance from its masklets in several views.
+
+    Args:
+        renderer: renderer of this thread; `mesh_key` is registered with
+            `instrument.render_mesh` when missing.
+        mesh_key: renderer key of the instrument's mesh.
+        instrument: the instrument (mesh mm, BOP-centred; symmetries; diameter).
+        views: one `PoseView` per supporting camera (mask; RGB and depth optional).
+        center_world: (3,) mm, the triangulated instance centre.
+        config: settings (default `CoarsePoseConfig()`).
+        backend: a ready backend instance (e.g. one holding loaded ONNX sessions); default:
+            created from `config.backend`. For many instances use one `CoarsePoseEstimator`,
+            which caches per-instrument hypotheses.
+    Returns:
+        `CoarsePoseResult` (best `T_world_from_obj`, score, runner-up margin, timings).
+    Raises:
+        ValueError: no view with a usable mask, inconsistent shapes, unknown backend.
+    """
+    return CoarsePoseEstimator(renderer, config, backend).estimate(
+        mesh_key, instrument, views, center_world
+    )
+
+
+__all__ = [
+    "CoarsePoseConfig",
+    "CoarsePoseEstimator",
+    "CoarsePoseResult",
+    "estimate_coarse_pose",
+    "fuse_view_estimates",
+    "fuse_view_estimates_information",
+]
