@@ -2,9 +2,11 @@
 
 Usage: .venv/bin/python benchmarks/bench_renderer.py [--n 100] [--backend egl]
 
-Prints a table (median / p90 / min ms per render over `--n` timed renders after warm-up) and
-writes benchmarks/results/renderer.json. The pose stage's case (252 hypotheses in 160x160 crops)
-is timed both as 252 `render` calls and as one `render_many` call (reported per render).
+Prints a table (median / p90 / min wall ms and median process-CPU ms per render over `--n`
+timed renders after warm-up) and writes benchmarks/results/renderer.json (with the load
+average: timings on a shared machine are only comparable at similar load). The pose stage's
+case (252 hypotheses in 160x160 crops) is timed both as 252 `render` calls and as one
+`render_many` call (reported per render).
 Reference (issue): moderngl EGL llvmpipe ~4 ms per 640x480 colour+depth render of a 5k-face mesh,
 ~1.3 ms at 160x160.
 """
@@ -44,15 +46,19 @@ def timeit(fn: Callable[[], object], n: int, warmup: int = 10) -> dict[str, floa
     for _ in range(warmup):
         fn()
     ts = np.empty(n)
+    cpu = np.empty(n)
     for i in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        ts[i] = time.perf_counter() - t0
+        ts[i], cpu[i] = time.perf_counter() - t0, time.process_time() - c0
     ts *= 1e3
     return {
         "median_ms": float(np.median(ts)),
         "p90_ms": float(np.percentile(ts, 90)),
         "min_ms": float(ts.min()),
+        # CPU time of all threads of this process (llvmpipe's rasteriser threads included):
+        # robust to other processes competing for the cores
+        "cpu_median_ms": float(np.median(cpu) * 1e3),
     }
 
 
@@ -131,9 +137,12 @@ def main() -> None:
     renderer.release()
 
     width = max(len(k) for k in results)
-    print(f"{'case':<{width}}  median_ms  p90_ms  min_ms")
+    print(f"{'case':<{width}}  median_ms  p90_ms  min_ms  cpu_ms")
     for k, v in results.items():
-        print(f"{k:<{width}}  {v['median_ms']:9.3f}  {v['p90_ms']:6.3f}  {v['min_ms']:6.3f}")
+        print(
+            f"{k:<{width}}  {v['median_ms']:9.3f}  {v['p90_ms']:6.3f}  {v['min_ms']:6.3f}"
+            f"  {v['cpu_median_ms']:6.3f}"
+        )
     print(f"GL: {info.get('GL_RENDERER', '?')}; load average {meta['load_average']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"meta": meta, "results": results}, indent=2) + "\n")

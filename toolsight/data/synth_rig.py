@@ -38,11 +38,11 @@ class RigCameraSpec:
 
 #: The five MVPSP-like cameras (index = camera id).
 MVPSP_RIG: tuple[RigCameraSpec, ...] = (
-    RigCameraSpec(198.0, 42.0, 1100.0, 612.0, (3.0, -2.0)),  # 0 left (surgeon's side, -x)
-    RigCameraSpec(118.0, 46.0, 1300.0, 640.0, (-2.5, 1.5)),  # 1 opposite-left
-    RigCameraSpec(62.0, 45.0, 1280.0, 636.0, (1.5, 2.5)),  # 2 opposite-right
-    RigCameraSpec(-18.0, 40.0, 1120.0, 618.0, (-3.0, -1.0)),  # 3 right (+x)
-    RigCameraSpec(96.0, 76.0, 1250.0, 628.0, (0.5, -3.0)),  # 4 ceiling, nearly top-down
+    RigCameraSpec(198.0, 42.0, 960.0, 612.0, (3.0, -2.0)),  # 0 left (surgeon's side, -x)
+    RigCameraSpec(118.0, 46.0, 1180.0, 640.0, (-2.5, 1.5)),  # 1 opposite-left
+    RigCameraSpec(62.0, 45.0, 1150.0, 636.0, (1.5, 2.5)),  # 2 opposite-right
+    RigCameraSpec(-18.0, 40.0, 1000.0, 618.0, (-3.0, -1.0)),  # 3 right (+x)
+    RigCameraSpec(96.0, 76.0, 1100.0, 628.0, (0.5, -3.0)),  # 4 ceiling, nearly top-down
 )
 
 

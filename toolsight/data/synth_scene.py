@@ -65,7 +65,9 @@ def _concat(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
     return out
 
 
-def _capsule(radius: float, length: float, start: np.ndarray, direction: np.ndarray) -> trimesh.Trimesh:
+def _capsule(
+    radius: float, length: float, start: np.ndarray, direction: np.ndarray
+) -> trimesh.Trimesh:
     """Capsule of `radius` whose axis runs `length` mm from `start` along `direction`."""
     cap = trimesh.creation.capsule(height=max(length, 1e-3), radius=radius, count=[10, 10])
     # trimesh capsules run along +z from z = 0 to z = height (sphere caps beyond)
@@ -197,8 +199,9 @@ def cloth_texture(
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
     period = 3.0
     weave = np.sin(2 * np.pi * xx / period) * np.sin(2 * np.pi * yy / period)
-    fibre = rng.standard_normal((height, width)).astype(np.float32)
-    fibre = cv2.GaussianBlur(fibre, (0, 0), 0.7)
+    fibre: np.ndarray = cv2.GaussianBlur(
+        rng.standard_normal((height, width), dtype=np.float32), (0, 0), 0.7
+    )
     g = rng.standard_normal((height // 32 + 2, width // 32 + 2)).astype(np.float32)
     mottle = cv2.resize(g, (width, height), interpolation=cv2.INTER_CUBIC)
     shade = 1.0 + 0.05 * weave + 0.06 * fibre + 0.05 * mottle
@@ -259,15 +262,15 @@ def room_mesh(rng: np.random.Generator, half_mm: float = 3500.0) -> trimesh.Trim
     zf = -TABLE_HEIGHT_MM
     top = zf + 3000.0
     h = half_mm
-    tex_size = 1024
+    tex_size = 512
     tiles = int(round(2 * h / 300.0))
     floor = tile_texture(rng, tex_size, tiles)
     # the atlas: floor in the top part, a plain wall band below it
     wall_rgb = np.array([196.0, 202.0, 198.0]) + rng.uniform(-15.0, 15.0, size=3)
-    wall = np.tile(wall_rgb, (128, tex_size, 1))
+    wall = np.tile(wall_rgb, (64, tex_size, 1))
     wall += 3.0 * rng.standard_normal(wall.shape)
     atlas = np.concatenate([floor, np.clip(np.rint(wall), 0, 255).astype(np.uint8)], axis=0)
-    v_floor_lo = 128.0 / atlas.shape[0]  # uv v = 0 at the bottom row
+    v_floor_lo = 64.0 / atlas.shape[0]  # uv v = 0 at the bottom row
     verts = [[-h, -h, zf], [h, -h, zf], [h, h, zf], [-h, h, zf]]
     uvs = [[0, v_floor_lo], [1, v_floor_lo], [1, 1], [0, 1]]
     faces = [[0, 1, 2], [0, 2, 3]]
@@ -292,9 +295,7 @@ def table_base_mesh() -> trimesh.Trimesh:
 # --- distractors, poles, gloves ------------------------------------------------------------------
 
 
-def pole_mesh(
-    diameter_mm: float, length_mm: float, rgb: tuple[int, int, int]
-) -> trimesh.Trimesh:
+def pole_mesh(diameter_mm: float, length_mm: float, rgb: tuple[int, int, int]) -> trimesh.Trimesh:
     """Tripod-leg-like cylinder along +z from z = 0 to z = length, with a rubber foot."""
     r = diameter_mm / 2.0
     cyl = trimesh.creation.cylinder(radius=r, height=length_mm, sections=24)
@@ -313,7 +314,9 @@ def glove_mesh(rgb: tuple[int, int, int], rng: np.random.Generator) -> trimesh.T
     palm.apply_scale([46.0 * scale, 42.0 * scale, 15.0 * scale])
     parts = [palm]
     curl = np.radians(rng.uniform(10.0, 40.0))
-    for k, (y, ln) in enumerate(zip((-25.0, -8.5, 8.5, 25.0), (58.0, 72.0, 68.0, 54.0), strict=True)):
+    for k, (y, ln) in enumerate(
+        zip((-25.0, -8.5, 8.5, 25.0), (58.0, 72.0, 68.0, 54.0), strict=True)
+    ):
         d = np.array([np.cos(curl), 0.0, -np.sin(curl)])
         start = np.array([38.0 * scale, y * scale, -2.0])
         parts.append(_capsule((8.5 - 0.4 * (k == 3)) * scale, ln * scale * 0.8, start, d))
@@ -359,7 +362,9 @@ def tube_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
     amp = rng.uniform(0.0, 0.25) * length
     freq = rng.uniform(0.5, 1.5)
     ph = rng.uniform(0, 2 * np.pi)
-    cl = np.stack([s - length / 2, amp * np.sin(2 * np.pi * freq * s / length + ph), np.zeros(n)], 1)
+    cl = np.stack(
+        [s - length / 2, amp * np.sin(2 * np.pi * freq * s / length + ph), np.zeros(n)], 1
+    )
     cl[:, 1] -= cl[:, 1].mean()
     tang = np.gradient(cl, axis=0)
     tang /= np.linalg.norm(tang, axis=1, keepdims=True)
@@ -389,10 +394,11 @@ def clamp_mesh(rng: np.random.Generator, rgb: tuple[int, int, int] = STEEL_RGB) 
     for sgn in (-1.0, 1.0):
         arm = trimesh.creation.box(extents=[length, 4.0, 3.5])
         R = rotation_z(np.radians(sgn * open_deg / 2.0))
-        arm.apply_transform(make_T(R, [0.0, 0.0, 1.75]))
+        arm.apply_transform(make_T(R, np.array([0.0, 0.0, 1.75])))
         parts.append(arm)
-        ring = trimesh.creation.torus(major_radius=9.0, minor_radius=2.0, major_sections=20,
-                                      minor_sections=8)
+        ring = trimesh.creation.torus(
+            major_radius=9.0, minor_radius=2.0, major_sections=20, minor_sections=8
+        )
         end = R @ np.array([-length / 2 - 8.0, 0.0, 0.0])
         ring.apply_translation(end + np.array([0.0, sgn * 6.0, 2.0]))
         parts.append(ring)
@@ -504,9 +510,7 @@ def settle_height(
     return float(np.max(drape.height(p[:, :2]) - p[:, 2])) + clearance_mm
 
 
-def collides(
-    points_world: np.ndarray, others: list[cKDTree], margin_mm: float
-) -> bool:
+def collides(points_world: np.ndarray, others: list[cKDTree], margin_mm: float) -> bool:
     """Whether any of `points_world` (N, 3) lies within `margin_mm` of the points of `others`."""
     for tree in others:
         d, _ = tree.query(points_world, k=1, distance_upper_bound=margin_mm)

@@ -44,7 +44,7 @@ class DepthNoise:
         sigma_at_1m_mm: depth noise sigma at z = 1 m; it grows with z**2, mm.
         dropout: fraction of pixels missing at random.
         edge_threshold_mm: a pixel is on a depth edge when its 3x3 neighbourhood spans more
-            than this depth range, mm.
+            than this depth range at z <= 1 m (mm; scaled by z / 1 m beyond).
         edge_dropout: probability that a depth-edge pixel is missing.
         metal_dropout: probability that a pixel on a metal (specular) surface is missing.
         min_mm, max_mm: measurable range; depths outside are missing (0).
@@ -84,9 +84,7 @@ class HardEffects:
     multipath_bias_mm: tuple[float, float] = (3.0, 10.0)
 
 
-def smooth_field(
-    rng: np.random.Generator, height: int, width: int, scale_px: float
-) -> np.ndarray:
+def smooth_field(rng: np.random.Generator, height: int, width: int, scale_px: float) -> np.ndarray:
     """Spatially smooth noise of roughly unit variance, (H, W) float32; `scale_px` sets the
     correlation length in pixels."""
     scale = max(float(scale_px), 1.0)
@@ -115,6 +113,14 @@ def motion_blur_kernel(length_px: float, angle_rad: float) -> np.ndarray:
     return ker / max(float(ker.sum()), 1e-6)
 
 
+def _vignette(height: int, width: int, strength: float) -> np.ndarray:
+    """(H, W) float32 radial brightness factor, 1 at the centre, 1 - strength at the corners."""
+    y = (np.arange(height, dtype=np.float32) - height / 2) ** 2
+    x = (np.arange(width, dtype=np.float32) - width / 2) ** 2
+    r2 = (y[:, None] + x[None, :]) / np.float32((width / 2) ** 2 + (height / 2) ** 2)
+    return np.float32(1.0) - np.float32(strength) * r2
+
+
 def apply_rgb_sensor(
     rgb: np.ndarray,
     rng: np.random.Generator,
@@ -135,7 +141,7 @@ def apply_rgb_sensor(
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"rgb must be (H, W, 3) uint8, got {rgb.dtype} {rgb.shape}")
     h, w = rgb.shape[:2]
-    img = rgb.astype(np.float32)
+    img: np.ndarray = rgb.astype(np.float32)
     if hard is not None and rng.random() < hard.motion_blur_prob:
         length = rng.uniform(*hard.motion_blur_px) * w / 640.0
         if length >= 2.0:
@@ -147,46 +153,26 @@ def apply_rgb_sensor(
             gain = rng.uniform(*hard.dark_gain)
         elif u < hard.dark_prob + hard.bright_prob:
             gain = rng.uniform(*hard.bright_gain)
-    wb = 1.0 + rng.uniform(-noise.white_balance, noise.white_balance, size=3)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
-    vig = 1.0 - noise.vignetting * r2
-    img = img * (gain * vig)[..., None] * wb.astype(np.float32)
-    img = np.clip(img, 0.0, 255.0)
+    wb = (gain * (1.0 + rng.uniform(-noise.white_balance, noise.white_balance, size=3))).astype(
+        np.float32
+    )
+    img *= _vignette(h, w, noise.vignetting)[..., None]
+    img *= wb
+    np.clip(img, 0.0, 255.0, out=img)
     if noise.blur_sigma > 0:
         img = cv2.GaussianBlur(img, (0, 0), noise.blur_sigma * max(w / 640.0, 0.5))
-    sig = np.sqrt(noise.sigma**2 + noise.shot**2 * img)
-    img = img + sig * rng.standard_normal(img.shape).astype(np.float32)
-    out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    # read noise + shot noise: sigma^2 = sigma_read^2 + shot^2 * value
+    sig = np.sqrt(np.float32(noise.sigma**2) + np.float32(noise.shot**2) * img)
+    img += sig * rng.standard_normal(img.shape, dtype=np.float32)
+    np.clip(img, 0, 255, out=img)
+    out: np.ndarray = np.rint(img, out=img).astype(np.uint8)
     if 0 < noise.jpeg_quality <= 100:
-        ok, buf = cv2.imencode(".jpg", out[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, noise.jpeg_quality])
-        if ok:
-            out = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
-    return out
-
-
-def metal_pixels(
-    rgb: np.ndarray, instance: np.ndarray, metal_ids: np.ndarray, sat_max: float = 0.3
-) -> np.ndarray:
-    """Pixels on metal: on an object whose instance id is in `metal_ids` and rendered grey
-    (HSV saturation <= `sat_max`; specular highlights on grips count too, as on a real sensor).
-
-    Args:
-        rgb: (H, W, 3) uint8 rendered (noise-free) colour.
-        instance: (H, W) int32 instance ids.
-        metal_ids: (M,) int instance ids of metal objects.
-
-    Returns:
-        (H, W) bool.
-    """
-    on = np.isin(instance, np.asarray(metal_ids, dtype=np.int64))
-    if not on.any():
-        return on
-    f = rgb.astype(np.float32)
-    mx = f.max(axis=2)
-    mn = f.min(axis=2)
-    sat = (mx - mn) / np.maximum(mx, 1.0)
-    return on & (sat <= sat_max)
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(noise.jpeg_quality)]
+        ok, buf = cv2.imencode(".jpg", out, params)  # channel order is irrelevant here
+        decoded = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if ok else None
+        if decoded is not None:
+            out = decoded
+    return np.ascontiguousarray(out)
 
 
 def apply_depth_sensor(
@@ -213,16 +199,19 @@ def apply_depth_sensor(
     if metal.shape != depth.shape:
         raise ValueError(f"metal must have the depth's shape {depth.shape}, got {metal.shape}")
     h, w = depth.shape
-    z = depth.astype(np.float32)
+    z = depth.astype(np.float32, copy=True)
     valid = z > 0
     far = np.where(valid, z, np.float32(noise.max_mm * 4.0))
     k = np.ones((3, 3), np.uint8)
     span = cv2.dilate(far, k) - cv2.erode(far, k)
-    edge = span > noise.edge_threshold_mm
-    u = rng.random((h, w), dtype=np.float32)
-    drop = u < noise.dropout
-    drop |= edge & (rng.random((h, w), dtype=np.float32) < noise.edge_dropout)
-    drop |= metal & (rng.random((h, w), dtype=np.float32) < noise.metal_dropout)
+    edge = span > np.float32(noise.edge_threshold_mm) * np.maximum(z * np.float32(1e-3), 1.0)
+    # one uniform per pixel: a pixel is lost when it falls below the largest loss probability
+    # that applies to it (random / depth edge / metal)
+    p = np.full((h, w), np.float32(noise.dropout))
+    p[edge] = max(noise.edge_dropout, noise.dropout)
+    if metal.any():
+        p[metal] = np.maximum(p[metal], np.float32(noise.metal_dropout))
+    drop = rng.random((h, w), dtype=np.float32) < p
     if hard is not None and metal.any():
         scale = hard.metal_blob_scale_px * w / 640.0
         field = smooth_field(rng, h, w, scale)
@@ -232,8 +221,10 @@ def apply_depth_sensor(
         lo, hi = hard.multipath_bias_mm
         bias = smooth_field(rng, h, w, 4.0 * scale)
         bias = lo + (hi - lo) * (0.5 + 0.5 * np.tanh(0.8 * bias))
-        z = np.where(metal, z + bias.astype(np.float32), z)
-    sigma = noise.sigma_at_1m_mm * (z / 1000.0) ** 2
-    z = z + sigma * rng.standard_normal((h, w), dtype=np.float32)
-    out = np.where(valid & ~drop & (z >= noise.min_mm) & (z <= noise.max_mm), z, 0.0)
-    return out.astype(np.float32)
+        z[metal] += bias[metal].astype(np.float32)
+    # sigma grows with z^2: sigma_at_1m at 1 m
+    sigma = np.float32(noise.sigma_at_1m_mm * 1e-6) * z * z
+    z += sigma * rng.standard_normal((h, w), dtype=np.float32)
+    keep = valid & ~drop & (z >= noise.min_mm) & (z <= noise.max_mm)
+    z[~keep] = 0.0
+    return z

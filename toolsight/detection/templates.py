@@ -188,16 +188,18 @@ def _cut_template(
     m = cv2.resize(
         cut_square(mask.astype(np.float32), left, top, side), (S, S), interpolation=interp
     )
-    depth = cv2.resize(
-        cut_square(out.depth.astype(np.float32), left, top, side),
-        (S, S),
-        interpolation=cv2.INTER_NEAREST,
-    )
+    # depth: average of the valid depths under each output pixel, 0 outside the mask
+    d_win = cut_square(out.depth.astype(np.float32), left, top, side)
+    valid = (d_win > 0).astype(np.float32)
+    num = cv2.resize(d_win * valid, (S, S), interpolation=interp)
+    den = cv2.resize(valid, (S, S), interpolation=interp)
+    mask_c = (m >= 0.5) & (den > 1e-6)
+    depth = np.where(mask_c, num / np.maximum(den, 1e-6), 0.0).astype(np.float32)
     scale = S / side
     K = cam.crop(left, top, S, S, scale).K
     f = float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))
     mm_per_px = config.distance_mm / f / scale
-    return rgb, m >= 0.5, depth, K, mm_per_px
+    return rgb, mask_c, depth, K, mm_per_px
 
 
 def _render_all(

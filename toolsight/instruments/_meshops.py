@@ -11,6 +11,20 @@ from scipy.spatial import cKDTree
 DEFAULT_RGBA: tuple[int, int, int, int] = (180, 182, 186, 255)
 
 
+def copy_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Copy of the vertex/face/UV/colour arrays; a texture material (and its image) is shared,
+    not duplicated (treat it as read-only)."""
+    visual = mesh.visual
+    v = np.array(mesh.vertices, dtype=np.float64)
+    f = np.array(mesh.faces, dtype=np.int64)
+    if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None:
+        tex = trimesh.visual.TextureVisuals(uv=np.array(visual.uv), material=visual.material)
+        return trimesh.Trimesh(v, f, visual=tex, process=False)
+    if isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "vertex":
+        return trimesh.Trimesh(v, f, vertex_colors=np.array(visual.vertex_colors), process=False)
+    return mesh.copy()
+
+
 def sample_texture(image: Image.Image | np.ndarray, uv: np.ndarray) -> np.ndarray:
     """Bilinear texture lookup with wrap-around, trimesh/OpenGL UV convention (v = 0 at the
     bottom row). image: PIL image or (H, W, C) uint8; uv: (N, 2) float. Returns (N, 4) uint8."""
@@ -84,11 +98,36 @@ def vertex_rgba(mesh: trimesh.Trimesh) -> np.ndarray:
     return np.tile(np.array(DEFAULT_RGBA, dtype=np.uint8), (n, 1))
 
 
+class ProbeTree:
+    """KD-tree over probe points of triangles (F, 3, 3): every centroid, plus a barycentric
+    grid on triangles much larger than the median, so a nearby large triangle is not missed."""
+
+    def __init__(self, triangles: np.ndarray) -> None:
+        tri = np.asarray(triangles, dtype=np.float64)
+        edge = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max(axis=1)
+        med = max(float(np.median(edge)), 1e-12)
+        level = np.clip(np.ceil(edge / (2.0 * med)), 1, 8).astype(np.int64)
+        pts = [tri.mean(axis=1)]
+        owner = [np.arange(len(tri), dtype=np.int64)]
+        for m in range(2, 9):
+            sel = np.flatnonzero(level == m)
+            if len(sel) == 0:
+                continue
+            i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+            keep = i + j <= m
+            w = np.stack([i[keep], j[keep], m - i[keep] - j[keep]], axis=1) / m  # (G, 3)
+            w = 0.9 * w + 0.1 / 3.0  # pull the grid slightly inside the triangle
+            pts.append(np.einsum("gk,fkj->fgj", w, tri[sel]).reshape(-1, 3))
+            owner.append(np.repeat(sel, len(w)))
+        self.owner = np.concatenate(owner)
+        self.tree = cKDTree(np.concatenate(pts), balanced_tree=False, compact_nodes=False)
+
+
 def closest_points(
-    triangles: np.ndarray, points: np.ndarray, k: int = 16, tree: cKDTree | None = None
+    triangles: np.ndarray, points: np.ndarray, k: int = 16, tree: ProbeTree | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Approximate closest surface points: candidate triangles come from the k nearest of 7
-    probe points per triangle, the closest point on each candidate is exact.
+    """Approximate closest surface points: candidate triangles are the owners of the k nearest
+    probe points (`ProbeTree`); the closest point on each candidate is exact.
 
     triangles: (F, 3, 3) float64; points: (N, 3) float64.
     Returns (closest (N, 3), face index (N,) int64, barycentric (N, 3)).
@@ -96,27 +135,16 @@ def closest_points(
     tri = np.asarray(triangles, dtype=np.float64)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if tree is None:
-        tree = probe_tree(tri)
-    n_probe = 7
-    k = int(min(k, len(tri) * n_probe))
-    _, idx = tree.query(pts, k=k)
-    cand = np.asarray(idx, dtype=np.int64).reshape(len(pts), k) // n_probe
+        tree = ProbeTree(tri)
+    k = int(min(k, len(tree.owner)))
+    _, idx = tree.tree.query(pts, k=k)
+    cand = tree.owner[np.asarray(idx, dtype=np.int64).reshape(len(pts), k)]
     t = tri[cand]  # (N, k, 3, 3)
     q, bary = _closest_on_triangles(t, np.broadcast_to(pts[:, None, :], cand.shape + (3,)))
     d = np.linalg.norm(q - pts[:, None, :], axis=2)
     best = np.argmin(d, axis=1)
     rows = np.arange(len(pts))
     return q[rows, best], cand[rows, best], bary[rows, best]
-
-
-def probe_tree(triangles: np.ndarray) -> cKDTree:
-    """KD-tree over 7 probe points per triangle (centroid, 3 edge midpoints, 3 near-corners)."""
-    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    g = (a + b + c) / 3.0
-    probes = np.stack(
-        [g, (a + b) / 2, (b + c) / 2, (c + a) / 2, (a + g) / 2, (b + g) / 2, (c + g) / 2], axis=1
-    )
-    return cKDTree(probes.reshape(-1, 3))
 
 
 def _closest_on_triangles(tri: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -174,9 +202,13 @@ def _cluster_decimate(
         inv = inv.reshape(-1)
         n_cells = int(inv.max()) + 1
         counts = np.bincount(inv, minlength=n_cells).astype(np.float64)
-        new_v = np.stack(
-            [np.bincount(inv, weights=vertices[:, j], minlength=n_cells) for j in range(3)], axis=1
-        ) / counts[:, None]
+        new_v = (
+            np.stack(
+                [np.bincount(inv, weights=vertices[:, j], minlength=n_cells) for j in range(3)],
+                axis=1,
+            )
+            / counts[:, None]
+        )
         f = inv[faces]
         good = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
         f = f[good]
@@ -205,8 +237,10 @@ def _cluster_decimate(
 def decimate_geometry(
     vertices: np.ndarray, faces: np.ndarray, target_faces: int
 ) -> tuple[np.ndarray, np.ndarray, str]:
-    """Decimate to at most `target_faces` faces. Quadric edge collapse (`fast-simplification`,
-    via trimesh) when installed, else grid vertex clustering. Returns (V', F', method)."""
+    """Decimate to at most `target_faces` faces: quadric edge collapse with the
+    `fast-simplification` package (what trimesh's `simplify_quadric_decimation` wraps) when it
+    is installed, else (or if it cannot reach the target) grid vertex clustering.
+    Returns (V', F', method) with method "quadric" or "cluster"."""
     method = "quadric"
     try:
         import fast_simplification
@@ -226,9 +260,7 @@ def decimate_geometry(
     return v, f, method
 
 
-def decimate_mesh(
-    mesh: trimesh.Trimesh, target_faces: int
-) -> tuple[trimesh.Trimesh, np.ndarray]:
+def decimate_mesh(mesh: trimesh.Trimesh, target_faces: int) -> tuple[trimesh.Trimesh, np.ndarray]:
     """Decimated copy of `mesh` with at most `target_faces` faces and its visual carried over.
 
     Geometry is decimated with vertices welded by position (so UV seams do not split it), then:
@@ -248,16 +280,14 @@ def decimate_mesh(
         np.asarray(welded.vertices), np.asarray(welded.faces), int(target_faces)
     )
     tri = src_v[src_f]
-    tree = probe_tree(tri)
+    tree = ProbeTree(tri)
     centroids = v[f].mean(axis=1)
     _, face_of_centroid, _ = closest_points(tri, centroids, tree=tree)
     visual = mesh.visual
     if isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None:
         uv_src = np.asarray(visual.uv, dtype=np.float64)
         face_uv = uv_src[src_f]  # (F, 3, 2)
-        chart = trimesh.graph.connected_component_labels(
-            mesh.face_adjacency, node_count=len(src_f)
-        )
+        chart = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(src_f))
         corners = v[f].reshape(-1, 3)
         _, fc, bc = closest_points(tri, corners, tree=tree)
         uv_c = np.einsum("ni,nij->nj", bc, face_uv[fc]).reshape(-1, 3, 2)
@@ -271,9 +301,7 @@ def decimate_mesh(
         new = trimesh.Trimesh(
             vertices=v[f].reshape(-1, 3),
             faces=np.arange(3 * len(f), dtype=np.int64).reshape(-1, 3),
-            visual=trimesh.visual.TextureVisuals(
-                uv=uv_c.reshape(-1, 2), material=visual.material.copy()
-            ),
+            visual=trimesh.visual.TextureVisuals(uv=uv_c.reshape(-1, 2), material=visual.material),
             process=False,
         )
         new.merge_vertices()

@@ -69,6 +69,9 @@ def dome(s: np.ndarray, length: float, r_end: float, r_full: float, where: str) 
 
 def _superellipse(theta: np.ndarray, power: float) -> tuple[np.ndarray, np.ndarray]:
     c, s = np.cos(theta), np.sin(theta)
+    # exact zeros at the axes: |c| ** (2 / power) would blow cos(pi / 2) ~ 6e-17 up to ~1e-7
+    c = np.where(np.abs(c) < 1e-12, 0.0, c)
+    s = np.where(np.abs(s) < 1e-12, 0.0, s)
     e = 2.0 / power
     return np.sign(c) * np.abs(c) ** e, np.sign(s) * np.abs(s) ** e
 
@@ -121,7 +124,9 @@ def sweep(
     elif r_in.shape == (n_ring, 2):
         r = r_in.copy()
     else:
-        raise ValueError(f"radii must be a scalar, (2,), ({n_ring},) or ({n_ring}, 2), got {r_in.shape}")
+        raise ValueError(
+            f"radii must be a scalar, (2,), ({n_ring},) or ({n_ring}, 2), got {r_in.shape}"
+        )
     S = int(segments)
     nrm, bin_ = _frames(path, np.asarray(up, dtype=np.float64), closed)
     theta = np.linspace(0.0, 2.0 * np.pi, S, endpoint=False)
@@ -137,7 +142,9 @@ def sweep(
     R = len(ring_pts)
     off_a = rr[:, 0:1] * cxx[None, :]
     off_b = rr[:, 1:2] * cyy[None, :]
-    verts = ring_pts[:, None, :] + off_a[..., None] * nn[:, None, :] + off_b[..., None] * bb[:, None, :]
+    verts = (
+        ring_pts[:, None, :] + off_a[..., None] * nn[:, None, :] + off_b[..., None] * bb[:, None, :]
+    )
     v_mm = arc_length(ring_pts)
     if turned:
         u_mm = np.zeros((R, cols))

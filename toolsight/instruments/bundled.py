@@ -7,8 +7,11 @@ knurled grip, dark anodised) and per-face material labels (`Instrument.face_part
 in the xy-plane); BOP-centred.
 
 style="normal": grips in a per-instrument hue (`BUNDLED_GRIP_RGB`). style="steel" (hard mode):
-grips in neutral grey, or in `grip_rgb` when given (a shared palette makes grip colour useless
-for telling instruments apart). Texture noise does not depend on style or colour.
+grips in neutral grey `STEEL_GRIP_RGB` (tile = luminance x colour, so a grip can be recoloured
+by the gain rgb / STEEL_GRIP_RGB), or in `grip_rgb` when given. The luminance noise is one
+fixed-seed pattern shared by all instruments (parts sample it at their own offsets) and does
+not depend on style or colour. Meshes returned by `bundled_instrument` are fresh array copies;
+the texture image is shared with the cache: treat it as read-only.
 
 Declared symmetries are exact in geometry and texture: the screwdriver is a surface of
 revolution about x with turned (v-only) texture; forceps, needle holder and towel clamp are
@@ -25,6 +28,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from toolsight.instruments._meshops import copy_mesh
 from toolsight.instruments._shapes import Part, arc_length, bezier, dome, polyline, sweep
 from toolsight.instruments.instrument import PART_NAMES, Instrument
 from toolsight.instruments.loading import instrument_from_mesh
@@ -107,38 +111,52 @@ def _knurl(size: int, period: float = 7.0) -> np.ndarray:
     return k
 
 
-def _texture(grip_rgb: tuple[int, int, int], seed: int) -> Image.Image:
-    """The 1024x1024 RGB atlas: brushed steel, satin steel, knurled grip, dark anodised."""
+@functools.lru_cache(maxsize=1)
+def _luminance(seed: int = 1234) -> np.ndarray:
+    """(4, T, T) float32 relative brightness of the atlas tiles, shared by all instruments
+    (each part samples it at its own offset): brushed steel (streaks along v), satin
+    (fine isotropic grain), knurled grip, dark anodised."""
     rng = np.random.default_rng(seed)
     T = _TILE
-    out = np.zeros((2 * T, 2 * T, 3), dtype=np.float32)
+    grain = rng.standard_normal((4, T, T), dtype=np.float32)
+    lum = np.empty((4, T, T), dtype=np.float32)
+    lum[0] = 1.0 + 0.07 * _smooth_noise(rng, (24, T), T) + 0.035 * _smooth_noise(rng, (6, 6), T)
+    lum[0] += 0.02 * grain[0]
+    lum[1] = 1.0 + 0.03 * _smooth_noise(rng, (T // 2, T // 2), T)
+    lum[1] += 0.03 * _smooth_noise(rng, (5, 5), T) + 0.02 * grain[1]
+    lum[2] = 1.0 + 0.10 * _knurl(T) + 0.04 * _smooth_noise(rng, (8, 8), T) + 0.03 * grain[2]
+    lum[3] = 1.0 + 0.05 * _smooth_noise(rng, (32, T), T) + 0.04 * grain[3]
+    lum.setflags(write=False)
+    return lum
 
-    def grain(amp: float) -> np.ndarray:
-        return amp * rng.standard_normal((T, T), dtype=np.float32)
 
-    brushed = (
-        1.0
-        + 0.07 * _smooth_noise(rng, (24, T), T)
-        + 0.035 * _smooth_noise(rng, (6, 6), T)
-        + grain(0.02)
-    )
-    satin = 1.0 + 0.03 * _smooth_noise(rng, (T // 2, T // 2), T) + 0.03 * _smooth_noise(
-        rng, (5, 5), T
-    ) + grain(0.02)
-    grip = 1.0 + 0.10 * _knurl(T) + 0.04 * _smooth_noise(rng, (8, 8), T) + grain(0.03)
-    dark = 1.0 + 0.05 * _smooth_noise(rng, (32, T), T) + grain(0.04)
-    tiles = [
-        (brushed, (172, 175, 180)),
-        (satin, (196, 198, 202)),
-        (grip, grip_rgb),
-        (dark, (54, 56, 61)),
-    ]
-    for k, (lum, rgb) in enumerate(tiles):
+#: Base colours of the steel, satin and dark tiles (the grip tile takes the grip colour).
+_TILE_RGB: dict[int, tuple[int, int, int]] = {
+    STEEL: (172, 175, 180),
+    SATIN: (196, 198, 202),
+    DARK: (54, 56, 61),
+}
+
+
+@functools.lru_cache(maxsize=32)
+def _tile(k: int, rgb: tuple[int, int, int]) -> np.ndarray:
+    """(T, T, 3) uint8 tile k (a `PART_NAMES` index) in colour rgb: colour x luminance."""
+    tile = _luminance()[k][..., None] * np.asarray(rgb, dtype=np.float32) + 0.5
+    out = np.clip(tile, 0, 255).astype(np.uint8)
+    out.setflags(write=False)
+    return out
+
+
+def _texture(grip_rgb: tuple[int, int, int]) -> Image.Image:
+    """The 1024x1024 RGB atlas: 2x2 tiles indexed like `PART_NAMES`."""
+    T = _TILE
+    out = np.empty((2 * T, 2 * T, 3), dtype=np.uint8)
+    for k in range(4):
         r, c = k // 2, k % 2
-        out[r * T : (r + 1) * T, c * T : (c + 1) * T] = lum[..., None] * np.asarray(
-            rgb, dtype=np.float32
+        out[r * T : (r + 1) * T, c * T : (c + 1) * T] = _tile(
+            k, grip_rgb if k == GRIP else _TILE_RGB[k]
         )
-    return Image.fromarray(np.clip(np.round(out), 0, 255).astype(np.uint8), mode="RGB")
+    return Image.fromarray(out, mode="RGB")
 
 
 def _along_x(x0: float, x1: float, n: int, y: float = 0.0, z: float = 0.0) -> np.ndarray:
@@ -177,17 +195,23 @@ def _drill(at: _Atlas) -> _Build:
     battery = sweep(
         _along_x(8.0, 88.0, 8, z=-122.0), (31.0, 13.0), material=DARK, segments=28, power=5.0
     )
-    trig_p = bezier([[67.0, 0.0, -25.0], [77.0, 0.0, -38.0], [71.0, 0.0, -52.0], [61.0, 0.0, -58.0]], 10)
+    trig_p = bezier(
+        [[67.0, 0.0, -25.0], [77.0, 0.0, -38.0], [71.0, 0.0, -52.0], [61.0, 0.0, -58.0]], 10
+    )
     trigger = sweep(trig_p, (3.5, 5.0), material=DARK, segments=12, up=(0.0, 1.0, 0.0), power=2.5)
     chuck_p = _along_x(142.0, 182.0, 10)
     sc = arc_length(chuck_p)
     chuck = sweep(
-        chuck_p, _profile(sc, [0, 0.3, 0.35, 0.8, 1.0], [14.5, 14.5, 12.0, 11.0, 9.0]),
-        material=STEEL, segments=28,
+        chuck_p,
+        _profile(sc, [0, 0.3, 0.35, 0.8, 1.0], [14.5, 14.5, 12.0, 11.0, 9.0]),
+        material=STEEL,
+        segments=28,
     )
     bit_p = _along_x(179.0, 260.0, 12)
     sb = arc_length(bit_p)
-    bit = sweep(bit_p, _profile(sb, [0, 0.925, 1.0], [1.75, 1.75, 0.15]), material=STEEL, segments=12)
+    bit = sweep(
+        bit_p, _profile(sb, [0, 0.925, 1.0], [1.75, 1.75, 0.15]), material=STEEL, segments=12
+    )
     parts = [at.place(p) for p in (body, grip, battery, trigger, chuck, bit)]
     return parts, [], []
 
@@ -201,12 +225,14 @@ def _screwdriver(at: _Atlas) -> _Build:
     r = np.minimum(r, _profile(s, [0, 0.85, 1.0], [14, 14, 9]))
     handle = sweep(hp, r, material=GRIP, segments=32, turned=True)
     fp = _along_x(97.0, 110.0, 6)
-    ferrule = sweep(fp, _profile(arc_length(fp), [0, 1], [9.0, 5.5]), material=SATIN,
-                    segments=32, turned=True)
+    ferrule = sweep(
+        fp, _profile(arc_length(fp), [0, 1], [9.0, 5.5]), material=SATIN, segments=32, turned=True
+    )
     shaft = sweep(_along_x(108.0, 188.0, 8), 3.0, material=STEEL, segments=24, turned=True)
     tp = _along_x(188.0, 200.0, 5)
-    tip = sweep(tp, _profile(arc_length(tp), [0, 1], [3.0, 0.6]), material=STEEL, segments=24,
-                turned=True)
+    tip = sweep(
+        tp, _profile(arc_length(tp), [0, 1], [3.0, 0.6]), material=STEEL, segments=24, turned=True
+    )
     parts = [at.place(p) for p in (handle, ferrule, shaft, tip)]
     return parts, [], [ContinuousSymmetry((1.0, 0.0, 0.0), (0.0, 0.0, 0.0))]
 
@@ -218,15 +244,17 @@ def _scalpel(at: _Atlas) -> _Build:
         dome(s, 4.0, 2.0, 6.0, "start"),
         np.interp(s, [0, 15, 70, 90, 108], [5.4, 5.4, 5.0, 4.0, 4.2]),
     )
-    handle = sweep(hp, np.stack([a, _profile(s, [0, 1], [2.0, 1.8])], 1), material=GRIP,
-                   segments=20, power=3.0)
+    handle = sweep(
+        hp, np.stack([a, _profile(s, [0, 1], [2.0, 1.8])], 1), material=GRIP, segments=20, power=3.0
+    )
     neck = sweep(_along_x(104.0, 122.0, 4), (3.3, 1.0), material=STEEL, segments=16, power=4.0)
     t = np.linspace(0.0, 1.0, 20)
     top = 2.6 - 0.8 * t**4
     width = 8.0 * (1.0 - t**2.5) ** 0.55 + 0.25
     bp = np.stack([119.0 + 31.0 * t, top - width / 2, np.zeros_like(t)], 1)
-    blade = sweep(bp, np.stack([width / 2, np.full_like(t, 0.35)], 1), material=STEEL,
-                  segments=16, power=8.0)
+    blade = sweep(
+        bp, np.stack([width / 2, np.full_like(t, 0.35)], 1), material=STEEL, segments=16, power=8.0
+    )
     parts = [at.place(p) for p in (handle, neck, blade)]
     return parts, [], []
 
@@ -235,13 +263,26 @@ def _forceps(at: _Atlas) -> _Build:
     tp = bezier([[0.0, 0.0, 1.6], [50.0, 0.0, 3.4], [110.0, 0.0, 5.6], [150.0, 0.0, 4.2]], 30)
     s = arc_length(tp)
     half_w = _profile(s, [0, 0.3, 0.6, 1.0], [4.3, 4.8, 3.0, 0.9])
-    tine = sweep(tp, np.stack([np.full(len(s), 1.2), half_w], 1), material=STEEL, segments=16,
-                 up=(0.0, 1.0, 0.0), power=4.0)
+    tine = sweep(
+        tp,
+        np.stack([np.full(len(s), 1.2), half_w], 1),
+        material=STEEL,
+        segments=16,
+        up=(0.0, 1.0, 0.0),
+        power=4.0,
+    )
     sl = slice(9, 19)
-    sleeve = sweep(tp[sl], np.stack([np.full(10, 1.75), half_w[sl] + 0.5], 1), material=GRIP,
-                   segments=16, up=(0.0, 1.0, 0.0), power=3.0)
-    block = sweep(_along_x(-1.0, 13.0, 4), (4.4, 3.0), material=STEEL, segments=20, power=4.0,
-                  turned=True)
+    sleeve = sweep(
+        tp[sl],
+        np.stack([np.full(10, 1.75), half_w[sl] + 0.5], 1),
+        material=GRIP,
+        segments=16,
+        up=(0.0, 1.0, 0.0),
+        power=3.0,
+    )
+    block = sweep(
+        _along_x(-1.0, 13.0, 4), (4.4, 3.0), material=STEEL, segments=20, power=4.0, turned=True
+    )
     half = [at.place(p) for p in (tine, sleeve)]
     parts = half + [p.transformed(_R_X_PI) for p in half] + [at.place(block)]
     return parts, [_R_X_PI.copy()], []
@@ -264,16 +305,33 @@ def _ring_clamp(
 ) -> _Build:
     """A ring-handled clamp: one half (ring, shank, ratchet tab, optional jaw) plus its rotation
     by 180 degrees about x, and a shared box lock (and optional shared straight jaws)."""
-    ring = sweep(_circle_xy(ring_c[0], ring_c[1], ring_r, 32), ring_ab, material=GRIP,
-                 segments=10, closed=True)
+    ring = sweep(
+        _circle_xy(ring_c[0], ring_c[1], ring_r, 32),
+        ring_ab,
+        material=GRIP,
+        segments=10,
+        closed=True,
+    )
     sp = bezier(shank_ctrl, 22)
     s = arc_length(sp)
-    shank = sweep(sp, np.stack([_profile(s, [0, 1], shank_a), _profile(s, [0, 1], shank_b)], 1),
-                  material=STEEL, segments=12, power=3.0)
-    tab_part = sweep(polyline([tab[0], tab[1]], 4), (1.4, 0.9), material=SATIN, segments=10,
-                     power=3.0)
-    lock = sweep(_along_x(lock_x[0], lock_x[1], 5), lock_ab, material=SATIN, segments=20,
-                 power=5.0, turned=True)
+    shank = sweep(
+        sp,
+        np.stack([_profile(s, [0, 1], shank_a), _profile(s, [0, 1], shank_b)], 1),
+        material=STEEL,
+        segments=12,
+        power=3.0,
+    )
+    tab_part = sweep(
+        polyline([tab[0], tab[1]], 4), (1.4, 0.9), material=SATIN, segments=10, power=3.0
+    )
+    lock = sweep(
+        _along_x(lock_x[0], lock_x[1], 5),
+        lock_ab,
+        material=SATIN,
+        segments=20,
+        power=5.0,
+        turned=True,
+    )
     half = [ring, shank, tab_part] + ([jaw_half] if jaw_half is not None else [])
     half = [at.place(p) for p in half]
     shared = [lock] + ([jaw_shared] if jaw_shared is not None else [])
@@ -284,8 +342,14 @@ def _ring_clamp(
 def _needle_holder(at: _Atlas) -> _Build:
     jp = _along_x(122.0, 160.0, 10)
     sj = arc_length(jp)
-    jaws = sweep(jp, np.stack([_profile(sj, [0, 1], [3.0, 1.4]), _profile(sj, [0, 1], [2.5, 1.3])], 1),
-                 material=STEEL, segments=16, power=3.0, turned=True)
+    jaws = sweep(
+        jp,
+        np.stack([_profile(sj, [0, 1], [3.0, 1.4]), _profile(sj, [0, 1], [2.5, 1.3])], 1),
+        material=STEEL,
+        segments=16,
+        power=3.0,
+        turned=True,
+    )
     return _ring_clamp(
         at,
         ring_c=(11.0, 16.0),
@@ -305,8 +369,13 @@ def _needle_holder(at: _Atlas) -> _Build:
 def _towel_clamp(at: _Atlas) -> _Build:
     jp = bezier([[86.0, 1.2, 0.0], [99.0, 16.0, 0.0], [121.0, 14.0, 0.0], [128.5, 0.6, 0.0]], 26)
     sj = arc_length(jp)
-    jaw = sweep(jp, np.stack([_profile(sj, [0, 1], [2.0, 0.25]), _profile(sj, [0, 1], [1.7, 0.3])], 1),
-                material=STEEL, segments=12, power=2.5)
+    jaw = sweep(
+        jp,
+        np.stack([_profile(sj, [0, 1], [2.0, 0.25]), _profile(sj, [0, 1], [1.7, 0.3])], 1),
+        material=STEEL,
+        segments=12,
+        power=2.5,
+    )
     return _ring_clamp(
         at,
         ring_c=(9.0, 13.5),
@@ -340,15 +409,28 @@ def _retractor(at: _Atlas) -> _Build:
     s = arc_length(bp)
     L = s[-1]
     half_w = np.interp(s, [0, 14, 30, L - 34, L - 16, L], [10.0, 10.0, 6.5, 6.5, 12.5, 12.5])
-    bar = sweep(bp, np.stack([np.full(len(s), 1.25), half_w], 1), material=STEEL, segments=16,
-                up=(0.0, 1.0, 0.0), power=6.0)
+    bar = sweep(
+        bp,
+        np.stack([np.full(len(s), 1.25), half_w], 1),
+        material=STEEL,
+        segments=16,
+        up=(0.0, 1.0, 0.0),
+        power=6.0,
+    )
     sp = _along_x(55.0, 145.0, 12)
     ss = arc_length(sp)
     sleeve = sweep(
         sp,
-        np.stack([np.minimum(dome(ss, 4.0, 7.5, 9.0, "start"), dome(ss, 4.0, 7.5, 9.0, "end")),
-                  np.minimum(dome(ss, 4.0, 2.6, 3.8, "start"), dome(ss, 4.0, 2.6, 3.8, "end"))], 1),
-        material=GRIP, segments=24, power=3.0,
+        np.stack(
+            [
+                np.minimum(dome(ss, 4.0, 7.5, 9.0, "start"), dome(ss, 4.0, 7.5, 9.0, "end")),
+                np.minimum(dome(ss, 4.0, 2.6, 3.8, "start"), dome(ss, 4.0, 2.6, 3.8, "end")),
+            ],
+            1,
+        ),
+        material=GRIP,
+        segments=24,
+        power=3.0,
     )
     parts = [at.place(p) for p in (bar, sleeve)]
     return parts, [], []
@@ -358,18 +440,29 @@ def _awl(at: _Atlas) -> _Build:
     hp = _along_x(0.0, 78.0, 40)
     s = arc_length(hp)
     r = dome(s, 4.0, 1.5, 4.5, "start")
-    r = r - np.where((s > 14) & (s < 62), 0.3 * (0.5 - 0.5 * np.cos((s - 14) / 48 * 12 * np.pi)), 0.0)
+    r = r - np.where(
+        (s > 14) & (s < 62), 0.3 * (0.5 - 0.5 * np.cos((s - 14) / 48 * 12 * np.pi)), 0.0
+    )
     r = np.minimum(r, np.interp(s, [0, 70, 78], [4.5, 4.5, 3.2]))
     handle = sweep(hp, r, material=GRIP, segments=20)
     fp = _along_x(76.0, 86.0, 5)
     ferrule = sweep(fp, _profile(arc_length(fp), [0, 1], [3.2, 2.0]), material=SATIN, segments=16)
-    sp = np.concatenate([
-        polyline([[84.0, 0.0, 0.0], [140.0, 0.0, 0.0]], 12),
-        bezier([[140.0, 0.0, 0.0], [147.0, 0.0, 0.0], [151.0, 0.0, 1.0], [153.0, 0.0, 4.5]], 11)[1:],
-    ])
+    sp = np.concatenate(
+        [
+            polyline([[84.0, 0.0, 0.0], [140.0, 0.0, 0.0]], 12),
+            bezier(
+                [[140.0, 0.0, 0.0], [147.0, 0.0, 0.0], [151.0, 0.0, 1.0], [153.0, 0.0, 4.5]], 11
+            )[1:],
+        ]
+    )
     ssh = arc_length(sp)
-    shaft = sweep(sp, np.interp(ssh, [0, 56, ssh[-1]], [1.2, 0.9, 0.25]), material=STEEL,
-                  segments=12, up=(0.0, 1.0, 0.0))
+    shaft = sweep(
+        sp,
+        np.interp(ssh, [0, 56, ssh[-1]], [1.2, 0.9, 0.25]),
+        material=STEEL,
+        segments=12,
+        up=(0.0, 1.0, 0.0),
+    )
     parts = [at.place(p) for p in (handle, ferrule, shaft)]
     return parts, [], []
 
@@ -390,10 +483,10 @@ def _check_rgb(rgb: Sequence[int], what: str) -> tuple[int, int, int]:
     vals = tuple(int(c) for c in rgb)
     if len(vals) != 3 or any(c < 0 or c > 255 for c in vals):
         raise ValueError(f"{what} must be 3 integers in 0..255, got {rgb!r}")
-    return vals  # type: ignore[return-value]
+    return (vals[0], vals[1], vals[2])
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=32)  # ~4 MB per entry (texture + meshes)
 def _build(
     name: str, style: str, grip_rgb: tuple[int, int, int] | None, decimate_faces: int | None
 ) -> Instrument:
@@ -406,9 +499,11 @@ def _build(
     faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)])
     uv = np.concatenate([p.uv for p in parts if p.uv is not None])
     face_parts = np.concatenate([np.full(len(p.faces), p.material, np.uint8) for p in parts])
-    material = trimesh.visual.material.SimpleMaterial(image=_texture(grip_rgb, 1000 + index))
+    material = trimesh.visual.material.SimpleMaterial(image=_texture(grip_rgb))
     mesh = trimesh.Trimesh(
-        vertices, faces, visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
+        vertices,
+        faces,
+        visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
         process=False,
     )
     source = f"bundled:{name}"
@@ -423,18 +518,6 @@ def _build(
         symmetries_continuous=cont,
         decimate_faces=decimate_faces,
         face_parts=face_parts,
-    )
-
-
-def _light_copy(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
-    """Copy of the arrays; the material (and its texture image) is shared with the cache."""
-    visual = mesh.visual
-    assert isinstance(visual, trimesh.visual.TextureVisuals) and visual.uv is not None
-    return trimesh.Trimesh(
-        np.array(mesh.vertices),
-        np.array(mesh.faces),
-        visual=trimesh.visual.TextureVisuals(uv=np.array(visual.uv), material=visual.material),
-        process=False,
     )
 
 
@@ -461,12 +544,10 @@ def bundled_instrument(
     inst = _build(name, style, rgb, dec)
     out = replace(
         inst,
-        mesh=_light_copy(inst.mesh),
-        render_mesh=_light_copy(inst.render_mesh),
+        mesh=copy_mesh(inst.mesh),
+        render_mesh=copy_mesh(inst.render_mesh),
         face_parts=None if inst.face_parts is None else inst.face_parts.copy(),
-        render_face_parts=None
-        if inst.render_face_parts is None
-        else inst.render_face_parts.copy(),
+        render_face_parts=None if inst.render_face_parts is None else inst.render_face_parts.copy(),
     )
     if obj_id is not None:
         out = replace(out, obj_id=int(obj_id))

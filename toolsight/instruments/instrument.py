@@ -120,7 +120,7 @@ def _update_array(h: hashlib._Hash, tag: str, arr: np.ndarray) -> None:
     h.update(arr.tobytes())
 
 
-def _update_mesh(h: hashlib._Hash, mesh: trimesh.Trimesh) -> None:
+def _update_mesh(h: hashlib._Hash, mesh: trimesh.Trimesh, images: dict[int, bytes]) -> None:
     # Rounding (and `+ 0.0`, which turns -0.0 into 0.0) keeps the hash stable against
     # last-bit differences in the float maths that built the mesh.
     _update_array(h, "v", np.round(np.asarray(mesh.vertices, dtype=np.float64), 6) + 0.0)
@@ -132,8 +132,10 @@ def _update_mesh(h: hashlib._Hash, mesh: trimesh.Trimesh) -> None:
             _update_array(h, "uv", np.round(np.asarray(visual.uv, dtype=np.float64), 7) + 0.0)
         image = getattr(visual.material, "image", None)
         if image is not None:
+            if id(image) not in images:  # mesh and render_mesh usually share one image
+                images[id(image)] = hashlib.sha256(np.asarray(image).tobytes()).digest()
             h.update(f"img:{image.mode}:{image.size};".encode())
-            h.update(np.asarray(image).tobytes())
+            h.update(images[id(image)])
     elif isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "vertex":
         _update_array(h, "vc", np.asarray(visual.vertex_colors, dtype=np.uint8))
     elif isinstance(visual, trimesh.visual.ColorVisuals) and visual.kind == "face":
@@ -145,8 +147,9 @@ def _update_mesh(h: hashlib._Hash, mesh: trimesh.Trimesh) -> None:
 def compute_mesh_hash(mesh: trimesh.Trimesh, render_mesh: trimesh.Trimesh | None = None) -> str:
     """sha256 hex digest of the geometry and visual data of `mesh` (and `render_mesh`)."""
     h = hashlib.sha256(b"toolsight-mesh-v1;")
-    _update_mesh(h, mesh)
+    images: dict[int, bytes] = {}
+    _update_mesh(h, mesh, images)
     if render_mesh is not None:
         h.update(b"render;")
-        _update_mesh(h, render_mesh)
+        _update_mesh(h, render_mesh, images)
     return h.hexdigest()

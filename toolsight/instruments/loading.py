@@ -21,6 +21,7 @@ from scipy.spatial import ConvexHull, QhullError
 
 from toolsight.geometry.conventions import units_to_mm
 from toolsight.instruments._meshops import (
+    copy_mesh,
     decimate_mesh,
     material_image,
     vertex_rgba,
@@ -80,8 +81,15 @@ def _as_continuous(syms: Iterable[SymmetryContinuousLike]) -> tuple[ContinuousSy
                 ) from None
         a = np.asarray(axis, dtype=np.float64)
         o = np.asarray(offset, dtype=np.float64)
-        if a.shape != (3,) or o.shape != (3,) or not np.isfinite(a).all() or not np.isfinite(o).all():
-            raise InstrumentError(f"symmetries_continuous[{i}]: axis and offset need 3 finite values")
+        if (
+            a.shape != (3,)
+            or o.shape != (3,)
+            or not np.isfinite(a).all()
+            or not np.isfinite(o).all()
+        ):
+            raise InstrumentError(
+                f"symmetries_continuous[{i}]: axis and offset need 3 finite values"
+            )
         norm = float(np.linalg.norm(a))
         if norm < 1e-12:
             raise InstrumentError(f"symmetries_continuous[{i}]: axis must be non-zero")
@@ -95,21 +103,35 @@ def _as_continuous(syms: Iterable[SymmetryContinuousLike]) -> tuple[ContinuousSy
 
 
 def mesh_diameter(vertices: np.ndarray) -> float:
-    """Exact max pairwise distance of (N, 3) points (mm): brute force over convex-hull vertices
-    (all points when the hull is degenerate), in blocks to bound memory."""
+    """Exact max pairwise distance of (N, 3) points, mm.
+
+    Only convex-hull vertices can be extreme; of those, only points p with
+    |p - c| + max_q |q - c| >= d0 (d0: a two-sweep lower bound) can be in a longer pair, and the
+    survivors are compared all-pairs in blocks (|p|^2 + |q|^2 - 2 p.q via matrix products, the
+    winning pair re-measured directly).
+    """
     pts = np.unique(np.asarray(vertices, dtype=np.float64).reshape(-1, 3), axis=0)
     if len(pts) < 2:
         return 0.0
     try:
         pts = pts[ConvexHull(pts).vertices]
     except (QhullError, ValueError):
-        pass
-    best = 0.0
-    block = max(1, 4_000_000 // len(pts))
-    for s in range(0, len(pts), block):
-        d2 = np.sum((pts[s : s + block, None, :] - pts[None, :, :]) ** 2, axis=-1)
-        best = max(best, float(d2.max()))
-    return float(np.sqrt(best))
+        pass  # degenerate (flat or collinear): use all points
+    centre = (pts.min(axis=0) + pts.max(axis=0)) / 2.0
+    r = np.linalg.norm(pts - centre, axis=1)
+    d_i = np.linalg.norm(pts - pts[int(np.argmax(r))], axis=1)
+    j = int(np.argmax(d_i))
+    d_j = np.linalg.norm(pts - pts[j], axis=1)
+    best = max(float(d_i[j]), float(d_j.max()))
+    cand = pts[r + r.max() >= best * (1.0 - 1e-12)]
+    sq = np.einsum("ij,ij->i", cand, cand)
+    block = max(1, 2_000_000 // len(cand))
+    for s in range(0, len(cand), block):
+        d2 = sq[s : s + block, None] + sq[None, :] - 2.0 * (cand[s : s + block] @ cand.T)
+        a, b = np.unravel_index(int(np.argmax(d2)), d2.shape)
+        if d2[a, b] > best * best * (1.0 - 1e-9):
+            best = max(best, float(np.linalg.norm(cand[s + a] - cand[b])))
+    return best
 
 
 def compute_model_info(
@@ -138,7 +160,8 @@ def _normalise_visual(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     if isinstance(visual, trimesh.visual.TextureVisuals):
         image = material_image(visual.material)
         if image is not None and visual.uv is not None and len(visual.uv) == len(mesh.vertices):
-            mat = trimesh.visual.material.SimpleMaterial(image=image.convert("RGB"))
+            rgb = image if image.mode == "RGB" else image.convert("RGB")
+            mat = trimesh.visual.material.SimpleMaterial(image=rgb)
             mesh.visual = trimesh.visual.TextureVisuals(uv=np.asarray(visual.uv), material=mat)
             return mesh
         mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=vertex_rgba(mesh))
@@ -156,8 +179,29 @@ def _normalise_visual(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return mesh
 
 
+def _weld(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """Merge duplicate vertices; vertices with different UVs (seams), loaded normals (creases)
+    or vertex colours stay split."""
+    if isinstance(mesh.visual, trimesh.visual.TextureVisuals):
+        mesh.merge_vertices()
+        return mesh
+    v = np.asarray(mesh.vertices, dtype=np.float64)
+    colors = vertex_rgba(mesh)
+    key = np.c_[np.round(v * 1e8).astype(np.int64), colors.astype(np.int64)]
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)  # keep the first-occurrence vertex order
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    keep = first[order]
+    faces = rank[inverse.reshape(-1)][np.asarray(mesh.faces)]
+    return trimesh.Trimesh(v[keep], faces, vertex_colors=colors[keep], process=False)
+
+
 def _uv_in_range(mesh: trimesh.Trimesh) -> bool:
-    uv = np.asarray(mesh.visual.uv)
+    visual = mesh.visual
+    if not isinstance(visual, trimesh.visual.TextureVisuals) or visual.uv is None:
+        return False
+    uv = np.asarray(visual.uv)
     return bool(np.all(uv >= -1e-3) and np.all(uv <= 1.0 + 1e-3))
 
 
@@ -190,9 +234,25 @@ def _concatenate(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
     return out
 
 
+def _ply_texture_file(path: Path) -> str | None:
+    """The `comment TextureFile <name>` of a PLY header, or None."""
+    with open(path, "rb") as fh:
+        head = fh.read(65536)
+    for raw in head.split(b"end_header")[0].splitlines():
+        line = raw.decode("ascii", "replace").strip()
+        if line.lower().startswith("comment") and "texturefile" in line.lower():
+            return line[line.lower().index("texturefile") + len("texturefile") :].strip()
+    return None
+
+
 def _read_meshes(path: Path) -> list[trimesh.Trimesh]:
+    use_ply_colors = False
+    if path.suffix.lower() == ".ply":
+        tex = _ply_texture_file(path)
+        # a PLY whose texture is missing falls back to its vertex colours
+        use_ply_colors = tex is None or not (path.parent / tex).is_file()
     try:
-        scene = trimesh.load_scene(str(path), process=False)
+        scene = trimesh.load_scene(str(path), process=False, skip_materials=use_ply_colors)
     except Exception as e:  # noqa: BLE001 - trimesh raises many types; re-raise typed
         raise InstrumentError(f"could not read instrument mesh {path}: {e}") from e
     geoms = scene.dump(concatenate=False) if isinstance(scene, trimesh.Scene) else [scene]
@@ -204,6 +264,15 @@ def _read_meshes(path: Path) -> list[trimesh.Trimesh]:
                 "is needed"
             )
         raise InstrumentError(f"instrument mesh {path} is empty (no vertices)")
+    if use_ply_colors:
+        for m in meshes:
+            if not isinstance(m.visual, trimesh.visual.TextureVisuals):
+                continue
+            c = np.asarray(m.vertex_attributes.get("color", np.zeros((0, 3))), dtype=np.uint8)
+            if c.ndim == 2 and len(c) == len(m.vertices) and c.shape[1] in (3, 4):
+                m.visual = trimesh.visual.ColorVisuals(m, vertex_colors=c)
+            else:
+                m.visual = trimesh.visual.ColorVisuals(m)
     with_faces = [m for m in meshes if len(m.faces) > 0]
     if not with_faces:
         raise InstrumentError(
@@ -225,7 +294,8 @@ def instrument_from_mesh(
     center: bool = True,
     face_parts: np.ndarray | None = None,
 ) -> Instrument:
-    """Build an `Instrument` from an in-memory mesh (copied, not modified).
+    """Build an `Instrument` from an in-memory mesh (its arrays are copied and it is not
+    modified; a texture image is shared, not copied).
 
     mesh: triangles with any trimesh visual; coordinates times `scale_to_mm` are mm.
     symmetries_*: in the returned object frame (mm, after centring), as in BOP models_info.
@@ -239,6 +309,8 @@ def instrument_from_mesh(
         raise InstrumentError(f"decimate_faces must be >= 4 or None, got {decimate_faces}")
     if not isinstance(mesh, trimesh.Trimesh):
         raise InstrumentError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
+    if not np.isfinite(scale_to_mm) or float(scale_to_mm) <= 0.0:
+        raise InstrumentError(f"scale_to_mm must be finite and > 0, got {scale_to_mm}")
     label = source or f"memory:{name}"
     if len(mesh.vertices) == 0:
         raise InstrumentError(f"instrument mesh {label} is empty (no vertices)")
@@ -251,7 +323,7 @@ def instrument_from_mesh(
             f"instrument mesh {label} has {int(bad.sum())} non-finite (NaN/inf) vertices, "
             f"first at index {int(np.flatnonzero(bad)[0])}"
         )
-    m = _normalise_visual(mesh.copy())
+    m = _normalise_visual(copy_mesh(mesh))
     m.apply_scale(float(scale_to_mm))
     offset = np.zeros(3)
     if center:
@@ -268,7 +340,7 @@ def instrument_from_mesh(
         render, src_face = decimate_mesh(m, int(decimate_faces))
         render_parts = None if face_parts is None else face_parts[src_face]
     else:
-        render = m.copy()
+        render = copy_mesh(m)
         render_parts = None if face_parts is None else face_parts.copy()
     info = compute_model_info(m, symmetries_discrete, symmetries_continuous)
     return Instrument(
@@ -331,9 +403,7 @@ def load_instrument(
                 f"instrument mesh {p} has {int(bad.sum())} non-finite (NaN/inf) vertices, "
                 f"first at index {int(np.flatnonzero(bad)[0])}"
             )
-        # weld duplicates; vertices with different UVs or normals stay split (seams, creases)
-        m.merge_vertices()
-    mesh = _concatenate(meshes)
+    mesh = _concatenate([_weld(m) for m in meshes])
     extents_mm = np.asarray(mesh.extents, dtype=np.float64) * scale
     lo, hi = PLAUSIBLE_EXTENT_MM
     if not lo <= float(extents_mm.max()) <= hi:

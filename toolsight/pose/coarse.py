@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -73,6 +73,8 @@ class CoarsePoseConfig:
     use_depth: bool = True
     recenter: bool = True
     fusion: str = "information"
+    search_steps_deg: tuple[float, ...] = (16.0, 8.0, 8.0, 4.0, 4.0)
+    search_steps_mm: tuple[float, ...] = (0.0, 4.0, 0.0, 2.0, 0.0)
     runner_up_deg: float = 15.0
     min_mask_px: int = 10
     model_points: int = 500
@@ -90,6 +92,8 @@ class CoarsePoseConfig:
             raise ValueError("dedup_deg and runner_up_deg must be >= 0")
         if not self.symmetry_step > 0:
             raise ValueError(f"symmetry_step must be > 0, got {self.symmetry_step}")
+        if len(self.search_steps_deg) != len(self.search_steps_mm):
+            raise ValueError("search_steps_deg and search_steps_mm must have the same length")
         if self.model_points < 1:
             raise ValueError(f"model_points must be >= 1, got {self.model_points}")
 
@@ -186,7 +190,7 @@ def fuse_view_estimates_information(
     R_cw = np.swapaxes(np.asarray(R_world_from_cam, dtype=np.float64), 1, 2)
     A[:, :3, :3] = R_cw
     A[:, 3:, 3:] = R_cw
-    Hw = np.einsum("vki,nvkl,vlj->nvij", A, Hc, A)
+    Hw = np.matmul(np.matmul(np.swapaxes(A, 1, 2)[None], Hc), A[None])
     Hs = Hw.sum(axis=1)
     scale = np.maximum(np.einsum("nii->n", Hs) / 6.0, 1e-12)
     Hs = Hs + 1e-6 * scale[:, None, None] * np.eye(6)
@@ -196,6 +200,58 @@ def fuse_view_estimates_information(
     out[:, :3, :3] = np.einsum("nij,njk->nik", rotation_exp(d[:, :3]), T0[:, :3, :3])
     out[:, :3, 3] = T0[:, :3, 3] + d[:, 3:]
     return out
+
+
+def local_search(
+    prescore: Callable[[np.ndarray], np.ndarray],
+    T_world_from_obj: np.ndarray,
+    centroid: np.ndarray,
+    steps_deg: Sequence[float],
+    step_mm: Sequence[float],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pattern search on a cheap multi-view score, one round per entry of `steps_deg`.
+
+    Every round tries, for each pose, rotations by +-step about the three object axes (about
+    the model centroid, so the projected centre stays put) and translations by +-step_mm along
+    the three world axes, and moves each pose to its best neighbour when that scores higher.
+
+    Args:
+        prescore: (N, 4, 4) world poses -> (N,) scores, higher is better.
+        T_world_from_obj: (N, 4, 4) start poses, mm.
+        centroid: (3,) rotation centre in the object frame, mm.
+        steps_deg, step_mm: rotation (deg) and translation (mm) step of each round.
+    Returns:
+        ((N, 4, 4) improved poses, (N,) their scores).
+    """
+    T = np.array(T_world_from_obj, dtype=np.float64)
+    n = len(T)
+    s = prescore(T)
+    c = np.asarray(centroid, dtype=np.float64)
+    eye = np.eye(3)
+    for deg, mm in zip(steps_deg, step_mm, strict=True):
+        moves = []
+        if deg > 0:
+            dR = rotation_exp(np.concatenate([eye, -eye]) * np.radians(deg))  # (6, 3, 3)
+            R_new = np.matmul(T[:, None, :3, :3], dR[None])  # (n, 6, 3, 3) object-axis turns
+            Tn = np.tile(np.eye(4), (n, 6, 1, 1))
+            Tn[..., :3, :3] = R_new
+            # keep the centroid fixed: R c + t = R' c + t'
+            Tn[..., :3, 3] = (T[:, None, :3, :3] @ c + T[:, None, :3, 3]) - R_new @ c
+            moves.append(Tn)
+        if mm > 0:
+            Tn = np.repeat(T[:, None], 6, axis=1)
+            Tn[..., :3, 3] += np.concatenate([eye, -eye])[None] * mm
+            moves.append(Tn)
+        if not moves:
+            continue
+        cand = np.concatenate(moves, axis=1)  # (n, m, 4, 4)
+        m = cand.shape[1]
+        sc = prescore(cand.reshape(-1, 4, 4)).reshape(n, m)
+        j = np.argmax(sc, axis=1)
+        better = sc[np.arange(n), j] > s
+        T[better] = cand[np.arange(n), j][better]
+        s = np.where(better, sc[np.arange(n), j], s)
+    return T, s
 
 
 def _check_views(views: Sequence[PoseView], min_px: int) -> list[PoseView]:
@@ -230,7 +286,9 @@ def _triangulate_mask_centroids(
         ys, xs = np.nonzero(v.mask)
         uv = cam.undistort_points(np.stack([xs, ys], axis=1).astype(np.float64))
         z_med = None
-        if use_depth and v.depth is not None:
+        # the median depth sees the visible surface, not the centroid: use it only when the
+        # masks alone cannot triangulate (one view)
+        if use_depth and v.depth is not None and len(views) == 1:
             dz = np.asarray(v.depth)[ys, xs]
             dz = dz[dz > 0]
             if dz.size >= 10:
@@ -333,7 +391,7 @@ class CoarsePoseEstimator:
         timings["prepare"] = t1 - t_start
 
         def to_cams(Tw: np.ndarray) -> np.ndarray:
-            return np.einsum("vij,njk->nvik", T_cw, Tw)
+            return np.matmul(T_cw[None], Tw[:, None])
 
         pre = session.prescore(to_cams(T_hyp))
         if pre is not None and 0 < cfg.top_k < len(T_hyp):
@@ -341,13 +399,23 @@ class CoarsePoseEstimator:
             T_cur = T_hyp[order]
         else:
             T_cur = T_hyp.copy()
+        if pre is not None and cfg.search_steps_deg:
+
+            def cheap(Tw: np.ndarray) -> np.ndarray:
+                p = session.prescore(to_cams(Tw))
+                return np.zeros(len(Tw)) if p is None else p.mean(axis=1)
+
+            T_cur, _ = local_search(
+                cheap, T_cur, centroid, cfg.search_steps_deg, cfg.search_steps_mm
+            )
         t2 = time.perf_counter()
         timings["prescore"] = t2 - t1
 
         for _ in range(cfg.iterations):
             Tc = to_cams(T_cur)
             outs: list[RefineOutput] = [session.refine(v, Tc[:, v]) for v in range(V)]
-            Tw_v = np.einsum("vij,vnjk->nvik", T_wc, np.stack([o.T_cam_from_obj for o in outs]))
+            Tc_v = np.stack([o.T_cam_from_obj for o in outs], axis=1)  # (n, V, 4, 4)
+            Tw_v = np.matmul(T_wc[None], Tc_v)
             infos = [o.information for o in outs]
             if cfg.fusion == "information" and all(i is not None for i in infos):
                 H = np.stack([np.asarray(i) for i in infos], axis=1)

@@ -75,15 +75,14 @@ def mask_contour_samples(
     Returns:
         Samples in contour order (outer and hole boundaries concatenated).
     """
-    m = np.asarray(mask, dtype=bool)
+    m = np.ascontiguousarray(mask, dtype=bool)
     if m.ndim != 2:
         raise ValueError(f"mask must have shape (H, W), got {m.shape}")
-    ys, xs = np.nonzero(m)
-    if ys.size == 0:
+    x0, y0, bw, bh = cv2.boundingRect(m.view(np.uint8))
+    if bw == 0 or bh == 0:
         return empty_samples()
     pad = int(np.ceil(3.0 * sigma_px)) + 2
-    y0, y1 = int(ys.min()), int(ys.max()) + 1
-    x0, x1 = int(xs.min()), int(xs.max()) + 1
+    x1, y1 = x0 + bw, y0 + bh
     sub = np.zeros((y1 - y0 + 2 * pad, x1 - x0 + 2 * pad), np.uint8)
     sub[pad:-pad, pad:-pad] = m[y0:y1, x0:x1]
     contours, _ = cv2.findContours(sub, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)

@@ -44,7 +44,11 @@ _VERTEX_SHADER = """
 uniform mat4 u_clip_from_obj;
 uniform mat4 u_cam_from_obj;
 in vec3 in_pos;
+#ifdef RGB
 out vec3 v_pos_cam;
+#else
+out float v_z;  // geometry passes need camera z only: one varying instead of three
+#endif
 #if defined(RGB) || defined(NORMALS)
 uniform mat3 u_normal_cam_from_obj;
 in vec3 in_normal;
@@ -58,7 +62,11 @@ out vec4 v_color;
 #endif
 void main() {
     vec4 p = vec4(in_pos, 1.0);
+#ifdef RGB
     v_pos_cam = (u_cam_from_obj * p).xyz;
+#else
+    v_z = (u_cam_from_obj * p).z;
+#endif
 #if defined(RGB) || defined(NORMALS)
     v_normal_cam = u_normal_cam_from_obj * in_normal;
 #endif
@@ -72,7 +80,11 @@ void main() {
 
 # Output declarations (`layout(location = i) out ...`) are prepended per program variant.
 _FRAGMENT_SHADER = """
+#ifdef RGB
 in vec3 v_pos_cam;
+#else
+in float v_z;
+#endif
 #ifdef IDS
 uniform float u_instance;
 #endif
@@ -110,7 +122,11 @@ void main() {
     }
     f_color = vec4(albedo * (u_ambient + u_diffuse * ndl) + vec3(spec), 1.0);
 #endif
+#ifdef RGB
     f_z = v_pos_cam.z;
+#else
+    f_z = v_z;
+#endif
 #ifdef IDS
     f_instance = u_instance;
 #endif
@@ -222,8 +238,8 @@ def mesh_arrays(
     colors = np.full((n, 4), 255, dtype=np.uint8)
     image: np.ndarray | None = None
     base = np.ones(4, dtype=np.float32)
-    visual = mesh.visual
-    kind = visual.kind
+    visual: Any = mesh.visual
+    kind = None if visual is None else visual.kind
 
     if kind == "texture":
         material = getattr(visual, "material", None)
@@ -305,6 +321,7 @@ class _GpuMesh:
     texture: Any | None  # None: use the renderer's 1x1 white texture
     base_color: bytes
     material: Material
+    cull_back_faces: bool
     vaos: dict[_Variant, Any] = field(default_factory=dict)
 
     def release(self) -> None:
@@ -354,9 +371,10 @@ class _Targets:
             self._fbos[variant] = fbo
         return fbo
 
-    def read(self, fbo: Any, variant: _Variant, name: str) -> np.ndarray:
-        """Attachment `name` in GL row order (bottom row first) as a reused staging array,
-        (H, W, C) for colour / normals or (H, W) for z / instance; valid until the next read."""
+    def read(self, fbo: Any, variant: _Variant, name: str, rows: int) -> np.ndarray:
+        """The bottom `rows` rows of attachment `name`, in GL row order (bottom row first), as
+        a view of a reused staging array: (rows, W, C) for colour / normals or (rows, W) for
+        z / instance; valid until the next read."""
         comps, dtype = self.FORMATS[name]
         stage = self._staging.get(name)
         if stage is None:
@@ -364,10 +382,16 @@ class _Targets:
             w, h = self.size
             stage = np.empty((h, w, comps) if comps > 1 else (h, w), dtype=np_dtype)
             self._staging[name] = stage
+        view = stage[:rows]
         fbo.read_into(
-            stage, components=comps, attachment=variant.attachment(name), dtype=dtype, alignment=1
+            view,
+            viewport=(0, 0, self.size[0], rows),
+            components=comps,
+            attachment=variant.attachment(name),
+            dtype=dtype,
+            alignment=1,
         )
-        return stage
+        return view
 
     def release(self) -> None:
         self._staging.clear()
@@ -422,13 +446,12 @@ class ModernGLRenderer:
             raise ValueError(f"default_color must be 3 ints in [0, 255], got {default_color}")
         self.near = float(near)
         self.far = float(far)
-        self.default_color = tuple(int(c) for c in default_color)
+        self.default_color = (int(default_color[0]), int(default_color[1]), int(default_color[2]))
         self._max_cached_sizes = int(max_cached_sizes)
         self._max_batch_pixels = int(max_batch_pixels)
         try:
-            self._ctx = moderngl.create_standalone_context(
-                backend="egl", require=330, device_index=int(device_index)
-            )
+            create: Any = moderngl.create_standalone_context  # its stub types **kwargs as dicts
+            self._ctx = create(backend="egl", require=330, device_index=int(device_index))
         except Exception as err:  # glcontext raises plain Exceptions for missing libraries
             raise RendererUnavailableError(
                 f"could not create a headless OpenGL 3.3 context with EGL "
@@ -454,12 +477,23 @@ class ModernGLRenderer:
         self._check_alive()
         return {k: self._ctx.info[k] for k in ("GL_VENDOR", "GL_RENDERER", "GL_VERSION")}
 
-    def add_mesh(self, key: str, mesh: trimesh.Trimesh, material: Material | None = None) -> None:
+    def add_mesh(
+        self,
+        key: str,
+        mesh: trimesh.Trimesh,
+        material: Material | None = None,
+        *,
+        cull_back_faces: bool | None = None,
+    ) -> None:
         """Upload `mesh` (mm, object frame) under `key`, replacing a mesh of the same key.
 
         Texture-mapped, vertex- or face-coloured and plain meshes are supported; shading uses
         the mesh's vertex normals (call `mesh.unmerge_vertices()` first for flat shading).
         `material` overrides the light's specular strength / shininess for this mesh.
+        `cull_back_faces`: skip triangles facing away from the camera, which halves the
+        per-triangle cost and changes nothing seen from outside a closed mesh; None (default)
+        turns it on for closed, consistently wound meshes (`mesh.is_volume`). A camera inside
+        such a mesh then sees nothing of it.
         """
         self._check_alive()
         if not isinstance(key, str) or not key:
@@ -467,6 +501,7 @@ class ModernGLRenderer:
         if material is not None and not isinstance(material, Material):
             raise ValueError(f"material must be a Material or None, got {type(material).__name__}")
         arrays = mesh_arrays(mesh, self.default_color)
+        cull = bool(mesh.is_volume) if cull_back_faces is None else bool(cull_back_faces)
         with self._ctx:
             buffers = {
                 name: self._ctx.buffer(getattr(arrays, attr).tobytes())
@@ -490,6 +525,7 @@ class ModernGLRenderer:
                 texture=texture,
                 base_color=np.asarray(arrays.base_color, dtype=np.float32).tobytes(),
                 material=material or Material(),
+                cull_back_faces=cull,
             )
 
     def has_mesh(self, key: str) -> bool:
@@ -562,13 +598,16 @@ class ModernGLRenderer:
         outputs: list[RenderOutput | None] = [None] * n
         with self._ctx:
             for (w, h), idx in groups.items():
-                per_pass = max(1, min(self._max_size // h, self._max_batch_pixels // (w * h)))
-                n_passes = -(-len(idx) // per_pass)
-                per_pass = -(-len(idx) // n_passes)  # balance passes: one framebuffer size
+                most = max(1, min(self._max_size // h, self._max_batch_pixels // (w * h)))
+                n_passes = -(-len(idx) // most)
+                per_pass = -(-len(idx) // n_passes)  # balanced passes
+                # framebuffers hold a power-of-two number of tiles, so that batches of varying
+                # size reuse a few cached framebuffers
+                capacity = min(most, 1 << (per_pass - 1).bit_length())
                 for start in range(0, len(idx), per_pass):
                     chunk = idx[start : start + per_pass]
                     outs = self._render_tiles(
-                        [tiles[i] for i in chunk], w, h, rgb, normals, light, light_to, bg
+                        [tiles[i] for i in chunk], w, h, capacity, rgb, normals, light, light_to, bg
                     )
                     for i, out in zip(chunk, outs, strict=True):
                         outputs[i] = out
@@ -684,6 +723,7 @@ class ModernGLRenderer:
         tiles: Sequence[_Tile],
         w: int,
         h: int,
+        capacity: int,
         rgb: bool,
         normals: bool,
         light: Light,
@@ -697,21 +737,21 @@ class ModernGLRenderer:
         tile_ids = [{int(item.instance_id) for item in tile.items} for tile in tiles]
         variant = _Variant(rgb=rgb, ids=any(len(ids) > 1 for ids in tile_ids), normals=normals)
         prog_uniforms = self._program(variant)[1]
-        tgt = self._targets_for(w, height)
+        tgt = self._targets_for(w, capacity * h)
         fbo = tgt.framebuffer(variant)
         fbo.use()
-        fbo.viewport = (0, 0, w, height)
+        used = (0, 0, w, height)  # the bottom n tiles of the framebuffer
         n_att = len(variant.outputs)
         if rgb and any(bg):  # colour clears to the background, the other passes to 0
             fbo.color_mask = [(True,) * 4] + [(False,) * 4] * (n_att - 1)
             fbo.depth_mask = False
-            fbo.clear(bg[0], bg[1], bg[2], 1.0)
+            fbo.clear(bg[0], bg[1], bg[2], 1.0, viewport=used)
             fbo.color_mask = [(False,) * 4] + [(True,) * 4] * (n_att - 1)
             fbo.depth_mask = True
-            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=used)
             fbo.color_mask = [(True,) * 4] * n_att
         else:
-            fbo.clear(0.0, 0.0, 0.0, 1.0 if rgb else 0.0, depth=1.0)
+            fbo.clear(0.0, 0.0, 0.0, 1.0 if rgb else 0.0, depth=1.0, viewport=used)
 
         u = prog_uniforms
         if rgb:
@@ -723,6 +763,7 @@ class ModernGLRenderer:
         u_inst = u.get("u_instance")
         u_nrm = u.get("u_normal_cam_from_obj")
         front_ccw = True
+        culling = False
         for t, tile in enumerate(tiles):
             if not tile.items:
                 continue
@@ -742,6 +783,9 @@ class ModernGLRenderer:
                 if ccw != front_ccw:
                     self._ctx.front_face = "ccw" if ccw else "cw"
                     front_ccw = ccw
+                if gm.cull_back_faces != culling:
+                    culling = gm.cull_back_faces
+                    (self._ctx.enable if culling else self._ctx.disable)(moderngl.CULL_FACE)
                 u_clip.write(clip_b[j].tobytes())
                 if u_cam is not None:
                     u_cam.write(cam_b[j].tobytes())
@@ -760,22 +804,24 @@ class ModernGLRenderer:
                 self._vao(gm, variant).render(moderngl.TRIANGLES)
         if not front_ccw:
             self._ctx.front_face = "ccw"
+        if culling:
+            self._ctx.disable(moderngl.CULL_FACE)
 
-        depth = flip_gl_image(tgt.read(fbo, variant, "z")).reshape(n, h, w)
+        depth = flip_gl_image(tgt.read(fbo, variant, "z", height)).reshape(n, h, w)
         mask = depth > 0
         if variant.ids:
-            instance = tgt.read(fbo, variant, "instance").astype(np.int32)
+            instance = tgt.read(fbo, variant, "instance", height).astype(np.int32)
             instance = flip_gl_image(instance).reshape(n, h, w)
         else:
             single = np.array([next(iter(ids), 0) for ids in tile_ids], dtype=np.int32)
             instance = mask * single[:, None, None]
         rgb_img = None
         if rgb:
-            rgba = tgt.read(fbo, variant, "color")
+            rgba = tgt.read(fbo, variant, "color", height)
             rgb_img = flip_gl_image(cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)).reshape(n, h, w, 3)
         nrm_img = None
         if normals:
-            nrm = flip_gl_image(tgt.read(fbo, variant, "normal"))
+            nrm = flip_gl_image(tgt.read(fbo, variant, "normal", height))
             nrm_img = nrm[..., :3].astype(np.float32).reshape(n, h, w, 3)
         return [
             RenderOutput(

@@ -90,28 +90,36 @@ class CanonicalFrame:
     area_px: float
 
 
-def canonical_frame(mask: np.ndarray) -> CanonicalFrame | None:
-    """PCA frame of a mask (H, W) bool, sign-normalised by third moments; None if < 3 pixels."""
-    ys, xs = np.nonzero(mask)
-    if xs.size < 3:
+def _mask_points(mask: np.ndarray) -> np.ndarray:
+    """(N, 2) float64 (x, y) pixel coordinates of a mask's True pixels."""
+    pts = cv2.findNonZero(np.ascontiguousarray(mask, dtype=np.uint8))
+    if pts is None:
+        return np.zeros((0, 2))
+    return pts.reshape(-1, 2).astype(np.float64)
+
+
+def canonical_frame(mask: np.ndarray, points: np.ndarray | None = None) -> CanonicalFrame | None:
+    """PCA frame of a mask (H, W) bool, sign-normalised by third moments; None if < 3 pixels.
+    `points` may pass the mask's (N, 2) pixel coordinates when already computed."""
+    p = _mask_points(mask) if points is None else points
+    if len(p) < 3:
         return None
-    p = np.stack([xs, ys], axis=1).astype(np.float64)
     mu = p.mean(axis=0)
     q = p - mu
     cov = q.T @ q / len(q)
     _, vecs = np.linalg.eigh(cov)
     e1 = vecs[:, 1].copy()
     e2 = np.array([-e1[1], e1[0]])
-    u = q @ e1
-    v = q @ e2
-    if np.mean(u**3) < 0:
+    uv = q @ np.stack([e1, e2], axis=1)
+    u, v = uv[:, 0], uv[:, 1]
+    if np.dot(u * u, u) < 0:
         e1, u = -e1, -u
-    if np.mean(v**3) < 0:
+    if np.dot(v * v, v) < 0:
         e2, v = -e2, -v
     u0, u1 = float(u.min()), float(u.max())
     v0, v1 = float(v.min()), float(v.max())
     center = mu + e1 * 0.5 * (u0 + u1) + e2 * 0.5 * (v0 + v1)
-    return CanonicalFrame(center, e1, e2, u1 - u0 + 1.0, v1 - v0 + 1.0, float(xs.size))
+    return CanonicalFrame(center, e1, e2, u1 - u0 + 1.0, v1 - v0 + 1.0, float(len(p)))
 
 
 def _rbf_code(x: float, lo: float, hi: float, bins: int) -> np.ndarray:
@@ -186,12 +194,13 @@ class ClassicalDescriptor:
     # --- one crop ---------------------------------------------------------------------------
 
     def _describe_one(self, crop: MaskedCrop) -> np.ndarray:
-        frame = canonical_frame(crop.mask)
+        pts = _mask_points(crop.mask)
+        frame = canonical_frame(crop.mask, pts)
         if frame is None:
             return np.zeros(self.dim, dtype=np.float32)
         blocks = {
             "silhouette": self._silhouette(crop, frame),
-            "profile": self._profile(crop, frame),
+            "profile": self._profile(pts, frame),
             "scalars": self._scalars(frame),
             "hog": self._hog(crop, frame),
             "hue": self._hue(crop),
@@ -228,9 +237,8 @@ class ClassicalDescriptor:
         g = cv2.GaussianBlur(g, (3, 3), 0.7)
         return (g - g.mean()).reshape(-1)
 
-    def _profile(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
-        ys, xs = np.nonzero(crop.mask)
-        q = np.stack([xs, ys], axis=1) - frame.center
+    def _profile(self, pts: np.ndarray, frame: CanonicalFrame) -> np.ndarray:
+        q = pts - frame.center
         u = q @ frame.e1 / frame.length_px + 0.5  # [0, 1] along the major extent
         v = q @ frame.e2 / frame.length_px
         nb = self.config.profile_bins

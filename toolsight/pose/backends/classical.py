@@ -40,7 +40,8 @@ class ClassicalBackendConfig:
     """Options of the classical backend (pixels are crop pixels, see `max_crop_px`).
 
     Attributes:
-        n_points: model surface points projected per hypothesis (pre-score and refinement).
+        n_points: model surface points projected per hypothesis in the refinement.
+        n_prescore_points: the first this many of them are used by the pre-score.
         n_mask_points: mask pixels sampled per view for the coverage term of the refinement.
         n_depth_points: masked depth pixels back-projected per view for the depth term.
         max_crop_px: longest side of a view's working crop; larger crops are downscaled.
@@ -63,6 +64,7 @@ class ClassicalBackendConfig:
     """
 
     n_points: int = 160
+    n_prescore_points: int = 96
     n_mask_points: int = 96
     n_depth_points: int = 96
     max_crop_px: int = 192
@@ -83,7 +85,7 @@ class ClassicalBackendConfig:
     cache_size: int = 16
 
     def __post_init__(self) -> None:
-        for name in ("n_points", "n_mask_points", "n_depth_points", "max_crop_px", "cache_size"):
+        for name in ("n_points", "n_prescore_points", "n_mask_points", "n_depth_points", "max_crop_px", "cache_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.gn_steps < 0:
@@ -132,7 +134,8 @@ class _ViewData:
     depth: np.ndarray | None  # (h, w) float32 mm, 0 = missing (ideal pixels), masked to the mask
     depth_points: np.ndarray | None  # (L, 3) float64 camera-frame mm
     area_px: float  # mask area in full-image pixels
-    dt_mask_fine: np.ndarray  # (h, w) float32, same as dt (kept for clarity in scoring)
+    close: np.ndarray  # (h + 2 pad, w + 2 pad) float32 pre-score closeness to the mask
+    close_pad: int  # border of `close` around the crop, px
 
 
 def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -163,7 +166,7 @@ def _project(K: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def _transform(T: np.ndarray, P: np.ndarray) -> np.ndarray:
     """(N, 4, 4) poses applied to (P, 3) points -> (N, P, 3)."""
-    return np.einsum("nij,pj->npi", T[:, :3, :3], P) + T[:, None, :3, 3]
+    return np.matmul(P, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
 
 
 def _dt_lookup(vd: _ViewData, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -199,7 +202,9 @@ def _proj_jacobian(K: np.ndarray, X: np.ndarray) -> np.ndarray:
 def _twist_rows(g: np.ndarray, a: np.ndarray) -> np.ndarray:
     """Jacobian rows for a residual with gradient g (..., 3) w.r.t. the point X = a + t, under
     the perturbation X' = exp(w) a + t + v: d r / d(w, v) = (a x g, g), (..., 6)."""
-    return np.concatenate([np.cross(a, g), g], axis=-1)
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    gx, gy, gz = g[..., 0], g[..., 1], g[..., 2]
+    return np.stack([ay * gz - az * gy, az * gx - ax * gz, ax * gy - ay * gx, gx, gy, gz], -1)
 
 
 def _cauchy(r: np.ndarray, c: float) -> np.ndarray:
@@ -212,7 +217,7 @@ def _apply_update(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
 
     out = T.copy()
     Rw = rotation_exp(delta[:, :3])
-    out[:, :3, :3] = np.einsum("nij,njk->nik", Rw, T[:, :3, :3])
+    out[:, :3, :3] = np.matmul(Rw, T[:, :3, :3])
     out[:, :3, 3] = T[:, :3, 3] + delta[:, 3:]
     return out
 
@@ -300,6 +305,12 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
     cell = max(cfg.coverage_cell_px, 1.0)
     rows, cols = int(np.ceil(h / cell)), int(np.ceil(w / cell))
     mask_cells = np.unique((mv // cell).astype(np.int64) * cols + (mu // cell).astype(np.int64))
+    cpad = int(np.ceil(3.0 * tol))
+    padded = cv2.copyMakeBorder(
+        (~mask_c).astype(np.uint8), cpad, cpad, cpad, cpad, cv2.BORDER_CONSTANT, value=1
+    )
+    dtp = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    close = (1.0 / (1.0 + (dtp / tol) ** 2)).astype(np.float32)
     depth_c = None
     depth_points = None
     if depth is not None:
@@ -334,7 +345,8 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
         depth=depth_c,
         depth_points=depth_points,
         area_px=float(xs.size),
-        dt_mask_fine=dt,
+        close=close,
+        close_pad=cpad,
     )
 
 
@@ -365,23 +377,31 @@ class ClassicalSession:
 
     # -- pre-score ----------------------------------------------------------------------------
 
-    def _point_score(self, vi: int, T: np.ndarray, tol: float | None = None) -> np.ndarray:
+    def _point_score(self, vi: int, T: np.ndarray) -> np.ndarray:
         """Precision x coverage of projected model points in view `vi`; T (N, 4, 4) -> (N,)."""
         vd = self.views[vi]
-        tol = vd.tol_px if tol is None else tol
-        X = _transform(T, self.model.points)
-        uv, _ = _project(vd.camera.K, X)
-        behind = X[..., 2] <= 1.0
-        d, _ = _dt_lookup(vd, uv)
-        d = np.where(behind, 1e6, d)
-        precision = np.mean(1.0 / (1.0 + (d / tol) ** 2), axis=1)
-        rows, cols = vd.cell_shape
-        cu = np.floor(uv[..., 0] / vd.cell).astype(np.int64)
-        cv = np.floor(uv[..., 1] / vd.cell).astype(np.int64)
-        ok = (cu >= 0) & (cu < cols) & (cv >= 0) & (cv < rows) & ~behind
+        P = self.model.points[: self.config.n_prescore_points].astype(np.float32)
+        T32 = T.astype(np.float32)
+        X = np.matmul(P, np.swapaxes(T32[:, :3, :3], 1, 2)) + T32[:, None, :3, 3]
+        K = vd.camera.K
+        z = np.maximum(X[..., 2], np.float32(1.0))
+        u = X[..., 0] / z * np.float32(K[0, 0]) + np.float32(K[0, 2])
+        v = X[..., 1] / z * np.float32(K[1, 1]) + np.float32(K[1, 2])
         n = len(T)
-        flat = np.where(ok, np.arange(n)[:, None] * (rows * cols) + cv * cols + cu, n * rows * cols)
-        hit = np.bincount(flat.reshape(-1), minlength=n * rows * cols + 1)[:-1] > 0
+        # precision: tolerant closeness 1 / (1 + (d / tol)^2), nearest-pixel lookup
+        hc, wc = vd.close.shape
+        iu = np.rint(u).astype(np.int64) + vd.close_pad
+        iv = np.rint(v).astype(np.int64) + vd.close_pad
+        inside = (iu >= 0) & (iu < wc) & (iv >= 0) & (iv < hc) & (X[..., 2] > 1.0)
+        flat = np.where(inside, iv * wc + iu, 0)
+        precision = np.where(inside, vd.close.reshape(-1)[flat], 0.0).mean(axis=1)
+        # coverage: fraction of the mask's coarse cells hit by a projected point
+        rows, cols = vd.cell_shape
+        cu = np.floor(u / np.float32(vd.cell)).astype(np.int64)
+        cv = np.floor(v / np.float32(vd.cell)).astype(np.int64)
+        ok = (cu >= 0) & (cu < cols) & (cv >= 0) & (cv < rows) & inside
+        cell = np.where(ok, np.arange(n)[:, None] * (rows * cols) + cv * cols + cu, n * rows * cols)
+        hit = np.bincount(cell.reshape(-1), minlength=n * rows * cols + 1)[:-1] > 0
         coverage = hit.reshape(n, rows * cols)[:, vd.mask_cells].mean(axis=1)
         return np.asarray(precision * coverage, dtype=np.float64)
 
@@ -399,64 +419,75 @@ class ClassicalSession:
         vd = self.views[view_index]
         T = np.array(T_cam_from_obj, dtype=np.float64)
         n = len(T)
-        K = vd.camera.K
-        P, Nrm = self.model.points, self.model.normals
-        c = cfg.refine_tolerance_px
         max_rot = np.radians(cfg.max_step_deg)
         max_t = cfg.max_step_frac * self.model.diameter
         H = np.zeros((n, 6, 6))
-        for step in range(max(cfg.gn_steps, 1)):
-            H = np.zeros((n, 6, 6))
-            g = np.zeros((n, 6))
-            X = _transform(T, P)  # (n, P, 3)
-            a = X - T[:, None, :3, 3]
-            uv, z = _project(K, X)
-            Jp = _proj_jacobian(K, X)  # (n, P, 2, 3)
-            # (A) projected points outside the mask move towards it
-            d, grad = _dt_lookup(vd, uv)
-            gA = np.einsum("npk,npkj->npj", grad, Jp)
-            JA = _twist_rows(gA, a)  # (n, P, 6)
-            wA = _cauchy(d, c) / len(P)
-            H += np.einsum("np,npi,npj->nij", wA, JA, JA)
-            g += np.einsum("np,npi->ni", wA * d, JA)
-            # (B) every sampled mask pixel pulls its nearest projected point
-            q = vd.mask_points
-            diff = uv[:, None, :, :] - q[None, :, None, :]  # (n, M, P, 2)
-            d2 = np.einsum("nmpk,nmpk->nmp", diff, diff)
-            nn = np.argmin(d2, axis=2)  # (n, M)
-            rB = np.take_along_axis(diff, nn[:, :, None, None], axis=2)[:, :, 0, :]  # (n, M, 2)
-            JpB = np.take_along_axis(Jp, nn[:, :, None, None], axis=1)  # (n, M, 2, 3)
-            aB = np.take_along_axis(a, nn[:, :, None], axis=1)  # (n, M, 3)
-            JB = _twist_rows(JpB, aB[:, :, None, :])  # (n, M, 2, 6)
-            wB = _cauchy(np.linalg.norm(rB, axis=2), c) / len(q)
-            H += np.einsum("nm,nmki,nmkj->nij", wB, JB, JB)
-            g += np.einsum("nm,nmk,nmki->ni", wB, rB, JB)
-            # (C) model points onto the masked depth (point-to-plane), residual scaled to px
-            if vd.depth_points is not None and cfg.depth_weight > 0:
-                Q = vd.depth_points
-                dq = X[:, None, :, :] - Q[None, :, None, :]  # (n, L, P, 3)
-                nn3 = np.argmin(np.einsum("nlpk,nlpk->nlp", dq, dq), axis=2)
-                Xn = np.take_along_axis(X, nn3[:, :, None], axis=1)  # (n, L, 3)
-                an = np.take_along_axis(a, nn3[:, :, None], axis=1)
-                nrm = np.einsum("nij,nlj->nli", T[:, :3, :3], Nrm[nn3])
-                rC = np.einsum("nlk,nlk->nl", nrm, Xn - Q[None])
-                s = K[0, 0] / np.maximum(Q[None, :, 2], 1.0)  # mm -> px at the point's depth
-                JC = _twist_rows(nrm, an) * s[..., None]
-                wC = cfg.depth_weight * _cauchy(rC, cfg.depth_tolerance_mm) / len(Q)
-                H += np.einsum("nl,nli,nlj->nij", wC, JC, JC)
-                g += np.einsum("nl,nl,nli->ni", wC, rC * s, JC)
-            if step >= cfg.gn_steps:
+        for _ in range(max(cfg.gn_steps, 1)):
+            H, g = self._normal_equations(vd, T)
+            if cfg.gn_steps == 0:
                 break
             diag = np.einsum("nii->ni", H)
             A = H + cfg.damping * (diag[:, :, None] * np.eye(6)) + 1e-9 * np.eye(6)
             delta = -np.linalg.solve(A, g[..., None])[..., 0]
             rn = np.linalg.norm(delta[:, :3], axis=1)
             tn = np.linalg.norm(delta[:, 3:], axis=1)
-            f = np.minimum(1.0, np.minimum(max_rot / np.maximum(rn, 1e-12),
-                                           max_t / np.maximum(tn, 1e-12)))
+            f = np.minimum(
+                1.0, np.minimum(max_rot / np.maximum(rn, 1e-12), max_t / np.maximum(tn, 1e-12))
+            )
             T = _apply_update(T, delta * f[:, None])
         weight = np.full(n, np.sqrt(vd.area_px))
         return RefineOutput(T_cam_from_obj=T, weight=weight, information=H)
+
+    def _normal_equations(self, vd: _ViewData, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton matrix (n, 6, 6) and gradient (n, 6) of the view's robust cost."""
+        cfg = self.config
+        K = vd.camera.K
+        P, Nrm = self.model.points, self.model.normals
+        c = cfg.refine_tolerance_px
+        n = len(T)
+        X = _transform(T, P)  # (n, P, 3)
+        a = X - T[:, None, :3, 3]
+        uv, _ = _project(K, X)
+        Jp = _proj_jacobian(K, X)  # (n, P, 2, 3)
+        # (A) projected points outside the mask move towards it
+        d, grad = _dt_lookup(vd, uv)
+        gA = grad[..., 0:1] * Jp[..., 0, :] + grad[..., 1:2] * Jp[..., 1, :]  # (n, P, 3)
+        blocks_J = [_twist_rows(gA, a)]
+        blocks_r = [d]
+        blocks_w = [_cauchy(d, c) / len(P)]
+        # (B) every sampled mask pixel pulls its nearest projected point
+        q = vd.mask_points  # (M, 2)
+        d2 = (uv * uv).sum(axis=2)[:, None, :] - 2.0 * np.matmul(q, np.swapaxes(uv, 1, 2))
+        nn = np.argmin(d2, axis=2)  # (n, M)
+        idx = np.arange(n)[:, None]
+        rB = uv[idx, nn] - q[None]  # (n, M, 2)
+        JpB = Jp[idx, nn]  # (n, M, 2, 3)
+        aB = a[idx, nn][:, :, None, :]  # (n, M, 1, 3)
+        JB = _twist_rows(JpB, np.broadcast_to(aB, JpB.shape))  # (n, M, 2, 6)
+        wB = _cauchy(np.hypot(rB[..., 0], rB[..., 1]), c) / len(q)
+        blocks_J.append(JB.reshape(n, -1, 6))
+        blocks_r.append(rB.reshape(n, -1))
+        blocks_w.append(np.repeat(wB, 2, axis=1))
+        # (C) model points onto the masked depth (point-to-plane), residual scaled to px
+        if vd.depth_points is not None and cfg.depth_weight > 0:
+            Q = vd.depth_points  # (L, 3)
+            d2q = (X * X).sum(axis=2)[:, None, :] - 2.0 * np.matmul(Q, np.swapaxes(X, 1, 2))
+            nn3 = np.argmin(d2q, axis=2)  # (n, L)
+            Xn = X[idx, nn3]
+            an = a[idx, nn3]
+            nrm = np.matmul(Nrm[nn3], np.swapaxes(T[:, :3, :3], 1, 2))
+            s = K[0, 0] / np.maximum(Q[:, 2], 1.0)  # mm -> px at the point's depth
+            rC = (nrm * (Xn - Q[None])).sum(axis=2)
+            blocks_J.append(_twist_rows(nrm, an) * s[None, :, None])
+            blocks_r.append(rC * s[None])
+            blocks_w.append(cfg.depth_weight * _cauchy(rC, cfg.depth_tolerance_mm) / len(Q))
+        J = np.concatenate(blocks_J, axis=1)
+        r = np.concatenate(blocks_r, axis=1)
+        w = np.concatenate(blocks_w, axis=1)
+        Jw = J * w[..., None]
+        H = np.matmul(np.swapaxes(Jw, 1, 2), J)
+        g = np.matmul(r[:, None, :], Jw)[:, 0]
+        return H, g
 
     # -- render-and-compare -------------------------------------------------------------------
 

@@ -1,0 +1,202 @@
+"""Masklet proposals: recall, oracle mask AP and speed on synthetic datasets.
+
+For every image of a synthetic BOP dataset (`toolsight.data.synth`), run a proposer on the view
+(RGB-D and RGB only) and measure against the GT modal masks (`mask_visib`, GTs with
+visib_fract >= 0.1; the others are ignored, BOP22):
+
+- recall@0.5 / recall@0.75: fraction of GTs with a masklet of mask IoU >= 0.5 / 0.75;
+- oracle mask AP (the scoring oracle of the ablation): each masklet is scored by its IoU with the
+  best GT modal mask of its image and gets that GT's obj_id, then COCO mask AP
+  (`toolsight.eval.detection_ap`). "oracle AP" applies per-class greedy mask NMS (IoU > 0.5) to
+  the oracle-scored masklets first, as the scorer does; "raw" does not (duplicates count as FPs);
+- masklets per view and milliseconds per view.
+
+Usage (tuning seeds 1-99 only; held-out seeds >= 1000 for final figures):
+
+    .venv/bin/python benchmarks/bench_proposals.py --seeds 3 5 --hard-seeds 4 6 \
+        --recordings 2 --frames 3 [--proposer classical] [--out benchmarks/results/x.json]
+
+Datasets are generated once under --cache (default /tmp/ts_bench_proposals) and reused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from toolsight.data.bop import BopMultiViewDataset
+from toolsight.data.frameset import View
+from toolsight.detection.proposals import Proposer, create_proposer
+from toolsight.detection.types import Masklet
+from toolsight.eval.coco_results import Detection, bbox_from_mask
+from toolsight.eval.detection_ap import GtObject, detection_ap
+
+
+@dataclass
+class _Gt:
+    obj_id: int
+    mask: np.ndarray
+    visib_fract: float
+    bbox_obj: tuple[float, float, float, float]
+
+
+def _iou_matrix(masklets: list[Masklet], gts: list[_Gt]) -> np.ndarray:
+    """(M, G) mask IoU."""
+    if not masklets or not gts:
+        return np.zeros((len(masklets), len(gts)))
+    g = np.stack([gt.mask.reshape(-1) for gt in gts]).astype(np.float32)  # (G, P)
+    m = np.stack([mk.mask.reshape(-1) for mk in masklets]).astype(np.float32)  # (M, P)
+    inter = m @ g.T
+    union = m.sum(1)[:, None] + g.sum(1)[None, :] - inter
+    return np.asarray(inter / np.maximum(union, 1.0))
+
+
+def _mask_nms(masks: list[np.ndarray], scores: list[float], thr: float) -> list[int]:
+    order = np.argsort(-np.asarray(scores), kind="stable")
+    kept: list[int] = []
+    for i in order:
+        mi = masks[i]
+        ok = True
+        for j in kept:
+            mj = masks[j]
+            inter = np.count_nonzero(mi & mj)
+            if inter and inter / (np.count_nonzero(mi | mj)) > thr:
+                ok = False
+                break
+        if ok:
+            kept.append(int(i))
+    return kept
+
+
+def _ensure_dataset(cache: Path, seed: int, hard: bool, recordings: int, frames: int) -> Path:
+    from toolsight.data.synth import SynthConfig, generate_dataset
+
+    root = cache / f"{'h' if hard else 'n'}{seed}_r{recordings}_f{frames}"
+    if not (root / "test" / "done").is_file():
+        generate_dataset(root, SynthConfig(recordings=recordings, frames=frames, seed=seed, hard=hard))
+        (root / "test" / "done").write_text("ok")
+    return root
+
+
+def evaluate(
+    proposer: Proposer, roots: list[Path], depth: bool, nms_iou: float = 0.5
+) -> dict[str, float]:
+    """Recall / oracle AP / timing of `proposer` over the images of the datasets in `roots`."""
+    gts_ap: dict[tuple[int, int], list[GtObject]] = {}
+    dets: list[Detection] = []
+    dets_raw: list[Detection] = []
+    hit50 = hit75 = n_gt = 0
+    n_masklets: list[int] = []
+    times: list[float] = []
+    for k, root in enumerate(roots):
+        ds = BopMultiViewDataset(root)
+        for sid in ds.scene_ids():
+            for im in ds.image_ids(sid):
+                key = (k * 1_000_000 + sid, im)
+                cam = ds.camera(sid, im)
+                rgb = ds.load_rgb(sid, im)
+                d = ds.load_depth(sid, im) if depth else None
+                view = View(sid % 1000, cam, rgb, d)
+                gts: list[_Gt] = []
+                for g in ds.gt(sid, im):
+                    m = ds.load_mask(sid, im, g.gt_idx, visible=True)
+                    if m is None or g.info is None:
+                        continue
+                    bb = tuple(float(v) for v in g.info.bbox_obj)
+                    gts.append(_Gt(g.obj_id, m, g.info.visib_fract, bb))  # type: ignore[arg-type]
+                gts_ap[key] = [GtObject(g.obj_id, g.bbox_obj, g.mask, g.visib_fract) for g in gts]
+                t0 = time.perf_counter()
+                masklets = proposer.propose(view)
+                times.append(time.perf_counter() - t0)
+                n_masklets.append(len(masklets))
+                iou = _iou_matrix(masklets, gts)
+                for j, g in enumerate(gts):
+                    if g.visib_fract < 0.1:
+                        continue
+                    n_gt += 1
+                    best = float(iou[:, j].max()) if len(masklets) else 0.0
+                    hit50 += best >= 0.5
+                    hit75 += best >= 0.75
+                if not gts:
+                    continue
+                best_j = iou.argmax(1) if len(masklets) else np.zeros(0, int)
+                scores = [float(iou[i, best_j[i]]) for i in range(len(masklets))]
+                classes = [gts[int(best_j[i])].obj_id for i in range(len(masklets))]
+                for i, mk in enumerate(masklets):
+                    dets_raw.append(
+                        Detection(key[0], key[1], classes[i], scores[i], bbox_from_mask(mk.mask), mk.mask)
+                    )
+                for c in set(classes):
+                    idx = [i for i in range(len(masklets)) if classes[i] == c]
+                    keep = _mask_nms([masklets[i].mask for i in idx], [scores[i] for i in idx], nms_iou)
+                    for q in keep:
+                        i = idx[q]
+                        mk = masklets[i]
+                        dets.append(Detection(key[0], key[1], c, scores[i], bbox_from_mask(mk.mask), mk.mask))
+    ap = detection_ap(gts_ap, dets, "segm")
+    ap_raw = detection_ap(gts_ap, dets_raw, "segm")
+    t = np.asarray(times) * 1000.0
+    return {
+        "images": float(len(times)),
+        "gts": float(n_gt),
+        "recall50": hit50 / max(n_gt, 1),
+        "recall75": hit75 / max(n_gt, 1),
+        "oracle_ap": ap.ap,
+        "oracle_ap50": ap.ap50,
+        "oracle_ap_raw": ap_raw.ap,
+        "masklets_mean": float(np.mean(n_masklets)) if n_masklets else 0.0,
+        "masklets_max": float(np.max(n_masklets)) if n_masklets else 0.0,
+        "ms_median": float(np.median(t)) if t.size else float("nan"),
+        "ms_p90": float(np.percentile(t, 90)) if t.size else float("nan"),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    p.add_argument("--seeds", type=int, nargs="*", default=[3, 5])
+    p.add_argument("--hard-seeds", type=int, nargs="*", default=[4, 6])
+    p.add_argument("--recordings", type=int, default=2)
+    p.add_argument("--frames", type=int, default=3)
+    p.add_argument("--proposer", default="classical")
+    p.add_argument("--cache", type=Path, default=Path("/tmp/ts_bench_proposals"))
+    p.add_argument("--normal-roots", type=Path, nargs="*", default=[],
+                   help="existing normal-mode datasets (instead of --seeds)")
+    p.add_argument("--hard-roots", type=Path, nargs="*", default=[],
+                   help="existing hard-mode datasets (instead of --hard-seeds)")
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args(argv)
+    proposer = create_proposer(args.proposer)
+    rows: dict[str, dict[str, float]] = {}
+    for hard, seeds, given in (
+        (False, args.seeds, args.normal_roots),
+        (True, args.hard_seeds, args.hard_roots),
+    ):
+        roots = list(given) or [
+            _ensure_dataset(args.cache, s, hard, args.recordings, args.frames) for s in seeds
+        ]
+        if not roots:
+            continue
+        for depth in (True, False):
+            name = f"{'hard' if hard else 'normal'} {'RGB-D' if depth else 'RGB'}"
+            rows[name] = evaluate(proposer, roots, depth)
+    cols = ["recall50", "recall75", "oracle_ap", "oracle_ap50", "oracle_ap_raw", "masklets_mean",
+            "masklets_max", "ms_median", "ms_p90"]
+    print(f"proposer={args.proposer} seeds={args.seeds} hard_seeds={args.hard_seeds} "
+          f"recordings={args.recordings} frames={args.frames}")
+    print(f"{'':14s} " + " ".join(f"{c:>13s}" for c in ["gts", *cols]))
+    for name, r in rows.items():
+        print(f"{name:14s} " + " ".join(f"{r[c]:13.3f}" for c in ["gts", *cols]))
+    if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""Multi-view association (ARCHITECTURE step 4): triangulation and the clustering criteria."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from toolsight.detection.association import (
+    ROBUST,
+    AssociationConfig,
+    associate,
+    calibration_sanity,
+)
+from toolsight.detection.types import Masklet
+from toolsight.geometry.camera import Camera
+from toolsight.geometry.se3 import inverse, look_at
+
+W, H = 640, 480
+
+
+def _rig(n: int = 4, distance: float = 1000.0) -> dict[int, Camera]:
+    K = np.array([[600.0, 0, 319.5], [0, 600.0, 239.5], [0, 0, 1]])
+    cams = {}
+    for c in range(n):
+        az = 2 * np.pi * c / n + 0.3
+        eye = distance * np.array([np.cos(az) * 0.7, np.sin(az) * 0.7, 0.71])
+        T_world_from_cam = look_at(eye, np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        cams[c] = Camera(K, W, H, inverse(T_world_from_cam))
+    return cams
+
+
+def _masklet(cam_id: int, cam: Camera, X: np.ndarray, scores: dict[int, float], r: int = 6) -> Masklet:
+    """A square masklet whose bbox centre is the (rounded) projection of world point X."""
+    uv, z = cam.project(np.asarray(X, dtype=np.float64)[None])
+    assert z[0] > 0
+    u, v = np.round(uv[0]).astype(int)
+    mask = np.zeros((H, W), bool)
+    mask[v - r : v + r + 1, u - r : u + r + 1] = True
+    m = Masklet.from_mask(cam_id, mask)
+    m.class_scores = dict(scores)
+    return m
+
+
+def test_triangulates_known_points_and_reports_small_miss_distances() -> None:
+    cams = _rig(4)
+    pa, pb = np.array([-150.0, 40.0, 20.0]), np.array([180.0, -60.0, 0.0])
+    ms = []
+    for c, cam in cams.items():
+        ms.append(_masklet(c, cam, pa, {1: 0.9}))
+        ms.append(_masklet(c, cam, pb, {2: 0.8}))
+    inst = associate(ms, cams, {1: 150.0, 2: 150.0})
+    assert len(inst) == 2
+    by_obj = {i.obj_id: i for i in inst}
+    np.testing.assert_allclose(by_obj[1].center_world, pa, atol=3.0)
+    np.testing.assert_allclose(by_obj[2].center_world, pb, atol=3.0)
+    assert all(i.cam_ids == [0, 1, 2, 3] for i in inst)
+    assert inst[0].obj_id == 1 and inst[0].score == pytest.approx(0.81)  # best pair S_p
+    assert 0.0 <= calibration_sanity(inst) < 2.0
+    assert np.isnan(calibration_sanity([]))
+
+
+def test_never_two_masklets_of_one_view_in_a_cluster() -> None:
+    cams = _rig(3)
+    # two instances of one class, closer than the diameter
+    p1, p2 = np.array([0.0, 0.0, 0.0]), np.array([60.0, 0.0, 0.0])
+    ms = [_masklet(c, cam, p, {1: s}) for c, cam in cams.items() for p, s in ((p1, 0.9), (p2, 0.7))]
+    inst = associate(ms, cams, {1: 150.0})
+    for i in inst:
+        assert len(i.masklets) == len({m.cam_id for m in i.masklets.values()})
+        for cam_id, m in i.masklets.items():
+            assert m.cam_id == cam_id
+    clustered = [id(m) for i in inst for m in i.masklets.values()]
+    assert len(clustered) == len(set(clustered))  # a masklet is in at most one instance
+    assert len(inst) >= 2
+
+
+def test_never_mixed_classes() -> None:
+    cams = _rig(4)
+    p1, p2 = np.array([0.0, 0.0, 0.0]), np.array([25.0, 10.0, 0.0])
+    ms = []
+    for c, cam in cams.items():
+        ms.append(_masklet(c, cam, p1, {1: 0.9}))
+        ms.append(_masklet(c, cam, p2, {2: 0.85}))
+    inst = associate(ms, cams, {1: 200.0, 2: 200.0})
+    assert sorted(i.obj_id for i in inst) == [1, 2]
+    for i in inst:
+        assert all(set(m.class_scores) == {i.obj_id} for m in i.masklets.values())
+        assert len(i.masklets) == 4
+
+
+def test_never_wider_than_the_diameter() -> None:
+    cams = _rig(4)
+    pts = [np.array([x, 0.0, 0.0]) for x in (-240.0, 0.0, 240.0)]
+    ms = [_masklet(c, cam, p, {1: 0.9 - 0.1 * k}) for c, cam in cams.items() for k, p in enumerate(pts)]
+    diam = 150.0
+    inst = associate(ms, cams, {1: diam})
+    assert len(inst) == 3
+    for i in inst:
+        d = np.linalg.norm(np.array(pts) - i.center_world, axis=1)
+        assert d.min() < 5.0  # each cluster sits on one object
+        assert len(i.masklets) == 4
+
+
+def test_closest_admissible_cluster_is_joined() -> None:
+    # a second pair of the same instance must join it, not start a new cluster
+    cams = _rig(4)
+    p = np.array([10.0, -20.0, 5.0])
+    ms = [_masklet(c, cam, p, {3: 0.6 + 0.05 * c}) for c, cam in cams.items()]
+    inst = associate(ms, cams, {3: 120.0})
+    assert len(inst) == 1 and inst[0].cam_ids == [0, 1, 2, 3]
+    assert len(inst[0].miss_distances) == 6  # all pairs accepted (both members in the cluster)
+
+
+def test_class_scores_combine_by_product_and_argmax() -> None:
+    cams = _rig(2)
+    p = np.zeros(3)
+    a = _masklet(0, cams[0], p, {1: 0.8, 2: 0.7})
+    b = _masklet(1, cams[1], p, {1: 0.5, 2: 0.75})
+    inst = associate([a, b], cams, {1: 150.0, 2: 150.0})
+    assert len(inst) == 1
+    assert inst[0].obj_id == 2 and inst[0].score == pytest.approx(0.7 * 0.75)
+
+
+def test_miss_distance_and_depth_gates_reject_chance_crossings() -> None:
+    cams = _rig(2)
+    a = _masklet(0, cams[0], np.array([0.0, 0.0, 0.0]), {1: 0.9})
+    # another point, off the plane of both camera centres and the first point: the rays miss
+    off = 250.0 * np.array([-np.sin(0.3), np.cos(0.3), 0.0])
+    b = _masklet(1, cams[1], off, {1: 0.9})
+    assert len(associate([a, b], cams, {1: 150.0})) == 1  # the paper's algorithm pairs them
+    gated = associate([a, b], cams, {1: 150.0}, AssociationConfig(max_miss_fraction=0.3))
+    assert gated == []
+    # depth gate: the measured depth of masklet a says the object is 300 mm nearer than the pair
+    depth0 = np.zeros((H, W), np.float32)
+    depth0[a.mask] = 700.0
+    c = _masklet(1, cams[1], np.zeros(3), {1: 0.9})
+    cfg = AssociationConfig(depth_tolerance_fraction=0.5)
+    assert associate([a, c], cams, {1: 150.0}, cfg, depths={0: depth0, 1: None}) == []
+    z_true = (cams[0].T_cam_from_world @ np.array([0, 0, 0, 1.0]))[2]
+    depth0[a.mask] = z_true + 10.0
+    assert len(associate([a, c], cams, {1: 150.0}, cfg, depths={0: depth0, 1: None})) == 1
+
+
+def test_working_volume_and_behind_camera_gates() -> None:
+    cams = _rig(2)
+    a = _masklet(0, cams[0], np.array([0.0, 0.0, 0.0]), {1: 0.9})
+    b = _masklet(1, cams[1], np.array([0.0, 0.0, 0.0]), {1: 0.9})
+    box = AssociationConfig(working_volume=((-500, -500, 100), (500, 500, 600)))
+    assert associate([a, b], cams, {1: 150.0}, box) == []
+    box_ok = AssociationConfig(working_volume=((-500, -500, -100), (500, 500, 600)))
+    assert len(associate([a, b], cams, {1: 150.0}, box_ok)) == 1
+    near = AssociationConfig(min_depth_mm=1500.0)  # the point is ~1000 mm from both cameras
+    assert associate([a, b], cams, {1: 150.0}, near) == []
+
+
+def test_monocular_fallback_from_depth_and_from_apparent_size() -> None:
+    cams = _rig(2)
+    p = np.array([30.0, 20.0, 10.0])
+    m = _masklet(0, cams[0], p, {1: 0.8}, r=20)
+    z = float((cams[0].T_cam_from_world @ np.append(p, 1.0))[2])
+    assert associate([m], cams, {1: 150.0}) == []  # paper: no pair, no instance
+    cfg = AssociationConfig(monocular=True, monocular_min_score=0.5)
+    depth = np.zeros((H, W), np.float32)
+    depth[m.mask] = z
+    inst = associate([m], cams, {1: 150.0}, cfg, depths={0: depth})
+    assert len(inst) == 1 and inst[0].cam_ids == [0] and inst[0].miss_distances == []
+    np.testing.assert_allclose(inst[0].center_world, p, atol=2.0)
+    assert inst[0].score == pytest.approx(0.8**2 * cfg.monocular_factor)
+    # without depth: the distance at which a 41 px long mask is `length` mm long
+    length = 41.0 * z / 600.0
+    inst = associate([m], cams, {1: 150.0}, cfg, lengths_mm={1: length})
+    assert len(inst) == 1
+    assert abs(np.linalg.norm(inst[0].center_world - cams[0].center_world) - np.linalg.norm(p - cams[0].center_world)) < 0.1 * z
+    low = AssociationConfig(monocular=True, monocular_min_score=0.9)
+    assert associate([m], cams, {1: 150.0}, low, depths={0: depth}) == []
+
+
+def test_support_rescoring_ranks_by_views_and_keeps_classes() -> None:
+    cams = _rig(4)
+    p3, p2, p1 = np.array([-200.0, 0, 0]), np.array([200.0, 0, 0]), np.array([0.0, 200, 0])
+    ms = [_masklet(c, cams[c], p3, {1: 0.7}) for c in (0, 1, 2)]
+    ms += [_masklet(c, cams[c], p2, {2: 0.8}) for c in (0, 1)]
+    ms += [_masklet(3, cams[3], p1, {3: 0.9})]
+    diam = {1: 150.0, 2: 150.0, 3: 150.0}
+    paper = associate(ms, cams, diam)
+    assert [i.obj_id for i in paper] == [2, 1]  # ranked by best pair S_p; single view dropped
+    cfg = AssociationConfig(rescore="support", monocular=True, support_views=3)
+    inst = associate(ms, cams, diam, cfg)
+    assert [i.obj_id for i in inst] == [1, 2, 3]  # three views beat two beat one
+    assert inst[0].score == pytest.approx(0.7**2)
+    for i in inst:
+        assert all(m.best_class is not None and m.best_class[0] == i.obj_id for m in i.masklets.values())
+
+
+def test_robust_preset_matches_the_paper_on_clean_input() -> None:
+    cams = _rig(4)
+    pa = np.array([-100.0, 0.0, 0.0])
+    ms = [_masklet(c, cam, pa, {1: 0.9}) for c, cam in cams.items()]
+    inst = associate(ms, cams, {1: 150.0}, ROBUST)
+    assert len(inst) == 1 and inst[0].cam_ids == [0, 1, 2, 3]
+    np.testing.assert_allclose(inst[0].center_world, pa, atol=3.0)
+
+
+def test_invalid_inputs_name_the_argument() -> None:
+    cams = _rig(2)
+    m = _masklet(0, cams[0], np.zeros(3), {1: 0.9})
+    with pytest.raises(ValueError, match="cameras"):
+        associate([m], {1: cams[1]}, {1: 150.0})
+    with pytest.raises(ValueError, match="diameters"):
+        associate([m, _masklet(1, cams[1], np.zeros(3), {1: 0.9})], cams, {})
+    with pytest.raises(ValueError, match="rescore"):
+        AssociationConfig(rescore="vote")

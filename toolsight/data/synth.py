@@ -1,0 +1,512 @@
+"""Synthetic MVPSP-like multi-view benchmark (the paper's synthetic ablation set).
+
+`generate_dataset(out_dir, SynthConfig(...))` renders recordings of a surgical site seen by five
+static RGB-D cameras (`toolsight.data.synth_rig`: 0 left, 1 opposite-left, 2 opposite-right,
+3 right, 4 ceiling; {1, 2} is the 2-camera subset opposite the surgeon) and writes an MVPSP-style
+BOP dataset (`toolsight.data.bop`): `scene_id = recording * 1000 + camera`, `im_id` = frame,
+`time_us = frame * 33333 + per-camera jitter (< 3 ms)`, depth in mm (depth_scale 0.1).
+
+Scene content per recording (`toolsight.data.synth_scene`): a folded, textured drape over a
+table in a tiled room; 1-3 registered instruments (one instance per instrument) lying on the
+drape or held 30-200 mm above it, moving a few mm / degrees per frame; unregistered
+distractors (the bundled instruments not registered, gauze, sponges, tubes, clamps),
+tripod-leg-like poles and gloved hands that occlude; one light per recording with per-part
+materials (steel parts shiny). Sensor models (`toolsight.data.synth_sensor`): RGB noise, blur,
+JPEG artefacts, vignetting; depth noise growing with z**2, random / depth-edge / metal dropouts.
+`hard=True`: grey steel instruments whose grips share one palette (colour does not identify an
+instrument), steel distractors and poles near the site, clustered depth holes and multipath bias
+on metal, dark / over-exposed images and motion blur.
+
+Ground truth: every registered instrument whose amodal (unoccluded) mask is non-empty in an
+image, with its exact `T_cam_from_obj`, amodal mask (the object rendered alone) and modal mask
+(the full scene's instance pass). Distractors, poles and hands are not in the ground truth and
+not in `models/`. The same config gives byte-identical files.
+
+Held-out split: tune methods on datasets generated with seeds in `TUNING_SEEDS` (1-99) and
+report final figures on seeds in `HELD_OUT_SEEDS` (>= 1000, e.g. `seed=1000`) only; never tune on
+seeds >= 1000.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from toolsight.data.bop_types import scene_id_of
+from toolsight.data.bop_writer import BopMultiViewWriter
+from toolsight.data.synth_recording import (
+    STREAM_MOTION,
+    STREAM_RIG,
+    STREAM_SENSOR,
+    STREAM_TIME,
+    Body,
+    Recording,
+    Track,
+    advance,
+    build_recording,
+    rng_stream,
+    upload_instrument,
+)
+from toolsight.data.synth_rig import MVPSP_RIG, RigPerturbation, make_rig_camera
+from toolsight.data.synth_sensor import (
+    DepthNoise,
+    HardEffects,
+    RgbNoise,
+    apply_depth_sensor,
+    apply_rgb_sensor,
+)
+from toolsight.geometry.camera import Camera
+from toolsight.geometry.se3 import transform_points
+from toolsight.instruments.bundled import BUNDLED_NAMES, bundled_instrument
+from toolsight.instruments.instrument import Instrument
+from toolsight.instruments.loading import save_instrument_ply
+from toolsight.render import RenderItem, create_renderer
+from toolsight.render.base import Renderer
+
+#: Seeds of the tuning split (datasets used while developing / tuning a method).
+TUNING_SEEDS: range = range(1, 100)
+#: Seeds of the held-out split (report final numbers only on these; never tune on them).
+HELD_OUT_SEEDS: range = range(1000, 2000)
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """What `generate_dataset` renders.
+
+    Attributes:
+        recordings: number of recordings (each: one static rig, one scene).
+        frames: frames per recording (multi-view samples), 33.3 ms apart.
+        width, height: image size, pixels (focal lengths scale with width / 640).
+        seed: master seed; see `TUNING_SEEDS` / `HELD_OUT_SEEDS`.
+        instruments: registered instruments by bundled name or obj_id; None = all bundled.
+            Bundled instruments not listed appear as unregistered distractors.
+        hard: hard mode (see the module docstring).
+        split: BOP split folder.
+        cameras: rig cameras to render (subset of 0..4); the others are not rendered, and the
+            images of a camera do not depend on which other cameras are rendered.
+        instruments_per_frame: (min, max) registered instruments per recording (present in
+            every frame of it), at most one instance each.
+        air_prob: probability that an instrument is held above the drape instead of lying.
+        air_height_mm: (min, max) height of a held instrument's lowest point above the drape.
+        air_pitch_deg: (min, max) tilt of a held instrument's long axis, degrees.
+        hold_prob: probability that a held instrument has a gloved hand on it.
+        motion_mm, motion_deg: per-frame motion of instruments (sigma per axis), mm / degrees.
+        distractors: (min, max) unregistered objects on the drape per recording.
+        poles: (min, max) tripod-leg-like poles per recording (normal mode: beside the table).
+        hard_poles: (min, max) steel poles standing on the drape near the site in hard mode.
+        occluders: (min, max) free gloved hands above the site per recording.
+        site_radius_mm: (x, y) half size of the area where registered instruments are placed.
+        rgb_noise, depth_noise: sensor models.
+        hard_effects: hard-mode degradations (used only when `hard`).
+        distortion: 0 = ideal pinhole cameras; > 0 = small lens distortion (~1: k1 ~ -0.1),
+            rendered by warping the ideal images.
+        frame_period_us: time between frames, microseconds.
+        time_jitter_us: per-camera capture time jitter, [0, value) microseconds (< 8 ms).
+        rig_perturbation: per-recording jitter of the rig.
+        drape_texture_px: width of the drape texture (texels over ~2.6 m of cloth).
+        fold_mm: amplitude of the drape's folds away from the site, mm.
+    """
+
+    recordings: int = 4
+    frames: int = 5
+    width: int = 640
+    height: int = 480
+    seed: int = 1
+    instruments: tuple[str | int, ...] | None = None
+    hard: bool = False
+    split: str = "test"
+    cameras: tuple[int, ...] = (0, 1, 2, 3, 4)
+    instruments_per_frame: tuple[int, int] = (1, 3)
+    air_prob: float = 0.35
+    air_height_mm: tuple[float, float] = (30.0, 200.0)
+    air_pitch_deg: tuple[float, float] = (10.0, 55.0)
+    hold_prob: float = 0.6
+    motion_mm: float = 2.0
+    motion_deg: float = 1.5
+    distractors: tuple[int, int] = (1, 4)
+    poles: tuple[int, int] = (0, 2)
+    hard_poles: tuple[int, int] = (1, 3)
+    occluders: tuple[int, int] = (0, 2)
+    site_radius_mm: tuple[float, float] = (200.0, 150.0)
+    rgb_noise: RgbNoise = field(default_factory=RgbNoise)
+    depth_noise: DepthNoise = field(default_factory=DepthNoise)
+    hard_effects: HardEffects = field(default_factory=HardEffects)
+    distortion: float = 0.0
+    frame_period_us: int = 33333
+    time_jitter_us: int = 2500
+    rig_perturbation: RigPerturbation = field(default_factory=RigPerturbation)
+    drape_texture_px: int = 1024
+    fold_mm: float = 8.0
+
+    def __post_init__(self) -> None:
+        for name in ("recordings", "frames"):
+            v = getattr(self, name)
+            if not isinstance(v, int | np.integer) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+        if self.width < 32 or self.height < 32:
+            raise ValueError(f"width and height must be >= 32, got {self.width}x{self.height}")
+        cams = tuple(int(c) for c in self.cameras)
+        if (
+            not cams
+            or len(set(cams)) != len(cams)
+            or any(not 0 <= c < len(MVPSP_RIG) for c in cams)
+        ):
+            raise ValueError(
+                f"cameras must be distinct ids in [0, {len(MVPSP_RIG)}), got {self.cameras!r}"
+            )
+        for name in ("instruments_per_frame", "distractors", "poles", "hard_poles", "occluders"):
+            lo, hi = getattr(self, name)
+            if not 0 <= lo <= hi:
+                raise ValueError(f"{name} must be (min, max) with 0 <= min <= max, got {(lo, hi)}")
+        if self.instruments_per_frame[0] < 1:
+            raise ValueError(
+                f"instruments_per_frame min must be >= 1, got {self.instruments_per_frame}"
+            )
+        for name in ("air_prob", "hold_prob"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {v}")
+        lo, hi = self.air_height_mm
+        if not 0 <= lo <= hi:
+            raise ValueError(
+                f"air_height_mm must be (min, max) with 0 <= min <= max, got {(lo, hi)}"
+            )
+        if not 0 <= self.time_jitter_us < 8000:
+            raise ValueError(f"time_jitter_us must be in [0, 8000), got {self.time_jitter_us}")
+        if self.frame_period_us <= self.time_jitter_us + 8000:
+            raise ValueError(
+                f"frame_period_us ({self.frame_period_us}) must exceed time_jitter_us + 8 ms"
+            )
+        if self.distortion < 0:
+            raise ValueError(f"distortion must be >= 0, got {self.distortion}")
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
+
+
+@dataclass(frozen=True)
+class SynthSummary:
+    """What `generate_dataset` wrote.
+
+    Attributes:
+        out_dir: dataset root.
+        n_images: images written.
+        n_instances: ground-truth instances written (over all images).
+        seconds: wall time of the generation.
+        instruments: (obj_id, name) of the registered instruments (the models/ folder).
+    """
+
+    out_dir: Path
+    n_images: int
+    n_instances: int
+    seconds: float
+    instruments: tuple[tuple[int, str], ...]
+
+
+# --- instruments ---------------------------------------------------------------------------------
+
+
+def _select_instruments(
+    spec: tuple[str | int, ...] | None, hard: bool
+) -> tuple[list[Instrument], list[Callable[[], Instrument]]]:
+    """(registered instruments, factories of the other bundled ones) in obj_id order; in hard
+    mode style="steel" (neutral grey grips), re-tinted per recording in the scene."""
+    style = "steel" if hard else "normal"
+    obj_id_of = {n: k + 1 for k, n in enumerate(BUNDLED_NAMES)}
+    names: list[str] = []
+    for s in spec if spec is not None else BUNDLED_NAMES:
+        if isinstance(s, bool) or not isinstance(s, str | int | np.integer):
+            raise ValueError(f"instruments: expected bundled names or obj_ids, got {s!r}")
+        if isinstance(s, str):
+            name = s if s in obj_id_of else None
+        else:
+            name = BUNDLED_NAMES[int(s) - 1] if 1 <= int(s) <= len(BUNDLED_NAMES) else None
+        if name is None:
+            raise ValueError(
+                f"instruments: unknown instrument {s!r}; bundled names {list(BUNDLED_NAMES)}, "
+                f"obj_ids 1..{len(BUNDLED_NAMES)}"
+            )
+        if name in names:
+            raise ValueError(f"instruments: {s!r} is listed twice")
+        names.append(name)
+    if not names:
+        raise ValueError("instruments: need at least one instrument (or None for all)")
+    names.sort(key=obj_id_of.__getitem__)
+    registered = [bundled_instrument(n, style=style) for n in names]
+    others: list[Callable[[], Instrument]] = [
+        functools.partial(bundled_instrument, n, style=style)
+        for n in BUNDLED_NAMES
+        if n not in names
+    ]
+    return registered, others
+
+
+# --- rendering one view --------------------------------------------------------------------------
+
+
+def _distortion_maps(camera: Camera) -> tuple[np.ndarray, np.ndarray] | None:
+    """cv2.remap maps giving, for every (distorted) pixel of `camera`, its ideal-pinhole
+    pixel; None without distortion."""
+    if not camera.has_distortion:
+        return None
+    h, w = camera.height, camera.width
+    yy, xx = np.mgrid[0:h, 0:w]
+    uv = np.stack([xx.ravel(), yy.ravel()], 1).astype(np.float64)
+    ideal = camera.undistort_points(uv)
+    return (
+        ideal[:, 0].reshape(h, w).astype(np.float32),
+        ideal[:, 1].reshape(h, w).astype(np.float32),
+    )
+
+
+def _warp(img: np.ndarray, maps: tuple[np.ndarray, np.ndarray] | None, nearest: bool) -> np.ndarray:
+    """Ideal-pinhole image -> distorted image (identity when `maps` is None)."""
+    if maps is None:
+        return img
+    src = img.astype(np.uint8) if img.dtype == bool else img
+    if src.dtype == np.int32:
+        src = src.astype(np.float32)  # remap has no int32 support; ids < 2**24 stay exact
+    interp = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
+    out = cv2.remap(src, maps[0], maps[1], interp, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out.astype(img.dtype)
+
+
+#: Amodal masks are rendered at this many subsamples per pixel and axis (odd: the middle
+#: subsample is the pixel centre, so the 1x silhouette is contained in the pooled one).
+AMODAL_SUPERSAMPLE = 3
+#: An object pixel counts as visible when nothing in the scene is more than this in front, mm.
+VISIBILITY_TOL_MM = 2.0
+
+
+def _amodal(
+    renderer: Renderer, camera: Camera, tracks: Sequence[Track]
+) -> list[tuple[np.ndarray, np.ndarray] | None]:
+    """Per track: ((H, W) bool silhouette of the instrument alone, (H, W) float32 its nearest
+    depth mm, 0 outside), or None when it misses the image.
+
+    Rendered depth-only in a crop around the projected convex hull at `AMODAL_SUPERSAMPLE`
+    subsamples per pixel and axis (one batch); a pixel is in the silhouette when any subsample
+    is, so parts thinner than a pixel (tips, drill bits) are not lost.
+    """
+    h, w = camera.height, camera.width
+    s = AMODAL_SUPERSAMPLE
+    T_cw = camera.T_cam_from_world
+    crops: list[tuple[int, int, int, int]] = []
+    items: list[list[RenderItem]] = []
+    cams: list[Camera] = []
+    which: list[int] = []
+    for i, tr in enumerate(tracks):
+        T_co = T_cw @ tr.body.T_world_from_obj
+        X = transform_points(T_co, tr.asset.shape.hull_vertices)
+        front = X[:, 2] > 1.0
+        if not front.any():
+            continue
+        if front.all():
+            uv = X[:, :2] / X[:, 2:3] @ camera.K[:2, :2].T + camera.K[:2, 2]
+            x0, y0 = (int(v) - 2 for v in np.floor(uv.min(axis=0)))
+            x1, y1 = (int(v) + 3 for v in np.ceil(uv.max(axis=0)))
+        else:  # straddles the camera plane: render the whole image
+            x0, y0, x1, y1 = 0, 0, w, h
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w), min(y1, h)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        cw, ch = x1 - x0, y1 - y0
+        crops.append((x0, y0, cw, ch))
+        # crop pixel j samples x0 + (j + 0.5) / s - 0.5: subsamples x0 - 1/3, x0, x0 + 1/3 ...
+        cams.append(camera.crop(x0, y0, cw * s, ch * s, scale=float(s)))
+        items.append([RenderItem(key, T_co, 1) for key, _, _ in tr.body.parts])
+        which.append(i)
+    out: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(tracks)
+    if not items:
+        return out
+    renders = renderer.render_many(items, cams, rgb=False)  # type: ignore[attr-defined]
+    for i, (x0, y0, cw, ch), r in zip(which, crops, renders, strict=True):
+        d = r.depth.reshape(ch, s, cw, s)
+        hit = d > 0
+        m_crop = hit.any(axis=(1, 3))
+        if not m_crop.any():
+            continue
+        z_crop = np.where(hit, d, np.inf).min(axis=(1, 3))
+        m = np.zeros((h, w), bool)
+        z = np.zeros((h, w), np.float32)
+        m[y0 : y0 + ch, x0 : x0 + cw] = m_crop
+        z[y0 : y0 + ch, x0 : x0 + cw] = np.where(m_crop, z_crop, 0.0)
+        out[i] = (m, z)
+    return out
+
+
+def _gt_masks(
+    amodal: np.ndarray, own_depth: np.ndarray, scene_depth: np.ndarray, own_pixels: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(amodal, modal) masks: the amodal silhouette joined with the object's own pixels of the
+    scene render; visible where the scene render shows the object or nothing lies more than
+    `VISIBILITY_TOL_MM` in front of it (bop_toolkit's depth-test visibility)."""
+    full = amodal | own_pixels
+    unoccluded = (scene_depth <= 0) | (scene_depth >= own_depth - VISIBILITY_TOL_MM)
+    return full, full & (own_pixels | (amodal & unoccluded))
+
+
+@dataclass(frozen=True)
+class _View:
+    """One camera of one recording: rig camera and its distortion warp."""
+
+    cam_id: int
+    camera: Camera
+    maps: tuple[np.ndarray, np.ndarray] | None
+
+
+def _render_view(
+    renderer: Renderer,
+    writer: BopMultiViewWriter,
+    cfg: SynthConfig,
+    scene: Recording,
+    bodies: Sequence[Body],
+    view: _View,
+    rec: int,
+    frame: int,
+) -> int:
+    """Render, degrade and write one image; returns its number of ground-truth instances."""
+    cam = view.camera
+    ideal = cam.undistorted()
+    T_cw = cam.T_cam_from_world
+    items = [
+        RenderItem(key, T_cw @ b.T_world_from_obj, iid) for b in bodies for key, iid, _ in b.parts
+    ]
+    metal_ids = [iid for b in bodies for _, iid, metal in b.parts if metal]
+    r = renderer.render(
+        items, ideal, rgb=True, light=scene.light_for(T_cw), background=scene.background
+    )
+    if r.rgb is None:
+        raise RuntimeError("the renderer returned no colour image")
+    amodal = _amodal(renderer, ideal, scene.tracks)
+    rgb = _warp(r.rgb, view.maps, nearest=False)
+    depth = _warp(r.depth, view.maps, nearest=True)
+    instance = _warp(r.instance, view.maps, nearest=True)
+
+    rng = rng_stream(cfg.seed, STREAM_SENSOR, rec, frame, view.cam_id)
+    hard = cfg.hard_effects if cfg.hard else None
+    metal = np.isin(instance, metal_ids)
+    rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, hard)
+    depth_s = apply_depth_sensor(depth, metal, rng, cfg.depth_noise, hard)
+
+    gt: list[tuple[int, np.ndarray]] = []
+    masks: list[np.ndarray] = []
+    masks_visib: list[np.ndarray] = []
+    for tr, am in zip(scene.tracks, amodal, strict=True):
+        if am is None:
+            continue
+        m = _warp(am[0], view.maps, nearest=True)
+        if not m.any():
+            continue
+        own_depth = _warp(am[1], view.maps, nearest=True)
+        full, visib = _gt_masks(m, own_depth, depth, np.isin(instance, tr.instance_ids))
+        gt.append((tr.asset.inst.obj_id, T_cw @ tr.body.T_world_from_obj))
+        masks.append(full)
+        masks_visib.append(visib)
+    t_rng = rng_stream(cfg.seed, STREAM_TIME, rec, frame, view.cam_id)
+    jitter = int(t_rng.integers(0, cfg.time_jitter_us)) if cfg.time_jitter_us > 0 else 0
+    writer.add_image(
+        scene_id_of(rec, view.cam_id),
+        frame,
+        cam,
+        rgb_s,
+        depth_s,
+        frame * cfg.frame_period_us + jitter,
+        gt=gt,
+        masks=masks,
+        masks_visib=masks_visib,
+    )
+    return len(gt)
+
+
+def _rig(cfg: SynthConfig, rec: int) -> list[_View]:
+    """The recording's cameras: nominal rig jittered by per-camera streams (a camera's pose
+    does not depend on which other cameras are rendered)."""
+    p = cfg.rig_perturbation
+    site = np.zeros(3)
+    site[:2] = rng_stream(cfg.seed, STREAM_RIG, rec, len(MVPSP_RIG)).uniform(
+        -p.site_mm, p.site_mm, 2
+    )
+    views = []
+    for c in sorted(int(c) for c in cfg.cameras):
+        cam = make_rig_camera(
+            c,
+            cfg.width,
+            cfg.height,
+            rng_stream(cfg.seed, STREAM_RIG, rec, c),
+            site_mm=(float(site[0]), float(site[1]), 0.0),
+            perturbation=p,
+            distortion=cfg.distortion,
+        )
+        views.append(_View(c, cam, _distortion_maps(cam)))
+    return views
+
+
+def generate_dataset(
+    out_dir: Path | str,
+    config: SynthConfig | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SynthSummary:
+    """Render and write a synthetic MVPSP-style BOP dataset (see the module docstring).
+
+    Args:
+        out_dir: dataset root (created). Scenes already written there raise `DatasetError`.
+        config: what to render; None = `SynthConfig()`.
+        progress: called as progress(images_done, images_total) after every image.
+
+    Returns:
+        `SynthSummary` (counts, wall time, registered instruments).
+
+    Raises:
+        ValueError: invalid config (the message names the field).
+        RendererUnavailableError: no EGL context could be created.
+    """
+    cfg = config if config is not None else SynthConfig()
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    reg_inst, other_inst = _select_instruments(cfg.instruments, cfg.hard)
+    writer = BopMultiViewWriter(out, split=cfg.split, depth_scale=0.1)
+    renderer = create_renderer("egl", near=50.0, far=12000.0)
+    n_images = n_instances = 0
+    total = cfg.recordings * cfg.frames * len(cfg.cameras)
+    try:
+        models_dir = out / "models"
+        models_dir.mkdir(parents=True, exist_ok=True)
+        # the PLY (and its texture PNG, named after it) is written at its final name first:
+        # a callable PlySource would be called with a temporary path
+        models = [
+            (i.obj_id, i.info, save_instrument_ply(i, models_dir / f"obj_{i.obj_id:06d}.ply"))
+            for i in reg_inst
+        ]
+        writer.write_models(models)
+        registered = [upload_instrument(renderer, i, "reg", cfg.hard) for i in reg_inst]
+        others = [upload_instrument(renderer, i, "oth", cfg.hard) for i in other_inst]
+        for rec in range(cfg.recordings):
+            views = _rig(cfg, rec)
+            scene = build_recording(rec, cfg, renderer, registered, others)
+            for f in range(cfg.frames):
+                if f > 0:
+                    advance(scene, rng_stream(cfg.seed, STREAM_MOTION, rec, f), cfg)
+                bodies = scene.bodies()
+                for view in views:
+                    n_instances += _render_view(renderer, writer, cfg, scene, bodies, view, rec, f)
+                    n_images += 1
+                    if progress is not None:
+                        progress(n_images, total)
+            for key in scene.keys:
+                renderer.remove_mesh(key)  # type: ignore[attr-defined]
+        writer.finish()
+    finally:
+        renderer.release()
+    return SynthSummary(
+        out_dir=out,
+        n_images=n_images,
+        n_instances=n_instances,
+        seconds=time.perf_counter() - t0,
+        instruments=tuple((i.obj_id, i.name) for i in reg_inst),
+    )

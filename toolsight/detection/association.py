@@ -1,0 +1,339 @@
+"""Multi-view association of scored masklets into 3D instances (ARCHITECTURE step 4).
+
+Paper algorithm (the default, `AssociationConfig()`): for every pair of masklets from different
+views, the rays through their bbox centres are triangulated (midpoint of the shortest segment,
+`closest_points_of_rays`); the pair's per-class score is S_p = S_c(m_i, o) * S_c(m_j, o) and its
+class the argmax. Pairs are clustered greedily by descending S_p: a pair joins the closest
+cluster that (1) has the same class, (2) has its centre within the instrument's diameter of the
+pair's midpoint and (3) still has at most one masklet per view with the pair added; otherwise it
+starts a new cluster. A masklet belongs to at most one cluster: a pair with one masklet already
+clustered can only extend that cluster; a pair whose masklets are both in one cluster refines
+its centre. Among the clusters that satisfy (1)-(3) the closest is joined (taking the closest
+overall and then testing (1)-(3) would split instances next to another instrument). A cluster's
+centre is the mean of its accepted pair midpoints, its score the best pair score.
+
+Beyond the paper (all off by default, see `AssociationConfig`): geometric pair gates (ray miss
+distance, midpoint in front of both cameras, inside a working volume, consistent with the
+masklets' measured depth), a monocular fallback for masklets confidently seen in one view only,
+and re-scoring of instances by multi-view support. None of these changes a masklet's class: a
+pair only forms in a class both masklets were scored for, and re-scoring changes scores only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from toolsight.detection.descriptors.base import median_masked_depth
+from toolsight.detection.types import Instance3D, Masklet
+from toolsight.geometry.camera import Camera
+from toolsight.geometry.se3 import transform_points
+from toolsight.geometry.triangulation import closest_points_of_rays
+
+
+@dataclass(frozen=True)
+class AssociationConfig:
+    """Association settings; the defaults are the paper's algorithm.
+
+    Attributes:
+        min_pair_score: pairs with S_p below this are ignored.
+        max_miss_fraction: reject a pair whose ray miss distance exceeds this fraction of the
+            class's diameter (None: no gate).
+        min_depth_mm: reject a pair whose midpoint lies less than this in front of either camera
+            (None: no gate; the triangulation clamps points behind a camera to its centre).
+        working_volume: ((x0, y0, z0), (x1, y1, z1)) world box in mm; pairs whose midpoint lies
+            outside are rejected (None: no gate).
+        depth_tolerance_fraction: with depth images, reject a pair when the midpoint's depth in
+            a view differs from that masklet's median measured depth by more than this fraction
+            of the diameter (None: no gate; masklets without valid depth pass).
+        monocular: add an instance for each masklet left unclustered whose best S_c is at least
+            `monocular_min_score`; its centre comes from the masklet's median depth, else from
+            its apparent length (`lengths_mm`, default the diameter).
+        monocular_min_score: see `monocular`.
+        rescore: "none" (paper: best S_p) or "support": score = (mean S_c of the members)^2 *
+            support(k views), support = 1 for k >= support_views, else
+            monocular_factor ** ((support_views - k) / (support_views - 1)) — more consistent
+            views rank higher, single-view instances are demoted by `monocular_factor`.
+        support_views: views from which an instance gets full score under "support".
+        monocular_factor: score factor of single-view instances (also under rescore "none",
+            where a monocular instance scores S_c^2 * monocular_factor).
+    """
+
+    min_pair_score: float = 0.0
+    max_miss_fraction: float | None = None
+    min_depth_mm: float | None = None
+    working_volume: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
+    depth_tolerance_fraction: float | None = None
+    monocular: bool = False
+    monocular_min_score: float = 0.0
+    rescore: str = "none"
+    support_views: int = 3
+    monocular_factor: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.rescore not in ("none", "support"):
+            raise ValueError(f"rescore must be 'none' or 'support', got {self.rescore!r}")
+        if self.support_views < 2:
+            raise ValueError(f"support_views must be >= 2, got {self.support_views}")
+        if not 0.0 <= self.monocular_factor <= 1.0:
+            raise ValueError(f"monocular_factor must be in [0, 1], got {self.monocular_factor}")
+        for name in ("max_miss_fraction", "min_depth_mm", "depth_tolerance_fraction"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"{name} must be > 0 or None, got {v}")
+
+
+#: Settings that reject chance ray crossings and keep every confident masklet (recommended).
+ROBUST = AssociationConfig(
+    max_miss_fraction=0.5,
+    min_depth_mm=100.0,
+    depth_tolerance_fraction=0.6,
+    monocular=True,
+    rescore="support",
+)
+
+
+@dataclass
+class _Pair:
+    i: int
+    j: int
+    obj_id: int
+    score: float
+    midpoint: np.ndarray
+    miss: float
+
+
+@dataclass
+class _Cluster:
+    obj_id: int
+    members: dict[int, int]  # cam_id -> masklet index
+    midpoints: list[np.ndarray] = field(default_factory=list)
+    misses: list[float] = field(default_factory=list)
+    best: float = 0.0
+
+    @property
+    def center(self) -> np.ndarray:
+        return np.mean(self.midpoints, axis=0)
+
+
+def _pair_table(
+    ms: Sequence[Masklet],
+    cameras: Mapping[int, Camera],
+    diameters: Mapping[int, float],
+    cfg: AssociationConfig,
+    depth_of: Sequence[float | None],
+) -> list[_Pair]:
+    """All admissible cross-view pairs with their class, score, midpoint and miss distance."""
+    n = len(ms)
+    if n < 2:
+        return []
+    origins = np.zeros((n, 3))
+    dirs = np.zeros((n, 3))
+    for k, m in enumerate(ms):
+        o, d = cameras[m.cam_id].rays_world(m.bbox_center[None])
+        origins[k], dirs[k] = o[0], d[0]
+    cam_of = np.array([m.cam_id for m in ms])
+    I, J = np.nonzero(np.triu(cam_of[:, None] != cam_of[None, :], k=1))
+    mid, miss = closest_points_of_rays(origins[I], dirs[I], origins[J], dirs[J])
+    pairs: list[_Pair] = []
+    for p in range(len(I)):
+        i, j = int(I[p]), int(J[p])
+        common = set(ms[i].class_scores) & set(ms[j].class_scores)
+        if not common:
+            continue
+        # sorted first: ties go to the smaller obj_id, deterministically
+        obj, s = max(
+            ((o, ms[i].class_scores[o] * ms[j].class_scores[o]) for o in sorted(common)),
+            key=lambda t: t[1],
+        )
+        if s <= 0.0 or s < cfg.min_pair_score:
+            continue
+        if obj not in diameters:
+            raise ValueError(f"diameters has no entry for obj_id {obj}")
+        diam = float(diameters[obj])
+        if cfg.max_miss_fraction is not None and miss[p] > cfg.max_miss_fraction * diam:
+            continue
+        if not _gates_ok(mid[p], (i, j), ms, cameras, diam, cfg, depth_of):
+            continue
+        pairs.append(_Pair(i, j, int(obj), float(s), mid[p], float(miss[p])))
+    pairs.sort(key=lambda q: (-q.score, q.i, q.j))
+    return pairs
+
+
+def _gates_ok(
+    point: np.ndarray,
+    idx: tuple[int, int],
+    ms: Sequence[Masklet],
+    cameras: Mapping[int, Camera],
+    diam: float,
+    cfg: AssociationConfig,
+    depth_of: Sequence[float | None],
+) -> bool:
+    if cfg.working_volume is not None:
+        lo, hi = (np.asarray(v, dtype=np.float64) for v in cfg.working_volume)
+        if np.any(point < lo) or np.any(point > hi):
+            return False
+    if cfg.min_depth_mm is None and cfg.depth_tolerance_fraction is None:
+        return True
+    for k in idx:
+        cam = cameras[ms[k].cam_id]
+        z = float(transform_points(cam.T_cam_from_world, point[None])[0, 2])
+        if cfg.min_depth_mm is not None and z < cfg.min_depth_mm:
+            return False
+        d = depth_of[k]
+        if cfg.depth_tolerance_fraction is not None and d is not None:
+            if abs(z - d) > cfg.depth_tolerance_fraction * diam:
+                return False
+    return True
+
+
+def _cluster(pairs: Sequence[_Pair], ms: Sequence[Masklet], diameters: Mapping[int, float]) -> list[_Cluster]:
+    clusters: list[_Cluster] = []
+    owner: dict[int, int] = {}  # masklet index -> cluster index
+    for p in pairs:
+        ci, cj = owner.get(p.i), owner.get(p.j)
+        diam = float(diameters[p.obj_id])
+        cam_i, cam_j = ms[p.i].cam_id, ms[p.j].cam_id
+        if ci is not None and cj is not None:
+            c = clusters[ci]
+            if ci == cj and c.obj_id == p.obj_id and np.linalg.norm(p.midpoint - c.center) <= diam:
+                c.midpoints.append(p.midpoint)
+                c.misses.append(p.miss)
+            continue
+        if ci is not None or cj is not None:
+            if ci is not None:
+                k, new, new_cam = ci, p.j, cam_j
+            else:
+                k, new, new_cam = int(cj or 0), p.i, cam_i
+            c = clusters[k]
+            if (
+                c.obj_id == p.obj_id
+                and new_cam not in c.members
+                and np.linalg.norm(p.midpoint - c.center) <= diam
+            ):
+                c.members[new_cam] = new
+                c.midpoints.append(p.midpoint)
+                c.misses.append(p.miss)
+                owner[new] = k
+            continue
+        best_k, best_d = -1, np.inf
+        for k, c in enumerate(clusters):
+            if c.obj_id != p.obj_id or cam_i in c.members or cam_j in c.members:
+                continue
+            d = float(np.linalg.norm(p.midpoint - c.center))
+            if d <= diam and d < best_d:
+                best_k, best_d = k, d
+        if best_k < 0:
+            clusters.append(_Cluster(p.obj_id, {}, best=p.score))
+            best_k = len(clusters) - 1
+        c = clusters[best_k]
+        c.members[cam_i] = p.i
+        c.members[cam_j] = p.j
+        c.midpoints.append(p.midpoint)
+        c.misses.append(p.miss)
+        owner[p.i] = owner[p.j] = best_k
+    return clusters
+
+
+def _monocular_center(
+    m: Masklet,
+    camera: Camera,
+    depth_mm: float | None,
+    length_mm: float,
+) -> np.ndarray | None:
+    """World centre of a single-view instance along the bbox-centre ray: at the masklet's median
+    depth, else at the distance where its apparent length (major bbox side) matches `length_mm`."""
+    uv = m.bbox_center[None]
+    if depth_mm is None:
+        _, _, w, h = m.bbox_xywh
+        f = float(np.sqrt(camera.K[0, 0] * camera.K[1, 1]))
+        ys, xs = np.nonzero(m.mask)
+        if xs.size < 3:
+            return None
+        pts = np.stack([xs, ys], axis=1).astype(np.float64)
+        ev = np.linalg.eigvalsh(np.cov(pts.T))
+        # extent along the principal axis of a uniform bar ~ sqrt(12 * variance)
+        length_px = max(float(np.sqrt(12.0 * max(ev[-1], 0.0))), float(max(w, h)) * 0.5, 1.0)
+        depth_mm = f * length_mm / length_px
+    X_cam = camera.backproject(uv, np.array([depth_mm]))
+    return transform_points(camera.T_world_from_cam, X_cam)[0]
+
+
+def associate(
+    masklets: Sequence[Masklet],
+    cameras: Mapping[int, Camera],
+    diameters: Mapping[int, float],
+    config: AssociationConfig | None = None,
+    depths: Mapping[int, np.ndarray | None] | None = None,
+    lengths_mm: Mapping[int, float] | None = None,
+) -> list[Instance3D]:
+    """Cluster scored masklets of several views into 3D instances.
+
+    Args:
+        masklets: scored masklets of all views (`class_scores` filled; empty ones are ignored).
+        cameras: cam_id -> Camera (world extrinsics, mm) for every masklet's view.
+        diameters: obj_id -> instrument diameter, mm.
+        config: see `AssociationConfig` (default: the paper's algorithm).
+        depths: cam_id -> (H, W) depth mm (0 = missing) or None; used by the depth gate and the
+            monocular fallback.
+        lengths_mm: obj_id -> typical apparent length (e.g. `TemplateSet.median_length_mm`) for
+            the monocular fallback without depth; default the diameter.
+    Returns:
+        Instances, best score first; each has one masklet per supporting view and the miss
+        distances of its accepted pairs (mm).
+    """
+    cfg = config or AssociationConfig()
+    ms = [m for m in masklets if m.class_scores]
+    for m in ms:
+        if m.cam_id not in cameras:
+            raise ValueError(f"cameras has no entry for cam_id {m.cam_id}")
+    need_depth = cfg.depth_tolerance_fraction is not None or cfg.monocular
+    depth_of: list[float | None] = [None] * len(ms)
+    if depths is not None and need_depth:
+        for k, m in enumerate(ms):
+            d = depths.get(m.cam_id)
+            if d is not None:
+                depth_of[k] = median_masked_depth(d, m.mask)
+    pairs = _pair_table(ms, cameras, diameters, cfg, depth_of)
+    clusters = _cluster(pairs, ms, diameters)
+    instances: list[Instance3D] = []
+    for c in clusters:
+        members = {cam: ms[k] for cam, k in sorted(c.members.items())}
+        if cfg.rescore == "support":
+            mean_sc = float(np.mean([m.class_scores[c.obj_id] for m in members.values()]))
+            score = mean_sc**2 * _support(len(members), cfg)
+        else:
+            score = c.best
+        instances.append(Instance3D(c.obj_id, c.center, float(score), members, list(c.misses)))
+    if cfg.monocular:
+        used = {id(m) for inst in instances for m in inst.masklets.values()}
+        for k, m in enumerate(ms):
+            if id(m) in used:
+                continue
+            best = m.best_class
+            if best is None or best[1] < cfg.monocular_min_score:
+                continue
+            obj, sc = best
+            length = float((lengths_mm or {}).get(obj, diameters[obj]))
+            center = _monocular_center(m, cameras[m.cam_id], depth_of[k], length)
+            if center is None:
+                continue
+            score = sc**2 * (_support(1, cfg) if cfg.rescore == "support" else cfg.monocular_factor)
+            instances.append(Instance3D(obj, center, float(score), {m.cam_id: m}, []))
+    instances.sort(key=lambda inst: -inst.score)
+    return instances
+
+
+def _support(k: int, cfg: AssociationConfig) -> float:
+    if k >= cfg.support_views:
+        return 1.0
+    return float(cfg.monocular_factor ** ((cfg.support_views - k) / (cfg.support_views - 1)))
+
+
+def calibration_sanity(instances: Sequence[Instance3D]) -> float:
+    """Median ray miss distance (mm) over the accepted pairs of all instances; NaN if none.
+    Large values (vs. the instruments' size) point at wrong extrinsics or time offsets."""
+    d = [x for inst in instances for x in inst.miss_distances]
+    return float(np.median(d)) if d else float("nan")

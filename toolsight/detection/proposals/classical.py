@@ -1,0 +1,617 @@
+"""Classical class-agnostic masklet proposals (no weights).
+
+1. Foreground evidence per pixel, in units of its robust image-wide scale: colour contrast to a
+   local background (a median of the image over windows much wider than an instrument: the
+   drape with its folds and shading; Lab, lightness down-weighted), and with depth the height
+   above the support plane (RANSAC on back-projected depth) minus its local median, where depth
+   is valid. A support region (the drape: above the plane with depth, else the convex hull of
+   the dominant background colour) limits where masklets may lie.
+2. Candidates of two kinds, coarse-to-fine alternatives like SAM's multi-granularity:
+   - connected components of the evidence at several hysteresis levels and linking radii
+     (isolated objects as a whole, grip and shaft together);
+   - a region hierarchy inside the foreground (selective-search style): the foreground is cut
+     into colour clusters (k-means in Lab) and their connected components, then adjacent regions
+     are merged greedily by weak shared boundary, similar colour, small size and (with depth) no
+     depth step; every merge is a candidate (separates an instrument from the glove or pole it
+     touches).
+3. Filtering (pixel area, metric extent when depth is known), a quality score (stability of the
+   component across levels / lifetime in the hierarchy, and contrast), de-duplication by mask
+   IoU and a cap.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from toolsight.data.frameset import View
+from toolsight.detection.types import Masklet
+
+
+@dataclass(frozen=True)
+class ClassicalProposerConfig:
+    """Settings of `ClassicalProposer`.
+
+    Attributes:
+        bg_downsample: the local background is computed at 1 / this resolution.
+        bg_kernels_px: median window sizes of the local background, full-resolution pixels.
+        lightness_weight: weight of Lab lightness vs chroma in the colour contrast.
+        levels: low hysteresis thresholds of the component candidates, in units of the
+            evidence's robust scale; the first one is also the foreground of the hierarchy.
+        hysteresis: a component is kept when it reaches `level * hysteresis` somewhere.
+        link_radii_px: components closer than this are linked (0 = plain 8-connectivity).
+        clusters: colour clusters (k-means in Lab) that cut the foreground into base regions.
+        hierarchy_weights: weights of the merge similarity terms (boundary weakness, colour
+            similarity, small size, no depth step).
+        edge_sigma: Lab difference across a boundary at which it counts as an edge (uint8 Lab).
+        colour_sigma: Lab distance of cluster centres at which they count as different.
+        depth_step_mm: depth difference across a boundary at which it counts as a step, mm.
+        min_area_px: smallest masklet, pixels.
+        max_area_frac: largest masklet, fraction of the image.
+        max_masklets: cap on the masklets returned per view.
+        dedup_iou: a masklet overlapping a better one by more than this mask IoU is dropped.
+        support_region: restrict masklets to the support region (drape / table).
+        min_support_frac: the colour support region is used only when the dominant background
+            colour covers at least this fraction of the image.
+        depth_weight: weight of the height evidence relative to the colour evidence.
+        min_height_sigma_mm: floor on the robust height noise scale, mm.
+        below_plane_mm: with depth, pixels deeper than this below the support plane are outside
+            the support region (floor, walls), mm.
+        plane_iters: RANSAC hypotheses for the support plane.
+        plane_tol_mm: RANSAC inlier distance at 1 m, mm (grows with z squared).
+        max_extent_mm: with depth, masklets whose metric extent exceeds this are dropped, mm.
+        min_extent_mm: with depth, masklets whose metric extent is below this are dropped, mm.
+        seed: seed of the RANSAC and k-means samplers (proposals are deterministic).
+    """
+
+    bg_downsample: int = 4
+    bg_kernels_px: tuple[int, ...] = (61, 121)
+    lightness_weight: float = 0.6
+    levels: tuple[float, ...] = (2.5, 3.5, 5.0, 7.0)
+    hysteresis: float = 1.8
+    link_radii_px: tuple[int, ...] = (0, 2)
+    clusters: int = 8
+    hierarchy_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    edge_sigma: float = 12.0
+    colour_sigma: float = 15.0
+    depth_step_mm: float = 15.0
+    min_area_px: int = 20
+    max_area_frac: float = 0.2
+    max_masklets: int = 100
+    dedup_iou: float = 0.9
+    support_region: bool = True
+    min_support_frac: float = 0.2
+    depth_weight: float = 1.0
+    min_height_sigma_mm: float = 1.5
+    below_plane_mm: float = 40.0
+    plane_iters: int = 64
+    plane_tol_mm: float = 8.0
+    max_extent_mm: float = 450.0
+    min_extent_mm: float = 8.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.bg_downsample < 1:
+            raise ValueError(f"bg_downsample must be >= 1, got {self.bg_downsample}")
+        if not self.bg_kernels_px or min(self.bg_kernels_px) < 3:
+            raise ValueError(f"bg_kernels_px must be sizes >= 3, got {self.bg_kernels_px}")
+        if not self.levels or min(self.levels) <= 0:
+            raise ValueError(f"levels must be positive, got {self.levels}")
+        if self.hysteresis < 1.0:
+            raise ValueError(f"hysteresis must be >= 1, got {self.hysteresis}")
+        if not self.link_radii_px or min(self.link_radii_px) < 0:
+            raise ValueError(f"link_radii_px must be >= 0, got {self.link_radii_px}")
+        if self.clusters < 0:
+            raise ValueError(f"clusters must be >= 0 (0 = no hierarchy), got {self.clusters}")
+        if len(self.hierarchy_weights) != 4 or min(self.hierarchy_weights) < 0:
+            raise ValueError(
+                f"hierarchy_weights must be 4 non-negative weights, got {self.hierarchy_weights}"
+            )
+        if self.min_area_px < 1:
+            raise ValueError(f"min_area_px must be >= 1, got {self.min_area_px}")
+        if not 0.0 < self.max_area_frac <= 1.0:
+            raise ValueError(f"max_area_frac must be in (0, 1], got {self.max_area_frac}")
+        if self.max_masklets < 1:
+            raise ValueError(f"max_masklets must be >= 1, got {self.max_masklets}")
+        if not 0.0 < self.dedup_iou <= 1.0:
+            raise ValueError(f"dedup_iou must be in (0, 1], got {self.dedup_iou}")
+
+
+@dataclass
+class _Cand:
+    x: int
+    y: int
+    mask: np.ndarray  # (h, w) bool, bbox-local
+    area: int
+    score: float
+
+
+@dataclass
+class _Evidence:
+    ev: np.ndarray  # (H, W) float32, robust units
+    lab: np.ndarray  # (H, W, 3) float32, Lab (uint8 scale), lightness weighted
+    support: np.ndarray | None  # (H, W) bool or None (everywhere)
+    depth: np.ndarray | None  # (H, W) float32 mm, 0 = missing
+
+
+def _odd(k: float) -> int:
+    k = max(int(round(k)), 3)
+    return k if k % 2 == 1 else k + 1
+
+
+def _local_median(img8: np.ndarray, kernel_px: int, down: int) -> np.ndarray:
+    """Median of a uint8 image (H, W[, C]) over ~kernel_px windows, computed at 1/down scale and
+    upsampled back (float32)."""
+    h, w = img8.shape[:2]
+    small = cv2.resize(img8, (max(w // down, 1), max(h // down, 1)), interpolation=cv2.INTER_AREA)
+    side = min(small.shape[:2])
+    k = min(_odd(kernel_px / down), _odd(side - 2)) if side > 4 else 3
+    med = cv2.medianBlur(small, k)
+    return cv2.resize(med, (w, h), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+
+
+def _colour_evidence(lab8: np.ndarray, labw: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarray:
+    """(H, W) float32 colour contrast to the local background, in robust-scale units."""
+    w = np.array([cfg.lightness_weight, 1.0, 1.0], np.float32)
+    best: np.ndarray | None = None
+    for k in cfg.bg_kernels_px:
+        bg = _local_median(lab8, k, cfg.bg_downsample) * w
+        d = np.sqrt(np.sum((labw - bg) ** 2, axis=2))
+        best = d if best is None else np.maximum(best, d)
+    assert best is not None
+    scale = max(float(np.median(best)), 1.0)
+    return best / scale
+
+
+def _colour_support(lab8: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarray | None:
+    """(H, W) bool convex hull of the largest region of the dominant chroma, or None."""
+    h, w = lab8.shape[:2]
+    ab = lab8[::4, ::4, 1:].reshape(-1, 2).astype(np.int32) // 4
+    hist = np.bincount(ab[:, 0] * 64 + ab[:, 1], minlength=64 * 64).reshape(64, 64)
+    hist = cv2.GaussianBlur(hist.astype(np.float32), (5, 5), 1.0)
+    a0, b0 = np.unravel_index(int(np.argmax(hist)), hist.shape)
+    ca, cb = a0 * 4 + 2.0, b0 * 4 + 2.0
+    chroma = np.hypot(lab8[..., 1] - ca, lab8[..., 2] - cb)
+    near = (chroma < 10.0).astype(np.uint8)
+    near = cv2.morphologyEx(near, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(near, connectivity=8)
+    if n <= 1:
+        return None
+    i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    if stats[i, cv2.CC_STAT_AREA] < cfg.min_support_frac * h * w:
+        return None
+    cnts, _ = cv2.findContours((labels == i).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    hull = cv2.convexHull(np.concatenate(cnts, axis=0))
+    out = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(out, hull, 1)
+    return out > 0
+
+
+def _fit_plane(
+    pts: np.ndarray, cfg: ClassicalProposerConfig, rng: np.random.Generator
+) -> np.ndarray | None:
+    """RANSAC plane (4,) n.x + d = 0, unit n, camera on the positive side, of (N, 3) mm points."""
+    n = len(pts)
+    if n < 50:
+        return None
+    tol = cfg.plane_tol_mm * (pts[:, 2] / 1000.0) ** 2 + 1.0
+    best_inl = -1
+    best: np.ndarray | None = None
+    for a, b, c in rng.integers(0, n, size=(cfg.plane_iters, 3)):
+        nrm = np.cross(pts[b] - pts[a], pts[c] - pts[a])
+        s = np.linalg.norm(nrm)
+        if s < 1e-6:
+            continue
+        nrm = nrm / s
+        inl = int(np.count_nonzero(np.abs(pts @ nrm - nrm @ pts[a]) < tol))
+        if inl > best_inl:
+            best_inl = inl
+            best = np.append(nrm, -nrm @ pts[a])
+    if best is None:
+        return None
+    inliers = np.abs(pts @ best[:3] + best[3]) < tol
+    if inliers.sum() >= 3:
+        q = pts[inliers]
+        c = q.mean(axis=0)
+        nrm = np.linalg.svd(q - c, full_matrices=False)[2][2]
+        best = np.append(nrm, -nrm @ c)
+    return -best if best[3] < 0 else best
+
+
+def _depth_evidence(
+    view: View, cfg: ClassicalProposerConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(height evidence (H, W) float32 in robust units, 0 where depth is missing; valid depth
+    (H, W) bool; height above the support plane (H, W) float32 mm, 0 where missing), or None
+    when the depth cannot be used."""
+    if view.depth is None:
+        return None
+    d = np.asarray(view.depth, dtype=np.float32)
+    valid = np.isfinite(d) & (d > 0)
+    if np.count_nonzero(valid) < 500:
+        return None
+    h, w = d.shape
+    K = view.camera.K
+    ys, xs = np.mgrid[0:h:4, 0:w:4]
+    zs = d[::4, ::4]
+    ok = valid[::4, ::4]
+    xs, ys, zs = xs[ok], ys[ok], zs[ok]
+    pts = np.stack(
+        [(xs - K[0, 2]) * zs / K[0, 0], (ys - K[1, 2]) * zs / K[1, 1], zs], axis=1
+    ).astype(np.float64)
+    if len(pts) > 4000:
+        pts = pts[rng.choice(len(pts), 4000, replace=False)]
+    plane = _fit_plane(pts, cfg, rng)
+    if plane is None:
+        return None
+    u = (np.arange(w, dtype=np.float32) - K[0, 2]) / K[0, 0]
+    v = (np.arange(h, dtype=np.float32) - K[1, 2]) / K[1, 1]
+    ray_dot = plane[0] * u[None, :] + plane[1] * v[:, None] + plane[2]
+    height = (d * ray_dot + plane[3]).astype(np.float32)  # signed distance, + towards the camera
+    height[~valid] = 0.0
+    h8 = np.clip(height + 64.0, 0, 255).astype(np.uint8)
+    local = _local_median(h8, max(cfg.bg_kernels_px), cfg.bg_downsample) - 64.0
+    hl = height - local
+    hl[~valid] = 0.0
+    sigma = max(1.4826 * float(np.median(np.abs(hl[valid]))), cfg.min_height_sigma_mm)
+    return (np.maximum(hl, 0.0) / sigma).astype(np.float32), valid, height
+
+
+def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> np.ndarray:
+    """(k, D) centres of (N, D) float32 points (k-means++ seeding, Lloyd iterations)."""
+    centres = [x[int(rng.integers(len(x)))]]
+    d2 = np.sum((x - centres[0]) ** 2, axis=1)
+    for _ in range(1, k):
+        tot = float(d2.sum())
+        if tot <= 0:
+            break
+        c = x[int(rng.choice(len(x), p=d2 / tot))]
+        centres.append(c)
+        d2 = np.minimum(d2, np.sum((x - c) ** 2, axis=1))
+    C = np.stack(centres).astype(np.float32)
+    for _ in range(iters):
+        a = np.argmin(((x[:, None, :] - C[None]) ** 2).sum(-1), axis=1)
+        for j in range(len(C)):
+            sel = a == j
+            if sel.any():
+                C[j] = x[sel].mean(axis=0)
+    return C
+
+
+class _Hierarchy:
+    """Greedy region merging on the region adjacency graph of base regions (selective search)."""
+
+    def __init__(
+        self,
+        R: np.ndarray,
+        n: int,
+        cluster_of: np.ndarray,
+        centres: np.ndarray,
+        comp_area: np.ndarray,
+        lab: np.ndarray,
+        depth: np.ndarray | None,
+        cfg: ClassicalProposerConfig,
+    ) -> None:
+        self.cfg = cfg
+        k = len(centres)
+        dc = np.sum((centres[:, None, :] - centres[None]) ** 2, axis=-1)
+        self.S = np.exp(-dc / (2.0 * cfg.colour_sigma**2))
+        area = np.bincount(R.ravel(), minlength=n + 1).astype(np.float64)
+        self.area: list[float] = area.tolist()
+        hist = np.zeros((n + 1, k))
+        hist[np.arange(1, n + 1), cluster_of[1:]] = 1.0
+        self.hist: list[np.ndarray] = list(hist)
+        self.comp_area = comp_area.astype(np.float64)
+        self.comp: list[int] = list(range(n + 1))  # region -> component id, set by caller
+        self.children: list[tuple[int, int] | None] = [None] * (n + 1)
+        self.birth: list[float] = [np.inf] * (n + 1)
+        self.death: list[float] = [0.0] * (n + 1)
+        self.alive: list[bool] = [True] * (n + 1)
+        self.adj: list[dict[int, list[float]]] = [{} for _ in range(n + 1)]
+        h, w = R.shape
+        pa, pb, dl, dz, vz = [], [], [], [], []
+        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            ya, yb = slice(0, h - dy), slice(dy, h)
+            xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(1, w), slice(0, w - 1))
+            a, b = R[ya, xa], R[yb, xb]
+            m = (a != b) & (a > 0) & (b > 0)
+            if not m.any():
+                continue
+            pa.append(a[m])
+            pb.append(b[m])
+            dl.append(np.sqrt(np.sum((lab[ya, xa][m] - lab[yb, xb][m]) ** 2, axis=1)))
+            if depth is not None:
+                za, zb = depth[ya, xa][m], depth[yb, xb][m]
+                ok = (za > 0) & (zb > 0)
+                dz.append(np.where(ok, np.abs(za - zb), 0.0))
+                vz.append(ok.astype(np.float64))
+        self.heap: list[tuple[float, int, int]] = []
+        if not pa:
+            return
+        a_all, b_all = np.concatenate(pa), np.concatenate(pb)
+        lo, hi = np.minimum(a_all, b_all), np.maximum(a_all, b_all)
+        key = lo.astype(np.int64) * (n + 1) + hi
+        uk, inv = np.unique(key, return_inverse=True)
+        cnt = np.bincount(inv).astype(np.float64)
+        sdl = np.bincount(inv, weights=np.concatenate(dl))
+        if depth is not None:
+            sdz = np.bincount(inv, weights=np.concatenate(dz))
+            cz = np.bincount(inv, weights=np.concatenate(vz))
+        else:
+            sdz = np.zeros_like(cnt)
+            cz = np.zeros_like(cnt)
+        for q, kk in enumerate(uk.tolist()):
+            i, j = divmod(kk, n + 1)
+            st = [float(cnt[q]), float(sdl[q]), float(sdz[q]), float(cz[q])]
+            self.adj[i][j] = st
+            self.adj[j][i] = st
+
+    def similarity(self, i: int, j: int) -> float:
+        cfg = self.cfg
+        cnt, sdl, sdz, cz = self.adj[i][j]
+        we, wc, ws, wd = cfg.hierarchy_weights
+        s_edge = np.exp(-(sdl / cnt) / cfg.edge_sigma)
+        s_col = float(self.hist[i] @ self.S @ self.hist[j])
+        s_size = 1.0 - (self.area[i] + self.area[j]) / self.comp_area[self.comp[i]]
+        s_dep = np.exp(-(sdz / cz) / cfg.depth_step_mm) if cz > 0 else 0.5
+        return float((we * s_edge + wc * s_col + ws * s_size + wd * s_dep) / (we + wc + ws + wd))
+
+    def run(self) -> None:
+        for i in range(1, len(self.adj)):
+            for j in self.adj[i]:
+                if j > i:
+                    heapq.heappush(self.heap, (-self.similarity(i, j), i, j))
+        while self.heap:
+            s, i, j = heapq.heappop(self.heap)
+            if not (self.alive[i] and self.alive[j]):
+                continue
+            s = -s
+            new = len(self.area)
+            ai, aj = self.area[i], self.area[j]
+            self.area.append(ai + aj)
+            self.hist.append((self.hist[i] * ai + self.hist[j] * aj) / (ai + aj))
+            self.comp.append(self.comp[i])
+            self.children.append((i, j))
+            self.birth.append(s)
+            self.death.append(0.0)
+            self.alive.append(True)
+            self.alive[i] = self.alive[j] = False
+            self.death[i] = self.death[j] = s
+            nb: dict[int, list[float]] = {}
+            for src in (i, j):
+                for q, st in self.adj[src].items():
+                    if q in (i, j):
+                        continue
+                    del self.adj[q][src]
+                    if q in nb:
+                        nb[q] = [x + y for x, y in zip(nb[q], st, strict=True)]
+                    else:
+                        nb[q] = list(st)
+                self.adj[src] = {}
+            self.adj.append(nb)
+            for q, st in nb.items():
+                self.adj[q][new] = st
+                heapq.heappush(self.heap, (-self.similarity(new, q), q, new))
+
+    def leaves(self, node: int) -> list[int]:
+        out, stack = [], [node]
+        while stack:
+            x = stack.pop()
+            ch = self.children[x]
+            if ch is None:
+                out.append(x)
+            else:
+                stack.extend(ch)
+        return out
+
+
+class ClassicalProposer:
+    """Class-agnostic masklets from RGB (+ depth when the view has it); see the module doc."""
+
+    name = "classical"
+
+    def __init__(self, config: ClassicalProposerConfig | None = None) -> None:
+        self.config = config or ClassicalProposerConfig()
+
+    def _evidence(self, view: View, rng: np.random.Generator) -> _Evidence:
+        cfg = self.config
+        lab8 = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2LAB)
+        labw = lab8.astype(np.float32) * np.array([cfg.lightness_weight, 1.0, 1.0], np.float32)
+        ev = _colour_evidence(lab8, labw, cfg)
+        support: np.ndarray | None = None
+        dep = _depth_evidence(view, cfg, rng)
+        depth = None
+        if dep is not None:
+            ev = np.maximum(ev, cfg.depth_weight * dep[0])
+            depth = np.where(dep[1], np.asarray(view.depth, np.float32), 0.0).astype(np.float32)
+            if cfg.support_region:
+                support = ~dep[1] | (dep[2] > -cfg.below_plane_mm)
+        elif cfg.support_region:
+            support = _colour_support(lab8, cfg)
+        return _Evidence(ev, labw, support, depth)
+
+    def evidence(self, view: View) -> np.ndarray:
+        """(H, W) float32 foreground evidence of `view` in robust-scale units (0 outside the
+        support region)."""
+        e = self._evidence(view, np.random.default_rng(self.config.seed))
+        return e.ev if e.support is None else np.where(e.support, e.ev, 0.0).astype(np.float32)
+
+    def propose(self, view: View) -> list[Masklet]:
+        """Masklets of `view`, sorted by descending score, at most `max_masklets`."""
+        cfg = self.config
+        rng = np.random.default_rng(cfg.seed)
+        e = self._evidence(view, rng)
+        ev = e.ev if e.support is None else np.where(e.support, e.ev, 0.0)
+        h, w = ev.shape
+        cands = self._components(ev)
+        if cfg.clusters > 0:
+            cands += self._hierarchy(ev, e, rng)
+        cands = self._filter_metric(cands, view)
+        kept = self._dedup(cands)
+        out: list[Masklet] = []
+        for c in kept[: cfg.max_masklets]:
+            full = np.zeros((h, w), bool)
+            full[c.y : c.y + c.mask.shape[0], c.x : c.x + c.mask.shape[1]] = c.mask
+            bbox = (c.x, c.y, c.mask.shape[1], c.mask.shape[0])
+            out.append(Masklet(view.cam_id, full, bbox, float(np.clip(c.score, 0.0, 1.0))))
+        return out
+
+    def _components(self, ev: np.ndarray) -> list[_Cand]:
+        cfg = self.config
+        h, w = ev.shape
+        max_area = cfg.max_area_frac * h * w
+        cands: list[_Cand] = []
+        for t in cfg.levels:
+            low = (ev > t).astype(np.uint8)
+            high = ev > t * cfg.hysteresis
+            for r in cfg.link_radii_px:
+                lk = low
+                if r > 0:
+                    ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+                    lk = cv2.morphologyEx(low, cv2.MORPH_CLOSE, ker)
+                n, labels, stats, _ = cv2.connectedComponentsWithStats(lk, connectivity=8)
+                if n <= 1:
+                    continue
+                strong = np.zeros(n, bool)
+                strong[np.unique(labels[high])] = True
+                strong[0] = False
+                ok = strong & (stats[:, cv2.CC_STAT_AREA] >= cfg.min_area_px)
+                for i in np.flatnonzero(ok):
+                    x, y, bw, bh, _a = (int(s) for s in stats[i])
+                    sub = (labels[y : y + bh, x : x + bw] == i) & (low[y : y + bh, x : x + bw] > 0)
+                    area = int(np.count_nonzero(sub))
+                    if area < cfg.min_area_px or area > max_area:
+                        continue
+                    vals = ev[y : y + bh, x : x + bw][sub]
+                    stab = float(np.count_nonzero(vals > t * 1.4)) / area
+                    contrast = 1.0 - t / max(float(np.mean(vals)), t)
+                    cands.append(_Cand(x, y, sub, area, 0.5 * stab + 0.5 * contrast))
+        return cands
+
+    def _hierarchy(self, ev: np.ndarray, e: _Evidence, rng: np.random.Generator) -> list[_Cand]:
+        cfg = self.config
+        h, w = ev.shape
+        t = cfg.levels[0]
+        low = (ev > t).astype(np.uint8)
+        ncomp, comp, stats, _ = cv2.connectedComponentsWithStats(low, connectivity=8)
+        if ncomp <= 1:
+            return []
+        high = ev > t * cfg.hysteresis
+        strong = np.zeros(ncomp, bool)
+        strong[np.unique(comp[high])] = True
+        strong[0] = False
+        strong &= stats[:, cv2.CC_STAT_AREA] >= cfg.min_area_px
+        fg = strong[comp]
+        if not fg.any():
+            return []
+        x = e.lab[fg]
+        sample = x if len(x) <= 6000 else x[rng.choice(len(x), 6000, replace=False)]
+        C = _kmeans(sample, min(cfg.clusters, len(sample)), rng)
+        assign = np.argmin(((x[:, None, :] - C[None]) ** 2).sum(-1), axis=1)
+        cl = np.full((h, w), -1, np.int32)
+        cl[fg] = assign
+        R = np.zeros((h, w), np.int32)
+        n = 0
+        cluster_of = [0]
+        for k in range(len(C)):
+            m = cl == k
+            if not m.any():
+                continue
+            ys, xs = np.nonzero(m)
+            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+            nk, lk = cv2.connectedComponents(m[y0:y1, x0:x1].astype(np.uint8), connectivity=8)
+            sub = R[y0:y1, x0:x1]
+            sel = lk > 0
+            sub[sel] = lk[sel] + n
+            n += nk - 1
+            cluster_of += [k] * (nk - 1)
+        if n == 0:
+            return []
+        region_comp = np.zeros(n + 1, np.int64)
+        region_comp[R.ravel()] = comp.ravel()
+        hier = _Hierarchy(
+            R, n, np.asarray(cluster_of), C, stats[:, cv2.CC_STAT_AREA], e.lab, e.depth, cfg
+        )
+        hier.comp = region_comp.tolist()
+        hier.run()
+        objs = _bboxes(R, n)
+        nodes = len(hier.area)
+        bbox: list[tuple[int, int, int, int]] = [(0, 0, 0, 0)] * nodes
+        for i in range(1, n + 1):
+            bbox[i] = objs[i - 1]
+        for i in range(n + 1, nodes):
+            ch = hier.children[i]
+            assert ch is not None
+            a, b = bbox[ch[0]], bbox[ch[1]]
+            bbox[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+        max_area = cfg.max_area_frac * h * w
+        cands: list[_Cand] = []
+        for i in range(1, nodes):
+            area = hier.area[i]
+            if area < cfg.min_area_px or area > max_area:
+                continue
+            birth = min(hier.birth[i], 1.0)
+            life = birth - hier.death[i]
+            x0, y0, x1, y1 = bbox[i]
+            leaves = np.asarray(hier.leaves(i))
+            sub = np.isin(R[y0:y1, x0:x1], leaves)
+            cands.append(_Cand(x0, y0, sub, int(area), float(np.clip(life, 0.0, 1.0))))
+        return cands
+
+    def _filter_metric(self, cands: list[_Cand], view: View) -> list[_Cand]:
+        if view.depth is None:
+            return cands
+        d = np.asarray(view.depth, dtype=np.float32)
+        f = float(np.sqrt(view.camera.K[0, 0] * view.camera.K[1, 1]))
+        out = []
+        for c in cands:
+            hh, ww = c.mask.shape
+            z = d[c.y : c.y + hh, c.x : c.x + ww][c.mask]
+            z = z[np.isfinite(z) & (z > 0)]
+            if z.size < 5:
+                out.append(c)
+                continue
+            extent = float(np.hypot(hh, ww)) * float(np.median(z)) / f
+            if self.config.min_extent_mm <= extent <= self.config.max_extent_mm:
+                out.append(c)
+        return out
+
+    def _dedup(self, cands: list[_Cand]) -> list[_Cand]:
+        order = sorted(range(len(cands)), key=lambda i: (-cands[i].score, i))
+        kept: list[_Cand] = []
+        for i in order:
+            c = cands[i]
+            dup = False
+            for k in kept:
+                x0, y0 = max(c.x, k.x), max(c.y, k.y)
+                x1 = min(c.x + c.mask.shape[1], k.x + k.mask.shape[1])
+                y1 = min(c.y + c.mask.shape[0], k.y + k.mask.shape[0])
+                if x1 <= x0 or y1 <= y0:
+                    continue
+                a = c.mask[y0 - c.y : y1 - c.y, x0 - c.x : x1 - c.x]
+                b = k.mask[y0 - k.y : y1 - k.y, x0 - k.x : x1 - k.x]
+                inter = int(np.count_nonzero(a & b))
+                if inter / (c.area + k.area - inter) > self.config.dedup_iou:
+                    dup = True
+                    break
+            if not dup:
+                kept.append(c)
+            if len(kept) >= self.config.max_masklets:
+                break
+        return kept
+
+
+def _bboxes(R: np.ndarray, n: int) -> list[tuple[int, int, int, int]]:
+    """(x0, y0, x1, y1) exclusive boxes of labels 1..n of R."""
+    from scipy import ndimage
+
+    out = []
+    for sl in ndimage.find_objects(R, max_label=n):
+        if sl is None:
+            out.append((0, 0, 0, 0))
+        else:
+            out.append((sl[1].start, sl[0].start, sl[1].stop, sl[0].stop))
+    return out

@@ -1,0 +1,282 @@
+"""CNOS scoring of masklets against templates (ARCHITECTURE step 3).
+
+S_c(m, o) = mean of the top-k (k = 5) cosine similarities between the masklet's descriptor and
+the templates of instrument o. All templates of all instruments are stacked into one matrix, so
+scoring N masklets is one (N, D) x (D, T_total) product. A masklet keeps its best class (CNOS
+assigns the argmax object) when that score reaches the confidence threshold, then per-class NMS
+removes masklets overlapping a better-scoring one of the same class.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from toolsight.data.frameset import View
+from toolsight.detection.descriptors.base import Descriptor, crop_masklet
+from toolsight.detection.templates import TemplateSet
+from toolsight.detection.types import Masklet
+
+
+@dataclass(frozen=True)
+class ScoringConfig:
+    """CNOS scoring settings.
+
+    Attributes:
+        top_k: templates averaged per instrument (CNOS: 5).
+        threshold: minimum best-class score S_c for a masklet to be kept.
+        nms_iou: per-class NMS overlap above which the lower-scoring masklet is dropped
+            (None: no NMS).
+        nms_mode: overlap measure, "mask" IoU or "bbox" IoU.
+        keep_all_classes: False (CNOS): `class_scores` holds only the best class. True: it holds
+            every instrument's S_c (multi-view association then takes the argmax of products).
+        crop_size, crop_margin: query crops (see `crop_masklet`); match the templates'.
+        use_depth: describe with the metric scale from the view's depth when present.
+    """
+
+    top_k: int = 5
+    threshold: float = 0.5
+    nms_iou: float | None = 0.5
+    nms_mode: Literal["mask", "bbox"] = "mask"
+    keep_all_classes: bool = False
+    crop_size: int = 128
+    crop_margin: float = 0.08
+    use_depth: bool = True
+
+    def __post_init__(self) -> None:
+        if self.top_k < 1:
+            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
+        if self.nms_iou is not None and not 0.0 < self.nms_iou <= 1.0:
+            raise ValueError(f"nms_iou must be in (0, 1] or None, got {self.nms_iou}")
+        if self.nms_mode not in ("mask", "bbox"):
+            raise ValueError(f"nms_mode must be 'mask' or 'bbox', got {self.nms_mode!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class TemplateBank:
+    """Descriptors of all templates of several instruments, stacked.
+
+    Attributes:
+        obj_ids: (C,) instrument ids in column order of `class_scores`.
+        descriptors: (T_total, D) float32.
+        offsets: (C + 1,) row ranges: instrument c owns rows offsets[c]:offsets[c+1].
+        descriptor_name, descriptor_version: the backend all sets were described with.
+    """
+
+    obj_ids: tuple[int, ...]
+    descriptors: np.ndarray
+    offsets: np.ndarray
+    descriptor_name: str
+    descriptor_version: str
+
+    @classmethod
+    def from_sets(cls, template_sets: Sequence[TemplateSet] | Mapping[int, TemplateSet]) -> TemplateBank:
+        sets = list(template_sets.values()) if isinstance(template_sets, Mapping) else list(template_sets)
+        if not sets:
+            raise ValueError("template_sets is empty")
+        ids = [ts.obj_id for ts in sets]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"template_sets has duplicate obj_ids {ids}")
+        keys = {(ts.descriptor_name, ts.descriptor_version) for ts in sets}
+        if len(keys) != 1:
+            raise ValueError(f"template sets were described by different backends: {sorted(keys)}")
+        dims = {ts.descriptors.shape[1] for ts in sets}
+        if len(dims) != 1:
+            raise ValueError(f"template descriptors have different lengths {sorted(dims)}")
+        name, version = keys.pop()
+        counts = [len(ts.descriptors) for ts in sets]
+        return cls(
+            obj_ids=tuple(ids),
+            descriptors=np.ascontiguousarray(
+                np.concatenate([ts.descriptors for ts in sets]), dtype=np.float32
+            ),
+            offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            descriptor_name=name,
+            descriptor_version=version,
+        )
+
+    def check_descriptor(self, descriptor: Descriptor) -> None:
+        """Raise ValueError when `descriptor` is not the backend the templates were built with."""
+        if (descriptor.name, descriptor.version) != (self.descriptor_name, self.descriptor_version):
+            raise ValueError(
+                f"descriptor {descriptor.name} {descriptor.version} does not match the templates' "
+                f"{self.descriptor_name} {self.descriptor_version}: rebuild the templates"
+            )
+
+
+def class_scores(query: np.ndarray, bank: TemplateBank, top_k: int = 5) -> np.ndarray:
+    """CNOS scores: (N, D) query descriptors -> (N, C) float32, column c = mean of the top_k
+    cosine similarities to instrument bank.obj_ids[c] (fewer templates: mean of all)."""
+    q = np.asarray(query, dtype=np.float32)
+    if q.ndim != 2 or q.shape[1] != bank.descriptors.shape[1]:
+        raise ValueError(
+            f"query must be (N, {bank.descriptors.shape[1]}), got {q.shape}"
+        )
+    sims = q @ bank.descriptors.T  # (N, T_total): the one matrix product
+    out = np.zeros((len(q), len(bank.obj_ids)), dtype=np.float32)
+    for c in range(len(bank.obj_ids)):
+        s = sims[:, bank.offsets[c] : bank.offsets[c + 1]]
+        k = min(int(top_k), s.shape[1])
+        top = np.partition(s, s.shape[1] - k, axis=1)[:, s.shape[1] - k :]
+        out[:, c] = top.mean(axis=1)
+    return out
+
+
+def _bbox_iou_matrix(a: Sequence[Masklet], b: Sequence[Masklet]) -> np.ndarray:
+    A = np.array([m.bbox_xywh for m in a], dtype=np.float64).reshape(-1, 4)
+    B = np.array([m.bbox_xywh for m in b], dtype=np.float64).reshape(-1, 4)
+    x0 = np.maximum(A[:, None, 0], B[None, :, 0])
+    y0 = np.maximum(A[:, None, 1], B[None, :, 1])
+    x1 = np.minimum(A[:, None, 0] + A[:, None, 2], B[None, :, 0] + B[None, :, 2])
+    y1 = np.minimum(A[:, None, 1] + A[:, None, 3], B[None, :, 1] + B[None, :, 3])
+    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    area_a = A[:, 2] * A[:, 3]
+    area_b = B[:, 2] * B[:, 3]
+    union = area_a[:, None] + area_b[None, :] - inter
+    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+
+
+def mask_iou_matrix(
+    masks_a: Sequence[np.ndarray],
+    masks_b: Sequence[np.ndarray],
+    bboxes_a: Sequence[tuple[int, int, int, int]] | None = None,
+    bboxes_b: Sequence[tuple[int, int, int, int]] | None = None,
+) -> np.ndarray:
+    """(len(a), len(b)) float64 IoU of (H, W) bool masks; only pairs whose bboxes (x, y, w, h)
+    overlap are compared pixel-wise (on the union of the two bboxes)."""
+
+    def _bb(m: np.ndarray) -> tuple[int, int, int, int]:
+        ys, xs = np.nonzero(m)
+        if xs.size == 0:
+            return (0, 0, 0, 0)
+        return int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
+
+    ba = list(bboxes_a) if bboxes_a is not None else [_bb(m) for m in masks_a]
+    bb = list(bboxes_b) if bboxes_b is not None else [_bb(m) for m in masks_b]
+    out = np.zeros((len(masks_a), len(masks_b)))
+    for i, (ma, (ax, ay, aw, ah)) in enumerate(zip(masks_a, ba, strict=True)):
+        if aw == 0:
+            continue
+        for j, (mb, (bx, by, bw, bh)) in enumerate(zip(masks_b, bb, strict=True)):
+            if bw == 0 or ax >= bx + bw or bx >= ax + aw or ay >= by + bh or by >= ay + ah:
+                continue
+            x0, y0 = min(ax, bx), min(ay, by)
+            x1, y1 = max(ax + aw, bx + bw), max(ay + ah, by + bh)
+            wa = ma[y0:y1, x0:x1]
+            wb = mb[y0:y1, x0:x1]
+            inter = np.count_nonzero(wa & wb)
+            if inter:
+                out[i, j] = inter / np.count_nonzero(wa | wb)
+    return out
+
+
+def nms(
+    masklets: Sequence[Masklet], scores: np.ndarray, iou: float, mode: Literal["mask", "bbox"]
+) -> list[int]:
+    """Greedy NMS: indices of the kept masklets, best score first. scores: (N,) float."""
+    order = [int(i) for i in np.argsort(-np.asarray(scores), kind="stable")]
+    if mode == "bbox":
+        ious = _bbox_iou_matrix(masklets, masklets)
+    else:
+        ious = mask_iou_matrix(
+            [m.mask for m in masklets],
+            [m.mask for m in masklets],
+            [m.bbox_xywh for m in masklets],
+            [m.bbox_xywh for m in masklets],
+        )
+    keep: list[int] = []
+    for i in order:
+        if all(ious[i, j] <= iou for j in keep):
+            keep.append(i)
+    return keep
+
+
+def assign_scores(
+    masklets: Sequence[Masklet],
+    scores: np.ndarray,
+    obj_ids: Sequence[int],
+    config: ScoringConfig | None = None,
+) -> list[Masklet]:
+    """Threshold + per-class NMS on precomputed (N, C) scores; fills `class_scores` of the
+    kept masklets (in place) and returns them, best score first."""
+    config = config or ScoringConfig()
+    S = np.asarray(scores, dtype=np.float64)
+    if S.shape != (len(masklets), len(obj_ids)):
+        raise ValueError(f"scores must be ({len(masklets)}, {len(obj_ids)}), got {S.shape}")
+    if len(masklets) == 0:
+        return []
+    best = np.argmax(S, axis=1)
+    best_s = S[np.arange(len(S)), best]
+    kept: list[int] = []
+    for c in range(len(obj_ids)):
+        idx = [i for i in range(len(masklets)) if best[i] == c and best_s[i] >= config.threshold]
+        if not idx:
+            continue
+        if config.nms_iou is None:
+            kept.extend(idx)
+            continue
+        sub = nms([masklets[i] for i in idx], best_s[idx], config.nms_iou, config.nms_mode)
+        kept.extend(idx[k] for k in sub)
+    kept.sort(key=lambda i: -best_s[i])
+    out = []
+    for i in kept:
+        m = masklets[i]
+        if config.keep_all_classes:
+            m.class_scores = {int(o): float(S[i, c]) for c, o in enumerate(obj_ids)}
+        else:
+            m.class_scores = {int(obj_ids[best[i]]): float(best_s[i])}
+        out.append(m)
+    return out
+
+
+def describe_masklets(
+    masklets: Sequence[Masklet],
+    view: View,
+    descriptor: Descriptor,
+    config: ScoringConfig | None = None,
+    distances_mm: Sequence[float | None] | None = None,
+) -> np.ndarray:
+    """(N, D) float32 descriptors of a view's masklets (crops via `crop_masklet`).
+
+    distances_mm: optional known camera-frame depth of each masklet's object (e.g. from a
+    triangulated instance), mm; overrides the depth image for that masklet.
+    """
+    config = config or ScoringConfig()
+    if distances_mm is not None and len(distances_mm) != len(masklets):
+        raise ValueError(f"distances_mm must have {len(masklets)} entries, got {len(distances_mm)}")
+    depth = view.depth if config.use_depth else None
+    crops = [
+        crop_masklet(
+            view.rgb,
+            m.mask,
+            depth,
+            view.camera,
+            crop_size=config.crop_size,
+            margin=config.crop_margin,
+            distance_mm=None if distances_mm is None else distances_mm[i],
+        )
+        for i, m in enumerate(masklets)
+    ]
+    if not crops:
+        return np.zeros((0, 0), dtype=np.float32)
+    return np.asarray(descriptor.describe(crops), dtype=np.float32)
+
+
+def score_view(
+    masklets: Sequence[Masklet],
+    view: View,
+    descriptor: Descriptor,
+    bank: TemplateBank,
+    config: ScoringConfig | None = None,
+) -> list[Masklet]:
+    """Describe, score, threshold and NMS one view's masklets; returns the kept ones with
+    `class_scores` filled (in place), best first."""
+    config = config or ScoringConfig()
+    bank.check_descriptor(descriptor)
+    if not masklets:
+        return []
+    q = describe_masklets(masklets, view, descriptor, config)
+    return assign_scores(masklets, class_scores(q, bank, config.top_k), bank.obj_ids, config)

@@ -1,0 +1,176 @@
+"""`foundationpose` coarse-pose backend: FoundationPose's ONNX refiner and scorer behind the
+`CoarseBackend` / `CoarseSession` interface of `toolsight.pose.backends`.
+
+- `prescore`: None (FoundationPose has no cheap score), so the driver refines every hypothesis.
+- `refine(view, T (N, 4, 4))`: `steps_per_call` refiner passes in that view (160x160 crops,
+  re-rendered every pass); the driver's `iterations` rounds x `steps_per_call` = the number of
+  FoundationPose iterations (5 to register).
+- `score(T (N, V, 4, 4))`: ONE scorer pass over all N*V (hypothesis, view) pairs; (N, V) logits.
+
+Every view needs RGB and depth. With `CoarsePoseConfig`, use `backend="foundationpose"`,
+`iterations=5` and `score_k=0` (score every refined hypothesis, as FoundationPose does; the
+driver's default `score_k` only scores the first few when there is no pre-score).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from toolsight.instruments.instrument import Instrument
+from toolsight.models.foundationpose import (
+    FoundationPoseConfig,
+    FoundationPoseRefiner,
+    FoundationPoseScorer,
+    FPObservation,
+    prepare_observation,
+)
+from toolsight.pose.backends import RefineOutput
+from toolsight.pose.types import PoseView
+from toolsight.render.base import Renderer
+
+
+class FoundationPoseBackend:
+    """FoundationPose refiner + scorer loaded once from a models directory.
+
+    Args:
+        models_dir: directory with the refiner and scorer files (Isaac ROS `refine_model.onnx`
+            + `score_model.onnx`, or TAO `refiner_net.onnx` + `score_net.onnx`; also searched
+            in its `foundationpose/` subfolder).
+        refiner_path, scorer_path: explicit files instead of the directory search.
+        family: "auto", "isaac" or "tao" (needed when both families are in the directory).
+        providers: ONNX Runtime providers (None/"cpu", "cuda", "auto" or a list).
+        threads: ONNX Runtime intra-op threads.
+        config: FoundationPose pre/post-processing constants.
+        steps_per_call: refiner passes per `refine` call.
+    Raises:
+        ModelFileError / ModelContractError (toolsight.models.onnx_session) for missing or
+        mismatching files; OnnxRuntimeUnavailableError without onnxruntime.
+    """
+
+    name = "foundationpose"
+
+    def __init__(
+        self,
+        models_dir: str | Path | None = None,
+        *,
+        refiner_path: str | Path | None = None,
+        scorer_path: str | Path | None = None,
+        family: str = "auto",
+        providers: str | Sequence[str] | None = None,
+        threads: int | None = None,
+        config: FoundationPoseConfig | None = None,
+        steps_per_call: int = 1,
+    ) -> None:
+        if int(steps_per_call) < 1:
+            raise ValueError(f"steps_per_call must be >= 1, got {steps_per_call}")
+        self.config = config or FoundationPoseConfig()
+        self.steps_per_call = int(steps_per_call)
+        self.refiner = FoundationPoseRefiner(
+            models_dir,
+            model_path=refiner_path,
+            family=family,
+            providers=providers,
+            threads=threads,
+            config=self.config,
+        )
+        self.scorer = FoundationPoseScorer(
+            models_dir,
+            model_path=scorer_path,
+            family=family,
+            providers=providers,
+            threads=threads,
+            config=self.config,
+        )
+
+    def open_session(
+        self,
+        renderer: Renderer,
+        mesh_key: str,
+        instrument: Instrument,
+        views: Sequence[PoseView],
+        use_depth: bool,
+    ) -> FoundationPoseSession:
+        """Prepare the views (undistortion, depth filtering, back-projection).
+
+        Raises:
+            ValueError: `use_depth` is False or a view lacks RGB or depth (FoundationPose
+            compares RGB and XYZ maps).
+        """
+        if not use_depth:
+            raise ValueError(
+                "the 'foundationpose' backend needs depth (use_depth=False was requested); "
+                "use the 'classical' backend for RGB-only pose"
+            )
+        obs: list[FPObservation] = []
+        for v in views:
+            if v.rgb is None or v.depth is None:
+                raise ValueError(
+                    f"view {v.cam_id}: the 'foundationpose' backend needs RGB and depth in "
+                    f"every view (rgb={'ok' if v.rgb is not None else 'missing'}, "
+                    f"depth={'ok' if v.depth is not None else 'missing'})"
+                )
+            obs.append(prepare_observation(v.camera, v.rgb, v.depth, self.config))
+        if not renderer.has_mesh(mesh_key):
+            renderer.add_mesh(mesh_key, instrument.render_mesh)
+        lo, hi = np.asarray(instrument.render_mesh.bounds, dtype=np.float64)
+        return FoundationPoseSession(
+            self, renderer, mesh_key, float(instrument.diameter), (lo + hi) / 2.0, obs
+        )
+
+
+class FoundationPoseSession:
+    """Prepared views of one instance; see `toolsight.pose.backends.CoarseSession`."""
+
+    def __init__(
+        self,
+        backend: FoundationPoseBackend,
+        renderer: Renderer,
+        mesh_key: str,
+        diameter: float,
+        model_center: np.ndarray,
+        observations: list[FPObservation],
+    ) -> None:
+        self.backend = backend
+        self.renderer = renderer
+        self.mesh_key = mesh_key
+        self.diameter = diameter
+        self.model_center = model_center
+        self.observations = observations
+
+    @property
+    def n_views(self) -> int:
+        return len(self.observations)
+
+    def prescore(self, T_cam_from_obj: np.ndarray) -> np.ndarray | None:
+        """No cheap score: every hypothesis is refined."""
+        return None
+
+    def refine(self, view_index: int, T_cam_from_obj: np.ndarray) -> RefineOutput:
+        """`steps_per_call` FoundationPose refiner passes of (N, 4, 4) hypotheses in one view."""
+        T = self.backend.refiner.refine_observation(
+            self.renderer,
+            self.mesh_key,
+            self.diameter,
+            self.observations[view_index],
+            T_cam_from_obj,
+            self.backend.steps_per_call,
+            model_center=self.model_center,
+        )
+        return RefineOutput(T_cam_from_obj=T)
+
+    def score(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
+        """(N, V, 4, 4) -> (N, V) scorer logits from one pass over all N*V pairs."""
+        return self.backend.scorer.score_pairs(
+            self.renderer,
+            self.mesh_key,
+            self.diameter,
+            self.observations,
+            T_cam_from_obj,
+            model_center=self.model_center,
+        )
+
+
+__all__ = ["FoundationPoseBackend", "FoundationPoseSession"]
