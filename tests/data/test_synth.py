@@ -49,7 +49,13 @@ def normal_ds(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
 @pytest.fixture(scope="module")
 def hard_ds(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("synth_hard") / "ds"
-    generate_dataset(root, SynthConfig(**{**SMALL, "hard": True}))
+    cfg = {
+        **SMALL,
+        "hard": True,
+        "instruments": ("drill", "forceps"),
+        "instruments_per_frame": (2, 2),
+    }
+    generate_dataset(root, SynthConfig(**cfg))
     return root
 
 
@@ -79,9 +85,8 @@ TINY = dict(
 
 def test_deterministic_and_seeded(tmp_path: Path) -> None:
     # hard mode draws the most random numbers (exposure, motion blur, depth blobs, grip colours)
-    two = ("awl", "scalpel")
     cfg = SynthConfig(
-        **{**TINY, "frames": 2, "recordings": 2, "instruments": two},
+        **{**TINY, "frames": 2, "recordings": 2},
         seed=11,
         hard=True,
         cameras=(0, 4),
@@ -92,7 +97,7 @@ def test_deterministic_and_seeded(tmp_path: Path) -> None:
     da, db = _tree_digest(a), _tree_digest(b)
     assert len(da) > 20
     assert da == db
-    other = SynthConfig(**{**TINY, "instruments": two}, seed=12, hard=True, cameras=(4,))
+    other = SynthConfig(**TINY, seed=12, hard=True, cameras=(4,))
     generate_dataset(c, other)
     name = "test/000004/rgb/000000.png"
     assert (a / name).read_bytes() != (c / name).read_bytes()
@@ -260,8 +265,8 @@ def test_distortion_ground_truth(tmp_path: Path) -> None:
         height=240,
         seed=7,
         distortion=1.0,
-        instruments=("drill", "retractor"),
-        instruments_per_frame=(2, 2),
+        instruments=("forceps",),
+        instruments_per_frame=(1, 1),
         cameras=(0, 4),
         drape_texture_px=256,
     )
@@ -281,7 +286,7 @@ def test_distortion_ground_truth(tmp_path: Path) -> None:
             dil = cv2.dilate(amodal.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
             assert dil[uv[ok, 1], uv[ok, 0]].mean() >= 0.98
             n += 1
-    assert n >= 2
+    assert n == 2
 
 
 def test_split_seed_ranges() -> None:

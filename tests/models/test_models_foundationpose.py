@@ -119,12 +119,14 @@ def test_normalise_xyz_thresholds() -> None:
     xyz[0, 0, 2] = [100.0, 0.0, 300.0]  # x normalised = 2.25 >= 2: only x zeroed
     xyz[0, 0, 3] = [10.0, 0.0, 50.0]  # below the scorer's 100 mm
     t = np.array([[0.0, 0.0, 310.0]])
-    n = normalise_xyz(xyz, t, 40.0, 1.0)
+    n = normalise_xyz(xyz.copy(), t, 40.0, 1.0)
     np.testing.assert_allclose(n[0, 0, 0], [0.25, 0.0, -0.25])
     np.testing.assert_allclose(n[0, 0, 1], 0.0)
     np.testing.assert_allclose(n[0, 0, 2], [0.0, 0.0, -0.25])
     assert n[0, 0, 3, 0] == pytest.approx(0.25) and n[0, 0, 3, 2] == 0.0  # (50-310)/40 < -2
-    assert not normalise_xyz(xyz, t, 40.0, 100.0)[0, 0, 3].any()
+    assert not normalise_xyz(xyz.copy(), t, 40.0, 100.0)[0, 0, 3].any()
+    planar = normalise_xyz(xyz.transpose(0, 3, 1, 2).copy(), t, 40.0, 1.0, channels_first=True)
+    np.testing.assert_array_equal(planar.transpose(0, 2, 3, 1), n)
 
 
 def test_depth_filters() -> None:

@@ -434,6 +434,10 @@ def test_errors_name_the_problem(renderer: ModernGLRenderer) -> None:
         ModernGLRenderer(near=100.0, far=10.0)
     with pytest.raises(ValueError, match="shininess"):
         Material(shininess=0.0)
+    with pytest.raises(ValueError, match="direction_cam"):
+        renderer.render([], CAM, light=Light(direction_cam=(0.0, 0.0, 0.0)))
+    with pytest.raises(ValueError, match="background"):
+        renderer.render([], CAM, background=(0, 0, 300))
     with pytest.raises(ValueError, match="cameras"):
         renderer.render_many([[], []], [CAM])
 

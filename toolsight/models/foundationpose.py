@@ -337,20 +337,27 @@ def normalise_xyz(
     radius: float,
     min_z_mm: float,
     bound: float = 2.0,
-    out: np.ndarray | None = None,
+    channels_first: bool = False,
 ) -> np.ndarray:
-    """(N, S, S, 3) camera-frame points mm -> normalised (xyz - t_i) / radius, float32; all
-    components zeroed where z < min_z_mm, single components where |value| >= bound. `out`
-    (may be `xyz` itself or a view) receives the result."""
+    """Camera-frame points mm -> normalised (xyz - t_i) / radius, float32, in place when `xyz`
+    is a float32 array (a view is fine); all three components zeroed where z < min_z_mm, single
+    components where |value| >= bound.
+
+    xyz: (N, S, S, 3), or (N, 3, S, S) with `channels_first`; t: (N, 3) mm.
+    """
     p = np.asarray(xyz, dtype=np.float32)
-    tt = np.asarray(t, dtype=np.float32).reshape(-1, 1, 1, 3)
-    invalid = p[..., 2] < min_z_mm
-    res = np.empty(p.shape, np.float32) if out is None else out
-    np.subtract(p, tt, out=res)
-    res *= np.float32(1.0 / radius)
-    res[np.abs(res) >= bound] = 0.0
-    res[invalid] = 0.0
-    return res
+    tt = np.asarray(t, dtype=np.float32).reshape(-1, 3)
+    if channels_first:
+        tt4 = tt[:, :, None, None]
+        valid = (p[:, 2] >= min_z_mm)[:, None]
+    else:
+        tt4 = tt[:, None, None, :]
+        valid = (p[..., 2] >= min_z_mm)[..., None]
+    p -= tt4
+    p *= np.float32(1.0 / radius)
+    p *= np.abs(p) < bound
+    p *= valid
+    return p
 
 
 @dataclass
@@ -451,7 +458,8 @@ def make_pair_batch(
         bound: normalised-XYZ bound.
         out_size: crop side.
     Returns:
-        (rendered, observed), each (N, out_size, out_size, 6) float32 NHWC [R,G,B,X,Y,Z].
+        (rendered, observed), each (N, 6, out_size, out_size) float32 NCHW, channels
+        [R,G,B,X,Y,Z] (`FoundationPoseNetwork.run` converts to the file's layout).
     """
     T = np.asarray(T_cam_from_obj, dtype=np.float64).reshape(-1, 4, 4)
     c = np.zeros(3) if model_center is None else np.asarray(model_center, np.float64)
@@ -462,30 +470,31 @@ def make_pair_batch(
     cams = [crop_camera(obs.camera, tf, out_size) for tf in tfs]
     renders = _render(renderer, [[RenderItem(mesh_key, Ti, 1)] for Ti in T], cams)
     n = len(T)
-    A = np.zeros((n, out_size, out_size, 6), np.float32)
-    B = np.zeros((n, out_size, out_size, 6), np.float32)
+    # channel-planar (N, 6, S, S) while building: the per-pixel passes stay contiguous
+    A = np.zeros((n, 6, out_size, out_size), np.float32)
+    B = np.zeros((n, 6, out_size, out_size), np.float32)
     obs_rgb = obs.rgb.astype(np.float32)
     size = (out_size, out_size)
     for i, (r, tf) in enumerate(zip(renders, tfs, strict=True)):
         if r.rgb is not None:
-            A[i, ..., :3] = r.rgb
-        A[i, ..., 5] = r.depth
+            A[i, :3] = r.rgb.transpose(2, 0, 1)
+        A[i, 5] = r.depth
         M = tf[:2].astype(np.float64)
-        B[i, ..., :3] = cv2.warpAffine(
+        B[i, :3] = cv2.warpAffine(
             obs_rgb, M, size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-        )
-        B[i, ..., 3:] = cv2.warpAffine(
+        ).transpose(2, 0, 1)
+        B[i, 3:] = cv2.warpAffine(
             obs.xyz, M, size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0
-        )
+        ).transpose(2, 0, 1)
     # rendered depth -> camera-frame XYZ through each crop's intrinsics
     Kc = np.stack([cam.K for cam in cams]).astype(np.float32)
-    z = A[..., 5]
+    z = A[:, 5]
     u = np.arange(out_size, dtype=np.float32)
-    A[..., 3] = (u[None, None, :] - Kc[:, 0, 2, None, None]) * z / Kc[:, 0, 0, None, None]
-    A[..., 4] = (u[None, :, None] - Kc[:, 1, 2, None, None]) * z / Kc[:, 1, 1, None, None]
+    A[:, 3] = (u[None, None, :] - Kc[:, 0, 2, None, None]) * z / Kc[:, 0, 0, None, None]
+    A[:, 4] = (u[None, :, None] - Kc[:, 1, 2, None, None]) * z / Kc[:, 1, 1, None, None]
     for X in (A, B):
-        X[..., :3] *= np.float32(1.0 / 255.0)
-        normalise_xyz(X[..., 3:], t, radius, min_z_mm, bound, out=X[..., 3:])
+        X[:, :3] *= np.float32(1.0 / 255.0)
+        normalise_xyz(X[:, 3:], t, radius, min_z_mm, bound, channels_first=True)
     return A, B
 
 
@@ -575,12 +584,13 @@ class FoundationPoseNetwork:
         self.fixed_batch: int | None = self.onnx.inputs[self.rendered_input].fixed(0)
 
     def _to_layout(self, x: np.ndarray) -> np.ndarray:
-        if self.layout == "NCHW":
-            return np.ascontiguousarray(x.transpose(0, 3, 1, 2))
+        if self.layout == "NHWC":
+            return np.ascontiguousarray(x.transpose(0, 2, 3, 1))
         return np.ascontiguousarray(x)
 
     def run(self, rendered: np.ndarray, observed: np.ndarray) -> dict[str, np.ndarray]:
-        """(N, 160, 160, 6) NHWC float32 rendered / observed inputs -> raw outputs by name."""
+        """(N, 6, 160, 160) NCHW float32 rendered / observed inputs (`make_pair_batch`) ->
+        raw outputs by name."""
         feeds = {
             self.rendered_input: self._to_layout(rendered),
             self.observed_input: self._to_layout(observed),
@@ -621,7 +631,7 @@ class FoundationPoseRefiner:
         )
 
     def predict(self, rendered: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Raw (trans (N, 3), rot (N, 3)) float64 for NHWC inputs, in chunks."""
+        """Raw (trans (N, 3), rot (N, 3)) float64 for (N, 6, 160, 160) inputs, in chunks."""
         n = len(rendered)
         net = self.network
         bs = net.fixed_batch or self.config.refine_batch
@@ -730,8 +740,8 @@ class FoundationPoseScorer:
         )
 
     def predict(self, rendered: np.ndarray, observed: np.ndarray) -> np.ndarray:
-        """(L,) float64 logits of L pairs in ONE forward pass (the scorer attends across the
-        sequence, so it is never chunked)."""
+        """(L,) float64 logits of L (L, 6, 160, 160) pairs in ONE forward pass (the scorer
+        attends across the sequence, so it is never chunked)."""
         n = len(rendered)
         fb = self.network.fixed_batch
         if fb is not None and fb != n:

@@ -11,6 +11,7 @@ hundreds of small hypothesis renders cheap.
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -857,12 +858,19 @@ def _as_T(T: np.ndarray) -> np.ndarray:
 
 def _light_towards(light: Light) -> np.ndarray:
     """(3,) float32 unit vector from a surface towards the light, OpenCV camera frame."""
-    d = np.asarray(light.direction_cam, dtype=np.float64).reshape(-1)
-    if d.shape != (3,) or not np.all(np.isfinite(d)) or np.linalg.norm(d) < 1e-12:
+    if not isinstance(light, Light):
+        raise ValueError(f"light must be a Light or None, got {type(light).__name__}")
+    d = tuple(float(c) for c in light.direction_cam)
+    norm = math.sqrt(sum(c * c for c in d)) if len(d) == 3 else 0.0
+    if not (math.isfinite(norm) and norm > 1e-12):
         raise ValueError(f"Light.direction_cam must be a finite non-zero 3-vector, got {d}")
-    if light.shininess <= 0:
+    for name in ("ambient", "diffuse", "specular"):
+        value = float(getattr(light, name))
+        if not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"Light.{name} must be finite and >= 0, got {value}")
+    if not (math.isfinite(light.shininess) and light.shininess > 0):
         raise ValueError(f"Light.shininess must be > 0, got {light.shininess}")
-    return (-d / np.linalg.norm(d)).astype(np.float32)
+    return np.array([-c / norm for c in d], dtype=np.float32)
 
 
 def _background(background: tuple[int, int, int]) -> tuple[float, float, float]:

@@ -1,0 +1,121 @@
+"""Settings of the contour refinement (`toolsight.pose.contour`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+LOSSES = ("l1", "l2")
+RESIDUALS = ("line", "point")
+
+
+@dataclass(frozen=True)
+class ContourRefineConfig:
+    """Settings of `refine_contour` (defaults follow ARCHITECTURE step 6; see the module text).
+
+    Attributes:
+        iterations: LM iterations in total (accepted and rejected steps).
+        rematch_every: re-render and re-match period, iterations.
+        inner_rematch: also re-match (re-project the current model points, no render) after
+            every accepted step in between.
+        occlusion_filter: apply the normal-based occlusion filter.
+        occlusion_min_cos: observed-vs-model outward normal agreement needed for a match.
+        limb_min_cos: model side: projected surface normal vs rendered silhouette normal.
+        limb_min_sin: model side: the limb test applies where |N x ray| exceeds this.
+        loss: "l1" (smoothed L1) or "l2".
+        l1_smoothing_px: scale c of the smoothed L1, pixels.
+        residual: "line" (distance to the model contour) or "point" (2D point-to-point).
+        max_contour_points: observed contour points per view, spread evenly along the contour.
+        max_model_points: rendered contour points per view, spread evenly along the contour.
+        match_candidates: nearest model points examined per observed point.
+        match_gate_frac: match gate as a fraction of the object's projected diameter.
+        match_gate_min_px: lower bound of the match gate, pixels.
+        gate_shrink: after each round a view's match gate becomes this times its median
+            contour distance (0 = keep the initial gate) ...
+        gate_floor_px: ... but at least this, pixels.
+        score_cap_px: residual cap (and the cost of an unmatched point) in the round score.
+        convergence_tol_mm: converged when a round moves every bounding-box corner less than
+            this (mm), or the centre less than this while turning less than ...
+        convergence_tol_deg: ... this (degrees).
+        stall_rounds: stop after this many rounds without a better score.
+        crop_margin_px: margin around the projected model bounding box in the render crop.
+        crop_align_px: crop sizes are rounded up to a multiple of this (buffer reuse).
+        blur_sigma_px: blur for contour normals and sub-pixel positions, pixels.
+        depth_weight: weight of the optional depth term (0 = off); only views with depth.
+        max_depth_points: depth pairs per view.
+        lm_lambda_init: initial Marquardt damping.
+        lm_ridge: isotropic ridge, relative to the mean curvature, on lever-arm-scaled
+            variables (radians times half the diameter, mm).
+    """
+
+    iterations: int = 200
+    rematch_every: int = 10
+    inner_rematch: bool = True
+    occlusion_filter: bool = True
+    occlusion_min_cos: float = 0.5
+    limb_min_cos: float = 0.0
+    limb_min_sin: float = 0.9
+    loss: str = "l1"
+    l1_smoothing_px: float = 0.5
+    residual: str = "line"
+    max_contour_points: int = 300
+    max_model_points: int = 1200
+    match_candidates: int = 1
+    match_gate_frac: float = 0.25
+    match_gate_min_px: float = 8.0
+    gate_shrink: float = 4.0
+    gate_floor_px: float = 2.0
+    score_cap_px: float = 3.0
+    convergence_tol_mm: float = 0.1
+    convergence_tol_deg: float = 0.1
+    step_tol_frac: float = 0.1
+    stall_rounds: int = 3
+    crop_margin_px: int = 8
+    crop_align_px: int = 16
+    blur_sigma_px: float = 1.0
+    depth_weight: float = 0.0
+    max_depth_points: int = 200
+    lm_lambda_init: float = 1e-3
+    lm_ridge: float = 1e-2
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+        if self.rematch_every < 1:
+            raise ValueError(f"rematch_every must be >= 1, got {self.rematch_every}")
+        if self.loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
+        if self.residual not in RESIDUALS:
+            raise ValueError(f"residual must be one of {RESIDUALS}, got {self.residual!r}")
+        for name in ("l1_smoothing_px", "blur_sigma_px", "score_cap_px", "lm_lambda_init"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in (
+            "max_contour_points",
+            "max_model_points",
+            "match_candidates",
+            "max_depth_points",
+            "stall_rounds",
+            "crop_align_px",
+        ):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("occlusion_min_cos", "limb_min_cos"):
+            if not -1.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must be in [-1, 1), got {getattr(self, name)}")
+        if not 0.0 <= self.limb_min_sin < 1.0:
+            raise ValueError(f"limb_min_sin must be in [0, 1), got {self.limb_min_sin}")
+        for name in ("match_gate_frac", "match_gate_min_px", "gate_floor_px"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in (
+            "convergence_tol_mm",
+            "convergence_tol_deg",
+            "crop_margin_px",
+            "depth_weight",
+            "lm_ridge",
+            "gate_shrink",
+        ):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
