@@ -209,7 +209,7 @@ def test_crop_render_equals_window_of_full_render(renderer: ModernGLRenderer, ke
     np.testing.assert_allclose(crop.depth[both], full.depth[win][both], atol=1e-3)
     diff = np.abs(crop.rgb.astype(int) - full.rgb[win].astype(int))[both]
     assert diff.max() <= 2
-    np.testing.assert_allclose(crop.normals[both], full.normals[win][both], atol=5e-3)
+    np.testing.assert_allclose(crop.normals[both], full.normals[win][both], atol=1e-4)
 
 
 def test_scaled_crop_equals_window_of_upscaled_render(renderer: ModernGLRenderer) -> None:
@@ -312,18 +312,19 @@ def test_normals_of_camera_facing_plane_and_sphere(renderer: ModernGLRenderer) -
     out = render(renderer, "plane", make_T(R_FACE, [10.0, 0.0, 400.0]), normals=True)
     assert out.normals is not None and out.normals.dtype == np.float32
     np.testing.assert_allclose(
-        out.normals[out.mask], np.tile([0, 0, -1.0], (out.mask.sum(), 1)), atol=2e-3
+        out.normals[out.mask], np.tile([0, 0, -1.0], (out.mask.sum(), 1)), atol=1e-5
     )
     assert np.all(out.normals[~out.mask] == 0)
     # back side of the plane (seen from behind): normals still point at the camera
     out = render(renderer, "plane", make_T(np.eye(3), [10.0, 0.0, 400.0]), normals=True)
-    np.testing.assert_allclose(out.normals[out.mask][:, 2], -1.0, atol=2e-3)
+    np.testing.assert_allclose(out.normals[out.mask][:, 2], -1.0, atol=1e-5)
     # sphere: normal = (X - C) / r at the surface point X = backprojected pixel
     C = np.array([0.0, 0.0, 300.0])
     out = render(renderer, "sphere", make_T(np.eye(3), C), rgb=False, normals=True)
     m = cv2.erode(out.mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     vs, us = np.nonzero(m)
     X = CAM.backproject(np.stack([us, vs], axis=1), out.depth[vs, us])
+    np.testing.assert_allclose(np.linalg.norm(out.normals[out.mask], axis=1), 1.0, atol=1e-5)
     n_true = (X - C) / np.linalg.norm(X - C, axis=1, keepdims=True)
     assert np.median(np.sum(out.normals[vs, us] * n_true, axis=1)) > 0.999
 
@@ -355,7 +356,7 @@ def test_rgb_false_is_the_same_geometry(renderer: ModernGLRenderer) -> None:
 def test_mirroring_pose_keeps_normals_towards_camera(renderer: ModernGLRenderer) -> None:
     T = make_T(np.diag([-1.0, 1.0, 1.0]) @ R_FACE, [0.0, 0.0, 400.0])  # det = -1
     out = render(renderer, "plane", T, normals=True)
-    np.testing.assert_allclose(out.normals[out.mask][:, 2], -1.0, atol=2e-3)
+    np.testing.assert_allclose(out.normals[out.mask][:, 2], -1.0, atol=1e-5)
 
 
 # -- batching and caches ------------------------------------------------------------------------

@@ -101,6 +101,8 @@ class SynthConfig:
         poles: (min, max) tripod-leg-like poles per recording (normal mode: beside the table).
         hard_poles: (min, max) steel poles standing on the drape near the site in hard mode.
         occluders: (min, max) free gloved hands above the site per recording.
+        glove_clearance_mm: horizontal distance a free hand's palm centre keeps from every
+            registered instrument, mm (hands occlude parts of instruments, not whole ones).
         site_radius_mm: (x, y) half size of the area where registered instruments are placed.
         rgb_noise, depth_noise: sensor models.
         hard_effects: hard-mode degradations (used only when `hard`).
@@ -133,6 +135,7 @@ class SynthConfig:
     poles: tuple[int, int] = (0, 2)
     hard_poles: tuple[int, int] = (1, 3)
     occluders: tuple[int, int] = (0, 2)
+    glove_clearance_mm: float = 60.0
     site_radius_mm: tuple[float, float] = (200.0, 150.0)
     rgb_noise: RgbNoise = field(default_factory=RgbNoise)
     depth_noise: DepthNoise = field(default_factory=DepthNoise)

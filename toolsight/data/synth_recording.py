@@ -296,6 +296,7 @@ class _Builder:
         self.keys: list[str] = []
         self.next_id = FIRST_OTHER_ID
         self.occupied: list[tuple[cKDTree, float]] = []  # (points, clearance radius) mm
+        self.instrument_xy: list[np.ndarray] = []  # (N, 2) world xy of registered instruments
         self.drape = sc.sample_drape_surface(rng, cfg.fold_mm)
 
     def new_id(self) -> int:
@@ -467,6 +468,7 @@ class _Builder:
                 lying = False
                 T = self.place_air(shape, half)
             track = Track(asset, Body(parts, T), lying)
+            self.instrument_xy.append(transform_points(T, shape.points)[:, :2])
             if not lying and rng.random() < cfg.hold_prob:
                 self.attach_glove(track, f"hglove{k}")
             tracks.append(track)
@@ -538,7 +540,13 @@ class _Builder:
                 yaw += float(rng.choice([-1.0, 1.0])) * np.pi / 2
             pitch = np.radians(rng.uniform(5.0, 30.0))
             R = sc.rotation_z(yaw) @ rotation_exp(np.array([0.0, pitch, 0.0]))
-            xy = rng.uniform(-half, half)
+            # the palm keeps `glove_clearance_mm` (xy) from every instrument: hands occlude
+            # parts of instruments, not whole ones
+            trees = [cKDTree(p) for p in self.instrument_xy]
+            for _ in range(30):
+                xy = rng.uniform(-half, half)
+                if all(t.query(xy)[0] >= cfg.glove_clearance_mm for t in trees):
+                    break
             z = float(self.drape.height(xy[None])[0]) + rng.uniform(45.0, 170.0)
             out.append(Body([(key, self.new_id(), False)], _T(R, xy[0], xy[1], z)))
         return out

@@ -2,12 +2,16 @@
 
 from toolsight.instruments._meshops import decimate_mesh, sample_texture, vertex_rgba
 from toolsight.instruments.bundled import (
+    ALL_NAMES,
     BUNDLED_GRIP_RGB,
     BUNDLED_NAMES,
+    HELD_OUT_NAMES,
+    SPLITS,
     STEEL_GRIP_RGB,
     STYLES,
     bundled_instrument,
     bundled_instruments,
+    split_names,
 )
 from toolsight.instruments.instrument import (
     PART_NAMES,
@@ -29,10 +33,13 @@ from toolsight.instruments.loading import (
 from toolsight.instruments.model_info import ContinuousSymmetry, ModelInfo, symmetry_transforms
 
 __all__ = [
+    "ALL_NAMES",
     "BUNDLED_GRIP_RGB",
     "BUNDLED_NAMES",
+    "HELD_OUT_NAMES",
     "PART_NAMES",
     "PLAUSIBLE_EXTENT_MM",
+    "SPLITS",
     "STEEL_GRIP_RGB",
     "STYLES",
     "SUPPORTED_EXTENSIONS",
@@ -52,6 +59,7 @@ __all__ = [
     "sample_surface",
     "sample_texture",
     "save_instrument_ply",
+    "split_names",
     "symmetry_transforms",
     "vertex_rgba",
 ]

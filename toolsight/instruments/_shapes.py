@@ -8,9 +8,17 @@ which keeps a surface of revolution rotationally symmetric in appearance too).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
+
+from toolsight.instruments.instrument import PART_NAMES
+from toolsight.instruments.model_info import ContinuousSymmetry
+
+#: Material indices into `PART_NAMES` (and atlas tiles).
+STEEL, SATIN, GRIP, DARK = (PART_NAMES.index(n) for n in ("steel", "satin", "grip", "dark"))
 
 
 @dataclass
@@ -32,6 +40,16 @@ class Part:
         faces = self.faces if np.linalg.det(R) > 0 else self.faces[:, ::-1]
         uv = None if self.uv is None else self.uv.copy()
         return Part(v, faces.copy(), self.uv_mm.copy(), self.material, uv)
+
+
+class Placer(Protocol):
+    """Something that places a part's mm UVs into the texture atlas (sets `Part.uv`)."""
+
+    def place(self, part: Part) -> Part: ...
+
+
+#: What an instrument builder returns: (placed parts, discrete symmetries (4, 4), continuous).
+Build = tuple[list[Part], list[np.ndarray], list[ContinuousSymmetry]]
 
 
 def bezier(ctrl: np.ndarray | list[list[float]], n: int) -> np.ndarray:
@@ -56,6 +74,29 @@ def polyline(points: np.ndarray | list[list[float]], n: int) -> np.ndarray:
 def arc_length(path: np.ndarray) -> np.ndarray:
     """(N,) cumulative arc length of an (N, 3) path, mm."""
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+
+
+def along_x(x0: float, x1: float, n: int, y: float = 0.0, z: float = 0.0) -> np.ndarray:
+    """(n, 3) evenly spaced points on the segment from (x0, y, z) to (x1, y, z), mm."""
+    return polyline([[x0, y, z], [x1, y, z]], n)
+
+
+def circle_xy(cx: float, cy: float, radius: float, n: int) -> np.ndarray:
+    """(n, 3) points on a circle in the xy-plane (z = 0), first point not repeated, mm."""
+    a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    return np.stack([cx + radius * np.cos(a), cy + radius * np.sin(a), np.zeros(n)], axis=1)
+
+
+def arc_xz(cx: float, cz: float, radius: float, a0: float, a1: float, n: int) -> np.ndarray:
+    """(n, 3) points on a circular arc in the xz-plane (y = 0) from angle a0 to a1 (degrees,
+    measured from +x towards +z) around (cx, cz), mm."""
+    a = np.radians(np.linspace(a0, a1, n))
+    return np.stack([cx + radius * np.cos(a), np.zeros(n), cz + radius * np.sin(a)], axis=1)
+
+
+def profile(s: np.ndarray, knots: Sequence[float], values: Sequence[float]) -> np.ndarray:
+    """(N,) piecewise-linear profile over normalised arc length s / s[-1] (s: (N,) mm)."""
+    return np.interp(s / s[-1], knots, values)
 
 
 def dome(s: np.ndarray, length: float, r_end: float, r_full: float, where: str) -> np.ndarray:
@@ -101,6 +142,7 @@ def sweep(
     power: float = 2.0,
     closed: bool = False,
     turned: bool = False,
+    camber: np.ndarray | float = 0.0,
 ) -> Part:
     """Sweep a superellipse cross-section along `path`.
 
@@ -111,6 +153,9 @@ def sweep(
     power: superellipse exponent (2 = ellipse, larger = boxier).
     closed: a loop (a ring); otherwise the ends get flat caps.
     turned: constant u (colour varies along the path only: for surfaces of revolution).
+    camber: scalar or (N,) mm: bows the cross-section, moving each point along the a-direction
+        by camber * (its b-coordinate / b) ** 2, so a thin section (small a) becomes a curved
+        shell (a spoon, a gouge); the end caps are then fanned from the ring centroid.
     """
     path = np.asarray(path, dtype=np.float64)
     n_ring = len(path)
@@ -141,6 +186,10 @@ def sweep(
     bb = bin_ if not closed else np.concatenate([bin_, bin_[:1]])
     R = len(ring_pts)
     off_a = rr[:, 0:1] * cxx[None, :]
+    bow = np.broadcast_to(np.asarray(camber, dtype=np.float64), (n_ring,))
+    if np.any(bow != 0.0):
+        bow = bow if not closed else np.concatenate([bow, bow[:1]])
+        off_a = off_a + bow[:, None] * cyy[None, :] ** 2
     off_b = rr[:, 1:2] * cyy[None, :]
     verts = (
         ring_pts[:, None, :] + off_a[..., None] * nn[:, None, :] + off_b[..., None] * bb[:, None, :]
@@ -168,7 +217,7 @@ def sweep(
     if not closed:
         for end, sign in ((0, -1.0), (R - 1, 1.0)):
             ring = verts[end, :S]
-            centre = ring_pts[end]
+            centre = ring_pts[end] if bow[end] == 0.0 else ring.mean(axis=0)
             if turned:
                 rad = np.linalg.norm(ring - centre, axis=1)
                 cap_uv = np.stack([np.zeros(S + 1), v_mm[end] + np.concatenate([[0.0], rad])], 1)

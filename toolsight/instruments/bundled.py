@@ -16,6 +16,10 @@ the texture image is shared with the cache: treat it as read-only.
 Declared symmetries are exact in geometry and texture: the screwdriver is a surface of
 revolution about x with turned (v-only) texture; forceps, needle holder and towel clamp are
 built as one half plus its 180-degree rotation about x (the other half shares its UVs).
+
+Splits: `BUNDLED_NAMES` (obj_ids 1..8) is the tuning set, the default everywhere;
+`HELD_OUT_NAMES` (obj_ids 9..12, built in `_held_out`) must never be used while tuning
+detection or pose methods, only for reporting. `ALL_NAMES` is both, in obj_id order.
 """
 
 from __future__ import annotations
@@ -28,15 +32,31 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from toolsight.instruments._held_out import HELD_OUT_BUILDERS
 from toolsight.instruments._meshops import copy_mesh
-from toolsight.instruments._shapes import Part, arc_length, bezier, dome, polyline, sweep
-from toolsight.instruments.instrument import PART_NAMES, Instrument
+from toolsight.instruments._shapes import (
+    DARK,
+    GRIP,
+    SATIN,
+    STEEL,
+    Build,
+    Part,
+    Placer,
+    along_x,
+    arc_length,
+    arc_xz,
+    bezier,
+    circle_xy,
+    dome,
+    polyline,
+    profile,
+    sweep,
+)
+from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.loading import instrument_from_mesh
 from toolsight.instruments.model_info import ContinuousSymmetry
 
-STEEL, SATIN, GRIP, DARK = (PART_NAMES.index(n) for n in ("steel", "satin", "grip", "dark"))
-
-#: Bundled instrument names; obj_id = position + 1.
+#: The tuning set (the default): bundled instrument names; obj_id = position + 1.
 BUNDLED_NAMES: tuple[str, ...] = (
     "drill",
     "screwdriver",
@@ -48,6 +68,15 @@ BUNDLED_NAMES: tuple[str, ...] = (
     "towel_clamp",
 )
 
+#: The held-out set, never used while tuning methods; obj_id = 9 + position.
+HELD_OUT_NAMES: tuple[str, ...] = ("curette", "osteotome", "bone_rongeur", "suction_tube")
+
+#: Every bundled instrument in obj_id order (obj_id = position + 1).
+ALL_NAMES: tuple[str, ...] = BUNDLED_NAMES + HELD_OUT_NAMES
+
+#: Names accepted by `bundled_instruments(split=...)`.
+SPLITS: tuple[str, ...] = ("tuning", "held_out", "all")
+
 #: Grip colour per instrument in style="normal" (RGB uint8).
 BUNDLED_GRIP_RGB: dict[str, tuple[int, int, int]] = {
     "drill": (232, 118, 28),
@@ -58,6 +87,10 @@ BUNDLED_GRIP_RGB: dict[str, tuple[int, int, int]] = {
     "retractor": (188, 38, 44),
     "awl": (22, 148, 160),
     "towel_clamp": (204, 62, 142),
+    "curette": (150, 196, 46),
+    "osteotome": (84, 70, 200),
+    "bone_rongeur": (70, 170, 230),
+    "suction_tube": (150, 96, 56),
 }
 
 #: Grip colour in style="steel" when no grip_rgb is given.
@@ -159,95 +192,78 @@ def _texture(grip_rgb: tuple[int, int, int]) -> Image.Image:
     return Image.fromarray(out, mode="RGB")
 
 
-def _along_x(x0: float, x1: float, n: int, y: float = 0.0, z: float = 0.0) -> np.ndarray:
-    return polyline([[x0, y, z], [x1, y, z]], n)
-
-
-def _circle_xy(cx: float, cy: float, radius: float, n: int) -> np.ndarray:
-    a = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
-    return np.stack([cx + radius * np.cos(a), cy + radius * np.sin(a), np.zeros(n)], axis=1)
-
-
-def _profile(s: np.ndarray, knots: Sequence[float], values: Sequence[float]) -> np.ndarray:
-    """Piecewise-linear profile over normalised arc length s / s[-1]."""
-    return np.interp(s / s[-1], knots, values)
-
-
-_Build = tuple[list[Part], list[np.ndarray], list[ContinuousSymmetry]]
-
-
-def _drill(at: _Atlas) -> _Build:
-    body_p = _along_x(0.0, 145.0, 30)
+def _drill(at: Placer) -> Build:
+    body_p = along_x(0.0, 145.0, 30)
     s = arc_length(body_p)
-    a = np.minimum(dome(s, 18.0, 8.0, 26.0, "start"), _profile(s, [0, 0.83, 1], [26, 26, 19]))
-    b = np.minimum(dome(s, 18.0, 9.0, 30.0, "start"), _profile(s, [0, 0.79, 1], [30, 30, 20]))
+    a = np.minimum(dome(s, 18.0, 8.0, 26.0, "start"), profile(s, [0, 0.83, 1], [26, 26, 19]))
+    b = np.minimum(dome(s, 18.0, 9.0, 30.0, "start"), profile(s, [0, 0.79, 1], [30, 30, 20]))
     body = sweep(body_p, np.stack([a, b], 1), material=SATIN, segments=32, power=2.6)
     grip_p = polyline([[52.0, 0.0, -15.0], [32.0, 0.0, -112.0]], 16)
     sg = arc_length(grip_p)
     grip = sweep(
         grip_p,
-        np.stack([_profile(sg, [0, 1], [21, 18.5]), np.full(len(sg), 16.0)], 1),
+        np.stack([profile(sg, [0, 1], [21, 18.5]), np.full(len(sg), 16.0)], 1),
         material=GRIP,
         segments=28,
         up=(0.0, 1.0, 0.0),
         power=2.4,
     )
     battery = sweep(
-        _along_x(8.0, 88.0, 8, z=-122.0), (31.0, 13.0), material=DARK, segments=28, power=5.0
+        along_x(8.0, 88.0, 8, z=-122.0), (31.0, 13.0), material=DARK, segments=28, power=5.0
     )
     trig_p = bezier(
         [[67.0, 0.0, -25.0], [77.0, 0.0, -38.0], [71.0, 0.0, -52.0], [61.0, 0.0, -58.0]], 10
     )
     trigger = sweep(trig_p, (3.5, 5.0), material=DARK, segments=12, up=(0.0, 1.0, 0.0), power=2.5)
-    chuck_p = _along_x(142.0, 182.0, 10)
+    chuck_p = along_x(142.0, 182.0, 10)
     sc = arc_length(chuck_p)
     chuck = sweep(
         chuck_p,
-        _profile(sc, [0, 0.3, 0.35, 0.8, 1.0], [14.5, 14.5, 12.0, 11.0, 9.0]),
+        profile(sc, [0, 0.3, 0.35, 0.8, 1.0], [14.5, 14.5, 12.0, 11.0, 9.0]),
         material=STEEL,
         segments=28,
     )
-    bit_p = _along_x(179.0, 260.0, 12)
+    bit_p = along_x(179.0, 260.0, 12)
     sb = arc_length(bit_p)
     bit = sweep(
-        bit_p, _profile(sb, [0, 0.925, 1.0], [1.75, 1.75, 0.15]), material=STEEL, segments=12
+        bit_p, profile(sb, [0, 0.925, 1.0], [1.75, 1.75, 0.15]), material=STEEL, segments=12
     )
     parts = [at.place(p) for p in (body, grip, battery, trigger, chuck, bit)]
     return parts, [], []
 
 
-def _screwdriver(at: _Atlas) -> _Build:
-    hp = _along_x(0.0, 100.0, 50)
+def _screwdriver(at: Placer) -> Build:
+    hp = along_x(0.0, 100.0, 50)
     s = arc_length(hp)
     r = dome(s, 8.0, 4.0, 14.0, "start")
     groove = np.where((s > 18) & (s < 82), np.cos((s - 18) / 64 * 8 * np.pi) * 0.5 + 0.5, 1.0)
     r = r - 1.1 * (1.0 - groove)
-    r = np.minimum(r, _profile(s, [0, 0.85, 1.0], [14, 14, 9]))
+    r = np.minimum(r, profile(s, [0, 0.85, 1.0], [14, 14, 9]))
     handle = sweep(hp, r, material=GRIP, segments=32, turned=True)
-    fp = _along_x(97.0, 110.0, 6)
+    fp = along_x(97.0, 110.0, 6)
     ferrule = sweep(
-        fp, _profile(arc_length(fp), [0, 1], [9.0, 5.5]), material=SATIN, segments=32, turned=True
+        fp, profile(arc_length(fp), [0, 1], [9.0, 5.5]), material=SATIN, segments=32, turned=True
     )
-    shaft = sweep(_along_x(108.0, 188.0, 8), 3.0, material=STEEL, segments=24, turned=True)
-    tp = _along_x(188.0, 200.0, 5)
+    shaft = sweep(along_x(108.0, 188.0, 8), 3.0, material=STEEL, segments=24, turned=True)
+    tp = along_x(188.0, 200.0, 5)
     tip = sweep(
-        tp, _profile(arc_length(tp), [0, 1], [3.0, 0.6]), material=STEEL, segments=24, turned=True
+        tp, profile(arc_length(tp), [0, 1], [3.0, 0.6]), material=STEEL, segments=24, turned=True
     )
     parts = [at.place(p) for p in (handle, ferrule, shaft, tip)]
     return parts, [], [ContinuousSymmetry((1.0, 0.0, 0.0), (0.0, 0.0, 0.0))]
 
 
-def _scalpel(at: _Atlas) -> _Build:
-    hp = _along_x(0.0, 108.0, 26)
+def _scalpel(at: Placer) -> Build:
+    hp = along_x(0.0, 108.0, 26)
     s = arc_length(hp)
     a = np.minimum(
         dome(s, 4.0, 2.0, 6.0, "start"),
         np.interp(s, [0, 15, 70, 90, 108], [5.4, 5.4, 5.0, 4.0, 4.2]),
     )
     handle = sweep(
-        hp, np.stack([a, _profile(s, [0, 1], [2.0, 1.8])], 1), material=GRIP, segments=20, power=3.0
+        hp, np.stack([a, profile(s, [0, 1], [2.0, 1.8])], 1), material=GRIP, segments=20, power=3.0
     )
-    neck = sweep(_along_x(104.0, 122.0, 4), (3.3, 1.0), material=STEEL, segments=16, power=4.0)
+    neck = sweep(along_x(104.0, 122.0, 4), (3.3, 1.0), material=STEEL, segments=16, power=4.0)
     t = np.linspace(0.0, 1.0, 20)
     top = 2.6 - 0.8 * t**4
     width = 8.0 * (1.0 - t**2.5) ** 0.55 + 0.25
@@ -259,10 +275,10 @@ def _scalpel(at: _Atlas) -> _Build:
     return parts, [], []
 
 
-def _forceps(at: _Atlas) -> _Build:
+def _forceps(at: Placer) -> Build:
     tp = bezier([[0.0, 0.0, 1.6], [50.0, 0.0, 3.4], [110.0, 0.0, 5.6], [150.0, 0.0, 4.2]], 30)
     s = arc_length(tp)
-    half_w = _profile(s, [0, 0.3, 0.6, 1.0], [4.3, 4.8, 3.0, 0.9])
+    half_w = profile(s, [0, 0.3, 0.6, 1.0], [4.3, 4.8, 3.0, 0.9])
     tine = sweep(
         tp,
         np.stack([np.full(len(s), 1.2), half_w], 1),
@@ -281,7 +297,7 @@ def _forceps(at: _Atlas) -> _Build:
         power=3.0,
     )
     block = sweep(
-        _along_x(-1.0, 13.0, 4), (4.4, 3.0), material=STEEL, segments=20, power=4.0, turned=True
+        along_x(-1.0, 13.0, 4), (4.4, 3.0), material=STEEL, segments=20, power=4.0, turned=True
     )
     half = [at.place(p) for p in (tine, sleeve)]
     parts = half + [p.transformed(_R_X_PI) for p in half] + [at.place(block)]
@@ -289,7 +305,7 @@ def _forceps(at: _Atlas) -> _Build:
 
 
 def _ring_clamp(
-    at: _Atlas,
+    at: Placer,
     *,
     ring_c: tuple[float, float],
     ring_r: float,
@@ -302,11 +318,11 @@ def _ring_clamp(
     lock_ab: tuple[float, float],
     jaw_half: Part | None,
     jaw_shared: Part | None,
-) -> _Build:
+) -> Build:
     """A ring-handled clamp: one half (ring, shank, ratchet tab, optional jaw) plus its rotation
     by 180 degrees about x, and a shared box lock (and optional shared straight jaws)."""
     ring = sweep(
-        _circle_xy(ring_c[0], ring_c[1], ring_r, 32),
+        circle_xy(ring_c[0], ring_c[1], ring_r, 32),
         ring_ab,
         material=GRIP,
         segments=10,
@@ -316,7 +332,7 @@ def _ring_clamp(
     s = arc_length(sp)
     shank = sweep(
         sp,
-        np.stack([_profile(s, [0, 1], shank_a), _profile(s, [0, 1], shank_b)], 1),
+        np.stack([profile(s, [0, 1], shank_a), profile(s, [0, 1], shank_b)], 1),
         material=STEEL,
         segments=12,
         power=3.0,
@@ -325,7 +341,7 @@ def _ring_clamp(
         polyline([tab[0], tab[1]], 4), (1.4, 0.9), material=SATIN, segments=10, power=3.0
     )
     lock = sweep(
-        _along_x(lock_x[0], lock_x[1], 5),
+        along_x(lock_x[0], lock_x[1], 5),
         lock_ab,
         material=SATIN,
         segments=20,
@@ -339,12 +355,12 @@ def _ring_clamp(
     return parts, [_R_X_PI.copy()], []
 
 
-def _needle_holder(at: _Atlas) -> _Build:
-    jp = _along_x(122.0, 160.0, 10)
+def _needle_holder(at: Placer) -> Build:
+    jp = along_x(122.0, 160.0, 10)
     sj = arc_length(jp)
     jaws = sweep(
         jp,
-        np.stack([_profile(sj, [0, 1], [3.0, 1.4]), _profile(sj, [0, 1], [2.5, 1.3])], 1),
+        np.stack([profile(sj, [0, 1], [3.0, 1.4]), profile(sj, [0, 1], [2.5, 1.3])], 1),
         material=STEEL,
         segments=16,
         power=3.0,
@@ -366,12 +382,12 @@ def _needle_holder(at: _Atlas) -> _Build:
     )
 
 
-def _towel_clamp(at: _Atlas) -> _Build:
+def _towel_clamp(at: Placer) -> Build:
     jp = bezier([[86.0, 1.2, 0.0], [99.0, 16.0, 0.0], [121.0, 14.0, 0.0], [128.5, 0.6, 0.0]], 26)
     sj = arc_length(jp)
     jaw = sweep(
         jp,
-        np.stack([_profile(sj, [0, 1], [2.0, 0.25]), _profile(sj, [0, 1], [1.7, 0.3])], 1),
+        np.stack([profile(sj, [0, 1], [2.0, 0.25]), profile(sj, [0, 1], [1.7, 0.3])], 1),
         material=STEEL,
         segments=12,
         power=2.5,
@@ -392,17 +408,12 @@ def _towel_clamp(at: _Atlas) -> _Build:
     )
 
 
-def _arc_xz(cx: float, cz: float, radius: float, a0: float, a1: float, n: int) -> np.ndarray:
-    a = np.radians(np.linspace(a0, a1, n))
-    return np.stack([cx + radius * np.cos(a), np.zeros(n), cz + radius * np.sin(a)], axis=1)
-
-
-def _retractor(at: _Atlas) -> _Build:
+def _retractor(at: Placer) -> Build:
     pieces = [
         polyline([[3.0, 0.0, -24.0], [3.0, 0.0, -6.0]], 6),
-        _arc_xz(9.0, -6.0, 6.0, 180.0, 90.0, 7)[1:],
+        arc_xz(9.0, -6.0, 6.0, 180.0, 90.0, 7)[1:],
         polyline([[9.0, 0.0, 0.0], [191.0, 0.0, 0.0]], 19)[1:],
-        _arc_xz(191.0, -6.0, 6.0, 90.0, 0.0, 7)[1:],
+        arc_xz(191.0, -6.0, 6.0, 90.0, 0.0, 7)[1:],
         polyline([[197.0, 0.0, -6.0], [197.0, 0.0, -30.0]], 8)[1:],
     ]
     bp = np.concatenate(pieces)
@@ -417,7 +428,7 @@ def _retractor(at: _Atlas) -> _Build:
         up=(0.0, 1.0, 0.0),
         power=6.0,
     )
-    sp = _along_x(55.0, 145.0, 12)
+    sp = along_x(55.0, 145.0, 12)
     ss = arc_length(sp)
     sleeve = sweep(
         sp,
@@ -436,8 +447,8 @@ def _retractor(at: _Atlas) -> _Build:
     return parts, [], []
 
 
-def _awl(at: _Atlas) -> _Build:
-    hp = _along_x(0.0, 78.0, 40)
+def _awl(at: Placer) -> Build:
+    hp = along_x(0.0, 78.0, 40)
     s = arc_length(hp)
     r = dome(s, 4.0, 1.5, 4.5, "start")
     r = r - np.where(
@@ -445,8 +456,8 @@ def _awl(at: _Atlas) -> _Build:
     )
     r = np.minimum(r, np.interp(s, [0, 70, 78], [4.5, 4.5, 3.2]))
     handle = sweep(hp, r, material=GRIP, segments=20)
-    fp = _along_x(76.0, 86.0, 5)
-    ferrule = sweep(fp, _profile(arc_length(fp), [0, 1], [3.2, 2.0]), material=SATIN, segments=16)
+    fp = along_x(76.0, 86.0, 5)
+    ferrule = sweep(fp, profile(arc_length(fp), [0, 1], [3.2, 2.0]), material=SATIN, segments=16)
     sp = np.concatenate(
         [
             polyline([[84.0, 0.0, 0.0], [140.0, 0.0, 0.0]], 12),
@@ -467,7 +478,7 @@ def _awl(at: _Atlas) -> _Build:
     return parts, [], []
 
 
-_BUILDERS: dict[str, Callable[[_Atlas], _Build]] = {
+_BUILDERS: dict[str, Callable[[Placer], Build]] = {
     "drill": _drill,
     "screwdriver": _screwdriver,
     "scalpel": _scalpel,
@@ -476,6 +487,7 @@ _BUILDERS: dict[str, Callable[[_Atlas], _Build]] = {
     "retractor": _retractor,
     "awl": _awl,
     "towel_clamp": _towel_clamp,
+    **HELD_OUT_BUILDERS,
 }
 
 
@@ -490,7 +502,7 @@ def _check_rgb(rgb: Sequence[int], what: str) -> tuple[int, int, int]:
 def _build(
     name: str, style: str, grip_rgb: tuple[int, int, int] | None, decimate_faces: int | None
 ) -> Instrument:
-    index = BUNDLED_NAMES.index(name)
+    index = ALL_NAMES.index(name)
     parts, disc, cont = _BUILDERS[name](_Atlas(np.random.default_rng(2000 + index)))
     if grip_rgb is None:
         grip_rgb = BUNDLED_GRIP_RGB[name] if style == "normal" else STEEL_GRIP_RGB
@@ -531,12 +543,12 @@ def bundled_instrument(
 ) -> Instrument:
     """One bundled instrument (a fresh copy; built once per argument set and cached).
 
-    name: one of `BUNDLED_NAMES`; style: "normal" (per-instrument grip hue) or "steel"
-    (neutral grips); grip_rgb: override grip colour (RGB 0..255) in either style;
-    obj_id: defaults to the position in `BUNDLED_NAMES` + 1.
+    name: one of `ALL_NAMES` (tuning `BUNDLED_NAMES` or `HELD_OUT_NAMES`); style: "normal"
+    (per-instrument grip hue) or "steel" (neutral grips); grip_rgb: override grip colour
+    (RGB 0..255) in either style; obj_id: defaults to the position in `ALL_NAMES` + 1.
     """
-    if name not in BUNDLED_NAMES:
-        raise ValueError(f"name must be one of {', '.join(BUNDLED_NAMES)}; got {name!r}")
+    if name not in ALL_NAMES:
+        raise ValueError(f"name must be one of {', '.join(ALL_NAMES)}; got {name!r}")
     if style not in STYLES:
         raise ValueError(f"style must be one of {STYLES}, got {style!r}")
     rgb = None if grip_rgb is None else _check_rgb(grip_rgb, "grip_rgb")
@@ -554,21 +566,38 @@ def bundled_instrument(
     return out
 
 
+def split_names(split: str) -> tuple[str, ...]:
+    """Instrument names of a split in obj_id order: "tuning" -> `BUNDLED_NAMES`, "held_out" ->
+    `HELD_OUT_NAMES`, "all" -> `ALL_NAMES`."""
+    if split == "tuning":
+        return BUNDLED_NAMES
+    if split == "held_out":
+        return HELD_OUT_NAMES
+    if split == "all":
+        return ALL_NAMES
+    raise ValueError(f"split must be one of {', '.join(SPLITS)}; got {split!r}")
+
+
 def bundled_instruments(
     style: str = "normal",
     *,
+    split: str = "tuning",
     grip_rgb: Mapping[str, Sequence[int]] | None = None,
     decimate_faces: int | None = 5000,
 ) -> list[Instrument]:
-    """All bundled instruments in `BUNDLED_NAMES` order (obj_ids 1..N).
+    """The bundled instruments of one split in obj_id order.
 
-    grip_rgb: optional colour per instrument name (e.g. drawn from one shared palette).
+    split: "tuning" (default: `BUNDLED_NAMES`, obj_ids 1..8), "held_out" (`HELD_OUT_NAMES`,
+    obj_ids 9..12, for reporting only) or "all" (`ALL_NAMES`, 1..12).
+    grip_rgb: optional colour per instrument name (e.g. drawn from one shared palette); names
+    of `ALL_NAMES` outside the split are ignored, other names raise ValueError.
     """
+    names = split_names(split)
     grip_rgb = grip_rgb or {}
-    unknown = sorted(set(grip_rgb) - set(BUNDLED_NAMES))
+    unknown = sorted(set(grip_rgb) - set(ALL_NAMES))
     if unknown:
         raise ValueError(f"grip_rgb has unknown instrument names {unknown}")
     return [
         bundled_instrument(n, style=style, grip_rgb=grip_rgb.get(n), decimate_faces=decimate_faces)
-        for n in BUNDLED_NAMES
+        for n in names
     ]

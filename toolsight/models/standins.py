@@ -88,11 +88,6 @@ class _Graph:
         self.nodes.append(self.onnx.helper.make_node(op_type, list(inputs), [o], **attrs))
         return o
 
-    def ops(self, op_type: str, inputs: Sequence[str], n_out: int, **attrs: Any) -> list[str]:
-        outs = [self.name(op_type.lower()) for _ in range(n_out)]
-        self.nodes.append(self.onnx.helper.make_node(op_type, list(inputs), outs, **attrs))
-        return outs
-
     def slice(self, x: str, start: int, end: int, axis: int) -> str:
         return self.op(
             "Slice",

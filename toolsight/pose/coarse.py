@@ -46,7 +46,12 @@ class CoarsePoseConfig:
             runner-up test (`Instrument.symmetries(max_step)`).
         backend: backend name (`toolsight.pose.backends.available_coarse_backends()`).
         iterations: refine-in-every-view / fuse rounds.
-        top_k: hypotheses kept after the pre-score for refinement (0 = all).
+        top_k: best pre-scored hypotheses that seed the local search (0 = all).
+        refine_k: most hypotheses refined per view after the search (0 = all), taken best
+            first among poses that differ by `merge_deg` (modulo symmetry) or
+            `merge_frac` * diameter.
+        search_steps_deg, search_steps_mm: rounds of the pattern search on the pre-score
+            (`local_search`): rotation and translation steps per round.
         score_k: distinct refined hypotheses passed to the final multi-view score (0 = all).
         use_depth: use depth where views have it (False: RGB / masks only).
         recenter: move each hypothesis so that the model's centroid sits at the point
@@ -69,6 +74,9 @@ class CoarsePoseConfig:
     backend: str = "classical"
     iterations: int = 3
     top_k: int = 12
+    refine_k: int = 8
+    merge_deg: float = 5.0
+    merge_frac: float = 0.05
     score_k: int = 4
     use_depth: bool = True
     recenter: bool = True
@@ -84,8 +92,11 @@ class CoarsePoseConfig:
             raise ValueError(f"n_inplane must be >= 1, got {self.n_inplane}")
         if self.iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {self.iterations}")
-        if self.top_k < 0 or self.score_k < 0:
-            raise ValueError(f"top_k and score_k must be >= 0, got {self.top_k}, {self.score_k}")
+        if self.top_k < 0 or self.score_k < 0 or self.refine_k < 0:
+            raise ValueError(
+                f"top_k, refine_k and score_k must be >= 0, got {self.top_k}, {self.refine_k}, "
+                f"{self.score_k}"
+            )
         if self.fusion not in _FUSIONS:
             raise ValueError(f"fusion must be one of {_FUSIONS}, got {self.fusion!r}")
         if self.dedup_deg < 0 or self.runner_up_deg < 0:
@@ -405,9 +416,16 @@ class CoarsePoseEstimator:
                 p = session.prescore(to_cams(Tw))
                 return np.zeros(len(Tw)) if p is None else p.mean(axis=1)
 
-            T_cur, _ = local_search(
+            T_cur, s_cur = local_search(
                 cheap, T_cur, centroid, cfg.search_steps_deg, cfg.search_steps_mm
             )
+            # seeds that climbed to the same pose are refined once
+            order = np.argsort(-s_cur, kind="stable")
+            keep = _distinct_poses(
+                T_cur[order], syms, cfg.merge_deg, cfg.merge_frac * instrument.diameter,
+                cfg.refine_k,
+            )
+            T_cur = T_cur[order][keep]
         t2 = time.perf_counter()
         timings["prescore"] = t2 - t1
 
@@ -434,7 +452,9 @@ class CoarsePoseEstimator:
             order = np.argsort(-(cheap.mean(axis=1) if cheap is not None else 0.0), kind="stable")
         else:
             order = np.arange(len(T_cur))
-        cand = self._distinct(T_cur[order], syms, instrument.diameter, cfg.score_k)
+        cand = _distinct_poses(
+            T_cur[order], syms, cfg.runner_up_deg, 0.1 * instrument.diameter, cfg.score_k
+        )
         T_cand = T_cur[order][cand]
         scores_nv = session.score(to_cams(T_cand))
         scores = scores_nv.mean(axis=1)
@@ -462,25 +482,35 @@ class CoarsePoseEstimator:
     def _different_from(
         self, T: np.ndarray, others: np.ndarray, syms: np.ndarray, diameter: float
     ) -> np.ndarray:
-        if len(others) == 0:
-            return np.zeros(0, dtype=bool)
-        ang = symmetric_angle_matrix_deg(T[None, :3, :3], others[:, :3, :3], syms)[0]
-        dt = np.linalg.norm(others[:, :3, 3] - T[:3, 3], axis=1)
-        return (ang >= self.config.runner_up_deg) | (dt > 0.1 * diameter)
+        return _different(
+            T, others, syms, self.config.runner_up_deg, 0.1 * diameter
+        )
 
-    def _distinct(
-        self, T_sorted: np.ndarray, syms: np.ndarray, diameter: float, k: int
-    ) -> np.ndarray:
-        """Indices of up to k mutually different poses (greedy, in order); at least 2 when
-        possible (a near-duplicate is taken last so that a margin can be computed)."""
-        limit = len(T_sorted) if k <= 0 else k
-        kept: list[int] = []
-        for i in range(len(T_sorted)):
-            if len(kept) >= limit:
-                break
-            if not kept or self._different_from(T_sorted[i], T_sorted[kept], syms, diameter).all():
-                kept.append(i)
-        return np.asarray(kept, dtype=np.int64)
+
+def _different(
+    T: np.ndarray, others: np.ndarray, syms: np.ndarray, min_deg: float, min_mm: float
+) -> np.ndarray:
+    """(M,) bool: which of `others` (M, 4, 4) differ from T (4, 4) by at least `min_deg`
+    modulo symmetry or by more than `min_mm` in translation."""
+    if len(others) == 0:
+        return np.zeros(0, dtype=bool)
+    ang = symmetric_angle_matrix_deg(T[None, :3, :3], others[:, :3, :3], syms)[0]
+    dt = np.linalg.norm(others[:, :3, 3] - T[:3, 3], axis=1)
+    return (ang >= min_deg) | (dt > min_mm)
+
+
+def _distinct_poses(
+    T_sorted: np.ndarray, syms: np.ndarray, min_deg: float, min_mm: float, k: int
+) -> np.ndarray:
+    """Indices of up to k (0 = all) mutually different poses, greedily in the given order."""
+    limit = len(T_sorted) if k <= 0 else k
+    kept: list[int] = []
+    for i in range(len(T_sorted)):
+        if len(kept) >= limit:
+            break
+        if not kept or _different(T_sorted[i], T_sorted[kept], syms, min_deg, min_mm).all():
+            kept.append(i)
+    return np.asarray(kept, dtype=np.int64)
 
 
 def estimate_coarse_pose(

@@ -16,7 +16,9 @@ class ContourRefineConfig:
         iterations: LM iterations in total (accepted and rejected steps).
         rematch_every: re-render and re-match period, iterations.
         inner_rematch: also re-match (re-project the current model points, no render) after
-            every accepted step in between.
+            every accepted step in between ...
+        rematch_window: ... searching this many model points either side of the current
+            match along the contour.
         occlusion_filter: apply the normal-based occlusion filter.
         occlusion_min_cos: observed-vs-model outward normal agreement needed for a match.
         limb_min_cos: model side: projected surface normal vs rendered silhouette normal.
@@ -36,6 +38,8 @@ class ContourRefineConfig:
         convergence_tol_mm: converged when a round moves every bounding-box corner less than
             this (mm), or the centre less than this while turning less than ...
         convergence_tol_deg: ... this (degrees).
+        step_tol_frac: an LM step smaller than this fraction of the tolerances ends the
+            round early (re-render).
         stall_rounds: stop after this many rounds without a better score.
         crop_margin_px: margin around the projected model bounding box in the render crop.
         crop_align_px: crop sizes are rounded up to a multiple of this (buffer reuse).
@@ -50,6 +54,7 @@ class ContourRefineConfig:
     iterations: int = 200
     rematch_every: int = 10
     inner_rematch: bool = True
+    rematch_window: int = 6
     occlusion_filter: bool = True
     occlusion_min_cos: float = 0.5
     limb_min_cos: float = 0.0
@@ -96,6 +101,7 @@ class ContourRefineConfig:
             "max_depth_points",
             "stall_rounds",
             "crop_align_px",
+            "rematch_window",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
@@ -117,5 +123,3 @@ class ContourRefineConfig:
         ):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-
-

@@ -111,9 +111,7 @@ def mask_contour_samples(
     return samples
 
 
-def projected_normal_direction(
-    X_cam: np.ndarray, N_cam: np.ndarray, K: np.ndarray
-) -> np.ndarray:
+def projected_normal_direction(X_cam: np.ndarray, N_cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Image direction of 3D surface normals: d/de pi(X + e N) at e = 0, unnormalised.
 
     Args:

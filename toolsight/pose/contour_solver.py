@@ -46,19 +46,25 @@ class Rig:
         self.view = np.repeat(np.arange(len(observed)), counts)
         self.start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
-    def project(self, T: np.ndarray, X_obj: np.ndarray, view: np.ndarray) -> np.ndarray:
-        """Object points (N, 3) mm seen in views `view` (N,) at pose T -> (N, 2) ideal pixels
-        (nan where behind the camera)."""
+    def project(self, T: np.ndarray, X_obj: np.ndarray, start: np.ndarray) -> np.ndarray:
+        """Object points (N, 3) mm, grouped by view (view v is rows start[v]:start[v+1]), at
+        pose T -> (N, 2) ideal pixels (nan where behind the camera)."""
+        out = np.full((X_obj.shape[0], 2), np.nan)
         X_w = X_obj @ T[:3, :3].T + T[:3, 3]
-        X_c = np.einsum("pij,pj->pi", self.R_cw[view], X_w) + self.t_cw[view]
-        z = X_c[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xn = np.where(z > 1e-3, X_c[:, 0] / z, np.nan)
-            yn = np.where(z > 1e-3, X_c[:, 1] / z, np.nan)
-        K = self.K[view]
-        return np.stack(
-            [K[:, 0, 0] * xn + K[:, 0, 1] * yn + K[:, 0, 2], K[:, 1, 1] * yn + K[:, 1, 2]], 1
-        )
+        for v in range(self.n_views):
+            a, b = start[v], start[v + 1]
+            if b == a:
+                continue
+            X_c = X_w[a:b] @ self.R_cw[v].T + self.t_cw[v]
+            z = X_c[:, 2]
+            front = z > 1e-3
+            xn = X_c[front, 0] / z[front]
+            yn = X_c[front, 1] / z[front]
+            K = self.K[v]
+            blk = out[a:b]
+            blk[front, 0] = K[0, 0] * xn + K[0, 1] * yn + K[0, 2]
+            blk[front, 1] = K[1, 1] * yn + K[1, 2]
+        return out
 
 
 class Round:
@@ -82,7 +88,9 @@ class Round:
         e3 = np.zeros((0, 3))
         Xs = [mv.X_obj if mv is not None else e3 for mv in models]
         self.X = np.vstack(Xs)
-        self.normal = np.vstack([mv.normal2d if mv is not None else np.zeros((0, 2)) for mv in models])
+        self.normal = np.vstack(
+            [mv.normal2d if mv is not None else np.zeros((0, 2)) for mv in models]
+        )
         counts = [x.shape[0] for x in Xs]
         self.view = np.repeat(np.arange(len(models)), counts)
         self.start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
@@ -109,7 +117,7 @@ class Round:
         (Q,) that had model points within the gate but failed the occlusion (normal) test.
         """
         cfg, rig = self.cfg, self.rig
-        uv_m = rig.project(T, self.X, self.view)
+        uv_m = rig.project(T, self.X, self.start)
         g = self.gates(gates)
         obs, mod, drop = [], [], []
         for v in range(rig.n_views):
@@ -154,8 +162,8 @@ class Round:
         v = self.view[model_idx]
         cand = model_idx[:, None] + np.arange(-window, window + 1)[None, :]
         cand = np.clip(cand, self.start[v][:, None], self.start[v + 1][:, None] - 1)
-        uv_c = self.rig.project(T, self.X[cand.ravel()], np.repeat(v, cand.shape[1]))
-        d2 = np.sum((uv_c.reshape(cand.shape + (2,)) - self.rig.uv[obs_idx][:, None]) ** 2, -1)
+        uv_m = self.rig.project(T, self.X, self.start)
+        d2 = np.sum((uv_m[cand] - self.rig.uv[obs_idx][:, None]) ** 2, axis=-1)
         d2 = np.where(np.isfinite(d2), d2, np.inf)
         j = np.argmin(d2, axis=1)
         rows = np.arange(obs_idx.size)

@@ -177,7 +177,10 @@ def render_all(
     if callable(render_many):
         outs = list(render_many(items, cams, rgb=False, normals=True))
     else:
-        outs = [renderer.render(it, c, rgb=False, normals=True) for it, c in zip(items, cams, strict=True)]
+        outs = [
+            renderer.render(it, c, rgb=False, normals=True)
+            for it, c in zip(items, cams, strict=True)
+        ]
     for i, o in zip(valid, outs, strict=True):
         out[i] = (o, wins[i][0], wins[i][1])  # type: ignore[index]
     return out
@@ -282,5 +285,3 @@ def mask_iou(ov: ObservedView, mv: ModelView) -> float:
     inter = int(ov.mask[pix[ok, 1], pix[ok, 0]].sum())
     union = int(ys.size) + ov.mask_area - inter
     return inter / union if union > 0 else 0.0
-
-

@@ -341,12 +341,13 @@ class _Targets:
     `_Variant` that draws into them."""
 
     # attachment name -> (components, dtype): colour RGBA8, camera z R32F, instance id R32F
-    # (exact below 2**24), normals RGBA16F (llvmpipe clears RGBA32F four times slower)
+    # (exact below 2**24), normals RGBA32F (RGB32F need not be colour-renderable; RGBA16F
+    # would need numpy's slow float16 conversion)
     FORMATS: dict[str, tuple[int, str]] = {
         "color": (4, "f1"),
         "z": (1, "f4"),
         "instance": (1, "f4"),
-        "normal": (4, "f2"),
+        "normal": (4, "f4"),
     }
 
     def __init__(self, ctx: Any, width: int, height: int) -> None:
@@ -392,6 +393,18 @@ class _Targets:
             dtype=dtype,
             alignment=1,
         )
+        return view
+
+    def read_rgb(self, fbo: Any, variant: _Variant, name: str, rows: int) -> np.ndarray:
+        """Like `read` for an RGBA attachment, without alpha: (rows, W, 3), also staged."""
+        rgba = self.read(fbo, variant, name, rows)
+        key = name + "_rgb"
+        stage = self._staging.get(key)
+        if stage is None:
+            stage = np.empty(self._staging[name].shape[:2] + (3,), dtype=rgba.dtype)
+            self._staging[key] = stage
+        view = stage[:rows]
+        cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB, dst=view)
         return view
 
     def release(self) -> None:
@@ -818,12 +831,12 @@ class ModernGLRenderer:
             instance = mask * single[:, None, None]
         rgb_img = None
         if rgb:
-            rgba = tgt.read(fbo, variant, "color", height)
-            rgb_img = flip_gl_image(cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB)).reshape(n, h, w, 3)
+            rgb_img = flip_gl_image(tgt.read_rgb(fbo, variant, "color", height))
+            rgb_img = rgb_img.reshape(n, h, w, 3)
         nrm_img = None
         if normals:
-            nrm = flip_gl_image(tgt.read(fbo, variant, "normal", height))
-            nrm_img = nrm[..., :3].astype(np.float32).reshape(n, h, w, 3)
+            nrm_img = flip_gl_image(tgt.read_rgb(fbo, variant, "normal", height))
+            nrm_img = nrm_img.reshape(n, h, w, 3)
         return [
             RenderOutput(
                 depth=depth[t],

@@ -124,9 +124,9 @@ def canonical_frame(mask: np.ndarray, points: np.ndarray | None = None) -> Canon
 
 def _rbf_code(x: float, lo: float, hi: float, bins: int) -> np.ndarray:
     """Soft one-hot (bins,) of x in [lo, hi] with Gaussian sigma = one bin spacing."""
-    centers = np.linspace(lo, hi, bins)
-    sigma = (hi - lo) / max(bins - 1, 1)
-    return np.exp(-0.5 * ((centers - np.clip(x, lo, hi)) / sigma) ** 2)
+    step = (hi - lo) / max(bins - 1, 1)
+    t = (min(max(x, lo), hi) - lo) / step
+    return np.exp(-0.5 * (np.arange(bins) - t) ** 2)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

@@ -70,6 +70,8 @@ class ClassicalProposerConfig:
     bg_downsample: int = 4
     bg_kernels_px: tuple[int, ...] = (61, 121)
     lightness_weight: float = 0.6
+    colour_model: str = "lab"
+    shadow_range: tuple[float, float] = (0.45, 1.15)
     levels: tuple[float, ...] = (2.5, 3.5, 5.0, 7.0)
     hysteresis: float = 1.8
     link_radii_px: tuple[int, ...] = (0, 2)
@@ -153,13 +155,25 @@ def _local_median(img8: np.ndarray, kernel_px: int, down: int) -> np.ndarray:
     return cv2.resize(med, (w, h), interpolation=cv2.INTER_LINEAR).astype(np.float32)
 
 
-def _colour_evidence(lab8: np.ndarray, labw: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarray:
+def _colour_evidence(
+    rgb: np.ndarray, lab8: np.ndarray, labw: np.ndarray, cfg: ClassicalProposerConfig
+) -> np.ndarray:
     """(H, W) float32 colour contrast to the local background, in robust-scale units."""
     w = np.array([cfg.lightness_weight, 1.0, 1.0], np.float32)
     best: np.ndarray | None = None
+    rgbf = rgb.astype(np.float32) + 1.0
     for k in cfg.bg_kernels_px:
-        bg = _local_median(lab8, k, cfg.bg_downsample) * w
-        d = np.sqrt(np.sum((labw - bg) ** 2, axis=2))
+        if cfg.colour_model == "lab":
+            bg = _local_median(lab8, k, cfg.bg_downsample) * w
+            d = np.sqrt(np.sum((labw - bg) ** 2, axis=2))
+        else:
+            bg = _local_median(rgb, k, cfg.bg_downsample) + 1.0
+            bb = np.sum(bg * bg, axis=2)
+            kk = np.sum(rgbf * bg, axis=2) / bb
+            orth = np.sqrt(np.sum((rgbf - kk[..., None] * bg) ** 2, axis=2) / bb) * 100.0
+            lo, hi = cfg.shadow_range
+            light = (np.maximum(lo - kk, 0.0) + np.maximum(kk - hi, 0.0)) * 100.0
+            d = np.sqrt(orth**2 + (cfg.lightness_weight * light) ** 2)
         best = d if best is None else np.maximum(best, d)
     assert best is not None
     scale = max(float(np.median(best)), 1.0)
@@ -420,7 +434,7 @@ class ClassicalProposer:
         cfg = self.config
         lab8 = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2LAB)
         labw = lab8.astype(np.float32) * np.array([cfg.lightness_weight, 1.0, 1.0], np.float32)
-        ev = _colour_evidence(lab8, labw, cfg)
+        ev = _colour_evidence(view.rgb, lab8, labw, cfg)
         support: np.ndarray | None = None
         dep = _depth_evidence(view, cfg, rng)
         depth = None

@@ -50,7 +50,9 @@ class ClassicalBackendConfig:
         coverage_cell_px: cell size (crop px) of the coverage grid of the pre-score.
         gn_steps: Gauss-Newton steps per `refine` call.
         refine_tolerance_px: robust (Cauchy) scale of the 2D residuals, crop px.
-        depth_tolerance_mm: robust (Cauchy) scale of the point-to-plane depth residuals, mm.
+        depth_tolerance_mm: robust (Cauchy) scale of the depth residuals (distance of observed
+            points to the model surface), mm.
+        prescore_depth_tolerance_mm: tolerance of the pre-score's depth term, mm.
         depth_weight: weight of the depth term relative to the silhouette terms.
         damping: Levenberg-Marquardt damping (relative to the Gauss-Newton diagonal).
         max_step_deg, max_step_frac: largest rotation (deg) and translation (fraction of the
@@ -74,6 +76,7 @@ class ClassicalBackendConfig:
     gn_steps: int = 3
     refine_tolerance_px: float = 4.0
     depth_tolerance_mm: float = 5.0
+    prescore_depth_tolerance_mm: float = 4.0
     depth_weight: float = 1.0
     damping: float = 1e-2
     max_step_deg: float = 20.0
@@ -95,6 +98,7 @@ class ClassicalBackendConfig:
             "coverage_cell_px",
             "refine_tolerance_px",
             "depth_tolerance_mm",
+            "prescore_depth_tolerance_mm",
             "score_tolerance_px",
             "score_depth_tolerance_mm",
             "max_step_deg",
@@ -110,10 +114,65 @@ class ClassicalBackendConfig:
 
 
 @dataclass
+class _DistanceField:
+    """Unsigned distance to the model surface on a voxel grid (object frame, mm)."""
+
+    origin: np.ndarray  # (3,) centre of voxel (0, 0, 0), mm
+    voxel: float  # voxel size, mm
+    dist: np.ndarray  # (X, Y, Z) float32, mm
+    grad: np.ndarray  # (X, Y, Z, 3) float32, unit-ish gradient of `dist`
+
+    def lookup(self, q: np.ndarray, gradient: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """Distance (mm) at object-frame points q (..., 3) (nearest voxel; outside the grid
+        plus the distance to it) and, if asked, its gradient (..., 3)."""
+        shape = np.asarray(self.dist.shape)
+        f = (q - self.origin) / self.voxel
+        fc = np.clip(f, 0.0, shape - 1.0)
+        i = np.rint(fc).astype(np.intp)
+        flat = (i[..., 0] * shape[1] + i[..., 1]) * shape[2] + i[..., 2]
+        out = np.linalg.norm(f - fc, axis=-1) * self.voxel
+        d = self.dist.reshape(-1)[flat] + out
+        if not gradient:
+            return d, None
+        g = self.grad.reshape(-1, 3)[flat]
+        outside = out > 0
+        if np.any(outside):
+            g = np.where(outside[..., None], (f - fc) * self.voxel / np.maximum(out, 1e-9)[..., None], g)
+        return d, g
+
+
+def _distance_field(
+    instrument: Instrument, rng: np.random.Generator, pad_mm: float = 12.0
+) -> _DistanceField:
+    """Distance field of the instrument surface: Euclidean distance transform of the voxelised
+    surface, exact (to dense surface samples) in a narrow band around the surface."""
+    from scipy import ndimage
+    from scipy.spatial import cKDTree
+
+    mesh = instrument.mesh
+    voxel = float(np.clip(instrument.diameter / 160.0, 0.5, 2.0))
+    lo, hi = np.asarray(mesh.bounds[0]) - pad_mm, np.asarray(mesh.bounds[1]) + pad_mm
+    shape = np.ceil((hi - lo) / voxel).astype(int) + 1
+    n = int(np.clip(float(mesh.area) / (0.5 * voxel) ** 2, 5_000, 200_000))
+    pts, _ = instrument.points_with_normals(n, rng)
+    idx = np.clip(np.rint((pts - lo) / voxel).astype(int), 0, shape - 1)
+    occ = np.zeros(tuple(shape), dtype=bool)
+    occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+    dist = ndimage.distance_transform_edt(~occ, sampling=voxel).astype(np.float32)
+    band = dist <= 3.0 * voxel
+    centres = lo + np.argwhere(band) * voxel
+    exact, _ = cKDTree(pts).query(centres, k=1)
+    dist[band] = exact.astype(np.float32)
+    grad = np.stack(np.gradient(dist, voxel), axis=-1).astype(np.float32)
+    return _DistanceField(lo, voxel, dist, grad)
+
+
+@dataclass
 class _Model:
     points: np.ndarray  # (P, 3) float64 mm, object frame
     normals: np.ndarray  # (P, 3) unit
     diameter: float
+    field: _DistanceField
 
 
 @dataclass
@@ -240,8 +299,12 @@ class ClassicalBackend:
         if m is None:
             rng = np.random.default_rng(self.config.model_seed)
             pts, nrm = instrument.points_with_normals(self.config.n_points, rng)
-            m = _Model(np.asarray(pts, np.float64), np.asarray(nrm, np.float64),
-                       float(instrument.diameter))
+            m = _Model(
+                np.asarray(pts, np.float64),
+                np.asarray(nrm, np.float64),
+                float(instrument.diameter),
+                _distance_field(instrument, rng),
+            )
             self._models[key] = m
             while len(self._models) > self.config.cache_size:
                 self._models.popitem(last=False)
@@ -403,7 +466,15 @@ class ClassicalSession:
         cell = np.where(ok, np.arange(n)[:, None] * (rows * cols) + cv * cols + cu, n * rows * cols)
         hit = np.bincount(cell.reshape(-1), minlength=n * rows * cols + 1)[:-1] > 0
         coverage = hit.reshape(n, rows * cols)[:, vd.mask_cells].mean(axis=1)
-        return np.asarray(precision * coverage, dtype=np.float64)
+        score = precision * coverage
+        if vd.depth_points is not None:
+            # observed surface points must lie on the model: distance field of the model
+            Q = vd.depth_points.astype(np.float32)
+            q = np.matmul(Q[None] - T32[:, None, :3, 3], T32[:, :3, :3])  # R^T (Q - t)
+            dq, _ = self.model.field.lookup(q, gradient=False)
+            tol_d = np.float32(self.config.prescore_depth_tolerance_mm)
+            score = score * np.mean(1.0 / (1.0 + (dq / tol_d) ** 2), axis=1)
+        return np.asarray(score, dtype=np.float64)
 
     def prescore(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
         """(N, V, 4, 4) -> (N, V) precision x coverage in [0, 1] (no rendering)."""
@@ -468,19 +539,25 @@ class ClassicalSession:
         blocks_J.append(JB.reshape(n, -1, 6))
         blocks_r.append(rB.reshape(n, -1))
         blocks_w.append(np.repeat(wB, 2, axis=1))
-        # (C) model points onto the masked depth (point-to-plane), residual scaled to px
+        # (C) observed depth points onto the model surface (distance field), scaled to px
         if vd.depth_points is not None and cfg.depth_weight > 0:
-            Q = vd.depth_points  # (L, 3)
-            d2q = (X * X).sum(axis=2)[:, None, :] - 2.0 * np.matmul(Q, np.swapaxes(X, 1, 2))
-            nn3 = np.argmin(d2q, axis=2)  # (n, L)
-            Xn = X[idx, nn3]
-            an = a[idx, nn3]
-            nrm = np.matmul(Nrm[nn3], np.swapaxes(T[:, :3, :3], 1, 2))
+            Q = vd.depth_points  # (L, 3) camera frame
+            aq = Q[None] - T[:, None, :3, 3]  # (n, L, 3)
+            q = np.matmul(aq, T[:, :3, :3])  # object frame: R^T (Q - t)
+            dC, gobj = self.model.field.lookup(q, gradient=True)
+            assert gobj is not None
+            gcam = np.matmul(gobj, np.swapaxes(T[:, :3, :3], 1, 2))  # R g
             s = K[0, 0] / np.maximum(Q[:, 2], 1.0)  # mm -> px at the point's depth
-            rC = (nrm * (Xn - Q[None])).sum(axis=2)
-            blocks_J.append(_twist_rows(nrm, an) * s[None, :, None])
-            blocks_r.append(rC * s[None])
-            blocks_w.append(cfg.depth_weight * _cauchy(rC, cfg.depth_tolerance_mm) / len(Q))
+            # q' = R^T exp(-w) (Q - t - v): d r / d w = g x a, d r / d v = -g (camera axes)
+            gx_, gy_, gz_ = gcam[..., 0], gcam[..., 1], gcam[..., 2]
+            ax_, ay_, az_ = aq[..., 0], aq[..., 1], aq[..., 2]
+            JC = np.stack(
+                [gy_ * az_ - gz_ * ay_, gz_ * ax_ - gx_ * az_, gx_ * ay_ - gy_ * ax_,
+                 -gx_, -gy_, -gz_], axis=-1
+            ) * s[None, :, None]
+            blocks_J.append(JC)
+            blocks_r.append(dC * s[None])
+            blocks_w.append(cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) / len(Q))
         J = np.concatenate(blocks_J, axis=1)
         r = np.concatenate(blocks_r, axis=1)
         w = np.concatenate(blocks_w, axis=1)
