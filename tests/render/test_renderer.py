@@ -268,6 +268,18 @@ def test_texture_halves_show_up_upright(renderer: ModernGLRenderer) -> None:
     np.testing.assert_array_equal(colors[:, :3], [[255, 0, 0], [0, 0, 255]])
 
 
+def test_textured_and_plain_meshes_in_one_scene(renderer: ModernGLRenderer) -> None:
+    items = [
+        RenderItem("textured", make_T(R_FACE, [-60.0, 0.0, 400.0]), instance_id=1),
+        RenderItem("box", make_T(R_FACE, [70.0, 0.0, 400.0]), instance_id=2),
+    ]
+    out = renderer.render(items, CAM, light=FLAT)
+    colours = {tuple(c) for c in out.rgb[out.instance == 2]}
+    assert colours == {(180, 180, 180)}
+    red = np.all(out.rgb == [255, 0, 0], axis=2)
+    assert red.sum() > 1000 and np.all(out.instance[red] == 1)
+
+
 def test_material_colour_without_image(renderer: ModernGLRenderer) -> None:
     T = make_T(R_FACE, [0.0, 0.0, 400.0])
     for key, material in [

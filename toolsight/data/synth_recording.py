@@ -475,8 +475,8 @@ class _Builder:
         return tracks
 
     def attach_glove(self, track: Track, name: str) -> None:
-        """A gloved hand holding a held instrument: palm just beyond its upper end, fingers
-        along the handle, the tip free."""
+        """A gloved hand holding a held instrument: palm beyond its upper end, fingers along
+        the handle (covering roughly its back 20-40 %), the hand rolled to one side."""
         rng = self.rng
         rgb = sc.GLOVE_COLORS[int(rng.integers(len(sc.GLOVE_COLORS)))]
         key = self.upload(name, sc.glove_mesh(rgb, rng), M_GLOVE)
@@ -486,8 +486,9 @@ class _Builder:
         up = T_wo[:3, :3].T @ np.array([0.0, 0.0, 1.0])
         z_g = up - (up @ a) * a
         z_g /= np.linalg.norm(z_g)
+        z_g = rotation_exp(a * np.radians(rng.uniform(-55.0, 55.0))) @ z_g
         y_g = np.cross(z_g, a)
-        origin = -a * (shape.half_length_mm + rng.uniform(0.0, 25.0)) + z_g * (
+        origin = -a * (shape.half_length_mm + rng.uniform(45.0, 75.0)) + z_g * (
             shape.half_thickness_mm + rng.uniform(6.0, 12.0)
         )
         track.T_obj_from_glove = make_T(np.stack([a, y_g, z_g], 1), origin)

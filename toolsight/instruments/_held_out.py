@@ -133,30 +133,30 @@ def _inner_edge(path: np.ndarray, half_width: np.ndarray, x: float) -> np.ndarra
 
 def _bone_rongeur(at: Placer) -> Build:
     """Luer-style double-spring bone rongeur, ~180 mm: two handles with grip sleeves, two leaf
-    springs between them, a box joint with a pivot screw, and heavy jaws curving up (+z)."""
-    hp = bezier([[0.0, 26.0, 0.0], [40.0, 24.0, 0.0], [80.0, 12.0, 0.0], [112.0, 3.2, 0.0]], 28)
+    springs between them, a box joint with a pivot screw, and heavy blunt jaws (~6 mm bite)
+    curving up (+z) out of the handle plane."""
+    hp = bezier([[0.0, 26.0, 0.0], [40.0, 24.0, 0.0], [85.0, 12.0, 0.0], [120.0, 3.4, 0.0]], 28)
     s = arc_length(hp)
-    a = np.minimum(dome(s, 4.0, 2.0, 4.0, "start"), profile(s, [0, 1], [4.0, 3.0]))
-    b = np.minimum(dome(s, 4.0, 1.4, 2.6, "start"), 2.6)
+    a = np.minimum(dome(s, 4.0, 2.0, 4.0, "start"), profile(s, [0, 1], [4.0, 3.2]))
+    b = np.minimum(dome(s, 4.0, 1.4, 2.7, "start"), 2.7)
     handle = sweep(hp, np.stack([a, b], 1), material=STEEL, segments=16, power=3.0)
-    sl = slice(2, 19)
+    sl = slice(2, 18)
     sleeve = sweep(
         hp[sl], np.stack([a[sl] + 0.6, b[sl] + 0.6], 1), material=GRIP, segments=16, power=2.6
     )
-    start = _inner_edge(hp, a, 56.0) + [0.0, 0.5, 0.0]
-    ctrl = np.array([start, start + [12.0, -3.0, 0.0], [82.0, 2.5, 0.0], [92.0, 0.0, 0.0]])
-    spring_p = bezier(ctrl, 14)
-    spring = sweep(spring_p, (0.7, 2.2), material=SATIN, segments=12, power=4.0)
-    jx = np.linspace(122.0, 178.0, 18)
-    ju = (jx - jx[0]) / (jx[-1] - jx[0])
-    jp = np.stack([jx, np.interp(ju, [0, 1], [2.3, 1.9]), 8.0 * ju**2], 1)
+    start = _inner_edge(hp, a, 58.0) + [0.0, 0.6, 0.0]
+    ctrl = np.array([start, start + [13.0, -3.0, 0.0], [85.0, 2.5, 0.0], [95.0, 0.0, 0.0]])
+    spring = sweep(bezier(ctrl, 14), (0.9, 2.4), material=SATIN, segments=10, power=4.0)
+    ju = np.linspace(0.0, 1.0, 15)
+    half_w = np.interp(ju, [0, 0.6, 1], [3.0, 2.6, 3.2])  # the cups bulge at the tip
+    jp = np.stack([132.0 + 47.0 * ju, half_w, 7.0 * ju**2], 1)  # closed: jaws touch at y = 0
     sj = arc_length(jp)
     jaw = sweep(
         jp,
         np.stack(
             [
-                np.minimum(dome(sj, 3.0, 0.8, 2.0, "end"), profile(sj, [0, 1], [2.4, 2.0])),
-                np.minimum(dome(sj, 3.0, 0.9, 1.8, "end"), profile(sj, [0, 1], [3.2, 1.8])),
+                np.minimum(dome(sj, 3.5, 1.4, 3.2, "end"), half_w),
+                np.minimum(dome(sj, 3.5, 1.2, 3.8, "end"), profile(sj, [0, 1], [3.8, 2.3])),
             ],
             1,
         ),
@@ -164,10 +164,10 @@ def _bone_rongeur(at: Placer) -> Build:
         segments=16,
         power=3.0,
     )
-    box = sweep(along_x(106.0, 126.0, 6), (6.5, 3.6), material=SATIN, segments=24, power=5.0)
+    box = sweep(along_x(112.0, 136.0, 6), (7.0, 4.0), material=SATIN, segments=20, power=5.0)
     screw = sweep(
-        polyline([[116.0, 0.0, 3.2], [116.0, 0.0, 4.3]], 3),
-        2.6,
+        polyline([[124.0, 0.0, 3.6], [124.0, 0.0, 4.7]], 3),
+        2.8,
         material=STEEL,
         segments=20,
         up=(1.0, 0.0, 0.0),

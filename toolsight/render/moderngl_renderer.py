@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -56,10 +56,12 @@ in vec3 in_normal;
 out vec3 v_normal_cam;
 #endif
 #ifdef RGB
-in vec2 in_uv;
 in vec4 in_color;
-out vec2 v_uv;
 out vec4 v_color;
+#endif
+#ifdef TEXTURED
+in vec2 in_uv;
+out vec2 v_uv;
 #endif
 void main() {
     vec4 p = vec4(in_pos, 1.0);
@@ -72,8 +74,10 @@ void main() {
     v_normal_cam = u_normal_cam_from_obj * in_normal;
 #endif
 #ifdef RGB
-    v_uv = in_uv;
     v_color = in_color;
+#endif
+#ifdef TEXTURED
+    v_uv = in_uv;
 #endif
     gl_Position = u_clip_from_obj * p;
 }
@@ -98,9 +102,11 @@ vec3 shading_normal() {
 }
 #endif
 #ifdef RGB
-in vec2 v_uv;
 in vec4 v_color;
+#ifdef TEXTURED
+in vec2 v_uv;
 uniform sampler2D u_texture;
+#endif
 uniform vec4 u_base_color;
 uniform vec3 u_light_to;  // unit vector towards the light, OpenCV camera frame
 uniform float u_ambient;
@@ -113,7 +119,11 @@ void main() {
     vec3 n = shading_normal();
 #endif
 #ifdef RGB
+#ifdef TEXTURED
     vec3 albedo = (texture(u_texture, v_uv) * v_color * u_base_color).rgb;
+#else
+    vec3 albedo = (v_color * u_base_color).rgb;
+#endif
     vec3 view = normalize(-v_pos_cam);
     float ndl = max(dot(n, u_light_to), 0.0);
     float spec = 0.0;
@@ -140,12 +150,19 @@ void main() {
 
 @dataclass(frozen=True)
 class _Variant:
-    """Which passes a draw produces: colour, instance ids (several ids in a render), normals.
-    Colour attachments are, in this order: colour, z, instance, normals (those present)."""
+    """Which passes a draw produces: colour, instance ids (several ids in a render), normals;
+    and whether its colour samples a texture (untextured meshes skip the fetch). Colour
+    attachments are, in this order: colour, z, instance, normals (those present)."""
 
     rgb: bool
     ids: bool
     normals: bool
+    textured: bool = False
+
+    @property
+    def passes(self) -> tuple[bool, bool, bool]:
+        """What decides the framebuffer layout."""
+        return (self.rgb, self.ids, self.normals)
 
     @property
     def outputs(self) -> list[tuple[str, str]]:
@@ -162,7 +179,12 @@ class _Variant:
         return [n for n, _ in self.outputs].index(name)
 
     def defines(self) -> str:
-        flags = [("RGB", self.rgb), ("IDS", self.ids), ("NORMALS", self.normals)]
+        flags = [
+            ("RGB", self.rgb),
+            ("IDS", self.ids),
+            ("NORMALS", self.normals),
+            ("TEXTURED", self.rgb and self.textured),
+        ]
         return "#version 330\n" + "".join(f"#define {k}\n" for k, on in flags if on)
 
     def fragment_outputs(self) -> str:
@@ -319,7 +341,7 @@ def _material_image(material: Any) -> Image.Image | None:
 class _GpuMesh:
     buffers: dict[str, Any]
     index_buffer: Any | None
-    texture: Any | None  # None: use the renderer's 1x1 white texture
+    texture: Any | None  # None: untextured, drawn by a program without a texture fetch
     base_color: bytes
     material: Material
     cull_back_faces: bool
@@ -355,13 +377,13 @@ class _Targets:
         self.size = (width, height)
         self.depth = ctx.depth_renderbuffer(self.size)
         self.textures: dict[str, Any] = {}
-        self._fbos: dict[_Variant, Any] = {}
+        self._fbos: dict[tuple[bool, bool, bool], Any] = {}
         # reused CPU buffers for glReadPixels: fresh multi-MB allocations each render cost
         # more in page faults than the read itself
         self._staging: dict[str, np.ndarray] = {}
 
     def framebuffer(self, variant: _Variant) -> Any:
-        fbo = self._fbos.get(variant)
+        fbo = self._fbos.get(variant.passes)
         if fbo is None:
             attachments = []
             for name, _ in variant.outputs:
@@ -370,24 +392,20 @@ class _Targets:
                     self.textures[name] = self.ctx.texture(self.size, comps, dtype=dtype)
                 attachments.append(self.textures[name])
             fbo = self.ctx.framebuffer(color_attachments=attachments, depth_attachment=self.depth)
-            self._fbos[variant] = fbo
+            self._fbos[variant.passes] = fbo
         return fbo
 
-    def read(self, fbo: Any, variant: _Variant, name: str, rows: int) -> np.ndarray:
-        """The bottom `rows` rows of attachment `name`, in GL row order (bottom row first), as
-        a view of a reused staging array: (rows, W, C) for colour / normals or (rows, W) for
-        z / instance; valid until the next read."""
+    def read(
+        self, fbo: Any, variant: _Variant, name: str, width: int, rows: int
+    ) -> np.ndarray:
+        """The bottom-left `width` x `rows` pixels of attachment `name`, in GL row order
+        (bottom row first), as a view of a reused staging buffer: (rows, width, C) for colour /
+        normals or (rows, width) for z / instance; valid until the next read."""
         comps, dtype = self.FORMATS[name]
-        stage = self._staging.get(name)
-        if stage is None:
-            np_dtype = {"f1": np.uint8, "f2": np.float16, "f4": np.float32}[dtype]
-            w, h = self.size
-            stage = np.empty((h, w, comps) if comps > 1 else (h, w), dtype=np_dtype)
-            self._staging[name] = stage
-        view = stage[:rows]
+        view = self._stage(name, {"f1": np.uint8, "f4": np.float32}[dtype], width, rows, comps)
         fbo.read_into(
             view,
-            viewport=(0, 0, self.size[0], rows),
+            viewport=(0, 0, width, rows),
             components=comps,
             attachment=variant.attachment(name),
             dtype=dtype,
@@ -395,17 +413,23 @@ class _Targets:
         )
         return view
 
-    def read_rgb(self, fbo: Any, variant: _Variant, name: str, rows: int) -> np.ndarray:
-        """Like `read` for an RGBA attachment, without alpha: (rows, W, 3), also staged."""
-        rgba = self.read(fbo, variant, name, rows)
-        key = name + "_rgb"
-        stage = self._staging.get(key)
-        if stage is None:
-            stage = np.empty(self._staging[name].shape[:2] + (3,), dtype=rgba.dtype)
-            self._staging[key] = stage
-        view = stage[:rows]
+    def read_rgb(
+        self, fbo: Any, variant: _Variant, name: str, width: int, rows: int
+    ) -> np.ndarray:
+        """Like `read` for an RGBA attachment, without alpha: (rows, width, 3), also staged."""
+        rgba = self.read(fbo, variant, name, width, rows)
+        view = self._stage(name + "_rgb", rgba.dtype.type, width, rows, 3)
         cv2.cvtColor(rgba, cv2.COLOR_RGBA2RGB, dst=view)
         return view
+
+    def _stage(self, key: str, dtype: type, width: int, rows: int, comps: int) -> np.ndarray:
+        """A C-contiguous (rows, width[, comps]) view of the reused flat buffer `key`."""
+        stage = self._staging.get(key)
+        if stage is None:
+            stage = np.empty(self.size[0] * self.size[1] * comps, dtype=dtype)
+            self._staging[key] = stage
+        shape = (rows, width, comps) if comps > 1 else (rows, width)
+        return stage[: rows * width * comps].reshape(shape)
 
     def release(self) -> None:
         self._staging.clear()
@@ -479,7 +503,6 @@ class ModernGLRenderer:
             self._programs: dict[_Variant, tuple[Any, dict[str, Any]]] = {}
             for rgb in (True, False):  # the common variants; the others compile on first use
                 self._program(_Variant(rgb=rgb, ids=False, normals=False))
-            self._white = self._ctx.texture((1, 1), 4, data=bytes([255, 255, 255, 255]))
         self._meshes: dict[str, _GpuMesh] = {}
         self._targets: OrderedDict[tuple[int, int], _Targets] = OrderedDict()
 
@@ -638,7 +661,6 @@ class ModernGLRenderer:
                 tgt.release()
             for prog, _ in self._programs.values():
                 prog.release()
-            self._white.release()
         self._meshes.clear()
         self._targets.clear()
         self._ctx.release()
@@ -750,7 +772,6 @@ class ModernGLRenderer:
         height = n * h
         tile_ids = [{int(item.instance_id) for item in tile.items} for tile in tiles]
         variant = _Variant(rgb=rgb, ids=any(len(ids) > 1 for ids in tile_ids), normals=normals)
-        prog_uniforms = self._program(variant)[1]
         tgt = self._targets_for(w, capacity * h)
         fbo = tgt.framebuffer(variant)
         fbo.use()
@@ -767,15 +788,21 @@ class ModernGLRenderer:
         else:
             fbo.clear(0.0, 0.0, 0.0, 1.0 if rgb else 0.0, depth=1.0, viewport=used)
 
-        u = prog_uniforms
-        if rgb:
-            _set_uniform(u, "u_light_to", light_to.tobytes())
-            _set_uniform(u, "u_ambient", float(light.ambient))
-            _set_uniform(u, "u_diffuse", float(light.diffuse))
-        u_clip = u["u_clip_from_obj"]
-        u_cam = u.get("u_cam_from_obj")
-        u_inst = u.get("u_instance")
-        u_nrm = u.get("u_normal_cam_from_obj")
+        # per-program uniforms; the light is set on a program when the call first uses it
+        programs: dict[_Variant, dict[str, Any]] = {}
+
+        def uniforms_of(v: _Variant) -> dict[str, Any]:
+            u = programs.get(v)
+            if u is None:
+                u = self._program(v)[1]
+                if rgb:
+                    _set_uniform(u, "u_light_to", light_to.tobytes())
+                    _set_uniform(u, "u_ambient", float(light.ambient))
+                    _set_uniform(u, "u_diffuse", float(light.diffuse))
+                programs[v] = u
+            return u
+
+        textured_variant = replace(variant, textured=True)
         front_ccw = True
         culling = False
         for t, tile in enumerate(tiles):
@@ -788,11 +815,13 @@ class ModernGLRenderer:
                 np.matmul(tile.clip_from_cv, Ts).transpose(0, 2, 1), dtype=np.float32
             )
             cam_b = np.ascontiguousarray(Ts.transpose(0, 2, 1), dtype=np.float32)
-            if u_nrm is not None:
+            if rgb or normals:
                 # normal matrix inv(R)^T, column-major = inv(R) row-major
                 nrm_b = np.ascontiguousarray(np.linalg.inv(Ts[:, :3, :3]), dtype=np.float32)
             for j, item in enumerate(tile.items):
                 gm = self._meshes[item.mesh_key]
+                v = textured_variant if rgb and gm.texture is not None else variant
+                u = uniforms_of(v)
                 ccw = bool(tile.dets[j] > 0)  # a mirroring pose flips the winding
                 if ccw != front_ccw:
                     self._ctx.front_face = "ccw" if ccw else "cw"
@@ -800,13 +829,12 @@ class ModernGLRenderer:
                 if gm.cull_back_faces != culling:
                     culling = gm.cull_back_faces
                     (self._ctx.enable if culling else self._ctx.disable)(moderngl.CULL_FACE)
-                u_clip.write(clip_b[j].tobytes())
-                if u_cam is not None:
-                    u_cam.write(cam_b[j].tobytes())
-                if u_inst is not None:
-                    u_inst.value = float(item.instance_id)
-                if u_nrm is not None:
-                    u_nrm.write(nrm_b[j].tobytes())
+                u["u_clip_from_obj"].write(clip_b[j].tobytes())
+                _set_uniform(u, "u_cam_from_obj", cam_b[j].tobytes())
+                if variant.ids:
+                    _set_uniform(u, "u_instance", float(item.instance_id))
+                if rgb or normals:
+                    _set_uniform(u, "u_normal_cam_from_obj", nrm_b[j].tobytes())
                 if rgb:
                     m = gm.material
                     spec = light.specular if m.specular is None else m.specular
@@ -814,28 +842,29 @@ class ModernGLRenderer:
                     _set_uniform(u, "u_specular", float(spec))
                     _set_uniform(u, "u_shininess", float(shin))
                     _set_uniform(u, "u_base_color", gm.base_color)
-                    (gm.texture or self._white).use(0)
-                self._vao(gm, variant).render(moderngl.TRIANGLES)
+                    if gm.texture is not None:
+                        gm.texture.use(0)
+                self._vao(gm, v).render(moderngl.TRIANGLES)
         if not front_ccw:
             self._ctx.front_face = "ccw"
         if culling:
             self._ctx.disable(moderngl.CULL_FACE)
 
-        depth = flip_gl_image(tgt.read(fbo, variant, "z", height)).reshape(n, h, w)
+        depth = flip_gl_image(tgt.read(fbo, variant, "z", w, height)).reshape(n, h, w)
         mask = depth > 0
         if variant.ids:
-            instance = tgt.read(fbo, variant, "instance", height).astype(np.int32)
+            instance = tgt.read(fbo, variant, "instance", w, height).astype(np.int32)
             instance = flip_gl_image(instance).reshape(n, h, w)
         else:
             single = np.array([next(iter(ids), 0) for ids in tile_ids], dtype=np.int32)
             instance = mask * single[:, None, None]
         rgb_img = None
         if rgb:
-            rgb_img = flip_gl_image(tgt.read_rgb(fbo, variant, "color", height))
+            rgb_img = flip_gl_image(tgt.read_rgb(fbo, variant, "color", w, height))
             rgb_img = rgb_img.reshape(n, h, w, 3)
         nrm_img = None
         if normals:
-            nrm_img = flip_gl_image(tgt.read_rgb(fbo, variant, "normal", height))
+            nrm_img = flip_gl_image(tgt.read_rgb(fbo, variant, "normal", w, height))
             nrm_img = nrm_img.reshape(n, h, w, 3)
         return [
             RenderOutput(
