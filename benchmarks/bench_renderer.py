@@ -109,6 +109,15 @@ def main() -> None:
     results: dict[str, dict[str, float]] = {}
     for name, fn in cases.items():
         results[name] = timeit(fn, n)
+    if isinstance(renderer, ModernGLRenderer):  # the whole image drawn and read back
+        renderer.crop_to_objects = False
+        results["640x480 rgb+depth, crop_to_objects=False"] = timeit(
+            lambda: renderer.render(item, cam, light=light), n
+        )
+        results["640x480 depth+mask, crop_to_objects=False"] = timeit(
+            lambda: renderer.render(item, cam, rgb=False), n
+        )
+        renderer.crop_to_objects = True
 
     n_batch = max(3, n // 20)
     if hasattr(renderer, "render_many"):

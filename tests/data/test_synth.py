@@ -317,3 +317,8 @@ def test_config_validation(kwargs: dict[str, object], field: str) -> None:
 def test_unknown_instrument(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="instruments"):
         generate_dataset(tmp_path / "x", SynthConfig(instruments=("laser_sword",)))
+
+
+def test_refuses_to_overwrite(normal_ds: tuple[Path, object]) -> None:
+    with pytest.raises(ValueError, match="out_dir"):
+        generate_dataset(normal_ds[0], SynthConfig(**SMALL))

@@ -173,3 +173,16 @@ def test_lying_and_air_poses_touch_or_clear_the_drape() -> None:
         za = sc.settle_height(shape, Ra, xy, surf, 50.0)
         pa = transform_points(make_T(Ra, np.array([xy[0], xy[1], za])), np.asarray(box.vertices))
         assert (pa[:, 2] - surf.height(pa[:, :2])).min() == pytest.approx(50.0, abs=1e-6)
+
+
+def test_instrument_selection_by_name_or_id() -> None:
+    from toolsight.data.synth import _select_instruments
+
+    reg, others = _select_instruments((2, "drill"), hard=False)
+    assert [i.obj_id for i in reg] == [1, 2]
+    assert [i.name for i in reg] == ["drill", "screwdriver"]
+    assert len(others) == 6  # factories of the unregistered bundled instruments
+    with pytest.raises(ValueError, match="twice"):
+        _select_instruments(("drill", 1), hard=False)
+    with pytest.raises(ValueError, match="unknown"):
+        _select_instruments((99,), hard=False)

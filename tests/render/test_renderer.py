@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from collections.abc import Iterator
 
 import cv2
@@ -196,8 +198,17 @@ def test_back_face_culling_changes_nothing_outside_closed_meshes(
 # -- crops ----------------------------------------------------------------------------------------
 
 
+@pytest.fixture
+def no_auto_crop(renderer: ModernGLRenderer) -> Iterator[ModernGLRenderer]:
+    """The shared renderer drawing whole images (no crop to the objects' boxes)."""
+    renderer.crop_to_objects = False
+    yield renderer
+    renderer.crop_to_objects = True
+
+
 @pytest.mark.parametrize("key", ["capsule", "textured"])
-def test_crop_render_equals_window_of_full_render(renderer: ModernGLRenderer, key: str) -> None:
+def test_crop_render_equals_window_of_full_render(no_auto_crop: ModernGLRenderer, key: str) -> None:
+    renderer = no_auto_crop
     T = make_T(rot(0.3, 0.6, -0.2) @ R_FACE, [20.0, 10.0, 400.0])
     full = render(renderer, key, T, normals=True)
     left, top, w, h = 251, 173, 160, 120
@@ -212,7 +223,8 @@ def test_crop_render_equals_window_of_full_render(renderer: ModernGLRenderer, ke
     np.testing.assert_allclose(crop.normals[both], full.normals[win][both], atol=1e-4)
 
 
-def test_scaled_crop_equals_window_of_upscaled_render(renderer: ModernGLRenderer) -> None:
+def test_scaled_crop_equals_window_of_upscaled_render(no_auto_crop: ModernGLRenderer) -> None:
+    renderer = no_auto_crop
     T = make_T(rot(-0.4, 0.2, 0.9), [-15.0, 5.0, 450.0])
     big = CAM.crop(0, 0, 1280, 960, scale=2.0)  # the same view at twice the resolution
     full = render(renderer, "capsule", T, big, rgb=False)
@@ -223,6 +235,42 @@ def test_scaled_crop_equals_window_of_upscaled_render(renderer: ModernGLRenderer
     assert np.count_nonzero(crop.mask != full.mask[win]) <= 3
     both = crop.mask & full.mask[win]
     np.testing.assert_allclose(crop.depth[both], full.depth[win][both], atol=1e-3)
+
+
+def test_auto_crop_to_objects_equals_full_render(renderer: ModernGLRenderer) -> None:
+    T1 = make_T(rot(0.3, 0.6, -0.2), [20.0, 10.0, 400.0])
+    cases = [
+        [RenderItem("capsule", T1)],
+        [RenderItem("capsule", make_T(rot(1.0, 0.0, 0.5), [-290.0, 0.0, 500.0]))],  # at an edge
+        [RenderItem("box", T1, 2), RenderItem("textured", make_T(R_FACE, [90, 40, 600.0]), 5)],
+        [RenderItem("box", make_T(np.eye(3), [0.0, 0.0, 25.0]))],  # box reaches the near plane
+        [RenderItem("capsule", make_T(np.eye(3), [900.0, 0.0, 400.0]))],  # outside the image
+    ]
+    for items in cases:
+        assert renderer.crop_to_objects
+        window = renderer._object_window(items, CAM)
+        auto = renderer.render(items, CAM, normals=True, background=(3, 4, 5))
+        renderer.crop_to_objects = False
+        try:
+            full = renderer.render(items, CAM, normals=True, background=(3, 4, 5))
+        finally:
+            renderer.crop_to_objects = True
+        assert np.count_nonzero(auto.mask != full.mask) <= 3
+        assert np.count_nonzero(auto.instance != full.instance) <= 3
+        both = auto.mask & full.mask
+        # float32 interpolation relative to another origin: ~1e-5 relative at grazing angles
+        np.testing.assert_allclose(auto.depth[both], full.depth[both], rtol=2e-5, atol=1e-4)
+        assert np.abs(auto.rgb.astype(int) - full.rgb.astype(int))[both].max(initial=0) <= 2
+        assert np.all(auto.rgb[~auto.mask] == [3, 4, 5]) and np.all(auto.normals[~auto.mask] == 0)
+        assert auto.depth.shape == (480, 640) and auto.rgb.shape == (480, 640, 3)
+        if window is not None and window[2] > 0:
+            left, top, w, h = window
+            outside = np.ones((480, 640), bool)
+            outside[top : top + h, left : left + w] = False
+            assert not np.any(full.mask & outside)  # the window holds the whole object
+    assert renderer._object_window(cases[0], CAM) is not None
+    assert renderer._object_window(cases[3], CAM) is None
+    assert renderer._object_window(cases[4], CAM) == (0, 0, 0, 0)
 
 
 # -- instances, colours, normals -------------------------------------------------------------------
@@ -400,7 +448,7 @@ def test_render_many_equals_single_renders(renderer: ModernGLRenderer) -> None:
     assert many[2].mask.sum() == 0 and set(np.unique(many[4].instance)) == {0, 1, 2}
 
 
-def test_framebuffers_are_cached_per_size_and_bounded() -> None:
+def test_framebuffers_are_cached_per_size_and_bounded(renderer: ModernGLRenderer) -> None:
     r = ModernGLRenderer(max_cached_sizes=2)
     try:
         r.add_mesh("box", trimesh.creation.box((10.0, 10.0, 10.0)))
@@ -413,6 +461,10 @@ def test_framebuffers_are_cached_per_size_and_bounded() -> None:
         for cam in cams:
             out = r.render(item, cam)
             assert out.mask.sum() > 0
+            # two renderers (two GL contexts) in one process, used alternately
+            other = renderer.render([RenderItem("box", item[0].T_cam_from_obj)], cam)
+            c = cam.width // 2
+            assert abs(out.depth[c, c] - 95.0) < 0.01 and abs(other.depth[c, c] - 80.0) < 0.01
         assert list(r._targets) == [(48, 48), (64, 64)]
     finally:
         r.release()
@@ -467,3 +519,9 @@ def test_missing_egl_gives_actionable_runtime_error(monkeypatch: pytest.MonkeyPa
     assert isinstance(info.value, RendererUnavailableError)
     for package in ("libegl1", "libgl1-mesa-dri", "libegl-mesa0", "libgbm1"):
         assert package in str(info.value)
+
+
+def test_package_import_does_not_load_moderngl() -> None:
+    code = "import sys, toolsight.render; print('moderngl' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

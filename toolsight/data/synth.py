@@ -18,9 +18,12 @@ instrument), steel distractors and poles near the site, clustered depth holes an
 on metal, dark / over-exposed images and motion blur.
 
 Ground truth: every registered instrument whose amodal (unoccluded) mask is non-empty in an
-image, with its exact `T_cam_from_obj`, amodal mask (the object rendered alone) and modal mask
-(the full scene's instance pass). Distractors, poles and hands are not in the ground truth and
-not in `models/`. The same config gives byte-identical files.
+image, with its exact `T_cam_from_obj`, amodal mask (the object rendered alone, 3x3 subsamples
+per pixel so sub-pixel tips are kept) and modal mask (its pixels in the full scene render, plus
+amodal pixels that nothing occludes by more than 2 mm: bop_toolkit's depth-test visibility).
+Distractors, poles and hands are not in the ground truth and not in `models/` (hard-mode
+models: style="steel", neutral grey grips; `synth_recording.HARD_GRIP_PALETTE` in the scenes).
+The same config gives byte-identical files.
 
 Held-out split: tune methods on datasets generated with seeds in `TUNING_SEEDS` (1-99) and
 report final figures on seeds in `HELD_OUT_SEEDS` (>= 1000, e.g. `seed=1000`) only; never tune on
@@ -458,7 +461,7 @@ def generate_dataset(
     """Render and write a synthetic MVPSP-style BOP dataset (see the module docstring).
 
     Args:
-        out_dir: dataset root (created). Scenes already written there raise `DatasetError`.
+        out_dir: dataset root (created); must not already hold scenes of `config.split`.
         config: what to render; None = `SynthConfig()`.
         progress: called as progress(images_done, images_total) after every image.
 
@@ -466,12 +469,18 @@ def generate_dataset(
         `SynthSummary` (counts, wall time, registered instruments).
 
     Raises:
-        ValueError: invalid config (the message names the field).
+        ValueError: invalid config (the message names the field), or `out_dir` already holds
+            a dataset.
         RendererUnavailableError: no EGL context could be created.
     """
     cfg = config if config is not None else SynthConfig()
     t0 = time.perf_counter()
     out = Path(out_dir)
+    existing = sorted((out / cfg.split).glob("*/scene_camera.json"))
+    if existing:
+        raise ValueError(
+            f"out_dir {out} already holds a dataset ({existing[0]}); use an empty folder"
+        )
     reg_inst, other_inst = _select_instruments(cfg.instruments, cfg.hard)
     writer = BopMultiViewWriter(out, split=cfg.split, depth_scale=0.1)
     renderer = create_renderer("egl", near=50.0, far=12000.0)

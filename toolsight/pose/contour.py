@@ -112,9 +112,11 @@ class ContourViewStats:
     Attributes:
         residual_px: median |contour residual| over matched observed contour points, pixels
             (nan if none matched).
-        n_points: matched observed contour points.
+        n_points: observed contour points matched within the final (shrunk) gate.
         n_observed: observed contour points considered (after subsampling).
-        n_dropped: observed points dropped by the occlusion filter.
+        n_outliers: observed points matched within the initial gate but beyond the final one.
+        n_dropped: observed points with a model point within the initial gate that the
+            occlusion filter drops (normals disagree).
         mask_iou: IoU of the rendered and the observed mask (0 when nothing is rendered).
         dropped_uv: (n_dropped, 2) float64 ideal (undistorted) pixels of the dropped points.
     """
@@ -122,6 +124,7 @@ class ContourViewStats:
     residual_px: float
     n_points: int
     n_observed: int
+    n_outliers: int
     n_dropped: int
     mask_iou: float
     dropped_uv: np.ndarray
@@ -309,17 +312,21 @@ def refine_contour(
 
     assert best is not None
     _, T_final, rnd, models = best
-    obs_idx, mod_idx, dropped = rnd.match_full(T_final, gates)
+    # diagnostics with the initial gates: the normal test classifies every observed point that
+    # has a model point near it; matches beyond the final (shrunk) gate count as outliers
+    obs_idx, mod_idx, dropped = rnd.match_full(T_final, np.full(len(observed), np.inf))
     final = Problem(rnd, obs_idx, mod_idx, center_obj, "line", with_depth=False)
     dist = final.contour_distance(final(T_final)[0])
+    inlier = dist <= np.minimum(gates, rnd.gate0)[final.view]
     stats: dict[int, ContourViewStats] = {}
     for i, (ov, mv) in enumerate(zip(observed, models, strict=True)):
-        d = dist[final.view == i]
+        d = dist[(final.view == i) & inlier]
         drop_i = dropped[rig.view[dropped] == i]
         stats[ov.cam_id] = ContourViewStats(
             residual_px=float(np.median(d)) if d.size else float("nan"),
             n_points=int(d.size),
             n_observed=int(ov.uv.shape[0]),
+            n_outliers=int(np.sum((final.view == i) & ~inlier)),
             n_dropped=int(drop_i.size),
             mask_iou=mask_iou(ov, mv) if mv is not None else 0.0,
             dropped_uv=rig.uv[drop_i].copy(),

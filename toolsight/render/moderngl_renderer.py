@@ -31,6 +31,8 @@ from toolsight.render.material import Material
 
 #: Colour of meshes that carry no texture and no vertex / face colours, RGB uint8.
 DEFAULT_MESH_COLOR: tuple[int, int, int] = (180, 180, 180)
+#: `render` crops to the objects' window only when it is at most this fraction of the image.
+_CROP_MAX_FRACTION = 0.5
 #: Instance ids are stored as float32 on the GPU: exact below 2**24.
 MAX_INSTANCE_ID = 2**24 - 1
 
@@ -345,6 +347,7 @@ class _GpuMesh:
     base_color: bytes
     material: Material
     cull_back_faces: bool
+    corners: np.ndarray  # (8, 3) float64 corners of the object-frame bounding box, mm
     vaos: dict[_Variant, Any] = field(default_factory=dict)
 
     def release(self) -> None:
@@ -395,9 +398,7 @@ class _Targets:
             self._fbos[variant.passes] = fbo
         return fbo
 
-    def read(
-        self, fbo: Any, variant: _Variant, name: str, width: int, rows: int
-    ) -> np.ndarray:
+    def read(self, fbo: Any, variant: _Variant, name: str, width: int, rows: int) -> np.ndarray:
         """The bottom-left `width` x `rows` pixels of attachment `name`, in GL row order
         (bottom row first), as a view of a reused staging buffer: (rows, width, C) for colour /
         normals or (rows, width) for z / instance; valid until the next read."""
@@ -413,9 +414,7 @@ class _Targets:
         )
         return view
 
-    def read_rgb(
-        self, fbo: Any, variant: _Variant, name: str, width: int, rows: int
-    ) -> np.ndarray:
+    def read_rgb(self, fbo: Any, variant: _Variant, name: str, width: int, rows: int) -> np.ndarray:
         """Like `read` for an RGBA attachment, without alpha: (rows, width, 3), also staged."""
         rgba = self.read(fbo, variant, name, width, rows)
         view = self._stage(name + "_rgb", rgba.dtype.type, width, rows, 3)
@@ -462,6 +461,9 @@ class ModernGLRenderer:
         max_cached_sizes: framebuffer sizes kept allocated (least recently used is freed).
         max_batch_pixels: most pixels drawn into one framebuffer by `render_many` per pass.
         default_color: RGB uint8 colour of meshes without texture or colours.
+        crop_to_objects: `render` draws and reads back only the window around the objects'
+            projected bounding boxes when it is under half the image (same result, float
+            rounding aside; much cheaper for small objects in large images).
     """
 
     def __init__(
@@ -473,6 +475,7 @@ class ModernGLRenderer:
         max_cached_sizes: int = 4,
         max_batch_pixels: int = 1 << 22,
         default_color: tuple[int, int, int] = DEFAULT_MESH_COLOR,
+        crop_to_objects: bool = True,
     ) -> None:
         if not (np.isfinite(near) and np.isfinite(far) and 0 < near < far):
             raise ValueError(f"need 0 < near < far (mm), got near={near}, far={far}")
@@ -487,6 +490,7 @@ class ModernGLRenderer:
         self.default_color = (int(default_color[0]), int(default_color[1]), int(default_color[2]))
         self._max_cached_sizes = int(max_cached_sizes)
         self._max_batch_pixels = int(max_batch_pixels)
+        self.crop_to_objects = bool(crop_to_objects)
         try:
             create: Any = moderngl.create_standalone_context  # its stub types **kwargs as dicts
             self._ctx = create(backend="egl", require=330, device_index=int(device_index))
@@ -563,6 +567,7 @@ class ModernGLRenderer:
                 base_color=np.asarray(arrays.base_color, dtype=np.float32).tobytes(),
                 material=material or Material(),
                 cull_back_faces=cull,
+                corners=_box_corners(arrays.positions),
             )
 
     def has_mesh(self, key: str) -> bool:
@@ -593,9 +598,37 @@ class ModernGLRenderer:
         undistorted images). `rgb=False` skips shading and colour readback (cheaper);
         `normals=True` adds camera-frame normals. `background` is the RGB uint8 clear colour.
         """
-        return self.render_many(
-            [items], [camera], rgb=rgb, normals=normals, light=light, background=background
-        )[0]
+        self._check_alive()
+        window = self._object_window(items, camera) if self.crop_to_objects else None
+        if window is None:
+            return self.render_many(
+                [items], [camera], rgb=rgb, normals=normals, light=light, background=background
+            )[0]
+        # draw only the objects' projected bounding box (tested: a crop render equals the
+        # window of the full render) and paste it into background images
+        left, top, w, h = window
+        H, W = camera.height, camera.width
+        light = light if light is not None else Light()
+        light_to, bg = _light_towards(light), _background(background)  # validate first
+        out = RenderOutput(
+            depth=np.zeros((H, W), np.float32),
+            mask=np.zeros((H, W), bool),
+            instance=np.zeros((H, W), np.int32),
+            rgb=_filled_image(H, W, _background_u8(background)) if rgb else None,
+            normals=np.zeros((H, W, 3), np.float32) if normals else None,
+        )
+        if w == 0 or h == 0:  # nothing in front of the camera projects into the image
+            self._tile(items, camera)  # still report invalid items
+            return out
+        tile = self._tile(items, camera.crop(left, top, w, h))
+        with self._ctx:
+            part = self._render_tiles([tile], w, h, (W, H), rgb, normals, light, light_to, bg)[0]
+        win = np.s_[top : top + h, left : left + w]
+        for name in ("depth", "mask", "instance", "rgb", "normals"):
+            full = getattr(out, name)
+            if full is not None:
+                full[win] = getattr(part, name)
+        return out
 
     def render_many(
         self,
@@ -644,7 +677,15 @@ class ModernGLRenderer:
                 for start in range(0, len(idx), per_pass):
                     chunk = idx[start : start + per_pass]
                     outs = self._render_tiles(
-                        [tiles[i] for i in chunk], w, h, capacity, rgb, normals, light, light_to, bg
+                        [tiles[i] for i in chunk],
+                        w,
+                        h,
+                        (w, capacity * h),
+                        rgb,
+                        normals,
+                        light,
+                        light_to,
+                        bg,
                     )
                     for i, out in zip(chunk, outs, strict=True):
                         outputs[i] = out
@@ -741,6 +782,36 @@ class ModernGLRenderer:
         P = gl_projection_from_K(camera.K, camera.width, camera.height, self.near, self.far)
         return _Tile(items=items, clip_from_cv=P @ T_gl_from_cv, T_cam_from_obj=Ts, dets=dets)
 
+    def _object_window(
+        self, items: Sequence[RenderItem], camera: Camera
+    ) -> tuple[int, int, int, int] | None:
+        """Pixel window (left, top, width, height) holding the projected bounding boxes of all
+        `items`, with a 1 px margin and clipped to the image, or None when cropping does not
+        pay (the window covers most of the image, a box reaches behind the near plane, or the
+        arguments are invalid, which the full path then reports)."""
+        if not items or not isinstance(camera, Camera) or camera.has_distortion:
+            return None
+        boxes = []
+        for item in items:
+            gm = self._meshes.get(item.mesh_key) if isinstance(item, RenderItem) else None
+            T = np.asarray(item.T_cam_from_obj, dtype=np.float64) if gm is not None else None
+            if gm is None or T is None or T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                return None
+            boxes.append(gm.corners @ T[:3, :3].T + T[:3, 3])
+        X = np.concatenate(boxes)
+        if np.any(X[:, 2] <= self.near):
+            return None
+        # the projection of a box in front of the camera lies in the hull of its corners'
+        uv = camera.project_cam(X)
+        left = max(int(np.floor(uv[:, 0].min())) - 1, 0)
+        top = max(int(np.floor(uv[:, 1].min())) - 1, 0)
+        right = min(int(np.ceil(uv[:, 0].max())) + 1, camera.width - 1)
+        bottom = min(int(np.ceil(uv[:, 1].max())) + 1, camera.height - 1)
+        w, h = max(right - left + 1, 0), max(bottom - top + 1, 0)
+        if w * h > _CROP_MAX_FRACTION * camera.width * camera.height:
+            return None
+        return (left, top, w, h) if w and h else (0, 0, 0, 0)
+
     def _targets_for(self, width: int, height: int) -> _Targets:
         key = (width, height)
         tgt = self._targets.get(key)
@@ -759,20 +830,21 @@ class ModernGLRenderer:
         tiles: Sequence[_Tile],
         w: int,
         h: int,
-        capacity: int,
+        target: tuple[int, int],
         rgb: bool,
         normals: bool,
         light: Light,
         light_to: np.ndarray,
         bg: tuple[float, float, float],
     ) -> list[RenderOutput]:
-        """Draw tiles stacked vertically (tile i is the i-th band of h rows after the flip) into
-        one framebuffer and read each requested pass back once. Context must be current."""
+        """Draw w x h tiles stacked vertically (tile i is the i-th band of h rows after the
+        flip) into the bottom-left corner of the cached framebuffer of size `target` and read
+        each requested pass back once. Context must be current."""
         n = len(tiles)
         height = n * h
         tile_ids = [{int(item.instance_id) for item in tile.items} for tile in tiles]
         variant = _Variant(rgb=rgb, ids=any(len(ids) > 1 for ids in tile_ids), normals=normals)
-        tgt = self._targets_for(w, capacity * h)
+        tgt = self._targets_for(*target)
         fbo = tgt.framebuffer(variant)
         fbo.use()
         used = (0, 0, w, height)  # the bottom n tiles of the framebuffer
@@ -878,6 +950,19 @@ class ModernGLRenderer:
         ]
 
 
+def _box_corners(points: np.ndarray) -> np.ndarray:
+    """(8, 3) float64 corners of the axis-aligned bounding box of points (N, 3)."""
+    lo, hi = points.min(axis=0).astype(np.float64), points.max(axis=0).astype(np.float64)
+    return np.array(
+        [
+            [(lo, hi)[i][0], (lo, hi)[j][1], (lo, hi)[k][2]]
+            for i in (0, 1)
+            for j in (0, 1)
+            for k in (0, 1)
+        ]
+    )
+
+
 def _set_uniform(uniforms: dict[str, Any], name: str, value: float | bytes) -> None:
     """Set a uniform if the compiled program kept it (unused ones are optimised away)."""
     uniform = uniforms.get(name)
@@ -913,6 +998,23 @@ def _light_towards(light: Light) -> np.ndarray:
     if not (math.isfinite(light.shininess) and light.shininess > 0):
         raise ValueError(f"Light.shininess must be > 0, got {light.shininess}")
     return np.array([-c / norm for c in d], dtype=np.float32)
+
+
+def _filled_image(height: int, width: int, color: tuple[int, int, int]) -> np.ndarray:
+    """(height, width, 3) uint8 image of one colour (row copies: np.full of a 3-vector is
+    an order of magnitude slower)."""
+    if not any(color):
+        return np.zeros((height, width, 3), np.uint8)
+    out = np.empty((height, width * 3), np.uint8)
+    out[:] = np.tile(np.asarray(color, np.uint8), width)
+    return out.reshape(height, width, 3)
+
+
+def _background_u8(background: tuple[int, int, int]) -> tuple[int, int, int]:
+    bg = tuple(background)
+    if len(bg) != 3 or not all(0 <= int(c) <= 255 for c in bg):
+        raise ValueError(f"background must be 3 ints in [0, 255], got {background}")
+    return (int(bg[0]), int(bg[1]), int(bg[2]))
 
 
 def _background(background: tuple[int, int, int]) -> tuple[float, float, float]:

@@ -618,6 +618,48 @@ class ClassicalProposer:
         return kept
 
 
+def _fill_holes(m: np.ndarray, max_hole: int) -> np.ndarray:
+    """(h, w) bool mask with enclosed holes of at most `max_hole` pixels filled."""
+    inv = (~m).astype(np.uint8)
+    n, lab, st, _ = cv2.connectedComponentsWithStats(np.pad(inv, 1, constant_values=1), connectivity=4)
+    lab = lab[1:-1, 1:-1]
+    small = st[:, cv2.CC_STAT_AREA] <= max_hole
+    small[lab[0, 0] if inv[0, 0] else 0] = False  # the outside (touches the padded border)
+    small[0] = False
+    outside = lab[0, 0] if n > 1 else 0
+    small[outside] = False
+    return m | small[lab]
+
+
+def refine_candidate(
+    x: int, y: int, mask: np.ndarray, ev: np.ndarray, ratio: float, max_hole_frac: float
+) -> tuple[int, int, np.ndarray]:
+    """Half-maximum boundary of a candidate: pixels within 2 px of the mask whose evidence is at
+    least `ratio` times the candidate's local peak (5x5), connected to the mask, small holes
+    filled. Returns (x, y, mask) with the new bbox-local mask."""
+    H, W = ev.shape
+    p = 3
+    x0, y0 = max(x - p, 0), max(y - p, 0)
+    x1, y1 = min(x + mask.shape[1] + p, W), min(y + mask.shape[0] + p, H)
+    m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    m[y - y0 : y - y0 + mask.shape[0], x - x0 : x - x0 + mask.shape[1]] = mask
+    e = ev[y0:y1, x0:x1]
+    peak = cv2.dilate(e * m, np.ones((5, 5), np.uint8))
+    band = cv2.dilate(m, np.ones((5, 5), np.uint8)) > 0
+    new = band & (e >= ratio * peak) & (peak > 0)
+    new = _fill_holes(new, max(int(max_hole_frac * np.count_nonzero(new)), 4))
+    n, lab = cv2.connectedComponents(new.astype(np.uint8), connectivity=8)
+    if n > 2:
+        keep = np.zeros(n, bool)
+        keep[np.unique(lab[(m > 0) & new])] = True
+        keep[0] = False
+        new = keep[lab]
+    if not new.any():
+        return x, y, mask
+    ys, xs = np.nonzero(new)
+    return x0 + int(xs.min()), y0 + int(ys.min()), new[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
+
+
 def _bboxes(R: np.ndarray, n: int) -> list[tuple[int, int, int, int]]:
     """(x0, y0, x1, y1) exclusive boxes of labels 1..n of R."""
     from scipy import ndimage

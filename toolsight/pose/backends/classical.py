@@ -2,21 +2,24 @@
 
 Three levels of cost, used by `toolsight.pose.coarse` in that order:
 
-- `prescore`: no rendering. Model surface points are projected with every hypothesis into every
-  view's mask crop; score = precision x coverage, where precision is the mean tolerant
-  closeness 1 / (1 + (d / tol)^2) of the projected points to the mask (d from the mask's
-  distance transform) and coverage is the fraction of coarse mask cells hit by a projected point.
-  Thin instruments have silhouettes a few pixels wide, so raw IoU would be ~0 for every
-  hypothesis that is a few degrees off; the tolerance is a fraction of the mask's size.
-- `refine`: per view, a few damped Gauss-Newton (Levenberg-Marquardt) steps on a robust 2D
-  chamfer between projected model points and the mask (points outside the mask are pulled in
-  along the distance-transform gradient; every sampled mask pixel pulls its nearest projected
-  point), plus point-to-plane alignment of the model to the masked, back-projected depth when
-  depth is present. All hypotheses of a view are solved in one batch. The final Gauss-Newton
-  matrix is returned as the view's information for multi-view fusion.
-- `score`: render-and-compare. The rendered silhouette of each (hypothesis, view) is compared to
-  the mask with a tolerant F-measure (precision / recall within ~1.5 px by distance transforms)
-  and, with depth, the fraction of mask pixels whose rendered and observed depth agree.
+- `prescore` (no rendering): model surface points are projected with every hypothesis into
+  every view's mask crop. Silhouette score = precision x coverage: precision is the mean
+  tolerant closeness 1 / (1 + (d / tol)^2) of the projected points to the mask (d from the
+  mask's distance transform, tol a fraction of the mask's size: thin instruments have
+  silhouettes a few pixels wide, so raw IoU would be ~0 for any hypothesis a few degrees off),
+  coverage is the fraction of coarse mask cells hit by a projected point. With depth it is
+  multiplied by the mean closeness of the masked, back-projected depth points to the model
+  surface, read from a precomputed distance field of the model (no nearest-neighbour search).
+- `refine` (no rendering): per view, damped Gauss-Newton steps on a robust (Cauchy) cost:
+  (A) projected model points outside the mask move along the distance-transform gradient,
+  (B) every sampled mask pixel pulls its nearest projected model point (a 2D chamfer), and
+  (C) with depth, observed surface points move onto the model surface (distance field),
+  residuals in mm scaled to pixels at the point's depth. All hypotheses of a view are solved in
+  one batch; the last Gauss-Newton matrix is the view's information for multi-view fusion.
+- `score` (render-and-compare): the rendered silhouette of each (hypothesis, view) is compared
+  to the mask with a tolerant F-measure (precision / recall within `score_tolerance_px` by
+  distance transforms) and, with depth, the fraction of masked depth pixels whose rendered depth
+  agrees within `score_depth_tolerance_mm`.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ import cv2
 import numpy as np
 
 from toolsight.geometry.camera import Camera
+from toolsight.geometry.se3 import rotation_exp
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.backends import RefineOutput
 from toolsight.pose.types import PoseView
@@ -37,72 +41,89 @@ from toolsight.render.base import RenderItem, RenderOutput, Renderer
 
 @dataclass(frozen=True)
 class ClassicalBackendConfig:
-    """Options of the classical backend (pixels are crop pixels, see `max_crop_px`).
+    """Options of the classical backend (pixels are working-crop pixels, see `max_crop_px`).
 
     Attributes:
         n_points: model surface points projected per hypothesis in the refinement.
         n_prescore_points: the first this many of them are used by the pre-score.
         n_mask_points: mask pixels sampled per view for the coverage term of the refinement.
-        n_depth_points: masked depth pixels back-projected per view for the depth term.
-        max_crop_px: longest side of a view's working crop; larger crops are downscaled.
+        n_depth_points: masked depth pixels back-projected per view.
+        max_crop_px: longest side of a view's working crop; larger crops are downscaled by an
+            integer factor.
         crop_margin: crop margin around the mask bbox, as a fraction of its longest side.
-        prescore_tolerance: tolerance of the pre-score as a fraction of the mask bbox diagonal.
-        coverage_cell_px: cell size (crop px) of the coverage grid of the pre-score.
-        gn_steps: Gauss-Newton steps per `refine` call.
-        refine_tolerance_px: robust (Cauchy) scale of the 2D residuals, crop px.
-        depth_tolerance_mm: robust (Cauchy) scale of the depth residuals (distance of observed
-            points to the model surface), mm.
+        prescore_tolerance: pre-score tolerance as a fraction of the mask bbox diagonal.
         prescore_depth_tolerance_mm: tolerance of the pre-score's depth term, mm.
+        coverage_cell_px: cell size of the pre-score's coverage grid, px.
+        gn_steps: Gauss-Newton steps per `refine` call.
+        refine_tolerance_px: robust (Cauchy) scale of the 2D residuals, px.
+        depth_tolerance_mm: robust (Cauchy) scale of the depth residuals, mm.
         depth_weight: weight of the depth term relative to the silhouette terms.
-        damping: Levenberg-Marquardt damping (relative to the Gauss-Newton diagonal).
+        damping: Levenberg-Marquardt damping, relative to the Gauss-Newton diagonal.
         max_step_deg, max_step_frac: largest rotation (deg) and translation (fraction of the
             diameter) of one Gauss-Newton step.
-        score_tolerance_px: distance (crop px) within which a rendered / mask pixel counts as
-            matched in the render-and-compare score.
-        score_depth_tolerance_mm: depth difference (mm) within which depths agree.
-        score_depth_weight: weight of depth agreement in the score (when depth is present).
-        model_seed: seed of the (deterministic) model surface sampling.
-        cache_size: instruments whose sampled points are kept.
+        score_tolerance_px: distance within which a rendered / mask pixel counts as matched.
+        score_depth_tolerance_mm: depth difference within which rendered and observed agree.
+        score_depth_weight: weight of depth agreement in the score (views with depth).
+        field_voxel_frac: voxel size of the model distance field as a fraction of the diameter
+            (clipped to 0.5-2 mm).
+        model_seed: seed of the deterministic model surface sampling.
+        cache_size: instruments whose samples and distance fields are kept.
     """
 
     n_points: int = 160
-    n_prescore_points: int = 96
+    n_prescore_points: int = 160
     n_mask_points: int = 96
     n_depth_points: int = 96
     max_crop_px: int = 192
     crop_margin: float = 0.2
     prescore_tolerance: float = 0.06
+    prescore_depth_tolerance_mm: float = 4.0
     coverage_cell_px: float = 4.0
     gn_steps: int = 3
     refine_tolerance_px: float = 4.0
     depth_tolerance_mm: float = 5.0
-    prescore_depth_tolerance_mm: float = 4.0
-    depth_weight: float = 1.0
+    depth_weight: float = 4.0
     damping: float = 1e-2
     max_step_deg: float = 20.0
     max_step_frac: float = 0.2
     score_tolerance_px: float = 1.5
     score_depth_tolerance_mm: float = 5.0
     score_depth_weight: float = 0.4
+    field_voxel_frac: float = 1.0 / 160.0
     model_seed: int = 0
     cache_size: int = 16
 
     def __post_init__(self) -> None:
-        for name in ("n_points", "n_prescore_points", "n_mask_points", "n_depth_points", "max_crop_px", "cache_size"):
+        for name in (
+            "n_points",
+            "n_prescore_points",
+            "n_mask_points",
+            "n_depth_points",
+            "max_crop_px",
+            "cache_size",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.gn_steps < 0:
-            raise ValueError(f"gn_steps must be >= 0, got {self.gn_steps}")
+        if self.n_prescore_points > self.n_points:
+            raise ValueError(
+                f"n_prescore_points ({self.n_prescore_points}) must be <= n_points "
+                f"({self.n_points})"
+            )
+        if self.max_crop_px < 16:
+            raise ValueError(f"max_crop_px must be >= 16, got {self.max_crop_px}")
+        if self.gn_steps < 1:
+            raise ValueError(f"gn_steps must be >= 1, got {self.gn_steps}")
         for name in (
             "prescore_tolerance",
+            "prescore_depth_tolerance_mm",
             "coverage_cell_px",
             "refine_tolerance_px",
             "depth_tolerance_mm",
-            "prescore_depth_tolerance_mm",
             "score_tolerance_px",
             "score_depth_tolerance_mm",
             "max_step_deg",
             "max_step_frac",
+            "field_voxel_frac",
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -113,45 +134,67 @@ class ClassicalBackendConfig:
             raise ValueError(f"score_depth_weight must be in [0, 1], got {self.score_depth_weight}")
 
 
+# -- model: surface samples and distance field ---------------------------------------------------
+
+
 @dataclass
-class _DistanceField:
-    """Unsigned distance to the model surface on a voxel grid (object frame, mm)."""
+class DistanceField:
+    """Unsigned distance to a model surface on a voxel grid (object frame, mm).
 
-    origin: np.ndarray  # (3,) centre of voxel (0, 0, 0), mm
-    voxel: float  # voxel size, mm
-    dist: np.ndarray  # (X, Y, Z) float32, mm
-    grad: np.ndarray  # (X, Y, Z, 3) float32, unit-ish gradient of `dist`
+    Attributes:
+        origin: (3,) centre of voxel (0, 0, 0), mm.
+        voxel: voxel size, mm.
+        data: (X, Y, Z, 4) float32: distance (mm) and its gradient (3,).
+    """
 
-    def lookup(self, q: np.ndarray, gradient: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """Distance (mm) at object-frame points q (..., 3) (nearest voxel; outside the grid
-        plus the distance to it) and, if asked, its gradient (..., 3)."""
-        shape = np.asarray(self.dist.shape)
-        f = (q - self.origin) / self.voxel
-        fc = np.clip(f, 0.0, shape - 1.0)
-        i = np.rint(fc).astype(np.intp)
-        flat = (i[..., 0] * shape[1] + i[..., 1]) * shape[2] + i[..., 2]
-        out = np.linalg.norm(f - fc, axis=-1) * self.voxel
-        d = self.dist.reshape(-1)[flat] + out
-        if not gradient:
-            return d, None
-        g = self.grad.reshape(-1, 3)[flat]
-        outside = out > 0
-        if np.any(outside):
-            g = np.where(outside[..., None], (f - fc) * self.voxel / np.maximum(out, 1e-9)[..., None], g)
-        return d, g
+    origin: np.ndarray
+    voxel: float
+    data: np.ndarray
+
+    def _index(self, q: np.ndarray) -> np.ndarray:
+        shape = self.data.shape[:3]
+        f = (q - self.origin.astype(q.dtype)) * q.dtype.type(1.0 / self.voxel) + 0.5
+        i0 = np.clip(f[..., 0], 0, shape[0] - 1).astype(np.intp)
+        i1 = np.clip(f[..., 1], 0, shape[1] - 1).astype(np.intp)
+        i2 = np.clip(f[..., 2], 0, shape[2] - 1).astype(np.intp)
+        return (i0 * shape[1] + i1) * shape[2] + i2
+
+    def distance(self, q: np.ndarray) -> np.ndarray:
+        """Distance (mm) at object-frame points q (..., 3), nearest voxel; points beyond the
+        grid (which extends >= 12 mm past the model) read the nearest border voxel."""
+        return self.dist.reshape(-1)[self._index(q)]
+
+    def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Distance (mm) and its gradient (..., 3) at object-frame points q (..., 3)."""
+        vals = self.data.reshape(-1, 4)[self._index(q)].astype(np.float64)
+        return vals[..., 0], vals[..., 1:]
+
+    @property
+    def dist(self) -> np.ndarray:
+        """(X, Y, Z) float32 distances, mm (a view of `data`)."""
+        return self._dist
+
+    def __post_init__(self) -> None:
+        self._dist = np.ascontiguousarray(self.data[..., 0])
 
 
-def _distance_field(
-    instrument: Instrument, rng: np.random.Generator, pad_mm: float = 12.0
-) -> _DistanceField:
-    """Distance field of the instrument surface: Euclidean distance transform of the voxelised
-    surface, exact (to dense surface samples) in a narrow band around the surface."""
+def model_distance_field(
+    instrument: Instrument, rng: np.random.Generator, voxel_frac: float = 1.0 / 160.0
+) -> DistanceField:
+    """Distance field of the instrument surface: the Euclidean distance transform of the
+    voxelised surface, made exact (to dense surface samples) within 3 voxels of the surface.
+
+    Voxel size = clip(voxel_frac * diameter, 0.5, 2) mm; the grid extends 16 mm (at least 4
+    voxels) beyond the model's bounding box.
+    """
     from scipy import ndimage
     from scipy.spatial import cKDTree
 
     mesh = instrument.mesh
-    voxel = float(np.clip(instrument.diameter / 160.0, 0.5, 2.0))
-    lo, hi = np.asarray(mesh.bounds[0]) - pad_mm, np.asarray(mesh.bounds[1]) + pad_mm
+    voxel = float(np.clip(voxel_frac * instrument.diameter, 0.5, 2.0))
+    pad = max(16.0, 4 * voxel)
+    lo = np.asarray(mesh.bounds[0], dtype=np.float64) - pad
+    hi = np.asarray(mesh.bounds[1], dtype=np.float64) + pad
     shape = np.ceil((hi - lo) / voxel).astype(int) + 1
     n = int(np.clip(float(mesh.area) / (0.5 * voxel) ** 2, 5_000, 200_000))
     pts, _ = instrument.points_with_normals(n, rng)
@@ -160,131 +203,172 @@ def _distance_field(
     occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
     dist = ndimage.distance_transform_edt(~occ, sampling=voxel).astype(np.float32)
     band = dist <= 3.0 * voxel
-    centres = lo + np.argwhere(band) * voxel
-    exact, _ = cKDTree(pts).query(centres, k=1)
+    exact, _ = cKDTree(pts).query(lo + np.argwhere(band) * voxel, k=1)
     dist[band] = exact.astype(np.float32)
-    grad = np.stack(np.gradient(dist, voxel), axis=-1).astype(np.float32)
-    return _DistanceField(lo, voxel, dist, grad)
+    grad = np.stack(np.gradient(dist, voxel), axis=-1)
+    data = np.concatenate([dist[..., None], grad], axis=-1).astype(np.float32)
+    return DistanceField(lo, voxel, data)
 
 
 @dataclass
 class _Model:
     points: np.ndarray  # (P, 3) float64 mm, object frame
-    normals: np.ndarray  # (P, 3) unit
     diameter: float
-    field: _DistanceField
+    field: DistanceField
+
+
+# -- views ---------------------------------------------------------------------------------------
 
 
 @dataclass
 class _ViewData:
-    """One view prepared for alignment; everything in crop pixels of `camera`."""
+    """One view prepared for alignment; pixel quantities are in crop pixels of `camera`."""
 
-    camera: Camera  # crop camera (ideal pinhole, crop K, crop size)
-    T_cam_from_world: np.ndarray
+    camera: Camera  # crop camera (ideal pinhole, crop K and size)
     mask: np.ndarray  # (h, w) bool
-    dt: np.ndarray  # (h, w) float32 distance to the mask (0 inside), crop px
-    gx: np.ndarray  # (h, w) float32 d dt / du
-    gy: np.ndarray  # (h, w) float32 d dt / dv
-    mask_points: np.ndarray  # (M, 2) float64 crop px
-    cell: float  # coverage cell size, crop px
+    dt: np.ndarray  # (h, w) float32 distance to the mask (0 inside)
+    dtg: np.ndarray  # (h + 2 pad, w + 2 pad, 3) float32 distance and gradient, padded
+    dtg_pad: int
+    close: np.ndarray  # (h + 2 cpad, w + 2 cpad) float32 pre-score closeness to the mask
+    close_pad: int
+    mask_points: np.ndarray  # (M, 2) float64
+    cell: float  # coverage cell size
     cell_shape: tuple[int, int]  # (rows, cols) of the coverage grid
-    mask_cells: np.ndarray  # (C,) int64 flat indices of coverage cells touched by the mask
-    tol_px: float  # pre-score tolerance, crop px
-    depth: np.ndarray | None  # (h, w) float32 mm, 0 = missing (ideal pixels), masked to the mask
-    depth_points: np.ndarray | None  # (L, 3) float64 camera-frame mm
+    mask_cells: np.ndarray  # (C,) int64 flat indices of cells touched by the mask
+    depth: np.ndarray | None  # (h, w) float32 mm, masked, 0 = missing
+    depth_points: np.ndarray | None  # (L, 3) float64 camera frame, mm
     area_px: float  # mask area in full-image pixels
-    close: np.ndarray  # (h + 2 pad, w + 2 pad) float32 pre-score closeness to the mask
-    close_pad: int  # border of `close` around the crop, px
 
 
-def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of (h, w) `img` at float pixel coordinates (any shape), clamped."""
-    h, w = img.shape
-    u = np.clip(u, 0.0, w - 1.000001)
-    v = np.clip(v, 0.0, h - 1.000001)
+def _crop(img: np.ndarray, left: int, top: int, W: int, H: int) -> np.ndarray:
+    """Window [left, left + W) x [top, top + H) of `img`, zero outside the image."""
+    h, w = img.shape[:2]
+    out = np.zeros((H, W) + img.shape[2:], dtype=img.dtype)
+    x0, y0 = max(left, 0), max(top, 0)
+    x1, y1 = min(left + W, w), min(top + H, h)
+    if x1 > x0 and y1 > y0:
+        out[y0 - top : y1 - top, x0 - left : x1 - left] = img[y0:y1, x0:x1]
+    return out
+
+
+def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) -> _ViewData:
+    cam = view.camera
+    mask = np.asarray(view.mask, dtype=bool)
+    depth = None if (not use_depth or view.depth is None) else np.asarray(view.depth, np.float32)
+    if cam.has_distortion:  # work on ideal pixels
+        mask = cam.undistort_image(mask.astype(np.uint8), cv2.INTER_NEAREST) > 0
+        if depth is not None:
+            depth = cam.undistort_image(depth, cv2.INTER_NEAREST)
+        cam = cam.undistorted()
+    x, y, bw, bh = cv2.boundingRect(mask.astype(np.uint8))
+    if bw == 0 or bh == 0:
+        raise ValueError(f"view {view.cam_id}: mask is empty")
+    pad = int(np.ceil(cfg.crop_margin * max(bw, bh))) + 6
+    W, H = bw + 2 * pad, bh + 2 * pad
+    k = max(1, int(np.ceil(max(W, H) / cfg.max_crop_px)))  # integer downscale: exact mapping
+    W, H = -(-W // k) * k, -(-H // k) * k
+    left, top = x - pad, y - pad
+    crop_cam = cam.crop(left, top, W // k, H // k, 1.0 / k)
+    mask_full = _crop(mask.astype(np.float32), left, top, W, H)
+    if k > 1:
+        # block means; keep thin structures (a 1 px line covers 1/k of a block)
+        mask_c = cv2.resize(mask_full, (W // k, H // k), interpolation=cv2.INTER_AREA) > 0.5 / k
+    else:
+        mask_c = mask_full > 0.5
+    h, w = mask_c.shape
+    inv = (~mask_c).astype(np.uint8)
+    dt = cv2.distanceTransform(inv, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float32)
+    # padded distance (+ gradient) so that projections near the crop border stay meaningful
+    dpad = max(16, max(h, w) // 2)
+    dtp = cv2.distanceTransform(
+        cv2.copyMakeBorder(inv, dpad, dpad, dpad, dpad, cv2.BORDER_CONSTANT, value=1),
+        cv2.DIST_L2,
+        cv2.DIST_MASK_PRECISE,
+    )
+    gy, gx = np.gradient(dtp)
+    dtg = np.stack([dtp, gx, gy], axis=-1).astype(np.float32)
+    mv, mu = np.nonzero(mask_c)
+    step = max(1, len(mu) // cfg.n_mask_points)
+    mask_points = np.stack([mu[::step], mv[::step]], axis=1).astype(np.float64)
+    tol = max(2.0, cfg.prescore_tolerance * float(np.hypot(bw, bh)) / k)
+    cpad = min(dpad, int(np.ceil(3.0 * tol)))
+    close = dtp[dpad - cpad : dpad + h + cpad, dpad - cpad : dpad + w + cpad]
+    close = (1.0 / (1.0 + (close / tol) ** 2)).astype(np.float32)
+    cell = float(cfg.coverage_cell_px)
+    rows, cols = int(np.ceil(h / cell)), int(np.ceil(w / cell))
+    mask_cells = np.unique((mv // cell).astype(np.int64) * cols + (mu // cell).astype(np.int64))
+    depth_c = None
+    depth_points = None
+    if depth is not None:
+        if depth.shape != mask.shape:
+            raise ValueError(f"view {view.cam_id}: depth shape {depth.shape} != {mask.shape}")
+        ys, xs = np.nonzero(mask & (depth > 0))
+        if len(xs) >= 10:
+            stepd = max(1, len(xs) // cfg.n_depth_points)
+            xs, ys = xs[::stepd], ys[::stepd]
+            z = depth[ys, xs].astype(np.float64)
+            K = cam.K
+            depth_points = np.stack(
+                [(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1
+            )
+            dfull = _crop(np.where(mask, depth, 0.0).astype(np.float32), left, top, W, H)
+            depth_c = dfull[k // 2 :: k, k // 2 :: k][:h, :w].copy()
+            depth_c[~mask_c] = 0.0
+    return _ViewData(
+        camera=crop_cam,
+        mask=mask_c,
+        dt=dt,
+        dtg=dtg,
+        dtg_pad=dpad,
+        close=close,
+        close_pad=cpad,
+        mask_points=mask_points,
+        cell=cell,
+        cell_shape=(rows, cols),
+        mask_cells=mask_cells,
+        depth=depth_c,
+        depth_points=depth_points,
+        area_px=float(np.count_nonzero(mask)),
+    )
+
+
+# -- small numerical helpers ---------------------------------------------------------------------
+
+
+def _bilinear3(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear lookup of (h, w, C) `img` at float pixels (...,), clamped -> (..., C)."""
+    h, w, C = img.shape
+    u = np.clip(u, 0.0, w - 1.001)
+    v = np.clip(v, 0.0, h - 1.001)
     u0 = u.astype(np.intp)
     v0 = v.astype(np.intp)
-    fu = u - u0
-    fv = v - v0
-    flat = img.reshape(-1)
+    fu = (u - u0)[..., None]
+    fv = (v - v0)[..., None]
+    flat = img.reshape(-1, C)
     i00 = v0 * w + u0
-    a = flat[i00]
-    b = flat[i00 + 1]
-    c = flat[i00 + w]
-    d = flat[i00 + w + 1]
-    return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
+    top = flat[i00] * (1 - fu) + flat[i00 + 1] * fu
+    bot = flat[i00 + w] * (1 - fu) + flat[i00 + w + 1] * fu
+    return top * (1 - fv) + bot * fv
 
 
-def _project(K: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera points (..., 3) mm -> pixels (..., 2) with z clamped to >= 1 mm, and z."""
-    z = np.maximum(X[..., 2], 1.0)
-    u = K[0, 0] * X[..., 0] / z + K[0, 2]
-    v = K[1, 1] * X[..., 1] / z + K[1, 2]
-    return np.stack([u, v], axis=-1), z
-
-
-def _transform(T: np.ndarray, P: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) poses applied to (P, 3) points -> (N, P, 3)."""
-    return np.matmul(P, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
-
-
-def _dt_lookup(vd: _ViewData, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance to the mask (crop px) at `uv` (..., 2) and its gradient (..., 2); points outside
-    the crop get the distance at the clamped point plus the distance to the crop."""
-    h, w = vd.dt.shape
-    u, v = uv[..., 0], uv[..., 1]
-    uc = np.clip(u, 0.0, w - 1.0)
-    vc = np.clip(v, 0.0, h - 1.0)
-    du, dv = u - uc, v - vc
-    out = np.hypot(du, dv)
-    d = _bilinear(vd.dt, uc, vc) + out
-    gx = _bilinear(vd.gx, uc, vc)
-    gy = _bilinear(vd.gy, uc, vc)
-    outside = out > 0
-    safe = np.where(outside, out, 1.0)
-    gx = np.where(outside, du / safe, gx)
-    gy = np.where(outside, dv / safe, gy)
-    return d, np.stack([gx, gy], axis=-1)
-
-
-def _proj_jacobian(K: np.ndarray, X: np.ndarray) -> np.ndarray:
-    """d uv / d X for camera points (..., 3) -> (..., 2, 3)."""
-    z = np.maximum(X[..., 2], 1.0)
-    J = np.zeros(X.shape[:-1] + (2, 3))
-    J[..., 0, 0] = K[0, 0] / z
-    J[..., 0, 2] = -K[0, 0] * X[..., 0] / z**2
-    J[..., 1, 1] = K[1, 1] / z
-    J[..., 1, 2] = -K[1, 1] * X[..., 1] / z**2
-    return J
-
-
-def _twist_rows(g: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Jacobian rows for a residual with gradient g (..., 3) w.r.t. the point X = a + t, under
-    the perturbation X' = exp(w) a + t + v: d r / d(w, v) = (a x g, g), (..., 6)."""
+def _cross(a: np.ndarray, g: np.ndarray) -> np.ndarray:
     ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
     gx, gy, gz = g[..., 0], g[..., 1], g[..., 2]
-    return np.stack([ay * gz - az * gy, az * gx - ax * gz, ax * gy - ay * gx, gx, gy, gz], -1)
+    return np.stack([ay * gz - az * gy, az * gx - ax * gz, ax * gy - ay * gx], axis=-1)
 
 
 def _cauchy(r: np.ndarray, c: float) -> np.ndarray:
-    return 1.0 / (1.0 + (r / c) ** 2)
+    return 1.0 / (1.0 + (r * (1.0 / c)) ** 2)
 
 
-def _apply_update(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
-    """Left update about the object origin: R <- exp(w) R, t <- t + v; delta (N, 6)."""
-    from toolsight.geometry.se3 import rotation_exp
-
-    out = T.copy()
-    Rw = rotation_exp(delta[:, :3])
-    out[:, :3, :3] = np.matmul(Rw, T[:, :3, :3])
-    out[:, :3, 3] = T[:, :3, 3] + delta[:, 3:]
-    return out
+# -- backend ---------------------------------------------------------------------------------------
 
 
 class ClassicalBackend:
     """Training-free coarse-pose backend (see the module docstring).
 
-    Keeps a small cache of per-instrument surface samples keyed by `Instrument.mesh_hash`.
+    Keeps a small cache of per-instrument surface samples and distance fields keyed by
+    `Instrument.mesh_hash` (the field takes ~0.3-3 s to build once per instrument).
     """
 
     name = "classical"
@@ -293,23 +377,20 @@ class ClassicalBackend:
         self.config = config or ClassicalBackendConfig()
         self._models: OrderedDict[str, _Model] = OrderedDict()
 
-    def _model(self, instrument: Instrument) -> _Model:
+    def model(self, instrument: Instrument) -> _Model:
+        """Cached surface samples and distance field of `instrument` (built on first use)."""
         key = instrument.mesh_hash
         m = self._models.get(key)
-        if m is None:
-            rng = np.random.default_rng(self.config.model_seed)
-            pts, nrm = instrument.points_with_normals(self.config.n_points, rng)
-            m = _Model(
-                np.asarray(pts, np.float64),
-                np.asarray(nrm, np.float64),
-                float(instrument.diameter),
-                _distance_field(instrument, rng),
-            )
-            self._models[key] = m
-            while len(self._models) > self.config.cache_size:
-                self._models.popitem(last=False)
-        else:
+        if m is not None:
             self._models.move_to_end(key)
+            return m
+        rng = np.random.default_rng(self.config.model_seed)
+        pts = instrument.points(self.config.n_points, rng)
+        field = model_distance_field(instrument, rng, self.config.field_voxel_frac)
+        m = _Model(np.asarray(pts, np.float64), float(instrument.diameter), field)
+        self._models[key] = m
+        while len(self._models) > self.config.cache_size:
+            self._models.popitem(last=False)
         return m
 
     def open_session(
@@ -320,101 +401,16 @@ class ClassicalBackend:
         views: Sequence[PoseView],
         use_depth: bool,
     ) -> ClassicalSession:
+        """Prepare the views (crops, distance transforms, depth points); registers
+        `instrument.render_mesh` under `mesh_key` when the renderer lacks it."""
         if not renderer.has_mesh(mesh_key):
             renderer.add_mesh(mesh_key, instrument.render_mesh)
-        model = self._model(instrument)
         data = [_prepare_view(v, self.config, use_depth) for v in views]
-        return ClassicalSession(self.config, renderer, mesh_key, model, data)
-
-
-def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) -> _ViewData:
-    cam = view.camera
-    mask = np.asarray(view.mask, dtype=bool)
-    depth = view.depth if use_depth else None
-    if cam.has_distortion:
-        mask = cam.undistort_image(mask.astype(np.uint8), cv2.INTER_NEAREST) > 0
-        if depth is not None:
-            depth = cam.undistort_image(np.asarray(depth, np.float32), cv2.INTER_NEAREST)
-        cam = cam.undistorted()
-    ys, xs = np.nonzero(mask)
-    if xs.size == 0:
-        raise ValueError(f"view {view.cam_id}: mask is empty")
-    x0, x1, y0, y1 = int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
-    side = max(x1 - x0 + 1, y1 - y0 + 1)
-    pad = int(np.ceil(cfg.crop_margin * side)) + 6
-    left, top = x0 - pad, y0 - pad
-    W, H = x1 - x0 + 1 + 2 * pad, y1 - y0 + 1 + 2 * pad
-    scale = min(1.0, cfg.max_crop_px / max(W, H))
-    w, h = max(8, int(np.ceil(W * scale))), max(8, int(np.ceil(H * scale)))
-    crop_cam = cam.crop(left, top, w, h, scale)
-    # crop pixel i <-> image pixel left + (i + 0.5) / scale - 0.5
-    A = np.array([[scale, 0.0, -left * scale + 0.5 * scale - 0.5],
-                  [0.0, scale, -top * scale + 0.5 * scale - 0.5]])
-    if scale < 1.0:
-        mc = cv2.warpAffine(mask.astype(np.float32), A, (w, h), flags=cv2.INTER_AREA)
-        mask_c = mc > 0.3
-        if not mask_c.any():
-            mask_c = mc >= mc.max()
-    else:
-        mask_c = cv2.warpAffine(mask.astype(np.uint8), A, (w, h), flags=cv2.INTER_NEAREST) > 0
-    dt = cv2.distanceTransform((~mask_c).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    dt = dt.astype(np.float32)
-    gy, gx = np.gradient(dt)
-    mv, mu = np.nonzero(mask_c)
-    step = max(1, len(mu) // cfg.n_mask_points)
-    mask_points = np.stack([mu[::step], mv[::step]], axis=1).astype(np.float64)
-    diag = float(np.hypot(x1 - x0 + 1, y1 - y0 + 1)) * scale
-    tol = max(2.0, cfg.prescore_tolerance * diag)
-    cell = max(cfg.coverage_cell_px, 1.0)
-    rows, cols = int(np.ceil(h / cell)), int(np.ceil(w / cell))
-    mask_cells = np.unique((mv // cell).astype(np.int64) * cols + (mu // cell).astype(np.int64))
-    cpad = int(np.ceil(3.0 * tol))
-    padded = cv2.copyMakeBorder(
-        (~mask_c).astype(np.uint8), cpad, cpad, cpad, cpad, cv2.BORDER_CONSTANT, value=1
-    )
-    dtp = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    close = (1.0 / (1.0 + (dtp / tol) ** 2)).astype(np.float32)
-    depth_c = None
-    depth_points = None
-    if depth is not None:
-        d = np.asarray(depth, np.float32)
-        if d.shape != mask.shape:
-            raise ValueError(f"view {view.cam_id}: depth shape {d.shape} != mask {mask.shape}")
-        dc = cv2.warpAffine(np.where(mask, d, 0.0).astype(np.float32), A, (w, h),
-                            flags=cv2.INTER_NEAREST)
-        dc[~mask_c] = 0.0
-        pv, pu = np.nonzero(dc > 0)
-        if len(pu) >= 10:
-            depth_c = dc
-            stepd = max(1, len(pu) // cfg.n_depth_points)
-            pu, pv = pu[::stepd], pv[::stepd]
-            z = dc[pv, pu].astype(np.float64)
-            Kc = crop_cam.K
-            x = (pu - Kc[0, 2]) / Kc[0, 0] * z
-            y = (pv - Kc[1, 2]) / Kc[1, 1] * z
-            depth_points = np.stack([x, y, z], axis=1)
-    return _ViewData(
-        camera=crop_cam,
-        T_cam_from_world=cam.T_cam_from_world,
-        mask=mask_c,
-        dt=dt,
-        gx=gx.astype(np.float32),
-        gy=gy.astype(np.float32),
-        mask_points=mask_points,
-        cell=cell,
-        cell_shape=(rows, cols),
-        mask_cells=mask_cells,
-        tol_px=tol,
-        depth=depth_c,
-        depth_points=depth_points,
-        area_px=float(xs.size),
-        close=close,
-        close_pad=cpad,
-    )
+        return ClassicalSession(self.config, renderer, mesh_key, self.model(instrument), data)
 
 
 class ClassicalSession:
-    """Prepared views of one instance; see `toolsight.pose.backends.CoarseSession`."""
+    """Prepared views of one instance; implements `toolsight.pose.backends.CoarseSession`."""
 
     def __init__(
         self,
@@ -436,171 +432,173 @@ class ClassicalSession:
 
     @property
     def has_depth(self) -> list[bool]:
+        """Per view: whether depth points are used."""
         return [v.depth_points is not None for v in self.views]
 
-    # -- pre-score ----------------------------------------------------------------------------
+    # -- pre-score --------------------------------------------------------------------------------
 
-    def _point_score(self, vi: int, T: np.ndarray) -> np.ndarray:
-        """Precision x coverage of projected model points in view `vi`; T (N, 4, 4) -> (N,)."""
-        vd = self.views[vi]
+    def _point_score(self, vd: _ViewData, T: np.ndarray) -> np.ndarray:
+        """Cheap score of (N, 4, 4) camera-frame poses in one view -> (N,) in [0, 1]."""
         P = self.model.points[: self.config.n_prescore_points].astype(np.float32)
         T32 = T.astype(np.float32)
         X = np.matmul(P, np.swapaxes(T32[:, :3, :3], 1, 2)) + T32[:, None, :3, 3]
         K = vd.camera.K
-        z = np.maximum(X[..., 2], np.float32(1.0))
-        u = X[..., 0] / z * np.float32(K[0, 0]) + np.float32(K[0, 2])
-        v = X[..., 1] / z * np.float32(K[1, 1]) + np.float32(K[1, 2])
+        z = X[..., 2]
+        iz = 1.0 / np.maximum(z, np.float32(1.0))
+        u = X[..., 0] * iz * np.float32(K[0, 0]) + np.float32(K[0, 2])
+        v = X[..., 1] * iz * np.float32(K[1, 1]) + np.float32(K[1, 2])
         n = len(T)
-        # precision: tolerant closeness 1 / (1 + (d / tol)^2), nearest-pixel lookup
         hc, wc = vd.close.shape
-        iu = np.rint(u).astype(np.int64) + vd.close_pad
-        iv = np.rint(v).astype(np.int64) + vd.close_pad
-        inside = (iu >= 0) & (iu < wc) & (iv >= 0) & (iv < hc) & (X[..., 2] > 1.0)
+        iu = np.rint(u).astype(np.intp) + vd.close_pad
+        iv = np.rint(v).astype(np.intp) + vd.close_pad
+        inside = (iu >= 0) & (iu < wc) & (iv >= 0) & (iv < hc) & (z > 1.0)
         flat = np.where(inside, iv * wc + iu, 0)
         precision = np.where(inside, vd.close.reshape(-1)[flat], 0.0).mean(axis=1)
-        # coverage: fraction of the mask's coarse cells hit by a projected point
         rows, cols = vd.cell_shape
-        cu = np.floor(u / np.float32(vd.cell)).astype(np.int64)
-        cv = np.floor(v / np.float32(vd.cell)).astype(np.int64)
+        inv_cell = np.float32(1.0 / vd.cell)
+        cu = np.floor(u * inv_cell).astype(np.intp)
+        cv = np.floor(v * inv_cell).astype(np.intp)
         ok = (cu >= 0) & (cu < cols) & (cv >= 0) & (cv < rows) & inside
-        cell = np.where(ok, np.arange(n)[:, None] * (rows * cols) + cv * cols + cu, n * rows * cols)
-        hit = np.bincount(cell.reshape(-1), minlength=n * rows * cols + 1)[:-1] > 0
-        coverage = hit.reshape(n, rows * cols)[:, vd.mask_cells].mean(axis=1)
-        score = precision * coverage
+        nc = rows * cols
+        cell = np.where(ok, np.arange(n)[:, None] * nc + cv * cols + cu, n * nc)
+        hit = np.bincount(cell.reshape(-1), minlength=n * nc + 1)[:-1].reshape(n, nc) > 0
+        score = precision * hit[:, vd.mask_cells].mean(axis=1)
         if vd.depth_points is not None:
-            # observed surface points must lie on the model: distance field of the model
             Q = vd.depth_points.astype(np.float32)
             q = np.matmul(Q[None] - T32[:, None, :3, 3], T32[:, :3, :3])  # R^T (Q - t)
-            dq, _ = self.model.field.lookup(q, gradient=False)
-            tol_d = np.float32(self.config.prescore_depth_tolerance_mm)
-            score = score * np.mean(1.0 / (1.0 + (dq / tol_d) ** 2), axis=1)
+            dq = self.model.field.distance(q)
+            c = self.config.prescore_depth_tolerance_mm
+            score = score * np.mean(1.0 / (1.0 + (dq / c) ** 2), axis=1)
         return np.asarray(score, dtype=np.float64)
 
     def prescore(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
-        """(N, V, 4, 4) -> (N, V) precision x coverage in [0, 1] (no rendering)."""
+        """(N, V, 4, 4) -> (N, V) cheap scores in [0, 1] (no rendering)."""
         T = np.asarray(T_cam_from_obj, dtype=np.float64)
-        return np.stack([self._point_score(v, T[:, v]) for v in range(self.n_views)], axis=1)
+        return np.stack([self._point_score(vd, T[:, i]) for i, vd in enumerate(self.views)], 1)
 
-    # -- refinement ---------------------------------------------------------------------------
+    # -- refinement -------------------------------------------------------------------------------
 
     def refine(self, view_index: int, T_cam_from_obj: np.ndarray) -> RefineOutput:
-        """Damped Gauss-Newton on the robust 2D chamfer (+ depth point-to-plane), batched over
-        the N hypotheses; see the module docstring."""
+        """`gn_steps` damped Gauss-Newton steps in view `view_index`, batched over the N
+        hypotheses (N, 4, 4); see the module docstring."""
         cfg = self.config
         vd = self.views[view_index]
         T = np.array(T_cam_from_obj, dtype=np.float64)
-        n = len(T)
         max_rot = np.radians(cfg.max_step_deg)
         max_t = cfg.max_step_frac * self.model.diameter
-        H = np.zeros((n, 6, 6))
-        for _ in range(max(cfg.gn_steps, 1)):
+        eye = np.eye(6)
+        H = np.zeros((len(T), 6, 6))
+        for _ in range(cfg.gn_steps):
             H, g = self._normal_equations(vd, T)
-            if cfg.gn_steps == 0:
-                break
             diag = np.einsum("nii->ni", H)
-            A = H + cfg.damping * (diag[:, :, None] * np.eye(6)) + 1e-9 * np.eye(6)
+            A = H + cfg.damping * diag[:, :, None] * eye + 1e-9 * eye
             delta = -np.linalg.solve(A, g[..., None])[..., 0]
             rn = np.linalg.norm(delta[:, :3], axis=1)
             tn = np.linalg.norm(delta[:, 3:], axis=1)
-            f = np.minimum(
-                1.0, np.minimum(max_rot / np.maximum(rn, 1e-12), max_t / np.maximum(tn, 1e-12))
-            )
-            T = _apply_update(T, delta * f[:, None])
-        weight = np.full(n, np.sqrt(vd.area_px))
+            f = np.minimum(1.0, np.minimum(max_rot / (rn + 1e-12), max_t / (tn + 1e-12)))
+            delta *= f[:, None]
+            T[:, :3, :3] = np.matmul(rotation_exp(delta[:, :3]), T[:, :3, :3])
+            T[:, :3, 3] += delta[:, 3:]
+        weight = np.full(len(T), np.sqrt(vd.area_px))
         return RefineOutput(T_cam_from_obj=T, weight=weight, information=H)
 
     def _normal_equations(self, vd: _ViewData, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gauss-Newton matrix (n, 6, 6) and gradient (n, 6) of the view's robust cost."""
+        """Gauss-Newton matrix (N, 6, 6) and gradient (N, 6) of the view's robust cost for the
+        perturbation X' = exp(w) (X - t) + t + v (camera axes, rotation about the object
+        origin)."""
         cfg = self.config
         K = vd.camera.K
-        P, Nrm = self.model.points, self.model.normals
+        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         c = cfg.refine_tolerance_px
         n = len(T)
-        X = _transform(T, P)  # (n, P, 3)
-        a = X - T[:, None, :3, 3]
-        uv, _ = _project(K, X)
-        Jp = _proj_jacobian(K, X)  # (n, P, 2, 3)
+        a = np.matmul(self.model.points, np.swapaxes(T[:, :3, :3], 1, 2))  # (n, P, 3)
+        X = a + T[:, None, :3, 3]
+        iz = 1.0 / np.maximum(X[..., 2], 1.0)
+        xz, yz = X[..., 0] * iz, X[..., 1] * iz
+        u = fx * xz + cx
+        v = fy * yz + cy
+        # d(u, v)/dX rows: du = (fx iz, 0, -fx xz iz), dv = (0, fy iz, -fy yz iz)
         # (A) projected points outside the mask move towards it
-        d, grad = _dt_lookup(vd, uv)
-        gA = grad[..., 0:1] * Jp[..., 0, :] + grad[..., 1:2] * Jp[..., 1, :]  # (n, P, 3)
-        blocks_J = [_twist_rows(gA, a)]
-        blocks_r = [d]
-        blocks_w = [_cauchy(d, c) / len(P)]
+        p = vd.dtg_pad
+        dg = _bilinear3(vd.dtg, u + p, v + p)  # (n, P, 3)
+        d = dg[..., 0]
+        gu, gv = dg[..., 1], dg[..., 2]
+        gA = np.stack([gu * fx * iz, gv * fy * iz, -(gu * fx * xz + gv * fy * yz) * iz], -1)
+        J_blocks = [np.concatenate([_cross(a, gA), gA], axis=-1)]
+        r_blocks = [d]
+        w_blocks = [_cauchy(d, c) * (1.0 / len(d[0]))]
         # (B) every sampled mask pixel pulls its nearest projected point
         q = vd.mask_points  # (M, 2)
+        uv = np.stack([u, v], axis=-1)  # (n, P, 2)
         d2 = (uv * uv).sum(axis=2)[:, None, :] - 2.0 * np.matmul(q, np.swapaxes(uv, 1, 2))
         nn = np.argmin(d2, axis=2)  # (n, M)
-        idx = np.arange(n)[:, None]
-        rB = uv[idx, nn] - q[None]  # (n, M, 2)
-        JpB = Jp[idx, nn]  # (n, M, 2, 3)
-        aB = a[idx, nn][:, :, None, :]  # (n, M, 1, 3)
-        JB = _twist_rows(JpB, np.broadcast_to(aB, JpB.shape))  # (n, M, 2, 6)
-        wB = _cauchy(np.hypot(rB[..., 0], rB[..., 1]), c) / len(q)
-        blocks_J.append(JB.reshape(n, -1, 6))
-        blocks_r.append(rB.reshape(n, -1))
-        blocks_w.append(np.repeat(wB, 2, axis=1))
-        # (C) observed depth points onto the model surface (distance field), scaled to px
+        rows = np.arange(n)[:, None]
+        ru = u[rows, nn] - q[None, :, 0]
+        rv = v[rows, nn] - q[None, :, 1]
+        izn, xzn, yzn, an = iz[rows, nn], xz[rows, nn], yz[rows, nn], a[rows, nn]
+        zero = np.zeros_like(izn)
+        gU = np.stack([fx * izn, zero, -fx * xzn * izn], -1)
+        gV = np.stack([zero, fy * izn, -fy * yzn * izn], -1)
+        wB = _cauchy(np.hypot(ru, rv), c) * (1.0 / len(q))
+        J_blocks += [np.concatenate([_cross(an, gU), gU], -1), np.concatenate([_cross(an, gV), gV], -1)]
+        r_blocks += [ru, rv]
+        w_blocks += [wB, wB]
+        # (C) observed depth points onto the model surface (distance field), mm -> px
         if vd.depth_points is not None and cfg.depth_weight > 0:
             Q = vd.depth_points  # (L, 3) camera frame
             aq = Q[None] - T[:, None, :3, 3]  # (n, L, 3)
-            q = np.matmul(aq, T[:, :3, :3])  # object frame: R^T (Q - t)
-            dC, gobj = self.model.field.lookup(q, gradient=True)
-            assert gobj is not None
-            gcam = np.matmul(gobj, np.swapaxes(T[:, :3, :3], 1, 2))  # R g
-            s = K[0, 0] / np.maximum(Q[:, 2], 1.0)  # mm -> px at the point's depth
-            # q' = R^T exp(-w) (Q - t - v): d r / d w = g x a, d r / d v = -g (camera axes)
-            gx_, gy_, gz_ = gcam[..., 0], gcam[..., 1], gcam[..., 2]
-            ax_, ay_, az_ = aq[..., 0], aq[..., 1], aq[..., 2]
-            JC = np.stack(
-                [gy_ * az_ - gz_ * ay_, gz_ * ax_ - gx_ * az_, gx_ * ay_ - gy_ * ax_,
-                 -gx_, -gy_, -gz_], axis=-1
-            ) * s[None, :, None]
-            blocks_J.append(JC)
-            blocks_r.append(dC * s[None])
-            blocks_w.append(cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) / len(Q))
-        J = np.concatenate(blocks_J, axis=1)
-        r = np.concatenate(blocks_r, axis=1)
-        w = np.concatenate(blocks_w, axis=1)
+            dC, gobj = self.model.field.lookup(np.matmul(aq, T[:, :3, :3]))  # at R^T (Q - t)
+            gcam = np.matmul(gobj, np.swapaxes(T[:, :3, :3], 1, 2))
+            s = fx / np.maximum(Q[:, 2], 1.0)
+            # r(q'), q' = R^T exp(-w) (Q - t - v): dr/dw = g x (Q - t), dr/dv = -g
+            JC = np.concatenate([_cross(gcam, aq), -gcam], axis=-1) * s[None, :, None]
+            J_blocks.append(JC)
+            r_blocks.append(dC * s[None])
+            w_blocks.append(cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) / len(Q))
+        J = np.concatenate(J_blocks, axis=1)
+        r = np.concatenate(r_blocks, axis=1)
+        w = np.concatenate(w_blocks, axis=1)
         Jw = J * w[..., None]
         H = np.matmul(np.swapaxes(Jw, 1, 2), J)
         g = np.matmul(r[:, None, :], Jw)[:, 0]
         return H, g
 
-    # -- render-and-compare -------------------------------------------------------------------
+    # -- render-and-compare -----------------------------------------------------------------------
 
     def score(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
-        """(N, V, 4, 4) -> (N, V) tolerant silhouette F-measure (x depth agreement) in [0, 1]
-        from renders of every (hypothesis, view) pair (one batched render call)."""
+        """(N, V, 4, 4) -> (N, V) scores in [0, 1]: tolerant silhouette F-measure, blended with
+        depth agreement in views with depth; all N*V crops rendered in one batched call."""
         cfg = self.config
         T = np.asarray(T_cam_from_obj, dtype=np.float64)
         n, V = T.shape[:2]
-        items = [[RenderItem(self.mesh_key, T[i, v], 1)] for i in range(n) for v in range(V)]
-        cams = [self.views[v].camera for _ in range(n) for v in range(V)]
+        items = [[RenderItem(self.mesh_key, T[i, j], 1)] for i in range(n) for j in range(V)]
+        cams = [self.views[j].camera for _ in range(n) for j in range(V)]
         outs = _render_many(self.renderer, items, cams)
         out = np.zeros((n, V))
-        tol = cfg.score_tolerance_px
         for i in range(n):
-            for v in range(V):
-                out[i, v] = _compare(outs[i * V + v], self.views[v], tol, cfg)
+            for j in range(V):
+                out[i, j] = _compare(outs[i * V + j], self.views[j], cfg)
         return out
 
 
 def _render_many(
     renderer: Renderer, items: list[list[RenderItem]], cams: list[Camera]
 ) -> list[RenderOutput]:
-    many = getattr(renderer, "render_many", None)
+    many = getattr(renderer, "render_many", None)  # batched path of the moderngl renderer
     if callable(many):
         result: list[RenderOutput] = many(items, cams, rgb=False, normals=False)
         return result
-    return [renderer.render(it, c, rgb=False, normals=False) for it, c in zip(items, cams,
-                                                                           strict=True)]
+    return [
+        renderer.render(it, cam, rgb=False, normals=False)
+        for it, cam in zip(items, cams, strict=True)
+    ]
 
 
-def _compare(r: RenderOutput, vd: _ViewData, tol: float, cfg: ClassicalBackendConfig) -> float:
+def _compare(r: RenderOutput, vd: _ViewData, cfg: ClassicalBackendConfig) -> float:
     rm = r.mask
-    n_r = int(rm.sum())
-    if n_r == 0:
+    if not rm.any():
         return 0.0
+    tol = cfg.score_tolerance_px
     precision = float(np.mean(vd.dt[rm] <= tol))
     dt_r = cv2.distanceTransform((~rm).astype(np.uint8), cv2.DIST_L2, 3)
     recall = float(np.mean(dt_r[vd.mask] <= tol))
@@ -608,13 +606,19 @@ def _compare(r: RenderOutput, vd: _ViewData, tol: float, cfg: ClassicalBackendCo
     if vd.depth is None or cfg.score_depth_weight == 0:
         return f
     obs = vd.depth > 0
-    n_obs = int(obs.sum())
+    n_obs = int(np.count_nonzero(obs))
     if n_obs == 0:
         return f
     both = obs & rm
     agree = np.abs(r.depth[both] - vd.depth[both]) <= cfg.score_depth_tolerance_mm
-    depth_score = float(agree.sum()) / n_obs
+    depth_score = float(np.count_nonzero(agree)) / n_obs
     return (1.0 - cfg.score_depth_weight) * f + cfg.score_depth_weight * depth_score
 
 
-__all__ = ["ClassicalBackend", "ClassicalBackendConfig", "ClassicalSession"]
+__all__ = [
+    "ClassicalBackend",
+    "ClassicalBackendConfig",
+    "ClassicalSession",
+    "DistanceField",
+    "model_distance_field",
+]
