@@ -73,10 +73,48 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    raise CliError(
-        "predict: the pose stage (coarse pose + contour refinement) is not built yet; "
-        "see the project's open issues. `toolsight synth` and `toolsight eval` work."
+    from toolsight.eval.bop_results import write_bop_csv
+    from toolsight.predict import predict_dataset
+    from toolsight.render import create_renderer
+
+    dataset = _open_dataset(args.dataset, args.split)
+    if args.masks == "pipeline":
+        raise CliError(
+            "predict --masks pipeline: the detection stage is not wired into predict yet; "
+            "use --masks gt (GT modal masks as detections)"
+        )
+    renderer = create_renderer("egl")
+    bar = _progress("predict samples")
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        run = predict_dataset(
+            dataset,
+            renderer,
+            cams=args.cams,
+            masks=args.masks,
+            use_depth=not args.no_depth,
+            progress=progress,
+            limit=args.limit,
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        bar.close()
+        renderer.release()
+    write_bop_csv(Path(args.out), run.estimates)
+    times = [p.timings_s.get("total", float("nan")) for s in run.samples for p in s.poses]
+    counts = ", ".join(f"{k} {v}" for k, v in run.status_counts().items())
+    med = f"{sorted(times)[len(times) // 2]:.2f}" if times else "n/a"
+    print(
+        f"{len(run.samples)} multi-view samples, {len(times)} instances ({counts}); "
+        f"median {med} s per instance; wrote {len(run.estimates)} rows to {args.out}"
     )
+    return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -157,6 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="BOP19 results CSV")
     p.add_argument("--detections-out", default=None, help="BOP22 COCO detections JSON")
     p.add_argument("--no-depth", action="store_true", help="ignore depth (RGB only)")
+    p.add_argument("--limit", type=int, default=None, help="process at most N samples")
     p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("eval", help="evaluate poses (BOP19 CSV) and detections (COCO JSON)")

@@ -66,7 +66,14 @@ from toolsight.data.synth_sensor import (
 )
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import transform_points
-from toolsight.instruments.bundled import BUNDLED_NAMES, bundled_instrument
+from toolsight.instruments.bundled import (
+    ALL_NAMES,
+    BUNDLED_NAMES,
+    HELD_OUT_NAMES,
+    SPLITS,
+    bundled_instrument,
+    split_names,
+)
 from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.loading import save_instrument_ply
 from toolsight.render import RenderItem, create_renderer
@@ -87,7 +94,8 @@ class SynthConfig:
         frames: frames per recording (multi-view samples), 33.3 ms apart.
         width, height: image size, pixels (focal lengths scale with width / 640).
         seed: master seed; see `TUNING_SEEDS` / `HELD_OUT_SEEDS`.
-        instruments: registered instruments by bundled name or obj_id; None = all bundled.
+        instruments: registered instruments by bundled name, obj_id, or split name ("tuning",
+            "held_out", "all"); None = the 8 tuning instruments.
             Bundled instruments not listed appear as unregistered distractors.
         hard: hard mode (see the module docstring).
         split: BOP split folder.
@@ -223,19 +231,25 @@ def _select_instruments(
     """(registered instruments, factories of the other bundled ones) in obj_id order; in hard
     mode style="steel" (neutral grey grips), re-tinted per recording in the scene."""
     style = "steel" if hard else "normal"
-    obj_id_of = {n: k + 1 for k, n in enumerate(BUNDLED_NAMES)}
+    obj_id_of = {n: k + 1 for k, n in enumerate(ALL_NAMES)}
     names: list[str] = []
+    expanded: list[str | int] = []
     for s in spec if spec is not None else BUNDLED_NAMES:
+        if isinstance(s, str) and s in SPLITS:  # "tuning", "held_out", "all"
+            expanded.extend(split_names(s))
+        else:
+            expanded.append(s)
+    for s in expanded:
         if isinstance(s, bool) or not isinstance(s, str | int | np.integer):
             raise ValueError(f"instruments: expected bundled names or obj_ids, got {s!r}")
         if isinstance(s, str):
             name = s if s in obj_id_of else None
         else:
-            name = BUNDLED_NAMES[int(s) - 1] if 1 <= int(s) <= len(BUNDLED_NAMES) else None
+            name = ALL_NAMES[int(s) - 1] if 1 <= int(s) <= len(ALL_NAMES) else None
         if name is None:
             raise ValueError(
-                f"instruments: unknown instrument {s!r}; bundled names {list(BUNDLED_NAMES)}, "
-                f"obj_ids 1..{len(BUNDLED_NAMES)}"
+                f"instruments: unknown instrument {s!r}; bundled names {list(ALL_NAMES)}, "
+                f"obj_ids 1..{len(ALL_NAMES)}, or a split name {list(SPLITS)}"
             )
         if name in names:
             raise ValueError(f"instruments: {s!r} is listed twice")
@@ -244,10 +258,10 @@ def _select_instruments(
         raise ValueError("instruments: need at least one instrument (or None for all)")
     names.sort(key=obj_id_of.__getitem__)
     registered = [bundled_instrument(n, style=style) for n in names]
+    # Held-out designs never appear in tuning data, not even as unregistered distractors.
+    pool = ALL_NAMES if any(n in HELD_OUT_NAMES for n in names) else BUNDLED_NAMES
     others: list[Callable[[], Instrument]] = [
-        functools.partial(bundled_instrument, n, style=style)
-        for n in BUNDLED_NAMES
-        if n not in names
+        functools.partial(bundled_instrument, n, style=style) for n in pool if n not in names
     ]
     return registered, others
 

@@ -161,7 +161,7 @@ class DistanceField:
 
     def distance(self, q: np.ndarray) -> np.ndarray:
         """Distance (mm) at object-frame points q (..., 3), nearest voxel; points beyond the
-        grid (which extends >= 12 mm past the model) read the nearest border voxel."""
+        grid (which extends >= 16 mm past the model) read the nearest border voxel."""
         return self.dist.reshape(-1)[self._index(q)]
 
     def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

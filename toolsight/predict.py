@@ -1,0 +1,163 @@
+"""Dataset-level prediction: every multi-view sample of a BOP dataset -> BOP19 poses (+ COCO
+detections). The CLI's `toolsight predict` is a thin wrapper around `predict_dataset`."""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
+from toolsight.data.frameset import FrameSet
+from toolsight.eval.bop_results import PoseEstimate
+from toolsight.eval.coco_results import Detection
+from toolsight.instruments.instrument import Instrument
+from toolsight.instruments.loading import load_instrument
+from toolsight.pipeline import PipelineConfig, PosePipeline, instances_from_labelled_masks
+from toolsight.pose.types import PoseResult, PoseStatus
+from toolsight.render.base import Renderer
+
+MASK_SOURCES = ("gt", "pipeline")
+
+
+def load_dataset_instruments(dataset: BopMultiViewDataset) -> list[Instrument]:
+    """The dataset's `models/` as instruments (mm, frames kept as stored: no re-centring, so
+    GT poses stay valid), with the symmetries of `models_info.json`."""
+    out = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # size plausibility is the registration's concern
+        for obj_id, info in sorted(dataset.models_info().items()):
+            out.append(
+                load_instrument(
+                    dataset.model_path(obj_id),
+                    units="mm",
+                    obj_id=obj_id,
+                    name=f"obj_{obj_id:06d}",
+                    symmetries_discrete=info.symmetries_discrete,
+                    symmetries_continuous=info.symmetries_continuous,
+                    center=False,
+                )
+            )
+    return out
+
+
+@dataclass
+class SampleResult:
+    """Poses of one multi-view sample."""
+
+    sample: MultiViewSample
+    poses: list[PoseResult]
+    seconds: float
+
+
+@dataclass
+class PredictionRun:
+    """Everything `predict_dataset` produced."""
+
+    estimates: list[PoseEstimate] = field(default_factory=list)
+    detections: list[Detection] = field(default_factory=list)
+    samples: list[SampleResult] = field(default_factory=list)
+
+    def status_counts(self) -> dict[str, int]:
+        counts = {s.value: 0 for s in PoseStatus}
+        for s in self.samples:
+            for p in s.poses:
+                counts[p.status.value] += 1
+        return counts
+
+
+def gt_masks_of_sample(
+    dataset: BopMultiViewDataset, sample: MultiViewSample
+) -> dict[int, dict[int, np.ndarray]]:
+    """GT modal masks (`mask_visib`) of a sample: obj_id -> cam_id -> (H, W) bool."""
+    masks: dict[int, dict[int, np.ndarray]] = {}
+    for cam_id, (scene_id, im_id) in sorted(sample.images.items()):
+        for gt in dataset.gt(scene_id, im_id):
+            m = dataset.load_mask(scene_id, im_id, gt.gt_idx, visible=True)
+            if m is None:
+                raise ValueError(
+                    f"--masks gt needs mask_visib/ for scene {scene_id} image {im_id}, "
+                    f"gt {gt.gt_idx}"
+                )
+            if m.any():
+                masks.setdefault(gt.obj_id, {})[cam_id] = m
+    return masks
+
+
+def poses_to_estimates(
+    sample: MultiViewSample, poses: Sequence[PoseResult], seconds: float
+) -> list[PoseEstimate]:
+    """One BOP19 row per estimated instance per image of the sample (pose in that camera)."""
+    rows = []
+    for p in poses:
+        if p.status == PoseStatus.REJECTED or not np.all(np.isfinite(p.T_world_from_obj)):
+            continue
+        for cam_id, (scene_id, im_id) in sorted(sample.images.items()):
+            rows.append(
+                PoseEstimate(
+                    scene_id,
+                    im_id,
+                    p.obj_id,
+                    float(p.final_score),
+                    p.T_cam_from_obj[cam_id],
+                    seconds,
+                )
+            )
+    return rows
+
+
+def predict_dataset(
+    dataset: BopMultiViewDataset,
+    renderer: Renderer,
+    *,
+    cams: Sequence[int] | None = None,
+    masks: str = "gt",
+    use_depth: bool = True,
+    config: PipelineConfig | None = None,
+    tol_us: int = 8000,
+    progress: Callable[[int, int], None] | None = None,
+    limit: int | None = None,
+) -> PredictionRun:
+    """Run the pipeline on every multi-view sample of `dataset` for cameras `cams`.
+
+    Args:
+        masks: "gt" (GT modal masks as the only detections: the paper's pose protocol) or
+            "pipeline" (the detection stage).
+        use_depth: False ignores depth (RGB only); datasets without depth are RGB only anyway.
+        limit: process at most this many samples (None = all).
+    """
+    if masks not in MASK_SOURCES:
+        raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
+    if masks == "pipeline":
+        raise NotImplementedError(
+            "--masks pipeline: the detection stage is not wired into predict yet; use --masks gt"
+        )
+    from dataclasses import replace
+
+    cfg = config or PipelineConfig()
+    use_depth = use_depth and dataset.has_depth()
+    cfg = replace(cfg, use_depth=use_depth)
+    instruments = load_dataset_instruments(dataset)
+    diameters = {ins.obj_id: ins.diameter for ins in instruments}
+    pipeline = PosePipeline(instruments, renderer, cfg)
+    samples = dataset.multiview_samples(cams, tol_us=tol_us)
+    if limit is not None:
+        samples = samples[:limit]
+    run = PredictionRun()
+    for i, sample in enumerate(samples):
+        t0 = time.perf_counter()
+        frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
+        labelled = gt_masks_of_sample(dataset, sample)
+        instances = instances_from_labelled_masks(
+            frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
+        )
+        poses = pipeline.estimate(frameset, instances)
+        seconds = time.perf_counter() - t0
+        run.samples.append(SampleResult(sample, poses, seconds))
+        run.estimates.extend(poses_to_estimates(sample, poses, seconds))
+        if progress is not None:
+            progress(i + 1, len(samples))
+    return run
