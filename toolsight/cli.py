@@ -160,6 +160,86 @@ def _open_dataset(root: str, split: str):  # type: ignore[no-untyped-def]
         raise CliError(str(exc)) from None
 
 
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Synthesise a small scene with the bundled instruments, estimate poses, print them, write
+    overlays, and evaluate against the scene's ground truth."""
+    import shutil
+
+    import cv2
+    import numpy as np
+
+    from toolsight.data.synth import SynthConfig, generate_dataset
+    from toolsight.eval.bop_results import write_bop_csv
+    from toolsight.eval.evaluate import evaluate_poses, format_report
+    from toolsight.geometry.se3 import rotation_log
+    from toolsight.pipeline import _mesh_key
+    from toolsight.predict import load_dataset_instruments, predict_dataset
+    from toolsight.render import create_renderer
+    from toolsight.viz import draw_pose_overlay, tile_images
+
+    out = Path(args.out)
+    data_dir = out / "dataset"
+    if data_dir.exists():
+        shutil.rmtree(data_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    config = SynthConfig(
+        recordings=1, frames=args.frames, width=640, height=480, seed=args.seed, hard=args.hard
+    )
+    print(f"[demo] synthesising {args.frames} frame(s) x 5 cameras into {data_dir}")
+    summary = generate_dataset(data_dir, config)
+    print(
+        f"[demo] {summary.n_images} images, instruments: "
+        + ", ".join(f"{i}={n}" for i, n in summary.instruments)
+    )
+    dataset = _open_dataset(str(data_dir), "test")
+    renderer = create_renderer("egl")
+    try:
+        print("[demo] estimating poses (GT modal masks as detections)")
+        run = predict_dataset(dataset, renderer, masks="gt", use_depth=not args.no_depth)
+        write_bop_csv(out / "results.csv", run.estimates)
+        names = dict(summary.instruments)
+        overlay_dir = out / "overlays"
+        overlay_dir.mkdir(exist_ok=True)
+        keys = {ins.obj_id: _mesh_key(ins) for ins in load_dataset_instruments(dataset)}
+        for s in run.samples:
+            print(f"\nsample {s.sample.recording}/{s.sample.index} ({s.seconds:.2f} s)")
+            print(
+                f"  {'instrument':<14} {'status':<14} {'t_world (mm)':<28} {'rot (deg)':>9}"
+                f"  {'views':>5}  {'residual px':>11}"
+            )
+            for p in s.poses:
+                t = p.T_world_from_obj[:3, 3]
+                ang = float(np.degrees(np.linalg.norm(rotation_log(p.T_world_from_obj[:3, :3]))))
+                res = [v for v in p.contour_residual_px.values() if np.isfinite(v)]
+                res_txt = f"{np.median(res):.2f}" if res else "n/a"
+                print(
+                    f"  {names.get(p.obj_id, p.obj_id)!s:<14} {p.status.value:<14} "
+                    f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {p.n_views:>5}  "
+                    f"{res_txt:>11}"
+                )
+            frameset = dataset.load_frameset(s.sample, depth=False)
+            tiles = []
+            for v in frameset.views:
+                poses = [
+                    (
+                        keys[p.obj_id],
+                        p.T_cam_from_obj[v.cam_id],
+                        f"{names.get(p.obj_id, p.obj_id)} {p.status.value}",
+                    )
+                    for p in s.poses
+                    if p.status.value != "rejected"
+                ]
+                tiles.append(draw_pose_overlay(v, renderer, poses))
+            path = overlay_dir / f"sample_{s.sample.recording:03d}_{s.sample.index:03d}.png"
+            cv2.imwrite(str(path), cv2.cvtColor(tile_images(tiles), cv2.COLOR_RGB2BGR))
+    finally:
+        renderer.release()
+    print()
+    print(format_report(evaluate_poses(dataset, run.estimates)))
+    print(f"\n[demo] poses: {out / 'results.csv'}; overlays: {out / 'overlays'}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="toolsight",
@@ -206,6 +286,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detections", default=None, help="BOP22 COCO detections JSON")
     p.add_argument("--json", default=None, help="write the report as JSON")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("demo", help="synthetic scene -> poses printed + overlays + evaluation")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--frames", type=int, default=2)
+    p.add_argument("--seed", type=int, default=7)
+    p.add_argument("--hard", action="store_true")
+    p.add_argument("--no-depth", action="store_true")
+    p.set_defaults(func=cmd_demo)
     return parser
 
 

@@ -22,6 +22,7 @@
 from __future__ import annotations
 
 import heapq
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -295,120 +296,173 @@ def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> 
     return C
 
 
+def _rag(
+    R: np.ndarray, n: int, lab: np.ndarray, depth: np.ndarray | None
+) -> tuple[np.ndarray, ...]:
+    """Region adjacency of label image R (0 = none, 1..n), 8-neighbourhood.
+
+    Returns (i, j, count, sum_dlab, sum_dz, count_z): 1-D arrays over adjacent pairs i < j of
+    the number of neighbouring pixel pairs, their summed Lab difference and, where both depths
+    are valid, their summed absolute depth difference (mm) and count."""
+    h, w = R.shape
+    pa, pb, dl, dz, vz = [], [], [], [], []
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        ya, yb = slice(0, h - dy), slice(dy, h)
+        xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(1, w), slice(0, w - 1))
+        a, b = R[ya, xa], R[yb, xb]
+        m = (a != b) & (a > 0) & (b > 0)
+        if not m.any():
+            continue
+        pa.append(a[m])
+        pb.append(b[m])
+        dl.append(np.sqrt(np.sum((lab[ya, xa][m] - lab[yb, xb][m]) ** 2, axis=1)))
+        if depth is not None:
+            za, zb = depth[ya, xa][m], depth[yb, xb][m]
+            ok = (za > 0) & (zb > 0)
+            dz.append(np.where(ok, np.abs(za - zb), 0.0))
+            vz.append(ok.astype(np.float64))
+    if not pa:
+        e = np.zeros(0)
+        return e.astype(np.int64), e.astype(np.int64), e, e, e, e
+    a_all, b_all = np.concatenate(pa), np.concatenate(pb)
+    lo, hi = np.minimum(a_all, b_all).astype(np.int64), np.maximum(a_all, b_all).astype(np.int64)
+    uk, inv = np.unique(lo * (n + 1) + hi, return_inverse=True)
+    cnt = np.bincount(inv).astype(np.float64)
+    sdl = np.bincount(inv, weights=np.concatenate(dl))
+    if depth is not None:
+        sdz = np.bincount(inv, weights=np.concatenate(dz))
+        cz = np.bincount(inv, weights=np.concatenate(vz))
+    else:
+        sdz = np.zeros_like(cnt)
+        cz = np.zeros_like(cnt)
+    return uk // (n + 1), uk % (n + 1), cnt, sdl, sdz, cz
+
+
+def _absorb_specks(
+    R: np.ndarray, n: int, lab: np.ndarray, min_area: int, passes: int = 3
+) -> tuple[np.ndarray, int]:
+    """Relabel R so that regions smaller than `min_area` join the neighbour they share the
+    weakest boundary with (per pass, vectorised); returns (R, n) with labels 1..n compact."""
+    for _ in range(passes):
+        area = np.bincount(R.ravel(), minlength=n + 1)
+        small = area < min_area
+        small[0] = False
+        if not small.any():
+            break
+        pi, pj, cnt, sdl, _, _ = _rag(R, n, lab, None)
+        if len(pi) == 0:
+            break
+        cost = sdl / cnt - 1e-3 * cnt  # weakest boundary, longer shared boundary on ties
+        src = np.concatenate([pi, pj])
+        dst = np.concatenate([pj, pi])
+        c2 = np.concatenate([cost, cost])
+        sel = small[src] & ~small[dst]
+        if not sel.any():
+            sel = small[src] & (area[dst] > area[src])
+            if not sel.any():
+                break
+        src, dst, c2 = src[sel], dst[sel], c2[sel]
+        order = np.lexsort((c2, src))
+        src, dst = src[order], dst[order]
+        first = np.ones(len(src), bool)
+        first[1:] = src[1:] != src[:-1]
+        mapping = np.arange(n + 1)
+        mapping[src[first]] = dst[first]
+        R = mapping[R]
+    used = np.unique(R)
+    used = used[used > 0]
+    compact = np.zeros(max(int(R.max()), 0) + 1, np.int32)
+    compact[used] = np.arange(1, len(used) + 1, dtype=np.int32)
+    return compact[R], len(used)
+
+
 class _Hierarchy:
-    """Greedy region merging on the region adjacency graph of base regions (selective search)."""
+    """Greedy region merging on the region adjacency graph of base regions (selective search).
+
+    Node ids: 1..n base regions, then one node per merge. Per node: area (px), colour-cluster
+    histogram, component id, children, similarity at birth (base: 1) and at death (root: 0)."""
 
     def __init__(
         self,
         R: np.ndarray,
         n: int,
-        cluster_of: np.ndarray,
+        cluster_hist: np.ndarray,
         centres: np.ndarray,
+        region_comp: np.ndarray,
         comp_area: np.ndarray,
         lab: np.ndarray,
         depth: np.ndarray | None,
         cfg: ClassicalProposerConfig,
     ) -> None:
         self.cfg = cfg
-        k = len(centres)
         dc = np.sum((centres[:, None, :] - centres[None]) ** 2, axis=-1)
         self.S = np.exp(-dc / (2.0 * cfg.colour_sigma**2))
-        area = np.bincount(R.ravel(), minlength=n + 1).astype(np.float64)
-        self.area: list[float] = area.tolist()
-        hist = np.zeros((n + 1, k))
-        hist[np.arange(1, n + 1), cluster_of[1:]] = 1.0
-        self.hist: list[np.ndarray] = list(hist)
+        self.area: list[float] = np.bincount(R.ravel(), minlength=n + 1).astype(float).tolist()
+        self.hist: list[np.ndarray] = list(cluster_hist)
         self.comp_area = comp_area.astype(np.float64)
-        self.comp: list[int] = list(range(n + 1))  # region -> component id, set by caller
+        self.comp: list[int] = region_comp.tolist()
         self.children: list[tuple[int, int] | None] = [None] * (n + 1)
-        self.birth: list[float] = [np.inf] * (n + 1)
+        self.birth: list[float] = [1.0] * (n + 1)
         self.death: list[float] = [0.0] * (n + 1)
         self.alive: list[bool] = [True] * (n + 1)
         self.adj: list[dict[int, list[float]]] = [{} for _ in range(n + 1)]
-        h, w = R.shape
-        pa, pb, dl, dz, vz = [], [], [], [], []
-        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-            ya, yb = slice(0, h - dy), slice(dy, h)
-            xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(1, w), slice(0, w - 1))
-            a, b = R[ya, xa], R[yb, xb]
-            m = (a != b) & (a > 0) & (b > 0)
-            if not m.any():
-                continue
-            pa.append(a[m])
-            pb.append(b[m])
-            dl.append(np.sqrt(np.sum((lab[ya, xa][m] - lab[yb, xb][m]) ** 2, axis=1)))
-            if depth is not None:
-                za, zb = depth[ya, xa][m], depth[yb, xb][m]
-                ok = (za > 0) & (zb > 0)
-                dz.append(np.where(ok, np.abs(za - zb), 0.0))
-                vz.append(ok.astype(np.float64))
-        self.heap: list[tuple[float, int, int]] = []
-        if not pa:
-            return
-        a_all, b_all = np.concatenate(pa), np.concatenate(pb)
-        lo, hi = np.minimum(a_all, b_all), np.maximum(a_all, b_all)
-        key = lo.astype(np.int64) * (n + 1) + hi
-        uk, inv = np.unique(key, return_inverse=True)
-        cnt = np.bincount(inv).astype(np.float64)
-        sdl = np.bincount(inv, weights=np.concatenate(dl))
-        if depth is not None:
-            sdz = np.bincount(inv, weights=np.concatenate(dz))
-            cz = np.bincount(inv, weights=np.concatenate(vz))
-        else:
-            sdz = np.zeros_like(cnt)
-            cz = np.zeros_like(cnt)
-        for q, kk in enumerate(uk.tolist()):
-            i, j = divmod(kk, n + 1)
+        pi, pj, cnt, sdl, sdz, cz = _rag(R, n, lab, depth)
+        for q in range(len(pi)):
             st = [float(cnt[q]), float(sdl[q]), float(sdz[q]), float(cz[q])]
+            i, j = int(pi[q]), int(pj[q])
             self.adj[i][j] = st
             self.adj[j][i] = st
+        we, wc, ws, wd = cfg.hierarchy_weights
+        self._w = (we, wc, ws, wd, we + wc + ws + wd)
 
     def similarity(self, i: int, j: int) -> float:
         cfg = self.cfg
         cnt, sdl, sdz, cz = self.adj[i][j]
-        we, wc, ws, wd = cfg.hierarchy_weights
-        s_edge = np.exp(-(sdl / cnt) / cfg.edge_sigma)
-        s_col = float(self.hist[i] @ self.S @ self.hist[j])
-        s_size = 1.0 - (self.area[i] + self.area[j]) / self.comp_area[self.comp[i]]
-        s_dep = np.exp(-(sdz / cz) / cfg.depth_step_mm) if cz > 0 else 0.5
-        return float((we * s_edge + wc * s_col + ws * s_size + wd * s_dep) / (we + wc + ws + wd))
+        we, wc, ws, wd, wsum = self._w
+        s = we * math.exp(-(sdl / cnt) / cfg.edge_sigma)
+        if wc:
+            s += wc * float(self.hist[i] @ self.S @ self.hist[j])
+        s += ws * (1.0 - (self.area[i] + self.area[j]) / self.comp_area[self.comp[i]])
+        if wd:
+            s += wd * (math.exp(-(sdz / cz) / cfg.depth_step_mm) if cz > 0 else 0.5)
+        return s / wsum
 
     def run(self) -> None:
-        for i in range(1, len(self.adj)):
-            for j in self.adj[i]:
-                if j > i:
-                    heapq.heappush(self.heap, (-self.similarity(i, j), i, j))
-        while self.heap:
-            s, i, j = heapq.heappop(self.heap)
+        heap = [
+            (-self.similarity(i, j), i, j)
+            for i in range(1, len(self.adj))
+            for j in self.adj[i]
+            if j > i
+        ]
+        heapq.heapify(heap)
+        while heap:
+            s, i, j = heapq.heappop(heap)
             if not (self.alive[i] and self.alive[j]):
                 continue
-            s = -s
             new = len(self.area)
             ai, aj = self.area[i], self.area[j]
             self.area.append(ai + aj)
             self.hist.append((self.hist[i] * ai + self.hist[j] * aj) / (ai + aj))
             self.comp.append(self.comp[i])
             self.children.append((i, j))
-            self.birth.append(s)
+            self.birth.append(-s)
             self.death.append(0.0)
             self.alive.append(True)
             self.alive[i] = self.alive[j] = False
-            self.death[i] = self.death[j] = s
+            self.death[i] = self.death[j] = -s
             nb: dict[int, list[float]] = {}
             for src in (i, j):
                 for q, st in self.adj[src].items():
-                    if q in (i, j):
+                    if q == i or q == j:
                         continue
                     del self.adj[q][src]
-                    if q in nb:
-                        nb[q] = [x + y for x, y in zip(nb[q], st, strict=True)]
-                    else:
-                        nb[q] = list(st)
+                    old = nb.get(q)
+                    nb[q] = list(st) if old is None else [a + b for a, b in zip(old, st, strict=True)]
                 self.adj[src] = {}
             self.adj.append(nb)
             for q, st in nb.items():
                 self.adj[q][new] = st
-                heapq.heappush(self.heap, (-self.similarity(new, q), q, new))
+                heapq.heappush(heap, (-self.similarity(new, q), q, new))
 
     def leaves(self, node: int) -> list[int]:
         out, stack = [], [node]
