@@ -124,7 +124,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         evaluate_detections,
         evaluate_poses,
         format_report,
-        report_to_json,
+        report_to_dict,
     )
 
     dataset = _open_dataset(args.dataset, args.split)
@@ -135,14 +135,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         results = read_bop_csv(Path(args.results))
         pose_report = evaluate_poses(dataset, results, cams=args.cams)
         print(format_report(pose_report))
-        out["poses"] = report_to_json(pose_report)
+        out["poses"] = report_to_dict(pose_report)
     if args.detections:
         from toolsight.eval.coco_results import read_coco_json
 
         dets = read_coco_json(Path(args.detections))
         det_report = evaluate_detections(dataset, dets, cams=args.cams)
         print(format_report(det_report))
-        out["detections"] = report_to_json(det_report)
+        out["detections"] = report_to_dict(det_report)
     if not out:
         raise CliError("eval: give --results CSV and/or --detections JSON")
     if args.json:

@@ -44,6 +44,12 @@ class ContourRefineConfig:
         crop_margin_px: margin around the projected model bounding box in the render crop.
         crop_align_px: crop sizes are rounded up to a multiple of this (buffer reuse).
         blur_sigma_px: blur for contour normals and sub-pixel positions, pixels.
+        mask_outset_px: how far the observed masks' boundaries lie outside the object's
+            outline sampled at pixel centres (the renderer's convention), pixels; observed
+            contour points are moved inwards by it (calibrate it for a segmenter) ...
+        mask_supersample: ... plus the outset of masks that mark a pixel when any of s x s
+            subsamples is covered, (s - 1) / (2 s) (|n_x| + |n_y|) for the contour normal n
+            (the synthetic ground-truth masks of `toolsight.data.synth` use s = 3).
         depth_weight: weight of the optional depth term (0 = off); only views with depth.
         max_depth_points: depth pairs per view.
         lm_lambda_init: initial Marquardt damping.
@@ -77,6 +83,8 @@ class ContourRefineConfig:
     crop_margin_px: int = 8
     crop_align_px: int = 16
     blur_sigma_px: float = 1.0
+    mask_outset_px: float = 0.0
+    mask_supersample: int = 1
     depth_weight: float = 0.0
     max_depth_points: int = 200
     lm_lambda_init: float = 1e-3
@@ -102,6 +110,7 @@ class ContourRefineConfig:
             "stall_rounds",
             "crop_align_px",
             "rematch_window",
+            "mask_supersample",
         ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")

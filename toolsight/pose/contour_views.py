@@ -12,6 +12,7 @@ from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, transform_points
 from toolsight.pose.contour_config import ContourRefineConfig
 from toolsight.pose.contour_points import (
+    ContourSamples,
     even_subsample,
     mask_contour_samples,
     projected_normal_direction,
@@ -96,6 +97,11 @@ def prepare_observed(view: PoseView, cfg: ContourRefineConfig) -> ObservedView:
     mask = np.asarray(view.mask, dtype=bool)
     s = mask_contour_samples(mask, cfg.blur_sigma_px, exclude_border=(cam.width, cam.height))
     s = s.take(even_subsample(len(s), cfg.max_contour_points))
+    outset = cfg.mask_outset_px + (cfg.mask_supersample - 1) / (2.0 * cfg.mask_supersample) * (
+        np.abs(s.normal[:, 0]) + np.abs(s.normal[:, 1])
+    )
+    if np.any(outset != 0):
+        s = ContourSamples(s.pix, s.uv - outset[:, None] * s.normal, s.normal)
     # the outward normal is kept as measured: distortion is locally near-conformal
     uv = cam.undistort_points(s.uv) if cam.has_distortion else s.uv
     depth = None

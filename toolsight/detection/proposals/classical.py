@@ -24,9 +24,11 @@ from __future__ import annotations
 import heapq
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from toolsight.data.frameset import View
 from toolsight.detection.types import Masklet
@@ -50,6 +52,7 @@ class ClassicalProposerConfig:
         edge_sigma: Lab difference across a boundary at which it counts as an edge (uint8 Lab).
         colour_sigma: Lab distance of cluster centres at which they count as different.
         depth_step_mm: depth difference across a boundary at which it counts as a step, mm.
+        min_base_area_px: base regions smaller than this join a neighbour before merging.
         min_area_px: smallest masklet, pixels.
         max_area_frac: largest masklet, fraction of the image.
         max_masklets: cap on the masklets returned per view.
@@ -81,6 +84,7 @@ class ClassicalProposerConfig:
     edge_sigma: float = 12.0
     colour_sigma: float = 15.0
     depth_step_mm: float = 15.0
+    min_base_area_px: int = 12
     min_area_px: int = 20
     max_area_frac: float = 0.2
     max_masklets: int = 100
@@ -125,11 +129,31 @@ class ClassicalProposerConfig:
 
 @dataclass
 class _Cand:
+    """A candidate masklet: bbox-local mask at (x, y), or a hierarchy node whose mask is built
+    on demand (`lazy` = (hierarchy, labels, node, x1, y1))."""
+
     x: int
     y: int
-    mask: np.ndarray  # (h, w) bool, bbox-local
+    mask_: np.ndarray | None  # (h, w) bool, bbox-local
     area: int
     score: float
+    z_mm: float | None = None
+    lazy: tuple[Any, np.ndarray, int, int, int] | None = None
+
+    @property
+    def mask(self) -> np.ndarray:
+        if self.mask_ is None:
+            assert self.lazy is not None
+            hier, R, node, x1, y1 = self.lazy
+            self.mask_ = np.isin(R[self.y : y1, self.x : x1], np.asarray(hier.leaves(node)))
+        return self.mask_
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        if self.mask_ is not None:
+            return self.mask_.shape  # type: ignore[return-value]
+        assert self.lazy is not None
+        return self.lazy[4] - self.y, self.lazy[3] - self.x
 
 
 @dataclass
@@ -576,14 +600,13 @@ class ClassicalProposer:
         if not fg.any():
             return []
         x = e.lab[fg]
-        sample = x if len(x) <= 6000 else x[rng.choice(len(x), 6000, replace=False)]
+        sample = x if len(x) <= 4000 else x[rng.choice(len(x), 4000, replace=False)]
         C = _kmeans(sample, min(cfg.clusters, len(sample)), rng)
         assign = np.argmin(((x[:, None, :] - C[None]) ** 2).sum(-1), axis=1)
         cl = np.full((h, w), -1, np.int32)
         cl[fg] = assign
         R = np.zeros((h, w), np.int32)
         n = 0
-        cluster_of = [0]
         for k in range(len(C)):
             m = cl == k
             if not m.any():
@@ -595,38 +618,53 @@ class ClassicalProposer:
             sel = lk > 0
             sub[sel] = lk[sel] + n
             n += nk - 1
-            cluster_of += [k] * (nk - 1)
         if n == 0:
             return []
+        R, n = _absorb_specks(R, n, e.lab, cfg.min_base_area_px)
+        flat = R.ravel()
+        on = flat > 0
+        hist = np.zeros((n + 1, len(C)))
+        np.add.at(hist, (flat[on], cl.ravel()[on]), 1.0)
+        hist /= np.maximum(hist.sum(axis=1, keepdims=True), 1.0)
         region_comp = np.zeros(n + 1, np.int64)
-        region_comp[R.ravel()] = comp.ravel()
+        region_comp[flat] = comp.ravel()
         hier = _Hierarchy(
-            R, n, np.asarray(cluster_of), C, stats[:, cv2.CC_STAT_AREA], e.lab, e.depth, cfg
+            R, n, hist, C, region_comp, stats[:, cv2.CC_STAT_AREA], e.lab, e.depth, cfg
         )
-        hier.comp = region_comp.tolist()
         hier.run()
-        objs = _bboxes(R, n)
         nodes = len(hier.area)
-        bbox: list[tuple[int, int, int, int]] = [(0, 0, 0, 0)] * nodes
-        for i in range(1, n + 1):
-            bbox[i] = objs[i - 1]
+        box = np.zeros((nodes, 4), np.int64)
+        for i, sl in enumerate(ndimage.find_objects(R, max_label=n), start=1):
+            if sl is not None:
+                box[i] = (sl[1].start, sl[0].start, sl[1].stop, sl[0].stop)
+        zsum = np.zeros(nodes)
+        zcnt = np.zeros(nodes)
+        if e.depth is not None:
+            dv = e.depth.ravel()
+            ok = on & (dv > 0)
+            zsum[: n + 1] = np.bincount(flat[ok], weights=dv[ok], minlength=n + 1)
+            zcnt[: n + 1] = np.bincount(flat[ok], minlength=n + 1)
+        redundant = np.zeros(nodes, bool)
         for i in range(n + 1, nodes):
             ch = hier.children[i]
             assert ch is not None
-            a, b = bbox[ch[0]], bbox[ch[1]]
-            bbox[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+            a, b = box[ch[0]], box[ch[1]]
+            box[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+            zsum[i] = zsum[ch[0]] + zsum[ch[1]]
+            zcnt[i] = zcnt[ch[0]] + zcnt[ch[1]]
+            for c in ch:  # nearly the same mask as its parent: keep the parent
+                if hier.area[c] > cfg.dedup_iou * hier.area[i]:
+                    redundant[c] = True
         max_area = cfg.max_area_frac * h * w
         cands: list[_Cand] = []
         for i in range(1, nodes):
             area = hier.area[i]
-            if area < cfg.min_area_px or area > max_area:
+            if redundant[i] or area < cfg.min_area_px or area > max_area:
                 continue
-            birth = min(hier.birth[i], 1.0)
-            life = birth - hier.death[i]
-            x0, y0, x1, y1 = bbox[i]
-            leaves = np.asarray(hier.leaves(i))
-            sub = np.isin(R[y0:y1, x0:x1], leaves)
-            cands.append(_Cand(x0, y0, sub, int(area), float(np.clip(life, 0.0, 1.0))))
+            life = float(np.clip(hier.birth[i] - hier.death[i], 0.0, 1.0))
+            z = zsum[i] / zcnt[i] if zcnt[i] >= 5 else None
+            x0, y0, x1, y1 = (int(v) for v in box[i])
+            cands.append(_Cand(x0, y0, None, int(area), life, z, (hier, R, i, x1, y1)))
         return cands
 
     def _filter_metric(self, cands: list[_Cand], view: View) -> list[_Cand]:
@@ -636,13 +674,16 @@ class ClassicalProposer:
         f = float(np.sqrt(view.camera.K[0, 0] * view.camera.K[1, 1]))
         out = []
         for c in cands:
-            hh, ww = c.mask.shape
-            z = d[c.y : c.y + hh, c.x : c.x + ww][c.mask]
-            z = z[np.isfinite(z) & (z > 0)]
-            if z.size < 5:
+            hh, ww = c.shape
+            z = c.z_mm
+            if z is None and c.mask_ is not None:
+                zs = d[c.y : c.y + hh, c.x : c.x + ww][c.mask_]
+                zs = zs[np.isfinite(zs) & (zs > 0)]
+                z = float(np.median(zs)) if zs.size >= 5 else None
+            if z is None:
                 out.append(c)
                 continue
-            extent = float(np.hypot(hh, ww)) * float(np.median(z)) / f
+            extent = float(np.hypot(hh, ww)) * z / f
             if self.config.min_extent_mm <= extent <= self.config.max_extent_mm:
                 out.append(c)
         return out
@@ -653,11 +694,14 @@ class ClassicalProposer:
         for i in order:
             c = cands[i]
             dup = False
+            ch, cw = c.shape
             for k in kept:
+                kh, kw = k.shape
                 x0, y0 = max(c.x, k.x), max(c.y, k.y)
-                x1 = min(c.x + c.mask.shape[1], k.x + k.mask.shape[1])
-                y1 = min(c.y + c.mask.shape[0], k.y + k.mask.shape[0])
-                if x1 <= x0 or y1 <= y0:
+                x1, y1 = min(c.x + cw, k.x + kw), min(c.y + ch, k.y + kh)
+                if x1 <= x0 or y1 <= y0 or min(c.area, k.area) < self.config.dedup_iou * max(
+                    c.area, k.area
+                ):
                     continue
                 a = c.mask[y0 - c.y : y1 - c.y, x0 - c.x : x1 - c.x]
                 b = k.mask[y0 - k.y : y1 - k.y, x0 - k.x : x1 - k.x]
@@ -712,16 +756,3 @@ def refine_candidate(
         return x, y, mask
     ys, xs = np.nonzero(new)
     return x0 + int(xs.min()), y0 + int(ys.min()), new[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
-
-
-def _bboxes(R: np.ndarray, n: int) -> list[tuple[int, int, int, int]]:
-    """(x0, y0, x1, y1) exclusive boxes of labels 1..n of R."""
-    from scipy import ndimage
-
-    out = []
-    for sl in ndimage.find_objects(R, max_label=n):
-        if sl is None:
-            out.append((0, 0, 0, 0))
-        else:
-            out.append((sl[1].start, sl[0].start, sl[1].stop, sl[0].stop))
-    return out
