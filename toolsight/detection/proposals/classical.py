@@ -29,6 +29,8 @@ from typing import Any
 import cv2
 import numpy as np
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from toolsight.data.frameset import View
 from toolsight.detection.types import Masklet
@@ -85,6 +87,7 @@ class ClassicalProposerConfig:
     colour_sigma: float = 15.0
     depth_step_mm: float = 15.0
     min_base_area_px: int = 12
+    base_edge_thresh: float = 0.0
     min_area_px: int = 20
     max_area_frac: float = 0.2
     max_masklets: int = 100
@@ -312,58 +315,72 @@ def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> 
         d2 = np.minimum(d2, np.sum((x - c) ** 2, axis=1))
     C = np.stack(centres).astype(np.float32)
     for _ in range(iters):
-        a = np.argmin(((x[:, None, :] - C[None]) ** 2).sum(-1), axis=1)
-        for j in range(len(C)):
-            sel = a == j
-            if sel.any():
-                C[j] = x[sel].mean(axis=0)
+        a = _nearest(x, C)
+        cnt = np.bincount(a, minlength=len(C)).astype(np.float32)
+        sums = np.stack([np.bincount(a, weights=x[:, d], minlength=len(C)) for d in range(3)], 1)
+        ok = cnt > 0
+        C[ok] = (sums[ok] / cnt[ok, None]).astype(np.float32)
     return C
 
 
-def _rag(
-    R: np.ndarray, n: int, lab: np.ndarray, depth: np.ndarray | None
-) -> tuple[np.ndarray, ...]:
-    """Region adjacency of label image R (0 = none, 1..n), 8-neighbourhood.
+@dataclass
+class _PixelPairs:
+    """8-neighbour pixel pairs inside a foreground mask: flat indices (a, b), their Lab
+    difference, absolute depth difference (mm, 0 where a depth is missing) and depth validity."""
 
-    Returns (i, j, count, sum_dlab, sum_dz, count_z): 1-D arrays over adjacent pairs i < j of
-    the number of neighbouring pixel pairs, their summed Lab difference and, where both depths
-    are valid, their summed absolute depth difference (mm) and count."""
-    h, w = R.shape
-    pa, pb, dl, dz, vz = [], [], [], [], []
-    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-        ya, yb = slice(0, h - dy), slice(dy, h)
-        xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(1, w), slice(0, w - 1))
-        a, b = R[ya, xa], R[yb, xb]
-        m = (a != b) & (a > 0) & (b > 0)
-        if not m.any():
-            continue
-        pa.append(a[m])
-        pb.append(b[m])
-        dl.append(np.sqrt(np.sum((lab[ya, xa][m] - lab[yb, xb][m]) ** 2, axis=1)))
+    a: np.ndarray
+    b: np.ndarray
+    dlab: np.ndarray
+    dz: np.ndarray
+    vz: np.ndarray
+
+    @classmethod
+    def build(cls, fg: np.ndarray, lab: np.ndarray, depth: np.ndarray | None) -> _PixelPairs:
+        h, w = fg.shape
+        idx = np.arange(h * w, dtype=np.int64).reshape(h, w)
+        labf = lab.reshape(-1, 3)
+        pa, pb = [], []
+        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+            ya, yb = slice(0, h - dy), slice(dy, h)
+            xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(1, w), slice(0, w - 1))
+            m = fg[ya, xa] & fg[yb, xb]
+            pa.append(idx[ya, xa][m])
+            pb.append(idx[yb, xb][m])
+        a, b = np.concatenate(pa), np.concatenate(pb)
+        dlab = np.sqrt(np.sum((labf[a] - labf[b]) ** 2, axis=1)).astype(np.float64)
         if depth is not None:
-            za, zb = depth[ya, xa][m], depth[yb, xb][m]
-            ok = (za > 0) & (zb > 0)
-            dz.append(np.where(ok, np.abs(za - zb), 0.0))
-            vz.append(ok.astype(np.float64))
-    if not pa:
+            za, zb = depth.ravel()[a], depth.ravel()[b]
+            vz = ((za > 0) & (zb > 0)).astype(np.float64)
+            dz = np.abs(za - zb).astype(np.float64) * vz
+        else:
+            dz = vz = np.zeros(len(a))
+        return cls(a, b, dlab, dz, vz)
+
+
+def _rag(R: np.ndarray, n: int, pairs: _PixelPairs) -> tuple[np.ndarray, ...]:
+    """Region adjacency of label image R (0 = none, 1..n) over the foreground pixel pairs.
+
+    Returns (i, j, count, sum_dlab, sum_dz, count_z): 1-D arrays over adjacent region pairs
+    i < j of the number of neighbouring pixel pairs, their summed Lab difference and, where both
+    depths are valid, their summed absolute depth difference (mm) and count."""
+    flat = R.ravel()
+    ra, rb = flat[pairs.a], flat[pairs.b]
+    m = (ra != rb) & (ra > 0) & (rb > 0)
+    ra, rb = ra[m].astype(np.int64), rb[m].astype(np.int64)
+    if len(ra) == 0:
         e = np.zeros(0)
         return e.astype(np.int64), e.astype(np.int64), e, e, e, e
-    a_all, b_all = np.concatenate(pa), np.concatenate(pb)
-    lo, hi = np.minimum(a_all, b_all).astype(np.int64), np.maximum(a_all, b_all).astype(np.int64)
+    lo, hi = np.minimum(ra, rb), np.maximum(ra, rb)
     uk, inv = np.unique(lo * (n + 1) + hi, return_inverse=True)
     cnt = np.bincount(inv).astype(np.float64)
-    sdl = np.bincount(inv, weights=np.concatenate(dl))
-    if depth is not None:
-        sdz = np.bincount(inv, weights=np.concatenate(dz))
-        cz = np.bincount(inv, weights=np.concatenate(vz))
-    else:
-        sdz = np.zeros_like(cnt)
-        cz = np.zeros_like(cnt)
+    sdl = np.bincount(inv, weights=pairs.dlab[m])
+    sdz = np.bincount(inv, weights=pairs.dz[m])
+    cz = np.bincount(inv, weights=pairs.vz[m])
     return uk // (n + 1), uk % (n + 1), cnt, sdl, sdz, cz
 
 
 def _absorb_specks(
-    R: np.ndarray, n: int, lab: np.ndarray, min_area: int, passes: int = 3
+    R: np.ndarray, n: int, pairs: _PixelPairs, min_area: int, passes: int = 3
 ) -> tuple[np.ndarray, int]:
     """Relabel R so that regions smaller than `min_area` join the neighbour they share the
     weakest boundary with (per pass, vectorised); returns (R, n) with labels 1..n compact."""
@@ -373,7 +390,7 @@ def _absorb_specks(
         small[0] = False
         if not small.any():
             break
-        pi, pj, cnt, sdl, _, _ = _rag(R, n, lab, None)
+        pi, pj, cnt, sdl, _, _ = _rag(R, n, pairs)
         if len(pi) == 0:
             break
         cost = sdl / cnt - 1e-3 * cnt  # weakest boundary, longer shared boundary on ties
@@ -400,6 +417,12 @@ def _absorb_specks(
     return compact[R], len(used)
 
 
+def _nearest(x: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """(N,) index of the nearest centre of C (k, D) for each row of x (N, D)."""
+    d = (C * C).sum(axis=1)[None, :] - 2.0 * (x @ C.T)
+    return np.argmin(d, axis=1).astype(np.int32)
+
+
 class _Hierarchy:
     """Greedy region merging on the region adjacency graph of base regions (selective search).
 
@@ -414,8 +437,7 @@ class _Hierarchy:
         centres: np.ndarray,
         region_comp: np.ndarray,
         comp_area: np.ndarray,
-        lab: np.ndarray,
-        depth: np.ndarray | None,
+        pairs: _PixelPairs,
         cfg: ClassicalProposerConfig,
     ) -> None:
         self.cfg = cfg
@@ -430,7 +452,7 @@ class _Hierarchy:
         self.death: list[float] = [0.0] * (n + 1)
         self.alive: list[bool] = [True] * (n + 1)
         self.adj: list[dict[int, list[float]]] = [{} for _ in range(n + 1)]
-        pi, pj, cnt, sdl, sdz, cz = _rag(R, n, lab, depth)
+        pi, pj, cnt, sdl, sdz, cz = _rag(R, n, pairs)
         for q in range(len(pi)):
             st = [float(cnt[q]), float(sdl[q]), float(sdz[q]), float(cz[q])]
             i, j = int(pi[q]), int(pj[q])
@@ -599,37 +621,41 @@ class ClassicalProposer:
         fg = strong[comp]
         if not fg.any():
             return []
-        x = e.lab[fg]
-        sample = x if len(x) <= 4000 else x[rng.choice(len(x), 4000, replace=False)]
+        fg_idx = np.flatnonzero(fg)
+        x = e.lab.reshape(-1, 3)[fg_idx]
+        sample = x if len(x) <= 3000 else x[rng.choice(len(x), 3000, replace=False)]
         C = _kmeans(sample, min(cfg.clusters, len(sample)), rng)
-        assign = np.argmin(((x[:, None, :] - C[None]) ** 2).sum(-1), axis=1)
-        cl = np.full((h, w), -1, np.int32)
-        cl[fg] = assign
-        R = np.zeros((h, w), np.int32)
-        n = 0
-        for k in range(len(C)):
-            m = cl == k
-            if not m.any():
-                continue
-            ys, xs = np.nonzero(m)
-            y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-            nk, lk = cv2.connectedComponents(m[y0:y1, x0:x1].astype(np.uint8), connectivity=8)
-            sub = R[y0:y1, x0:x1]
-            sel = lk > 0
-            sub[sel] = lk[sel] + n
-            n += nk - 1
-        if n == 0:
-            return []
-        R, n = _absorb_specks(R, n, e.lab, cfg.min_base_area_px)
+        assign = _nearest(x, C)
+        cl = np.full(h * w, -1, np.int32)
+        cl[fg_idx] = assign
+        pairs = _PixelPairs.build(fg, e.lab, e.depth)
+        # base regions: connected components of same-cluster foreground pixels
+        pos = np.full(h * w, -1, np.int64)
+        pos[fg_idx] = np.arange(len(fg_idx))
+        if cfg.base_edge_thresh > 0:
+            sm = cv2.GaussianBlur(e.lab, (3, 3), 0.8).reshape(-1, 3)
+            same = np.sum((sm[pairs.a] - sm[pairs.b]) ** 2, axis=1) < cfg.base_edge_thresh**2
+        else:
+            same = cl[pairs.a] == cl[pairs.b]
+        graph = coo_matrix(
+            (np.ones(int(same.sum()), np.int8), (pos[pairs.a[same]], pos[pairs.b[same]])),
+            shape=(len(fg_idx), len(fg_idx)),
+        )
+        n, lab_fg = connected_components(graph, directed=False)
+        R = np.zeros(h * w, np.int32)
+        R[fg_idx] = lab_fg + 1
+        R = R.reshape(h, w)
+        R, n = _absorb_specks(R, n, pairs, cfg.min_base_area_px)
         flat = R.ravel()
         on = flat > 0
-        hist = np.zeros((n + 1, len(C)))
-        np.add.at(hist, (flat[on], cl.ravel()[on]), 1.0)
+        hist = np.bincount(
+            flat[on].astype(np.int64) * len(C) + cl[on], minlength=(n + 1) * len(C)
+        ).reshape(n + 1, len(C)).astype(np.float64)
         hist /= np.maximum(hist.sum(axis=1, keepdims=True), 1.0)
         region_comp = np.zeros(n + 1, np.int64)
         region_comp[flat] = comp.ravel()
         hier = _Hierarchy(
-            R, n, hist, C, region_comp, stats[:, cv2.CC_STAT_AREA], e.lab, e.depth, cfg
+            R, n, hist, C, region_comp, stats[:, cv2.CC_STAT_AREA], pairs, cfg
         )
         hier.run()
         nodes = len(hier.area)
