@@ -73,8 +73,8 @@ class CoarsePoseConfig:
     symmetry_step: float = 0.04
     backend: str = "classical"
     iterations: int = 3
-    top_k: int = 12
-    refine_k: int = 8
+    top_k: int = 10
+    refine_k: int = 6
     merge_deg: float = 5.0
     merge_frac: float = 0.05
     score_k: int = 4

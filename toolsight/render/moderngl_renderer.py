@@ -461,9 +461,9 @@ class ModernGLRenderer:
         max_cached_sizes: framebuffer sizes kept allocated (least recently used is freed).
         max_batch_pixels: most pixels drawn into one framebuffer by `render_many` per pass.
         default_color: RGB uint8 colour of meshes without texture or colours.
-        crop_to_objects: `render` draws and reads back only the window around the objects'
-            projected bounding boxes when it is under half the image (same result, float
-            rounding aside; much cheaper for small objects in large images).
+        crop_to_objects: draw and read back only the window around the objects' projected
+            bounding boxes when it is under half the image (same result, float rounding
+            aside; much cheaper for small objects in large images).
     """
 
     def __init__(
@@ -598,37 +598,9 @@ class ModernGLRenderer:
         undistorted images). `rgb=False` skips shading and colour readback (cheaper);
         `normals=True` adds camera-frame normals. `background` is the RGB uint8 clear colour.
         """
-        self._check_alive()
-        window = self._object_window(items, camera) if self.crop_to_objects else None
-        if window is None:
-            return self.render_many(
-                [items], [camera], rgb=rgb, normals=normals, light=light, background=background
-            )[0]
-        # draw only the objects' projected bounding box (tested: a crop render equals the
-        # window of the full render) and paste it into background images
-        left, top, w, h = window
-        H, W = camera.height, camera.width
-        light = light if light is not None else Light()
-        light_to, bg = _light_towards(light), _background(background)  # validate first
-        out = RenderOutput(
-            depth=np.zeros((H, W), np.float32),
-            mask=np.zeros((H, W), bool),
-            instance=np.zeros((H, W), np.int32),
-            rgb=_filled_image(H, W, _background_u8(background)) if rgb else None,
-            normals=np.zeros((H, W, 3), np.float32) if normals else None,
-        )
-        if w == 0 or h == 0:  # nothing in front of the camera projects into the image
-            self._tile(items, camera)  # still report invalid items
-            return out
-        tile = self._tile(items, camera.crop(left, top, w, h))
-        with self._ctx:
-            part = self._render_tiles([tile], w, h, (W, H), rgb, normals, light, light_to, bg)[0]
-        win = np.s_[top : top + h, left : left + w]
-        for name in ("depth", "mask", "instance", "rgb", "normals"):
-            full = getattr(out, name)
-            if full is not None:
-                full[win] = getattr(part, name)
-        return out
+        return self.render_many(
+            [items], [camera], rgb=rgb, normals=normals, light=light, background=background
+        )[0]
 
     def render_many(
         self,
@@ -644,8 +616,10 @@ class ModernGLRenderer:
 
         `cameras` is one camera for all renders or one per render. Renders of the same image
         size are drawn into one tall framebuffer and read back together, which removes most of
-        the per-render overhead. Returns one `RenderOutput` per entry of `items_per_render`;
-        its arrays are C-contiguous views into one (N, H, W[, C]) block per size.
+        the per-render overhead; with `crop_to_objects`, a render whose objects cover under
+        half its image draws just their window instead. Returns one `RenderOutput` per entry
+        of `items_per_render`; batched ones hold C-contiguous views into one (N, H, W[, C])
+        block per size.
         """
         self._check_alive()
         n = len(items_per_render)
@@ -661,11 +635,18 @@ class ModernGLRenderer:
         light_to = _light_towards(light)
         bg = _background(background)
         groups: dict[tuple[int, int], list[int]] = {}
-        tiles: list[_Tile] = []
-        for i, (items, cam) in enumerate(zip(items_per_render, cams, strict=True)):
-            tiles.append(self._tile(items, cam))
-            groups.setdefault((cam.width, cam.height), []).append(i)
+        tiles: dict[int, _Tile] = {}
         outputs: list[RenderOutput | None] = [None] * n
+        for i, (items, cam) in enumerate(zip(items_per_render, cams, strict=True)):
+            tile = self._tile(items, cam)  # validates
+            window = self._object_window(items, cam) if self.crop_to_objects else None
+            if window is not None:
+                outputs[i] = self._render_window(
+                    items, cam, window, rgb, normals, light, light_to, bg, background
+                )
+            else:
+                tiles[i] = tile
+                groups.setdefault((cam.width, cam.height), []).append(i)
         with self._ctx:
             for (w, h), idx in groups.items():
                 most = max(1, min(self._max_size // h, self._max_batch_pixels // (w * h)))
@@ -690,6 +671,42 @@ class ModernGLRenderer:
                     for i, out in zip(chunk, outs, strict=True):
                         outputs[i] = out
         return [o for o in outputs if o is not None]
+
+    def _render_window(
+        self,
+        items: Sequence[RenderItem],
+        camera: Camera,
+        window: tuple[int, int, int, int],
+        rgb: bool,
+        normals: bool,
+        light: Light,
+        light_to: np.ndarray,
+        bg: tuple[float, float, float],
+        background: tuple[int, int, int],
+    ) -> RenderOutput:
+        """Draw only `window` (left, top, width, height) of the image, the objects' projected
+        bounding box (a crop render equals that window of the full render, see the tests),
+        and paste it into background images of the camera's size."""
+        left, top, w, h = window
+        H, W = camera.height, camera.width
+        out = RenderOutput(
+            depth=np.zeros((H, W), np.float32),
+            mask=np.zeros((H, W), bool),
+            instance=np.zeros((H, W), np.int32),
+            rgb=_filled_image(H, W, _background_u8(background)) if rgb else None,
+            normals=np.zeros((H, W, 3), np.float32) if normals else None,
+        )
+        if w == 0 or h == 0:  # nothing in front of the camera projects into the image
+            return out
+        tile = self._tile(items, camera.crop(left, top, w, h))
+        with self._ctx:
+            part = self._render_tiles([tile], w, h, (W, H), rgb, normals, light, light_to, bg)[0]
+        win = np.s_[top : top + h, left : left + w]
+        for name in ("depth", "mask", "instance", "rgb", "normals"):
+            full = getattr(out, name)
+            if full is not None:
+                full[win] = getattr(part, name)
+        return out
 
     def release(self) -> None:
         """Free all GPU resources and the context; the renderer is unusable afterwards."""

@@ -86,7 +86,7 @@ class ClassicalBackendConfig:
     damping: float = 1e-2
     max_step_deg: float = 20.0
     max_step_frac: float = 0.2
-    score_tolerance_px: float = 1.5
+    score_tolerance_px: float = 1.0
     score_depth_tolerance_mm: float = 5.0
     score_depth_weight: float = 0.4
     field_voxel_frac: float = 1.0 / 160.0
@@ -226,7 +226,8 @@ class _ViewData:
 
     camera: Camera  # crop camera (ideal pinhole, crop K and size)
     mask: np.ndarray  # (h, w) bool
-    dt: np.ndarray  # (h, w) float32 distance to the mask (0 inside)
+    in_image: np.ndarray  # (h, w) bool, crop pixels inside the image
+    dt: np.ndarray  # (h, w) float32 distance to the mask (0 inside and outside the image)
     dtg: np.ndarray  # (h + 2 pad, w + 2 pad, 3) float32 distance and gradient, padded
     dtg_pad: int
     close: np.ndarray  # (h + 2 cpad, w + 2 cpad) float32 pre-score closeness to the mask
@@ -269,24 +270,28 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
     W, H = -(-W // k) * k, -(-H // k) * k
     left, top = x - pad, y - pad
     crop_cam = cam.crop(left, top, W // k, H // k, 1.0 / k)
-    mask_full = _crop(mask.astype(np.float32), left, top, W, H)
+    h, w = H // k, W // k
+    # one window with a border of `dpad` crop pixels, so that distances stay meaningful for
+    # projections beyond the crop; pixels outside the image count as "could be the object"
+    dpad = max(16, max(h, w) // 2)
+    Lb, Tb, Wb, Hb = left - dpad * k, top - dpad * k, W + 2 * dpad * k, H + 2 * dpad * k
+    big = _crop(mask, Lb, Tb, Wb, Hb).astype(np.float32)
+    in_img = np.zeros((Hb, Wb), np.float32)
+    in_img[max(0, -Tb) : max(0, mask.shape[0] - Tb), max(0, -Lb) : max(0, mask.shape[1] - Lb)] = 1
     if k > 1:
         # block means; keep thin structures (a 1 px line covers 1/k of a block)
-        mask_c = cv2.resize(mask_full, (W // k, H // k), interpolation=cv2.INTER_AREA) > 0.5 / k
-    else:
-        mask_c = mask_full > 0.5
-    h, w = mask_c.shape
-    inv = (~mask_c).astype(np.uint8)
-    dt = cv2.distanceTransform(inv, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).astype(np.float32)
-    # padded distance (+ gradient) so that projections near the crop border stay meaningful
-    dpad = max(16, max(h, w) // 2)
-    dtp = cv2.distanceTransform(
-        cv2.copyMakeBorder(inv, dpad, dpad, dpad, dpad, cv2.BORDER_CONSTANT, value=1),
-        cv2.DIST_L2,
-        cv2.DIST_MASK_PRECISE,
-    )
+        big = cv2.resize(big, (Wb // k, Hb // k), interpolation=cv2.INTER_AREA)
+        in_img = cv2.resize(in_img, (Wb // k, Hb // k), interpolation=cv2.INTER_AREA)
+    mask_big = big > 0.5 / k
+    in_big = in_img > 0.5
+    allowed = mask_big | ~in_big
+    dtp = cv2.distanceTransform((~allowed).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     gy, gx = np.gradient(dtp)
     dtg = np.stack([dtp, gx, gy], axis=-1).astype(np.float32)
+    inner = (slice(dpad, dpad + h), slice(dpad, dpad + w))
+    mask_c = mask_big[inner]
+    in_image = in_big[inner]
+    dt = np.ascontiguousarray(dtp[inner], dtype=np.float32)
     mv, mu = np.nonzero(mask_c)
     step = max(1, len(mu) // cfg.n_mask_points)
     mask_points = np.stack([mu[::step], mv[::step]], axis=1).astype(np.float64)
@@ -302,21 +307,23 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
     if depth is not None:
         if depth.shape != mask.shape:
             raise ValueError(f"view {view.cam_id}: depth shape {depth.shape} != {mask.shape}")
-        ys, xs = np.nonzero(mask & (depth > 0))
+        box = (slice(y, y + bh), slice(x, x + bw))
+        ys, xs = np.nonzero(mask[box] & (depth[box] > 0))
         if len(xs) >= 10:
             stepd = max(1, len(xs) // cfg.n_depth_points)
-            xs, ys = xs[::stepd], ys[::stepd]
+            xs, ys = xs[::stepd] + x, ys[::stepd] + y
             z = depth[ys, xs].astype(np.float64)
             K = cam.K
             depth_points = np.stack(
                 [(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1
             )
-            dfull = _crop(np.where(mask, depth, 0.0).astype(np.float32), left, top, W, H)
-            depth_c = dfull[k // 2 :: k, k // 2 :: k][:h, :w].copy()
+            dfull = np.where(_crop(mask, left, top, W, H), _crop(depth, left, top, W, H), 0.0)
+            depth_c = dfull[k // 2 :: k, k // 2 :: k][:h, :w].astype(np.float32)
             depth_c[~mask_c] = 0.0
     return _ViewData(
         camera=crop_cam,
         mask=mask_c,
+        in_image=in_image,
         dt=dt,
         dtg=dtg,
         dtg_pad=dpad,
@@ -595,7 +602,7 @@ def _render_many(
 
 
 def _compare(r: RenderOutput, vd: _ViewData, cfg: ClassicalBackendConfig) -> float:
-    rm = r.mask
+    rm = r.mask & vd.in_image  # the image border cuts masks: judge only what the camera sees
     if not rm.any():
         return 0.0
     tol = cfg.score_tolerance_px
