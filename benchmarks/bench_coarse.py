@@ -6,7 +6,7 @@ the synthetic sensor's noise), the triangulated centre perturbed by up to 15 mm.
 median time per instance and the symmetry-aware rotation / translation errors for 5 and 2 views,
 RGB-D and RGB only, and writes benchmarks/results/coarse.json.
 
-    .venv/bin/python benchmarks/bench_coarse.py [--poses 20] [--seed 1]
+    .venv/bin/python benchmarks/bench_coarse.py [--poses 24] [--seed 1]
 """
 
 from __future__ import annotations
@@ -14,18 +14,20 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from toolsight.data.synth_rig import make_rig_camera
 from toolsight.data.synth_sensor import DepthNoise, apply_depth_sensor
+from toolsight.eval.pose_errors import adds, mssd
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import symmetric_pose_error
 from toolsight.geometry.se3 import make_T, random_rotation
 from toolsight.instruments.bundled import bundled_instruments
 from toolsight.instruments.instrument import Instrument
+from toolsight.pose.backends.classical import ClassicalBackend
 from toolsight.pose.coarse import CoarsePoseConfig, CoarsePoseEstimator
 from toolsight.pose.types import PoseView
 from toolsight.render import RenderItem, create_renderer
@@ -89,52 +91,82 @@ def run(poses: int, seed: int, config: CoarsePoseConfig) -> dict[str, object]:
         "2 views RGB-D": ([1, 2], True),
         "2 views RGB": ([1, 2], False),
     }
-    report: dict[str, object] = {"poses": poses, "seed": seed, "config": asdict(config)}
-    est_by_depth = {
-        True: CoarsePoseEstimator(renderer, config),
-        False: CoarsePoseEstimator(renderer, CoarsePoseConfig(**{**asdict(config),
-                                                                 "use_depth": False})),
+    report: dict[str, object] = {
+        "poses": poses,
+        "seed": seed,
+        "config": asdict(config),
+        "notes": "time_s = wall clock per instance, cpu_s = process CPU time per instance "
+        "(the machine may be shared); errors are symmetry-aware; 'ok' = rotation <= 10 deg and "
+        "translation <= 10 mm; mssd / adds relative to the diameter",
     }
-    for est in est_by_depth.values():  # warm the per-instrument caches (hypothesis dedup)
-        for ins in instruments:
-            s = scenes[0]
-            est.estimate(keys[ins.obj_id], ins, s.views[:2], s.center_world)
+    backend = ClassicalBackend()
+    est_by_depth = {
+        d: CoarsePoseEstimator(renderer, replace(config, use_depth=d), backend)
+        for d in (True, False)
+    }
+    pts = {ins.obj_id: ins.points(1000, np.random.default_rng(0)) for ins in instruments}
+    t0 = time.perf_counter()
+    for ins in instruments:  # per-instrument caches: distance field, deduplicated hypotheses
+        backend.model(ins)
+        for est in est_by_depth.values():
+            est.estimate(keys[ins.obj_id], ins, scenes[0].views[:2], scenes[0].center_world)
+    report["instrument_setup_s"] = (time.perf_counter() - t0) / len(instruments)
     for name, (cams, depth) in settings.items():
         est = est_by_depth[depth]
         rows = []
         stage: dict[str, list[float]] = {}
         for s in scenes:
             views = [v for v in s.views if v.cam_id in cams]
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = est.estimate(s.mesh_key, s.instrument, views, s.center_world)
-            dt = time.perf_counter() - t0
-            r, t = symmetric_pose_error(
-                res.T_world_from_obj, s.T_world_from_obj, s.instrument.symmetries()
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            syms = s.instrument.symmetries()
+            r, t = symmetric_pose_error(res.T_world_from_obj, s.T_world_from_obj, syms)
+            p = pts[s.instrument.obj_id]
+            d = s.instrument.diameter
+            rows.append(
+                {
+                    "instrument": s.instrument.name,
+                    "time_s": dt,
+                    "cpu_s": dc,
+                    "rot_deg": r,
+                    "trans_mm": t,
+                    "mssd_rel": mssd(res.T_world_from_obj, s.T_world_from_obj, p, syms) / d,
+                    "adds_rel": adds(res.T_world_from_obj, s.T_world_from_obj, p) / d,
+                    "margin": res.runner_up_margin,
+                }
             )
-            rows.append((dt, r, t, s.instrument.name))
             for k, v in res.timings_s.items():
                 stage.setdefault(k, []).append(v)
-        times = np.array([r[0] for r in rows])
-        rot = np.array([r[1] for r in rows])
-        tra = np.array([r[2] for r in rows])
-        ok = (rot <= 10.0) & (tra <= 10.0)
+
+        def col(key: str, rows: list[dict[str, float | str]] = rows) -> np.ndarray:
+            return np.array([float(x[key]) for x in rows])
+
+        ok = (col("rot_deg") <= 10.0) & (col("trans_mm") <= 10.0)
+        not_awl = np.array([x["instrument"] != "awl" for x in rows])
         report[name] = {
-            "median_time_s": float(np.median(times)),
-            "p90_time_s": float(np.percentile(times, 90)),
+            "median_time_s": float(np.median(col("time_s"))),
+            "median_cpu_s": float(np.median(col("cpu_s"))),
+            "p90_time_s": float(np.percentile(col("time_s"), 90)),
             "median_stage_s": {k: float(np.median(v)) for k, v in stage.items()},
-            "median_rot_err_deg": float(np.median(rot)),
-            "median_trans_err_mm": float(np.median(tra)),
+            "median_rot_err_deg": float(np.median(col("rot_deg"))),
+            "median_trans_err_mm": float(np.median(col("trans_mm"))),
             "frac_within_10deg_10mm": float(ok.mean()),
+            "frac_within_10deg_10mm_without_awl": float(ok[not_awl].mean()),
+            "frac_mssd_below_0.1d": float(np.mean(col("mssd_rel") < 0.1)),
+            "frac_adds_below_0.1d": float(np.mean(col("adds_rel") < 0.1)),
             "failures": [
-                {"instrument": r[3], "rot_deg": round(r[1], 1), "trans_mm": round(r[2], 1)}
-                for r, good in zip(rows, ok, strict=True)
+                {k: (round(v, 3) if isinstance(v, float) else v) for k, v in x.items()}
+                for x, good in zip(rows, ok, strict=True)
                 if not good
             ],
         }
         print(
-            f"{name:14s} time median {np.median(times) * 1e3:6.1f} ms  "
-            f"rot med {np.median(rot):5.2f} deg  trans med {np.median(tra):5.2f} mm  "
-            f"within 10/10: {ok.mean() * 100:5.1f} %"
+            f"{name:14s} time median {np.median(col('time_s')) * 1e3:6.1f} ms "
+            f"(cpu {np.median(col('cpu_s')) * 1e3:6.1f} ms)  rot med "
+            f"{np.median(col('rot_deg')):5.2f} deg  trans med {np.median(col('trans_mm')):5.2f} mm"
+            f"  within 10/10: {ok.mean() * 100:5.1f} % (w/o awl {ok[not_awl].mean() * 100:5.1f} %)"
+            f"  MSSD<0.1d: {np.mean(col('mssd_rel') < 0.1) * 100:5.1f} %"
         )
     renderer.release()
     return report
@@ -142,7 +174,7 @@ def run(poses: int, seed: int, config: CoarsePoseConfig) -> dict[str, object]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--poses", type=int, default=20)
+    ap.add_argument("--poses", type=int, default=24)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args()

@@ -6,6 +6,10 @@ import argparse
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from toolsight.data.bop import BopMultiViewDataset
 
 
 class CliError(Exception):
@@ -28,7 +32,8 @@ def _str_list(text: str) -> list[str]:
     return [v.strip() for v in text.split(",") if v.strip()]
 
 
-def _progress(desc: str, total: int | None = None):  # type: ignore[no-untyped-def]
+def _progress(desc: str, total: int | None = None) -> Any:
+    """A tqdm bar on stderr (returned as Any: tqdm's stubs are optional)."""
     from tqdm import tqdm
 
     return tqdm(total=total, desc=desc, unit="it", dynamic_ncols=True, file=sys.stderr)
@@ -78,11 +83,6 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from toolsight.render import create_renderer
 
     dataset = _open_dataset(args.dataset, args.split)
-    if args.masks == "pipeline":
-        raise CliError(
-            "predict --masks pipeline: the detection stage is not wired into predict yet; "
-            "use --masks gt (GT modal masks as detections)"
-        )
     renderer = create_renderer("egl")
     bar = _progress("predict samples")
 
@@ -100,6 +100,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
             use_depth=not args.no_depth,
             progress=progress,
             limit=args.limit,
+            cache_dir=args.template_cache,
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -107,6 +108,13 @@ def cmd_predict(args: argparse.Namespace) -> int:
         bar.close()
         renderer.release()
     write_bop_csv(Path(args.out), run.estimates)
+    if args.detections_out:
+        from toolsight.eval.coco_results import write_coco_json
+
+        if args.masks != "pipeline":
+            raise CliError("--detections-out needs --masks pipeline")
+        write_coco_json(Path(args.detections_out), run.detections)
+        print(f"wrote {len(run.detections)} detections to {args.detections_out}")
     times = [p.timings_s.get("total", float("nan")) for s in run.samples for p in s.poses]
     counts = ", ".join(f"{k} {v}" for k, v in run.status_counts().items())
     med = f"{sorted(times)[len(times) // 2]:.2f}" if times else "n/a"
@@ -151,7 +159,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_dataset(root: str, split: str):  # type: ignore[no-untyped-def]
+def _open_dataset(root: str, split: str) -> BopMultiViewDataset:
     from toolsight.data.bop import BopMultiViewDataset
 
     try:
@@ -276,6 +284,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detections-out", default=None, help="BOP22 COCO detections JSON")
     p.add_argument("--no-depth", action="store_true", help="ignore depth (RGB only)")
     p.add_argument("--limit", type=int, default=None, help="process at most N samples")
+    p.add_argument(
+        "--template-cache",
+        default=".cache/templates",
+        help="template cache directory (reused across runs)",
+    )
     p.set_defaults(func=cmd_predict)
 
     p = sub.add_parser("eval", help="evaluate poses (BOP19 CSV) and detections (COCO JSON)")

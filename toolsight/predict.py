@@ -7,13 +7,16 @@ import time
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
+from toolsight.detection.types import Instance3D
 from toolsight.eval.bop_results import PoseEstimate
-from toolsight.eval.coco_results import Detection
+from toolsight.eval.coco_results import Detection, bbox_from_mask
 from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.loading import load_instrument
 from toolsight.pipeline import PipelineConfig, PosePipeline, instances_from_labelled_masks
@@ -21,6 +24,9 @@ from toolsight.pose.types import PoseResult, PoseStatus
 from toolsight.render.base import Renderer
 
 MASK_SOURCES = ("gt", "pipeline")
+
+if TYPE_CHECKING:
+    from toolsight.detection.pipeline import DetectionConfig
 
 
 def load_dataset_instruments(dataset: BopMultiViewDataset) -> list[Instrument]:
@@ -109,6 +115,31 @@ def poses_to_estimates(
     return rows
 
 
+def instances_to_detections(
+    sample: MultiViewSample, instances: Sequence[Instance3D], seconds: float
+) -> list[Detection]:
+    """BOP22 detections: each instance's masklet in each supporting view, scored by the
+    instance (multi-view) score. The bbox is the masklet's (modal) box in BOP convention."""
+    out = []
+    for inst in instances:
+        for cam_id, m in inst.masklets.items():
+            if cam_id not in sample.images:
+                continue
+            scene_id, im_id = sample.images[cam_id]
+            out.append(
+                Detection(
+                    scene_id,
+                    im_id,
+                    inst.obj_id,
+                    float(inst.score),
+                    bbox_from_mask(m.mask),
+                    m.mask,
+                    seconds,
+                )
+            )
+    return out
+
+
 def predict_dataset(
     dataset: BopMultiViewDataset,
     renderer: Renderer,
@@ -120,6 +151,9 @@ def predict_dataset(
     tol_us: int = 8000,
     progress: Callable[[int, int], None] | None = None,
     limit: int | None = None,
+    detection_config: DetectionConfig | None = None,
+    cache_dir: str | Path | None = None,
+    estimate_poses: bool = True,
 ) -> PredictionRun:
     """Run the pipeline on every multi-view sample of `dataset` for cameras `cams`.
 
@@ -128,13 +162,12 @@ def predict_dataset(
             "pipeline" (the detection stage).
         use_depth: False ignores depth (RGB only); datasets without depth are RGB only anyway.
         limit: process at most this many samples (None = all).
+        detection_config: detection-stage settings for masks="pipeline".
+        cache_dir: template cache directory (None: templates are rebuilt in memory).
+        estimate_poses: False runs detection only (for detection benchmarks).
     """
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
-    if masks == "pipeline":
-        raise NotImplementedError(
-            "--masks pipeline: the detection stage is not wired into predict yet; use --masks gt"
-        )
     from dataclasses import replace
 
     cfg = config or PipelineConfig()
@@ -143,6 +176,14 @@ def predict_dataset(
     instruments = load_dataset_instruments(dataset)
     diameters = {ins.obj_id: ins.diameter for ins in instruments}
     pipeline = PosePipeline(instruments, renderer, cfg)
+    detector = None
+    if masks == "pipeline":
+        from toolsight.detection.pipeline import DetectionConfig, Detector
+
+        det_cfg = detection_config or DetectionConfig()
+        detector = Detector(
+            instruments, renderer, replace(det_cfg, use_depth=use_depth), cache_dir=cache_dir
+        )
     samples = dataset.multiview_samples(cams, tol_us=tol_us)
     if limit is not None:
         samples = samples[:limit]
@@ -150,14 +191,19 @@ def predict_dataset(
     for i, sample in enumerate(samples):
         t0 = time.perf_counter()
         frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
-        labelled = gt_masks_of_sample(dataset, sample)
-        instances = instances_from_labelled_masks(
-            frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
-        )
-        poses = pipeline.estimate(frameset, instances)
+        if detector is None:
+            labelled = gt_masks_of_sample(dataset, sample)
+            instances = instances_from_labelled_masks(
+                frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
+            )
+        else:
+            instances = detector.detect(frameset).instances
+        poses = pipeline.estimate(frameset, instances) if estimate_poses else []
         seconds = time.perf_counter() - t0
         run.samples.append(SampleResult(sample, poses, seconds))
         run.estimates.extend(poses_to_estimates(sample, poses, seconds))
+        if detector is not None:
+            run.detections.extend(instances_to_detections(sample, instances, seconds))
         if progress is not None:
             progress(i + 1, len(samples))
     return run

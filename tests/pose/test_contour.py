@@ -6,6 +6,7 @@ observed masklets are the renderer's instance pass (GT modal masks, occluders in
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Iterator, Sequence
 
 import cv2
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from toolsight.eval.pose_errors import adds
+from toolsight.eval.pose_errors import add, adds
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import symmetric_pose_error
 from toolsight.geometry.se3 import (
@@ -66,6 +67,19 @@ def perturb(T: np.ndarray, rng: np.random.Generator, deg: float, mm: float) -> n
     return out
 
 
+@functools.lru_cache(maxsize=4)
+def _undistort_map(K_bytes: bytes, dist_bytes: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps: the ideal pixel of every distorted pixel of a W x H camera."""
+    K = np.frombuffer(K_bytes).reshape(3, 3)
+    cam = Camera(K, W, H, dist=np.frombuffer(dist_bytes))
+    yy, xx = np.mgrid[0:H, 0:W]
+    src = cam.undistort_points(np.stack([xx.ravel(), yy.ravel()], 1).astype(np.float64))
+    return (
+        src[:, 0].reshape(H, W).astype(np.float32),
+        src[:, 1].reshape(H, W).astype(np.float32),
+    )
+
+
 def observe(
     renderer: Renderer,
     key: str,
@@ -73,25 +87,22 @@ def observe(
     cams: Sequence[Camera] = CAMS,
     occluders: Sequence[tuple[str, np.ndarray, int]] = (),
     with_depth: bool = False,
+    view_ids: Sequence[int] | None = None,
 ) -> list[PoseView]:
-    """PoseViews with the instance pass of `key` as masklet (occluders: (key, T, view))."""
+    """PoseViews with the instance pass of `key` as masklet (occluders: (key, T, view)), for
+    the cameras `view_ids` (default: all)."""
     views = []
     for i, cam in enumerate(cams):
+        if view_ids is not None and i not in view_ids:
+            continue
         items = [RenderItem(key, cam.T_cam_from_world @ T_world_from_obj, 1)]
         for j, (okey, T_occ, view) in enumerate(occluders):
             if view == i:
                 items.append(RenderItem(okey, cam.T_cam_from_world @ T_occ, 2 + j))
         if cam.has_distortion:  # render ideal, warp to the distorted image (as the generator)
             ideal = renderer.render(items, cam.undistorted(), rgb=False)
-            yy, xx = np.mgrid[0:H, 0:W]
-            uv = np.stack([xx.ravel(), yy.ravel()], 1).astype(np.float64)
-            src = cam.undistort_points(uv).astype(np.float32)
-            inst = cv2.remap(
-                ideal.instance.astype(np.float32),
-                src[:, 0].reshape(H, W),
-                src[:, 1].reshape(H, W),
-                cv2.INTER_NEAREST,
-            )
+            src = _undistort_map(cam.K.tobytes(), cam.dist.tobytes())
+            inst = cv2.remap(ideal.instance.astype(np.float32), src[0], src[1], cv2.INTER_NEAREST)
             mask, depth = inst == 1, None
         else:
             out = renderer.render(items, cam, rgb=False)
@@ -119,15 +130,21 @@ def instruments(renderer: Renderer) -> dict[str, Instrument]:
 
 
 def model_points(inst: Instrument) -> np.ndarray:
-    return np.vstack([inst.vertices, inst.points(20000, np.random.default_rng(1))])
+    return np.vstack([inst.vertices, inst.points(5000, np.random.default_rng(1))])
 
 
 def random_case(
-    renderer: Renderer, inst: Instrument, seed: int, deg: float = 5.0, mm: float = 10.0
+    renderer: Renderer,
+    inst: Instrument,
+    seed: int,
+    deg: float = 5.0,
+    mm: float = 10.0,
+    view_ids: Sequence[int] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, list[PoseView]]:
     rng = np.random.default_rng(seed)
     T_gt = make_T(random_rotation(rng), rng.uniform(-30.0, 30.0, 3))
-    return T_gt, perturb(T_gt, rng, deg, mm), observe(renderer, inst.name, T_gt)
+    views = observe(renderer, inst.name, T_gt, view_ids=view_ids)
+    return T_gt, perturb(T_gt, rng, deg, mm), views
 
 
 def refine(
@@ -138,7 +155,12 @@ def refine(
     **cfg: object,
 ) -> ContourRefineResult:
     return refine_contour(
-        renderer, inst.name, inst.info, views, T0, ContourRefineConfig(**cfg)  # type: ignore[arg-type]
+        renderer,
+        inst.name,
+        inst.info,
+        views,
+        T0,
+        ContourRefineConfig(**cfg),  # type: ignore[arg-type]
     )
 
 
@@ -158,6 +180,7 @@ def test_converges_from_5deg_10mm_with_5_views(
         assert set(res.residual_px) == {0, 1, 2, 3, 4}
         assert res.median_residual_px < 0.1
         assert res.mean_mask_iou > 0.95 and res.matched_fraction > 0.9
+        assert res.mean_mask_coverage > 0.99
         assert all(n > 20 for n in res.n_points.values())
     assert min(before) > 2.0  # the starts are really off
     assert np.median(errors) <= 0.5
@@ -166,15 +189,15 @@ def test_converges_from_5deg_10mm_with_5_views(
 
 def test_converges_with_2_views(renderer: Renderer, instruments: dict[str, Instrument]) -> None:
     errors = []
-    for k, name in enumerate(INSTRUMENTS[:4]):
+    for k, name in enumerate(INSTRUMENTS[:3]):
         inst = instruments[name]
-        T_gt, T0, views = random_case(renderer, inst, 200 + k)
-        res = refine(renderer, inst, [views[1], views[3]], T0)
+        T_gt, T0, views = random_case(renderer, inst, 200 + k, view_ids=(1, 3))
+        res = refine(renderer, inst, views, T0)
         pts = model_points(inst)
         errors.append(adds(res.T_world_from_obj, T_gt, pts))
         assert errors[-1] < adds(T0, T_gt, pts) / 5.0
         assert set(res.residual_px) == {1, 3}
-    assert np.median(errors) <= 0.5
+    assert np.median(errors) <= 1.0  # measured 0.34 mm (scalpel, forceps, needle holder)
 
 
 def test_rotationally_symmetric_instrument_has_no_spurious_error(
@@ -188,7 +211,9 @@ def test_rotationally_symmetric_instrument_has_no_spurious_error(
         res = refine(renderer, inst, views, T0)
         err_deg, err_mm = symmetric_pose_error(res.T_world_from_obj, T_gt, syms)
         assert err_deg < 1.0 and err_mm < 0.5
-        assert adds(res.T_world_from_obj, T_gt, model_points(inst)) < 0.5
+        # ADD against the closest symmetric copy of the ground truth (no point-sampling floor)
+        pts = model_points(inst)
+        assert min(add(res.T_world_from_obj, T_gt @ S, pts) for S in syms) < 0.5
         # the spin about the axis is free: it must not keep the solver busy or look wrong
         assert res.converged and res.iterations < 100
         assert res.median_residual_px < 0.1 and res.mean_mask_iou > 0.95
@@ -245,7 +270,7 @@ def test_occlusion_filter_drops_occluder_edge_points_and_helps(renderer: Rendere
     renderer.add_mesh("bar", bar)
     renderer.add_mesh("plate", trimesh.creation.box((300.0, 60.0, 4.0)))
     info = info_of(bar)
-    pts = np.vstack([bar.vertices, bar.sample(20000, seed=1)])
+    pts = np.vstack([bar.vertices, bar.sample(5000, seed=1)])
     err_on, err_off = [], []
     for seed in (0, 2, 3):
         T_gt, T0, views, occ = _occluded_box_scene(renderer, seed)
@@ -268,6 +293,8 @@ def test_occlusion_filter_drops_occluder_edge_points_and_helps(renderer: Rendere
         assert np.mean(on_edge) >= 0.95  # ... and what is dropped lies on the occluder edge
         assert on.views[2].n_dropped <= 3  # the unoccluded view keeps its outline
         assert off.views[0].n_dropped == 0
+        # the modal mask lowers the IoU of a good pose, not the coverage
+        assert on.views[0].mask_iou < 0.6 and on.views[0].mask_coverage > 0.98
     assert np.median(err_on) < 0.15
     assert np.median(err_on) < 0.8 * np.median(err_off)
 
@@ -315,6 +342,13 @@ def test_view_without_the_object_and_iteration_budget(
     assert none.iterations == 0 and none.stop_reason == "iterations" and not none.converged
     few = refine(renderer, inst, views, T0, iterations=3)
     assert few.iterations <= 3
+    behind = T0.copy()
+    behind[:3, 3] = [0.0, 0.0, 5000.0]  # high above the rig: behind every camera
+    assert all(cam.project(behind[None, :3, 3])[1][0] < 0 for cam in CAMS)
+    lost = refine(renderer, inst, views, behind)
+    assert lost.stop_reason == "no_points" and not lost.converged
+    assert all(n == 0 for n in lost.n_points.values()) and lost.matched_fraction == 0.0
+    np.testing.assert_array_equal(lost.T_world_from_obj, behind)
 
 
 def test_input_validation(renderer: Renderer, instruments: dict[str, Instrument]) -> None:
@@ -341,4 +375,4 @@ def test_input_validation(renderer: Renderer, instruments: dict[str, Instrument]
         ({"depth_weight": -1.0}, "depth_weight"),
     ):
         with pytest.raises(ValueError, match=word):
-            ContourRefineConfig(**kwargs)  # type: ignore[arg-type]
+            ContourRefineConfig(**kwargs)

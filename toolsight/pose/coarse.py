@@ -17,6 +17,7 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from toolsight.geometry.rotations import average_rotations
@@ -77,7 +78,7 @@ class CoarsePoseConfig:
     refine_k: int = 6
     merge_deg: float = 5.0
     merge_frac: float = 0.05
-    score_k: int = 4
+    score_k: int = 3
     use_depth: bool = True
     recenter: bool = True
     fusion: str = "information"
@@ -219,6 +220,7 @@ def local_search(
     centroid: np.ndarray,
     steps_deg: Sequence[float],
     step_mm: Sequence[float],
+    scores: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pattern search on a cheap multi-view score, one round per entry of `steps_deg`.
 
@@ -231,12 +233,13 @@ def local_search(
         T_world_from_obj: (N, 4, 4) start poses, mm.
         centroid: (3,) rotation centre in the object frame, mm.
         steps_deg, step_mm: rotation (deg) and translation (mm) step of each round.
+        scores: (N,) scores of the start poses when already known.
     Returns:
         ((N, 4, 4) improved poses, (N,) their scores).
     """
     T = np.array(T_world_from_obj, dtype=np.float64)
     n = len(T)
-    s = prescore(T)
+    s = prescore(T) if scores is None else np.asarray(scores, dtype=np.float64).copy()
     c = np.asarray(centroid, dtype=np.float64)
     eye = np.eye(3)
     for deg, mm in zip(steps_deg, step_mm, strict=True):
@@ -277,12 +280,15 @@ def _check_views(views: Sequence[PoseView], min_px: int) -> list[PoseView]:
                 f"{(v.camera.height, v.camera.width)}"
             )
         if v.depth is not None and np.asarray(v.depth).shape != m.shape:
-            raise ValueError(f"view {v.cam_id}: depth shape {np.asarray(v.depth).shape} != {m.shape}")
+            raise ValueError(
+                f"view {v.cam_id}: depth shape {np.asarray(v.depth).shape} != {m.shape}"
+            )
         if int(np.count_nonzero(m)) >= min_px:
             used.append(v)
     if not used:
-        raise ValueError(f"no view has a mask with at least {min_px} pixels (views: "
-                         f"{[v.cam_id for v in views]})")
+        raise ValueError(
+            f"no view has a mask with at least {min_px} pixels (views: {[v.cam_id for v in views]})"
+        )
     return used
 
 
@@ -293,18 +299,18 @@ def _triangulate_mask_centroids(
     whose camera depths match the masked depths' medians); Gauss-Newton from `x0`."""
     rows: list[tuple[PoseView, np.ndarray, float | None]] = []
     for v in views:
-        cam = v.camera
-        ys, xs = np.nonzero(v.mask)
-        uv = cam.undistort_points(np.stack([xs, ys], axis=1).astype(np.float64))
+        mask = np.asarray(v.mask, dtype=bool)
+        mom = cv2.moments(mask.view(np.uint8), binaryImage=True)
+        m = np.array([[mom["m10"] / mom["m00"], mom["m01"] / mom["m00"]]])
         z_med = None
         # the median depth sees the visible surface, not the centroid: use it only when the
         # masks alone cannot triangulate (one view)
         if use_depth and v.depth is not None and len(views) == 1:
-            dz = np.asarray(v.depth)[ys, xs]
+            dz = np.asarray(v.depth)[mask]
             dz = dz[dz > 0]
             if dz.size >= 10:
                 z_med = float(np.median(dz))
-        rows.append((v, uv.mean(axis=0), z_med))
+        rows.append((v, v.camera.undistort_points(m)[0], z_med))
     if len(rows) < 2 and rows[0][2] is None:
         return None
     X = np.asarray(x0, dtype=np.float64).copy()
@@ -318,8 +324,15 @@ def _triangulate_mask_centroids(
             if Xc[2] <= 1.0:
                 return None
             uv = K[:2, :2] @ (Xc[:2] / Xc[2]) + K[:2, 2]
-            J = np.array([[K[0, 0] / Xc[2], 0.0, -K[0, 0] * Xc[0] / Xc[2] ** 2],
-                          [0.0, K[1, 1] / Xc[2], -K[1, 1] * Xc[1] / Xc[2] ** 2]]) @ R
+            J = (
+                np.array(
+                    [
+                        [K[0, 0] / Xc[2], 0.0, -K[0, 0] * Xc[0] / Xc[2] ** 2],
+                        [0.0, K[1, 1] / Xc[2], -K[1, 1] * Xc[1] / Xc[2] ** 2],
+                    ]
+                )
+                @ R
+            )
             r = uv - m
             H += J.T @ J
             g += J.T @ r
@@ -349,8 +362,8 @@ class CoarsePoseEstimator:
     ) -> None:
         self.renderer = renderer
         self.config = config or CoarsePoseConfig()
-        self.backend = backend if backend is not None else create_coarse_backend(
-            self.config.backend
+        self.backend = (
+            backend if backend is not None else create_coarse_backend(self.config.backend)
         )
         self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
 
@@ -407,9 +420,9 @@ class CoarsePoseEstimator:
         pre = session.prescore(to_cams(T_hyp))
         if pre is not None and 0 < cfg.top_k < len(T_hyp):
             order = np.argsort(-pre.mean(axis=1), kind="stable")[: cfg.top_k]
-            T_cur = T_hyp[order]
         else:
-            T_cur = T_hyp.copy()
+            order = np.arange(len(T_hyp))
+        T_cur = T_hyp[order]
         if pre is not None and cfg.search_steps_deg:
 
             def cheap(Tw: np.ndarray) -> np.ndarray:
@@ -417,12 +430,20 @@ class CoarsePoseEstimator:
                 return np.zeros(len(Tw)) if p is None else p.mean(axis=1)
 
             T_cur, s_cur = local_search(
-                cheap, T_cur, centroid, cfg.search_steps_deg, cfg.search_steps_mm
+                cheap,
+                T_cur,
+                centroid,
+                cfg.search_steps_deg,
+                cfg.search_steps_mm,
+                pre[order].mean(axis=1),
             )
             # seeds that climbed to the same pose are refined once
             order = np.argsort(-s_cur, kind="stable")
             keep = _distinct_poses(
-                T_cur[order], syms, cfg.merge_deg, cfg.merge_frac * instrument.diameter,
+                T_cur[order],
+                syms,
+                cfg.merge_deg,
+                cfg.merge_frac * instrument.diameter,
                 cfg.refine_k,
             )
             T_cur = T_cur[order][keep]
@@ -431,7 +452,11 @@ class CoarsePoseEstimator:
 
         for _ in range(cfg.iterations):
             Tc = to_cams(T_cur)
-            outs: list[RefineOutput] = [session.refine(v, Tc[:, v]) for v in range(V)]
+            refine_all = getattr(session, "refine_all", None)  # optional batched form
+            if callable(refine_all):
+                outs: list[RefineOutput] = refine_all(Tc)
+            else:
+                outs = [session.refine(v, Tc[:, v]) for v in range(V)]
             Tc_v = np.stack([o.T_cam_from_obj for o in outs], axis=1)  # (n, V, 4, 4)
             Tw_v = np.matmul(T_wc[None], Tc_v)
             infos = [o.information for o in outs]
@@ -447,9 +472,9 @@ class CoarsePoseEstimator:
         timings["refine"] = t3 - t2
 
         # distinct candidates for the final score: NMS modulo symmetry on the cheap score
-        if pre is not None:
-            cheap = session.prescore(to_cams(T_cur))
-            order = np.argsort(-(cheap.mean(axis=1) if cheap is not None else 0.0), kind="stable")
+        post = session.prescore(to_cams(T_cur)) if pre is not None else None
+        if post is not None:
+            order = np.argsort(-post.mean(axis=1), kind="stable")
         else:
             order = np.arange(len(T_cur))
         cand = _distinct_poses(
@@ -482,9 +507,7 @@ class CoarsePoseEstimator:
     def _different_from(
         self, T: np.ndarray, others: np.ndarray, syms: np.ndarray, diameter: float
     ) -> np.ndarray:
-        return _different(
-            T, others, syms, self.config.runner_up_deg, 0.1 * diameter
-        )
+        return _different(T, others, syms, self.config.runner_up_deg, 0.1 * diameter)
 
 
 def _different(

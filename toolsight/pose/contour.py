@@ -1,46 +1,55 @@
 """Occlusion-aware multi-view contour refinement of one instance (ARCHITECTURE step 6).
 
 Per view, at the current pose, the object's silhouette is rendered (mask + depth + normals) in a
-full-resolution crop around its projection. Rendered contour pixels are back-projected with the
-rendered depth to object-frame model points `X_mask`; observed contour points come from the
-masklet boundary. The pose minimises, over all views,
+full-resolution crop around its projection (all views in one `render_many` pass). Rendered
+contour pixels are back-projected with the rendered depth to object-frame model points `X_mask`;
+observed contour points come from the masklet boundary. The pose minimises, over all views,
 
     sum_v sum_{observed x_v} rho( min_m dist(x_v, Pi_v(T, X_m)) )
 
 with a robust (smoothed L1) rho, by Levenberg-Marquardt on a 6-DoF update about the object
-centre, re-rendering and re-matching every `rematch_every` iterations.
+centre, re-rendering and re-matching every `rematch_every` iterations (at most; see Schedule).
 
 What is implemented, precisely:
 
 * Contours: `contour_points.mask_contour_samples` on both the observed and the rendered mask (same
   code, so identical masks give identical samples): boundary pixels (all outer and hole
-  boundaries), outward normals from the blurred mask, a sub-pixel position on the 0.5 level.
-  Observed points are undistorted (`Camera.undistort_points`); rendering uses the ideal camera.
-  Boundary pixels on the image border are dropped on both sides (the image cuts the mask there).
+  boundaries, `cv2.findContours`), outward normals from the blurred mask, a sub-pixel position
+  on its 0.5 level. Observed points are undistorted (`Camera.undistort_points`), optionally
+  moved inwards by the mask convention's outset (`mask_outset_px`, `mask_supersample`), and
+  subsampled evenly along the contour; rendering uses the ideal camera. Boundary pixels on the
+  image border are dropped on both sides (the image cuts the mask there).
 * Occlusion filter (when `occlusion_filter`), the normal test `n_mask . n_proj <= cos -> drop`:
-  - observed side (the part that handles occluders): an observed contour point may only be
-    matched to a projected model contour point whose outward normal agrees with the observed
-    mask's outward normal, `n_obs . n_model > occlusion_min_cos`. Each observed point takes the
-    nearest admissible model point among its `match_candidates` nearest within the match gate;
-    a point with model points within the gate but none admissible is dropped: a boundary that
-    an occluder cuts into the mask faces another way than the object's own outline there. The
-    default threshold is cos 60 deg rather than 0: where an occluder crosses a thin instrument
-    the two normals are perpendicular and a dot product of ~0 has a random sign. The same test
-    keeps an edge of a thin instrument from being matched to the opposite edge.
+  - observed side (the part that handles occluders): each observed contour point takes its
+    nearest projected model contour point (within the gate); it is dropped when the two outward
+    normals disagree, `n_obs . n_model <= occlusion_min_cos`: a boundary that an occluder cuts
+    into the mask faces another way than the object's own outline nearby. The default is
+    cos 60 deg rather than 0: where an occluder crosses a thin instrument the normals are
+    perpendicular and a dot product of ~0 has a random sign. The same test stops an edge of a
+    thin instrument from being matched to the opposite edge while the pose is still off.
+    (`match_candidates > 1`: take the nearest admissible of that many nearest instead.)
   - model side (limb test): a rendered contour point is dropped when its projected 3D surface
     normal (rendered normals pass) points into the rendered silhouette, `n_mask . n_proj /
     |n_proj| <= limb_min_cos`, but only where the surface is grazing (`|N x ray| > limb_min_sin`).
     On the render of the object alone every contour point is a true outline point; the literal
     test (any normal) dropped 1-9 % of them on the bundled instruments, at creases where the
-    smoothed vertex normals of a decimated mesh face the camera, and toggled them between
-    renders (limit cycles); `limb_min_sin=0` restores it.
-  Without the filter every rendered point is kept and each observed point takes its nearest
+    smoothed vertex normals face the camera, and toggled them between renders (limit cycles);
+    `limb_min_sin=0` restores it.
+  Without the filter every rendered point is kept and every observed point keeps its nearest
   projected model point.
+* Direction: observed -> model only (the architecture's sum over observed points). Contour-to-
+  contour distances penalise a too small and a too large silhouette alike, so there is no
+  degenerate shrinking to guard against; the model -> observed direction would pull the hidden
+  parts of an occluded outline onto the occluder's edge.
+* Match gate: initially `match_gate_frac` of the projected diameter; after each round a view's
+  gate shrinks to `gate_shrink` times its median contour distance (at least `gate_floor_px`), so
+  occluder edges that happen to run parallel to a hidden part of the outline (which no normal
+  test can tell from a pose error) stop pulling once the pose is close.
 * Residual (`residual="line"`, default): the distance of the observed point to the model contour,
   linearised at the matched point, `n_model . (x_obs - Pi(T, X_m))` in pixels; this is
   `min_m |x_obs - Pi(T, X_m)|` for a densely sampled contour and, unlike point-to-point pairs,
   does not pin the model tangentially between re-matches. `residual="point"` uses both pixel
-  components (the literal per-component L1 of the architecture text).
+  components (the literal per-component L1 of the architecture text; measured 2-4x worse).
 * Loss: `"l1"` is the smoothed L1 (pseudo-Huber) `rho(r) = 2 c^2 (sqrt(1 + (r/c)^2) - 1)` with
   `c = l1_smoothing_px`: L1 beyond c, quadratic inside (a pure L1 has its minimum at a median of
   quantised pixel residuals, i.e. up to half a pixel off). Minimised by our own LM (numpy,
@@ -50,16 +59,20 @@ What is implemented, precisely:
   `"l2"`: plain least squares.
 * Update: `delta = (omega, upsilon)`; `R <- Exp(omega) R`, the object centre (model bbox centre)
   moves by `upsilon`, both in the world frame.
-* Schedule: render + match, then up to `rematch_every` LM iterations on those correspondences
-  (leaving early once a step is below the tolerances), repeat. Every round is scored right after
-  its render (mean robust contour cost per observed point, unmatched points at the cap); the best
-  scored pose is returned. Stops when a whole round moves the pose less than the tolerances
-  ("tolerance"), when `stall_rounds` rounds in a row fail to improve the best score ("stalled":
-  re-render jitter), or when `iterations` are used up ("iterations").
+* Schedule: a round is one render + full match (per-view KD-trees), then up to
+  `rematch_every` LM iterations; with `inner_rematch` every accepted step re-matches against
+  the same render (the current pairs searched `rematch_window` points either way along the
+  model contour: no render, no KD-tree), and a step below `step_tol_frac` of the tolerances
+  ends the round early. Every round is scored right after its render (mean capped robust
+  contour cost per observed point) and the best scored pose is returned. Stops when a round
+  moves the pose less than the tolerances ("tolerance"), when `stall_rounds` rounds in a row
+  do not improve the best score ("stalled": re-render jitter), or when `iterations` are used
+  up ("iterations"); typically 3-4 renders per instance.
 * Optional depth term for views with depth (`depth_weight > 0`): rendered surface points of the
   eroded mask interior are paired with the observed depth at the same pixel (projective
   association), point-to-plane distance along the rendered normal, converted to pixel-equivalent
-  units (f / z) and scaled by sqrt(depth_weight), same robust loss. Never required.
+  units (f / z) and scaled by sqrt(depth_weight), same robust loss. Off by default: it gained
+  little with clean depth and hurt with the hard mode's biased metal depth. Never required.
 """
 
 from __future__ import annotations
@@ -84,7 +97,7 @@ from toolsight.pose.contour_solver import (
 from toolsight.pose.contour_views import (
     ModelView,
     check_views,
-    mask_iou,
+    mask_overlap,
     model_view,
     prepare_observed,
     render_all,
@@ -117,7 +130,10 @@ class ContourViewStats:
         n_outliers: observed points matched within the initial gate but beyond the final one.
         n_dropped: observed points with a model point within the initial gate that the
             occlusion filter drops (normals disagree).
-        mask_iou: IoU of the rendered and the observed mask (0 when nothing is rendered).
+        mask_iou: IoU of the rendered and the observed mask (0 when nothing is rendered); the
+            observed masklet is modal, so occlusion lowers it even at the right pose.
+        mask_coverage: fraction of the observed mask within 1 px of the rendered one (~1 at the
+            right pose, occluded or not).
         dropped_uv: (n_dropped, 2) float64 ideal (undistorted) pixels of the dropped points.
     """
 
@@ -127,6 +143,7 @@ class ContourViewStats:
     n_outliers: int
     n_dropped: int
     mask_iou: float
+    mask_coverage: float
     dropped_uv: np.ndarray
 
 
@@ -141,7 +158,8 @@ class ContourRefineResult:
         n_points: cam_id -> matched observed contour points at the final pose.
         iterations: LM iterations used.
         converged: the pose became stationary ("tolerance" or "stalled"). It says nothing about
-            correctness: judge that by `residual_px`, `mask_iou` and `matched_fraction`.
+            correctness: judge that by `residual_px`, `mean_mask_coverage` and
+            `matched_fraction` (`mean_mask_iou` also drops with occlusion).
         stop_reason: one of `STOP_REASONS`.
         views: cam_id -> per-view figures.
         history: per round: (iterations before it, score after its render, matched residuals).
@@ -166,6 +184,12 @@ class ContourRefineResult:
     def mean_mask_iou(self) -> float:
         """Mean over views of the rendered/observed mask IoU at the final pose."""
         vals = [s.mask_iou for s in self.views.values()]
+        return float(np.mean(vals)) if vals else 0.0
+
+    @property
+    def mean_mask_coverage(self) -> float:
+        """Mean over views of the fraction of the observed mask within 1 px of the render."""
+        vals = [s.mask_coverage for s in self.views.values()]
         return float(np.mean(vals)) if vals else 0.0
 
     @property
@@ -322,13 +346,15 @@ def refine_contour(
     for i, (ov, mv) in enumerate(zip(observed, models, strict=True)):
         d = dist[(final.view == i) & inlier]
         drop_i = dropped[rig.view[dropped] == i]
+        iou, cover = mask_overlap(ov, mv) if mv is not None else (0.0, 0.0)
         stats[ov.cam_id] = ContourViewStats(
             residual_px=float(np.median(d)) if d.size else float("nan"),
             n_points=int(d.size),
             n_observed=int(ov.uv.shape[0]),
             n_outliers=int(np.sum((final.view == i) & ~inlier)),
             n_dropped=int(drop_i.size),
-            mask_iou=mask_iou(ov, mv) if mv is not None else 0.0,
+            mask_iou=iou,
+            mask_coverage=cover,
             dropped_uv=rig.uv[drop_i].copy(),
         )
     return ContourRefineResult(

@@ -275,19 +275,26 @@ def _depth_pairs(
     return transform_points(T_oc, X_c[idx]), P_c, N_c @ T_oc[:3, :3].T
 
 
-def mask_iou(ov: ObservedView, mv: ModelView) -> float:
-    """IoU of the rendered crop mask and the observed mask (rendered pixels mapped through the
-    camera's distortion when it has one)."""
-    ys, xs = np.nonzero(mv.crop_mask)
-    if ys.size == 0:
-        return 0.0
-    uv = np.stack([xs + mv.crop_origin[0], ys + mv.crop_origin[1]], axis=1).astype(np.float64)
-    if ov.camera.has_distortion:
-        rays = np.hstack([uv, np.ones((uv.shape[0], 1))]) @ np.linalg.inv(ov.K).T
-        pix = _distorted_pixels(ov.camera, rays)
-    else:
-        pix = uv.astype(np.int64)
-    ok = _in_image(ov.camera, pix, 0)
-    inter = int(ov.mask[pix[ok, 1], pix[ok, 0]].sum())
-    union = int(ys.size) + ov.mask_area - inter
-    return inter / union if union > 0 else 0.0
+def mask_overlap(ov: ObservedView, mv: ModelView) -> tuple[float, float]:
+    """(IoU, coverage) of the rendered crop mask R and the observed mask O: |R & O| / |R | O|,
+    and the fraction of O within 1 px of R (the observed pixels the render explains; unlike
+    the IoU it stays ~1 under occlusion and for masks drawn a little wider than the render).
+    Rendered pixels are mapped through the camera's distortion."""
+    if ov.mask_area == 0 or not mv.crop_mask.any():
+        return 0.0, 0.0
+    grown = cv2.dilate(mv.crop_mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    counts = []
+    for m in (mv.crop_mask, grown):
+        ys, xs = np.nonzero(m)
+        uv = np.stack([xs + mv.crop_origin[0], ys + mv.crop_origin[1]], 1).astype(np.float64)
+        if ov.camera.has_distortion:
+            rays = np.hstack([uv, np.ones((uv.shape[0], 1))]) @ np.linalg.inv(ov.K).T
+            pix = _distorted_pixels(ov.camera, rays)
+        else:
+            pix = uv.astype(np.int64)
+        pix = pix[_in_image(ov.camera, pix, 0)]
+        hit = np.zeros(ov.mask.shape, bool)
+        hit[pix[:, 1], pix[:, 0]] = True  # distinct image pixels
+        counts.append((int(hit.sum()), int(np.count_nonzero(hit & ov.mask))))
+    (n_r, inter), (_, inter_grown) = counts
+    return inter / max(n_r + ov.mask_area - inter, 1), inter_grown / ov.mask_area

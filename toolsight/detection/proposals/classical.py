@@ -48,7 +48,9 @@ class ClassicalProposerConfig:
             evidence's robust scale; the first one is also the foreground of the hierarchy.
         hysteresis: a component is kept when it reaches `level * hysteresis` somewhere.
         link_radii_px: components closer than this are linked (0 = plain 8-connectivity).
-        clusters: colour clusters (k-means in Lab) that cut the foreground into base regions.
+        hierarchy: add the region-hierarchy candidates (else connected components only).
+        base_edge_thresh: neighbouring foreground pixels whose (smoothed, weighted) Lab step is
+            below this start in the same base region of the hierarchy.
         hierarchy_weights: weights of the merge similarity terms (boundary weakness, colour
             similarity, small size, no depth step).
         edge_sigma: Lab difference across a boundary at which it counts as an edge (uint8 Lab).
@@ -81,13 +83,13 @@ class ClassicalProposerConfig:
     levels: tuple[float, ...] = (2.5, 3.5, 5.0, 7.0)
     hysteresis: float = 1.8
     link_radii_px: tuple[int, ...] = (0, 2)
-    clusters: int = 8
+    hierarchy: bool = True
+    base_edge_thresh: float = 4.0
     hierarchy_weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     edge_sigma: float = 12.0
     colour_sigma: float = 15.0
     depth_step_mm: float = 15.0
     min_base_area_px: int = 12
-    base_edge_thresh: float = 0.0
     min_area_px: int = 20
     max_area_frac: float = 0.2
     max_masklets: int = 100
@@ -114,8 +116,8 @@ class ClassicalProposerConfig:
             raise ValueError(f"hysteresis must be >= 1, got {self.hysteresis}")
         if not self.link_radii_px or min(self.link_radii_px) < 0:
             raise ValueError(f"link_radii_px must be >= 0, got {self.link_radii_px}")
-        if self.clusters < 0:
-            raise ValueError(f"clusters must be >= 0 (0 = no hierarchy), got {self.clusters}")
+        if self.base_edge_thresh <= 0:
+            raise ValueError(f"base_edge_thresh must be > 0, got {self.base_edge_thresh}")
         if len(self.hierarchy_weights) != 4 or min(self.hierarchy_weights) < 0:
             raise ValueError(
                 f"hierarchy_weights must be 4 non-negative weights, got {self.hierarchy_weights}"
@@ -302,27 +304,6 @@ def _depth_evidence(
     return (np.maximum(hl, 0.0) / sigma).astype(np.float32), valid, height
 
 
-def _kmeans(x: np.ndarray, k: int, rng: np.random.Generator, iters: int = 8) -> np.ndarray:
-    """(k, D) centres of (N, D) float32 points (k-means++ seeding, Lloyd iterations)."""
-    centres = [x[int(rng.integers(len(x)))]]
-    d2 = np.sum((x - centres[0]) ** 2, axis=1)
-    for _ in range(1, k):
-        tot = float(d2.sum())
-        if tot <= 0:
-            break
-        c = x[int(rng.choice(len(x), p=d2 / tot))]
-        centres.append(c)
-        d2 = np.minimum(d2, np.sum((x - c) ** 2, axis=1))
-    C = np.stack(centres).astype(np.float32)
-    for _ in range(iters):
-        a = _nearest(x, C)
-        cnt = np.bincount(a, minlength=len(C)).astype(np.float32)
-        sums = np.stack([np.bincount(a, weights=x[:, d], minlength=len(C)) for d in range(3)], 1)
-        ok = cnt > 0
-        C[ok] = (sums[ok] / cnt[ok, None]).astype(np.float32)
-    return C
-
-
 @dataclass
 class _PixelPairs:
     """8-neighbour pixel pairs inside a foreground mask: flat indices (a, b), their Lab
@@ -417,12 +398,6 @@ def _absorb_specks(
     return compact[R], len(used)
 
 
-def _nearest(x: np.ndarray, C: np.ndarray) -> np.ndarray:
-    """(N,) index of the nearest centre of C (k, D) for each row of x (N, D)."""
-    d = (C * C).sum(axis=1)[None, :] - 2.0 * (x @ C.T)
-    return np.argmin(d, axis=1).astype(np.int32)
-
-
 class _Hierarchy:
     """Greedy region merging on the region adjacency graph of base regions (selective search).
 
@@ -433,18 +408,15 @@ class _Hierarchy:
         self,
         R: np.ndarray,
         n: int,
-        cluster_hist: np.ndarray,
-        centres: np.ndarray,
+        mean_lab: np.ndarray,
         region_comp: np.ndarray,
         comp_area: np.ndarray,
         pairs: _PixelPairs,
         cfg: ClassicalProposerConfig,
     ) -> None:
         self.cfg = cfg
-        dc = np.sum((centres[:, None, :] - centres[None]) ** 2, axis=-1)
-        self.S = np.exp(-dc / (2.0 * cfg.colour_sigma**2))
         self.area: list[float] = np.bincount(R.ravel(), minlength=n + 1).astype(float).tolist()
-        self.hist: list[np.ndarray] = list(cluster_hist)
+        self.mean: list[np.ndarray] = list(mean_lab)
         self.comp_area = comp_area.astype(np.float64)
         self.comp: list[int] = region_comp.tolist()
         self.children: list[tuple[int, int] | None] = [None] * (n + 1)
@@ -467,7 +439,8 @@ class _Hierarchy:
         we, wc, ws, wd, wsum = self._w
         s = we * math.exp(-(sdl / cnt) / cfg.edge_sigma)
         if wc:
-            s += wc * float(self.hist[i] @ self.S @ self.hist[j])
+            dc = self.mean[i] - self.mean[j]
+            s += wc * math.exp(-float(dc @ dc) / (2.0 * cfg.colour_sigma**2))
         s += ws * (1.0 - (self.area[i] + self.area[j]) / self.comp_area[self.comp[i]])
         if wd:
             s += wd * (math.exp(-(sdz / cz) / cfg.depth_step_mm) if cz > 0 else 0.5)
@@ -488,7 +461,7 @@ class _Hierarchy:
             new = len(self.area)
             ai, aj = self.area[i], self.area[j]
             self.area.append(ai + aj)
-            self.hist.append((self.hist[i] * ai + self.hist[j] * aj) / (ai + aj))
+            self.mean.append((self.mean[i] * ai + self.mean[j] * aj) / (ai + aj))
             self.comp.append(self.comp[i])
             self.children.append((i, j))
             self.birth.append(-s)
@@ -561,7 +534,7 @@ class ClassicalProposer:
         ev = e.ev if e.support is None else np.where(e.support, e.ev, 0.0)
         h, w = ev.shape
         cands = self._components(ev)
-        if cfg.clusters > 0:
+        if cfg.hierarchy:
             cands += self._hierarchy(ev, e, rng)
         cands = self._filter_metric(cands, view)
         kept = self._dedup(cands)
@@ -622,21 +595,13 @@ class ClassicalProposer:
         if not fg.any():
             return []
         fg_idx = np.flatnonzero(fg)
-        x = e.lab.reshape(-1, 3)[fg_idx]
-        sample = x if len(x) <= 3000 else x[rng.choice(len(x), 3000, replace=False)]
-        C = _kmeans(sample, min(cfg.clusters, len(sample)), rng)
-        assign = _nearest(x, C)
-        cl = np.full(h * w, -1, np.int32)
-        cl[fg_idx] = assign
         pairs = _PixelPairs.build(fg, e.lab, e.depth)
-        # base regions: connected components of same-cluster foreground pixels
+        # base regions: connected foreground pixels joined where the (slightly smoothed) colour
+        # step between neighbours is small
+        sm = cv2.GaussianBlur(e.lab, (3, 3), 0.8).reshape(-1, 3)
+        same = np.sum((sm[pairs.a] - sm[pairs.b]) ** 2, axis=1) < cfg.base_edge_thresh**2
         pos = np.full(h * w, -1, np.int64)
         pos[fg_idx] = np.arange(len(fg_idx))
-        if cfg.base_edge_thresh > 0:
-            sm = cv2.GaussianBlur(e.lab, (3, 3), 0.8).reshape(-1, 3)
-            same = np.sum((sm[pairs.a] - sm[pairs.b]) ** 2, axis=1) < cfg.base_edge_thresh**2
-        else:
-            same = cl[pairs.a] == cl[pairs.b]
         graph = coo_matrix(
             (np.ones(int(same.sum()), np.int8), (pos[pairs.a[same]], pos[pairs.b[same]])),
             shape=(len(fg_idx), len(fg_idx)),
@@ -648,14 +613,15 @@ class ClassicalProposer:
         R, n = _absorb_specks(R, n, pairs, cfg.min_base_area_px)
         flat = R.ravel()
         on = flat > 0
-        hist = np.bincount(
-            flat[on].astype(np.int64) * len(C) + cl[on], minlength=(n + 1) * len(C)
-        ).reshape(n + 1, len(C)).astype(np.float64)
-        hist /= np.maximum(hist.sum(axis=1, keepdims=True), 1.0)
+        cnt = np.maximum(np.bincount(flat, minlength=n + 1), 1).astype(np.float64)
+        labf = e.lab.reshape(-1, 3)
+        mean = np.stack(
+            [np.bincount(flat[on], weights=labf[on, d], minlength=n + 1) for d in range(3)], 1
+        ) / cnt[:, None]
         region_comp = np.zeros(n + 1, np.int64)
         region_comp[flat] = comp.ravel()
         hier = _Hierarchy(
-            R, n, hist, C, region_comp, stats[:, cv2.CC_STAT_AREA], pairs, cfg
+            R, n, mean, region_comp, stats[:, cv2.CC_STAT_AREA], pairs, cfg
         )
         hier.run()
         nodes = len(hier.area)

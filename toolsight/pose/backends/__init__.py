@@ -92,17 +92,13 @@ def _create_classical(**kwargs: Any) -> CoarseBackend:
 
 def _create_foundationpose(**kwargs: Any) -> CoarseBackend:
     try:
-        from toolsight.models.foundationpose import (  # type: ignore[import-not-found]
-            create_coarse_backend as _factory,
-        )
+        from toolsight.pose.backends.foundationpose import FoundationPoseBackend
     except ImportError as err:
         raise ValueError(
-            "the 'foundationpose' coarse backend needs toolsight.models.foundationpose and "
-            "onnxruntime (`pip install toolsight[onnx]`), plus the refiner/scorer ONNX files; "
-            f"import failed: {err}"
+            "the 'foundationpose' coarse backend needs onnxruntime (`pip install "
+            f"toolsight[onnx]`) and the refiner / scorer ONNX files; import failed: {err}"
         ) from err
-    backend: CoarseBackend = _factory(**kwargs)
-    return backend
+    return FoundationPoseBackend(**kwargs)
 
 
 _BACKENDS: dict[str, Callable[..., CoarseBackend]] = {
@@ -121,8 +117,10 @@ def create_coarse_backend(name: str = "classical", **kwargs: Any) -> CoarseBacke
 
     Args:
         name: "classical" (training-free silhouette / depth alignment, no weights) or
-            "foundationpose" (ONNX refiner + scorer from `toolsight.models.foundationpose`).
-        **kwargs: backend options, e.g. `config=ClassicalBackendConfig(...)` for "classical".
+            "foundationpose" (ONNX refiner + scorer, `toolsight.pose.backends.foundationpose`).
+        **kwargs: backend options: `config=ClassicalBackendConfig(...)` for "classical";
+            `models_dir=...` (and the other `FoundationPoseBackend` arguments) for
+            "foundationpose".
 
     Raises:
         ValueError: unknown name (the message lists the known backends) or a backend whose

@@ -36,7 +36,7 @@ from toolsight.geometry.se3 import rotation_exp
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.backends import RefineOutput
 from toolsight.pose.types import PoseView
-from toolsight.render.base import RenderItem, RenderOutput, Renderer
+from toolsight.render.base import Renderer, RenderItem, RenderOutput
 
 
 @dataclass(frozen=True)
@@ -71,7 +71,7 @@ class ClassicalBackendConfig:
     """
 
     n_points: int = 160
-    n_prescore_points: int = 160
+    n_prescore_points: int = 128
     n_mask_points: int = 96
     n_depth_points: int = 96
     max_crop_px: int = 192
@@ -275,8 +275,8 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
     # projections beyond the crop; pixels outside the image count as "could be the object"
     dpad = max(16, max(h, w) // 2)
     Lb, Tb, Wb, Hb = left - dpad * k, top - dpad * k, W + 2 * dpad * k, H + 2 * dpad * k
-    big = _crop(mask, Lb, Tb, Wb, Hb).astype(np.float32)
-    in_img = np.zeros((Hb, Wb), np.float32)
+    big: np.ndarray = _crop(mask, Lb, Tb, Wb, Hb).astype(np.float32)
+    in_img: np.ndarray = np.zeros((Hb, Wb), np.float32)
     in_img[max(0, -Tb) : max(0, mask.shape[0] - Tb), max(0, -Lb) : max(0, mask.shape[1] - Lb)] = 1
     if k > 1:
         # block means; keep thin structures (a 1 px line covers 1/k of a block)
@@ -342,22 +342,6 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
 # -- small numerical helpers ---------------------------------------------------------------------
 
 
-def _bilinear3(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of (h, w, C) `img` at float pixels (...,), clamped -> (..., C)."""
-    h, w, C = img.shape
-    u = np.clip(u, 0.0, w - 1.001)
-    v = np.clip(v, 0.0, h - 1.001)
-    u0 = u.astype(np.intp)
-    v0 = v.astype(np.intp)
-    fu = (u - u0)[..., None]
-    fv = (v - v0)[..., None]
-    flat = img.reshape(-1, C)
-    i00 = v0 * w + u0
-    top = flat[i00] * (1 - fu) + flat[i00 + 1] * fu
-    bot = flat[i00 + w] * (1 - fu) + flat[i00 + w + 1] * fu
-    return top * (1 - fv) + bot * fv
-
-
 def _cross(a: np.ndarray, g: np.ndarray) -> np.ndarray:
     ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
     gx, gy, gz = g[..., 0], g[..., 1], g[..., 2]
@@ -416,8 +400,109 @@ class ClassicalBackend:
         return ClassicalSession(self.config, renderer, mesh_key, self.model(instrument), data)
 
 
+@dataclass
+class _Packed:
+    """All views' lookup tables packed into flat buffers, for view-batched numpy code."""
+
+    K: np.ndarray  # (V, 4) fx, fy, cx, cy of the crop cameras
+    dtg: np.ndarray  # (sum of padded pixels, 3) distance to the mask and its gradient
+    dtg_off: np.ndarray  # (V,) int offsets into `dtg`
+    dtg_w: np.ndarray  # (V,) padded widths
+    dtg_h: np.ndarray  # (V,) padded heights
+    dtg_pad: np.ndarray  # (V,) pads
+    close: np.ndarray  # (sum,) pre-score closeness
+    close_off: np.ndarray
+    close_w: np.ndarray
+    close_h: np.ndarray
+    close_pad: np.ndarray
+    cell_inv: np.ndarray  # (V,) 1 / cell size
+    cell_rows: np.ndarray  # (V,)
+    cell_cols: np.ndarray  # (V,)
+    cell_off: np.ndarray  # (V,) offsets of the views' cells in one index space
+    n_cells: int
+    mask_cells: np.ndarray  # (C,) global cell indices of mask cells, grouped by view
+    mask_cells_start: np.ndarray  # (V,) segment starts in `mask_cells`
+    mask_cells_count: np.ndarray  # (V,)
+    mask_points: np.ndarray  # (V, M, 2), padded
+    mask_valid: np.ndarray  # (V, M) float64 1 / count or 0
+    depth_points: np.ndarray | None  # (V, L, 3), padded; None when no view has depth
+    depth_valid: np.ndarray | None  # (V, L) float64 1 / count or 0
+    depth_any: np.ndarray  # (V,) bool
+
+
+def _pack(views: list[_ViewData]) -> _Packed:
+    V = len(views)
+
+    def flat_maps(maps: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        sizes = np.array([m.shape[0] * m.shape[1] for m in maps])
+        off = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.intp)
+        tail = maps[0].shape[2:]
+        return np.concatenate([m.reshape((-1,) + tail) for m in maps]), off
+
+    dtg, dtg_off = flat_maps([v.dtg for v in views])
+    close, close_off = flat_maps([v.close for v in views])
+    rows = np.array([v.cell_shape[0] for v in views])
+    cols = np.array([v.cell_shape[1] for v in views])
+    cell_off = np.concatenate([[0], np.cumsum(rows * cols)[:-1]]).astype(np.intp)
+    mask_cells = np.concatenate([v.mask_cells + o for v, o in zip(views, cell_off, strict=True)])
+    counts = np.array([len(v.mask_cells) for v in views])
+    M = max(len(v.mask_points) for v in views)
+    mask_points = np.zeros((V, M, 2))
+    mask_valid = np.zeros((V, M))
+    for i, v in enumerate(views):
+        mask_points[i, : len(v.mask_points)] = v.mask_points
+        mask_valid[i, : len(v.mask_points)] = 1.0 / len(v.mask_points)
+    depth_any = np.array([v.depth_points is not None for v in views])
+    depth_points = depth_valid = None
+    if depth_any.any():
+        L = max(len(v.depth_points) for v in views if v.depth_points is not None)
+        depth_points = np.zeros((V, L, 3))
+        depth_points[..., 2] = 1.0
+        depth_valid = np.zeros((V, L))
+        for i, v in enumerate(views):
+            if v.depth_points is not None:
+                depth_points[i, : len(v.depth_points)] = v.depth_points
+                depth_valid[i, : len(v.depth_points)] = 1.0 / len(v.depth_points)
+    return _Packed(
+        K=np.array(
+            [
+                [v.camera.K[0, 0], v.camera.K[1, 1], v.camera.K[0, 2], v.camera.K[1, 2]]
+                for v in views
+            ]
+        ),
+        dtg=dtg,
+        dtg_off=dtg_off,
+        dtg_w=np.array([v.dtg.shape[1] for v in views]),
+        dtg_h=np.array([v.dtg.shape[0] for v in views]),
+        dtg_pad=np.array([v.dtg_pad for v in views]),
+        close=close,
+        close_off=close_off,
+        close_w=np.array([v.close.shape[1] for v in views]),
+        close_h=np.array([v.close.shape[0] for v in views]),
+        close_pad=np.array([v.close_pad for v in views]),
+        cell_inv=np.array([1.0 / v.cell for v in views]),
+        cell_rows=rows,
+        cell_cols=cols,
+        cell_off=cell_off,
+        n_cells=int((rows * cols).sum()),
+        mask_cells=mask_cells.astype(np.intp),
+        mask_cells_start=np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.intp),
+        mask_cells_count=counts,
+        mask_points=mask_points,
+        mask_valid=mask_valid,
+        depth_points=depth_points,
+        depth_valid=depth_valid,
+        depth_any=depth_any,
+    )
+
+
 class ClassicalSession:
-    """Prepared views of one instance; implements `toolsight.pose.backends.CoarseSession`."""
+    """Prepared views of one instance; implements `toolsight.pose.backends.CoarseSession`.
+
+    All three operations are vectorised over the views as well as the hypotheses (each view
+    is still refined on its own, in its own camera frame); `refine_all` is the batched form of
+    `refine` that the driver uses when a backend offers it.
+    """
 
     def __init__(
         self,
@@ -432,6 +517,11 @@ class ClassicalSession:
         self.mesh_key = mesh_key
         self.model = model
         self.views = views
+        self._packed = _pack(views)
+        # one render size for all views: one framebuffer group, one read-back per pass
+        wr = max(v.mask.shape[1] for v in views)
+        hr = max(v.mask.shape[0] for v in views)
+        self._render_cams = [Camera(v.camera.K, wr, hr) for v in views]
 
     @property
     def n_views(self) -> int:
@@ -440,134 +530,172 @@ class ClassicalSession:
     @property
     def has_depth(self) -> list[bool]:
         """Per view: whether depth points are used."""
-        return [v.depth_points is not None for v in self.views]
+        return [bool(x) for x in self._packed.depth_any]
 
     # -- pre-score --------------------------------------------------------------------------------
 
-    def _point_score(self, vd: _ViewData, T: np.ndarray) -> np.ndarray:
-        """Cheap score of (N, 4, 4) camera-frame poses in one view -> (N,) in [0, 1]."""
-        P = self.model.points[: self.config.n_prescore_points].astype(np.float32)
-        T32 = T.astype(np.float32)
-        X = np.matmul(P, np.swapaxes(T32[:, :3, :3], 1, 2)) + T32[:, None, :3, 3]
-        K = vd.camera.K
-        z = X[..., 2]
-        iz = 1.0 / np.maximum(z, np.float32(1.0))
-        u = X[..., 0] * iz * np.float32(K[0, 0]) + np.float32(K[0, 2])
-        v = X[..., 1] * iz * np.float32(K[1, 1]) + np.float32(K[1, 2])
-        n = len(T)
-        hc, wc = vd.close.shape
-        iu = np.rint(u).astype(np.intp) + vd.close_pad
-        iv = np.rint(v).astype(np.intp) + vd.close_pad
-        inside = (iu >= 0) & (iu < wc) & (iv >= 0) & (iv < hc) & (z > 1.0)
-        flat = np.where(inside, iv * wc + iu, 0)
-        precision = np.where(inside, vd.close.reshape(-1)[flat], 0.0).mean(axis=1)
-        rows, cols = vd.cell_shape
-        inv_cell = np.float32(1.0 / vd.cell)
-        cu = np.floor(u * inv_cell).astype(np.intp)
-        cv = np.floor(v * inv_cell).astype(np.intp)
-        ok = (cu >= 0) & (cu < cols) & (cv >= 0) & (cv < rows) & inside
-        nc = rows * cols
-        cell = np.where(ok, np.arange(n)[:, None] * nc + cv * cols + cu, n * nc)
-        hit = np.bincount(cell.reshape(-1), minlength=n * nc + 1)[:-1].reshape(n, nc) > 0
-        score = precision * hit[:, vd.mask_cells].mean(axis=1)
-        if vd.depth_points is not None:
-            Q = vd.depth_points.astype(np.float32)
-            q = np.matmul(Q[None] - T32[:, None, :3, 3], T32[:, :3, :3])  # R^T (Q - t)
-            dq = self.model.field.distance(q)
-            c = self.config.prescore_depth_tolerance_mm
-            score = score * np.mean(1.0 / (1.0 + (dq / c) ** 2), axis=1)
-        return np.asarray(score, dtype=np.float64)
-
     def prescore(self, T_cam_from_obj: np.ndarray) -> np.ndarray:
         """(N, V, 4, 4) -> (N, V) cheap scores in [0, 1] (no rendering)."""
-        T = np.asarray(T_cam_from_obj, dtype=np.float64)
-        return np.stack([self._point_score(vd, T[:, i]) for i, vd in enumerate(self.views)], 1)
+        pk = self._packed
+        T = np.asarray(T_cam_from_obj, dtype=np.float32)
+        n, V = T.shape[:2]
+        P = self.model.points[: self.config.n_prescore_points].astype(np.float32)
+        X = np.matmul(P, np.swapaxes(T[..., :3, :3], -1, -2)) + T[..., None, :3, 3]  # (n,V,P,3)
+        K = pk.K.astype(np.float32)[:, :, None]  # (V, 4, 1)
+        z = X[..., 2]
+        iz = 1.0 / np.maximum(z, np.float32(1.0))
+        u = X[..., 0] * iz * K[:, 0] + K[:, 2]
+        v = X[..., 1] * iz * K[:, 1] + K[:, 3]
+        # precision: tolerant closeness of the projected points to the mask
+        cw, ch, cp = pk.close_w[:, None], pk.close_h[:, None], pk.close_pad[:, None]
+        iu = np.rint(u).astype(np.intp) + cp
+        iv = np.rint(v).astype(np.intp) + cp
+        inside = (iu >= 0) & (iu < cw) & (iv >= 0) & (iv < ch) & (z > 1.0)
+        flat = np.where(inside, pk.close_off[:, None] + iv * cw + iu, 0)
+        precision = np.where(inside, pk.close[flat], 0.0).mean(axis=-1)  # (n, V)
+        # coverage: fraction of the mask's coarse cells hit by a projected point
+        ci = pk.cell_inv.astype(np.float32)[:, None]
+        cu = np.floor(u * ci).astype(np.intp)
+        cv = np.floor(v * ci).astype(np.intp)
+        rows, cols = pk.cell_rows[:, None], pk.cell_cols[:, None]
+        ok = (cu >= 0) & (cu < cols) & (cv >= 0) & (cv < rows) & inside
+        nc = pk.n_cells
+        cell = np.where(
+            ok, np.arange(n)[:, None, None] * nc + pk.cell_off[:, None] + cv * cols + cu, n * nc
+        )
+        hit = np.bincount(cell.reshape(-1), minlength=n * nc + 1)[:-1].reshape(n, nc) > 0
+        covered = np.add.reduceat(
+            hit[:, pk.mask_cells].astype(np.float64), pk.mask_cells_start, axis=1
+        )
+        score = precision * covered / pk.mask_cells_count
+        if pk.depth_points is not None and pk.depth_valid is not None:
+            Q = pk.depth_points.astype(np.float32)  # (V, L, 3)
+            q = np.matmul(Q[None] - T[..., None, :3, 3], T[..., :3, :3])  # R^T (Q - t)
+            dq = self.model.field.distance(q)
+            c = np.float32(self.config.prescore_depth_tolerance_mm)
+            fit = ((1.0 / (1.0 + (dq / c) ** 2)) * pk.depth_valid).sum(axis=-1)
+            score = np.where(pk.depth_any, score * fit, score)
+        return np.asarray(score, dtype=np.float64)
 
     # -- refinement -------------------------------------------------------------------------------
 
     def refine(self, view_index: int, T_cam_from_obj: np.ndarray) -> RefineOutput:
-        """`gn_steps` damped Gauss-Newton steps in view `view_index`, batched over the N
-        hypotheses (N, 4, 4); see the module docstring."""
+        """`gn_steps` damped Gauss-Newton steps of (N, 4, 4) hypotheses in view `view_index`;
+        see the module docstring."""
+        if not 0 <= view_index < self.n_views:
+            raise ValueError(f"view_index must be in [0, {self.n_views}), got {view_index}")
+        T = np.asarray(T_cam_from_obj, dtype=np.float64)[:, None]
+        return self._refine(T, np.array([view_index]))[0]
+
+    def refine_all(self, T_cam_from_obj: np.ndarray) -> list[RefineOutput]:
+        """Batched `refine` of (N, V, 4, 4) hypotheses, each view in its own frame -> one
+        `RefineOutput` per view (identical to calling `refine` per view)."""
+        T = np.asarray(T_cam_from_obj, dtype=np.float64)
+        return self._refine(T, np.arange(self.n_views))
+
+    def _refine(self, T_in: np.ndarray, views: np.ndarray) -> list[RefineOutput]:
         cfg = self.config
-        vd = self.views[view_index]
-        T = np.array(T_cam_from_obj, dtype=np.float64)
+        T = np.array(T_in, dtype=np.float64)  # (n, Vs, 4, 4)
         max_rot = np.radians(cfg.max_step_deg)
         max_t = cfg.max_step_frac * self.model.diameter
         eye = np.eye(6)
-        H = np.zeros((len(T), 6, 6))
+        H = np.zeros(T.shape[:2] + (6, 6))
         for _ in range(cfg.gn_steps):
-            H, g = self._normal_equations(vd, T)
-            diag = np.einsum("nii->ni", H)
-            A = H + cfg.damping * diag[:, :, None] * eye + 1e-9 * eye
+            H, g = self._normal_equations(T, views)
+            diag = np.einsum("...ii->...i", H)
+            A = H + cfg.damping * diag[..., None] * eye + 1e-9 * eye
             delta = -np.linalg.solve(A, g[..., None])[..., 0]
-            rn = np.linalg.norm(delta[:, :3], axis=1)
-            tn = np.linalg.norm(delta[:, 3:], axis=1)
+            rn = np.linalg.norm(delta[..., :3], axis=-1)
+            tn = np.linalg.norm(delta[..., 3:], axis=-1)
             f = np.minimum(1.0, np.minimum(max_rot / (rn + 1e-12), max_t / (tn + 1e-12)))
-            delta *= f[:, None]
-            T[:, :3, :3] = np.matmul(rotation_exp(delta[:, :3]), T[:, :3, :3])
-            T[:, :3, 3] += delta[:, 3:]
-        weight = np.full(len(T), np.sqrt(vd.area_px))
-        return RefineOutput(T_cam_from_obj=T, weight=weight, information=H)
+            delta *= f[..., None]
+            T[..., :3, :3] = np.matmul(rotation_exp(delta[..., :3]), T[..., :3, :3])
+            T[..., :3, 3] += delta[..., 3:]
+        out = []
+        for j, vi in enumerate(views):
+            weight = np.full(len(T), np.sqrt(self.views[vi].area_px))
+            out.append(RefineOutput(T_cam_from_obj=T[:, j], weight=weight, information=H[:, j]))
+        return out
 
-    def _normal_equations(self, vd: _ViewData, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gauss-Newton matrix (N, 6, 6) and gradient (N, 6) of the view's robust cost for the
-        perturbation X' = exp(w) (X - t) + t + v (camera axes, rotation about the object
-        origin)."""
+    def _normal_equations(self, T: np.ndarray, views: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton matrices (n, Vs, 6, 6) and gradients (n, Vs, 6) of the views' robust
+        costs for (n, Vs, 4, 4) poses, perturbation X' = exp(w) (X - t) + t + v (camera axes,
+        rotation about the object origin)."""
         cfg = self.config
-        K = vd.camera.K
-        fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        pk = self._packed
         c = cfg.refine_tolerance_px
-        n = len(T)
-        a = np.matmul(self.model.points, np.swapaxes(T[:, :3, :3], 1, 2))  # (n, P, 3)
-        X = a + T[:, None, :3, 3]
+        K = pk.K[views][:, :, None]  # (Vs, 4, 1)
+        fx, fy, cx, cy = K[:, 0], K[:, 1], K[:, 2], K[:, 3]
+        R = T[..., :3, :3]
+        t = T[..., :3, 3]
+        a = np.matmul(self.model.points, np.swapaxes(R, -1, -2))  # (n, Vs, P, 3)
+        X = a + t[..., None, :]
         iz = 1.0 / np.maximum(X[..., 2], 1.0)
         xz, yz = X[..., 0] * iz, X[..., 1] * iz
         u = fx * xz + cx
         v = fy * yz + cy
-        # d(u, v)/dX rows: du = (fx iz, 0, -fx xz iz), dv = (0, fy iz, -fy yz iz)
-        # (A) projected points outside the mask move towards it
-        p = vd.dtg_pad
-        dg = _bilinear3(vd.dtg, u + p, v + p)  # (n, P, 3)
+        # (A) projected points outside the mask move towards it (bilinear distance lookup)
+        pw, ph, pp = pk.dtg_w[views][:, None], pk.dtg_h[views][:, None], pk.dtg_pad[views][:, None]
+        uu = np.clip(u + pp, 0.0, pw - 1.001)
+        vv = np.clip(v + pp, 0.0, ph - 1.001)
+        u0 = uu.astype(np.intp)
+        v0 = vv.astype(np.intp)
+        fu = (uu - u0)[..., None]
+        fv = (vv - v0)[..., None]
+        i00 = pk.dtg_off[views][:, None] + v0 * pw + u0
+        tbl = pk.dtg
+        top = tbl[i00] * (1 - fu) + tbl[i00 + 1] * fu
+        bot = tbl[i00 + pw] * (1 - fu) + tbl[i00 + pw + 1] * fu
+        dg = top * (1 - fv) + bot * fv  # (n, Vs, P, 3)
         d = dg[..., 0]
         gu, gv = dg[..., 1], dg[..., 2]
         gA = np.stack([gu * fx * iz, gv * fy * iz, -(gu * fx * xz + gv * fy * yz) * iz], -1)
         J_blocks = [np.concatenate([_cross(a, gA), gA], axis=-1)]
         r_blocks = [d]
-        w_blocks = [_cauchy(d, c) * (1.0 / len(d[0]))]
+        w_blocks = [_cauchy(d, c) * (1.0 / d.shape[-1])]
         # (B) every sampled mask pixel pulls its nearest projected point
-        q = vd.mask_points  # (M, 2)
-        uv = np.stack([u, v], axis=-1)  # (n, P, 2)
-        d2 = (uv * uv).sum(axis=2)[:, None, :] - 2.0 * np.matmul(q, np.swapaxes(uv, 1, 2))
-        nn = np.argmin(d2, axis=2)  # (n, M)
-        rows = np.arange(n)[:, None]
-        ru = u[rows, nn] - q[None, :, 0]
-        rv = v[rows, nn] - q[None, :, 1]
-        izn, xzn, yzn, an = iz[rows, nn], xz[rows, nn], yz[rows, nn], a[rows, nn]
+        q = pk.mask_points[views]  # (Vs, M, 2)
+        uv = np.stack([u, v], axis=-1)  # (n, Vs, P, 2)
+        d2 = (uv * uv).sum(axis=-1)[..., None, :] - 2.0 * np.matmul(q, np.swapaxes(uv, -1, -2))
+        nn = np.argmin(d2, axis=-1)  # (n, Vs, M)
+
+        def pick(x: np.ndarray) -> np.ndarray:
+            return np.take_along_axis(x, nn, axis=2)
+
+        ru = pick(u) - q[..., 0]
+        rv = pick(v) - q[..., 1]
+        izn, xzn, yzn = pick(iz), pick(xz), pick(yz)
+        an = np.take_along_axis(a, nn[..., None], axis=2)
         zero = np.zeros_like(izn)
-        gU = np.stack([fx * izn, zero, -fx * xzn * izn], -1)
-        gV = np.stack([zero, fy * izn, -fy * yzn * izn], -1)
-        wB = _cauchy(np.hypot(ru, rv), c) * (1.0 / len(q))
-        J_blocks += [np.concatenate([_cross(an, gU), gU], -1), np.concatenate([_cross(an, gV), gV], -1)]
+        fxb, fyb = fx[:, :1], fy[:, :1]
+        gU = np.stack([fxb * izn, zero, -fxb * xzn * izn], -1)
+        gV = np.stack([zero, fyb * izn, -fyb * yzn * izn], -1)
+        wB = _cauchy(np.hypot(ru, rv), c) * pk.mask_valid[views]
+        J_blocks += [
+            np.concatenate([_cross(an, gU), gU], -1),
+            np.concatenate([_cross(an, gV), gV], -1),
+        ]
         r_blocks += [ru, rv]
         w_blocks += [wB, wB]
         # (C) observed depth points onto the model surface (distance field), mm -> px
-        if vd.depth_points is not None and cfg.depth_weight > 0:
-            Q = vd.depth_points  # (L, 3) camera frame
-            aq = Q[None] - T[:, None, :3, 3]  # (n, L, 3)
-            dC, gobj = self.model.field.lookup(np.matmul(aq, T[:, :3, :3]))  # at R^T (Q - t)
-            gcam = np.matmul(gobj, np.swapaxes(T[:, :3, :3], 1, 2))
-            s = fx / np.maximum(Q[:, 2], 1.0)
-            # r(q'), q' = R^T exp(-w) (Q - t - v): dr/dw = g x (Q - t), dr/dv = -g
-            JC = np.concatenate([_cross(gcam, aq), -gcam], axis=-1) * s[None, :, None]
-            J_blocks.append(JC)
-            r_blocks.append(dC * s[None])
-            w_blocks.append(cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) / len(Q))
-        J = np.concatenate(J_blocks, axis=1)
-        r = np.concatenate(r_blocks, axis=1)
-        w = np.concatenate(w_blocks, axis=1)
+        if pk.depth_points is not None and pk.depth_valid is not None and cfg.depth_weight > 0:
+            Q = pk.depth_points[views]  # (Vs, L, 3) camera frame
+            valid = pk.depth_valid[views]
+            if valid.any():
+                aq = Q[None] - t[..., None, :]  # (n, Vs, L, 3)
+                dC, gobj = self.model.field.lookup(np.matmul(aq, R))  # at R^T (Q - t)
+                gcam = np.matmul(gobj, np.swapaxes(R, -1, -2))
+                s = fx[:, :1] / np.maximum(Q[..., 2], 1.0)  # (Vs, L)
+                # r(q'), q' = R^T exp(-w) (Q - t - v): dr/dw = g x (Q - t), dr/dv = -g
+                J_blocks.append(np.concatenate([_cross(gcam, aq), -gcam], axis=-1) * s[..., None])
+                r_blocks.append(dC * s)
+                w_blocks.append(cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) * valid)
+        J = np.concatenate(J_blocks, axis=2)
+        r = np.concatenate(r_blocks, axis=2)
+        w = np.concatenate(w_blocks, axis=2)
         Jw = J * w[..., None]
-        H = np.matmul(np.swapaxes(Jw, 1, 2), J)
-        g = np.matmul(r[:, None, :], Jw)[:, 0]
+        H = np.matmul(np.swapaxes(Jw, -1, -2), J)
+        g = np.matmul(r[..., None, :], Jw)[..., 0, :]
         return H, g
 
     # -- render-and-compare -----------------------------------------------------------------------
@@ -579,7 +707,7 @@ class ClassicalSession:
         T = np.asarray(T_cam_from_obj, dtype=np.float64)
         n, V = T.shape[:2]
         items = [[RenderItem(self.mesh_key, T[i, j], 1)] for i in range(n) for j in range(V)]
-        cams = [self.views[j].camera for _ in range(n) for j in range(V)]
+        cams = [self._render_cams[j] for _ in range(n) for j in range(V)]
         outs = _render_many(self.renderer, items, cams)
         out = np.zeros((n, V))
         for i in range(n):
@@ -602,7 +730,8 @@ def _render_many(
 
 
 def _compare(r: RenderOutput, vd: _ViewData, cfg: ClassicalBackendConfig) -> float:
-    rm = r.mask & vd.in_image  # the image border cuts masks: judge only what the camera sees
+    h, w = vd.mask.shape
+    rm = r.mask[:h, :w] & vd.in_image  # the image border cuts masks: judge what the camera sees
     if not rm.any():
         return 0.0
     tol = cfg.score_tolerance_px
@@ -617,7 +746,7 @@ def _compare(r: RenderOutput, vd: _ViewData, cfg: ClassicalBackendConfig) -> flo
     if n_obs == 0:
         return f
     both = obs & rm
-    agree = np.abs(r.depth[both] - vd.depth[both]) <= cfg.score_depth_tolerance_mm
+    agree = np.abs(r.depth[:h, :w][both] - vd.depth[both]) <= cfg.score_depth_tolerance_mm
     depth_score = float(np.count_nonzero(agree)) / n_obs
     return (1.0 - cfg.score_depth_weight) * f + cfg.score_depth_weight * depth_score
 
