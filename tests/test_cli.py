@@ -77,7 +77,8 @@ def test_missing_dataset_is_a_clear_error(tmp_path: Path, capsys) -> None:  # ty
     assert "toolsight: error:" in err and "nope" in err
 
 
-def test_pipeline_masks_not_built_yet_is_explicit(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+def test_predict_pipeline_writes_detections(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    dets = tmp_path / "dets.json"
     rc = main(
         [
             "predict",
@@ -87,6 +88,36 @@ def test_pipeline_masks_not_built_yet_is_explicit(dataset: Path, tmp_path: Path,
             "pipeline",
             "--out",
             str(tmp_path / "r.csv"),
+            "--detections-out",
+            str(dets),
+            "--template-cache",
+            str(tmp_path / "cache"),
+        ]
+    )
+    assert rc == 0
+    assert json.loads(dets.read_text()), "the pipeline found nothing on a clean scene"
+    report = tmp_path / "eval.json"
+    rc = main(["eval", "--dataset", str(dataset), "--detections", str(dets), "--json", str(report)])
+    assert rc == 0
+    ap = json.loads(report.read_text())["detections"]["mask"]["ap"]
+    assert 0.0 < ap <= 1.0
+    assert list((tmp_path / "cache").iterdir()), "templates were not cached"
+
+
+def test_detections_out_needs_pipeline_masks(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    rc = main(
+        [
+            "predict",
+            "--dataset",
+            str(dataset),
+            "--masks",
+            "gt",
+            "--limit",
+            "1",
+            "--out",
+            str(tmp_path / "r.csv"),
+            "--detections-out",
+            str(tmp_path / "d.json"),
         ]
     )
     assert rc == 2

@@ -79,9 +79,12 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 def cmd_predict(args: argparse.Namespace) -> int:
     from toolsight.eval.bop_results import write_bop_csv
+    from toolsight.pipeline import PipelineConfig
     from toolsight.predict import predict_dataset
     from toolsight.render import create_renderer
 
+    if args.detections_out and args.masks != "pipeline":
+        raise CliError("--detections-out needs --masks pipeline")
     dataset = _open_dataset(args.dataset, args.split)
     renderer = create_renderer("egl")
     bar = _progress("predict samples")
@@ -101,6 +104,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
             progress=progress,
             limit=args.limit,
             cache_dir=args.template_cache,
+            config=PipelineConfig(refine=not args.no_refine),
         )
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -111,8 +115,6 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if args.detections_out:
         from toolsight.eval.coco_results import write_coco_json
 
-        if args.masks != "pipeline":
-            raise CliError("--detections-out needs --masks pipeline")
         write_coco_json(Path(args.detections_out), run.detections)
         print(f"wrote {len(run.detections)} detections to {args.detections_out}")
     times = [p.timings_s.get("total", float("nan")) for s in run.samples for p in s.poses]
@@ -284,6 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detections-out", default=None, help="BOP22 COCO detections JSON")
     p.add_argument("--no-depth", action="store_true", help="ignore depth (RGB only)")
     p.add_argument("--limit", type=int, default=None, help="process at most N samples")
+    p.add_argument("--no-refine", action="store_true", help="coarse pose only (ablation)")
     p.add_argument(
         "--template-cache",
         default=".cache/templates",

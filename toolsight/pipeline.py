@@ -28,15 +28,19 @@ from toolsight.render.base import Renderer
 class PoseAcceptance:
     """When a refined pose is reported `ok` (else `not_converged` or `rejected`).
 
+    Measured on the tuning split (contour refinement, GT masks): correct poses had mask
+    coverage >= 0.98, matched fraction >= 0.78 and median residual <= 0.3 px even when heavily
+    occluded (mask IoU as low as 0.35, so IoU is not used); wrong poses had coverage 0.54-0.79.
+
     Attributes:
-        max_residual_px: median contour residual over views must be at most this.
-        min_mask_iou: mean rendered-vs-observed mask IoU over views must be at least this.
-        reject_mask_iou: below this mean IoU the pose is `rejected` (it explains little).
+        reject_coverage: below this mean mask coverage the pose is `rejected`.
+        min_coverage, min_matched_fraction, max_residual_px: all must hold for `ok`.
     """
 
-    max_residual_px: float = 2.5
-    min_mask_iou: float = 0.5
-    reject_mask_iou: float = 0.2
+    reject_coverage: float = 0.6
+    min_coverage: float = 0.9
+    min_matched_fraction: float = 0.6
+    max_residual_px: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -44,6 +48,8 @@ class PipelineConfig:
     """Pose-pipeline settings (frozen; defaults are the project's measured defaults).
 
     Attributes:
+        max_instances_per_class: pose only the best-scored instances of each class (None: all).
+        min_instance_score: pose only instances scoring at least this (detection score).
         coarse: coarse-pose settings (backend, hypotheses, iterations).
         contour: contour-refinement settings.
         refine: run the contour refinement after the coarse pose.
@@ -52,6 +58,8 @@ class PipelineConfig:
         acceptance: thresholds for the reported status.
     """
 
+    max_instances_per_class: int | None = 1
+    min_instance_score: float = 0.0
     coarse: CoarsePoseConfig = field(default_factory=CoarsePoseConfig)
     contour: ContourRefineConfig = field(default_factory=ContourRefineConfig)
     refine: bool = True
@@ -188,17 +196,22 @@ class PosePipeline:
             ref = refine_contour(self.renderer, key, ins.info, views, T, self.config.contour)
             T = ref.T_world_from_obj
             residual = {k: float(v) for k, v in ref.residual_px.items()}
-            iou = ref.mean_mask_iou
-            final_score = iou
+            cov, matched = ref.mean_mask_coverage, ref.matched_fraction
+            final_score = cov * matched
             med = ref.median_residual_px
-            if iou < acc.reject_mask_iou:
+            if cov < acc.reject_coverage:
                 status = PoseStatus.REJECTED
-                message = f"mean mask IoU {iou:.2f} < {acc.reject_mask_iou}"
-            elif not (np.isfinite(med) and med <= acc.max_residual_px) or iou < acc.min_mask_iou:
+                message = f"mean mask coverage {cov:.2f} < {acc.reject_coverage}"
+            elif (
+                cov < acc.min_coverage
+                or matched < acc.min_matched_fraction
+                or not (np.isfinite(med) and med <= acc.max_residual_px)
+            ):
                 status = PoseStatus.NOT_CONVERGED
                 message = (
-                    f"median contour residual {med:.2f} px (max {acc.max_residual_px}), "
-                    f"mean mask IoU {iou:.2f} (min {acc.min_mask_iou}), stop: {ref.stop_reason}"
+                    f"coverage {cov:.2f} (min {acc.min_coverage}), matched {matched:.2f} "
+                    f"(min {acc.min_matched_fraction}), median residual {med:.2f} px "
+                    f"(max {acc.max_residual_px}), stop: {ref.stop_reason}"
                 )
         t2 = time.perf_counter()
         return PoseResult(
@@ -215,8 +228,25 @@ class PosePipeline:
             timings_s={"coarse": t1 - t0, "refine": t2 - t1, "total": t2 - t0},
         )
 
+    def select(self, instances: Sequence[Instance3D]) -> list[Instance3D]:
+        """The instances worth a pose: score >= min_instance_score, best per class first, at
+        most `max_instances_per_class` each."""
+        cfg = self.config
+        kept: list[Instance3D] = []
+        per_class: dict[int, int] = {}
+        for inst in sorted(instances, key=lambda i: -i.score):
+            if inst.score < cfg.min_instance_score:
+                continue
+            n = per_class.get(inst.obj_id, 0)
+            if cfg.max_instances_per_class is not None and n >= cfg.max_instances_per_class:
+                continue
+            per_class[inst.obj_id] = n + 1
+            kept.append(inst)
+        return kept
+
     def estimate(self, frameset: FrameSet, instances: Sequence[Instance3D]) -> list[PoseResult]:
-        return [self.estimate_instance(frameset, inst) for inst in instances]
+        """Poses of the selected instances (`select`)."""
+        return [self.estimate_instance(frameset, inst) for inst in self.select(instances)]
 
     def _failed(self, frameset: FrameSet, instance: Instance3D, why: str) -> PoseResult:
         T = np.full((4, 4), np.nan)

@@ -292,12 +292,19 @@ def _check_views(views: Sequence[PoseView], min_px: int) -> list[PoseView]:
     return used
 
 
+def _touches_border(mask: np.ndarray) -> bool:
+    return bool(mask[0].any() or mask[-1].any() or mask[:, 0].any() or mask[:, -1].any())
+
+
 def _triangulate_mask_centroids(
     views: Sequence[PoseView], x0: np.ndarray, use_depth: bool
 ) -> np.ndarray | None:
     """3D point (3,) mm whose projections best match the masks' centroids (plus, with depth,
     whose camera depths match the masked depths' medians); Gauss-Newton from `x0`."""
     rows: list[tuple[PoseView, np.ndarray, float | None]] = []
+    # a mask cut by the image border has a biased centroid: leave such views out if possible
+    inside = [v for v in views if not _touches_border(np.asarray(v.mask, dtype=bool))]
+    views = inside if len(inside) >= 2 else views
     for v in views:
         mask = np.asarray(v.mask, dtype=bool)
         mom = cv2.moments(mask.view(np.uint8), binaryImage=True)

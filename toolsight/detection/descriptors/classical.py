@@ -167,6 +167,10 @@ class ClassicalDescriptor:
             "hue": c.w_hue,
             "size": c.w_size,
         }
+        ca, cb = c.hog_cells
+        ia = (np.arange(self._gl) * ca // self._gl)[None, :]
+        ib = (np.arange(self._gw) * cb // self._gw)[:, None]
+        self._hog_cell = (ib * ca + ia) * c.hog_bins
 
     @property
     def dim(self) -> int:
@@ -194,20 +198,28 @@ class ClassicalDescriptor:
     # --- one crop ---------------------------------------------------------------------------
 
     def _describe_one(self, crop: MaskedCrop) -> np.ndarray:
+        blocks = self.blocks(crop)
+        if blocks is None:
+            return np.zeros(self.dim, dtype=np.float32)
+        parts = [np.sqrt(self._weights[k]) * _unit(b) for k, b in blocks.items()]
+        return _unit(np.concatenate(parts)).astype(np.float32)
+
+    def blocks(self, crop: MaskedCrop) -> dict[str, np.ndarray] | None:
+        """The unweighted, un-normalised blocks of one crop (None for an empty mask)."""
         pts = _mask_points(crop.mask)
         frame = canonical_frame(crop.mask, pts)
         if frame is None:
-            return np.zeros(self.dim, dtype=np.float32)
-        blocks = {
-            "silhouette": self._silhouette(crop, frame),
+            return None
+        M = self._canon_affine(frame)
+        canon_mask = self._warp(crop.mask.astype(np.float32), M, cv2.INTER_LINEAR)
+        return {
+            "silhouette": self._silhouette(canon_mask),
             "profile": self._profile(pts, frame),
             "scalars": self._scalars(frame),
-            "hog": self._hog(crop, frame),
+            "hog": self._hog(crop, M, canon_mask > 0.5),
             "hue": self._hue(crop),
             "size": self._size(crop, frame),
         }
-        parts = [np.sqrt(self._weights[k]) * _unit(b) for k, b in blocks.items()]
-        return _unit(np.concatenate(parts)).astype(np.float32)
 
     def _canon_affine(self, frame: CanonicalFrame) -> np.ndarray:
         """(2, 3) affine: canonical pixel (a, b) -> crop pixel (x, y); isotropic, the major
@@ -229,11 +241,9 @@ class ClassicalDescriptor:
             borderValue=0,
         )
 
-    def _silhouette(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
-        M = self._canon_affine(frame)
-        m = self._warp(crop.mask.astype(np.float32), M, cv2.INTER_LINEAR)
+    def _silhouette(self, canon_mask: np.ndarray) -> np.ndarray:
         ga, gb = self.config.sil_grid
-        g = cv2.resize(m, (ga, gb), interpolation=cv2.INTER_AREA)
+        g = cv2.resize(canon_mask, (ga, gb), interpolation=cv2.INTER_AREA)
         g = cv2.GaussianBlur(g, (3, 3), 0.7)
         return (g - g.mean()).reshape(-1)
 
@@ -260,48 +270,43 @@ class ClassicalDescriptor:
             [_rbf_code(elong, 0.0, np.log(40.0), 12), _rbf_code(fill, 0.0, 1.0, 12)]
         )
 
-    def _hog(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
+    def _hog(self, crop: MaskedCrop, M: np.ndarray, m: np.ndarray) -> np.ndarray:
         c = self.config
-        M = self._canon_affine(frame)
-        grey = cv2.cvtColor(crop.rgb, cv2.COLOR_RGB2GRAY).astype(np.float32)
-        g = self._warp(grey, M, cv2.INTER_LINEAR)
-        m = self._warp(crop.mask.astype(np.float32), M, cv2.INTER_LINEAR) > 0.5
         if not m.any():
             return np.zeros(self._sizes["hog"])
-        vals = g[m]
-        g = (g - vals.mean()) / (vals.std() + 4.0)
+        grey = cv2.cvtColor(crop.rgb, cv2.COLOR_RGB2GRAY)
+        g = self._warp(grey, M, cv2.INTER_LINEAR).astype(np.float32)
+        m8 = m.astype(np.uint8)
+        mean, std = cv2.meanStdDev(g, mask=m8)
+        g = (g - float(mean[0, 0])) / (float(std[0, 0]) + 4.0)
         g[~m] = 0.0  # background at the object's mean: boundary edges come from the object only
         gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
         gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-        mag = np.sqrt(gx * gx + gy * gy)
-        wmask = cv2.dilate(m.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+        mag, ang = cv2.cartToPolar(gx, gy)
+        wmask = cv2.dilate(m8, np.ones((3, 3), np.uint8)) > 0
         w = (mag / (mag + 0.5)) * wmask
-        ang = np.mod(np.arctan2(gy, gx), np.pi) / np.pi * c.hog_bins  # unsigned, in bins
-        b0 = np.floor(ang).astype(np.int64)
+        ang = np.mod(ang, np.float32(np.pi)) * np.float32(c.hog_bins / np.pi)  # unsigned
+        b0 = ang.astype(np.int64)
         frac = ang - b0
         b0 %= c.hog_bins
         b1 = (b0 + 1) % c.hog_bins
-        ca, cb = c.hog_cells
-        ia = (np.arange(self._gl) * ca // self._gl)[None, :]
-        ib = (np.arange(self._gw) * cb // self._gw)[:, None]
-        cell = (ib * ca + ia) * c.hog_bins
-        n = ca * cb * c.hog_bins
-        h = np.bincount((cell + b0).ravel(), weights=(w * (1 - frac)).ravel(), minlength=n)
-        h += np.bincount((cell + b1).ravel(), weights=(w * frac).ravel(), minlength=n)
-        h = _unit(h)
-        return np.minimum(h, 0.2)  # Dalal-Triggs L2-Hys clipping
+        n = self._sizes["hog"]
+        h = np.bincount((self._hog_cell + b0).ravel(), weights=(w * (1 - frac)).ravel(), minlength=n)
+        h += np.bincount((self._hog_cell + b1).ravel(), weights=(w * frac).ravel(), minlength=n)
+        return np.minimum(_unit(h), 0.2)  # Dalal-Triggs L2-Hys clipping
 
     def _hue(self, crop: MaskedCrop) -> np.ndarray:
         nb = self.config.hue_bins
-        hsv = cv2.cvtColor(crop.rgb, cv2.COLOR_RGB2HSV_FULL)[crop.mask].astype(np.float64)
-        if len(hsv) == 0:
+        px = crop.rgb[crop.mask]
+        if len(px) == 0:
             return np.zeros(nb + 1)
-        hue = hsv[:, 0] / 256.0 * nb
-        sat = hsv[:, 1] / 255.0
-        val = hsv[:, 2] / 255.0
-        chroma = sat * np.minimum(val * 2.0, 1.0)
-        h = np.bincount(np.floor(hue).astype(np.int64) % nb, weights=chroma, minlength=nb)
-        return np.concatenate([h, [np.sum(1.0 - chroma)]]) / len(hsv)
+        hsv = cv2.cvtColor(px.reshape(-1, 1, 3), cv2.COLOR_RGB2HSV_FULL).reshape(-1, 3)
+        sat = hsv[:, 1].astype(np.float32) * np.float32(1 / 255)
+        val = hsv[:, 2].astype(np.float32) * np.float32(2 / 255)
+        chroma = sat * np.minimum(val, 1.0)
+        hue_bin = (hsv[:, 0].astype(np.int64) * nb) >> 8
+        h = np.bincount(hue_bin, weights=chroma, minlength=nb)
+        return np.concatenate([h, [len(px) - chroma.sum()]]) / len(px)
 
     def _size(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
         c = self.config

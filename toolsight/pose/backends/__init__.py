@@ -10,6 +10,8 @@ A backend turns the views of one instance into a `CoarseSession` that the multi-
   160x160 crops);
 - `score(T_cam_from_obj (N, V, 4, 4))` -> (N, V): one call over all N*V (hypothesis, view)
   pairs (FoundationPose: one scorer pass over the whole sequence); higher is better.
+- optional `refine_all(T_cam_from_obj (N, V, 4, 4))` -> one `RefineOutput` per view: the same
+  as `refine` for every view, batched (the driver uses it when present).
 
 Factories import their heavy dependencies lazily, so importing this package is cheap.
 """
