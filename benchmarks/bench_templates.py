@@ -12,7 +12,8 @@
    GT centre depth, standing in for a triangulated instance). This isolates the descriptor.
 
     .venv/bin/python benchmarks/bench_templates.py [--views 42 162 642] [--queries 20] \
-        [--dataset /tmp/ds/normal_2 --dataset /tmp/ds/hard_2] [--out benchmarks/results/templates.json]
+        [--dataset /tmp/ds/normal_2 --dataset /tmp/ds/hard_2] \
+        [--out benchmarks/results/templates.json]
 
 Tune on datasets with seeds 1-99 only; held-out seeds >= 1000 are for final figures.
 """
@@ -82,8 +83,10 @@ def registration_timing(renderer: Renderer, views: list[int]) -> dict[str, objec
             "restart_hit_s": round(restart, 4),
             "cache_mb": round(size / 2**20, 1),
         }
-        print(f"views {n:4d}: cold {cold:.2f} s (+ instrument {t_inst:.2f} s), hit {hit*1e3:.0f} ms,"
-              f" restart {restart*1e3:.0f} ms, {size / 2**20:.1f} MB")
+        print(
+            f"views {n:4d}: cold {cold:.2f} s (+ instrument {t_inst:.2f} s), "
+            f"hit {hit * 1e3:.0f} ms, restart {restart * 1e3:.0f} ms, {size / 2**20:.1f} MB"
+        )
     out["per_views"] = per
     return out
 
@@ -128,7 +131,9 @@ def rendered_accuracy(
             S = class_scores(desc.describe(cs), bank)
             acc[mode] = round(float(np.mean(np.array(bank.obj_ids)[S.argmax(1)] == y)), 3)
         out[str(n)] = acc
-        print(f"rendered queries, views {n:4d}: top-1 {acc} (n={len(y)}, chance {1/len(insts):.3f})")
+        print(
+            f"rendered queries, views {n:4d}: top-1 {acc} (n={len(y)}, chance {1 / len(insts):.3f})"
+        )
     return out
 
 
@@ -136,7 +141,9 @@ def dataset_accuracy(
     renderer: Renderer, desc: Descriptor, root: str, views: list[int], cache: TemplateCache
 ) -> dict[str, object]:
     ds = BopMultiViewDataset(root)
-    insts = [load_instrument(ds.model_path(o), units="mm", obj_id=o) for o in sorted(ds.models_info())]
+    insts = [
+        load_instrument(ds.model_path(o), units="mm", obj_id=o) for o in sorted(ds.models_info())
+    ]
     crops: dict[str, list[MaskedCrop]] = {"rgbd": [], "rgb": [], "rgb_known_distance": []}
     labels, vis = [], []
     t0 = time.perf_counter()
@@ -192,7 +199,9 @@ def main() -> None:
     desc = create_descriptor("classical")
     report: dict[str, object] = {"descriptor": f"{desc.name} {desc.version}"}
     report["registration"] = registration_timing(renderer, args.views)
-    report["rendered_queries"] = rendered_accuracy(renderer, desc, args.views, args.queries, args.seed)
+    report["rendered_queries"] = rendered_accuracy(
+        renderer, desc, args.views, args.queries, args.seed
+    )
     with tempfile.TemporaryDirectory() as tmp:
         cache = TemplateCache(args.cache or tmp)
         report["datasets"] = {

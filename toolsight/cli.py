@@ -204,8 +204,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     dataset = _open_dataset(str(data_dir), "test")
     renderer = create_renderer("egl")
     try:
-        print("[demo] estimating poses (GT modal masks as detections)")
-        run = predict_dataset(dataset, renderer, masks="gt", use_depth=not args.no_depth)
+        what = "GT modal masks as detections" if args.masks == "gt" else "detection pipeline"
+        print(f"[demo] estimating poses ({what})")
+        run = predict_dataset(
+            dataset,
+            renderer,
+            masks=args.masks,
+            use_depth=not args.no_depth,
+            cache_dir=args.template_cache,
+        )
         write_bop_csv(out / "results.csv", run.estimates)
         names = dict(summary.instruments)
         overlay_dir = out / "overlays"
@@ -237,7 +244,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                         f"{names.get(p.obj_id, p.obj_id)} {p.status.value}",
                     )
                     for p in s.poses
-                    if p.status.value != "rejected"
+                    if p.status.value == "ok"
                 ]
                 tiles.append(draw_pose_overlay(v, renderer, poses))
             path = overlay_dir / f"sample_{s.sample.recording:03d}_{s.sample.index:03d}.png"
@@ -281,7 +288,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True)
     p.add_argument("--split", default="test")
     p.add_argument("--cams", type=_int_list, default=[0, 1, 2, 3, 4])
-    p.add_argument("--masks", choices=["gt", "pipeline"], default="pipeline")
+    p.add_argument("--masks", choices=["gt", "pipeline"], default="gt")
     p.add_argument("--out", required=True, help="BOP19 results CSV")
     p.add_argument("--detections-out", default=None, help="BOP22 COCO detections JSON")
     p.add_argument("--no-depth", action="store_true", help="ignore depth (RGB only)")
@@ -309,6 +316,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=7)
     p.add_argument("--hard", action="store_true")
     p.add_argument("--no-depth", action="store_true")
+    p.add_argument("--masks", choices=["gt", "pipeline"], default="gt")
+    p.add_argument("--template-cache", default=".cache/templates")
     p.set_defaults(func=cmd_demo)
     return parser
 

@@ -29,7 +29,9 @@ def _rig(n: int = 4, distance: float = 1000.0) -> dict[int, Camera]:
     return cams
 
 
-def _masklet(cam_id: int, cam: Camera, X: np.ndarray, scores: dict[int, float], r: int = 6) -> Masklet:
+def _masklet(
+    cam_id: int, cam: Camera, X: np.ndarray, scores: dict[int, float], r: int = 6
+) -> Masklet:
     """A square masklet whose bbox centre is the (rounded) projection of world point X."""
     uv, z = cam.project(np.asarray(X, dtype=np.float64)[None])
     assert z[0] > 0
@@ -91,7 +93,11 @@ def test_never_mixed_classes() -> None:
 def test_never_wider_than_the_diameter() -> None:
     cams = _rig(4)
     pts = [np.array([x, 0.0, 0.0]) for x in (-240.0, 0.0, 240.0)]
-    ms = [_masklet(c, cam, p, {1: 0.9 - 0.1 * k}) for c, cam in cams.items() for k, p in enumerate(pts)]
+    ms = [
+        _masklet(c, cam, p, {1: 0.9 - 0.1 * k})
+        for c, cam in cams.items()
+        for k, p in enumerate(pts)
+    ]
     diam = 150.0
     inst = associate(ms, cams, {1: diam})
     assert len(inst) == 3
@@ -170,7 +176,13 @@ def test_monocular_fallback_from_depth_and_from_apparent_size() -> None:
     length = 41.0 * z / 600.0
     inst = associate([m], cams, {1: 150.0}, cfg, lengths_mm={1: length})
     assert len(inst) == 1
-    assert abs(np.linalg.norm(inst[0].center_world - cams[0].center_world) - np.linalg.norm(p - cams[0].center_world)) < 0.1 * z
+    assert (
+        abs(
+            np.linalg.norm(inst[0].center_world - cams[0].center_world)
+            - np.linalg.norm(p - cams[0].center_world)
+        )
+        < 0.1 * z
+    )
     low = AssociationConfig(monocular=True, monocular_min_score=0.9)
     assert associate([m], cams, {1: 150.0}, low, depths={0: depth}) == []
 
@@ -189,7 +201,9 @@ def test_support_rescoring_ranks_by_views_and_keeps_classes() -> None:
     assert [i.obj_id for i in inst] == [1, 2, 3]  # three views beat two beat one
     assert inst[0].score == pytest.approx(0.7**2)
     for i in inst:
-        assert all(m.best_class is not None and m.best_class[0] == i.obj_id for m in i.masklets.values())
+        assert all(
+            m.best_class is not None and m.best_class[0] == i.obj_id for m in i.masklets.values()
+        )
 
 
 def test_robust_preset_matches_the_paper_on_clean_input() -> None:

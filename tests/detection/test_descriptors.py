@@ -86,7 +86,9 @@ def test_in_plane_rotation_and_scale_invariance() -> None:
 
 def test_metric_size_separates_same_shape_different_size() -> None:
     d = ClassicalDescriptor()
-    a, b, c = d.describe([_bar_crop(mm_per_px=1.0), _bar_crop(mm_per_px=1.05), _bar_crop(mm_per_px=2.0)])
+    a, b, c = d.describe(
+        [_bar_crop(mm_per_px=1.0), _bar_crop(mm_per_px=1.05), _bar_crop(mm_per_px=2.0)]
+    )
     assert a @ b > 0.98
     assert a @ b - a @ c > 0.1  # twice the physical size is clearly less similar
 
@@ -131,7 +133,7 @@ def test_template_crop_scored_against_itself_is_the_top_match(rendered_setup: tu
     bank = TemplateBank.from_sets(sets)
     for ts in sets[:3]:
         q = d.describe([ts.crop(i) for i in range(0, ts.n_views, 7)])
-        np.testing.assert_allclose(q, ts.descriptors[:: 7], atol=1e-5)  # deterministic
+        np.testing.assert_allclose(q, ts.descriptors[::7], atol=1e-5)  # deterministic
         sims = q @ bank.descriptors.T
         k = bank.obj_ids.index(ts.obj_id)
         own = bank.offsets[k] + np.arange(0, ts.n_views, 7)
@@ -155,7 +157,9 @@ def test_rendered_queries_classify_far_above_chance(rendered_setup: tuple) -> No
             T = np.eye(4)
             T[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
             T[:3, 3] = [rng.uniform(-10, 10), rng.uniform(-10, 10), rng.uniform(1100, 1400)]
-            light = Light(direction_cam=(rng.normal(), rng.normal(), 1.0), ambient=0.35, diffuse=0.7)
+            light = Light(
+                direction_cam=(rng.normal(), rng.normal(), 1.0), ambient=0.35, diffuse=0.7
+            )
             bg = tuple(int(x) for x in rng.integers(0, 255, 3))
             out = r.render([RenderItem(key, T, 1)], cam, light=light, background=bg)
             if out.mask.sum() < 40:

@@ -26,7 +26,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from toolsight.detection.descriptors.base import median_masked_depth
+from toolsight.data.frameset import View
+from toolsight.detection.descriptors.base import Descriptor, median_masked_depth
+from toolsight.detection.scoring import ScoringConfig, TemplateBank, class_scores, describe_masklets
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import transform_points
@@ -59,6 +61,11 @@ class AssociationConfig:
         support_views: views from which an instance gets full score under "support".
         monocular_factor: score factor of single-view instances (also under rescore "none",
             where a monocular instance scores S_c^2 * monocular_factor).
+        size_tolerance: with `length_ranges_mm`, reject a pair when a masklet's major extent at
+            the midpoint's depth is longer than the class's longest template extent times
+            (1 + tolerance), or shorter than its shortest one times min_visible_fraction /
+            (1 + tolerance) (occlusion shortens masks). Works without depth (None: no gate).
+        min_visible_fraction: see `size_tolerance`.
     """
 
     min_pair_score: float = 0.0
@@ -71,6 +78,8 @@ class AssociationConfig:
     rescore: str = "none"
     support_views: int = 3
     monocular_factor: float = 0.5
+    size_tolerance: float | None = None
+    min_visible_fraction: float = 0.3
 
     def __post_init__(self) -> None:
         if self.rescore not in ("none", "support"):
@@ -79,7 +88,16 @@ class AssociationConfig:
             raise ValueError(f"support_views must be >= 2, got {self.support_views}")
         if not 0.0 <= self.monocular_factor <= 1.0:
             raise ValueError(f"monocular_factor must be in [0, 1], got {self.monocular_factor}")
-        for name in ("max_miss_fraction", "min_depth_mm", "depth_tolerance_fraction"):
+        if not 0.0 < self.min_visible_fraction <= 1.0:
+            raise ValueError(
+                f"min_visible_fraction must be in (0, 1], got {self.min_visible_fraction}"
+            )
+        for name in (
+            "max_miss_fraction",
+            "min_depth_mm",
+            "depth_tolerance_fraction",
+            "size_tolerance",
+        ):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"{name} must be > 0 or None, got {v}")
@@ -124,6 +142,8 @@ def _pair_table(
     diameters: Mapping[int, float],
     cfg: AssociationConfig,
     depth_of: Sequence[float | None],
+    extent_px: Sequence[float] | None = None,
+    length_ranges_mm: Mapping[int, tuple[float, float]] | None = None,
 ) -> list[_Pair]:
     """All admissible cross-view pairs with their class, score, midpoint and miss distance."""
     n = len(ms)
@@ -157,6 +177,10 @@ def _pair_table(
             continue
         if not _gates_ok(mid[p], (i, j), ms, cameras, diam, cfg, depth_of):
             continue
+        if extent_px is not None and length_ranges_mm is not None:
+            rng = length_ranges_mm.get(obj)
+            if rng is not None and not _size_ok(mid[p], (i, j), ms, cameras, cfg, extent_px, rng):
+                continue
         pairs.append(_Pair(i, j, int(obj), float(s), mid[p], float(miss[p])))
     pairs.sort(key=lambda q: (-q.score, q.i, q.j))
     return pairs
@@ -189,7 +213,44 @@ def _gates_ok(
     return True
 
 
-def _cluster(pairs: Sequence[_Pair], ms: Sequence[Masklet], diameters: Mapping[int, float]) -> list[_Cluster]:
+def _size_ok(
+    point: np.ndarray,
+    idx: tuple[int, int],
+    ms: Sequence[Masklet],
+    cameras: Mapping[int, Camera],
+    cfg: AssociationConfig,
+    extent_px: Sequence[float],
+    length_range: tuple[float, float],
+) -> bool:
+    tol = 1.0 + float(cfg.size_tolerance or 0.0)
+    lo = length_range[0] * cfg.min_visible_fraction / tol
+    hi = length_range[1] * tol
+    for k in idx:
+        cam = cameras[ms[k].cam_id]
+        z = float(transform_points(cam.T_cam_from_world, point[None])[0, 2])
+        if z <= 0:
+            return False
+        length = extent_px[k] * z / float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))
+        if not lo <= length <= hi:
+            return False
+    return True
+
+
+def major_extent_px(mask: np.ndarray) -> float:
+    """Extent of a mask (H, W) bool along its principal axis, pixels (0 for < 3 pixels)."""
+    ys, xs = np.nonzero(mask)
+    if xs.size < 3:
+        return 0.0
+    p = np.stack([xs, ys], axis=1).astype(np.float64)
+    p -= p.mean(axis=0)
+    _, vecs = np.linalg.eigh(p.T @ p)
+    u = p @ vecs[:, 1]
+    return float(u.max() - u.min() + 1.0)
+
+
+def _cluster(
+    pairs: Sequence[_Pair], ms: Sequence[Masklet], diameters: Mapping[int, float]
+) -> list[_Cluster]:
     clusters: list[_Cluster] = []
     owner: dict[int, int] = {}  # masklet index -> cluster index
     for p in pairs:
@@ -268,6 +329,7 @@ def associate(
     config: AssociationConfig | None = None,
     depths: Mapping[int, np.ndarray | None] | None = None,
     lengths_mm: Mapping[int, float] | None = None,
+    length_ranges_mm: Mapping[int, tuple[float, float]] | None = None,
 ) -> list[Instance3D]:
     """Cluster scored masklets of several views into 3D instances.
 
@@ -280,6 +342,8 @@ def associate(
             monocular fallback.
         lengths_mm: obj_id -> typical apparent length (e.g. `TemplateSet.median_length_mm`) for
             the monocular fallback without depth; default the diameter.
+        length_ranges_mm: obj_id -> (shortest, longest) apparent length over the templates
+            (`TemplateSet.length_range_mm`), for `size_tolerance`.
     Returns:
         Instances, best score first; each has one masklet per supporting view and the miss
         distances of its accepted pairs (mm).
@@ -296,7 +360,12 @@ def associate(
             d = depths.get(m.cam_id)
             if d is not None:
                 depth_of[k] = median_masked_depth(d, m.mask)
-    pairs = _pair_table(ms, cameras, diameters, cfg, depth_of)
+    extent_px = None
+    if cfg.size_tolerance is not None:
+        if length_ranges_mm is None:
+            raise ValueError("size_tolerance needs length_ranges_mm (obj_id -> (min, max) mm)")
+        extent_px = [major_extent_px(m.mask) for m in ms]
+    pairs = _pair_table(ms, cameras, diameters, cfg, depth_of, extent_px, length_ranges_mm)
     clusters = _cluster(pairs, ms, diameters)
     instances: list[Instance3D] = []
     for c in clusters:
@@ -324,6 +393,78 @@ def associate(
             instances.append(Instance3D(obj, center, float(score), {m.cam_id: m}, []))
     instances.sort(key=lambda inst: -inst.score)
     return instances
+
+
+def instance_score(obj_id: int, members: Mapping[int, Masklet], config: AssociationConfig) -> float:
+    """Score of an instance from its members' S_c under `config` (as `associate` scores them,
+    with the best pair taken as the two best members): "none": product of the two best S_c
+    (one member: S_c^2 * monocular_factor); "support": mean S_c squared times support(k)."""
+    scs = sorted((float(m.class_scores.get(obj_id, 0.0)) for m in members.values()), reverse=True)
+    if not scs:
+        return 0.0
+    if config.rescore == "support":
+        return float(np.mean(scs)) ** 2 * _support(len(scs), config)
+    if len(scs) == 1:
+        return scs[0] ** 2 * config.monocular_factor
+    return scs[0] * scs[1]
+
+
+def metric_rescore(
+    instances: Sequence[Instance3D],
+    views: Mapping[int, View],
+    descriptor: Descriptor,
+    bank: TemplateBank,
+    config: AssociationConfig | None = None,
+    scoring: ScoringConfig | None = None,
+    only_without_depth: bool = True,
+) -> list[Instance3D]:
+    """Re-score multi-view instances with the metric size implied by their triangulated centre.
+
+    Without depth a masklet's physical size is unknown when it is scored; once an instance is
+    triangulated, the centre's depth in each view gives it (`crop_masklet(distance_mm=...)`).
+    Each member's S_c for the instance's class is recomputed with that scale (in place) and the
+    instance re-scored (`instance_score`). Classes never change: a chance ray crossing gives a
+    wrong distance, hence a size mismatch and a lower score, never another class.
+
+    Args:
+        instances: output of `associate`; single-view instances are left as they are.
+        views: cam_id -> View (rgb, camera; depth).
+        descriptor, bank: the scoring backend and its templates.
+        only_without_depth: skip views that have depth (their masklets already had a scale).
+    Returns:
+        The instances, re-scored, best first.
+    """
+    cfg = config or AssociationConfig()
+    scfg = scoring or ScoringConfig()
+    bank.check_descriptor(descriptor)
+    out = []
+    for inst in instances:
+        if len(inst.masklets) < 2 or inst.obj_id not in bank.obj_ids:
+            out.append(inst)
+            continue
+        col = bank.obj_ids.index(inst.obj_id)
+        changed = False
+        for cam_id, m in inst.masklets.items():
+            view = views.get(cam_id)
+            if view is None or (only_without_depth and view.depth is not None):
+                continue
+            z = float(transform_points(view.camera.T_cam_from_world, inst.center_world[None])[0, 2])
+            if z <= 0:
+                continue
+            q = describe_masklets([m], view, descriptor, scfg, distances_mm=[z])
+            m.class_scores[inst.obj_id] = float(class_scores(q, bank, scfg.top_k)[0, col])
+            changed = True
+        if changed:
+            inst = Instance3D(
+                inst.obj_id,
+                inst.center_world,
+                instance_score(inst.obj_id, inst.masklets, cfg),
+                inst.masklets,
+                inst.miss_distances,
+            )
+        out.append(inst)
+    out.sort(key=lambda i: -i.score)
+    return out
 
 
 def _support(k: int, cfg: AssociationConfig) -> float:

@@ -73,8 +73,14 @@ class TemplateBank:
     descriptor_version: str
 
     @classmethod
-    def from_sets(cls, template_sets: Sequence[TemplateSet] | Mapping[int, TemplateSet]) -> TemplateBank:
-        sets = list(template_sets.values()) if isinstance(template_sets, Mapping) else list(template_sets)
+    def from_sets(
+        cls, template_sets: Sequence[TemplateSet] | Mapping[int, TemplateSet]
+    ) -> TemplateBank:
+        sets = (
+            list(template_sets.values())
+            if isinstance(template_sets, Mapping)
+            else list(template_sets)
+        )
         if not sets:
             raise ValueError("template_sets is empty")
         ids = [ts.obj_id for ts in sets]
@@ -112,9 +118,7 @@ def class_scores(query: np.ndarray, bank: TemplateBank, top_k: int = 5) -> np.nd
     cosine similarities to instrument bank.obj_ids[c] (fewer templates: mean of all)."""
     q = np.asarray(query, dtype=np.float32)
     if q.ndim != 2 or q.shape[1] != bank.descriptors.shape[1]:
-        raise ValueError(
-            f"query must be (N, {bank.descriptors.shape[1]}), got {q.shape}"
-        )
+        raise ValueError(f"query must be (N, {bank.descriptors.shape[1]}), got {q.shape}")
     sims = q @ bank.descriptors.T  # (N, T_total): the one matrix product
     out = np.zeros((len(q), len(bank.obj_ids)), dtype=np.float32)
     for c in range(len(bank.obj_ids)):
@@ -152,7 +156,12 @@ def mask_iou_matrix(
         ys, xs = np.nonzero(m)
         if xs.size == 0:
             return (0, 0, 0, 0)
-        return int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)
+        return (
+            int(xs.min()),
+            int(ys.min()),
+            int(xs.max() - xs.min() + 1),
+            int(ys.max() - ys.min() + 1),
+        )
 
     ba = list(bboxes_a) if bboxes_a is not None else [_bb(m) for m in masks_a]
     bb = list(bboxes_b) if bboxes_b is not None else [_bb(m) for m in masks_b]

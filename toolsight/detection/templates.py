@@ -239,7 +239,9 @@ def build_templates(
         descriptor = create_descriptor("classical")
     key = f"templates/{instrument.mesh_hash}"
     if not renderer.has_mesh(key):
-        renderer.add_mesh(key, instrument.render_mesh if config.use_render_mesh else instrument.mesh)
+        renderer.add_mesh(
+            key, instrument.render_mesh if config.use_render_mesh else instrument.mesh
+        )
     cam = render_camera(instrument.diameter, config)
     Rs = R_cam_from_obj_looking_at(icosphere_directions(config.n_views))
     Ts = []

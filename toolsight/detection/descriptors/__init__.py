@@ -52,7 +52,7 @@ def _lazy(module: str, attr: str, hint: str) -> Callable[..., Descriptor]:
         cls = getattr(mod, attr, None)
         if cls is None:
             raise DescriptorUnavailableError(f"module {module!r} does not define {attr!r}")
-        return cls(**kwargs)  # type: ignore[no-any-return]
+        return cls(**kwargs)
 
     return factory
 

@@ -40,9 +40,7 @@ class MaskedCrop:
             raise ValueError(f"rgb must be square, got {rgb.shape[:2]}")
         if mask.shape != rgb.shape[:2]:
             raise ValueError(f"mask must have shape {rgb.shape[:2]}, got {mask.shape}")
-        if self.mm_per_px is not None and not (
-            np.isfinite(self.mm_per_px) and self.mm_per_px > 0
-        ):
+        if self.mm_per_px is not None and not (np.isfinite(self.mm_per_px) and self.mm_per_px > 0):
             raise ValueError(f"mm_per_px must be positive and finite or None, got {self.mm_per_px}")
         object.__setattr__(self, "rgb", rgb)
         object.__setattr__(self, "mask", mask.astype(bool, copy=False))
@@ -81,9 +79,7 @@ def median_masked_depth(depth: np.ndarray, mask: np.ndarray, min_valid: int = 10
     return float(np.median(d))
 
 
-def square_window(
-    bbox_xywh: tuple[int, int, int, int], margin: float
-) -> tuple[int, int, int]:
+def square_window(bbox_xywh: tuple[int, int, int, int], margin: float) -> tuple[int, int, int]:
     """Integer square window (left, top, side) around a bbox, `margin` of the longer side added
     on each side; the window may extend outside the image."""
     x, y, w, h = bbox_xywh

@@ -291,7 +291,9 @@ class ClassicalDescriptor:
         b0 %= c.hog_bins
         b1 = (b0 + 1) % c.hog_bins
         n = self._sizes["hog"]
-        h = np.bincount((self._hog_cell + b0).ravel(), weights=(w * (1 - frac)).ravel(), minlength=n)
+        h = np.bincount(
+            (self._hog_cell + b0).ravel(), weights=(w * (1 - frac)).ravel(), minlength=n
+        )
         h += np.bincount((self._hog_cell + b1).ravel(), weights=(w * frac).ravel(), minlength=n)
         return np.minimum(_unit(h), 0.2)  # Dalal-Triggs L2-Hys clipping
 
@@ -317,7 +319,10 @@ class ClassicalDescriptor:
         dims = (frame.length_px * s, frame.width_px * s, np.sqrt(frame.area_px) * s)
         weights = (1.0, 0.6, 0.8)
         return np.concatenate(
-            [wt * _rbf_code(np.log(d), lo, hi, c.size_bins) for d, wt in zip(dims, weights)]
+            [
+                wt * _rbf_code(np.log(d), lo, hi, c.size_bins)
+                for d, wt in zip(dims, weights, strict=True)
+            ]
         )
 
 

@@ -227,7 +227,9 @@ def _colour_support(lab8: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarra
     i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     if stats[i, cv2.CC_STAT_AREA] < cfg.min_support_frac * h * w:
         return None
-    cnts, _ = cv2.findContours((labels == i).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    cnts, _ = cv2.findContours(
+        (labels == i).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+    )
     hull = cv2.convexHull(np.concatenate(cnts, axis=0))
     out = np.zeros((h, w), np.uint8)
     cv2.fillConvexPoly(out, hull, 1)
@@ -476,7 +478,9 @@ class _Hierarchy:
                         continue
                     del self.adj[q][src]
                     old = nb.get(q)
-                    nb[q] = list(st) if old is None else [a + b for a, b in zip(old, st, strict=True)]
+                    nb[q] = (
+                        list(st) if old is None else [a + b for a, b in zip(old, st, strict=True)]
+                    )
                 self.adj[src] = {}
             self.adj.append(nb)
             for q, st in nb.items():
@@ -537,6 +541,8 @@ class ClassicalProposer:
         if cfg.hierarchy:
             cands += self._hierarchy(ev, e, rng)
         cands = self._filter_metric(cands, view)
+        for c in cands:
+            c.score = _quality(c, ev)
         kept = self._dedup(cands)
         out: list[Masklet] = []
         for c in kept[: cfg.max_masklets]:
@@ -615,14 +621,15 @@ class ClassicalProposer:
         on = flat > 0
         cnt = np.maximum(np.bincount(flat, minlength=n + 1), 1).astype(np.float64)
         labf = e.lab.reshape(-1, 3)
-        mean = np.stack(
-            [np.bincount(flat[on], weights=labf[on, d], minlength=n + 1) for d in range(3)], 1
-        ) / cnt[:, None]
+        mean = (
+            np.stack(
+                [np.bincount(flat[on], weights=labf[on, d], minlength=n + 1) for d in range(3)], 1
+            )
+            / cnt[:, None]
+        )
         region_comp = np.zeros(n + 1, np.int64)
         region_comp[flat] = comp.ravel()
-        hier = _Hierarchy(
-            R, n, mean, region_comp, stats[:, cv2.CC_STAT_AREA], pairs, cfg
-        )
+        hier = _Hierarchy(R, n, mean, region_comp, stats[:, cv2.CC_STAT_AREA], pairs, cfg)
         hier.run()
         nodes = len(hier.area)
         box = np.zeros((nodes, 4), np.int64)
@@ -691,8 +698,10 @@ class ClassicalProposer:
                 kh, kw = k.shape
                 x0, y0 = max(c.x, k.x), max(c.y, k.y)
                 x1, y1 = min(c.x + cw, k.x + kw), min(c.y + ch, k.y + kh)
-                if x1 <= x0 or y1 <= y0 or min(c.area, k.area) < self.config.dedup_iou * max(
-                    c.area, k.area
+                if (
+                    x1 <= x0
+                    or y1 <= y0
+                    or min(c.area, k.area) < self.config.dedup_iou * max(c.area, k.area)
                 ):
                     continue
                 a = c.mask[y0 - c.y : y1 - c.y, x0 - c.x : x1 - c.x]
@@ -708,10 +717,35 @@ class ClassicalProposer:
         return kept
 
 
+def _quality(c: _Cand, ev: np.ndarray) -> float:
+    """Proposal quality in (0, 1): saliency of the mask against a 2-pixel ring around it (mean
+    evidence inside / outside), larger and more elongated masks first (hand-set logistic)."""
+    H, W = ev.shape
+    hh, ww = c.shape
+    x0, y0 = max(c.x - 2, 0), max(c.y - 2, 0)
+    x1, y1 = min(c.x + ww + 2, W), min(c.y + hh + 2, H)
+    m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    m[c.y - y0 : c.y - y0 + hh, c.x - x0 : c.x - x0 + ww] = c.mask
+    e = ev[y0:y1, x0:x1]
+    ring = (cv2.dilate(m, np.ones((5, 5), np.uint8)) > 0) & (m == 0)
+    inner = float(e[m > 0].mean())
+    outer = float(e[ring].mean()) if ring.any() else 0.0
+    mo = cv2.moments(m, binaryImage=True)
+    area = max(mo["m00"], 1.0)
+    mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
+    root = math.sqrt(max((mu20 - mu02) ** 2 + 4.0 * mu11**2, 0.0))
+    lam1, lam2 = (mu20 + mu02 + root) / 2.0, max((mu20 + mu02 - root) / 2.0, 0.25)
+    elong = math.sqrt(max(lam1, 0.25) / lam2)
+    x = math.log(max(inner, 1e-3) / (outer + 1.0)) + 0.5 * math.log(area) + 0.3 * math.log(elong)
+    return 1.0 / (1.0 + math.exp(-2.0 * (x - 4.0)))
+
+
 def _fill_holes(m: np.ndarray, max_hole: int) -> np.ndarray:
     """(h, w) bool mask with enclosed holes of at most `max_hole` pixels filled."""
     inv = (~m).astype(np.uint8)
-    n, lab, st, _ = cv2.connectedComponentsWithStats(np.pad(inv, 1, constant_values=1), connectivity=4)
+    n, lab, st, _ = cv2.connectedComponentsWithStats(
+        np.pad(inv, 1, constant_values=1), connectivity=4
+    )
     lab = lab[1:-1, 1:-1]
     small = st[:, cv2.CC_STAT_AREA] <= max_hole
     small[lab[0, 0] if inv[0, 0] else 0] = False  # the outside (touches the padded border)
@@ -747,4 +781,8 @@ def refine_candidate(
     if not new.any():
         return x, y, mask
     ys, xs = np.nonzero(new)
-    return x0 + int(xs.min()), y0 + int(ys.min()), new[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1]
+    return (
+        x0 + int(xs.min()),
+        y0 + int(ys.min()),
+        new[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1],
+    )

@@ -71,7 +71,7 @@ class ClassicalBackendConfig:
     """
 
     n_points: int = 160
-    n_prescore_points: int = 128
+    n_prescore_points: int = 160
     n_mask_points: int = 96
     n_depth_points: int = 96
     max_crop_px: int = 192
