@@ -107,9 +107,8 @@ def run(poses: int, seed: int, config: CoarsePoseConfig) -> dict[str, object]:
     pts = {ins.obj_id: ins.points(1000, np.random.default_rng(0)) for ins in instruments}
     t0 = time.perf_counter()
     for ins in instruments:  # per-instrument caches: distance field, deduplicated hypotheses
-        backend.model(ins)
         for est in est_by_depth.values():
-            est.estimate(keys[ins.obj_id], ins, scenes[0].views[:2], scenes[0].center_world)
+            est.prepare(ins)
     report["instrument_setup_s"] = (time.perf_counter() - t0) / len(instruments)
     for name, (cams, depth) in settings.items():
         est = est_by_depth[depth]

@@ -194,6 +194,31 @@ def test_exact_depth_and_large_centre_error(
     assert _ok(errs).all(), errs
 
 
+def test_masks_cut_by_the_image_border(
+    renderer: Renderer, backend: ClassicalBackend, instruments: dict[str, Instrument]
+) -> None:
+    """Two of five views see only part of the instrument (cut by the image border); pixels
+    outside the image must not count against a hypothesis."""
+    rng = np.random.default_rng(8)
+    scenes = []
+    for name in ("scalpel", "needle_holder", "retractor"):
+        s = make_scene(renderer, name, rng)
+        for i in (0, 2):
+            v = s.views[i]
+            xs = np.nonzero(v.mask)[1]
+            K = v.camera.K.copy()
+            K[0, 2] -= (xs.min() + xs.max()) / 2.0  # the object's middle on the left border
+            cam = Camera(K, 640, 480, v.camera.T_cam_from_world)
+            out = renderer.render(
+                [RenderItem(name, cam.T_cam_from_world @ s.T_world_from_obj)], cam, rgb=False
+            )
+            assert out.mask[:, 0].any()
+            s.views[i] = PoseView(v.cam_id, cam, out.mask.copy(), None, out.depth.copy())
+        scenes.append(s)
+    errs = _errors(renderer, backend, instruments, scenes, CoarsePoseConfig())
+    assert _ok(errs).all(), errs
+
+
 def test_rotationally_symmetric_instrument(
     renderer: Renderer, backend: ClassicalBackend, instruments: dict[str, Instrument]
 ) -> None:
@@ -222,6 +247,7 @@ def test_estimate_coarse_pose_function_and_result(
 ) -> None:
     s = scenes_rgbd[0]
     cfg = CoarsePoseConfig(n_views=12, n_inplane=6, top_k=6, refine_k=3, score_k=3)
+    CoarsePoseEstimator(renderer, cfg).prepare(instruments[s.name])  # warm-up runs
     res = estimate_coarse_pose(renderer, s.name, instruments[s.name], s.views, s.center, cfg)
     assert res.n_hypotheses == 72
     assert set(res.timings_s) >= {"prepare", "prescore", "refine", "score", "total"}

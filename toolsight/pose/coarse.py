@@ -374,6 +374,14 @@ class CoarsePoseEstimator:
         )
         self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = OrderedDict()
 
+    def prepare(self, instrument: Instrument) -> None:
+        """Build the per-instrument caches now (deduplicated hypotheses; for the classical
+        backend the model distance field, ~0.3-3 s), e.g. when a service starts."""
+        self._instrument_data(instrument)
+        model = getattr(self.backend, "model", None)
+        if callable(model):
+            model(instrument)
+
     def _instrument_data(self, instrument: Instrument) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(R_ref_from_obj hypotheses (M, 3, 3), symmetries (K, 4, 4), centroid (3,))."""
         cfg = self.config

@@ -60,6 +60,7 @@ class ClassicalProposerConfig:
         min_area_px: smallest masklet, pixels.
         max_area_frac: largest masklet, fraction of the image.
         max_masklets: cap on the masklets returned per view.
+        min_score: masklets with a lower quality score are dropped.
         dedup_iou: a masklet overlapping a better one by more than this mask IoU is dropped.
         support_region: restrict masklets to the support region (drape / table).
         min_support_frac: the colour support region is used only when the dominant background
@@ -78,8 +79,6 @@ class ClassicalProposerConfig:
     bg_downsample: int = 4
     bg_kernels_px: tuple[int, ...] = (61, 121)
     lightness_weight: float = 0.6
-    colour_model: str = "lab"
-    shadow_range: tuple[float, float] = (0.45, 1.15)
     levels: tuple[float, ...] = (2.5, 3.5, 5.0, 7.0)
     hysteresis: float = 1.8
     link_radii_px: tuple[int, ...] = (0, 2)
@@ -92,7 +91,8 @@ class ClassicalProposerConfig:
     min_base_area_px: int = 12
     min_area_px: int = 20
     max_area_frac: float = 0.2
-    max_masklets: int = 100
+    max_masklets: int = 80
+    min_score: float = 0.05
     dedup_iou: float = 0.9
     support_region: bool = True
     min_support_frac: float = 0.2
@@ -174,40 +174,46 @@ def _odd(k: float) -> int:
     return k if k % 2 == 1 else k + 1
 
 
-def _local_median(img8: np.ndarray, kernel_px: int, down: int) -> np.ndarray:
+def _local_median(
+    img8: np.ndarray, kernel_px: int, down: int, support: np.ndarray | None = None
+) -> np.ndarray:
     """Median of a uint8 image (H, W[, C]) over ~kernel_px windows, computed at 1/down scale and
-    upsampled back (float32)."""
+    upsampled back (float32). Pixels outside `support` ((H, W) bool) are replaced by their
+    nearest support pixel first, so that the background there does not leak in."""
     h, w = img8.shape[:2]
-    small = cv2.resize(img8, (max(w // down, 1), max(h // down, 1)), interpolation=cv2.INTER_AREA)
+    sw, sh = max(w // down, 1), max(h // down, 1)
+    small = cv2.resize(img8, (sw, sh), interpolation=cv2.INTER_AREA)
+    if support is not None:
+        s_small = cv2.resize(support.astype(np.uint8), (sw, sh), interpolation=cv2.INTER_NEAREST)
+        if 0 < int(s_small.sum()) < s_small.size:
+            _, lab = cv2.distanceTransformWithLabels(
+                1 - s_small, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL
+            )
+            src = np.flatnonzero(s_small.ravel())  # label k -> k-th support pixel (raster order)
+            flat = small.reshape(sh * sw, -1)
+            small = flat[src[lab.ravel() - 1]].reshape(small.shape)
     side = min(small.shape[:2])
     k = min(_odd(kernel_px / down), _odd(side - 2)) if side > 4 else 3
-    med = cv2.medianBlur(small, k)
+    med = cv2.medianBlur(np.ascontiguousarray(small), k)
     return cv2.resize(med, (w, h), interpolation=cv2.INTER_LINEAR).astype(np.float32)
 
 
 def _colour_evidence(
-    rgb: np.ndarray, lab8: np.ndarray, labw: np.ndarray, cfg: ClassicalProposerConfig
+    lab8: np.ndarray, labw: np.ndarray, support: np.ndarray | None, cfg: ClassicalProposerConfig
 ) -> np.ndarray:
-    """(H, W) float32 colour contrast to the local background, in robust-scale units."""
-    w = np.array([cfg.lightness_weight, 1.0, 1.0], np.float32)
+    """(H, W) float32 colour contrast to the local background (the largest over the window
+    sizes), in robust-scale units."""
+    w = (cfg.lightness_weight, 1.0, 1.0)
+    ones = np.ones((1, 3), np.float32)
     best: np.ndarray | None = None
-    rgbf = rgb.astype(np.float32) + 1.0
     for k in cfg.bg_kernels_px:
-        if cfg.colour_model == "lab":
-            bg = _local_median(lab8, k, cfg.bg_downsample) * w
-            d = np.sqrt(np.sum((labw - bg) ** 2, axis=2))
-        else:
-            bg = _local_median(rgb, k, cfg.bg_downsample) + 1.0
-            bb = np.sum(bg * bg, axis=2)
-            kk = np.sum(rgbf * bg, axis=2) / bb
-            orth = np.sqrt(np.sum((rgbf - kk[..., None] * bg) ** 2, axis=2) / bb) * 100.0
-            lo, hi = cfg.shadow_range
-            light = (np.maximum(lo - kk, 0.0) + np.maximum(kk - hi, 0.0)) * 100.0
-            d = np.sqrt(orth**2 + (cfg.lightness_weight * light) ** 2)
-        best = d if best is None else np.maximum(best, d)
+        bg = cv2.multiply(_local_median(lab8, k, cfg.bg_downsample, support), w)
+        d = cv2.subtract(labw, bg)
+        d = cv2.sqrt(cv2.transform(cv2.multiply(d, d), ones))
+        best = d if best is None else cv2.max(best, d)
     assert best is not None
-    scale = max(float(np.median(best)), 1.0)
-    return best / scale
+    scale = max(float(np.median(best[::2, ::2])), 1.0)
+    return (best / scale).astype(np.float32)
 
 
 def _colour_support(lab8: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarray | None:
@@ -299,7 +305,8 @@ def _depth_evidence(
     height = (d * ray_dot + plane[3]).astype(np.float32)  # signed distance, + towards the camera
     height[~valid] = 0.0
     h8 = np.clip(height + 64.0, 0, 255).astype(np.uint8)
-    local = _local_median(h8, max(cfg.bg_kernels_px), cfg.bg_downsample) - 64.0
+    above = valid & (height > -cfg.below_plane_mm)
+    local = _local_median(h8, max(cfg.bg_kernels_px), cfg.bg_downsample, above) - 64.0
     hl = height - local
     hl[~valid] = 0.0
     sigma = max(1.4826 * float(np.median(np.abs(hl[valid]))), cfg.min_height_sigma_mm)
@@ -320,17 +327,25 @@ class _PixelPairs:
     @classmethod
     def build(cls, fg: np.ndarray, lab: np.ndarray, depth: np.ndarray | None) -> _PixelPairs:
         h, w = fg.shape
-        idx = np.arange(h * w, dtype=np.int64).reshape(h, w)
-        labf = lab.reshape(-1, 3)
+        fgf = fg.ravel()
+        idx = np.flatnonzero(fgf)
+        col = idx % w
         pa, pb = [], []
-        for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
-            ya, yb = slice(0, h - dy), slice(dy, h)
-            xa, xb = (slice(0, w - dx), slice(dx, w)) if dx >= 0 else (slice(1, w), slice(0, w - 1))
-            m = fg[ya, xa] & fg[yb, xb]
-            pa.append(idx[ya, xa][m])
-            pb.append(idx[yb, xb][m])
+        for off, need_right, need_left in ((1, True, False), (w, False, False), (w + 1, True, False), (w - 1, False, True)):
+            nb = idx + off
+            ok = nb < h * w
+            if need_right:
+                ok &= col < w - 1
+            if need_left:
+                ok &= col > 0
+            a, b = idx[ok], nb[ok]
+            keep = fgf[b]
+            pa.append(a[keep])
+            pb.append(b[keep])
         a, b = np.concatenate(pa), np.concatenate(pb)
-        dlab = np.sqrt(np.sum((labf[a] - labf[b]) ** 2, axis=1)).astype(np.float64)
+        labf = lab.reshape(-1, 3)
+        diff = labf[a] - labf[b]
+        dlab = np.sqrt(np.einsum("ij,ij->i", diff, diff)).astype(np.float64)
         if depth is not None:
             za, zb = depth.ravel()[a], depth.ravel()[b]
             vz = ((za > 0) & (zb > 0)).astype(np.float64)
@@ -511,17 +526,20 @@ class ClassicalProposer:
         cfg = self.config
         lab8 = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2LAB)
         labw = lab8.astype(np.float32) * np.array([cfg.lightness_weight, 1.0, 1.0], np.float32)
-        ev = _colour_evidence(view.rgb, lab8, labw, cfg)
         support: np.ndarray | None = None
         dep = _depth_evidence(view, cfg, rng)
         depth = None
         if dep is not None:
-            ev = np.maximum(ev, cfg.depth_weight * dep[0])
             depth = np.where(dep[1], np.asarray(view.depth, np.float32), 0.0).astype(np.float32)
             if cfg.support_region:
                 support = ~dep[1] | (dep[2] > -cfg.below_plane_mm)
-        elif cfg.support_region:
-            support = _colour_support(lab8, cfg)
+        if cfg.support_region:
+            hull = _colour_support(lab8, cfg)
+            if hull is not None:
+                support = hull if support is None else support & hull
+        ev = _colour_evidence(lab8, labw, support, cfg)
+        if dep is not None:
+            ev = np.maximum(ev, cfg.depth_weight * dep[0])
         return _Evidence(ev, labw, support, depth)
 
     def evidence(self, view: View) -> np.ndarray:
@@ -543,7 +561,7 @@ class ClassicalProposer:
         cands = self._filter_metric(cands, view)
         for c in cands:
             c.score = _quality(c, ev)
-        kept = self._dedup(cands)
+        kept = self._dedup([c for c in cands if c.score >= cfg.min_score])
         out: list[Masklet] = []
         for c in kept[: cfg.max_masklets]:
             full = np.zeros((h, w), bool)

@@ -48,6 +48,7 @@ class ClassicalBackendConfig:
         n_prescore_points: the first this many of them are used by the pre-score.
         n_mask_points: mask pixels sampled per view for the coverage term of the refinement.
         n_depth_points: masked depth pixels back-projected per view.
+        n_prescore_depth_points: about this many of them are used by the pre-score.
         max_crop_px: longest side of a view's working crop; larger crops are downscaled by an
             integer factor.
         crop_margin: crop margin around the mask bbox, as a fraction of its longest side.
@@ -58,6 +59,11 @@ class ClassicalBackendConfig:
         refine_tolerance_px: robust (Cauchy) scale of the 2D residuals, px.
         depth_tolerance_mm: robust (Cauchy) scale of the depth residuals, mm.
         depth_weight: weight of the depth term relative to the silhouette terms.
+        free_depth_offset: let each view's depth shift along its rays (one offset per view and
+            hypothesis, at most `max_depth_offset_mm`): depth then informs the shape and
+            orientation but not the distance along the view's rays, which the other views'
+            silhouettes fix. Metal surfaces give biased depth (multipath) and the bias would
+            otherwise pull the pose along every view's rays.
         damping: Levenberg-Marquardt damping, relative to the Gauss-Newton diagonal.
         max_step_deg, max_step_frac: largest rotation (deg) and translation (fraction of the
             diameter) of one Gauss-Newton step.
@@ -74,6 +80,7 @@ class ClassicalBackendConfig:
     n_prescore_points: int = 160
     n_mask_points: int = 96
     n_depth_points: int = 96
+    n_prescore_depth_points: int = 48
     max_crop_px: int = 192
     crop_margin: float = 0.2
     prescore_tolerance: float = 0.06
@@ -83,6 +90,8 @@ class ClassicalBackendConfig:
     refine_tolerance_px: float = 4.0
     depth_tolerance_mm: float = 5.0
     depth_weight: float = 4.0
+    free_depth_offset: bool = True
+    max_depth_offset_mm: float = 15.0
     damping: float = 1e-2
     max_step_deg: float = 20.0
     max_step_frac: float = 0.2
@@ -99,6 +108,7 @@ class ClassicalBackendConfig:
             "n_prescore_points",
             "n_mask_points",
             "n_depth_points",
+            "n_prescore_depth_points",
             "max_crop_px",
             "cache_size",
         ):
@@ -124,6 +134,7 @@ class ClassicalBackendConfig:
             "max_step_deg",
             "max_step_frac",
             "field_voxel_frac",
+            "max_depth_offset_mm",
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
@@ -569,11 +580,14 @@ class ClassicalSession:
         )
         score = precision * covered / pk.mask_cells_count
         if pk.depth_points is not None and pk.depth_valid is not None:
-            Q = pk.depth_points.astype(np.float32)  # (V, L, 3)
+            step = max(1, pk.depth_points.shape[1] // self.config.n_prescore_depth_points)
+            Q = pk.depth_points[:, ::step].astype(np.float32)  # (V, L', 3)
+            wq = pk.depth_valid[:, ::step]
+            wq = wq / np.maximum(wq.sum(axis=1, keepdims=True), 1e-12)
             q = np.matmul(Q[None] - T[..., None, :3, 3], T[..., :3, :3])  # R^T (Q - t)
             dq = self.model.field.distance(q)
             c = np.float32(self.config.prescore_depth_tolerance_mm)
-            fit = ((1.0 / (1.0 + (dq / c) ** 2)) * pk.depth_valid).sum(axis=-1)
+            fit = ((1.0 / (1.0 + (dq / c) ** 2)) * wq).sum(axis=-1)
             score = np.where(pk.depth_any, score * fit, score)
         return np.asarray(score, dtype=np.float64)
 
@@ -598,29 +612,44 @@ class ClassicalSession:
         T = np.array(T_in, dtype=np.float64)  # (n, Vs, 4, 4)
         max_rot = np.radians(cfg.max_step_deg)
         max_t = cfg.max_step_frac * self.model.diameter
-        eye = np.eye(6)
-        H = np.zeros(T.shape[:2] + (6, 6))
+        # per (hypothesis, view) depth offset along the viewing rays (free_depth_offset)
+        bias = np.zeros(T.shape[:2])
+        eye = np.eye(7)
+        H = np.zeros(T.shape[:2] + (7, 7))
         for _ in range(cfg.gn_steps):
-            H, g = self._normal_equations(T, views)
+            H, g = self._normal_equations(T, views, bias)
             diag = np.einsum("...ii->...i", H)
             A = H + cfg.damping * diag[..., None] * eye + 1e-9 * eye
             delta = -np.linalg.solve(A, g[..., None])[..., 0]
             rn = np.linalg.norm(delta[..., :3], axis=-1)
-            tn = np.linalg.norm(delta[..., 3:], axis=-1)
+            tn = np.linalg.norm(delta[..., 3:6], axis=-1)
             f = np.minimum(1.0, np.minimum(max_rot / (rn + 1e-12), max_t / (tn + 1e-12)))
             delta *= f[..., None]
             T[..., :3, :3] = np.matmul(rotation_exp(delta[..., :3]), T[..., :3, :3])
-            T[..., :3, 3] += delta[..., 3:]
+            T[..., :3, 3] += delta[..., 3:6]
+            bias = np.clip(bias + delta[..., 6], -cfg.max_depth_offset_mm, cfg.max_depth_offset_mm)
+        # the pose's information with the depth offset marginalised out (Schur complement)
+        hb = H[..., 6, 6]
+        h = H[..., :6, 6]
+        info = (
+            H[..., :6, :6]
+            - np.einsum("...i,...j->...ij", h, h)
+            / np.maximum(hb, 1e-12)[..., None, None]
+            * (hb > 0)[..., None, None]
+        )
         out = []
         for j, vi in enumerate(views):
             weight = np.full(len(T), np.sqrt(self.views[vi].area_px))
-            out.append(RefineOutput(T_cam_from_obj=T[:, j], weight=weight, information=H[:, j]))
+            out.append(RefineOutput(T_cam_from_obj=T[:, j], weight=weight, information=info[:, j]))
         return out
 
-    def _normal_equations(self, T: np.ndarray, views: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Gauss-Newton matrices (n, Vs, 6, 6) and gradients (n, Vs, 6) of the views' robust
-        costs for (n, Vs, 4, 4) poses, perturbation X' = exp(w) (X - t) + t + v (camera axes,
-        rotation about the object origin)."""
+    def _normal_equations(
+        self, T: np.ndarray, views: np.ndarray, bias: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Gauss-Newton matrices (n, Vs, 7, 7) and gradients (n, Vs, 7) of the views' robust
+        costs for (n, Vs, 4, 4) poses and (n, Vs) depth offsets (mm, along the viewing rays);
+        pose perturbation X' = exp(w) (X - t) + t + v (camera axes, rotation about the object
+        origin), then the offset (zero rows unless `free_depth_offset` and depth)."""
         cfg = self.config
         pk = self._packed
         c = cfg.refine_tolerance_px
@@ -650,7 +679,7 @@ class ClassicalSession:
         d = dg[..., 0]
         gu, gv = dg[..., 1], dg[..., 2]
         gA = np.stack([gu * fx * iz, gv * fy * iz, -(gu * fx * xz + gv * fy * yz) * iz], -1)
-        J_blocks = [np.concatenate([_cross(a, gA), gA], axis=-1)]
+        J_blocks = [np.concatenate([_cross(a, gA), gA, np.zeros_like(d)[..., None]], axis=-1)]
         r_blocks = [d]
         w_blocks = [_cauchy(d, c) * (1.0 / d.shape[-1])]
         # (B) every sampled mask pixel pulls its nearest projected point
@@ -671,9 +700,10 @@ class ClassicalSession:
         gU = np.stack([fxb * izn, zero, -fxb * xzn * izn], -1)
         gV = np.stack([zero, fyb * izn, -fyb * yzn * izn], -1)
         wB = _cauchy(np.hypot(ru, rv), c) * pk.mask_valid[views]
+        zcol = zero[..., None]
         J_blocks += [
-            np.concatenate([_cross(an, gU), gU], -1),
-            np.concatenate([_cross(an, gV), gV], -1),
+            np.concatenate([_cross(an, gU), gU, zcol], -1),
+            np.concatenate([_cross(an, gV), gV, zcol], -1),
         ]
         r_blocks += [ru, rv]
         w_blocks += [wB, wB]
@@ -682,12 +712,20 @@ class ClassicalSession:
             Q = pk.depth_points[views]  # (Vs, L, 3) camera frame
             valid = pk.depth_valid[views]
             if valid.any():
-                aq = Q[None] - t[..., None, :]  # (n, Vs, L, 3)
+                ray = Q / np.linalg.norm(Q, axis=-1, keepdims=True)  # (Vs, L, 3)
+                Qb = Q[None] + bias[..., None, None] * ray  # observed points, offset applied
+                aq = Qb - t[..., None, :]  # (n, Vs, L, 3)
                 dC, gobj = self.model.field.lookup(np.matmul(aq, R))  # at R^T (Q - t)
                 gcam = np.matmul(gobj, np.swapaxes(R, -1, -2))
                 s = fx[:, :1] / np.maximum(Q[..., 2], 1.0)  # (Vs, L)
-                # r(q'), q' = R^T exp(-w) (Q - t - v): dr/dw = g x (Q - t), dr/dv = -g
-                J_blocks.append(np.concatenate([_cross(gcam, aq), -gcam], axis=-1) * s[..., None])
+                # r(q'), q' = R^T exp(-w) (Q + b ray - t - v): dr/dw = g x (Q - t), dr/dv = -g,
+                # dr/db = g . ray
+                gb = (gcam * ray).sum(axis=-1, keepdims=True)
+                if not cfg.free_depth_offset:
+                    gb = np.zeros_like(gb)
+                J_blocks.append(
+                    np.concatenate([_cross(gcam, aq), -gcam, gb], axis=-1) * s[..., None]
+                )
                 r_blocks.append(dC * s)
                 w_blocks.append(cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) * valid)
         J = np.concatenate(J_blocks, axis=2)
