@@ -1,13 +1,20 @@
 """Multi-view coarse pose of one 3D instance (ARCHITECTURE step 5).
 
-Rotation hypotheses from an icosphere (42 x 6 = 252 by default) deduplicated under the
-instrument's symmetries, placed at the instance centre (world frame). A backend (chosen by name,
-see `toolsight.pose.backends`) pre-scores them cheaply when it can; the best `top_k` are refined
-per view in that camera's frame, mapped back to the world and made to agree across views
-(rotations by SVD averaging, translations by the mean, or both by information-weighted
-averaging when the backend reports per-view information), `iterations` times. Finally all
-(hypothesis, view) pairs are scored in one backend call and averaged per hypothesis; the best
-wins and the margin to the best *different* hypothesis (modulo symmetry) is reported.
+Rotation hypotheses from an icosphere (42 x 6 = 252 by default), deduplicated under the
+instrument's symmetries, placed at the instance centre (world frame; with `recenter`, at the
+point triangulated from the masks' centroids, since bbox-centre rays miss the object centre).
+A backend chosen by name (`toolsight.pose.backends`) then works on them:
+
+1. pre-score every hypothesis in every view cheaply (when the backend can), keep the best
+   `top_k` and improve them by a pattern search on that score (`local_search`); merge seeds
+   that reached the same pose and keep `refine_k`;
+2. `iterations` times: refine every hypothesis in each view's camera frame, map back to the
+   world and make the views agree - SVD rotation averaging + weighted mean translation, or
+   information-weighted averaging when the backend reports per-view information matrices
+   (each view then decides only what it observes);
+3. score all (hypothesis, view) pairs of up to `score_k` mutually different candidates in one
+   backend call, average per hypothesis; the best wins, and the margin to the best candidate
+   that differs from it modulo symmetry is reported.
 """
 
 from __future__ import annotations
