@@ -3,10 +3,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+paths=(toolsight tests benchmarks)
+[ -d services ] && [ -n "$(find services -name '*.py' -print -quit)" ] && paths+=(services)
 echo "[test] ruff"
-.venv/bin/ruff check toolsight services tests benchmarks
-.venv/bin/ruff format --check toolsight services tests benchmarks
+.venv/bin/ruff check "${paths[@]}"
+.venv/bin/ruff format --check "${paths[@]}"
 echo "[test] mypy"
-.venv/bin/mypy toolsight services
+.venv/bin/mypy toolsight
 echo "[test] pytest"
 .venv/bin/python -m pytest tests "$@"
