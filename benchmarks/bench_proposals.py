@@ -79,7 +79,9 @@ def _ensure_dataset(cache: Path, seed: int, hard: bool, recordings: int, frames:
 
     root = cache / f"{'h' if hard else 'n'}{seed}_r{recordings}_f{frames}"
     if not (root / "test" / "done").is_file():
-        generate_dataset(root, SynthConfig(recordings=recordings, frames=frames, seed=seed, hard=hard))
+        generate_dataset(
+            root, SynthConfig(recordings=recordings, frames=frames, seed=seed, hard=hard)
+        )
         (root / "test" / "done").write_text("ok")
     return root
 
@@ -130,15 +132,23 @@ def evaluate(
                 classes = [gts[int(best_j[i])].obj_id for i in range(len(masklets))]
                 for i, mk in enumerate(masklets):
                     dets_raw.append(
-                        Detection(key[0], key[1], classes[i], scores[i], bbox_from_mask(mk.mask), mk.mask)
+                        Detection(
+                            key[0], key[1], classes[i], scores[i], bbox_from_mask(mk.mask), mk.mask
+                        )
                     )
                 for c in set(classes):
                     idx = [i for i in range(len(masklets)) if classes[i] == c]
-                    keep = _mask_nms([masklets[i].mask for i in idx], [scores[i] for i in idx], nms_iou)
+                    keep = _mask_nms(
+                        [masklets[i].mask for i in idx], [scores[i] for i in idx], nms_iou
+                    )
                     for q in keep:
                         i = idx[q]
                         mk = masklets[i]
-                        dets.append(Detection(key[0], key[1], c, scores[i], bbox_from_mask(mk.mask), mk.mask))
+                        dets.append(
+                            Detection(
+                                key[0], key[1], c, scores[i], bbox_from_mask(mk.mask), mk.mask
+                            )
+                        )
     ap = detection_ap(gts_ap, dets, "segm")
     ap_raw = detection_ap(gts_ap, dets_raw, "segm")
     t = np.asarray(times) * 1000.0
@@ -150,6 +160,7 @@ def evaluate(
         "oracle_ap": ap.ap,
         "oracle_ap50": ap.ap50,
         "oracle_ap_raw": ap_raw.ap,
+        **{f"ap_obj{k}": v for k, v in sorted(ap.per_class_ap.items())},
         "masklets_mean": float(np.mean(n_masklets)) if n_masklets else 0.0,
         "masklets_max": float(np.max(n_masklets)) if n_masklets else 0.0,
         "ms_median": float(np.median(t)) if t.size else float("nan"),
@@ -165,10 +176,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=3)
     p.add_argument("--proposer", default="classical")
     p.add_argument("--cache", type=Path, default=Path("/tmp/ts_bench_proposals"))
-    p.add_argument("--normal-roots", type=Path, nargs="*", default=[],
-                   help="existing normal-mode datasets (instead of --seeds)")
-    p.add_argument("--hard-roots", type=Path, nargs="*", default=[],
-                   help="existing hard-mode datasets (instead of --hard-seeds)")
+    p.add_argument(
+        "--normal-roots",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="existing normal-mode datasets (instead of --seeds)",
+    )
+    p.add_argument(
+        "--hard-roots",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="existing hard-mode datasets (instead of --hard-seeds)",
+    )
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
     proposer = create_proposer(args.proposer)
@@ -185,16 +206,32 @@ def main(argv: list[str] | None = None) -> int:
         for depth in (True, False):
             name = f"{'hard' if hard else 'normal'} {'RGB-D' if depth else 'RGB'}"
             rows[name] = evaluate(proposer, roots, depth)
-    cols = ["recall50", "recall75", "oracle_ap", "oracle_ap50", "oracle_ap_raw", "masklets_mean",
-            "masklets_max", "ms_median", "ms_p90"]
-    print(f"proposer={args.proposer} seeds={args.seeds} hard_seeds={args.hard_seeds} "
-          f"recordings={args.recordings} frames={args.frames}")
+    cols = [
+        "recall50",
+        "recall75",
+        "oracle_ap",
+        "oracle_ap50",
+        "oracle_ap_raw",
+        "masklets_mean",
+        "masklets_max",
+        "ms_median",
+        "ms_p90",
+    ]
+    print(
+        f"proposer={args.proposer} seeds={args.seeds} hard_seeds={args.hard_seeds} "
+        f"recordings={args.recordings} frames={args.frames}"
+    )
     print(f"{'':14s} " + " ".join(f"{c:>13s}" for c in ["gts", *cols]))
     for name, r in rows.items():
         print(f"{name:14s} " + " ".join(f"{r[c]:13.3f}" for c in ["gts", *cols]))
+    for name, r in rows.items():
+        per = " ".join(f"{k[6:]}:{v:.2f}" for k, v in r.items() if k.startswith("ap_obj"))
+        print(f"{name:14s} per-object oracle AP {per}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2))
+        args.out.write_text(
+            json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2)
+        )
     return 0
 
 

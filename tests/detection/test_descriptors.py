@@ -134,10 +134,14 @@ def test_template_crop_scored_against_itself_is_the_top_match(rendered_setup: tu
     for ts in sets[:3]:
         q = d.describe([ts.crop(i) for i in range(0, ts.n_views, 7)])
         np.testing.assert_allclose(q, ts.descriptors[::7], atol=1e-5)  # deterministic
-        sims = q @ bank.descriptors.T
+        sims = q @ bank.descriptors.T  # every variant of every template of every instrument
         k = bank.obj_ids.index(ts.obj_id)
-        own = bank.offsets[k] + np.arange(0, ts.n_views, 7)
-        assert np.all(np.argmax(sims, axis=1) == own)
+        V = bank.n_variants[k]
+        best = np.argmax(sims, axis=1)
+        # the best row is one of this template's own variants (variant 0 ties with the
+        # others only when they are identical), with similarity 1
+        assert np.all((best - bank.offsets[k]) // V == np.arange(0, ts.n_views, 7))
+        np.testing.assert_allclose(sims.max(axis=1), 1.0, atol=1e-5)
 
 
 def test_rendered_queries_classify_far_above_chance(rendered_setup: tuple) -> None:

@@ -50,7 +50,9 @@ def render_scene() -> tuple[View, np.ndarray]:
         inst = bundled_instrument("screwdriver")
         r.add_mesh("drape", _drape(rng))
         r.add_mesh("tool", inst.render_mesh)
-        T_world_from_cam = look_at(np.array([0.0, -700.0, 750.0]), np.zeros(3), np.array([0, 0, 1.0]))
+        T_world_from_cam = look_at(
+            np.array([0.0, -700.0, 750.0]), np.zeros(3), np.array([0, 0, 1.0])
+        )
         T_cam_from_world = inverse(T_world_from_cam)
         lift = -inst.info.min_xyz[2]  # rest the instrument on the drape
         T_world_from_obj = make_T(rotation_exp(np.array([0.0, 0.0, 0.5])), np.array([20, 10, lift]))
@@ -140,7 +142,9 @@ def test_config_validation_names_the_field(field: str, value: object) -> None:
 
 
 @pytest.mark.parametrize("use_depth", [True, False])
-def test_thin_instrument_is_one_whole_masklet(scene: tuple[View, np.ndarray], use_depth: bool) -> None:
+def test_thin_instrument_is_one_whole_masklet(
+    scene: tuple[View, np.ndarray], use_depth: bool
+) -> None:
     view, gt = scene
     assert 300 < gt.sum() < 6000  # a small, thin object: grip plus a 1-3 px steel shaft
     if not use_depth:

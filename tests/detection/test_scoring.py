@@ -40,6 +40,7 @@ def _fake_set(obj_id: int, desc: np.ndarray, name: str = "fake", version: str = 
         mm_per_px=np.ones(T),
         extents_mm=np.ones((T, 2), np.float32),
         descriptors=np.asarray(desc, np.float32),
+        descriptor_variants=np.asarray(desc, np.float32)[:, None, :],
         diameter_mm=100.0,
     )
 
@@ -155,3 +156,14 @@ def test_score_view_classifies_a_rendered_instrument() -> None:
             score_view(ms, view, ClassicalDescriptor(d.config.__class__(w_hue=0.0)), bank)
     finally:
         r.release()
+
+
+def test_template_variants_take_the_best_variant_per_template() -> None:
+    a = _fake_set(1, _unit_rows([0.1, 0.2]))
+    # template 0 has a second variant that matches the query exactly
+    var = np.stack([_unit_rows([0.1, 0.2]), _unit_rows([1.0, 0.0])], axis=1).astype(np.float32)
+    a = TemplateSet(**{**a.__dict__, "descriptor_variants": var})
+    bank = TemplateBank.from_sets([a])
+    assert bank.n_variants == (2,) and bank.descriptors.shape == (4, 3)
+    S = class_scores(np.array([[1.0, 0.0, 0.0]]), bank, top_k=2)
+    np.testing.assert_allclose(S[0], [(1.0 + 0.2) / 2], atol=1e-6)

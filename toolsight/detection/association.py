@@ -127,13 +127,18 @@ class _Pair:
 class _Cluster:
     obj_id: int
     members: dict[int, int]  # cam_id -> masklet index
-    midpoints: list[np.ndarray] = field(default_factory=list)
     misses: list[float] = field(default_factory=list)
     best: float = 0.0
+    total: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     @property
     def center(self) -> np.ndarray:
-        return np.mean(self.midpoints, axis=0)
+        """Mean of the accepted pair midpoints, (3,) mm."""
+        return self.total / max(len(self.misses), 1)
+
+    def add_pair(self, midpoint: np.ndarray, miss: float) -> None:
+        self.total = self.total + midpoint
+        self.misses.append(miss)
 
 
 def _pair_table(
@@ -145,95 +150,103 @@ def _pair_table(
     extent_px: Sequence[float] | None = None,
     length_ranges_mm: Mapping[int, tuple[float, float]] | None = None,
 ) -> list[_Pair]:
-    """All admissible cross-view pairs with their class, score, midpoint and miss distance."""
+    """All admissible cross-view pairs with their class, score, midpoint and miss distance,
+    best score first (vectorised over pairs)."""
     n = len(ms)
     if n < 2:
         return []
+    obj_ids = sorted({o for m in ms for o in m.class_scores})
+    missing = [o for o in obj_ids if o not in diameters]
+    if missing:
+        raise ValueError(f"diameters has no entry for obj_id {missing[0]}")
+    col = {o: c for c, o in enumerate(obj_ids)}
+    S = np.zeros((n, len(obj_ids)))
+    for k, m in enumerate(ms):
+        for o, v in m.class_scores.items():
+            S[k, col[o]] = v
+    cam_of = np.array([m.cam_id for m in ms])
+    centers = np.array([m.bbox_center for m in ms])
     origins = np.zeros((n, 3))
     dirs = np.zeros((n, 3))
-    for k, m in enumerate(ms):
-        o, d = cameras[m.cam_id].rays_world(m.bbox_center[None])
-        origins[k], dirs[k] = o[0], d[0]
-    cam_of = np.array([m.cam_id for m in ms])
+    for cam_id in np.unique(cam_of):
+        sel = cam_of == cam_id
+        origins[sel], dirs[sel] = cameras[int(cam_id)].rays_world(centers[sel])
     I, J = np.nonzero(np.triu(cam_of[:, None] != cam_of[None, :], k=1))
+    # per-class pair score S_p = S_c(m_i, o) * S_c(m_j, o); argmax takes the first (smallest
+    # obj_id) on ties; classes a masklet has no score for contribute 0
+    Sp = S[I] * S[J]
+    best = np.argmax(Sp, axis=1)
+    score = Sp[np.arange(len(I)), best]
+    keep = (score > 0.0) & (score >= cfg.min_pair_score)
+    I, J, best, score = I[keep], J[keep], best[keep], score[keep]
+    if len(I) == 0:
+        return []
     mid, miss = closest_points_of_rays(origins[I], dirs[I], origins[J], dirs[J])
-    pairs: list[_Pair] = []
-    for p in range(len(I)):
-        i, j = int(I[p]), int(J[p])
-        common = set(ms[i].class_scores) & set(ms[j].class_scores)
-        if not common:
-            continue
-        # sorted first: ties go to the smaller obj_id, deterministically
-        obj, s = max(
-            ((o, ms[i].class_scores[o] * ms[j].class_scores[o]) for o in sorted(common)),
-            key=lambda t: t[1],
-        )
-        if s <= 0.0 or s < cfg.min_pair_score:
-            continue
-        if obj not in diameters:
-            raise ValueError(f"diameters has no entry for obj_id {obj}")
-        diam = float(diameters[obj])
-        if cfg.max_miss_fraction is not None and miss[p] > cfg.max_miss_fraction * diam:
-            continue
-        if not _gates_ok(mid[p], (i, j), ms, cameras, diam, cfg, depth_of):
-            continue
-        if extent_px is not None and length_ranges_mm is not None:
-            rng = length_ranges_mm.get(obj)
-            if rng is not None and not _size_ok(mid[p], (i, j), ms, cameras, cfg, extent_px, rng):
-                continue
-        pairs.append(_Pair(i, j, int(obj), float(s), mid[p], float(miss[p])))
-    pairs.sort(key=lambda q: (-q.score, q.i, q.j))
-    return pairs
-
-
-def _gates_ok(
-    point: np.ndarray,
-    idx: tuple[int, int],
-    ms: Sequence[Masklet],
-    cameras: Mapping[int, Camera],
-    diam: float,
-    cfg: AssociationConfig,
-    depth_of: Sequence[float | None],
-) -> bool:
+    diam = np.array([float(diameters[o]) for o in obj_ids])[best]
+    ok = np.ones(len(I), bool)
+    if cfg.max_miss_fraction is not None:
+        ok &= miss <= cfg.max_miss_fraction * diam
     if cfg.working_volume is not None:
         lo, hi = (np.asarray(v, dtype=np.float64) for v in cfg.working_volume)
-        if np.any(point < lo) or np.any(point > hi):
-            return False
-    if cfg.min_depth_mm is None and cfg.depth_tolerance_fraction is None:
-        return True
-    for k in idx:
-        cam = cameras[ms[k].cam_id]
-        z = float(transform_points(cam.T_cam_from_world, point[None])[0, 2])
-        if cfg.min_depth_mm is not None and z < cfg.min_depth_mm:
-            return False
-        d = depth_of[k]
-        if cfg.depth_tolerance_fraction is not None and d is not None:
-            if abs(z - d) > cfg.depth_tolerance_fraction * diam:
-                return False
-    return True
+        ok &= np.all((mid >= lo) & (mid <= hi), axis=1)
+    need_z = (
+        cfg.min_depth_mm is not None
+        or cfg.depth_tolerance_fraction is not None
+        or (cfg.size_tolerance is not None and extent_px is not None)
+    )
+    if need_z:
+        depth = np.array([np.nan if d is None else d for d in depth_of], dtype=np.float64)
+        for side in (I, J):
+            z = np.zeros(len(I))
+            for cam_id in np.unique(cam_of[side]):
+                sel = cam_of[side] == cam_id
+                T = cameras[int(cam_id)].T_cam_from_world
+                z[sel] = mid[sel] @ T[2, :3] + T[2, 3]
+            if cfg.min_depth_mm is not None:
+                ok &= z >= cfg.min_depth_mm
+            if cfg.depth_tolerance_fraction is not None:
+                d = depth[side]
+                ok &= np.isnan(d) | (np.abs(z - d) <= cfg.depth_tolerance_fraction * diam)
+            if cfg.size_tolerance is not None and extent_px is not None:
+                ok &= _size_ok(
+                    z,
+                    side,
+                    cam_of,
+                    cameras,
+                    cfg,
+                    np.asarray(extent_px),
+                    obj_ids,
+                    best,
+                    length_ranges_mm or {},
+                )
+    idx = np.flatnonzero(ok)
+    order = idx[np.lexsort((J[idx], I[idx], -score[idx]))]
+    return [
+        _Pair(int(I[p]), int(J[p]), int(obj_ids[best[p]]), float(score[p]), mid[p], float(miss[p]))
+        for p in order
+    ]
 
 
 def _size_ok(
-    point: np.ndarray,
-    idx: tuple[int, int],
-    ms: Sequence[Masklet],
+    z: np.ndarray,
+    side: np.ndarray,
+    cam_of: np.ndarray,
     cameras: Mapping[int, Camera],
     cfg: AssociationConfig,
-    extent_px: Sequence[float],
-    length_range: tuple[float, float],
-) -> bool:
+    extent_px: np.ndarray,
+    obj_ids: Sequence[int],
+    best: np.ndarray,
+    length_ranges_mm: Mapping[int, tuple[float, float]],
+) -> np.ndarray:
+    """(P,) bool: the masklet's major extent at depth z fits the class's length range."""
+    f = np.array([np.sqrt(cameras[int(c)].K[0, 0] * cameras[int(c)].K[1, 1]) for c in cam_of])
+    length = extent_px[side] * np.maximum(z, 0.0) / f[side]
     tol = 1.0 + float(cfg.size_tolerance or 0.0)
-    lo = length_range[0] * cfg.min_visible_fraction / tol
-    hi = length_range[1] * tol
-    for k in idx:
-        cam = cameras[ms[k].cam_id]
-        z = float(transform_points(cam.T_cam_from_world, point[None])[0, 2])
-        if z <= 0:
-            return False
-        length = extent_px[k] * z / float(np.sqrt(cam.K[0, 0] * cam.K[1, 1]))
-        if not lo <= length <= hi:
-            return False
-    return True
+    inf = float("inf")
+    ranges = np.array([length_ranges_mm.get(o, (0.0, inf)) for o in obj_ids], dtype=np.float64)
+    lo = ranges[best, 0] * cfg.min_visible_fraction / tol
+    hi = ranges[best, 1] * tol
+    return (z > 0) & (length >= lo) & (length <= hi)
 
 
 def major_extent_px(mask: np.ndarray) -> float:
@@ -252,6 +265,7 @@ def _cluster(
     pairs: Sequence[_Pair], ms: Sequence[Masklet], diameters: Mapping[int, float]
 ) -> list[_Cluster]:
     clusters: list[_Cluster] = []
+    by_class: dict[int, list[int]] = {}
     owner: dict[int, int] = {}  # masklet index -> cluster index
     for p in pairs:
         ci, cj = owner.get(p.i), owner.get(p.j)
@@ -260,8 +274,7 @@ def _cluster(
         if ci is not None and cj is not None:
             c = clusters[ci]
             if ci == cj and c.obj_id == p.obj_id and np.linalg.norm(p.midpoint - c.center) <= diam:
-                c.midpoints.append(p.midpoint)
-                c.misses.append(p.miss)
+                c.add_pair(p.midpoint, p.miss)
             continue
         if ci is not None or cj is not None:
             if ci is not None:
@@ -275,13 +288,14 @@ def _cluster(
                 and np.linalg.norm(p.midpoint - c.center) <= diam
             ):
                 c.members[new_cam] = new
-                c.midpoints.append(p.midpoint)
-                c.misses.append(p.miss)
+                c.add_pair(p.midpoint, p.miss)
                 owner[new] = k
             continue
+        # (1) same class, (2) within the diameter, (3) one masklet per view: closest such
         best_k, best_d = -1, np.inf
-        for k, c in enumerate(clusters):
-            if c.obj_id != p.obj_id or cam_i in c.members or cam_j in c.members:
+        for k in by_class.get(p.obj_id, []):
+            c = clusters[k]
+            if cam_i in c.members or cam_j in c.members:
                 continue
             d = float(np.linalg.norm(p.midpoint - c.center))
             if d <= diam and d < best_d:
@@ -289,11 +303,11 @@ def _cluster(
         if best_k < 0:
             clusters.append(_Cluster(p.obj_id, {}, best=p.score))
             best_k = len(clusters) - 1
+            by_class.setdefault(p.obj_id, []).append(best_k)
         c = clusters[best_k]
         c.members[cam_i] = p.i
         c.members[cam_j] = p.j
-        c.midpoints.append(p.midpoint)
-        c.misses.append(p.miss)
+        c.add_pair(p.midpoint, p.miss)
         owner[p.i] = owner[p.j] = best_k
     return clusters
 

@@ -61,14 +61,18 @@ class TemplateBank:
 
     Attributes:
         obj_ids: (C,) instrument ids in column order of `class_scores`.
-        descriptors: (T_total, D) float32.
+        descriptors: (R, D) float32, every template variant of every instrument (template-major:
+            row t * V_c + v).
         offsets: (C + 1,) row ranges: instrument c owns rows offsets[c]:offsets[c+1].
+        n_variants: (C,) variants per template V_c (a template's similarity is the best of its
+            variants).
         descriptor_name, descriptor_version: the backend all sets were described with.
     """
 
     obj_ids: tuple[int, ...]
     descriptors: np.ndarray
     offsets: np.ndarray
+    n_variants: tuple[int, ...]
     descriptor_name: str
     descriptor_version: str
 
@@ -89,17 +93,16 @@ class TemplateBank:
         keys = {(ts.descriptor_name, ts.descriptor_version) for ts in sets}
         if len(keys) != 1:
             raise ValueError(f"template sets were described by different backends: {sorted(keys)}")
-        dims = {ts.descriptors.shape[1] for ts in sets}
+        dims = {ts.descriptor_variants.shape[2] for ts in sets}
         if len(dims) != 1:
             raise ValueError(f"template descriptors have different lengths {sorted(dims)}")
         name, version = keys.pop()
-        counts = [len(ts.descriptors) for ts in sets]
+        rows = [ts.descriptor_variants.reshape(-1, ts.descriptor_variants.shape[2]) for ts in sets]
         return cls(
             obj_ids=tuple(ids),
-            descriptors=np.ascontiguousarray(
-                np.concatenate([ts.descriptors for ts in sets]), dtype=np.float32
-            ),
-            offsets=np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+            descriptors=np.ascontiguousarray(np.concatenate(rows), dtype=np.float32),
+            offsets=np.concatenate([[0], np.cumsum([len(r) for r in rows])]).astype(np.int64),
+            n_variants=tuple(int(ts.descriptor_variants.shape[1]) for ts in sets),
             descriptor_name=name,
             descriptor_version=version,
         )
@@ -115,14 +118,18 @@ class TemplateBank:
 
 def class_scores(query: np.ndarray, bank: TemplateBank, top_k: int = 5) -> np.ndarray:
     """CNOS scores: (N, D) query descriptors -> (N, C) float32, column c = mean of the top_k
-    cosine similarities to instrument bank.obj_ids[c] (fewer templates: mean of all)."""
+    cosine similarities to the templates of instrument bank.obj_ids[c] (a template's
+    similarity: its best variant; fewer templates than top_k: mean of all)."""
     q = np.asarray(query, dtype=np.float32)
     if q.ndim != 2 or q.shape[1] != bank.descriptors.shape[1]:
         raise ValueError(f"query must be (N, {bank.descriptors.shape[1]}), got {q.shape}")
-    sims = q @ bank.descriptors.T  # (N, T_total): the one matrix product
+    sims = q @ bank.descriptors.T  # (N, R): the one matrix product
     out = np.zeros((len(q), len(bank.obj_ids)), dtype=np.float32)
     for c in range(len(bank.obj_ids)):
         s = sims[:, bank.offsets[c] : bank.offsets[c + 1]]
+        V = bank.n_variants[c]
+        if V > 1:  # best variant per template
+            s = s.reshape(len(q), -1, V).max(axis=2)
         k = min(int(top_k), s.shape[1])
         top = np.partition(s, s.shape[1] - k, axis=1)[:, s.shape[1] - k :]
         out[:, c] = top.mean(axis=1)

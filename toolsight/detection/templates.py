@@ -28,16 +28,32 @@ from typing import Any
 import cv2
 import numpy as np
 
-from toolsight.detection.descriptors.base import Descriptor, MaskedCrop, cut_square, square_window
+from toolsight.detection.descriptors.base import (
+    Descriptor,
+    MaskedCrop,
+    cut_square,
+    describe_template_variants,
+    square_window,
+)
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import R_cam_from_obj_looking_at, icosphere_directions
 from toolsight.instruments.instrument import Instrument
 from toolsight.render.base import Light, Renderer, RenderItem, RenderOutput
 
 #: Bump when the template rendering / file layout changes (invalidates every cache entry).
-TEMPLATE_FORMAT_VERSION = 1
+TEMPLATE_FORMAT_VERSION = 2
 
-_ARRAYS = ("R_cam_from_obj", "rgb", "mask", "depth", "K", "mm_per_px", "extents_mm", "descriptors")
+_ARRAYS = (
+    "R_cam_from_obj",
+    "rgb",
+    "mask",
+    "depth",
+    "K",
+    "mm_per_px",
+    "extents_mm",
+    "descriptors",
+    "descriptor_variants",
+)
 
 
 class TemplateCacheWarning(UserWarning):
@@ -109,6 +125,8 @@ class TemplateSet:
         mm_per_px: (T,) float64, mm per crop pixel at the object's distance.
         extents_mm: (T, 2) float32 (length, width) of the mask along its principal axes, mm.
         descriptors: (T, D) float32, L2-normalised rows.
+        descriptor_variants: (T, V, D) float32, the template described in V alternative
+            canonical frames (`descriptors` is variant 0; V = 1 for backends without variants).
         diameter_mm: the instrument's diameter, mm.
     """
 
@@ -125,6 +143,7 @@ class TemplateSet:
     mm_per_px: np.ndarray
     extents_mm: np.ndarray
     descriptors: np.ndarray
+    descriptor_variants: np.ndarray
     diameter_mm: float
 
     def __post_init__(self) -> None:
@@ -258,7 +277,7 @@ def build_templates(
     K = np.stack([c[3] for c in cuts])
     mm_per_px = np.array([c[4] for c in cuts], dtype=np.float64)
     crops = [MaskedCrop(rgb[i], mask[i], float(mm_per_px[i])) for i in range(len(cuts))]
-    desc = np.asarray(descriptor.describe(crops), dtype=np.float32)
+    variants = describe_template_variants(descriptor, crops)
     return TemplateSet(
         obj_id=instrument.obj_id,
         mesh_hash=instrument.mesh_hash,
@@ -272,7 +291,8 @@ def build_templates(
         K=K,
         mm_per_px=mm_per_px,
         extents_mm=_extents(mask, mm_per_px),
-        descriptors=desc,
+        descriptors=np.ascontiguousarray(variants[:, 0]),
+        descriptor_variants=variants,
         diameter_mm=instrument.diameter,
     )
 
@@ -382,6 +402,7 @@ class TemplateCache:
                 mm_per_px=arrays["mm_per_px"].astype(np.float64),
                 extents_mm=arrays["extents_mm"].astype(np.float32),
                 descriptors=arrays["descriptors"].astype(np.float32),
+                descriptor_variants=arrays["descriptor_variants"].astype(np.float32),
                 diameter_mm=float(manifest["diameter_mm"]),
             )
         except Exception as e:  # any unreadable entry is rebuilt, never trusted

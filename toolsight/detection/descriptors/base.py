@@ -69,6 +69,21 @@ class Descriptor(Protocol):
         ...
 
 
+def describe_template_variants(descriptor: Descriptor, crops: Sequence[MaskedCrop]) -> np.ndarray:
+    """(N, V, D) float32 template descriptors: the backend's `describe_variants` when it has
+    one (alternative canonical frames, classical: V = 4), else `describe` with V = 1. Variant
+    0 is always the plain `describe` output."""
+    fn = getattr(descriptor, "describe_variants", None)
+    if callable(fn):
+        out = np.asarray(fn(crops), dtype=np.float32)
+        if out.ndim != 3 or out.shape[0] != len(crops):
+            raise ValueError(
+                f"{descriptor.name}.describe_variants must return (N, V, D), got {out.shape}"
+            )
+        return out
+    return np.asarray(descriptor.describe(crops), dtype=np.float32)[:, None, :]
+
+
 def median_masked_depth(depth: np.ndarray, mask: np.ndarray, min_valid: int = 10) -> float | None:
     """Median of the valid (> 0, finite) depth values under `mask`, mm; None if fewer than
     `min_valid` pixels are valid. depth: (H, W) float mm, 0 = missing; mask: (H, W) bool."""

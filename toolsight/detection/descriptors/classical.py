@@ -29,8 +29,11 @@ import numpy as np
 
 from toolsight.detection.descriptors.base import MaskedCrop
 
+#: Canonical-axis reversals of the template variants (major, minor).
+_FLIPS: tuple[tuple[bool, bool], ...] = ((False, False), (True, False), (False, True), (True, True))
+
 #: Bump when the computation changes for the same configuration.
-_ALGORITHM_VERSION = "1"
+_ALGORITHM_VERSION = "2"
 
 
 @dataclass(frozen=True)
@@ -60,6 +63,8 @@ class ClassicalConfig:
     w_silhouette: float = 1.0
     w_profile: float = 1.0
     w_scalars: float = 0.5
+    w_runs: float = 0.0
+    runs_bins: int = 32
     w_hog: float = 1.0
     w_hue: float = 0.15
     w_size: float = 1.5
@@ -155,6 +160,7 @@ class ClassicalDescriptor:
             "silhouette": c.sil_grid[0] * c.sil_grid[1],
             "profile": 3 * c.profile_bins,
             "scalars": 24,
+            "runs": c.runs_bins,
             "hog": c.hog_cells[0] * c.hog_cells[1] * c.hog_bins,
             "hue": c.hue_bins + 1,
             "size": 3 * c.size_bins,
@@ -163,6 +169,7 @@ class ClassicalDescriptor:
             "silhouette": c.w_silhouette,
             "profile": c.w_profile,
             "scalars": c.w_scalars,
+            "runs": c.w_runs,
             "hog": c.w_hog,
             "hue": c.w_hue,
             "size": c.w_size,
@@ -195,27 +202,55 @@ class ClassicalDescriptor:
             out[i] = self._describe_one(crop)
         return out
 
+    def describe_variants(self, crops: Sequence[MaskedCrop]) -> np.ndarray:
+        """(N, 4, D) float32: each crop described in its canonical frame (variant 0, equal to
+        `describe`) and with the major, the minor and both axes reversed. Templates store all
+        four, so a query whose third-moment sign choice went the other way (near-symmetric
+        masks) still meets its template; scoring takes the best variant per template."""
+        out = np.zeros((len(crops), len(_FLIPS), self.dim), dtype=np.float32)
+        for i, crop in enumerate(crops):
+            if not isinstance(crop, MaskedCrop):
+                raise ValueError(f"crops[{i}] must be a MaskedCrop, got {type(crop).__name__}")
+            for v, flip in enumerate(_FLIPS):
+                out[i, v] = self._describe_one(crop, flip)
+        return out
+
     # --- one crop ---------------------------------------------------------------------------
 
-    def _describe_one(self, crop: MaskedCrop) -> np.ndarray:
-        blocks = self.blocks(crop)
+    def _describe_one(
+        self, crop: MaskedCrop, flip: tuple[bool, bool] = (False, False)
+    ) -> np.ndarray:
+        blocks = self.blocks(crop, flip)
         if blocks is None:
             return np.zeros(self.dim, dtype=np.float32)
         parts = [np.sqrt(self._weights[k]) * _unit(b) for k, b in blocks.items()]
         return _unit(np.concatenate(parts)).astype(np.float32)
 
-    def blocks(self, crop: MaskedCrop) -> dict[str, np.ndarray] | None:
-        """The unweighted, un-normalised blocks of one crop (None for an empty mask)."""
+    def blocks(
+        self, crop: MaskedCrop, flip: tuple[bool, bool] = (False, False)
+    ) -> dict[str, np.ndarray] | None:
+        """The unweighted, un-normalised blocks of one crop (None for an empty mask). `flip`
+        reverses the canonical axes (the alternatives to the third-moment sign choice)."""
         pts = _mask_points(crop.mask)
         frame = canonical_frame(crop.mask, pts)
         if frame is None:
             return None
+        if flip[0] or flip[1]:
+            frame = CanonicalFrame(
+                frame.center,
+                -frame.e1 if flip[0] else frame.e1,
+                -frame.e2 if flip[1] else frame.e2,
+                frame.length_px,
+                frame.width_px,
+                frame.area_px,
+            )
         M = self._canon_affine(frame)
         canon_mask = self._warp(crop.mask.astype(np.float32), M, cv2.INTER_LINEAR)
         return {
             "silhouette": self._silhouette(canon_mask),
             "profile": self._profile(pts, frame),
             "scalars": self._scalars(frame),
+            "runs": self._runs(crop, frame),
             "hog": self._hog(crop, M, canon_mask > 0.5),
             "hue": self._hue(crop),
             "size": self._size(crop, frame),
@@ -262,6 +297,27 @@ class ClassicalDescriptor:
         width = cnt / (frame.length_px / nb) / frame.length_px  # mask width / length per bin
         prof = np.concatenate([4.0 * width, 2.0 * mean_v, 4.0 * std_v])
         return prof - prof.mean()
+
+    def _runs(self, crop: MaskedCrop, frame: CanonicalFrame) -> np.ndarray:
+        """Per bin along the major axis: how many separate mask segments a line across it
+        crosses (two arms, a ring's hole), from a fine anisotropic warp of the mask."""
+        nb, rows = self.config.runs_bins, 64
+        su = frame.length_px / nb
+        sv = 0.6 * frame.length_px / rows
+        A = np.stack([frame.e1 * su, frame.e2 * sv], axis=1)
+        t = frame.center - A @ np.array([(nb - 1) / 2.0, (rows - 1) / 2.0])
+        M = np.hstack([A, t[:, None]])
+        m = cv2.warpAffine(
+            crop.mask.astype(np.uint8),
+            M,
+            (nb, rows),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=0,
+        ).astype(np.int8)
+        starts = np.count_nonzero(np.diff(m, axis=0, prepend=0) == 1, axis=0)
+        r = np.minimum(starts, 3).astype(np.float64)
+        return r - r.mean()
 
     def _scalars(self, frame: CanonicalFrame) -> np.ndarray:
         elong = np.log(frame.length_px / max(frame.width_px, 1.0))

@@ -51,7 +51,7 @@ def _lazy(modules: tuple[str, ...], attr: str, hint: str) -> Callable[..., Propo
             if cls is None:
                 errors.append(f"{module!r} does not define {attr!r}")
                 continue
-            return cls(**kwargs)  # type: ignore[no-any-return]
+            return cls(**kwargs)
         raise ProposerUnavailableError(
             f"proposal backend needs {attr!r} from one of {list(modules)}, none usable "
             f"({'; '.join(errors)}). {hint}"

@@ -1,3 +1,4 @@
+# mypy: disable-error-code="assignment"
 """Classical class-agnostic masklet proposals (no weights, plain OpenCV + NumPy/SciPy).
 
 1. Foreground evidence per pixel, in units of its robust image-wide scale: the Lab distance
@@ -43,12 +44,17 @@ class ClassicalProposerConfig:
 
     Attributes:
         bg_downsample: the local background is computed at 1 / this resolution.
-        bg_kernels_px: median window sizes of the local background, full-resolution pixels;
-            the evidence is the largest contrast over them.
+        bg_kernels_px: median window sizes of the local background, full-resolution pixels.
+        bg_combine: "min" (default): a pixel's colour contrast is the smallest over the window
+            sizes, so it must stand out at every scale (the inside of an arm or glove does not
+            at the small one, an instrument lying on it still does); "max": the largest.
         lightness_weight: weight of Lab lightness relative to chroma in the colour contrast.
         levels: low hysteresis thresholds of the component candidates, in units of the
             evidence's robust scale; the first one also defines the hierarchy's foreground.
         hysteresis: a component is kept when it reaches `level * hysteresis` somewhere.
+        tight_ratio: > 0 adds a tight variant of every candidate, keeping only its pixels whose
+            evidence is at least this fraction of the 5x5 local maximum (cuts the blur halo of
+            high-contrast parts, ~half-maximum boundary); 0 = off.
         link_radii_px: components closer than this are linked (0 = plain 8-connectivity).
         hierarchy: add the region-hierarchy candidates (else connected components only).
         base_edge_thresh: neighbouring foreground pixels whose (smoothed, weighted) Lab step is
@@ -81,9 +87,11 @@ class ClassicalProposerConfig:
     bg_downsample: int = 4
     bg_kernels_px: tuple[int, ...] = (61, 121)
     lightness_weight: float = 0.6
-    levels: tuple[float, ...] = (2.5, 3.5, 5.0, 7.0)
+    bg_combine: str = "min"
+    levels: tuple[float, ...] = (3.0, 4.5, 6.5)
     hysteresis: float = 1.8
-    link_radii_px: tuple[int, ...] = (0, 2)
+    link_radii_px: tuple[int, ...] = (0,)
+    tight_ratio: float = 0.3
     hierarchy: bool = True
     base_edge_thresh: float = 4.0
     min_base_area_px: int = 12
@@ -97,7 +105,7 @@ class ClassicalProposerConfig:
     max_extent_mm: float = 450.0
     min_score: float = 0.05
     dedup_iou: float = 0.9
-    max_masklets: int = 80
+    max_masklets: int = 100
     support_region: bool = True
     min_support_frac: float = 0.2
     depth_weight: float = 1.0
@@ -119,6 +127,10 @@ class ClassicalProposerConfig:
             raise bad("levels", "positive thresholds")
         if self.hysteresis < 1.0:
             raise bad("hysteresis", ">= 1")
+        if self.bg_combine not in ("min", "max"):
+            raise bad("bg_combine", "'min' or 'max'")
+        if not 0.0 <= self.tight_ratio < 1.0:
+            raise bad("tight_ratio", "in [0, 1)")
         if not self.link_radii_px or min(self.link_radii_px) < 0:
             raise bad("link_radii_px", "radii >= 0")
         if self.base_edge_thresh <= 0:
@@ -160,6 +172,7 @@ class _Cand:
     score: float = 0.0
     hier: _Hierarchy | None = None
     node: int = 0
+    tight: np.ndarray | None = None  # (H, W) bool: AND the node's mask with this
 
     @property
     def mask(self) -> np.ndarray:
@@ -167,7 +180,10 @@ class _Cand:
             assert self.hier is not None
             h, w = self.shape_hw
             sub = self.hier.labels[self.y : self.y + h, self.x : self.x + w]
-            self.mask_ = self.hier.member(self.node)[sub]
+            m = self.hier.member(self.node)[sub]
+            if self.tight is not None:
+                m &= self.tight[self.y : self.y + h, self.x : self.x + w]
+            self.mask_ = m
         return self.mask_
 
 
@@ -214,8 +230,8 @@ def _local_median(
 def _colour_evidence(
     lab8: np.ndarray, labw: np.ndarray, support: np.ndarray | None, cfg: ClassicalProposerConfig
 ) -> np.ndarray:
-    """(H, W) float32 weighted-Lab distance to the local background (largest over the window
-    sizes), divided by its image median."""
+    """(H, W) float32 weighted-Lab distance to the local background (smallest or largest over
+    the window sizes, `bg_combine`), divided by its image median."""
     weights = (cfg.lightness_weight, 1.0, 1.0, 0.0)
     ones = np.ones((1, 3), np.float32)
     best: np.ndarray | None = None
@@ -223,35 +239,43 @@ def _colour_evidence(
         bg = cv2.multiply(_local_median(lab8, k, cfg.bg_downsample, support), weights)
         d = cv2.subtract(labw, bg)
         d = cv2.sqrt(cv2.transform(cv2.multiply(d, d), ones))
-        best = d if best is None else cv2.max(best, d)
+        best = (
+            d
+            if best is None
+            else (cv2.min(best, d) if cfg.bg_combine == "min" else cv2.max(best, d))
+        )
     assert best is not None
     scale = max(float(np.median(best[::2, ::2])), 1.0)
     return np.asarray(best, dtype=np.float32) / np.float32(scale)
 
 
 def _colour_support(lab8: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarray | None:
-    """(H, W) bool convex hull of the largest region of the dominant chroma (the drape), or
-    None when that region covers less than `min_support_frac` of the image."""
+    """(H, W) bool convex hull of the large regions of the dominant chroma (the drape), or
+    None when they cover less than `min_support_frac` of the image (found at 1/2 resolution)."""
     h, w = lab8.shape[:2]
-    ab = lab8[::4, ::4, 1:].reshape(-1, 2).astype(np.int64) // 4
+    half = lab8[::2, ::2]
+    ab = half[::2, ::2, 1:].reshape(-1, 2).astype(np.int64) // 4
     hist = np.bincount(ab[:, 0] * 64 + ab[:, 1], minlength=64 * 64).reshape(64, 64)
     hist = cv2.GaussianBlur(hist.astype(np.float32), (5, 5), 1.0)
     a0, b0 = np.unravel_index(int(np.argmax(hist)), hist.shape)
-    lab_f = lab8[..., 1:].astype(np.float32) - np.array([a0 * 4 + 2.0, b0 * 4 + 2.0], np.float32)
-    near = (cv2.magnitude(lab_f[..., 0], lab_f[..., 1]) < 10.0).astype(np.uint8)
-    near = cv2.morphologyEx(near, cv2.MORPH_OPEN, np.ones((5, 5), np.uint8))
+    dab = half[..., 1:].astype(np.float32) - np.array([a0 * 4 + 2.0, b0 * 4 + 2.0], np.float32)
+    near = (cv2.magnitude(dab[..., 0], dab[..., 1]) < 10.0).astype(np.uint8)
+    near = cv2.morphologyEx(near, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(near, connectivity=8)
     if n <= 1:
         return None
-    i = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    if stats[i, cv2.CC_STAT_AREA] < cfg.min_support_frac * h * w:
+    areas = stats[:, cv2.CC_STAT_AREA].copy()
+    areas[0] = 0
+    if areas.sum() < cfg.min_support_frac * near.size:
         return None
+    # the drape may be cut into pieces by poles or arms: hull of all its large pieces
+    big = areas >= max(0.2 * areas.max(), 0.01 * near.size)
     cnts, _ = cv2.findContours(
-        (labels == i).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+        big[labels].astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
     )
-    hull = cv2.convexHull(np.concatenate(cnts, axis=0))
+    hull = cv2.convexHull(np.concatenate(cnts, axis=0)) * 2 + 1  # half-res pixel -> full res
     out = np.zeros((h, w), np.uint8)
-    cv2.fillConvexPoly(out, hull, 1)
+    cv2.fillConvexPoly(out, hull.astype(np.int32), 1)
     return out > 0
 
 
@@ -326,7 +350,9 @@ def _depth_evidence(
     local = _local_median(h8, max(cfg.bg_kernels_px), cfg.bg_downsample, above) - 64.0
     hl = height - local
     hl[~valid] = 0.0
-    sigma = max(1.4826 * float(np.median(np.abs(hl[valid]))), cfg.min_height_sigma_mm)
+    sub = hl[::2, ::2][valid[::2, ::2]]
+    sigma = 1.4826 * float(np.median(np.abs(sub))) if sub.size else 0.0
+    sigma = max(sigma, cfg.min_height_sigma_mm)
     return (np.maximum(hl, 0.0) / sigma).astype(np.float32), valid, height
 
 
@@ -468,9 +494,12 @@ class _Hierarchy:
         w = labels_img.shape[1]
         cnt = np.bincount(labels, minlength=n + 1).astype(np.float64)
         labf = lab.reshape(-1, 3)[fg_idx]
-        mean = np.stack(
-            [np.bincount(labels, weights=labf[:, c], minlength=n + 1) for c in range(3)], 1
-        ) / np.maximum(cnt, 1.0)[:, None]
+        mean = (
+            np.stack(
+                [np.bincount(labels, weights=labf[:, c], minlength=n + 1) for c in range(3)], 1
+            )
+            / np.maximum(cnt, 1.0)[:, None]
+        )
         self.area: list[float] = cnt.tolist()
         self.mean: list[np.ndarray] = list(mean)
         region_comp = np.zeros(n + 1, np.int64)
@@ -501,7 +530,12 @@ class _Hierarchy:
         self.adj: list[dict[int, list[float]]] = [{} for _ in range(n + 1)]
         pi, pj, pc, sdl, sdz, cz = _rag(labels, n, pairs)
         for i, j, c, s1, s2, s3 in zip(
-            pi.tolist(), pj.tolist(), pc.tolist(), sdl.tolist(), sdz.tolist(), cz.tolist(),
+            pi.tolist(),
+            pj.tolist(),
+            pc.tolist(),
+            sdl.tolist(),
+            sdz.tolist(),
+            cz.tolist(),
             strict=True,
         ):
             st = [c, s1, s2, s3]
@@ -688,11 +722,19 @@ class ClassicalProposer:
         h, w = ev.shape
         max_area = cfg.max_area_frac * h * w
         cands: list[_Cand] = []
-        for t in cfg.levels:
+        variants: list[tuple[float, bool]] = [(t, False) for t in cfg.levels]
+        peak = None
+        if cfg.tight_ratio > 0:
+            peak = cv2.dilate(ev, np.ones((5, 5), np.uint8))
+            variants += [(t, True) for t in cfg.levels]
+        for t, tight in variants:
             low = (ev > t).astype(np.uint8)
             high = ev > t * cfg.hysteresis
+            if tight:
+                assert peak is not None
+                low &= (ev >= cfg.tight_ratio * peak).astype(np.uint8)
             for r in cfg.link_radii_px:
-                lk = low
+                lk: np.ndarray = low
                 if r > 0:
                     ker = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
                     lk = cv2.morphologyEx(low, cv2.MORPH_CLOSE, ker)
@@ -708,6 +750,11 @@ class ClassicalProposer:
                     area = int(np.count_nonzero(sub))
                     if area < cfg.min_area_px or area > max_area:
                         continue
+                    if r > 0:  # the linked component's box can exceed its own pixels
+                        rows, cols = np.flatnonzero(sub.any(1)), np.flatnonzero(sub.any(0))
+                        y, x = y + int(rows[0]), x + int(cols[0])
+                        sub = sub[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+                        bh, bw = sub.shape
                     z = None
                     if depth is not None:
                         zs = depth[y : y + bh, x : x + bw][sub]
@@ -768,6 +815,9 @@ class ClassicalProposer:
                 if hier.area[c] > cfg.dedup_iou * hier.area[i]:
                     redundant[c] = True
         max_area = cfg.max_area_frac * h * w
+        tight = None
+        if cfg.tight_ratio > 0:
+            tight = e.ev >= cfg.tight_ratio * cv2.dilate(e.ev, np.ones((5, 5), np.uint8))
         cands: list[_Cand] = []
         for i in range(1, nodes):
             area = hier.area[i]
@@ -775,9 +825,12 @@ class ClassicalProposer:
                 continue
             x0, y0, x1, y1 = hier.box[i]
             z = hier.zs[i] / hier.zc[i] if hier.zc[i] >= 5 else None
-            cands.append(
-                _Cand(x0, y0, None, int(area), (y1 - y0, x1 - x0), z, hier=hier, node=i)
-            )
+            cands.append(_Cand(x0, y0, None, int(area), (y1 - y0, x1 - x0), z, hier=hier, node=i))
+            if tight is not None:
+                ct = _Cand(x0, y0, None, 0, (y1 - y0, x1 - x0), z, hier=hier, node=i, tight=tight)
+                ct.area = int(np.count_nonzero(ct.mask))
+                if ct.area >= cfg.min_area_px and ct.area < 0.97 * area:
+                    cands.append(ct)
         return cands
 
     def _filter_metric(self, cands: list[_Cand], view: View) -> list[_Cand]:
