@@ -5,16 +5,20 @@ For every image of a synthetic BOP dataset (`toolsight.data.synth`), run a propo
 visib_fract >= 0.1; the others are ignored, BOP22):
 
 - recall@0.5 / recall@0.75: fraction of GTs with a masklet of mask IoU >= 0.5 / 0.75;
-- oracle mask AP (the scoring oracle of the ablation): each masklet is scored by its IoU with the
-  best GT modal mask of its image and gets that GT's obj_id, then COCO mask AP
-  (`toolsight.eval.detection_ap`). "oracle AP" applies per-class greedy mask NMS (IoU > 0.5) to
-  the oracle-scored masklets first, as the scorer does; "raw" does not (duplicates count as FPs);
+- oracle mask AP (the scoring oracle of the ablation, `toolsight.detection.oracle`): each
+  masklet is scored by its IoU with the best GT modal mask of its image and gets that GT's
+  obj_id, then COCO mask AP (`toolsight.eval.detection_ap`). "oracle_ap" applies per-class
+  greedy mask NMS (IoU > 0.5, `toolsight.detection.scoring.nms`) to the oracle-scored masklets
+  first, as the scorer does; "oracle_ap_raw" does not (duplicates count as FPs);
 - masklets per view and milliseconds per view.
 
 Usage (tuning seeds 1-99 only; held-out seeds >= 1000 for final figures):
 
-    .venv/bin/python benchmarks/bench_proposals.py --seeds 3 5 --hard-seeds 4 6 \
-        --recordings 2 --frames 3 [--proposer classical] [--out benchmarks/results/x.json]
+    .venv/bin/python benchmarks/bench_proposals.py --seeds 7 9 11 13 --hard-seeds 8 10 12 14 \
+        --recordings 4 --frames 1 [--proposer classical] [--out benchmarks/results/x.json]
+
+Timing: wall and CPU (process) time of `propose` per 640x480 view; the CPU figure is the one to
+compare on a shared machine.
 
 Datasets are generated once under --cache (default /tmp/ts_bench_proposals) and reused.
 """
@@ -32,7 +36,9 @@ import numpy as np
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import View
+from toolsight.detection.oracle import oracle_scores
 from toolsight.detection.proposals import Proposer, create_proposer
+from toolsight.detection.scoring import mask_iou_matrix, nms
 from toolsight.detection.types import Masklet
 from toolsight.eval.coco_results import Detection, bbox_from_mask
 from toolsight.eval.detection_ap import GtObject, detection_ap
@@ -46,32 +52,8 @@ class _Gt:
     bbox_obj: tuple[float, float, float, float]
 
 
-def _iou_matrix(masklets: list[Masklet], gts: list[_Gt]) -> np.ndarray:
-    """(M, G) mask IoU."""
-    if not masklets or not gts:
-        return np.zeros((len(masklets), len(gts)))
-    g = np.stack([gt.mask.reshape(-1) for gt in gts]).astype(np.float32)  # (G, P)
-    m = np.stack([mk.mask.reshape(-1) for mk in masklets]).astype(np.float32)  # (M, P)
-    inter = m @ g.T
-    union = m.sum(1)[:, None] + g.sum(1)[None, :] - inter
-    return np.asarray(inter / np.maximum(union, 1.0))
-
-
-def _mask_nms(masks: list[np.ndarray], scores: list[float], thr: float) -> list[int]:
-    order = np.argsort(-np.asarray(scores), kind="stable")
-    kept: list[int] = []
-    for i in order:
-        mi = masks[i]
-        ok = True
-        for j in kept:
-            mj = masks[j]
-            inter = np.count_nonzero(mi & mj)
-            if inter and inter / (np.count_nonzero(mi | mj)) > thr:
-                ok = False
-                break
-        if ok:
-            kept.append(int(i))
-    return kept
+def _detection(key: tuple[int, int], obj_id: int, score: float, m: Masklet) -> Detection:
+    return Detection(key[0], key[1], obj_id, score, bbox_from_mask(m.mask), m.mask)
 
 
 def _ensure_dataset(cache: Path, seed: int, hard: bool, recordings: int, frames: int) -> Path:
@@ -96,6 +78,7 @@ def evaluate(
     hit50 = hit75 = n_gt = 0
     n_masklets: list[int] = []
     times: list[float] = []
+    cpu: list[float] = []
     for k, root in enumerate(roots):
         ds = BopMultiViewDataset(root)
         for sid in ds.scene_ids():
@@ -113,11 +96,16 @@ def evaluate(
                     bb = tuple(float(v) for v in g.info.bbox_obj)
                     gts.append(_Gt(g.obj_id, m, g.info.visib_fract, bb))  # type: ignore[arg-type]
                 gts_ap[key] = [GtObject(g.obj_id, g.bbox_obj, g.mask, g.visib_fract) for g in gts]
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 masklets = proposer.propose(view)
                 times.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
                 n_masklets.append(len(masklets))
-                iou = _iou_matrix(masklets, gts)
+                iou = (
+                    mask_iou_matrix([m.mask for m in masklets], [g.mask for g in gts])
+                    if masklets and gts
+                    else np.zeros((len(masklets), len(gts)))
+                )
                 for j, g in enumerate(gts):
                     if g.visib_fract < 0.1:
                         continue
@@ -125,30 +113,16 @@ def evaluate(
                     best = float(iou[:, j].max()) if len(masklets) else 0.0
                     hit50 += best >= 0.5
                     hit75 += best >= 0.75
-                if not gts:
-                    continue
-                best_j = iou.argmax(1) if len(masklets) else np.zeros(0, int)
-                scores = [float(iou[i, best_j[i]]) for i in range(len(masklets))]
-                classes = [gts[int(best_j[i])].obj_id for i in range(len(masklets))]
-                for i, mk in enumerate(masklets):
-                    dets_raw.append(
-                        Detection(
-                            key[0], key[1], classes[i], scores[i], bbox_from_mask(mk.mask), mk.mask
-                        )
-                    )
-                for c in set(classes):
-                    idx = [i for i in range(len(masklets)) if classes[i] == c]
-                    keep = _mask_nms(
-                        [masklets[i].mask for i in idx], [scores[i] for i in idx], nms_iou
-                    )
-                    for q in keep:
-                        i = idx[q]
-                        mk = masklets[i]
-                        dets.append(
-                            Detection(
-                                key[0], key[1], c, scores[i], bbox_from_mask(mk.mask), mk.mask
-                            )
-                        )
+                scored = oracle_scores(masklets, [g.mask for g in gts], [g.obj_id for g in gts])
+                by_class: dict[int, list[Masklet]] = {}
+                for m in scored:
+                    ((obj_id, score),) = m.class_scores.items()
+                    dets_raw.append(_detection(key, obj_id, score, m))
+                    by_class.setdefault(obj_id, []).append(m)
+                for obj_id, ms in by_class.items():  # per-class mask NMS, as the scorer does
+                    sc = np.array([m.class_scores[obj_id] for m in ms])
+                    for q in nms(ms, sc, nms_iou, "mask"):
+                        dets.append(_detection(key, obj_id, float(sc[q]), ms[q]))
     ap = detection_ap(gts_ap, dets, "segm")
     ap_raw = detection_ap(gts_ap, dets_raw, "segm")
     t = np.asarray(times) * 1000.0
@@ -165,15 +139,17 @@ def evaluate(
         "masklets_max": float(np.max(n_masklets)) if n_masklets else 0.0,
         "ms_median": float(np.median(t)) if t.size else float("nan"),
         "ms_p90": float(np.percentile(t, 90)) if t.size else float("nan"),
+        "cpu_ms_median": float(np.median(cpu) * 1000.0) if cpu else float("nan"),
+        "cpu_ms_p90": float(np.percentile(cpu, 90) * 1000.0) if cpu else float("nan"),
     }
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--seeds", type=int, nargs="*", default=[3, 5])
-    p.add_argument("--hard-seeds", type=int, nargs="*", default=[4, 6])
-    p.add_argument("--recordings", type=int, default=2)
-    p.add_argument("--frames", type=int, default=3)
+    p.add_argument("--seeds", type=int, nargs="*", default=[7, 9, 11, 13])
+    p.add_argument("--hard-seeds", type=int, nargs="*", default=[8, 10, 12, 14])
+    p.add_argument("--recordings", type=int, default=4)
+    p.add_argument("--frames", type=int, default=1)
     p.add_argument("--proposer", default="classical")
     p.add_argument("--cache", type=Path, default=Path("/tmp/ts_bench_proposals"))
     p.add_argument(

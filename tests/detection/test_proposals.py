@@ -42,8 +42,9 @@ def _drape(rng: np.random.Generator, size_mm: float = 1600.0, n: int = 41) -> tr
 
 
 def render_scene() -> tuple[View, np.ndarray]:
-    """A screwdriver (coloured grip, 1-2 mm steel shaft) lying on a textured drape, seen from
-    ~1 m at 45 degrees; sensor noise and blur. Returns the RGB-D view and the GT modal mask."""
+    """A screwdriver (coloured grip, 1-2 mm steel shaft) lying on a textured drape next to
+    forceps and a gauze pad, seen from ~1 m at 45 degrees; sensor noise and blur. Returns the
+    RGB-D view and the screwdriver's GT modal mask."""
     rng = np.random.default_rng(3)
     r = create_renderer("egl")
     try:
@@ -57,9 +58,19 @@ def render_scene() -> tuple[View, np.ndarray]:
         lift = -inst.info.min_xyz[2]  # rest the instrument on the drape
         T_world_from_obj = make_T(rotation_exp(np.array([0.0, 0.0, 0.5])), np.array([20, 10, lift]))
         cam = Camera(K, W, H, T_cam_from_world)
+        # clutter away from the screwdriver: forceps and a white gauze pad
+        other = bundled_instrument("forceps")
+        r.add_mesh("other", other.render_mesh)
+        gauze = trimesh.creation.box((60.0, 45.0, 6.0))
+        gauze.visual.vertex_colors = np.array([235, 235, 228, 255], np.uint8)
+        r.add_mesh("gauze", gauze)
+        T_other = make_T(rotation_exp(np.array([0, 0, -1.2])), np.array([-180, 120, 5.0]))
+        T_gauze = make_T(rotation_exp(np.array([0, 0, 0.3])), np.array([200, -90, 3.0]))
         items = [
             RenderItem("drape", T_cam_from_world, 1),
             RenderItem("tool", T_cam_from_world @ T_world_from_obj, 2),
+            RenderItem("other", T_cam_from_world @ T_other, 3),
+            RenderItem("gauze", T_cam_from_world @ T_gauze, 4),
         ]
         out = r.render(items, cam, light=Light(direction_cam=(0.2, 0.6, 1.0)))
     finally:

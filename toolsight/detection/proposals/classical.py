@@ -1,4 +1,3 @@
-# mypy: disable-error-code="assignment"
 """Classical class-agnostic masklet proposals (no weights, plain OpenCV + NumPy/SciPy).
 
 1. Foreground evidence per pixel, in units of its robust image-wide scale: the Lab distance
@@ -17,7 +16,9 @@
      foreground pixels joined across small colour steps; adjacent regions are merged greedily by
      weak shared boundary, similar mean colour, small size and (with depth) no depth step, and
      every merge is a candidate. It separates an instrument from the glove, pole or distractor
-     it touches, which the components cannot.
+     it touches, which the components cannot;
+   - a tight variant of each (pixels at >= `tight_ratio` of the local evidence maximum: about
+     the half-maximum boundary, without the blur halo of high-contrast parts).
 3. Filtering by pixel area and, with depth, metric extent (a plausible instrument is
    `min_extent_mm`..`max_extent_mm` long); a quality score (saliency of the mask against a ring
    around it, size, elongation); de-duplication by mask IoU; a cap.
@@ -172,7 +173,6 @@ class _Cand:
     score: float = 0.0
     hier: _Hierarchy | None = None
     node: int = 0
-    tight: np.ndarray | None = None  # (H, W) bool: AND the node's mask with this
 
     @property
     def mask(self) -> np.ndarray:
@@ -180,10 +180,7 @@ class _Cand:
             assert self.hier is not None
             h, w = self.shape_hw
             sub = self.hier.labels[self.y : self.y + h, self.x : self.x + w]
-            m = self.hier.member(self.node)[sub]
-            if self.tight is not None:
-                m &= self.tight[self.y : self.y + h, self.x : self.x + w]
-            self.mask_ = m
+            self.mask_ = self.hier.member(self.node)[sub]
         return self.mask_
 
 
@@ -255,12 +252,12 @@ def _colour_support(lab8: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarra
     h, w = lab8.shape[:2]
     half = lab8[::2, ::2]
     ab = half[::2, ::2, 1:].reshape(-1, 2).astype(np.int64) // 4
-    hist = np.bincount(ab[:, 0] * 64 + ab[:, 1], minlength=64 * 64).reshape(64, 64)
-    hist = cv2.GaussianBlur(hist.astype(np.float32), (5, 5), 1.0)
+    counts = np.bincount(ab[:, 0] * 64 + ab[:, 1], minlength=64 * 64).reshape(64, 64)
+    hist = cv2.GaussianBlur(counts.astype(np.float32), (5, 5), 1.0)
     a0, b0 = np.unravel_index(int(np.argmax(hist)), hist.shape)
     dab = half[..., 1:].astype(np.float32) - np.array([a0 * 4 + 2.0, b0 * 4 + 2.0], np.float32)
-    near = (cv2.magnitude(dab[..., 0], dab[..., 1]) < 10.0).astype(np.uint8)
-    near = cv2.morphologyEx(near, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    near_raw = (cv2.magnitude(dab[..., 0], dab[..., 1]) < 10.0).astype(np.uint8)
+    near = cv2.morphologyEx(near_raw, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(near, connectivity=8)
     if n <= 1:
         return None
@@ -506,23 +503,26 @@ class _Hierarchy:
         region_comp[labels] = comp
         self.comp: list[int] = region_comp.tolist()
         self.comp_area = comp_area.astype(np.float64)
-        ys, xs = fg_idx // w, fg_idx % w
+        order = np.argsort(labels, kind="stable")
+        sl = labels[order]
+        starts = np.flatnonzero(np.r_[True, sl[1:] != sl[:-1]])
+        ys, xs = fg_idx[order] // w, fg_idx[order] % w
         box = np.zeros((n + 1, 4), np.int64)
-        box[:, 0] = box[:, 1] = np.iinfo(np.int64).max
-        np.minimum.at(box[:, 0], labels, xs)
-        np.minimum.at(box[:, 1], labels, ys)
-        np.maximum.at(box[:, 2], labels, xs + 1)
-        np.maximum.at(box[:, 3], labels, ys + 1)
+        present = sl[starts]
+        box[present, 0] = np.minimum.reduceat(xs, starts)
+        box[present, 1] = np.minimum.reduceat(ys, starts)
+        box[present, 2] = np.maximum.reduceat(xs, starts) + 1
+        box[present, 3] = np.maximum.reduceat(ys, starts) + 1
         self.box: list[tuple[int, int, int, int]] = [tuple(b) for b in box.tolist()]  # type: ignore[misc]
-        self.zsum = np.zeros(n + 1)
-        self.zcnt = np.zeros(n + 1)
+        zsum = np.zeros(n + 1)
+        zcnt = np.zeros(n + 1)
         if depth is not None:
             z = depth.ravel()[fg_idx]
             ok = z > 0
-            self.zsum = np.bincount(labels[ok], weights=z[ok], minlength=n + 1)
-            self.zcnt = np.bincount(labels[ok], minlength=n + 1).astype(np.float64)
-        self.zs: list[float] = self.zsum.tolist()
-        self.zc: list[float] = self.zcnt.tolist()
+            zsum = np.bincount(labels[ok], weights=z[ok], minlength=n + 1).astype(np.float64)
+            zcnt = np.bincount(labels[ok], minlength=n + 1).astype(np.float64)
+        self.zs: list[float] = zsum.tolist()  # summed valid depth (mm) and its count per node
+        self.zc: list[float] = zcnt.tolist()
         self.children: list[tuple[int, int] | None] = [None] * (n + 1)
         self.birth: list[float] = [1.0] * (n + 1)
         self.death: list[float] = [0.0] * (n + 1)
@@ -827,10 +827,13 @@ class ClassicalProposer:
             z = hier.zs[i] / hier.zc[i] if hier.zc[i] >= 5 else None
             cands.append(_Cand(x0, y0, None, int(area), (y1 - y0, x1 - x0), z, hier=hier, node=i))
             if tight is not None:
-                ct = _Cand(x0, y0, None, 0, (y1 - y0, x1 - x0), z, hier=hier, node=i, tight=tight)
-                ct.area = int(np.count_nonzero(ct.mask))
-                if ct.area >= cfg.min_area_px and ct.area < 0.97 * area:
-                    cands.append(ct)
+                m = hier.member(i)[hier.labels[y0:y1, x0:x1]] & tight[y0:y1, x0:x1]
+                t_area = int(np.count_nonzero(m))
+                if cfg.min_area_px <= t_area < 0.97 * area:
+                    rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+                    m = m[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1]
+                    tx, ty = x0 + int(cols[0]), y0 + int(rows[0])
+                    cands.append(_Cand(tx, ty, m, t_area, (m.shape[0], m.shape[1]), z))
         return cands
 
     def _filter_metric(self, cands: list[_Cand], view: View) -> list[_Cand]:
