@@ -52,6 +52,46 @@ class _Gt:
     bbox_obj: tuple[float, float, float, float]
 
 
+class DepthCCProposer:
+    """Reference baseline (issue 3): support-plane removal + connected components of the
+    pixels more than `min_height_mm` above the plane; nothing without depth."""
+
+    name = "depth_cc"
+
+    def __init__(self, min_height_mm: float = 6.0, min_area_px: int = 20) -> None:
+        self.min_height_mm = min_height_mm
+        self.min_area_px = min_area_px
+
+    def propose(self, view: View) -> list[Masklet]:
+        import cv2
+
+        from toolsight.detection.proposals.classical import fit_plane_ransac
+
+        if view.depth is None:
+            return []
+        d = np.asarray(view.depth, np.float32)
+        valid = d > 0
+        K = view.camera.K
+        vs, us = np.nonzero(valid[::4, ::4])
+        z = d[::4, ::4][vs, us]
+        pts = np.stack([(us * 4 - K[0, 2]) * z / K[0, 0], (vs * 4 - K[1, 2]) * z / K[1, 1], z], 1)
+        plane = fit_plane_ransac(pts.astype(np.float64), np.random.default_rng(0))
+        if plane is None:
+            return []
+        h, w = d.shape
+        u = (np.arange(w) - K[0, 2]) / K[0, 0]
+        v = (np.arange(h) - K[1, 2]) / K[1, 1]
+        height = d * (plane[0] * u[None, :] + plane[1] * v[:, None] + plane[2]) + plane[3]
+        fg = (valid & (height > self.min_height_mm) & (height < 400.0)).astype(np.uint8)
+        fg = cv2.morphologyEx(fg, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(fg, connectivity=8)
+        out = []
+        for i in range(1, n):
+            if stats[i, cv2.CC_STAT_AREA] >= self.min_area_px:
+                out.append(Masklet.from_mask(view.cam_id, labels == i, 1.0))
+        return out
+
+
 def _detection(key: tuple[int, int], obj_id: int, score: float, m: Masklet) -> Detection:
     return Detection(key[0], key[1], obj_id, score, bbox_from_mask(m.mask), m.mask)
 
@@ -150,7 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hard-seeds", type=int, nargs="*", default=[8, 10, 12, 14])
     p.add_argument("--recordings", type=int, default=4)
     p.add_argument("--frames", type=int, default=1)
-    p.add_argument("--proposer", default="classical")
+    p.add_argument(
+        "--proposer", default="classical", help="a registered backend, or depth_cc (baseline)"
+    )
     p.add_argument("--cache", type=Path, default=Path("/tmp/ts_bench_proposals"))
     p.add_argument(
         "--normal-roots",
@@ -168,7 +210,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args(argv)
-    proposer = create_proposer(args.proposer)
+    proposer: Proposer = (
+        DepthCCProposer() if args.proposer == "depth_cc" else create_proposer(args.proposer)
+    )
     rows: dict[str, dict[str, float]] = {}
     for hard, seeds, given in (
         (False, args.seeds, args.normal_roots),

@@ -1,10 +1,11 @@
 """Masklet proposal backends behind one interface, chosen by name (STYLE rule 6).
 
-- `classical` (default, no weights): local-background contrast, support-plane height and depth
-  edges, hysteresis and multi-level connected components, merged and filtered by shape.
+- `classical` (default, no weights): contrast to the local drape colour and height above the
+  support plane; multi-level connected components plus a region hierarchy, filtered by size
+  and metric extent (see `toolsight.detection.proposals.classical`).
 - `sam2`: SAM2 automatic mask generation through ONNX Runtime. Its factory imports
-  `toolsight.detection.proposals.sam2` (or, failing that, `toolsight.models.sam2`) lazily and
-  calls its `Sam2Proposer(**kwargs)`; that module is provided separately.
+  `toolsight.detection.proposals.sam2` lazily and calls its `Sam2Proposer(**kwargs)` (model
+  files and ONNX Runtime via `toolsight.models.sam2`); errors about missing files come from it.
 """
 
 from __future__ import annotations
@@ -64,7 +65,7 @@ def _lazy(modules: tuple[str, ...], attr: str, hint: str) -> Callable[..., Propo
 _FACTORIES: dict[str, Callable[..., Proposer]] = {
     "classical": _classical,
     "sam2": _lazy(
-        ("toolsight.detection.proposals.sam2", "toolsight.models.sam2"),
+        ("toolsight.detection.proposals.sam2",),
         "Sam2Proposer",
         "Install the 'onnx' extra (pip install toolsight[onnx]) and pass the paths of a local "
         "SAM2 ONNX export (see MODEL_CONTRACTS.md), or use the 'classical' backend.",

@@ -189,6 +189,7 @@ class _Evidence:
     ev: np.ndarray  # (H, W) float32 foreground evidence, robust units, 0 outside the support
     lab: np.ndarray  # (H, W, 3) float32 Lab (uint8 scale), lightness weighted
     depth: np.ndarray | None  # (H, W) float32 mm, 0 = missing
+    tight: np.ndarray | None  # (H, W) uint8 1 where ev >= tight_ratio * 5x5 max(ev), or None
 
 
 # --- evidence ------------------------------------------------------------------------------
@@ -498,7 +499,7 @@ class _Hierarchy:
             / np.maximum(cnt, 1.0)[:, None]
         )
         self.area: list[float] = cnt.tolist()
-        self.mean: list[np.ndarray] = list(mean)
+        self.mean: list[tuple[float, float, float]] = [(m[0], m[1], m[2]) for m in mean.tolist()]
         region_comp = np.zeros(n + 1, np.int64)
         region_comp[labels] = comp
         self.comp: list[int] = region_comp.tolist()
@@ -552,8 +553,9 @@ class _Hierarchy:
         we, wc, ws, wd, wsum = self._w
         s = we * math.exp(-(sdl / cnt) / cfg.edge_sigma)
         if wc:
-            dc = self.mean[i] - self.mean[j]
-            s += wc * math.exp(-float(dc @ dc) / (2.0 * cfg.colour_sigma**2))
+            (l1, a1, b1), (l2, a2, b2) = self.mean[i], self.mean[j]
+            d2 = (l1 - l2) ** 2 + (a1 - a2) ** 2 + (b1 - b2) ** 2
+            s += wc * math.exp(-d2 / (2.0 * cfg.colour_sigma**2))
         s += ws * (1.0 - (self.area[i] + self.area[j]) / self.comp_area[self.comp[i]])
         if wd:
             s += wd * (math.exp(-(sdz / cz) / cfg.depth_step_mm) if cz > 0 else 0.5)
@@ -575,7 +577,14 @@ class _Hierarchy:
             ai, aj = self.area[i], self.area[j]
             bi, bj = self.box[i], self.box[j]
             self.area.append(ai + aj)
-            self.mean.append((self.mean[i] * ai + self.mean[j] * aj) / (ai + aj))
+            mi, mj = self.mean[i], self.mean[j]
+            self.mean.append(
+                (
+                    (mi[0] * ai + mj[0] * aj) / (ai + aj),
+                    (mi[1] * ai + mj[1] * aj) / (ai + aj),
+                    (mi[2] * ai + mj[2] * aj) / (ai + aj),
+                )
+            )
             self.comp.append(self.comp[i])
             self.box.append(
                 (min(bi[0], bj[0]), min(bi[1], bj[1]), max(bi[2], bj[2]), max(bi[3], bj[3]))
@@ -678,10 +687,17 @@ class ClassicalProposer:
         rng = np.random.default_rng(cfg.seed)
         e = self._evidence(view, rng)
         h, w = e.ev.shape
-        cands = self._components(e.ev, e.depth)
+        cands = self._components(e.ev, e.depth, e.tight)
         if cfg.hierarchy:
             cands += self._hierarchy(e)
-        cands = self._filter_metric(cands, view)
+        seen: set[tuple[int, int, int, int, int]] = set()
+        unique = []
+        for c in self._filter_metric(cands, view):  # identical masks from several levels
+            key = (c.x, c.y, c.shape_hw[0], c.shape_hw[1], c.area)
+            if key not in seen:
+                seen.add(key)
+                unique.append(c)
+        cands = unique
         for c in cands:
             c.score = _quality(c, e.ev)
         kept = self._dedup([c for c in cands if c.score >= cfg.min_score])
@@ -713,9 +729,15 @@ class ClassicalProposer:
             ev = cv2.max(ev, dep[0] * np.float32(cfg.depth_weight))
         if support is not None:
             ev[~support] = 0.0
-        return _Evidence(ev, labw, depth)
+        tight = None
+        if cfg.tight_ratio > 0:
+            peak = cv2.dilate(ev, np.ones((5, 5), np.uint8))
+            tight = (ev >= np.float32(cfg.tight_ratio) * peak).astype(np.uint8)
+        return _Evidence(ev, labw, depth, tight)
 
-    def _components(self, ev: np.ndarray, depth: np.ndarray | None) -> list[_Cand]:
+    def _components(
+        self, ev: np.ndarray, depth: np.ndarray | None, tight_px: np.ndarray | None
+    ) -> list[_Cand]:
         """Connected components of ev > level (linked over `link_radii_px`) that reach
         level * hysteresis somewhere; their pixels are those above the level."""
         cfg = self.config
@@ -723,16 +745,14 @@ class ClassicalProposer:
         max_area = cfg.max_area_frac * h * w
         cands: list[_Cand] = []
         variants: list[tuple[float, bool]] = [(t, False) for t in cfg.levels]
-        peak = None
-        if cfg.tight_ratio > 0:
-            peak = cv2.dilate(ev, np.ones((5, 5), np.uint8))
+        if tight_px is not None:
             variants += [(t, True) for t in cfg.levels]
         for t, tight in variants:
             low = (ev > t).astype(np.uint8)
             high = ev > t * cfg.hysteresis
             if tight:
-                assert peak is not None
-                low &= (ev >= cfg.tight_ratio * peak).astype(np.uint8)
+                assert tight_px is not None
+                low &= tight_px
             for r in cfg.link_radii_px:
                 lk: np.ndarray = low
                 if r > 0:
@@ -815,9 +835,7 @@ class ClassicalProposer:
                 if hier.area[c] > cfg.dedup_iou * hier.area[i]:
                     redundant[c] = True
         max_area = cfg.max_area_frac * h * w
-        tight = None
-        if cfg.tight_ratio > 0:
-            tight = e.ev >= cfg.tight_ratio * cv2.dilate(e.ev, np.ones((5, 5), np.uint8))
+        tight = e.tight
         cands: list[_Cand] = []
         for i in range(1, nodes):
             area = hier.area[i]
@@ -827,7 +845,7 @@ class ClassicalProposer:
             z = hier.zs[i] / hier.zc[i] if hier.zc[i] >= 5 else None
             cands.append(_Cand(x0, y0, None, int(area), (y1 - y0, x1 - x0), z, hier=hier, node=i))
             if tight is not None:
-                m = hier.member(i)[hier.labels[y0:y1, x0:x1]] & tight[y0:y1, x0:x1]
+                m = hier.member(i)[hier.labels[y0:y1, x0:x1]] & (tight[y0:y1, x0:x1] > 0)
                 t_area = int(np.count_nonzero(m))
                 if cfg.min_area_px <= t_area < 0.97 * area:
                     rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
