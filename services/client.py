@@ -5,6 +5,7 @@ benchmark; the request encoding is the one `services.gateway.schemas` documents.
     ids = client.register_dataset_instruments(dataset)        # BOP models/ -> POST /v1/instruments
     client.wait_instruments_ready(ids)
     result = client.estimate_sample(dataset, sample)          # one frame set -> POST /v1/estimate
+    result = client.estimate_sample(dataset, sample, track_id="cam-rig-1")  # tracking mode
     job = client.submit_estimate(*estimate_parts(dataset, sample))  # POST /v1/jobs/estimate
     result = client.wait_job(job["job_id"])                     # GET /v1/jobs/{id} until done
     png = client.overlay_png(job["job_id"], cam_id=0)           # the gateway's overlay of cam 0
@@ -85,8 +86,10 @@ def estimate_parts(
     use_depth: bool = True,
     options: Mapping[str, Any] | None = None,
     job_id: str | None = None,
+    track_id: str | None = None,
 ) -> tuple[dict[str, Any], list[tuple[str, tuple[str, bytes, str]]]]:
-    """(EstimateRequest JSON, multipart file parts) for one multi-view sample of a BOP dataset.
+    """(EstimateRequest JSON, multipart file parts) for one multi-view sample of a BOP dataset;
+    `track_id`: tracking mode (consecutive samples of a recording with the same id).
 
     The image files are sent as stored (PNG/JPEG bytes, depth as the 16-bit PNG with the
     dataset's `depth_scale`), so the gateway decodes exactly the arrays the in-process reader does.
@@ -120,6 +123,8 @@ def estimate_parts(
     request["options"].setdefault("use_depth", use_depth)
     if job_id is not None:
         request["job_id"] = job_id
+    if track_id is not None:
+        request["track_id"] = track_id
     return request, files
 
 
@@ -292,9 +297,11 @@ class GatewayClient:
         use_depth: bool = True,
         options: Mapping[str, Any] | None = None,
         job_id: str | None = None,
+        track_id: str | None = None,
     ) -> EstimateCall:
+        """POST /v1/estimate of one sample (`track_id`: tracking mode, see `estimate_parts`)."""
         request, files = estimate_parts(
-            dataset, sample, use_depth=use_depth, options=options, job_id=job_id
+            dataset, sample, use_depth=use_depth, options=options, job_id=job_id, track_id=track_id
         )
         return self.estimate(request, files)
 

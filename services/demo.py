@@ -51,7 +51,12 @@ def print_result(result: dict[str, Any], title: str) -> None:
         print(
             f"  {inst['name']:<14} {inst['status']:<14} "
             f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {n_views:>5}  {score:5.2f}"
+            + (f"  {inst['path']}" if result.get("tracking") else "")
         )
+    tr = result.get("tracking")
+    if tr:
+        lost = ", ".join(f"{x['name']} ({x['message']})" for x in tr["lost"]) or "none"
+        print(f"  tracking {tr['track_id']}: {tr['state']}, paths {tr['paths']}, lost: {lost}")
 
 
 def fetch_overlays(
@@ -219,6 +224,7 @@ def run_demo(args: argparse.Namespace) -> int:
                     sample,
                     use_depth=not args.no_depth,
                     options={"instrument_ids": list(ids.values())},
+                    track_id=args.track_id,
                 )
                 results.append(call.result)
                 print_result(
@@ -290,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="Redis of the started stack (a redis-server is started there if none answers)",
     )
     p.add_argument("--register-timeout", type=float, default=600.0)
+    p.add_argument(
+        "--track-id",
+        default=None,
+        help="tracking mode: post the frame sets with this track id (each reports its path)",
+    )
     return p
 
 

@@ -19,6 +19,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, TypeVar
 
 import httpx
+import numpy as np
 import redis
 
 from services.common.app import redis_client
@@ -27,6 +28,7 @@ from services.common.backends import pipeline_config
 from services.common.codec import (
     InstancePayload,
     decode_array,
+    encode_array,
     instance_from_payload,
     pose_from_payload,
 )
@@ -46,7 +48,17 @@ from services.common.stage_api import (
     ProposeResponse,
     RefineRequest,
     RefineResponse,
+    TrackRequest,
+    TrackResponse,
     ViewMasklets,
+)
+from services.common.tracks import (
+    CamMask,
+    TrackStart,
+    TrackStateRecord,
+    TrackStore,
+    TrackUpdatePayload,
+    state_matches,
 )
 from services.gateway import ESTIMATE_GROUP, ESTIMATE_STREAM
 from services.gateway.schemas import (
@@ -54,8 +66,11 @@ from services.gateway.schemas import (
     EstimateResult,
     InstanceResult,
     InstanceView,
+    LostInstrument,
+    TrackingInfo,
     pose_model,
 )
+from toolsight.detection.types import Instance3D
 from toolsight.pipeline import select_instances
 
 T = TypeVar("T")
@@ -82,7 +97,15 @@ class JobAborted(RuntimeError):
 class EstimateRunner:
     """Runs one estimate job request (as built by the gateway) through the stages."""
 
-    def __init__(self, settings: Settings, client: httpx.Client, max_parallel: int = 16) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        client: httpx.Client,
+        max_parallel: int = 16,
+        track_store: TrackStore | None = None,
+    ) -> None:
+        """`track_store`: where tracking state lives (default: the settings' Redis, on first
+        use)."""
         self.settings = settings
         kw: dict[str, Any] = {
             "headers": internal_headers(settings),
@@ -93,6 +116,7 @@ class EstimateRunner:
         self.coarse = StageClient("coarse_pose", settings.urls("coarse_pose"), client, **kw)
         self.refinement = StageClient("refinement", settings.urls("refinement"), client, **kw)
         self.pool = ThreadPoolExecutor(max_workers=max_parallel, thread_name_prefix="stage-call")
+        self.track_store = track_store
 
     def _submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
         """Run on the call pool with the caller's context (the job id in the logs)."""
@@ -106,6 +130,11 @@ class EstimateRunner:
     ) -> EstimateResult:
         """The job's result. `live()` (None = go on, else why not) is asked before every
         stage; every stage call is capped by the job's deadline.
+
+        With a `track_id` (tracking mode): the stored tracks (when they belong to the same
+        instruments and cameras) are updated by `/v1/track`; the full path (detection of all
+        instruments, then coarse + refinement) runs only for the instruments the tracker lost
+        or does not track; their accepted poses (re)start tracks; the new state is stored.
 
         Raises:
             JobAborted: cancelled or expired. StageError: a stage failed (its status).
@@ -128,7 +157,144 @@ class EstimateRunner:
         opts = req["options"]
         cam_ids = [int(c) for c in req["cam_ids"]]
         timings: dict[str, float] = {}
+        pose_opts = PoseOptions(
+            refine=opts["refine"],
+            use_depth=opts["use_depth"],
+            coarse_backend=opts["coarse_backend"],
+            max_instances_per_class=opts["max_instances_per_class"],
+            min_instance_score=opts["min_instance_score"],
+        )
+        by_obj = {int(o): (i, n) for i, o, n in zip(ids, req["obj_ids"], req["names"], strict=True)}
+        track_id = req.get("track_id")
 
+        # tracking mode: update the stored tracks first
+        state: TrackStateRecord | None = None
+        state_kind, state_msg = "started", ""
+        tracked: list[TrackUpdatePayload] = []
+        lost_updates: dict[int, TrackUpdatePayload] = {}
+        track_resp: TrackResponse | None = None
+        full_objs: set[int] | None = None  # None: every instrument
+        if track_id is not None:
+            t0 = time.perf_counter()
+            state = self._tracks().get(str(track_id))
+            timings["track_state"] = time.perf_counter() - t0
+            sizes = req.get("cam_sizes") or []
+            why = None if state is None else state_matches(state, ids, cam_ids, sizes)
+            if state is not None and why is not None:
+                state_kind, state_msg, state = "restarted", why, None
+            full_objs = set(by_obj)
+            if state is not None and state.tracks:
+                state_kind = "continued"
+                t0 = time.perf_counter()
+                track_resp = self.refinement.post(
+                    "/v1/track",
+                    TrackRequest(
+                        job_id=job_id,
+                        frameset_key=fs,
+                        instrument_ids=ids,
+                        tracks=state.tracks,
+                        update=True,
+                        use_depth=pose_opts.use_depth,
+                    ),
+                    TrackResponse,
+                    job_id,
+                    left(),
+                )
+                timings["track"] = time.perf_counter() - t0
+                timings["track_compute"] = track_resp.seconds
+                tracked = [u for u in track_resp.updates if u.path == "tracked"]
+                lost_updates = {u.obj_id: u for u in track_resp.updates if u.path != "tracked"}
+                full_objs -= {u.obj_id for u in tracked}
+            elif state is not None:
+                state_kind = "continued"
+
+        proposed: list[ProposeResponse] = []
+        assoc: AssociateResponse | None = None
+        instances: list[Instance3D] = []
+        payload_of: dict[int, InstancePayload] = {}
+        selected: list[Instance3D] = []
+        posed: list[tuple[CoarseResponse, RefineResponse]] = []
+        if full_objs is None or full_objs:
+            t_full = time.perf_counter()
+            # detection looks for every instrument even when only some are lost: with fewer
+            # classes a tracked instrument's masklets could be taken for a lost one
+            proposed, assoc = self._detect(job_id, fs, ids, opts, cam_ids, left, timings)
+            instances = [instance_from_payload(p) for p in assoc.instances]
+            payload_of = {id(i): p for i, p in zip(instances, assoc.instances, strict=True)}
+            selected = select_instances(instances, pipeline_config(pose_opts))
+            if full_objs is not None:
+                selected = [i for i in selected if i.obj_id in full_objs]
+            posed = self._pose(job_id, fs, ids, pose_opts, selected, payload_of, left, timings)
+            if track_id is not None:
+                timings["full_path"] = time.perf_counter() - t_full
+
+        results: list[InstanceResult] = []
+        for k, (inst, (c, r)) in enumerate(zip(selected, posed, strict=True)):
+            res = _full_result(k, inst, payload_of[id(inst)], c, r, by_obj, cam_ids, track_id)
+            if inst.obj_id in lost_updates:  # why the tracker let go of it
+                res.diagnostics["tracker_lost"] = lost_updates[inst.obj_id].message
+            results.append(res)
+        tracking: TrackingInfo | None = None
+        if track_id is not None:
+            assert track_resp is not None or not tracked
+            replica = track_resp.replica if track_resp is not None else ""
+            for u in tracked:
+                results.append(_tracked_result(len(results), u, by_obj, req, replica))
+            tracking = self._finish_tracking(
+                str(track_id),
+                job_id,
+                fs,
+                ids,
+                cam_ids,
+                req,
+                pose_opts,
+                state,
+                state_kind,
+                state_msg,
+                track_resp,
+                lost_updates,
+                selected,
+                payload_of,
+                results,
+                by_obj,
+                left,
+                timings,
+            )
+        timings["total"] = time.perf_counter() - t_start
+        return EstimateResult(
+            job_id=job_id,
+            instances=results,
+            timings_s=timings,
+            diagnostics={
+                "cam_ids": cam_ids,
+                "masklets_per_view": {str(p.cam_id): len(p.masklets) for p in proposed},
+                "instances_found": len(instances),
+                "instances_posed": len(selected),
+                "proposals_served_by": {str(p.cam_id): p.replica for p in proposed},
+                "association_served_by": assoc.replica if assoc is not None else None,
+                "queue_wait_s": queue_wait_s,
+            },
+            provenance=provenance(self.settings, req, pose_opts),
+            tracking=tracking,
+        )
+
+    def _tracks(self) -> TrackStore:
+        if self.track_store is None:
+            s = self.settings
+            self.track_store = TrackStore(redis_client(s), s.namespace, s.track_ttl_s)
+        return self.track_store
+
+    def _detect(
+        self,
+        job_id: str,
+        fs: str,
+        ids: list[str],
+        opts: dict[str, Any],
+        cam_ids: list[int],
+        left: Callable[[], float | None],
+        timings: dict[str, float],
+    ) -> tuple[list[ProposeResponse], AssociateResponse]:
+        """Proposals per view (in parallel), then association."""
         t0 = time.perf_counter()
         budget = left()
         futs = [
@@ -170,17 +336,22 @@ class EstimateRunner:
             budget,
         )
         timings["association"] = time.perf_counter() - t0
+        timings["proposals_compute"] = sum(p.seconds for p in proposed)
+        timings["association_compute"] = assoc.seconds
+        return proposed, assoc
 
-        pose_opts = PoseOptions(
-            refine=opts["refine"],
-            use_depth=opts["use_depth"],
-            coarse_backend=opts["coarse_backend"],
-            max_instances_per_class=opts["max_instances_per_class"],
-            min_instance_score=opts["min_instance_score"],
-        )
-        instances = [instance_from_payload(p) for p in assoc.instances]
-        payload_of = {id(i): p for i, p in zip(instances, assoc.instances, strict=True)}
-        selected = select_instances(instances, pipeline_config(pose_opts))
+    def _pose(
+        self,
+        job_id: str,
+        fs: str,
+        ids: list[str],
+        pose_opts: PoseOptions,
+        selected: list[Instance3D],
+        payload_of: dict[int, InstancePayload],
+        left: Callable[[], float | None],
+        timings: dict[str, float],
+    ) -> list[tuple[CoarseResponse, RefineResponse]]:
+        """Coarse pose then refinement per selected instance, instances in parallel."""
 
         def pose_one(p: InstancePayload) -> tuple[CoarseResponse, RefineResponse]:
             c = self.coarse.post(
@@ -218,78 +389,213 @@ class EstimateRunner:
         timings["pose"] = time.perf_counter() - t0
         timings["coarse_pose_compute"] = sum(c.seconds for c, _ in posed)
         timings["refinement_compute"] = sum(r.seconds for _, r in posed)
-        timings["proposals_compute"] = sum(p.seconds for p in proposed)
-        timings["association_compute"] = assoc.seconds
+        return posed
 
-        by_obj = {int(o): (i, n) for i, o, n in zip(ids, req["obj_ids"], req["names"], strict=True)}
-        results = []
-        for k, (inst, (c, r)) in enumerate(zip(selected, posed, strict=True)):
-            pose = pose_from_payload(r.pose)
-            iid, name = by_obj[inst.obj_id]
-            views = []
-            for cam in cam_ids:
-                m = inst.masklets.get(cam)
-                p = payload_of[id(inst)]
-                mp = next((x for x in p.masklets if x.cam_id == cam), None)
-                T = pose.T_cam_from_obj.get(cam)
-                res = pose.contour_residual_px.get(cam)
-                views.append(
-                    InstanceView(
-                        cam_id=cam,
-                        T_cam_from_obj=pose_model(T) if T is not None else None,
-                        bbox_xywh=[int(v) for v in m.bbox_xywh] if m is not None else None,
-                        mask_rle=RLE(size=mp.mask.size, counts=mp.mask.counts) if mp else None,
-                        detection_score=float(inst.detection_score(cam)) if m is not None else None,
-                        contour_residual_px=_num(res) if res is not None else None,
-                    )
-                )
-            results.append(
-                InstanceResult(
-                    instance_id=k,
-                    instrument_id=iid,
+    def _finish_tracking(
+        self,
+        track_id: str,
+        job_id: str,
+        fs: str,
+        ids: list[str],
+        cam_ids: list[int],
+        req: dict[str, Any],
+        pose_opts: PoseOptions,
+        state: TrackStateRecord | None,
+        state_kind: str,
+        state_msg: str,
+        track_resp: TrackResponse | None,
+        lost_updates: dict[int, TrackUpdatePayload],
+        selected: list[Instance3D],
+        payload_of: dict[int, InstancePayload],
+        results: list[InstanceResult],
+        by_obj: dict[int, tuple[str, str]],
+        left: Callable[[], float | None],
+        timings: dict[str, float],
+    ) -> TrackingInfo:
+        """(Re)start tracks from the accepted full-path poses, store the state, summarise."""
+        tracks = track_resp.tracks if track_resp is not None else []
+        if state is not None and track_resp is None:
+            tracks = state.tracks
+        starts: list[TrackStart] = []
+        for inst, res in zip(selected, results, strict=False):
+            if res.status == "rejected" or res.T_world_from_obj is None:
+                continue
+            p = payload_of[id(inst)]
+            starts.append(
+                TrackStart(
                     obj_id=inst.obj_id,
-                    name=name,
-                    detection_score=float(inst.score),
-                    score=_num(pose.final_score),
-                    status=pose.status.value,
-                    message=pose.message,
-                    T_world_from_obj=pose_model(pose.T_world_from_obj),
-                    views=views,
-                    diagnostics={
-                        "coarse_score": _num(pose.coarse_score),
-                        "score_margin": _num(pose.score_margin),
-                        "n_views": pose.n_views,
-                        "center_world_mm": [float(v) for v in inst.center_world],
-                        "miss_distances_mm": [float(d) for d in inst.miss_distances],
-                        "coarse_n_views": c.coarse.n_views,
-                        # the coarse stage's best pose (overlays draw it; mm, 4x4 or None)
-                        "T_world_from_obj_coarse": _matrix(
-                            decode_array(c.coarse.T_world_from_obj, "T_world_from_obj")
-                        ),
-                        "coarse_candidates": int(
-                            len(decode_array(c.coarse.candidate_scores, "candidate_scores"))
-                        ),
-                        "served_by": {"coarse_pose": c.replica, "refinement": r.replica},
-                    },
-                    timings_s={k2: float(v) for k2, v in pose.timings_s.items()},
+                    T_world_from_obj=encode_array(np.asarray(res.T_world_from_obj.matrix)),
+                    masks=[CamMask(cam_id=m.cam_id, mask=m.mask) for m in p.masklets],
                 )
             )
-        timings["total"] = time.perf_counter() - t_start
-        return EstimateResult(
-            job_id=job_id,
-            instances=results,
-            timings_s=timings,
-            diagnostics={
-                "cam_ids": cam_ids,
-                "masklets_per_view": {str(p.cam_id): len(p.masklets) for p in proposed},
-                "instances_found": len(instances),
-                "instances_posed": len(selected),
-                "proposals_served_by": {str(p.cam_id): p.replica for p in proposed},
-                "association_served_by": assoc.replica,
-                "queue_wait_s": queue_wait_s,
-            },
-            provenance=provenance(self.settings, req, pose_opts),
+        if starts:
+            t0 = time.perf_counter()
+            started = self.refinement.post(
+                "/v1/track",
+                TrackRequest(
+                    job_id=job_id,
+                    frameset_key=fs,
+                    instrument_ids=ids,
+                    tracks=tracks,
+                    update=False,
+                    start=starts,
+                    use_depth=pose_opts.use_depth,
+                ),
+                TrackResponse,
+                job_id,
+                left(),
+            )
+            timings["track_start"] = time.perf_counter() - t0
+            timings["track_start_compute"] = started.seconds
+            tracks = started.tracks
+        t0 = time.perf_counter()
+        frames = (state.frames if state is not None else 0) + 1
+        self._tracks().put(
+            track_id,
+            TrackStateRecord(
+                instrument_ids=ids,
+                cam_ids=cam_ids,
+                cam_sizes=[[int(v) for v in s] for s in req.get("cam_sizes") or []],
+                tracks=tracks,
+                frames=frames,
+            ),
         )
+        timings["track_state"] = timings.get("track_state", 0.0) + time.perf_counter() - t0
+        posed = {r.obj_id for r in results if r.status != "rejected" and r.T_world_from_obj}
+        lost = []
+        for obj_id in sorted(set(by_obj) - posed):
+            iid, name = by_obj[obj_id]
+            u = lost_updates.get(obj_id)
+            why = [f"tracker: {u.message}"] if u is not None else []
+            found = next((r for r in results if r.obj_id == obj_id), None)
+            why.append(
+                "full path: not found"
+                if found is None
+                else f"full path: {found.status}" + (f" ({found.message})" if found.message else "")
+            )
+            lost.append(
+                LostInstrument(instrument_id=iid, obj_id=obj_id, name=name, message="; ".join(why))
+            )
+        return TrackingInfo(
+            track_id=track_id,
+            state=state_kind,
+            message=state_msg,
+            paths={
+                "tracked": sum(r.path == "tracked" for r in results),
+                "full": sum(r.path == "full" for r in results),
+                "lost": len(lost),
+            },
+            lost=lost,
+            tracks=len(tracks),
+            frames=frames,
+        )
+
+
+def _full_result(
+    k: int,
+    inst: Instance3D,
+    p: InstancePayload,
+    c: CoarseResponse,
+    r: RefineResponse,
+    by_obj: dict[int, tuple[str, str]],
+    cam_ids: list[int],
+    track_id: Any,
+) -> InstanceResult:
+    """The public result of one instance of the full path."""
+    pose = pose_from_payload(r.pose)
+    iid, name = by_obj[inst.obj_id]
+    views = []
+    for cam in cam_ids:
+        m = inst.masklets.get(cam)
+        mp = next((x for x in p.masklets if x.cam_id == cam), None)
+        T = pose.T_cam_from_obj.get(cam)
+        res = pose.contour_residual_px.get(cam)
+        views.append(
+            InstanceView(
+                cam_id=cam,
+                T_cam_from_obj=pose_model(T) if T is not None else None,
+                bbox_xywh=[int(v) for v in m.bbox_xywh] if m is not None else None,
+                mask_rle=RLE(size=mp.mask.size, counts=mp.mask.counts) if mp else None,
+                detection_score=float(inst.detection_score(cam)) if m is not None else None,
+                contour_residual_px=_num(res) if res is not None else None,
+            )
+        )
+    score = _num(pose.final_score)
+    return InstanceResult(
+        instance_id=k,
+        instrument_id=iid,
+        obj_id=inst.obj_id,
+        name=name,
+        detection_score=float(inst.score),
+        score=score,
+        status=pose.status.value,
+        message=pose.message,
+        T_world_from_obj=pose_model(pose.T_world_from_obj),
+        views=views,
+        diagnostics={
+            "coarse_score": _num(pose.coarse_score),
+            "score_margin": _num(pose.score_margin),
+            "n_views": pose.n_views,
+            "center_world_mm": [float(v) for v in inst.center_world],
+            "miss_distances_mm": [float(d) for d in inst.miss_distances],
+            "coarse_n_views": c.coarse.n_views,
+            # the coarse stage's best pose (overlays draw it; mm, 4x4 or None)
+            "T_world_from_obj_coarse": _matrix(
+                decode_array(c.coarse.T_world_from_obj, "T_world_from_obj")
+            ),
+            "coarse_candidates": int(
+                len(decode_array(c.coarse.candidate_scores, "candidate_scores"))
+            ),
+            "served_by": {"coarse_pose": c.replica, "refinement": r.replica},
+        },
+        timings_s={k2: float(v) for k2, v in pose.timings_s.items()},
+        path="full",
+        confidence=(
+            float(min(max(score, 0.0), 1.0)) if track_id is not None and score is not None else None
+        ),
+    )
+
+
+def _tracked_result(
+    k: int,
+    u: TrackUpdatePayload,
+    by_obj: dict[int, tuple[str, str]],
+    req: dict[str, Any],
+    replica: str,
+) -> InstanceResult:
+    """The public result of one tracked instrument (no detection: no masks, boxes)."""
+    iid, name = by_obj[u.obj_id]
+    T = decode_array(u.T_world_from_obj, "T_world_from_obj")
+    per_cam = {c.cam_id: decode_array(c.T, "T_cam_from_obj") for c in u.T_cam_from_obj}
+    views = []
+    for cam in [int(c) for c in req["cam_ids"]]:
+        T_co = per_cam.get(cam)
+        views.append(
+            InstanceView(cam_id=cam, T_cam_from_obj=pose_model(T_co) if T_co is not None else None)
+        )
+    return InstanceResult(
+        instance_id=k,
+        instrument_id=iid,
+        obj_id=u.obj_id,
+        name=name,
+        detection_score=float(u.confidence),
+        score=_num(u.confidence),
+        status=u.status,
+        message=u.message,
+        T_world_from_obj=pose_model(T),
+        views=views,
+        diagnostics={
+            "coverage": _num(u.coverage),
+            "matched_fraction": _num(u.matched_fraction),
+            "residual_px": _num(u.residual_px),
+            "n_views": u.n_views,
+            "track_id": u.track_id,
+            "served_by": {"refinement": replica},
+        },
+        timings_s={k2: float(v) for k2, v in u.timings_s.items()},
+        path="tracked",
+        confidence=float(u.confidence),
+    )
 
 
 def handle(

@@ -560,6 +560,8 @@ def _demo_via_services(args: argparse.Namespace) -> int:
     argv += ["--hard"] * args.hard + ["--no-depth"] * args.no_depth
     if args.gateway:
         argv += ["--gateway", args.gateway]
+    if args.track_id:
+        argv += ["--track-id", args.track_id]
     return _run_child([sys.executable, "-m", "services.demo", *argv])
 
 
@@ -744,6 +746,11 @@ def build_parser() -> argparse.ArgumentParser:
         "instruments and post the frame sets over HTTP (detection pipeline; --masks ignored)",
     )
     p.add_argument("--gateway", default=None, help="with --via-services: use this running stack")
+    p.add_argument(
+        "--track-id",
+        default=None,
+        help="with --via-services: post the frame sets in tracking mode with this track id",
+    )
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("models", help="foundation-model ONNX files: toolsight models check")

@@ -64,6 +64,9 @@ class Settings(BaseSettings):
     stage_timeout_s: float = Field(120.0, gt=0)
     #: max upload size of one instrument mesh (or zip), bytes.
     max_mesh_bytes: int = Field(200 * 1024 * 1024, ge=1)
+    #: tracking state of a track id (`/v1/estimate` with `track_id`) expires this long after its
+    #: last frame set, s (the next frame set then starts the track afresh).
+    track_ttl_s: int = Field(300, ge=1)
     #: Prometheus port of a worker process (0 = no metrics server).
     worker_metrics_port: int = Field(0, ge=0, le=65535)
 

@@ -14,6 +14,7 @@ from services.common.codec import (
     Payload,
     PosePayload,
 )
+from services.common.tracks import TrackPayload, TrackStart, TrackUpdatePayload
 
 
 class Backends(Payload):
@@ -97,5 +98,23 @@ class RefineRequest(StageRequest):
 class RefineResponse(Payload):
     v: Literal[1] = 1
     pose: PosePayload
+    seconds: float
+    replica: str
+
+
+class TrackRequest(StageRequest):
+    """Restore `tracks`, run one tracked update (`update`; lost tracks keep their pose, no
+    fallback here), then start / restart a track per `start` entry."""
+
+    tracks: list[TrackPayload] = Field(default_factory=list)
+    update: bool = True
+    start: list[TrackStart] = Field(default_factory=list)
+    use_depth: bool = True
+
+
+class TrackResponse(Payload):
+    v: Literal[1] = 1
+    updates: list[TrackUpdatePayload] = Field(description="one per restored track (update)")
+    tracks: list[TrackPayload] = Field(description="the tracks after the update and starts")
     seconds: float
     replica: str

@@ -225,6 +225,12 @@ def _submit_estimate(
         gw.jobs.forget(job_id)  # failed / cancelled / expired: a retry runs it again
     if gw.jobs.inflight() >= gw.settings.max_queued_jobs:  # before any decoding; and again ...
         raise _queue_full(gw.settings)
+    if req.track_id is not None and req.options.max_instances_per_class != 1:
+        raise _err(
+            422,
+            "options.max_instances_per_class",
+            "tracking mode (track_id) follows one instance per instrument: needs 1",
+        )
     metas = _resolve_instruments(gw, req.options.instrument_ids)
     backends = _check_backends(gw, req)
     try:
@@ -246,6 +252,8 @@ def _submit_estimate(
         "v": 1,
         "frameset_key": fs_id,
         "cam_ids": frameset.cam_ids,
+        "cam_sizes": [[v.camera.width, v.camera.height] for v in frameset.views],
+        "track_id": req.track_id,
         "instrument_ids": [m["id"] for m in metas],
         "obj_ids": [int(m["obj_id"]) for m in metas],
         "names": [m["name"] for m in metas],

@@ -26,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from services.common.stage_api import Backends
+from services.common.tracks import TRACK_ID_PATTERN
 
 
 class _Model(BaseModel):
@@ -151,6 +152,15 @@ class EstimateRequest(_Input):
         description="drop the job (status expired) unless it finishes within this many seconds "
         "of submission (default and cap: TOOLSIGHT_JOB_DEADLINE_S)",
     )
+    track_id: str | None = Field(
+        None,
+        pattern=TRACK_ID_PATTERN,
+        description="tracking mode: frame sets of one track id (sent one after the other) are "
+        "refined from the previous frame set's poses where the tracker keeps them, with full "
+        "detection for the instruments it loses or does not track yet; the state expires "
+        "TOOLSIGHT_TRACK_TTL_S after the last frame set (then the next one starts afresh). "
+        "Needs options.max_instances_per_class 1",
+    )
 
 
 class Pose(_Model):
@@ -199,7 +209,10 @@ class InstanceResult(_Model):
     instrument_id: str
     obj_id: int
     name: str
-    detection_score: float = Field(description="multi-view association score")
+    detection_score: float = Field(
+        description="multi-view association score (path tracked: the tracker's confidence, no "
+        "detection ran)"
+    )
     score: float | None = Field(description="pose score (coverage x matched after refinement)")
     status: Literal["ok", "not_converged", "rejected"]
     message: str = ""
@@ -207,6 +220,40 @@ class InstanceResult(_Model):
     views: list[InstanceView]
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     timings_s: dict[str, float] = Field(default_factory=dict)
+    path: Literal["full", "tracked"] = Field(
+        "full",
+        description="full: detection + coarse pose + refinement; tracked: refined from the "
+        "previous frame set's pose (tracking mode, no detection: no masks or boxes)",
+    )
+    confidence: float | None = Field(
+        None,
+        description="tracking mode: tracked = mask coverage x matched contour fraction of the "
+        "tracked refinement; full = the pose score clipped to [0, 1]",
+    )
+
+
+class LostInstrument(_Model):
+    """A tracked or requested instrument without a pose in this frame set (tracking mode)."""
+
+    instrument_id: str
+    obj_id: int
+    name: str
+    message: str = Field(description="why: the tracker's reason, then the full path's")
+
+
+class TrackingInfo(_Model):
+    """Tracking mode's summary of one frame set."""
+
+    track_id: str
+    state: Literal["continued", "started", "restarted"] = Field(
+        description="continued: the stored state was used; started: none was stored (new "
+        "track id, or expired); restarted: it belonged to other instruments or cameras"
+    )
+    message: str = ""
+    paths: dict[str, int] = Field(description="instances per path (tracked, full) and lost")
+    lost: list[LostInstrument] = Field(default_factory=list)
+    tracks: int = Field(description="tracks stored for the next frame set")
+    frames: int = Field(description="frame sets of this track id so far (this one included)")
 
 
 class InstrumentProvenance(_Model):
@@ -239,6 +286,7 @@ class EstimateResult(_Model):
     timings_s: dict[str, float] = Field(description="per stage wall time, s")
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     provenance: Provenance | None = None
+    tracking: TrackingInfo | None = Field(None, description="with a request track_id")
 
 
 class JobAccepted(_Model):

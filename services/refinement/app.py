@@ -1,5 +1,7 @@
 """Refinement service (ARCHITECTURE step 6): `PosePipeline.refine_instance` of one instance
-from its coarse pose -> the final `PoseResult` with its status."""
+from its coarse pose -> the final `PoseResult` with its status; and tracking mode
+(`POST /v1/track`): `toolsight.tracking.Tracker` restored from the request's track state, one
+tracked update of every track and/or (re)starts, the new state returned (nothing is kept here)."""
 
 from __future__ import annotations
 
@@ -9,10 +11,23 @@ from fastapi import FastAPI, Request
 
 from services.common.app import REPLICA, ServiceContext, context, create_service_app, run_stage
 from services.common.backends import StageBackends
-from services.common.codec import coarse_from_payload, instance_from_payload, pose_to_payload
+from services.common.codec import (
+    CamPose,
+    coarse_from_payload,
+    decode_array,
+    decode_mask,
+    encode_array,
+    instance_from_payload,
+    pose_to_payload,
+)
 from services.common.frames import FrameStore
 from services.common.settings import Settings
-from services.common.stage_api import RefineRequest, RefineResponse
+from services.common.stage_api import RefineRequest, RefineResponse, TrackRequest, TrackResponse
+from services.common.tracks import (
+    TrackUpdatePayload,
+    track_from_payload,
+    track_to_payload,
+)
 
 
 class _Backend:
@@ -31,12 +46,55 @@ class _Backend:
             pose=pose_to_payload(pose), seconds=time.perf_counter() - t0, replica=REPLICA
         )
 
+    def track(self, req: TrackRequest) -> TrackResponse:
+        from toolsight.tracking import Tracker, TrackingConfig
+
+        t0 = time.perf_counter()
+        frameset = self.frames.get(req.frameset_key)
+        items = self.stages.instruments(req.instrument_ids)
+        tracker = Tracker(
+            [ins for _, ins in items], self.stages.renderer, TrackingConfig(use_depth=req.use_depth)
+        )
+        tracker.restore_tracks([track_from_payload(t) for t in req.tracks])
+        updates = tracker.update(frameset) if req.update and tracker.track_ids else []
+        for st in req.start:
+            masks = {m.cam_id: decode_mask(m.mask) for m in st.masks}
+            T = decode_array(st.T_world_from_obj, "start.T_world_from_obj")
+            tracker.start(frameset, st.obj_id, T, track_id=str(st.obj_id), masks=masks)
+        return TrackResponse(
+            updates=[
+                TrackUpdatePayload(
+                    track_id=u.track_id,
+                    obj_id=u.obj_id,
+                    path=u.path.value,
+                    T_world_from_obj=encode_array(u.T_world_from_obj),
+                    T_cam_from_obj=[
+                        CamPose(cam_id=int(c), T=encode_array(T))
+                        for c, T in u.T_cam_from_obj.items()
+                    ],
+                    confidence=u.confidence,
+                    status=u.status.value,
+                    message=u.message,
+                    coverage=u.coverage,
+                    matched_fraction=u.matched_fraction,
+                    residual_px=u.residual_px,
+                    n_views=u.n_views,
+                    timings_s=dict(u.timings_s),
+                )
+                for u in updates
+            ],
+            tracks=[track_to_payload(d) for d in tracker.export_tracks()],
+            seconds=time.perf_counter() - t0,
+            replica=REPLICA,
+        )
+
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     app = create_service_app(
         "refinement",
         title="toolsight refinement",
-        description="Occlusion-aware multi-view contour refinement of one coarse pose.",
+        description="Occlusion-aware multi-view contour refinement of one coarse pose; "
+        "tracking-mode updates from previous poses.",
         init=_Backend,
         settings=settings,
     )
@@ -45,6 +103,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def refine(req: RefineRequest, request: Request) -> RefineResponse:
         ctx = context(request)
         return await run_stage(ctx, ctx.backend.refine, req)
+
+    @app.post("/v1/track", response_model=TrackResponse, tags=["stage"])
+    async def track(req: TrackRequest, request: Request) -> TrackResponse:
+        """Tracking mode: one tracked update of the request's tracks and/or (re)starts."""
+        ctx = context(request)
+        return await run_stage(ctx, ctx.backend.track, req)
 
     return app
 
