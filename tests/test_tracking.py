@@ -162,24 +162,38 @@ def test_refine_contour_reuses_an_initial_render(data, renderer) -> None:  # typ
     assert n_sub == counting.calls  # other views: rendered again
 
 
-def test_reusing_renders_tracks_like_rendering_again(data, renderer) -> None:  # type: ignore[no-untyped-def]
-    """`reuse_renders` (default) and rendering anew both track the sequence; reuse renders
-    less."""
+@pytest.mark.parametrize(
+    "reuse",
+    [
+        {"reuse_renders": False},
+        {"reuse_renders": True, "reuse_prediction_render": False},
+        {"reuse_renders": True, "reuse_prediction_render": True},
+    ],
+)
+def test_reusing_renders_tracks_like_rendering_again(data, renderer, reuse) -> None:  # type: ignore[no-untyped-def]
+    """`reuse_renders` with and without `reuse_prediction_render` (default: both) and
+    rendering anew all track the sequence; each reuse renders less."""
     ds, instruments, framesets, gts = data
     (ins,) = instruments
     pts = np.asarray(ins.mesh.vertices)[::20]
     calls = {}
-    for reuse in (True, False):
+    for k, opts in enumerate((reuse, {"reuse_renders": False})):
         counting = _CountingRenderer(renderer)
-        tracker = Tracker(instruments, counting, TrackingConfig(reuse_renders=reuse))  # type: ignore[arg-type]
+        tracker = Tracker(instruments, counting, TrackingConfig(**opts))  # type: ignore[arg-type]
         _start(tracker, data, ins.obj_id)
         counting.calls = 0
         for fs, T_gt in zip(framesets[1:], gts[1:], strict=True):
             (u,) = tracker.update(fs)
             assert u.path == TrackPath.TRACKED, u.message
             assert adds(u.T_world_from_obj, T_gt, pts) < 2.0
-        calls[reuse] = counting.calls
-    assert calls[True] < calls[False]
+        calls[k] = counting.calls
+    n_updates = len(framesets) - 1
+    if not reuse["reuse_renders"]:
+        assert calls[0] == calls[1]
+    elif not reuse.get("reuse_prediction_render", True):
+        assert calls[0] < calls[1]
+    else:  # at least the first refinement's first render of every update is saved too
+        assert calls[0] <= calls[1] - n_updates
 
 
 def _fallback_with_gt(data, calls: list[Sequence[int]]):  # type: ignore[no-untyped-def]

@@ -16,7 +16,9 @@ Per frame set and track (one instrument instance with a previous pose `T_world_f
    with `second_pass`, segment again around the refined silhouette (a narrower band) and refine
    once more. With `reuse_renders` (default) the refinement's own last render serves the
    second segmentation, the second refinement's first round (when made at its start pose)
-   and the colour models, instead of rendering the silhouette again.
+   and the colour models, instead of rendering the silhouette again; with
+   `reuse_prediction_render` too, the prediction's render (drawn with normals in the
+   refinement's crop windows) is the first refinement's first round.
 4. Judge the result (`TrackAcceptance`: mask coverage, matched contour fraction, residual,
    views, and the jump from the prediction). Accepted: the track's pose and colour models are
    updated (`TrackPath.TRACKED`). Otherwise the instrument is lost and the `fallback` (the
@@ -56,7 +58,7 @@ from toolsight.pose.contour import (
     refine_contour,
 )
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
-from toolsight.render.base import Renderer, RenderItem
+from toolsight.render.base import Renderer, RenderItem, RenderOutput
 
 __all__ = [
     "FullEstimate",
@@ -88,7 +90,9 @@ SEGMENT_OUTSET_PX = 0.5
 
 
 def _first_pass_contour() -> ContourRefineConfig:
-    # only has to land within the second pass's narrow band: few points, loose tolerances
+    # only has to land within the second pass's narrow band: few points, loose tolerances;
+    # an LM step under 0.25 mm / 0.25 deg ends the round (tuning seeds 5 / 6, step_tol_frac
+    # 0.1 -> 0.5: CPU per instrument -0 / -11 %, mean ADD(-S) 0.77 -> 0.73 / 0.73 -> 0.62 mm)
     return ContourRefineConfig(
         iterations=20,
         max_contour_points=80,
@@ -96,6 +100,7 @@ def _first_pass_contour() -> ContourRefineConfig:
         stall_rounds=1,
         convergence_tol_mm=0.5,
         convergence_tol_deg=0.5,
+        step_tol_frac=0.5,
         mask_outset_px=SEGMENT_OUTSET_PX,
     )
 
@@ -172,6 +177,8 @@ class TrackingConfig:
             the first pass's last render serves the second pass's segmentation and its first
             round (when it was made at the first pass's final pose), the second pass's last
             render the colour models (views the first pass did not use are rendered anew).
+        reuse_prediction_render: with `reuse_renders`, render the prediction with normals in
+            the first refinement's crop windows and use it as that refinement's first round.
         contour: the contour refinement's settings (the second pass's with `second_pass`).
         first_contour: the first pass's settings when `second_pass` is on.
         acceptance: when a tracked pose is kept.
@@ -195,6 +202,7 @@ class TrackingConfig:
     min_mask_px: int = 20
     crop_align_px: int = 16
     reuse_renders: bool = True
+    reuse_prediction_render: bool = True
     contour: ContourRefineConfig = field(default_factory=_tracking_contour)
     first_contour: ContourRefineConfig = field(default_factory=_first_pass_contour)
     acceptance: TrackAcceptance = field(default_factory=TrackAcceptance)
@@ -304,12 +312,15 @@ class _Track:
 
 @dataclass
 class _Render:
-    """A crop render of one track in one view: (h, w) bool mask, float32 depth mm, origin."""
+    """A crop render of one track in one view: (h, w) bool mask, float32 depth mm, origin;
+    `crop`: the renderer's output with normals and its crop origin (`ContourRender.rendered`
+    entry) when rendered for the contour refinement, else None."""
 
     mask: np.ndarray
     depth: np.ndarray
     left: int
     top: int
+    crop: tuple[RenderOutput, int, int] | None = None
 
 
 def _mesh_key(ins: Instrument) -> str:
@@ -431,7 +442,9 @@ class Tracker:
         t0 = time.perf_counter()
         tracks = list(self._tracks.values())
         preds = [self._predict(tr) for tr in tracks]
-        renders = self._render(list(zip(tracks, preds, strict=True)), frameset)
+        cfg = self.config
+        contour_crops = cfg.reuse_renders and cfg.reuse_prediction_render
+        renders = self._render(list(zip(tracks, preds, strict=True)), frameset, contour_crops)
         t_render = time.perf_counter() - t0
         out: list[TrackUpdate] = []
         lost: list[int] = []
@@ -526,7 +539,19 @@ class Tracker:
             if cfg.first_pass_views is not None and len(views) > cfg.first_pass_views:
                 by_area = sorted(views, key=lambda pv: -int(np.count_nonzero(pv.mask)))
                 first_views = by_area[: cfg.first_pass_views]
-        ref = refine_contour(self.renderer, key, ins.info, first_views, T_pred, first)
+        pred_render = None
+        if cfg.reuse_renders and cfg.reuse_prediction_render:
+            crops = [renders.get(pv.cam_id) for pv in first_views]
+            pred_render = ContourRender(
+                T_pred,
+                tuple(pv.cam_id for pv in first_views),
+                [None if c is None else c.crop for c in crops],
+                first.crop_margin_px,
+                first.crop_align_px,
+            )
+        ref = refine_contour(
+            self.renderer, key, ins.info, first_views, T_pred, first, initial_render=pred_render
+        )
         t_ref = time.perf_counter() - t1
         r2: dict[int, _Render] | None = None
         if cfg.second_pass:
@@ -617,14 +642,21 @@ class Tracker:
     # --- rendering and segmentation ---
 
     def _render(
-        self, poses: Sequence[tuple[_Track, np.ndarray]], frameset: FrameSet
+        self,
+        poses: Sequence[tuple[_Track, np.ndarray]],
+        frameset: FrameSet,
+        contour_crops: bool = False,
     ) -> list[dict[int, _Render]]:
         """Per (track, pose): cam_id -> crop render of the silhouette (one `render_many`).
 
         Rendered in a tight window around the projected bounding box, returned padded to the
         window the segmentation and the colour models need (band + ring): the renderer only
-        draws and reads back the object's own pixels."""
+        draws and reads back the object's own pixels. With `contour_crops` the tight window
+        is the first contour refinement's crop window (its `crop_margin_px`) and normals are
+        rendered too, so the render can serve as that refinement's first round
+        (`_Render.crop`)."""
         cfg = self.config
+        tight_margin = cfg.first_contour.crop_margin_px if contour_crops else 2
         # (pose index, cam_id, padded window (l, t, r, b), tight window, T_cam_from_obj, key)
         jobs: list[
             tuple[int, int, tuple[int, int, int, int], tuple[int, int, int, int], np.ndarray, str]
@@ -648,7 +680,7 @@ class Tracker:
                 lo = np.floor(uv[:, :2].min(axis=0)).astype(int)
                 hi = np.ceil(uv[:, :2].max(axis=0)).astype(int) + 1
                 wins = []
-                for m in (int(band) + cfg.bg_ring_px[1] + 2, 2):
+                for m in (int(band) + cfg.bg_ring_px[1] + 2, tight_margin):
                     wins.append(
                         (
                             max(int(lo[0]) - m, 0),
@@ -673,9 +705,12 @@ class Tracker:
         items = [[RenderItem(j[5], j[4], 1)] for j in jobs]
         render_many = getattr(self.renderer, "render_many", None)
         if callable(render_many):
-            rs = list(render_many(items, cams, rgb=False))
+            rs = list(render_many(items, cams, rgb=False, normals=contour_crops))
         else:
-            rs = [self.renderer.render(it, c, rgb=False) for it, c in zip(items, cams, strict=True)]
+            rs = [
+                self.renderer.render(it, c, rgb=False, normals=contour_crops)
+                for it, c in zip(items, cams, strict=True)
+            ]
         for j, r in zip(jobs, rs, strict=True):
             (pl, pt, pr, pb), (tl, tt, tr_, tb) = j[2], j[3]
             mask = np.zeros((pb - pt, pr - pl), bool)
@@ -686,7 +721,8 @@ class Tracker:
             depth[tt - pt : tb - pt, tl - pl : tr_ - pl] = np.asarray(r.depth)[
                 : tb - tt, : tr_ - tl
             ]
-            out[j[0]][j[1]] = _Render(mask, depth, pl, pt)
+            crop = (r, tl, tt) if contour_crops else None
+            out[j[0]][j[1]] = _Render(mask, depth, pl, pt, crop)
         return out
 
     def _from_contour_render(
@@ -816,17 +852,21 @@ class Tracker:
                 band = search_px
             d_out = _distance_outside(rm)
             region = d_out <= band
-            bins = self._bins(crop)
+            # the pixel tests only within the band's bounding box (x0, y0: its crop origin)
+            x0, y0, bw, bh = cv2.boundingRect(region.view(np.uint8))
+            win = np.s_[y0 : y0 + bh, x0 : x0 + bw]
+            bins = self._bins(crop[win])
             pf, pb = model.fg[bins], model.bg[bins]
-            fg = region & (
+            fg = region[win] & (
                 (pf + eps) > cfg.fg_threshold / (1 - cfg.fg_threshold + 1e-12) * (pb + eps)
             )
+            top, left = r.top + y0, r.left + x0
             if cfg.use_depth and v.depth is not None:
-                d = v.depth[r.top : r.top + crop.shape[0], r.left : r.left + crop.shape[1]]
+                d = v.depth[top : top + bh, left : left + bw]
                 zr = r.depth[: crop.shape[0], : crop.shape[1]][rm]
                 zmin, zmax = float(zr.min()) - cfg.depth_tol_mm, float(zr.max()) + cfg.depth_tol_mm
                 fg &= (d <= 0) | ((d >= zmin) & (d <= zmax))
-            fg &= ~_nearer_to_others(r, d_out, v.cam_id, others)
+            fg &= ~_nearer_to_others(r, d_out, v.cam_id, others)[win]
             n, lab, stats, _ = cv2.connectedComponentsWithStats(fg.astype(np.uint8), connectivity=8)
             if n <= 1:
                 continue
@@ -834,7 +874,7 @@ class Tracker:
             keep = areas >= max(cfg.min_blob_px, cfg.min_blob_frac * float(areas.max()))
             fg = np.concatenate([[False], keep])[lab]
             full = np.zeros((v.camera.height, v.camera.width), bool)
-            full[r.top : r.top + crop.shape[0], r.left : r.left + crop.shape[1]] = fg
+            full[top : top + bh, left : left + bw] = fg
             out[v.cam_id] = full
         return out
 

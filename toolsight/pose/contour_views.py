@@ -283,6 +283,26 @@ def mask_overlap(ov: ObservedView, mv: ModelView) -> tuple[float, float]:
     if ov.mask_area == 0 or not mv.crop_mask.any():
         return 0.0, 0.0
     grown = cv2.dilate(mv.crop_mask.view(np.uint8), np.ones((3, 3), np.uint8)).view(bool)
+    if not ov.camera.has_distortion:
+        # the same counts in the crop's window of the image (rendered pixels map 1:1)
+        left, top = mv.crop_origin
+        h, w = mv.crop_mask.shape
+        H, W = ov.mask.shape
+        x0, y0 = max(left, 0), max(top, 0)
+        x1, y1 = min(left + w, W), min(top + h, H)
+        if x1 <= x0 or y1 <= y0:
+            return 0.0, 0.0
+        obs = ov.mask[y0:y1, x0:x1]
+        win = np.s_[y0 - top : y1 - top, x0 - left : x1 - left]
+        r, g = mv.crop_mask[win], grown[win]
+        n_r, inter = int(np.count_nonzero(r)), int(np.count_nonzero(r & obs))
+        inter_grown = int(np.count_nonzero(g & obs))
+        return inter / max(n_r + ov.mask_area - inter, 1), inter_grown / ov.mask_area
+    return _mask_overlap_mapped(ov, mv, grown)
+
+
+def _mask_overlap_mapped(ov: ObservedView, mv: ModelView, grown: np.ndarray) -> tuple[float, float]:
+    """`mask_overlap` with every rendered pixel mapped through the camera (distortion)."""
     counts = []
     for m in (mv.crop_mask, grown):
         ys, xs = np.nonzero(m)
