@@ -12,8 +12,11 @@ and turned into detections two ways, for the views {0..4} ("5 views") and {1, 2}
 
 - "single-view": every kept per-view masklet is a detection of its best class with its score;
 - "multi-view": the 3D instances of `Detector.associate_views` on those views, each supporting
-  masklet a detection of the instance's class with the instance's score
-  (`toolsight.predict.instances_to_detections`). Masklets that join no multi-view cluster are
+  masklet a detection of the instance's class scored by `Instance3D.detection_score` (as
+  `toolsight.predict.instances_to_detections`: under `ROBUST` its own S_c pooled with its
+  co-members' (`AssociationConfig.member_blend` / `member_promote`) times support(k)).
+  `--ab-own-score` adds rows "multi:own" with members scored by their own S_c only, on the same
+  proposals and scores. Masklets that join no multi-view cluster are
   kept as single-view instances with a down-weighted score (the association's monocular
   fallback, `AssociationConfig.monocular` with `rescore="support"`: S_c^2 * monocular_factor);
   a masklet whose best class differs from the class of the cluster it joined is also kept as a
@@ -46,6 +49,7 @@ import numpy as np
 
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
+from toolsight.detection.association import AssociationConfig, associate
 from toolsight.detection.oracle import oracle_scores
 from toolsight.detection.pipeline import DetectionConfig, Detector
 from toolsight.detection.scoring import nms, score_view
@@ -122,7 +126,10 @@ def run_dataset(
     cache_dir: Path | None,
     limit: int | None,
     keep_own_class: bool,
+    alternatives: dict[str, AssociationConfig] | None = None,
 ) -> dict[str, object]:
+    """Rows "{views}/{scoring}/single", ".../multi" and, for each named alternative association
+    config, ".../multi:{name}" (same proposals and scores, A/B within one run)."""
     ds = BopMultiViewDataset(root)
     renderer = create_renderer("egl")
     try:
@@ -178,6 +185,18 @@ def run_dataset(
                 dets.setdefault(f"{key}/multi", []).extend(
                     multi_view_detections(sample, instances, factor, keep_own_class)
                 )
+                for alt, acfg in (alternatives or {}).items():
+                    alt_inst = associate(
+                        [m for ms in per_view.values() for m in ms],
+                        {v.cam_id: v.camera for v in sub.views},
+                        det.diameters,
+                        acfg,
+                        depths={v.cam_id: v.depth if use_depth else None for v in sub.views},
+                        lengths_mm=det.lengths,
+                    )
+                    dets.setdefault(f"{key}/multi:{alt}", []).extend(
+                        multi_view_detections(sample, alt_inst, factor, keep_own_class)
+                    )
                 misses.setdefault(key, []).extend(
                     x for inst in instances for x in inst.miss_distances
                 )
@@ -248,6 +267,15 @@ def main(argv: list[str] | None = None) -> int:
         "--size-gate", type=float, default=None, help="ScoringConfig.size_gate (default: off)"
     )
     p.add_argument("--view-workers", type=int, default=None, help="DetectionConfig.view_workers")
+    p.add_argument(
+        "--view-processes", type=int, default=None, help="DetectionConfig.view_processes"
+    )
+    p.add_argument(
+        "--ab-own-score",
+        action="store_true",
+        help="also rows 'multi:own' with the association's members scored by their own S_c "
+        "(member_blend = member_promote = 0), for an A/B on the same proposals",
+    )
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--markdown", action="store_true", help="print the table as markdown")
     args = p.parse_args(argv)
@@ -256,6 +284,11 @@ def main(argv: list[str] | None = None) -> int:
         config = replace(config, scoring=replace(config.scoring, size_gate=args.size_gate))
     if args.view_workers is not None:
         config = replace(config, view_workers=args.view_workers)
+    if args.view_processes is not None:
+        config = replace(config, view_processes=args.view_processes)
+    alternatives = {}
+    if args.ab_own_score:
+        alternatives["own"] = replace(config.association, member_blend=0.0, member_promote=0.0)
     result: dict[str, object] = {"args": {k: str(v) for k, v in vars(args).items()}}
     tables: dict[str, object] = {}
     for spec in args.dataset:
@@ -269,6 +302,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.template_cache,
                 args.limit,
                 not args.no_keep_own_class,
+                alternatives,
             )
             r["wall_s"] = time.perf_counter() - t0
             r["cpu_s"] = time.process_time() - c0

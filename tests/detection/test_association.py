@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -353,3 +355,94 @@ def test_support_of_visible_counts_the_views_that_could_see_the_instance() -> No
     # with only the 3 supporting cameras in the frame set, support is full
     sub = {c: cams[c] for c in (0, 1, 2)}
     assert associate(ms, sub, {1: 150.0}, vis)[0].score == pytest.approx(0.64)
+
+
+def _depth_of(cam: Camera, m: Masklet, X: np.ndarray, offset_mm: float = 0.0) -> np.ndarray:
+    """A depth image with the camera depth of world point X (+ offset) under m's mask."""
+    z = float((cam.T_cam_from_world @ np.append(X, 1.0))[2])
+    d = np.zeros((H, W), np.float32)
+    d[m.mask] = z + offset_mm
+    return d
+
+
+def test_consensus_outvotes_a_view_that_confused_two_classes() -> None:
+    """Views 0-2 score the object class 1 best, view 3 class 2 (by a little): own-class
+    clustering leaves view 3 as a class-2 single-view instance; class consensus merges it into
+    the class-1 instance (summed S_c 0.8*3 + 0.72 > 0.7*3 + 0.75), keeping one masklet per view."""
+    cams = _rig(4)
+    p = np.array([20.0, -30.0, 10.0])
+    ms = [_masklet(c, cams[c], p, {1: 0.8, 2: 0.7}) for c in (0, 1, 2)]
+    ms.append(_masklet(3, cams[3], p, {1: 0.72, 2: 0.75}))
+    depths = {c: _depth_of(cams[c], m, p) for c, m in enumerate(ms)}
+    diam = {1: 150.0, 2: 150.0}
+    own = associate(ms, cams, diam, ROBUST, depths=depths)
+    assert sorted((i.obj_id, tuple(i.cam_ids)) for i in own) == [(1, (0, 1, 2)), (2, (3,))]
+    cfg = replace(ROBUST, consensus_miss_fraction=0.2, member_blend=0.0)
+    inst = associate(ms, cams, diam, cfg, depths=depths)
+    assert len(inst) == 1 and inst[0].obj_id == 1 and inst[0].cam_ids == [0, 1, 2, 3]
+    assert inst[0].detection_score(3) == pytest.approx(0.72)  # its own S_c for the new class
+    # without depth the multi-view anchor still absorbs the single view (ray test only)
+    inst = associate(ms, cams, diam, cfg)
+    assert len(inst) == 1 and inst[0].cam_ids == [0, 1, 2, 3]
+    # a margin larger than the vote's lead keeps the classes apart
+    strict = replace(cfg, consensus_margin=1.0)
+    assert len(associate(ms, cams, diam, strict, depths=depths)) == 2
+
+
+def test_consensus_needs_geometric_agreement() -> None:
+    """A nearby object of the other class (ray off by more than the miss fraction), or one on
+    the ray at the wrong measured depth (a chance crossing), is not merged; neither are two
+    instances that share a view."""
+    cams = _rig(4)
+    p = np.array([0.0, 0.0, 0.0])
+    ms = [_masklet(c, cams[c], p, {1: 0.8, 2: 0.7}) for c in (0, 1, 2)]
+    depths: dict[int, np.ndarray | None] = {c: _depth_of(cams[c], m, p) for c, m in enumerate(ms)}
+    q = np.array([60.0, 0.0, 0.0])  # 60 mm away: > 0.2 * 150 mm
+    far = _masklet(3, cams[3], q, {1: 0.6, 2: 0.75})
+    depths[3] = _depth_of(cams[3], far, q)
+    cfg = replace(ROBUST, consensus_miss_fraction=0.2)
+    diam = {1: 150.0, 2: 150.0}
+    inst = associate([*ms, far], cams, diam, cfg, depths=depths)
+    assert sorted((i.obj_id, tuple(i.cam_ids)) for i in inst) == [(1, (0, 1, 2)), (2, (3,))]
+    on_ray = _masklet(3, cams[3], p, {1: 0.6, 2: 0.75})
+    depths[3] = _depth_of(cams[3], on_ray, p, offset_mm=200.0)
+    inst = associate([*ms, on_ray], cams, diam, cfg, depths=depths)
+    assert len(inst) == 2
+    # a class-2 masklet in view 0 next to the class-1 one: view 0 is taken, no merge
+    twin = _masklet(0, cams[0], p + np.array([0.0, 0.0, 5.0]), {1: 0.5, 2: 0.9}, r=4)
+    inst = associate([*ms, twin], cams, diam, cfg)
+    for i in inst:
+        assert len(i.masklets) == len({m.cam_id for m in i.masklets.values()})
+    clustered = [id(m) for i in inst for m in i.masklets.values()]
+    assert len(clustered) == len(set(clustered)) == 4
+    with pytest.raises(ValueError, match="consensus_miss_fraction"):
+        AssociationConfig(consensus_miss_fraction=0.0)
+
+
+def test_member_blend_pools_the_views_evidence_from_three_views_on() -> None:
+    """member_blend w: a member of a >= 3-view instance scores own^(1-w) * mean^w * support;
+    2-view instances keep their own S_c unless member_promote lifts the weaker one; classes
+    are unchanged."""
+    cams = _rig(4)
+    p = np.array([30.0, -20.0, 5.0])
+    sc = {0: 0.95, 1: 0.6, 2: 0.8}
+    ms = [_masklet(c, cams[c], p, {1: s}) for c, s in sc.items()]
+    mean = float(np.mean(list(sc.values())))
+    cfg = AssociationConfig(rescore="support", monocular=True, support_views=3, member_blend=0.5)
+    inst = associate(ms, cams, {1: 150.0}, cfg)
+    assert len(inst) == 1 and inst[0].obj_id == 1 and inst[0].cam_ids == [0, 1, 2]
+    for c, s in sc.items():
+        assert inst[0].detection_score(c) == pytest.approx(s**0.5 * mean**0.5)
+    assert inst[0].score == pytest.approx(mean**2)  # the instance score is not blended
+    two = associate(ms[:2], cams, {1: 150.0}, cfg)[0]
+    assert two.detection_score(0) == pytest.approx(0.95 * 0.5**0.5)  # own S_c * support(2)
+    # member_promote: a 2-view pair can lift its weaker mask, never lower the stronger one
+    up = associate(ms[:2], cams, {1: 150.0}, replace(cfg, member_promote=0.5))[0]
+    sup2, mean2 = 0.5**0.5, (0.95 + 0.6) / 2
+    assert up.detection_score(0) == pytest.approx(0.95 * sup2)
+    assert up.detection_score(1) == pytest.approx((0.6 * mean2) ** 0.5 * sup2)
+    for i in (inst[0], two, up):
+        assert all(m.best_class == (1, m.class_scores[1]) for m in i.masklets.values())
+    for bad in (dict(member_blend=1.5), dict(member_blend_views=1), dict(member_promote=-0.1)):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            AssociationConfig(**bad)  # type: ignore[arg-type]

@@ -15,8 +15,11 @@ centre is the mean of its accepted pair midpoints, its score the best pair score
 Beyond the paper (all off by default, see `AssociationConfig`): geometric pair gates (ray miss
 distance, midpoint in front of both cameras, inside a working volume, consistent with the
 masklets' measured depth), a monocular fallback for masklets confidently seen in one view only,
-and re-scoring of instances by multi-view support. None of these changes a masklet's class: a
-pair only forms in a class both masklets were scored for, and re-scoring changes scores only.
+re-scoring of instances by multi-view support, and pooling of the members' S_c into each
+member's detection score (`member_blend`, `member_promote`). None of these changes a masklet's
+class: a pair only forms in a class both masklets were scored for, and re-scoring changes
+scores only. The one option that does, cross-class consensus (`consensus_miss_fraction`), is
+off in `ROBUST` too.
 """
 
 from __future__ import annotations
@@ -82,6 +85,36 @@ class AssociationConfig:
             (1 + tolerance), or shorter than its shortest one times min_visible_fraction /
             (1 + tolerance) (occlusion shortens masks). Works without depth (None: no gate).
         min_visible_fraction: see `size_tolerance`.
+        consensus_miss_fraction: class consensus across views (None: off). After the
+            own-class clustering and the monocular fallback, instances are merged across
+            classes where the geometry leaves no doubt that they are one object: an anchor
+            instance (best score first; multi-view, or one view with valid depth) absorbs a
+            lower-ranked instance seen in none of its views when every ray through that
+            instance's bbox centres passes within this fraction of the smaller diameter of the
+            anchor's centre, (with depth) the anchor's centre lies within
+            `consensus_depth_fraction` of the smaller diameter of each member's median depth,
+            and a multi-view instance's centre lies within that distance of the anchor's. The
+            merged instance takes the class with the highest summed S_c over its members (each
+            masklet carries every class's S_c with `ScoringConfig.keep_all_classes`), so a
+            minority of views that confused two similar instruments is outvoted by the rest.
+            Off in `ROBUST`: on tuning seeds 7-9 (5 views, RGB-D) it moved mask AP by +0.000
+            to +0.006 on normal data and -0.004 to -0.015 in hard mode (bad depth): one object
+            mostly yields a full cluster of each confused class (per-class NMS keeps both
+            masks in every view), so there is rarely a lone minority view to outvote.
+        consensus_depth_fraction: see `consensus_miss_fraction`.
+        member_blend: under "support", a member's detection score is its own S_c^(1 - w) times
+            the members' mean S_c^w (w = member_blend) times support(k): w > 0 pools the
+            views' evidence for the instance's class into each of its masks' scores
+            (0 = own S_c only). Only instances of at least `member_blend_views` views are
+            blended: the mean of two views is one other opinion, not pooled evidence.
+        member_blend_views: see `member_blend`.
+        member_promote: promote-only pooling for instances of 2 to `member_blend_views` - 1
+            views: a member scores max(own, own^(1 - p) * mean^p) * support(k), p =
+            member_promote, so the other view's opinion can lift a less confident mask of a
+            consistent pair but never lower a mask below its own S_c (0 = off).
+        consensus_margin: a merge that changes some member's class is made only when the
+            merged class's summed S_c exceeds that of the member's own best class, summed over
+            the merged members, by at least this (summed S_c units); 0 = plain argmax.
     """
 
     min_pair_score: float = 0.0
@@ -99,6 +132,12 @@ class AssociationConfig:
     support_of_visible: bool = False
     own_class_only: bool = False
     member_factor: float | None = None
+    consensus_miss_fraction: float | None = None
+    consensus_depth_fraction: float = 0.25
+    consensus_margin: float = 0.0
+    member_blend: float = 0.0
+    member_blend_views: int = 3
+    member_promote: float = 0.0
 
     def __post_init__(self) -> None:
         if self.rescore not in ("none", "support"):
@@ -107,6 +146,14 @@ class AssociationConfig:
             raise ValueError(f"support_views must be >= 2, got {self.support_views}")
         if self.member_factor is not None and not 0.0 <= self.member_factor <= 1.0:
             raise ValueError(f"member_factor must be in [0, 1] or None, got {self.member_factor}")
+        if not 0.0 <= self.member_blend <= 1.0:
+            raise ValueError(f"member_blend must be in [0, 1], got {self.member_blend}")
+        if not 0.0 <= self.member_promote <= 1.0:
+            raise ValueError(f"member_promote must be in [0, 1], got {self.member_promote}")
+        if self.member_blend_views < 2:
+            raise ValueError(f"member_blend_views must be >= 2, got {self.member_blend_views}")
+        if self.consensus_margin < 0:
+            raise ValueError(f"consensus_margin must be >= 0, got {self.consensus_margin}")
         if not 0.0 <= self.monocular_factor <= 1.0:
             raise ValueError(f"monocular_factor must be in [0, 1], got {self.monocular_factor}")
         if not 0.0 < self.min_visible_fraction <= 1.0:
@@ -118,6 +165,8 @@ class AssociationConfig:
             "min_depth_mm",
             "depth_tolerance_fraction",
             "size_tolerance",
+            "consensus_miss_fraction",
+            "consensus_depth_fraction",
         ):
             v = getattr(self, name)
             if v is not None and not v > 0:
@@ -125,6 +174,8 @@ class AssociationConfig:
 
 
 #: Settings that reject chance ray crossings and keep every confident masklet (recommended).
+#: member_blend 0.25 / member_promote 0.5 chosen on tuning seeds 7-9 (5-view classical mask AP
+#: +0.004 to +0.035 over own-score members, 2-view +0.001 to +0.011; oracle -0.003 to +0.004).
 ROBUST = AssociationConfig(
     max_miss_fraction=0.5,
     min_depth_mm=100.0,
@@ -133,6 +184,8 @@ ROBUST = AssociationConfig(
     rescore="support",
     own_class_only=True,
     member_factor=0.95,
+    member_blend=0.25,
+    member_promote=0.5,
 )
 
 
@@ -409,26 +462,11 @@ def associate(
             raise ValueError("size_tolerance needs length_ranges_mm (obj_id -> (min, max) mm)")
         extent_px = [major_extent_px(m.mask) for m in ms]
     pairs = _pair_table(ms, cameras, diameters, cfg, depth_of, extent_px, length_ranges_mm)
-    clusters = _cluster(pairs, ms, diameters)
-    instances: list[Instance3D] = []
-    for c in clusters:
-        members = {cam: ms[k] for cam, k in sorted(c.members.items())}
-        member_scores: dict[int, float] = {}
-        if cfg.rescore == "support":
-            mean_sc = float(np.mean([m.class_scores[c.obj_id] for m in members.values()]))
-            n_vis = _n_visible(c.center, cameras)
-            score = mean_sc**2 * _support(len(members), cfg, n_vis)
-            sup = _support(len(members), cfg, n_vis, cfg.member_factor)
-            member_scores = {cam: m.class_scores[c.obj_id] * sup for cam, m in members.items()}
-        else:
-            score = c.best
-        instances.append(
-            Instance3D(c.obj_id, c.center, float(score), members, list(c.misses), member_scores)
-        )
+    groups = _cluster(pairs, ms, diameters)
     if cfg.monocular:
-        used = {id(m) for inst in instances for m in inst.masklets.values()}
+        used = {k for c in groups for k in c.members.values()}
         for k, m in enumerate(ms):
-            if id(m) in used:
+            if k in used:
                 continue
             best = m.best_class
             if best is None or best[1] < cfg.monocular_min_score:
@@ -438,18 +476,113 @@ def associate(
             center = _monocular_center(m, cameras[m.cam_id], depth_of[k], length)
             if center is None:
                 continue
-            member: dict[int, float] = {}
-            if cfg.rescore == "support":
-                n_vis = _n_visible(center, cameras)
-                factor = _support(1, cfg, n_vis)
-                member = {m.cam_id: sc * _support(1, cfg, n_vis, cfg.member_factor)}
-            else:
-                factor = cfg.monocular_factor
-            instances.append(
-                Instance3D(obj, center, float(sc**2 * factor), {m.cam_id: m}, [], member)
-            )
+            groups.append(_Cluster(obj, {m.cam_id: k}, best=sc * sc, total=center))
+    if cfg.consensus_miss_fraction is not None:
+        groups = _consensus(groups, ms, cameras, diameters, depth_of, cfg)
+    instances = [_instance(c, ms, cameras, cfg) for c in groups]
     instances.sort(key=lambda inst: -inst.score)
     return instances
+
+
+def _instance(
+    c: _Cluster, ms: Sequence[Masklet], cameras: Mapping[int, Camera], cfg: AssociationConfig
+) -> Instance3D:
+    """The instance of a cluster (or of one monocular masklet), scored under `cfg.rescore`."""
+    members = {cam: ms[k] for cam, k in sorted(c.members.items())}
+    member_scores: dict[int, float] = {}
+    if cfg.rescore == "support":
+        mean_sc = float(np.mean([m.class_scores.get(c.obj_id, 0.0) for m in members.values()]))
+        n_vis = _n_visible(c.center, cameras)
+        score = mean_sc**2 * _support(len(members), cfg, n_vis)
+        sup = _support(len(members), cfg, n_vis, cfg.member_factor)
+        promote = 2 <= len(members) < cfg.member_blend_views
+        w = cfg.member_promote if promote else cfg.member_blend
+        member_scores = {}
+        for cam, m in members.items():
+            own = m.class_scores.get(c.obj_id, 0.0)
+            pooled = own ** (1.0 - w) * mean_sc**w
+            member_scores[cam] = (max(own, pooled) if promote else pooled) * sup
+    elif len(members) == 1:  # monocular: S_c^2 * monocular_factor
+        score = c.best * cfg.monocular_factor
+    else:
+        score = c.best
+    return Instance3D(c.obj_id, c.center, float(score), members, list(c.misses), member_scores)
+
+
+def _ray_miss(center: np.ndarray, m: Masklet, camera: Camera) -> float:
+    """Distance (mm) of the world point `center` (3,) from the ray through m's bbox centre."""
+    o, d = camera.rays_world(m.bbox_center[None])
+    v = np.asarray(center, dtype=np.float64) - o[0]
+    return float(np.linalg.norm(v - (v @ d[0]) * d[0]))
+
+
+def _consensus(
+    groups: list[_Cluster],
+    ms: Sequence[Masklet],
+    cameras: Mapping[int, Camera],
+    diameters: Mapping[int, float],
+    depth_of: Sequence[float | None],
+    cfg: AssociationConfig,
+) -> list[_Cluster]:
+    """Merge clusters across classes where the geometry says they are one object; the merged
+    cluster takes the class of the highest summed S_c (see `consensus_miss_fraction`)."""
+    frac = float(cfg.consensus_miss_fraction or 0.0)
+
+    def rank(c: _Cluster) -> float:
+        return _instance(c, ms, cameras, cfg).score
+
+    def summed(members: Mapping[int, int], obj: int) -> float:
+        return float(sum(ms[k].class_scores.get(obj, 0.0) for k in members.values()))
+
+    def fits(anchor: _Cluster, other: _Cluster) -> bool:
+        d = min(float(diameters[anchor.obj_id]), float(diameters[other.obj_id]))
+        center = anchor.center
+        if len(other.members) > 1 and np.linalg.norm(other.center - center) > frac * d:
+            return False
+        for cam, k in other.members.items():
+            camera = cameras[cam]
+            z = float(transform_points(camera.T_cam_from_world, center[None])[0, 2])
+            if z <= float(cfg.min_depth_mm or 0.0):
+                return False
+            if _ray_miss(center, ms[k], camera) > frac * d:
+                return False
+            dk = depth_of[k]
+            if dk is not None and abs(z - dk) > cfg.consensus_depth_fraction * d:
+                return False
+        return True
+
+    order = sorted(range(len(groups)), key=lambda g: -rank(groups[g]))
+    absorbed: set[int] = set()
+    out: list[_Cluster] = []
+    for pos, a in enumerate(order):
+        if a in absorbed:
+            continue
+        anchor = groups[a]
+        only = next(iter(anchor.members.values()))
+        if len(anchor.members) < 2 and depth_of[only] is None:
+            out.append(anchor)  # a centre from the apparent size alone is no anchor
+            continue
+        members = dict(anchor.members)
+        obj = anchor.obj_id
+        for b in order[pos + 1 :]:
+            other = groups[b]
+            if b in absorbed or set(other.members) & set(members) or not fits(anchor, other):
+                continue
+            merged = {**members, **other.members}
+            classes = {o for k in merged.values() for o in ms[k].class_scores}
+            new_obj = max(sorted(classes), key=lambda o: summed(merged, o))
+            own = {int((ms[k].best_class or (new_obj, 0.0))[0]) for k in merged.values()}
+            if any(
+                o != new_obj and summed(merged, new_obj) - summed(merged, o) < cfg.consensus_margin
+                for o in own
+            ):
+                continue
+            members, obj = merged, new_obj
+            absorbed.add(b)
+        if len(members) > len(anchor.members):
+            anchor = _Cluster(obj, members, list(anchor.misses), anchor.best, anchor.total.copy())
+        out.append(anchor)
+    return out
 
 
 def instance_score(
