@@ -13,8 +13,10 @@ and turned into detections two ways, for the views {0..4} ("5 views") and {1, 2}
 - "single-view": every kept per-view masklet is a detection of its best class with its score;
 - "multi-view": the 3D instances of `Detector.associate_views` on those views, each supporting
   masklet a detection of the instance's class scored by `Instance3D.detection_score` (as
-  `toolsight.predict.instances_to_detections`: under `ROBUST` its own S_c pooled with its
-  co-members' (`AssociationConfig.member_blend` / `member_promote`) times support(k)).
+  `toolsight.predict.instances_to_detections`: under `ROBUST` its own S_c times the pooled
+  class evidence of its co-members relative to its own (`AssociationConfig.member_blend` /
+  `member_promote`; oracle masklets carry no class evidence and are not pooled) times
+  support(k)).
   `--ab-own-score` adds rows "multi:own" with members scored by their own S_c only, on the same
   proposals and scores. Masklets that join no multi-view cluster are
   kept as single-view instances with a down-weighted score (the association's monocular
@@ -276,6 +278,12 @@ def main(argv: list[str] | None = None) -> int:
         help="also rows 'multi:own' with the association's members scored by their own S_c "
         "(member_blend = member_promote = 0), for an A/B on the same proposals",
     )
+    p.add_argument(
+        "--ab-two-camera-rescore",
+        action="store_true",
+        help="also rows 'multi:rescore2' with members re-scored (support, pooling) in 2-camera "
+        "frame sets too (member_rescore_min_views = 2)",
+    )
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--markdown", action="store_true", help="print the table as markdown")
     args = p.parse_args(argv)
@@ -289,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
     alternatives = {}
     if args.ab_own_score:
         alternatives["own"] = replace(config.association, member_blend=0.0, member_promote=0.0)
+    if args.ab_two_camera_rescore:
+        alternatives["rescore2"] = replace(config.association, member_rescore_min_views=2)
     result: dict[str, object] = {"args": {k: str(v) for k, v in vars(args).items()}}
     tables: dict[str, object] = {}
     for spec in args.dataset:

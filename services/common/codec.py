@@ -119,6 +119,9 @@ class MaskletPayload(Payload):
     class_scores: list[tuple[int, float]] = Field(
         default_factory=list, description="(obj_id, CNOS score) pairs in the masklet's order"
     )
+    class_evidence: list[tuple[int, float]] | None = Field(
+        default=None, description="(obj_id, class evidence) pairs; null: none (oracle scores)"
+    )
     mask: RLEPayload
 
 
@@ -128,6 +131,9 @@ def masklet_to_payload(m: Masklet) -> MaskletPayload:
         bbox_xywh=[int(v) for v in m.bbox_xywh],
         score=float(m.score),
         class_scores=[(int(k), float(v)) for k, v in m.class_scores.items()],
+        class_evidence=None
+        if m.class_evidence is None
+        else [(int(k), float(v)) for k, v in m.class_evidence.items()],
         mask=encode_mask(m.mask),
     )
 
@@ -140,6 +146,7 @@ def masklet_from_payload(p: MaskletPayload) -> Masklet:
         (int(x), int(y), int(w), int(h)),
         float(p.score),
         {int(k): float(v) for k, v in p.class_scores},
+        None if p.class_evidence is None else {int(k): float(v) for k, v in p.class_evidence},
     )
 
 

@@ -420,13 +420,15 @@ def test_consensus_needs_geometric_agreement() -> None:
 
 
 def test_member_blend_pools_the_views_evidence_from_three_views_on() -> None:
-    """member_blend w: a member of a >= 3-view instance scores own^(1-w) * mean^w * support;
-    2-view instances keep their own S_c unless member_promote lifts the weaker one; classes
-    are unchanged."""
+    """member_blend w: a member of a >= 3-view instance scores own S_c * (E / e)^w * support
+    (e its class evidence, E the members' mean); 2-view instances keep their own S_c unless
+    member_promote lifts the weaker one; classes are unchanged."""
     cams = _rig(4)
     p = np.array([30.0, -20.0, 5.0])
     sc = {0: 0.95, 1: 0.6, 2: 0.8}
     ms = [_masklet(c, cams[c], p, {1: s}) for c, s in sc.items()]
+    for m in ms:  # evidence = S_c (no proposal-quality factor)
+        m.class_evidence = dict(m.class_scores)
     mean = float(np.mean(list(sc.values())))
     cfg = AssociationConfig(rescore="support", monocular=True, support_views=3, member_blend=0.5)
     inst = associate(ms, cams, {1: 150.0}, cfg)
@@ -443,6 +445,80 @@ def test_member_blend_pools_the_views_evidence_from_three_views_on() -> None:
     assert up.detection_score(1) == pytest.approx((0.6 * mean2) ** 0.5 * sup2)
     for i in (inst[0], two, up):
         assert all(m.best_class == (1, m.class_scores[1]) for m in i.masklets.values())
-    for bad in (dict(member_blend=1.5), dict(member_blend_views=1), dict(member_promote=-0.1)):
+    for bad in (
+        dict(member_blend=1.5),
+        dict(member_blend_views=1),
+        dict(member_promote=-0.1),
+        dict(member_rescore_min_views=1),
+    ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             AssociationConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_pooling_uses_class_evidence_and_keeps_each_masks_proposal_quality() -> None:
+    """Pooling scales a member's own S_c by (mean evidence / own evidence)^w: the quality
+    factor S_c carries on top of the evidence stays the member's own."""
+    cams = _rig(4)
+    p = np.array([30.0, -20.0, 5.0])
+    ev = {0: 0.9, 1: 0.6, 2: 0.75}
+    quality = {0: 0.5, 1: 1.0, 2: 0.8}  # S_c = evidence * quality factor
+    ms = []
+    for c, e in ev.items():
+        m = _masklet(c, cams[c], p, {1: e * quality[c]})
+        m.class_evidence = {1: e}
+        ms.append(m)
+    mean = float(np.mean(list(ev.values())))
+    cfg = AssociationConfig(rescore="support", support_views=3, member_blend=0.25)
+    inst = associate(ms, cams, {1: 150.0}, cfg)[0]
+    for c, e in ev.items():
+        assert inst.detection_score(c) == pytest.approx(e * quality[c] * (mean / e) ** 0.25)
+
+
+def test_pooling_leaves_masklets_without_class_evidence_unchanged() -> None:
+    """Oracle-like masklets (class_evidence None) keep their own S_c times support under any
+    pooling, and do not enter the co-members' mean evidence."""
+    cams = _rig(4)
+    p = np.array([30.0, -20.0, 5.0])
+    sc = {0: 0.95, 1: 0.6, 2: 0.8}
+    ms = [_masklet(c, cams[c], p, {1: s}) for c, s in sc.items()]
+    own = AssociationConfig(rescore="support", support_views=3)
+    for pooled in (replace(own, member_blend=0.5), replace(own, member_promote=1.0)):
+        for k in (2, 3):
+            base = associate(ms[:k], cams, {1: 150.0}, own)[0]
+            inst = associate(ms[:k], cams, {1: 150.0}, pooled)[0]
+            for c in inst.cam_ids:
+                assert inst.detection_score(c) == pytest.approx(base.detection_score(c))
+    # one member with evidence, two without: the mean is over that one, so nothing moves
+    ms[0].class_evidence = {1: 0.95}
+    inst = associate(ms, cams, {1: 150.0}, replace(own, member_blend=0.5))[0]
+    base = associate(ms, cams, {1: 150.0}, own)[0]
+    for c in sc:
+        assert inst.detection_score(c) == pytest.approx(base.detection_score(c))
+
+
+def test_two_camera_frame_sets_keep_the_single_view_scores() -> None:
+    """member_rescore_min_views=3: with two cameras every member's detection score is its own
+    S_c (no support factor, no pooling), so the detections rank as the single-view ones; with
+    a third camera the same masklets are re-scored again."""
+    rig = _rig(4)
+    p, q = np.array([30.0, -20.0, 5.0]), np.array([-200.0, 150.0, 0.0])
+    pair = [_masklet(0, rig[0], p, {1: 0.9}), _masklet(1, rig[1], p, {1: 0.5})]
+    lone = _masklet(0, rig[0], q, {2: 0.7})
+    for m in (*pair, lone):
+        m.class_evidence = dict(m.class_scores)
+    cfg = replace(ROBUST, member_rescore_min_views=3, member_promote=0.5)
+    cams2 = {c: rig[c] for c in (0, 1)}
+    inst = associate([*pair, lone], cams2, {1: 150.0, 2: 150.0}, cfg)
+    scores = {(i.obj_id, c): i.detection_score(c) for i in inst for c in i.masklets}
+    assert scores == pytest.approx({(1, 0): 0.9, (1, 1): 0.5, (2, 0): 0.7})
+    two = next(i for i in inst if i.obj_id == 1)
+    assert two.cam_ids == [0, 1]
+    assert two.score == pytest.approx(0.7**2 * cfg.monocular_factor**0.5)  # keeps its support
+    # a third camera in the rig: support and promote-only pooling apply again
+    cams3 = {c: rig[c] for c in (0, 1, 2)}
+    inst3 = associate([*pair, lone], cams3, {1: 150.0, 2: 150.0}, cfg)
+    s3 = {(i.obj_id, c): i.detection_score(c) for i in inst3 for c in i.masklets}
+    mf = float(cfg.member_factor or 0.0)
+    assert s3[(2, 0)] == pytest.approx(0.7 * mf)
+    assert s3[(1, 0)] == pytest.approx(0.9 * mf**0.5)
+    assert s3[(1, 1)] == pytest.approx(0.5 * (0.7 / 0.5) ** 0.5 * mf**0.5)

@@ -14,6 +14,7 @@ from toolsight.detection.descriptors import (
     create_descriptor,
     crop_masklet,
 )
+from toolsight.detection.descriptors.base import median_1d
 from toolsight.detection.descriptors.classical import ClassicalConfig, ClassicalDescriptor
 from toolsight.detection.scoring import TemplateBank, class_scores
 from toolsight.detection.templates import TemplateConfig, build_templates
@@ -189,3 +190,15 @@ def test_rendered_queries_classify_far_above_chance(rendered_setup: tuple) -> No
     # measured here: ~0.9 with depth, ~0.85 without (42 templates per instrument)
     assert hits[True] / n >= 0.6
     assert hits[False] / n >= 0.5
+
+
+def test_median_1d_equals_numpy_median() -> None:
+    rng = np.random.default_rng(3)
+    for dtype in (np.float32, np.float64):
+        for n in [*range(1, 40), 1000, 1001]:
+            x = (rng.random(n) * 2000).astype(dtype)
+            if n % 3 == 0:
+                x = np.round(x)  # ties
+            assert median_1d(x) == float(np.median(x))
+    with pytest.raises(ValueError, match="empty"):
+        median_1d(np.zeros(0))

@@ -50,6 +50,9 @@ def _masklet_key(m: Masklet) -> tuple[object, ...]:
         m.bbox_xywh,
         round(m.score, 9),
         tuple(sorted((k, round(v, 9)) for k, v in m.class_scores.items())),
+        None
+        if m.class_evidence is None
+        else tuple(sorted((k, round(v, 9)) for k, v in m.class_evidence.items())),
         int(m.mask.sum()),
         hash(np.packbits(m.mask).tobytes()),
     )
@@ -177,3 +180,32 @@ def test_threaded_detect_equals_sequential_detect(
         assert [_instance_key(i) for i in b.instances] == [_instance_key(i) for i in a.instances]
     with pytest.raises(ValueError, match="view_workers"):
         DetectionConfig(view_workers=0)
+
+
+def test_detect_in_worker_processes_equals_sequential_detect(
+    scene: tuple[BopMultiViewDataset, FrameSet], renderer
+) -> None:
+    ds, fs = scene
+    cfg = DetectionConfig(templates=replace(TemplateConfig(), n_views=42))
+    seq = Detector(load_dataset_instruments(ds), renderer, cfg)
+    par = Detector(load_dataset_instruments(ds), renderer, replace(cfg, view_processes=2))
+    try:
+        a = seq.detect(fs)
+        assert sum(len(v) for v in a.masklets.values()) > 0
+        for _ in range(2):  # the pool is reused
+            b = par.detect(fs)
+            assert list(b.masklets) == list(a.masklets) == fs.cam_ids
+            for cam in a.masklets:
+                assert [_masklet_key(m) for m in b.masklets[cam]] == [
+                    _masklet_key(m) for m in a.masklets[cam]
+                ]
+            assert [_instance_key(i) for i in b.instances] == [
+                _instance_key(i) for i in a.instances
+            ]
+        assert par._pool is not None
+        assert len(par.worker_pids()) == 1
+    finally:
+        par.close()
+    assert par._pool is None
+    with pytest.raises(ValueError, match="view_processes"):
+        DetectionConfig(view_processes=0)

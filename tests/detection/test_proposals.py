@@ -14,7 +14,11 @@ from toolsight.detection.proposals import (
     available_proposers,
     create_proposer,
 )
-from toolsight.detection.proposals.classical import ClassicalProposer, ClassicalProposerConfig
+from toolsight.detection.proposals.classical import (
+    ClassicalProposer,
+    ClassicalProposerConfig,
+    fit_plane_ransac,
+)
 from toolsight.detection.types import Masklet
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp
@@ -208,3 +212,36 @@ def test_cap_and_single_level_config(scene: tuple[View, np.ndarray]) -> None:
         ClassicalProposerConfig(levels=(3.0,), link_radii_px=(0,), hierarchy=False)
     ).propose(view)
     assert flat and max(_iou(m.mask, gt) for m in flat) > 0.5
+
+
+def test_ransac_plane_equals_the_np_cross_reference() -> None:
+    """`fit_plane_ransac` computes all hypotheses' normals at once; the same plane as the
+    per-hypothesis np.cross loop it replaced."""
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(-300, 300, size=(3000, 2))
+    z = 900 + 0.2 * xy[:, 0] - 0.1 * xy[:, 1] + rng.normal(0, 1.5, 3000)
+    pts = np.column_stack([xy, z])
+    pts[:500, 2] -= rng.uniform(20, 80, 500)  # objects above the plane
+
+    def reference(pts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        tol = 8.0 * (pts[:, 2] / 1000.0) ** 2 + 1.0
+        best_inl, best = -1, None
+        for a, b, c in rng.integers(0, len(pts), size=(64, 3)):
+            nrm = np.cross(pts[b] - pts[a], pts[c] - pts[a])
+            s = float(np.linalg.norm(nrm))
+            if s < 1e-6:
+                continue
+            nrm = nrm / s
+            inl = int(np.count_nonzero(np.abs(pts @ nrm - nrm @ pts[a]) < tol))
+            if inl > best_inl:
+                best_inl, best = inl, np.append(nrm, -nrm @ pts[a])
+        assert best is not None
+        q = pts[np.abs(pts @ best[:3] + best[3]) < tol]
+        c = q.mean(axis=0)
+        nrm = np.linalg.svd(q - c, full_matrices=False)[2][2]
+        best = np.append(nrm, -nrm @ c)
+        return -best if best[3] < 0 else best
+
+    got = fit_plane_ransac(pts, np.random.default_rng(0))
+    assert got is not None
+    np.testing.assert_array_equal(got, reference(pts, np.random.default_rng(0)))

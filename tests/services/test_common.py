@@ -90,6 +90,10 @@ def test_core_objects_round_trip_exactly() -> None:
     m2 = masklet_from_payload(masklet_to_payload(m))
     assert np.array_equal(m.mask, m2.mask) and m2.bbox_xywh == m.bbox_xywh
     assert list(m2.class_scores.items()) == list(m.class_scores.items())  # order kept
+    assert m2.class_evidence is None  # none (oracle-like) stays none
+    m.class_evidence = {3: 0.7, 1: 0.25}
+    m3 = masklet_from_payload(masklet_to_payload(m))
+    assert m3.class_evidence == m.class_evidence
 
     inst = Instance3D(
         3, rng.normal(size=3) * 100, 0.123456789, {0: _masklet(0, rng), 2: m}, [0.5], {2: 0.25}

@@ -15,10 +15,10 @@ centre is the mean of its accepted pair midpoints, its score the best pair score
 Beyond the paper (all off by default, see `AssociationConfig`): geometric pair gates (ray miss
 distance, midpoint in front of both cameras, inside a working volume, consistent with the
 masklets' measured depth), a monocular fallback for masklets confidently seen in one view only,
-re-scoring of instances by multi-view support, and pooling of the members' S_c into each
-member's detection score (`member_blend`, `member_promote`). None of these changes a masklet's
-class: a pair only forms in a class both masklets were scored for, and re-scoring changes
-scores only. The one option that does, cross-class consensus (`consensus_miss_fraction`), is
+re-scoring of instances by multi-view support, and pooling of the members' class evidence into
+each member's detection score (`member_blend`, `member_promote`). None of these changes a
+masklet's class: a pair only forms in a class both masklets were scored for, and re-scoring
+changes scores only. The one option that does, cross-class consensus (`consensus_miss_fraction`), is
 off in `ROBUST` too.
 """
 
@@ -102,16 +102,31 @@ class AssociationConfig:
             mostly yields a full cluster of each confused class (per-class NMS keeps both
             masks in every view), so there is rarely a lone minority view to outvote.
         consensus_depth_fraction: see `consensus_miss_fraction`.
-        member_blend: under "support", a member's detection score is its own S_c^(1 - w) times
-            the members' mean S_c^w (w = member_blend) times support(k): w > 0 pools the
-            views' evidence for the instance's class into each of its masks' scores
-            (0 = own S_c only). Only instances of at least `member_blend_views` views are
+        member_blend: under "support", a member's detection score is its own S_c times
+            (E / e)^w (w = member_blend) times support(k), e the member's own class evidence
+            for the instance's class and E the members' mean of it (`Masklet.class_evidence`:
+            the descriptor's top-k mean cosine, without the proposal-quality factor that S_c
+            also carries): w > 0 pools the views' evidence for the instance's class into each
+            of its masks' scores (0 = own S_c only), while each mask keeps its own proposal
+            quality. A masklet without class evidence (e.g. IoU-oracle scores, where S_c is
+            already the mask's exact quality) keeps its own S_c, and only members with
+            evidence enter E. Only instances of at least `member_blend_views` views are
             blended: the mean of two views is one other opinion, not pooled evidence.
         member_blend_views: see `member_blend`.
         member_promote: promote-only pooling for instances of 2 to `member_blend_views` - 1
-            views: a member scores max(own, own^(1 - p) * mean^p) * support(k), p =
-            member_promote, so the other view's opinion can lift a less confident mask of a
+            views: a member scores own S_c * max(1, (E / e)^p) * support(k), p =
+            member_promote, so the other view's evidence can lift a less confident mask of a
             consistent pair but never lower a mask below its own S_c (0 = off).
+        member_rescore_min_views: members' detection scores are re-scored (support factor
+            `member_factor`, pooling `member_blend` / `member_promote`) only when the
+            association gets at least this many cameras; with fewer, each member's detection
+            score is its own S_c, as in single-view detection (2 = always, the default). With
+            two cameras one view is the only check on the other: on tuning seeds 7-13 (7
+            sets x RGB-D/RGB) every 2-camera re-scoring tried lowered mask or bbox AP on some
+            set while raising it on most (support alone and support + promote 0.5: bbox
+            -0.001 on 1 of 14; promote-only pooling without support: -0.001 on 4; promote
+            1.0: up to -0.017); with 3 the 2-camera detections equal the single-view ones,
+            and the instances (for the pose stage) keep their multi-view scores.
         consensus_margin: a merge that changes some member's class is made only when the
             merged class's summed S_c exceeds that of the member's own best class, summed over
             the merged members, by at least this (summed S_c units); 0 = plain argmax.
@@ -138,6 +153,7 @@ class AssociationConfig:
     member_blend: float = 0.0
     member_blend_views: int = 3
     member_promote: float = 0.0
+    member_rescore_min_views: int = 2
 
     def __post_init__(self) -> None:
         if self.rescore not in ("none", "support"):
@@ -150,6 +166,10 @@ class AssociationConfig:
             raise ValueError(f"member_blend must be in [0, 1], got {self.member_blend}")
         if not 0.0 <= self.member_promote <= 1.0:
             raise ValueError(f"member_promote must be in [0, 1], got {self.member_promote}")
+        if self.member_rescore_min_views < 2:
+            raise ValueError(
+                f"member_rescore_min_views must be >= 2, got {self.member_rescore_min_views}"
+            )
         if self.member_blend_views < 2:
             raise ValueError(f"member_blend_views must be >= 2, got {self.member_blend_views}")
         if self.consensus_margin < 0:
@@ -174,8 +194,10 @@ class AssociationConfig:
 
 
 #: Settings that reject chance ray crossings and keep every confident masklet (recommended).
-#: member_blend 0.25 / member_promote 0.5 chosen on tuning seeds 7-9 (5-view classical mask AP
-#: +0.004 to +0.035 over own-score members, 2-view +0.001 to +0.011; oracle -0.003 to +0.004).
+#: Pooling of class evidence member_blend 0.4 / member_promote 0.5 chosen on tuning seeds 7-13
+#: (7 sets x RGB-D/RGB, 5-view classical mask AP +0.002 to +0.043 over single-view, none lower;
+#: 0.25: +0.003 to +0.033, 0.55 below 0.4 on 4 RGB sets); member_rescore_min_views 3: 2-camera
+#: detections keep their single-view scores (see the attribute).
 ROBUST = AssociationConfig(
     max_miss_fraction=0.5,
     min_depth_mm=100.0,
@@ -184,8 +206,9 @@ ROBUST = AssociationConfig(
     rescore="support",
     own_class_only=True,
     member_factor=0.95,
-    member_blend=0.25,
+    member_blend=0.4,
     member_promote=0.5,
+    member_rescore_min_views=3,
 )
 
 
@@ -497,16 +520,29 @@ def _instance(
         sup = _support(len(members), cfg, n_vis, cfg.member_factor)
         promote = 2 <= len(members) < cfg.member_blend_views
         w = cfg.member_promote if promote else cfg.member_blend
+        if len(cameras) < cfg.member_rescore_min_views:
+            sup, w = 1.0, 0.0
+        evidence = {cam: _evidence(m, c.obj_id) for cam, m in members.items()}
+        known = [e for e in evidence.values() if e is not None]
+        mean_ev = float(np.mean(known)) if known else 0.0
         member_scores = {}
         for cam, m in members.items():
             own = m.class_scores.get(c.obj_id, 0.0)
-            pooled = own ** (1.0 - w) * mean_sc**w
-            member_scores[cam] = (max(own, pooled) if promote else pooled) * sup
+            e = evidence[cam]
+            pool = (mean_ev / e) ** w if e is not None and e > 0 and w > 0 else 1.0
+            member_scores[cam] = own * (max(1.0, pool) if promote else pool) * sup
     elif len(members) == 1:  # monocular: S_c^2 * monocular_factor
         score = c.best * cfg.monocular_factor
     else:
         score = c.best
     return Instance3D(c.obj_id, c.center, float(score), members, list(c.misses), member_scores)
+
+
+def _evidence(m: Masklet, obj_id: int) -> float | None:
+    """m's class evidence for obj_id (`Masklet.class_evidence`), None when it has none."""
+    if m.class_evidence is None or obj_id not in m.class_evidence:
+        return None
+    return float(m.class_evidence[obj_id])
 
 
 def _ray_miss(center: np.ndarray, m: Masklet, camera: Camera) -> float:
@@ -649,12 +685,16 @@ def metric_rescore(
                 continue
             q = describe_masklets([m], view, descriptor, scfg, distances_mm=[z])
             m.class_scores[inst.obj_id] = float(class_scores(q, bank, scfg.top_k)[0, col])
+            if m.class_evidence is not None:
+                m.class_evidence[inst.obj_id] = m.class_scores[inst.obj_id]
             changed = True
         if changed:
             member_scores = {}
             n_vis = _n_visible(inst.center_world, {c: v.camera for c, v in views.items()})
             if cfg.rescore == "support":
-                sup = _support(len(inst.masklets), cfg, n_vis, cfg.member_factor)
+                sup = 1.0
+                if len(views) >= cfg.member_rescore_min_views:
+                    sup = _support(len(inst.masklets), cfg, n_vis, cfg.member_factor)
                 member_scores = {
                     cam: float(m.class_scores.get(inst.obj_id, 0.0)) * sup
                     for cam, m in inst.masklets.items()

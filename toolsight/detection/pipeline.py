@@ -3,16 +3,22 @@ per-view masklet proposals, CNOS scoring, multi-view association -> 3D instances
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import cv2
+import numpy as np
 
 from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.association import ROBUST, AssociationConfig, associate
 from toolsight.detection.descriptors import create_descriptor
+from toolsight.detection.descriptors.base import Descriptor
 from toolsight.detection.proposals import create_proposer
+from toolsight.detection.proposals.base import Proposer
 from toolsight.detection.scoring import ScoringConfig, TemplateBank, score_view
 from toolsight.detection.templates import TemplateCache, TemplateConfig, build_templates
 from toolsight.detection.types import Instance3D, Masklet
@@ -40,6 +46,14 @@ class DetectionConfig:
             1.01 vs 0.89 s and CPU 1.55 vs 1.41 s median per 5-view frame set, as OpenCV and
             BLAS already use both cores, and faster under load 13 from other jobs, wall 4.8
             vs 7.0 s).
+        view_processes: processes `Detector.detect` runs the views on: this one plus
+            view_processes - 1 worker processes (spawned on the first `detect`, holding copies
+            of the backends and templates), which get every view_processes-th view. The GIL
+            keeps threads from using a second core (the per-proposal work is many small numpy
+            calls); processes do. Results equal the sequential ones (same code per view, masks
+            sent back cropped to their bbox); 1 = off (default). Takes precedence over
+            `view_workers`. The backends must pickle (the classical ones do); `Detector.close`
+            stops the workers (they also stop when the detector is garbage-collected).
     """
 
     proposer: str = "classical"
@@ -50,10 +64,13 @@ class DetectionConfig:
     association: AssociationConfig = ROBUST
     use_depth: bool = True
     view_workers: int = 1
+    view_processes: int = 1
 
     def __post_init__(self) -> None:
         if self.view_workers < 1:
             raise ValueError(f"view_workers must be >= 1, got {self.view_workers}")
+        if self.view_processes < 1:
+            raise ValueError(f"view_processes must be >= 1, got {self.view_processes}")
 
 
 @dataclass
@@ -63,6 +80,65 @@ class DetectionOutput:
     masklets: dict[int, list[Masklet]]
     instances: list[Instance3D]
     timings_s: dict[str, float]
+
+
+#: A masklet as sent back by a worker process: cam_id, bbox (x, y, w, h), proposal score,
+#: class scores, class evidence, the (h, w) bool mask inside the bbox.
+_PackedMasklet = tuple[
+    int, tuple[int, int, int, int], float, dict[int, float], dict[int, float] | None, np.ndarray
+]
+
+#: Per worker process: the backends and settings `_worker_detect_view` uses.
+_WORKER: dict[str, object] = {}
+
+
+def _propose_and_score(
+    proposer: Proposer,
+    descriptor: Descriptor,
+    bank: TemplateBank,
+    scoring: ScoringConfig,
+    view: View,
+) -> tuple[list[Masklet], float, float]:
+    """Steps 2-3 of one view (the view's depth already dropped where unused): kept masklets,
+    proposal and scoring wall times (s)."""
+    ta = time.perf_counter()
+    proposals = proposer.propose(view)
+    tb = time.perf_counter()
+    scored = score_view(proposals, view, descriptor, bank, scoring)
+    return scored, tb - ta, time.perf_counter() - tb
+
+
+def _worker_init(
+    proposer: Proposer, descriptor: Descriptor, bank: TemplateBank, scoring: ScoringConfig
+) -> None:
+    cv2.setNumThreads(1)  # one core per worker: OpenCV's own threads would only compete
+    _WORKER.update(proposer=proposer, descriptor=descriptor, bank=bank, scoring=scoring)
+
+
+def _worker_detect_view(view: View) -> tuple[list[_PackedMasklet], float, float]:
+    """`_propose_and_score` in a worker process, masks cropped to their bbox for the trip."""
+    ms, dp, ds = _propose_and_score(
+        _WORKER["proposer"],  # type: ignore[arg-type]
+        _WORKER["descriptor"],  # type: ignore[arg-type]
+        _WORKER["bank"],  # type: ignore[arg-type]
+        _WORKER["scoring"],  # type: ignore[arg-type]
+        view,
+    )
+    packed = []
+    for m in ms:
+        x, y, w, h = m.bbox_xywh
+        sub = m.mask[y : y + h, x : x + w].copy()
+        packed.append((m.cam_id, m.bbox_xywh, m.score, m.class_scores, m.class_evidence, sub))
+    return packed, dp, ds
+
+
+def _unpack(packed: list[_PackedMasklet], shape_hw: tuple[int, int]) -> list[Masklet]:
+    out = []
+    for cam_id, (x, y, w, h), score, class_scores, evidence, sub in packed:
+        full = np.zeros(shape_hw, bool)
+        full[y : y + h, x : x + w] = sub
+        out.append(Masklet(cam_id, full, (x, y, w, h), score, class_scores, evidence))
+    return out
 
 
 class Detector:
@@ -93,6 +169,7 @@ class Detector:
         self.bank = TemplateBank.from_sets(sets)
         self.diameters = {ins.obj_id: ins.diameter for ins in instruments}
         self.lengths = {s.obj_id: s.median_length_mm for s in sets}
+        self._pool: ProcessPoolExecutor | None = None
 
     def _view_input(self, view: View) -> View:
         if self.config.use_depth or view.depth is None:
@@ -100,12 +177,55 @@ class Detector:
         return View(view.cam_id, view.camera, view.rgb, None, view.timestamp_us, view.image_ref)
 
     def _detect_view_timed(self, view: View) -> tuple[list[Masklet], float, float]:
-        v = self._view_input(view)
-        ta = time.perf_counter()
-        proposals = self.proposer.propose(v)
-        tb = time.perf_counter()
-        scored = score_view(proposals, v, self.descriptor, self.bank, self.config.scoring)
-        return scored, tb - ta, time.perf_counter() - tb
+        return _propose_and_score(
+            self.proposer, self.descriptor, self.bank, self.config.scoring, self._view_input(view)
+        )
+
+    def _process_pool(self) -> ProcessPoolExecutor:
+        """The worker processes of `config.view_processes` (spawned once, on first use)."""
+        if self._pool is None:
+            self._pool = ProcessPoolExecutor(
+                max_workers=self.config.view_processes - 1,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(self.proposer, self.descriptor, self.bank, self.config.scoring),
+            )
+        return self._pool
+
+    def worker_pids(self) -> list[int]:
+        """Process ids of the running `config.view_processes` workers (empty when none), e.g.
+        to count their CPU time."""
+        if self._pool is None:
+            return []
+        return [p.pid for p in getattr(self._pool, "_processes", {}).values() if p.pid]
+
+    def close(self) -> None:
+        """Stop the worker processes of `config.view_processes`, if any were started."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+    def _detect_views_in_processes(
+        self, views: list[View]
+    ) -> list[tuple[list[Masklet], float, float]]:
+        """Every view_processes-th view (from the second) on a worker process, the others
+        here, concurrently; results in view order."""
+        P = self.config.view_processes
+        pool = self._process_pool()
+        remote: dict[int, Future[tuple[list[_PackedMasklet], float, float]]] = {
+            i: pool.submit(_worker_detect_view, self._view_input(v))
+            for i, v in enumerate(views)
+            if i % P != 0
+        }
+        local = {i: self._detect_view_timed(v) for i, v in enumerate(views) if i % P == 0}
+        out = []
+        for i, v in enumerate(views):
+            if i in local:
+                out.append(local[i])
+            else:
+                packed, dp, ds = remote[i].result()
+                out.append((_unpack(packed, v.rgb.shape[:2]), dp, ds))
+        return out
 
     def detect_view(self, view: View) -> list[Masklet]:
         """Steps 2-3 for one view: masklet proposals, descriptors and CNOS scoring (threshold +
@@ -150,7 +270,9 @@ class Detector:
         t0 = time.perf_counter()
         views = list(frameset.views)
         workers = min(self.config.view_workers, len(views))
-        if workers > 1:
+        if self.config.view_processes > 1 and len(views) > 1:
+            results = self._detect_views_in_processes(views)
+        elif workers > 1:
             with ThreadPoolExecutor(max_workers=workers) as pool:
                 results = list(pool.map(self._detect_view_timed, views))
         else:

@@ -13,6 +13,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import numpy as np
 
 from toolsight.data.frameset import View
@@ -137,6 +138,9 @@ class TemplateBank:
             )
 
 
+_NO_C = np.zeros((0, 0), np.float32)  # cv2.gemm's unused addend (beta = 0)
+
+
 def class_scores(query: np.ndarray, bank: TemplateBank, top_k: int = 5) -> np.ndarray:
     """CNOS scores: (N, D) query descriptors -> (N, C) float32, column c = mean of the top_k
     cosine similarities to the templates of instrument bank.obj_ids[c] (a template's
@@ -144,7 +148,14 @@ def class_scores(query: np.ndarray, bank: TemplateBank, top_k: int = 5) -> np.nd
     q = np.asarray(query, dtype=np.float32)
     if q.ndim != 2 or q.shape[1] != bank.descriptors.shape[1]:
         raise ValueError(f"query must be (N, {bank.descriptors.shape[1]}), got {q.shape}")
-    sims = q @ bank.descriptors.T  # (N, R): the one matrix product
+    if len(q) == 0:
+        return np.zeros((0, len(bank.obj_ids)), dtype=np.float32)
+    # (N, R): the one matrix product. cv2.gemm (OpenCV's BLAS) gives the same float32 products
+    # as `q @ bank.descriptors.T` at a fraction of the CPU: numpy's OpenBLAS runs this size on
+    # all cores, which costs 4-10x the single-thread CPU on a loaded 2-core machine.
+    sims = np.asarray(
+        cv2.gemm(np.ascontiguousarray(q), bank.descriptors, 1.0, _NO_C, 0.0, flags=cv2.GEMM_2_T)
+    )
     out = np.zeros((len(q), len(bank.obj_ids)), dtype=np.float32)
     for c in range(len(bank.obj_ids)):
         s = sims[:, bank.offsets[c] : bank.offsets[c + 1]]
@@ -370,8 +381,9 @@ def score_view(
     config: ScoringConfig | None = None,
 ) -> list[Masklet]:
     """Describe, score (CNOS S_c times proposal quality ** `proposal_weight`), threshold and
-    NMS one view's masklets; returns the kept ones with `class_scores` filled (in place), best
-    first. With `config.size_gate`, masklets failing `size_plausible` are dropped first."""
+    NMS one view's masklets; returns the kept ones with `class_scores` and `class_evidence`
+    (S_c without the quality factor) filled (in place), best first. With `config.size_gate`,
+    masklets failing `size_plausible` are dropped first."""
     config = config or ScoringConfig()
     bank.check_descriptor(descriptor)
     if config.size_gate is not None and config.use_depth and masklets:
@@ -380,8 +392,13 @@ def score_view(
     if not masklets:
         return []
     q = describe_masklets(masklets, view, descriptor, config)
-    S = class_scores(q, bank, config.top_k)
+    S = evidence = class_scores(q, bank, config.top_k)
     if config.proposal_weight > 0:
         quality = np.clip(np.array([m.score for m in masklets], dtype=np.float32), 0.0, 1.0)
         S = S * (quality**config.proposal_weight)[:, None]
-    return assign_scores(masklets, S, bank.obj_ids, config)
+    row = {id(m): i for i, m in enumerate(masklets)}
+    kept = assign_scores(masklets, S, bank.obj_ids, config)
+    col = {o: c for c, o in enumerate(bank.obj_ids)}
+    for m in kept:
+        m.class_evidence = {o: float(evidence[row[id(m)], col[o]]) for o in m.class_scores}
+    return kept

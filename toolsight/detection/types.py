@@ -18,6 +18,11 @@ class Masklet:
         bbox_xywh: (x, y, w, h) int pixels of the mask's bounding box.
         score: proposal quality in [0, 1] (e.g. SAM2 predicted IoU, or the classical proposer's).
         class_scores: obj_id -> CNOS score S_c(m, o) once scored, else empty.
+        class_evidence: obj_id -> the descriptor's class evidence for the same classes as
+            `class_scores` (the top-k mean cosine similarity, before the proposal-quality factor
+            `ScoringConfig.proposal_weight`); None when the scores do not come from a
+            descriptor (e.g. the IoU oracle). Multi-view pooling pools this evidence only
+            (`AssociationConfig.member_blend`).
     """
 
     cam_id: int
@@ -25,6 +30,7 @@ class Masklet:
     bbox_xywh: tuple[int, int, int, int]
     score: float = 1.0
     class_scores: dict[int, float] = field(default_factory=dict)
+    class_evidence: dict[int, float] | None = None
 
     @property
     def bbox_center(self) -> np.ndarray:

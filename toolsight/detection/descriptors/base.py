@@ -91,7 +91,21 @@ def median_masked_depth(depth: np.ndarray, mask: np.ndarray, min_valid: int = 10
     d = d[np.isfinite(d) & (d > 0)]
     if d.size < max(int(min_valid), 1):
         return None
-    return float(np.median(d))
+    return median_1d(d)
+
+
+def median_1d(x: np.ndarray) -> float:
+    """Median of a non-empty 1-D float array without NaNs, equal to `float(np.median(x))` (the
+    same order statistics, the mean of the two middle ones in x's dtype) at a fraction of its
+    per-call overhead."""
+    n = int(x.size)
+    if n == 0:
+        raise ValueError("median of an empty array")
+    h = n // 2
+    if n % 2:
+        return float(np.partition(x, h)[h])
+    part = np.partition(x, (h - 1, h))
+    return float(part[h - 1] + part[h]) / 2.0
 
 
 def square_window(bbox_xywh: tuple[int, int, int, int], margin: float) -> tuple[int, int, int]:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -110,7 +111,7 @@ def canonical_frame(mask: np.ndarray, points: np.ndarray | None = None) -> Canon
     p = _mask_points(mask) if points is None else points
     if len(p) < 3:
         return None
-    mu = p.mean(axis=0)
+    mu = p.sum(axis=0) / len(p)  # = p.mean(axis=0)
     q = p - mu
     cov = q.T @ q / len(q)
     _, vecs = np.linalg.eigh(cov)
@@ -136,7 +137,7 @@ def _rbf_code(x: float, lo: float, hi: float, bins: int) -> np.ndarray:
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    n = float(np.linalg.norm(v))
+    n = math.sqrt(float(v.dot(v)))  # = np.linalg.norm(v) for a 1-D float vector, less overhead
     return v / n if n > 1e-12 else np.zeros_like(v)
 
 
@@ -292,7 +293,7 @@ class ClassicalDescriptor:
         ga, gb = self.config.sil_grid
         g = cv2.resize(canon_mask, (ga, gb), interpolation=cv2.INTER_AREA)
         g = cv2.GaussianBlur(g, (3, 3), 0.7)
-        return (g - g.mean()).reshape(-1)
+        return (g - np.float32(float(g.sum()) / g.size)).reshape(-1)  # = g - g.mean()
 
     def _profile(self, pts: np.ndarray, frame: CanonicalFrame) -> np.ndarray:
         q = pts - frame.center
@@ -308,7 +309,7 @@ class ClassicalDescriptor:
         std_v = np.sqrt(np.maximum(svv / safe - mean_v**2, 0.0))
         width = cnt / (frame.length_px / nb) / frame.length_px  # mask width / length per bin
         prof = np.concatenate([4.0 * width, 2.0 * mean_v, 4.0 * std_v])
-        return prof - prof.mean()
+        return prof - prof.sum() / prof.size  # = prof - prof.mean()
 
     def _scalars(self, frame: CanonicalFrame) -> np.ndarray:
         elong = np.log(frame.length_px / max(frame.width_px, 1.0))

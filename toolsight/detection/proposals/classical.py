@@ -36,6 +36,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from toolsight.data.frameset import View
+from toolsight.detection.descriptors.base import median_1d
 from toolsight.detection.types import Masklet
 
 
@@ -291,8 +292,19 @@ def fit_plane_ransac(
     tol = tol_at_1m_mm * (pts[:, 2] / 1000.0) ** 2 + 1.0
     best_inl = -1
     best: np.ndarray | None = None
-    for a, b, c in rng.integers(0, n, size=(iters, 3)):
-        nrm = np.cross(pts[b] - pts[a], pts[c] - pts[a])
+    abc = rng.integers(0, n, size=(iters, 3))
+    # all hypotheses' normals at once (the same arithmetic as np.cross per hypothesis)
+    u = pts[abc[:, 1]] - pts[abc[:, 0]]
+    v = pts[abc[:, 2]] - pts[abc[:, 0]]
+    normals = np.stack(
+        [
+            u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
+            u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+            u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0],
+        ],
+        axis=1,
+    )
+    for (a, _, _), nrm in zip(abc, normals, strict=True):
         s = float(np.linalg.norm(nrm))
         if s < 1e-6:
             continue
@@ -631,6 +643,12 @@ class _Hierarchy:
 # --- proposer ------------------------------------------------------------------------------
 
 
+def _mean32(x: np.ndarray) -> float:
+    """`float(x.mean())` of a non-empty float32 array (float32 sum, float64 division, float32
+    result, as numpy's mean), without its per-call overhead."""
+    return float(np.float32(float(x.sum()) / x.size))
+
+
 def _quality(c: _Cand, ev: np.ndarray) -> float:
     """Proposal quality in (0, 1): saliency of the mask against a 2-pixel ring around it (mean
     evidence inside / outside), with larger and more elongated masks first (a hand-set
@@ -644,8 +662,8 @@ def _quality(c: _Cand, ev: np.ndarray) -> float:
     e = ev[y0:y1, x0:x1]
     inside = m > 0
     ring = (cv2.dilate(m, np.ones((5, 5), np.uint8)) > 0) & ~inside
-    inner = float(e[inside].mean())
-    outer = float(e[ring].mean()) if ring.any() else 0.0
+    inner = _mean32(e[inside])
+    outer = _mean32(e[ring]) if ring.any() else 0.0
     mo = cv2.moments(m, binaryImage=True)
     area = max(mo["m00"], 1.0)
     mu20, mu02, mu11 = mo["mu20"] / area, mo["mu02"] / area, mo["mu11"] / area
@@ -779,7 +797,7 @@ class ClassicalProposer:
                     if depth is not None:
                         zs = depth[y : y + bh, x : x + bw][sub]
                         zs = zs[zs > 0]
-                        z = float(np.median(zs)) if zs.size >= 5 else None
+                        z = median_1d(zs) if zs.size >= 5 else None
                     cands.append(_Cand(x, y, sub, area, (bh, bw), z))
         return cands
 
