@@ -26,7 +26,7 @@ own time and by cumulative time (`benchmarks/results/pipeline_profile.txt`, and 
 the same runs without the profiler to `pipeline_profile.json`).
 
     nice -n 5 .venv/bin/python benchmarks/bench_pipeline.py [--quick] [--runs 3] [--samples 2] \
-        [--no-memory] [--out benchmarks/results/pipeline.json]
+        [--no-memory] [--view-processes 2] [--out benchmarks/results/pipeline.json]
     nice -n 5 .venv/bin/python benchmarks/bench_pipeline.py --profile [--runs 2]
 """
 
@@ -53,7 +53,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import free_port
+from _procs import free_port, proc_cpu_s
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
@@ -124,12 +124,16 @@ class Bench:
     stage calls (instance attributes; the classes are untouched)."""
 
     def __init__(
-        self, dataset: BopMultiViewDataset, renderer: Renderer, work_dir: Path | None = None
+        self,
+        dataset: BopMultiViewDataset,
+        renderer: Renderer,
+        work_dir: Path | None = None,
+        view_processes: int = 1,
     ) -> None:
         self.dataset = dataset
         self.instruments = load_dataset_instruments(dataset)
         self.registration: dict[str, Any] = {}
-        det_cfg = replace(DetectionConfig(), use_depth=True)
+        det_cfg = replace(DetectionConfig(), use_depth=True, view_processes=view_processes)
         # template registration, timed per instrument: rendered + described + written to an
         # on-disk cache (as the templates worker does); the Detector then loads that cache
         cache_dir = Path(tempfile.mkdtemp(prefix="templates-", dir=work_dir))
@@ -159,8 +163,11 @@ class Bench:
         }
         self.clock = _Clock()
         d, p = self.detector, self.pipeline
+        # with worker processes the proposer is pickled to them: leave it unwrapped (proposals
+        # then count in "scoring", i.e. proposals + scoring of the views)
+        wrap_proposer = view_processes == 1
         wrapped: tuple[tuple[object, str, str], ...] = (
-            (d.proposer, "propose", "proposals"),
+            *(((d.proposer, "propose", "proposals"),) if wrap_proposer else ()),
             (d, "associate_views", "association"),
             (p, "coarse_instance", "coarse"),
             (p, "refine_instance", "refine"),
@@ -171,11 +178,11 @@ class Bench:
     def run(self, fs: FrameSet) -> dict[str, Any]:
         """One full pipeline call on an in-memory frame set: per-stage and total times."""
         self.clock.reset()
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), self._cpu()
         det = self.detector.detect(fs)
-        t1, c1 = time.perf_counter(), time.process_time()
+        t1, c1 = time.perf_counter(), self._cpu()
         poses = self.pipeline.estimate(fs, det.instances)
-        t2, c2 = time.perf_counter(), time.process_time()
+        t2, c2 = time.perf_counter(), self._cpu()
         w, c = self.clock.wall, self.clock.cpu
         wall = {s: w.get(s, 0.0) for s in STAGES}
         cpu = {s: c.get(s, 0.0) for s in STAGES}
@@ -190,6 +197,10 @@ class Bench:
             "posed": len(poses),
             "statuses": [p.status.value for p in poses],
         }
+
+    def _cpu(self) -> float:
+        """CPU s of this process plus the detector's view worker processes (if any)."""
+        return time.process_time() + proc_cpu_s(self.detector.worker_pids(), children=False)
 
 
 def _descriptor(cfg: DetectionConfig) -> Any:
@@ -484,6 +495,12 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="cProfile the 5-view target instead")
     ap.add_argument("--top", type=int, default=30, help="--profile: functions listed")
     ap.add_argument("--work-dir", default=None, help="datasets + stack files (default: temp)")
+    ap.add_argument(
+        "--view-processes",
+        type=int,
+        default=1,
+        help="DetectionConfig.view_processes (> 1: proposals are counted in scoring)",
+    )
     ap.add_argument("--out", default=str(RESULTS))
     args = ap.parse_args()
     if args.runs < 1 or args.samples < 1:
@@ -531,7 +548,7 @@ def main() -> None:
                 t0 = time.perf_counter()
                 path = make_dataset(root, n, size, args.samples, args.seed)
                 log(f"{size}, {n} instrument(s): dataset in {time.perf_counter() - t0:.1f} s")
-                bench = Bench(BopMultiViewDataset(path), renderer, root)
+                bench = Bench(BopMultiViewDataset(path), renderer, root, args.view_processes)
                 reg = bench.registration
                 out["registration"].append({"size": size, "instruments": n, **reg})
                 per = reg["templates_per_instrument"]
@@ -543,6 +560,7 @@ def main() -> None:
                 for v in views:
                     res = bench_config(bench, v, args.runs, log)
                     out["configs"].append({"size": size, "instruments": n, **res})
+                bench.detector.close()
     finally:
         renderer.release()
     if not args.no_memory:

@@ -180,6 +180,7 @@ class _OverlayWriter:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
+    from toolsight.detection.pipeline import DetectionConfig
     from toolsight.eval.bop_results import write_bop_csv
     from toolsight.pipeline import PipelineConfig
     from toolsight.predict import predict_dataset
@@ -187,6 +188,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
     if args.detections_out and args.masks != "pipeline":
         raise CliError("--detections-out needs --masks pipeline")
+    if args.view_processes < 1:
+        raise CliError(f"--view-processes must be >= 1, got {args.view_processes}")
     dataset = _open_dataset(args.dataset, args.split)
     renderer = create_renderer("egl")
     config = PipelineConfig(refine=not args.no_refine)
@@ -216,6 +219,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 cache_dir=args.template_cache,
                 config=config,
                 on_sample=writer,
+                detection_config=DetectionConfig(view_processes=args.view_processes),
             )
         finally:
             bar.close()
@@ -687,6 +691,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--template-cache",
         default=".cache/templates",
         help="template cache directory (reused across runs)",
+    )
+    p.add_argument(
+        "--view-processes",
+        type=int,
+        default=2,
+        metavar="N",
+        help="--masks pipeline: detect the views in N processes (this one + N-1 workers; "
+        "1 = one process)",
     )
     p.set_defaults(func=cmd_predict)
 

@@ -200,25 +200,29 @@ def predict_dataset(
     if limit is not None:
         samples = samples[:limit]
     run = PredictionRun()
-    for i, sample in enumerate(samples):
-        t0 = time.perf_counter()
-        frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
-        if detector is None:
-            labelled = gt_masks_of_sample(dataset, sample)
-            instances = instances_from_labelled_masks(
-                frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
-            )
-        else:
-            instances = detector.detect(frameset).instances
-        poses = pipeline.estimate(frameset, instances) if estimate_poses else []
-        seconds = time.perf_counter() - t0
-        run.samples.append(SampleResult(sample, poses, seconds))
-        if on_sample is not None:
-            used = pipeline.select(instances) if estimate_poses else list(instances)
-            on_sample(run.samples[-1], frameset, used)
-        run.estimates.extend(poses_to_estimates(sample, poses, seconds))
+    try:
+        for i, sample in enumerate(samples):
+            t0 = time.perf_counter()
+            frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
+            if detector is None:
+                labelled = gt_masks_of_sample(dataset, sample)
+                instances = instances_from_labelled_masks(
+                    frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
+                )
+            else:
+                instances = detector.detect(frameset).instances
+            poses = pipeline.estimate(frameset, instances) if estimate_poses else []
+            seconds = time.perf_counter() - t0
+            run.samples.append(SampleResult(sample, poses, seconds))
+            if on_sample is not None:
+                used = pipeline.select(instances) if estimate_poses else list(instances)
+                on_sample(run.samples[-1], frameset, used)
+            run.estimates.extend(poses_to_estimates(sample, poses, seconds))
+            if detector is not None:
+                run.detections.extend(instances_to_detections(sample, instances, seconds))
+            if progress is not None:
+                progress(i + 1, len(samples))
+    finally:
         if detector is not None:
-            run.detections.extend(instances_to_detections(sample, instances, seconds))
-        if progress is not None:
-            progress(i + 1, len(samples))
+            detector.close()  # its view worker processes, if any
     return run
