@@ -48,6 +48,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+from _procs import proc_cpu_s
 
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
@@ -230,7 +231,8 @@ def run_dataset(
 def speed(
     root: Path, config: DetectionConfig, cache_dir: Path | None, n: int, use_depth: bool
 ) -> dict[str, float]:
-    """Wall / CPU seconds of `Detector.detect` per 5-view frame set, 3 instruments registered."""
+    """Wall / CPU seconds of `Detector.detect` per 5-view frame set, 3 instruments registered
+    (CPU: this process and the detector's view worker processes; one untimed call first)."""
     ds = BopMultiViewDataset(root)
     renderer = create_renderer("egl")
     try:
@@ -240,14 +242,21 @@ def speed(
         renderer.release()
     wall, cpu = [], []
     parts: dict[str, list[float]] = {}
-    for sample in ds.multiview_samples(list(VIEW_SETS["5"]))[:n]:
+    samples = ds.multiview_samples(list(VIEW_SETS["5"]))[:n]
+    det.detect(ds.load_frameset(samples[0], depth=use_depth))  # untimed: worker start-up
+
+    def cpu_now() -> float:  # this process + the detector's view worker processes, if any
+        return time.process_time() + proc_cpu_s(det.worker_pids(), children=False)
+
+    for sample in samples:
         fs = ds.load_frameset(sample, depth=use_depth)
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), cpu_now()
         out = det.detect(fs)
         wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
+        cpu.append(cpu_now() - c0)
         for k, v in out.timings_s.items():
             parts.setdefault(k, []).append(v)
+    det.close()
     return {
         "frame_sets": float(len(wall)),
         "wall_s_median": float(np.median(wall)),

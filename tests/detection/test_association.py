@@ -319,6 +319,8 @@ def test_member_detection_scores_are_own_score_times_support() -> None:
     sc = {0: 0.95, 1: 0.6, 2: 0.8}
     ms = [_masklet(c, cams[c], p, {1: s}) for c, s in sc.items()]
     lone = _masklet(3, cams[3], np.array([-250.0, 200.0, 0.0]), {2: 0.9})
+    for m in (*ms, lone):  # descriptor scores (evidence = S_c, no quality factor)
+        m.class_evidence = dict(m.class_scores)
     cfg = AssociationConfig(rescore="support", monocular=True, support_views=3)
     inst = associate([*ms, lone], cams, {1: 150.0, 2: 150.0}, cfg)
     three = next(i for i in inst if i.obj_id == 1)
@@ -474,26 +476,29 @@ def test_pooling_uses_class_evidence_and_keeps_each_masks_proposal_quality() -> 
         assert inst.detection_score(c) == pytest.approx(e * quality[c] * (mean / e) ** 0.25)
 
 
-def test_pooling_leaves_masklets_without_class_evidence_unchanged() -> None:
-    """Oracle-like masklets (class_evidence None) keep their own S_c times support under any
-    pooling, and do not enter the co-members' mean evidence."""
+def test_masklets_without_class_evidence_keep_their_own_scores() -> None:
+    """Oracle-like masklets (class_evidence None) keep exactly their own S_c under any pooling
+    and support factor (nothing to re-weigh in an exact score), and do not enter the
+    co-members' mean evidence; a member with evidence in the same instance is re-scored."""
     cams = _rig(4)
     p = np.array([30.0, -20.0, 5.0])
     sc = {0: 0.95, 1: 0.6, 2: 0.8}
     ms = [_masklet(c, cams[c], p, {1: s}) for c, s in sc.items()]
-    own = AssociationConfig(rescore="support", support_views=3)
-    for pooled in (replace(own, member_blend=0.5), replace(own, member_promote=1.0)):
+    own = AssociationConfig(rescore="support", support_views=3, member_factor=0.9)
+    for cfg in (own, replace(own, member_blend=0.5), replace(own, member_promote=1.0)):
         for k in (2, 3):
-            base = associate(ms[:k], cams, {1: 150.0}, own)[0]
-            inst = associate(ms[:k], cams, {1: 150.0}, pooled)[0]
+            inst = associate(ms[:k], cams, {1: 150.0}, cfg)[0]
             for c in inst.cam_ids:
-                assert inst.detection_score(c) == pytest.approx(base.detection_score(c))
-    # one member with evidence, two without: the mean is over that one, so nothing moves
+                assert inst.detection_score(c) == sc[c]
+    # one member with evidence, two without: it alone is re-scored (support of 3 views = 1,
+    # pooling over its own evidence only = 1), the others keep their S_c
     ms[0].class_evidence = {1: 0.95}
+    inst = associate(ms[:2], cams, {1: 150.0}, replace(own, member_promote=1.0))[0]
+    assert inst.detection_score(1) == sc[1]
+    assert inst.detection_score(0) < sc[0]  # support(2) with member_factor 0.9 < 1
     inst = associate(ms, cams, {1: 150.0}, replace(own, member_blend=0.5))[0]
-    base = associate(ms, cams, {1: 150.0}, own)[0]
     for c in sc:
-        assert inst.detection_score(c) == pytest.approx(base.detection_score(c))
+        assert inst.detection_score(c) == pytest.approx(sc[c])
 
 
 def test_two_camera_frame_sets_keep_the_single_view_scores() -> None:

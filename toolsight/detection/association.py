@@ -109,9 +109,12 @@ class AssociationConfig:
             also carries): w > 0 pools the views' evidence for the instance's class into each
             of its masks' scores (0 = own S_c only), while each mask keeps its own proposal
             quality. A masklet without class evidence (e.g. IoU-oracle scores, where S_c is
-            already the mask's exact quality) keeps its own S_c, and only members with
-            evidence enter E. Only instances of at least `member_blend_views` views are
-            blended: the mean of two views is one other opinion, not pooled evidence.
+            already the mask's exact quality) keeps its own S_c, with no support factor
+            either: the re-scoring weighs descriptor confidence by multi-view agreement, and an
+            exact score has nothing to weigh (re-ranking exact IoUs can only move them away
+            from their own order); only members with evidence enter E. Only instances of at
+            least `member_blend_views` views are blended: the mean of two views is one other
+            opinion, not pooled evidence.
         member_blend_views: see `member_blend`.
         member_promote: promote-only pooling for instances of 2 to `member_blend_views` - 1
             views: a member scores own S_c * max(1, (E / e)^p) * support(k), p =
@@ -529,7 +532,10 @@ def _instance(
         for cam, m in members.items():
             own = m.class_scores.get(c.obj_id, 0.0)
             e = evidence[cam]
-            pool = (mean_ev / e) ** w if e is not None and e > 0 and w > 0 else 1.0
+            if e is None:  # not a descriptor score: nothing to re-weigh
+                member_scores[cam] = own
+                continue
+            pool = (mean_ev / e) ** w if e > 0 and w > 0 else 1.0
             member_scores[cam] = own * (max(1.0, pool) if promote else pool) * sup
     elif len(members) == 1:  # monocular: S_c^2 * monocular_factor
         score = c.best * cfg.monocular_factor
@@ -696,7 +702,8 @@ def metric_rescore(
                 if len(views) >= cfg.member_rescore_min_views:
                     sup = _support(len(inst.masklets), cfg, n_vis, cfg.member_factor)
                 member_scores = {
-                    cam: float(m.class_scores.get(inst.obj_id, 0.0)) * sup
+                    cam: float(m.class_scores.get(inst.obj_id, 0.0))
+                    * (1.0 if m.class_evidence is None else sup)
                     for cam, m in inst.masklets.items()
                 }
             inst = Instance3D(
