@@ -14,5 +14,6 @@ mkdir -p "$OUT"
 [ -d "$OUT/ho_h" ] || $T synth --out "$OUT/ho_h" --recordings 4 --frames 5 --seed 1001 --instruments all --hard
 .venv/bin/python benchmarks/detection_table.py \
   --dataset "normal=$OUT/ho_n" --dataset "hard=$OUT/ho_h" \
-  --template-cache "$OUT/templates" --speed 10 --ab-own-score --ab-two-camera-rescore \
+  --template-cache "$OUT/templates" --speed 10 --view-processes 2 --ab-own-score \
+  --ab-two-camera-rescore \
   --out benchmarks/results/detection_heldout.json --markdown
