@@ -153,6 +153,11 @@ def test_onnx_stand_ins_run_through_the_same_detector_code_path(
     assert [_instance_key(i) for i in det.associate_views(scored, fs)] == [
         _instance_key(i) for i in out.instances
     ]
+    # ONNX Runtime sessions cannot go to worker processes: said at construction, by name
+    with pytest.raises(ValueError, match="'sam2' backend cannot.*view_processes=1"):
+        Detector(
+            instruments, renderer, replace(cfg, view_processes=2), cache_dir=tmp_path / "cache"
+        )
     for p in (models / "dinov2").glob("*.onnx"):
         p.unlink()
     with pytest.raises(ModelFileError) as e:

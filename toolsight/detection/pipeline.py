@@ -4,6 +4,7 @@ per-view masklet proposals, CNOS scoring, multi-view association -> 3D instances
 from __future__ import annotations
 
 import multiprocessing
+import pickle
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
@@ -141,6 +142,19 @@ def _unpack(packed: list[_PackedMasklet], shape_hw: tuple[int, int]) -> list[Mas
     return out
 
 
+def _check_picklable(backends: Mapping[str, object]) -> None:
+    """`view_processes` > 1 sends the backends to worker processes: fail early, naming the
+    backend, when one cannot be pickled (e.g. an ONNX Runtime session)."""
+    for name, backend in backends.items():
+        try:
+            pickle.dumps(backend)
+        except Exception as exc:  # pickling errors come as TypeError, PicklingError, ...
+            raise ValueError(
+                f"view_processes > 1 needs backends that can be sent to worker processes; the "
+                f"{name!r} backend cannot ({type(exc).__name__}: {exc}): use view_processes=1"
+            ) from None
+
+
 class Detector:
     """Holds the backends and every registered instrument's templates (built or loaded from the
     on-disk cache once); `detect` runs proposals, scoring and association on a frame set."""
@@ -158,6 +172,8 @@ class Detector:
         self.descriptor = create_descriptor(
             cfg.descriptor, **cfg.backend_kwargs.get(cfg.descriptor, {})
         )
+        if cfg.view_processes > 1:
+            _check_picklable({cfg.proposer: self.proposer, cfg.descriptor: self.descriptor})
         cache = TemplateCache(cache_dir) if cache_dir is not None else None
         sets = []
         for ins in instruments:
