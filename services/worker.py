@@ -186,8 +186,7 @@ class EstimateRunner:
             if state is not None and state.tracks:
                 state_kind = "continued"
                 t0 = time.perf_counter()
-                track_resp = self.refinement.post(
-                    "/v1/track",
+                track_resp = self._post_track(
                     TrackRequest(
                         job_id=job_id,
                         frameset_key=fs,
@@ -196,9 +195,7 @@ class EstimateRunner:
                         update=True,
                         use_depth=pose_opts.use_depth,
                     ),
-                    TrackResponse,
-                    job_id,
-                    left(),
+                    left,
                 )
                 timings["track"] = time.perf_counter() - t0
                 timings["track_compute"] = track_resp.seconds
@@ -239,7 +236,7 @@ class EstimateRunner:
             assert track_resp is not None or not tracked
             replica = track_resp.replica if track_resp is not None else ""
             for u in tracked:
-                results.append(_tracked_result(len(results), u, by_obj, req, replica))
+                results.append(_tracked_result(len(results), u, by_obj, cam_ids, replica))
             tracking = self._finish_tracking(
                 str(track_id),
                 job_id,
@@ -277,6 +274,10 @@ class EstimateRunner:
             provenance=provenance(self.settings, req, pose_opts),
             tracking=tracking,
         )
+
+    def _post_track(self, req: TrackRequest, left: Callable[[], float | None]) -> TrackResponse:
+        """`POST /v1/track` on the refinement stage within the job's deadline."""
+        return self.refinement.post("/v1/track", req, TrackResponse, req.job_id, left())
 
     def _tracks(self) -> TrackStore:
         if self.track_store is None:
@@ -430,8 +431,7 @@ class EstimateRunner:
             )
         if starts:
             t0 = time.perf_counter()
-            started = self.refinement.post(
-                "/v1/track",
+            started = self._post_track(
                 TrackRequest(
                     job_id=job_id,
                     frameset_key=fs,
@@ -441,9 +441,7 @@ class EstimateRunner:
                     start=starts,
                     use_depth=pose_opts.use_depth,
                 ),
-                TrackResponse,
-                job_id,
-                left(),
+                left,
             )
             timings["track_start"] = time.perf_counter() - t0
             timings["track_start_compute"] = started.seconds
@@ -560,7 +558,7 @@ def _tracked_result(
     k: int,
     u: TrackUpdatePayload,
     by_obj: dict[int, tuple[str, str]],
-    req: dict[str, Any],
+    cam_ids: list[int],
     replica: str,
 ) -> InstanceResult:
     """The public result of one tracked instrument (no detection: no masks, boxes)."""
@@ -568,7 +566,7 @@ def _tracked_result(
     T = decode_array(u.T_world_from_obj, "T_world_from_obj")
     per_cam = {c.cam_id: decode_array(c.T, "T_cam_from_obj") for c in u.T_cam_from_obj}
     views = []
-    for cam in [int(c) for c in req["cam_ids"]]:
+    for cam in cam_ids:
         T_co = per_cam.get(cam)
         views.append(
             InstanceView(cam_id=cam, T_cam_from_obj=pose_model(T_co) if T_co is not None else None)
