@@ -3,7 +3,7 @@ errors, and `toolsight track` writing a CSV that `toolsight eval` reads."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,6 @@ from toolsight.instruments.instrument import Instrument
 from toolsight.pose.contour import refine_contour
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
 from toolsight.predict import gt_masks_of_sample, load_dataset_instruments
-from toolsight.render import create_renderer
 from toolsight.render.base import Renderer
 from toolsight.tracking import (
     FullEstimate,
@@ -47,13 +46,6 @@ def sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     generate_sequence(out, cfg, SequenceMotion())
     return out
-
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    r = create_renderer("egl")
-    yield r
-    r.release()
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,6 @@ refused naming the entry and leaves the tracker unchanged."""
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +17,7 @@ from toolsight.data.synth import SynthConfig
 from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
 from toolsight.instruments.instrument import Instrument
 from toolsight.predict import gt_masks_of_sample, load_dataset_instruments
-from toolsight.render import create_renderer
-from toolsight.render.base import Renderer
 from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath
-
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    r = create_renderer("egl")
-    yield r
-    r.release()
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ observed masklets are the renderer's instance pass (GT modal masks, occluders in
 from __future__ import annotations
 
 import functools
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -29,7 +29,7 @@ from toolsight.instruments import Instrument, ModelInfo, bundled_instrument
 from toolsight.pose.contour import ContourRefineConfig, ContourRefineResult, refine_contour
 from toolsight.pose.contour_points import mask_contour_samples
 from toolsight.pose.types import PoseView
-from toolsight.render import Renderer, RenderItem, create_renderer
+from toolsight.render import Renderer, RenderItem
 
 W, H, F = 640, 480, 600.0
 INSTRUMENTS = ("scalpel", "forceps", "needle_holder", "drill", "screwdriver")
@@ -110,13 +110,6 @@ def observe(
             depth = np.where(mask, out.depth, 0.0).astype(np.float32) if with_depth else None
         views.append(PoseView(i, cam, mask, None, depth))
     return views
-
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    r = create_renderer("egl")
-    yield r
-    r.release()
 
 
 @pytest.fixture(scope="module")
