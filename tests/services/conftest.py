@@ -12,7 +12,8 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -86,6 +87,25 @@ class RedisServer:
             self.proc.wait(5)
 
 
+#: The stage apps behind the gateway (`services.<name>.app`), in the order they are started.
+STAGE_APPS = ("templates", "proposals", "association", "coarse_pose", "refinement")
+
+
+@dataclass
+class StackUrls:
+    """Base URLs of a started stack, per app name (`gateway` and `STAGE_APPS`)."""
+
+    by_app: dict[str, list[str]]
+
+    @property
+    def gateway(self) -> str:
+        return self.by_app["gateway"][0]
+
+    @property
+    def all(self) -> list[str]:
+        return [u for urls in self.by_app.values() for u in urls]
+
+
 class Processes:
     """Started subprocesses (uvicorn apps and workers), stopped together."""
 
@@ -127,6 +147,29 @@ class Processes:
 
     def worker(self, module: str, env: dict[str, str] | None = None) -> None:
         self._spawn(module, ["-m", module], env)
+
+    def start_stack(
+        self,
+        free_port: Callable[[], int],
+        replicas: Mapping[str, int] | None = None,
+        pipeline_workers: int = 1,
+    ) -> StackUrls:
+        """The gateway and every stage app (`replicas[stage]` processes each, default 1) on free
+        ports, with the stages' URLs (`TOOLSIGHT_<STAGE>_URL`, replicas comma-separated) in the
+        environment of every process started from now on; then the templates worker and
+        `pipeline_workers` pipeline workers. Not waited for: `wait_ready(urls.all)`."""
+        n = dict(replicas or {})
+        ports = {k: [free_port() for _ in range(n.get(k, 1))] for k in ("gateway", *STAGE_APPS)}
+        for k in STAGE_APPS:
+            urls = ",".join(f"http://127.0.0.1:{p}" for p in ports[k])
+            self.env[f"TOOLSIGHT_{k.upper()}_URL"] = urls
+        out = StackUrls(
+            {k: [self.app(f"services.{k}.app", p) for p in ps] for k, ps in ports.items()}
+        )
+        self.worker("services.templates.worker")
+        for _ in range(pipeline_workers):
+            self.worker("services.worker")
+        return out
 
     def logs(self) -> str:
         out = []

@@ -54,23 +54,18 @@ def stack(
     processes: type[Processes],
 ) -> Iterator[DocStack]:
     key = secrets.token_hex(16)
-    names = ("gateway", "templates", "proposals", "association", "coarse_pose", "refinement")
-    ports = {k: free_port() for k in names}
     env = {
         "TOOLSIGHT_REDIS_URL": redis_server.url,
         "TOOLSIGHT_NAMESPACE": f"docs-{uuid.uuid4().hex[:8]}",
         "TOOLSIGHT_MODEL_STORE": str(tmp_path_factory.mktemp("model_store")),
         "TOOLSIGHT_TEMPLATE_VIEWS": "42",
         "TOOLSIGHT_API_KEYS": f"admin+estimate:{key}",
-        **{f"TOOLSIGHT_{k.upper()}_URL": f"http://127.0.0.1:{ports[k]}" for k in names[1:]},
     }
     procs = processes(env, tmp_path_factory.mktemp("logs"))
     try:
-        urls = [procs.app(f"services.{k}.app", ports[k]) for k in names]
-        procs.worker("services.templates.worker")
-        procs.worker("services.worker")
-        procs.wait_ready(urls)
-        yield DocStack(urls[0], key)
+        urls = procs.start_stack(free_port)
+        procs.wait_ready(urls.all)
+        yield DocStack(urls.gateway, key)
     finally:
         procs.stop()
 

@@ -71,37 +71,20 @@ def stack(
     ns = f"e2e-{uuid.uuid4().hex[:8]}"
     store = tmp_path_factory.mktemp("model_store")
     logs = tmp_path_factory.mktemp("logs")
-    ports = {k: free_port() for k in ("gateway", "templates", "association", "coarse", "refine")}
-    prop_ports = [free_port(), free_port()]
-    prop_urls = [f"http://127.0.0.1:{p}" for p in prop_ports]
     env = {
         "TOOLSIGHT_REDIS_URL": redis_server.url,
         "TOOLSIGHT_NAMESPACE": ns,
         "TOOLSIGHT_MODEL_STORE": str(store),
         "TOOLSIGHT_TEMPLATE_VIEWS": str(TEMPLATE_VIEWS),
-        "TOOLSIGHT_TEMPLATES_URL": f"http://127.0.0.1:{ports['templates']}",
-        "TOOLSIGHT_PROPOSALS_URL": ",".join(prop_urls),
-        "TOOLSIGHT_ASSOCIATION_URL": f"http://127.0.0.1:{ports['association']}",
-        "TOOLSIGHT_COARSE_POSE_URL": f"http://127.0.0.1:{ports['coarse']}",
-        "TOOLSIGHT_REFINEMENT_URL": f"http://127.0.0.1:{ports['refine']}",
         "TOOLSIGHT_LOG_LEVEL": "INFO",
     }
     procs = processes(env, logs)
     try:
-        urls = [
-            procs.app("services.gateway.app", ports["gateway"]),
-            procs.app("services.templates.app", ports["templates"]),
-            *[procs.app("services.proposals.app", p) for p in prop_ports],
-            procs.app("services.association.app", ports["association"]),
-            procs.app("services.coarse_pose.app", ports["coarse"]),
-            procs.app("services.refinement.app", ports["refine"]),
-        ]
-        procs.worker("services.templates.worker")
-        procs.worker("services.worker")
-        procs.worker("services.worker")
+        urls = procs.start_stack(free_port, replicas={"proposals": 2}, pipeline_workers=2)
         dataset = _make_dataset(tmp_path_factory.mktemp("scene"))  # while the processes start
-        procs.wait_ready(urls)
-        yield Stack(urls[0], prop_urls, procs, ns, store, dataset, redis_server)
+        procs.wait_ready(urls.all)
+        prop_urls = urls.by_app["proposals"]
+        yield Stack(urls.gateway, prop_urls, procs, ns, store, dataset, redis_server)
     finally:
         procs.stop()
 

@@ -62,35 +62,17 @@ def stack(
     ns = f"trk-{uuid.uuid4().hex[:8]}"
     store = tmp_path_factory.mktemp("model_store")
     logs = tmp_path_factory.mktemp("logs")
-    ports = {k: free_port() for k in ("gateway", "templates", "proposals", "association")}
-    ports["coarse"] = free_port()
-    refine = [free_port(), free_port()]
     env = {
         "TOOLSIGHT_REDIS_URL": redis_server.url,
         "TOOLSIGHT_NAMESPACE": ns,
         "TOOLSIGHT_MODEL_STORE": str(store),
         "TOOLSIGHT_TEMPLATE_VIEWS": str(TEMPLATE_VIEWS),
         "TOOLSIGHT_TRACK_TTL_S": str(TRACK_TTL_S),
-        "TOOLSIGHT_TEMPLATES_URL": f"http://127.0.0.1:{ports['templates']}",
-        "TOOLSIGHT_PROPOSALS_URL": f"http://127.0.0.1:{ports['proposals']}",
-        "TOOLSIGHT_ASSOCIATION_URL": f"http://127.0.0.1:{ports['association']}",
-        "TOOLSIGHT_COARSE_POSE_URL": f"http://127.0.0.1:{ports['coarse']}",
-        "TOOLSIGHT_REFINEMENT_URL": ",".join(f"http://127.0.0.1:{p}" for p in refine),
         "TOOLSIGHT_LOG_LEVEL": "WARNING",
     }
     procs = processes(env, logs)
     try:
-        urls = [
-            procs.app("services.gateway.app", ports["gateway"]),
-            procs.app("services.templates.app", ports["templates"]),
-            procs.app("services.proposals.app", ports["proposals"]),
-            procs.app("services.association.app", ports["association"]),
-            procs.app("services.coarse_pose.app", ports["coarse"]),
-            *[procs.app("services.refinement.app", p) for p in refine],
-        ]
-        procs.worker("services.templates.worker")
-        procs.worker("services.worker")
-        procs.worker("services.worker")
+        urls = procs.start_stack(free_port, replicas={"refinement": 2}, pipeline_workers=2)
         out: Path = tmp_path_factory.mktemp("seq") / "ds"
         cfg = SynthConfig(
             recordings=1,
@@ -107,11 +89,12 @@ def stack(
         dataset = BopMultiViewDataset(out)
         samples = dataset.multiview_samples()
         assert len(samples) == 3
-        procs.wait_ready(urls)
-        with GatewayClient(urls[0], timeout_s=60) as c:
+        procs.wait_ready(urls.all)
+        with GatewayClient(urls.gateway, timeout_s=60) as c:
             ids = c.register_dataset_instruments(dataset)
             c.wait_instruments_ready(ids.values(), timeout_s=240)
-        yield Stack(urls[0], urls[-2:], procs, ns, redis_server, dataset, samples, ids)
+        refinement = urls.by_app["refinement"]
+        yield Stack(urls.gateway, refinement, procs, ns, redis_server, dataset, samples, ids)
     finally:
         procs.stop()
 

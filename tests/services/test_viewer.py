@@ -48,22 +48,17 @@ def stack(
     ns = f"viewer-{uuid.uuid4().hex[:8]}"
     store = tmp_path_factory.mktemp("model_store")
     logs = tmp_path_factory.mktemp("logs")
-    names = ("gateway", "templates", "proposals", "association", "coarse_pose", "refinement")
-    ports = {k: free_port() for k in names}
     env = {
         "TOOLSIGHT_REDIS_URL": redis_server.url,
         "TOOLSIGHT_NAMESPACE": ns,
         "TOOLSIGHT_MODEL_STORE": str(store),
         "TOOLSIGHT_TEMPLATE_VIEWS": "42",
-        **{f"TOOLSIGHT_{k.upper()}_URL": f"http://127.0.0.1:{ports[k]}" for k in names[1:]},
     }
     procs = processes(env, logs)
     try:
-        urls = [procs.app(f"services.{k}.app", ports[k]) for k in names]
-        procs.worker("services.templates.worker")
-        procs.worker("services.worker")
-        procs.wait_ready(urls)
-        yield Stack(urls[0], procs, ns, store, redis_server)
+        urls = procs.start_stack(free_port)
+        procs.wait_ready(urls.all)
+        yield Stack(urls.gateway, procs, ns, store, redis_server)
     finally:
         procs.stop()
 
