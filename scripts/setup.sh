@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up toolsight on a fresh Debian/Ubuntu machine: system libraries for headless EGL rendering
-# and Redis (when missing and we may install them), Chromium + chromedriver for the viewer's browser test, then a virtualenv at .venv with the package,
-# its service, ONNX and viz (matplotlib plots) extras and the dev tools. Safe to run again: it only installs what is missing.
+# and Redis (when missing and we may install them), Chromium + chromedriver for the viewer's browser test, then .venv with the locked
+# package set (uv.lock): the package, its service, ONNX and viz extras and the dev group. Safe to run again: it only installs what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -32,16 +32,19 @@ if ! { [ -x /usr/bin/chromium ] && [ -x /usr/bin/chromedriver ]; }; then
     || echo "[setup] warning: could not install chromium; the viewer browser test will skip"
 fi
 
-PY=${PYTHON:-python3}
-if [ ! -x .venv/bin/python ]; then
-  echo "[setup] creating .venv"
-  "$PY" -m venv .venv
+# Python packages: exactly the set in uv.lock (uv sync --locked fails when pyproject.toml and
+# uv.lock disagree). uv itself is pinned and comes from PyPI into a small bootstrap venv.
+UV_VERSION=0.13.15
+UV=.cache/uv-bootstrap/bin/uv
+if [ ! -x "$UV" ] || [ "$("$UV" --version | cut -d' ' -f2)" != "$UV_VERSION" ]; then
+  echo "[setup] installing uv $UV_VERSION into .cache/uv-bootstrap"
+  PY=${PYTHON:-python3}
+  "$PY" -m venv .cache/uv-bootstrap
+  .cache/uv-bootstrap/bin/python -m pip install -q --disable-pip-version-check "uv==$UV_VERSION"
 fi
-stamp=.venv/.toolsight-installed
-if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
-  echo "[setup] installing toolsight[services,onnx,viz,dev] into .venv"
-  .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[services,onnx,viz,dev]"
-  touch "$stamp"
-fi
+# the interpreter: .python-version (3.11) unless PYTHON names one
+py_args=()
+[ -n "${PYTHON:-}" ] && py_args=(--python "$PYTHON")
+echo "[setup] uv sync --locked (toolsight[services,onnx,viz] + the dev group) into .venv"
+"$UV" sync --locked --extra services --extra onnx --extra viz "${py_args[@]}"
 echo "[setup] ready: .venv/bin/toolsight"

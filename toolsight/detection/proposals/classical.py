@@ -218,7 +218,7 @@ def _local_median(
             )
             src = np.flatnonzero(s_small.ravel())  # label k = k-th zero pixel in raster order
             flat = small.reshape(sh * sw, -1)
-            small = flat[src[lab.ravel() - 1]].reshape(small.shape)
+            small = flat[src[np.asarray(lab, np.intp).ravel() - 1]].reshape(small.shape)
     side = min(sw, sh)
     k = min(_odd(kernel_px / down), _odd(side - 2)) if side > 4 else 3
     med = cv2.medianBlur(np.ascontiguousarray(small), k)
@@ -270,7 +270,9 @@ def _colour_support(lab8: np.ndarray, cfg: ClassicalProposerConfig) -> np.ndarra
     # the drape may be cut into pieces by poles or arms: hull of all its large pieces
     big = areas >= max(0.2 * areas.max(), 0.01 * near.size)
     cnts, _ = cv2.findContours(
-        big[labels].astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE
+        big[np.asarray(labels, np.intp)].astype(np.uint8),
+        cv2.RETR_EXTERNAL,
+        cv2.CHAIN_APPROX_SIMPLE,
     )
     hull = cv2.convexHull(np.concatenate(cnts, axis=0)) * 2 + 1  # half-res pixel -> full res
     out = np.zeros((h, w), np.uint8)
@@ -815,7 +817,7 @@ class ClassicalProposer:
         strong = np.bincount(comp[e.ev > t * cfg.hysteresis], minlength=ncomp) > 0
         strong[0] = False
         strong &= stats[:, cv2.CC_STAT_AREA] >= cfg.min_area_px
-        comp_flat = comp.ravel()
+        comp_flat = np.asarray(comp, np.intp).ravel()
         fg_idx = np.flatnonzero(strong[comp_flat])
         if len(fg_idx) == 0:
             return []
