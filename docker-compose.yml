@@ -20,11 +20,15 @@ x-env: &env
   TOOLSIGHT_API_KEYS: ${TOOLSIGHT_API_KEYS:-}
   TOOLSIGHT_INTERNAL_TOKEN: ${TOOLSIGHT_INTERNAL_TOKEN:-}
 
+# the tag is pyproject.toml's version; the image holds the locked set of uv.lock with the CPU ONNX
+# Runtime (the GPU variant, ONNX_EXTRA=onnx-gpu, is for deploy/k8s/overlays/gpu)
 x-toolsight: &toolsight
-  image: toolsight:latest
+  image: toolsight:0.1.0
   build:
     context: .
     dockerfile: deploy/Dockerfile
+    args:
+      ONNX_EXTRA: onnx
   restart: unless-stopped
   volumes:
     - model-store:/data/model_store
@@ -42,7 +46,7 @@ x-redis-healthy: &redis-healthy
 
 services:
   redis:
-    image: redis:7-alpine
+    image: redis:7.4.2-alpine
     command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--save", ""]
     volumes:
       - redis-data:/data

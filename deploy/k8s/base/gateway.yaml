@@ -8,7 +8,6 @@ metadata:
     app.kubernetes.io/name: toolsight
     app.kubernetes.io/component: gateway
 spec:
-  replicas: 2
   selector:
     matchLabels:
       app.kubernetes.io/name: toolsight
@@ -25,7 +24,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: gateway
-          image: toolsight:latest
+          image: toolsight:0.1.0
           command: ["uvicorn", "services.gateway.app:app", "--host", "0.0.0.0", "--port", "8000"]
           ports:
             - name: http

@@ -6,6 +6,9 @@
 #   kubectl -n toolsight create secret generic toolsight-auth \
 #     --from-file=api_keys=keys.txt --from-literal=internal_token="$(openssl rand -hex 32)"
 # GPU nodes for the model-backed stages: kubectl apply -k deploy/k8s/overlays/gpu
+# Images are pinned: toolsight:<pyproject version> (deploy/Dockerfile), redis:7.4.2-alpine.
+# The HorizontalPodAutoscalers own the replica counts: their Deployments set no spec.replicas
+# (a re-apply would reset the scale).
 # Your registry: add
 #   images:
 #     - name: toolsight

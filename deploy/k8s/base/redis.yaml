@@ -22,7 +22,7 @@ spec:
     spec:
       containers:
         - name: redis
-          image: redis:7-alpine
+          image: redis:7.4.2-alpine
           args: ["--appendonly", "yes", "--appendfsync", "everysec", "--save", ""]
           ports:
             - name: redis

@@ -8,7 +8,6 @@ metadata:
     app.kubernetes.io/name: toolsight
     app.kubernetes.io/component: refinement
 spec:
-  replicas: 1
   selector:
     matchLabels:
       app.kubernetes.io/name: toolsight
@@ -25,7 +24,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: refinement
-          image: toolsight:latest
+          image: toolsight:0.1.0
           command: ["uvicorn", "services.refinement.app:app", "--host", "0.0.0.0", "--port", "8005"]
           ports:
             - name: http

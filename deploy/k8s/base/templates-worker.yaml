@@ -8,7 +8,6 @@ metadata:
     app.kubernetes.io/name: toolsight
     app.kubernetes.io/component: templates-worker
 spec:
-  replicas: 1
   selector:
     matchLabels:
       app.kubernetes.io/name: toolsight
@@ -25,7 +24,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: templates-worker
-          image: toolsight:latest
+          image: toolsight:0.1.0
           command: ["python", "-m", "services.templates.worker"]
           envFrom:
             - configMapRef:

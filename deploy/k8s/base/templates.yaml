@@ -8,7 +8,6 @@ metadata:
     app.kubernetes.io/name: toolsight
     app.kubernetes.io/component: templates
 spec:
-  replicas: 1
   selector:
     matchLabels:
       app.kubernetes.io/name: toolsight
@@ -25,7 +24,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: templates
-          image: toolsight:latest
+          image: toolsight:0.1.0
           command: ["uvicorn", "services.templates.app:app", "--host", "0.0.0.0", "--port", "8001"]
           ports:
             - name: http

@@ -1,4 +1,9 @@
 # JSON 6902 patch applied to each model-backed stage Deployment (see kustomization.yaml).
+# The GPU image: deploy/Dockerfile built with --build-arg ONNX_EXTRA=onnx-gpu (onnxruntime-gpu
+# instead of onnxruntime), tagged <version>-gpu.
+- op: replace
+  path: /spec/template/spec/containers/0/image
+  value: toolsight:0.1.0-gpu
 - op: add
   path: /spec/template/spec/nodeSelector
   value:
