@@ -31,6 +31,7 @@ from toolsight.export import (
 from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
 from toolsight.pose.types import PoseResult, PoseStatus
 from toolsight.predict import PredictionRun, SampleResult, poses_to_estimates
+from toolsight.versions import library_versions
 
 # --- BOP toolkit loaders, restated --------------------------------------------------------------
 
@@ -189,6 +190,7 @@ def test_poses_json_document(tmp_path: Path) -> None:
     write_poses_json(path, run, {3: "scalpel"})
     doc = json.loads(path.read_text())
     assert doc["format"] == "toolsight-poses/1" and "x,y,z,w" in doc["quaternion_order"]
+    assert doc["versions"] == library_versions()  # the writer's numpy, opencv, ... versions
     (s,) = doc["samples"]
     assert (s["recording"], s["index"], s["images"]) == (2, 0, {"0": [2000, 5], "1": [2001, 5]})
     ok, nc, rej = s["instances"]

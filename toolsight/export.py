@@ -19,7 +19,8 @@ The quaternion order is x, y, z, w as in ROS `geometry_msgs/Quaternion`, tf2 and
 
 `poses_document` turns a `PredictionRun` into one JSON document (`write_poses_json`): per
 multi-view sample, per instance, the world pose `T_world_from_obj` and the pose in every camera
-`T_cam_from_obj` (`cam_id` keys as strings), with status and score.
+`T_cam_from_obj` (`cam_id` keys as strings), with status and score; its `versions` holds the
+library versions of the process that wrote it (`toolsight.versions.library_versions`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+from toolsight.versions import library_versions
 
 if TYPE_CHECKING:
     from toolsight.predict import PredictionRun
@@ -153,6 +156,7 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
         "units": {"matrix_4x4_mm": "mm", "t_mm": "mm", "t_m": "m", "ros_pose.position": "m"},
         "quaternion_order": QUATERNION_ORDER,
         "convention": "T_a_from_b maps frame-b points to frame a: x_a = T_a_from_b @ x_b",
+        "versions": library_versions(),
         "samples": samples,
     }
 
