@@ -1,6 +1,6 @@
 """Traceability of a result: software version, a hash of every setting that shapes the numbers,
-each instrument's mesh hash and template cache key, and the SHA-256 of every ONNX file the
-chosen backends can load."""
+each instrument's mesh hash and template cache key, the SHA-256 of every ONNX file the
+chosen backends can load, and the library versions and GL renderer of this (worker) process."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ from services.common.backends import detection_config, pipeline_config
 from services.common.settings import Settings
 from services.common.stage_api import PoseOptions
 from services.gateway.schemas import InstrumentProvenance, Provenance
+from toolsight.versions import gl_renderer, library_versions
 
 #: File name patterns each weight-loading backend looks for under the models dir
 #: (toolsight.models: sam2 ENCODER/DECODER_PATTERNS, dinov2 PATTERNS, foundationpose _FILES).
@@ -93,4 +94,6 @@ def provenance(settings: Settings, req: dict[str, Any], pose_opts: PoseOptions) 
         config=config,
         instruments=[InstrumentProvenance.model_validate(i) for i in req.get("instruments", [])],
         model_files=model_file_hashes(Path(settings.models_dir), backends),
+        libraries=library_versions(),
+        gl_renderer=gl_renderer(),  # probed once per process (a throw-away EGL context)
     )

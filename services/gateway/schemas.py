@@ -276,6 +276,20 @@ class Provenance(_Model):
     model_files: dict[str, str] = Field(
         default_factory=dict, description="ONNX file (relative to the models dir) -> sha256"
     )
+    libraries: dict[str, str | None] = Field(
+        default_factory=dict,
+        description="versions of python, numpy, scipy, opencv, onnxruntime, moderngl, trimesh "
+        "and toolsight in the pipeline worker process that assembled the result (null: not "
+        "installed; `toolsight.versions.library_versions`); the stage services run the same "
+        "image unless deployed otherwise",
+    )
+    gl_renderer: str | None = Field(
+        None,
+        description="OpenGL renderer of the pipeline worker process that assembled the result: "
+        "'<GL_RENDERER>; OpenGL <GL_VERSION>; vendor <GL_VENDOR>' of a headless EGL context on "
+        "its device 0, or 'unavailable: <reason>'. The coarse_pose and refinement services do "
+        "the rendering and may run on other hardware (e.g. GPU nodes)",
+    )
 
 
 class EstimateResult(_Model):

@@ -183,7 +183,8 @@ def test_cancel_mid_job_stops_at_the_next_stage(make_stack: Callable[..., Stack]
 
 
 def test_result_carries_provenance(make_stack: Callable[..., Stack], tmp_path: Path) -> None:
-    """Item 8: version, config hash (changes with the config), mesh hash, model file hashes."""
+    """Item 8: version, config hash (changes with the config), mesh hash, model file hashes,
+    library versions and the GL renderer string."""
     import hashlib
 
     import toolsight
@@ -219,6 +220,12 @@ def test_result_carries_provenance(make_stack: Callable[..., Stack], tmp_path: P
     cfg = json.dumps(base["config"], sort_keys=True).encode()
     assert base["config_hash"] == hashlib.sha256(cfg).hexdigest()
     assert dino["model_files"] == {"dinov2/model.onnx": hashlib.sha256(b"fake weights").hexdigest()}
+    from toolsight.versions import gl_renderer, library_versions
+
+    for p in results:  # versions and GL renderer of this (the worker's) process
+        assert p["libraries"] == library_versions()
+        assert p["libraries"]["numpy"] == np.__version__
+        assert p["gl_renderer"] == gl_renderer() and p["gl_renderer"]
 
 
 @pytest.fixture

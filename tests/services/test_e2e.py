@@ -26,6 +26,7 @@ import pytest
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
+from toolsight.versions import library_versions
 
 if TYPE_CHECKING:
     from tests.services.conftest import Processes, RedisServer
@@ -183,6 +184,9 @@ def test_estimate_through_services_equals_in_process(stack: Stack) -> None:
     assert out["status"] == "done" and out["job_id"]
     for k in ("proposals", "association", "pose", "total"):
         assert out["timings_s"][k] >= 0
+    prov = out["provenance"]  # the worker process runs this venv: the same versions
+    assert prov["libraries"] == library_versions() and prov["libraries"]["moderngl"]
+    assert prov["gl_renderer"] and isinstance(prov["gl_renderer"], str)
     expected = _in_process(stack)
     _assert_same_poses(out["instances"], expected)
     for g in out["instances"]:
