@@ -1,11 +1,16 @@
-"""Process helpers shared by the service benchmarks (run as `python benchmarks/<script>.py`)."""
+"""Helpers shared by the benchmarks (run as `python benchmarks/<script>.py`): free ports, process
+CPU times and the `machine` block every benchmark JSON records."""
 
 from __future__ import annotations
 
 import os
+import platform
 import socket
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
+
+from toolsight.versions import gl_renderer, library_versions
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -30,3 +35,25 @@ def proc_cpu_s(pids: Iterable[int], children: bool = True) -> float:
         # fields[11:15] = utime stime cutime cstime (man 5 proc, 0-based after the state)
         total += sum(int(v) for v in fields[11 : 11 + n])
     return total / CLK_TCK
+
+
+def machine_info(renderer: object | None = None, **extra: Any) -> dict[str, Any]:
+    """The `machine` block of a benchmark JSON (figures are meaningless without it): cpus,
+    platform, python, the process's nice value, the library versions (python, numpy, scipy,
+    opencv, onnxruntime, moderngl, trimesh, toolsight) and the GL renderer string.
+
+    Args:
+        renderer: the benchmark's renderer, whose context gives the GL renderer; without one
+            (service benchmarks: the stages render in their own processes on this machine) a
+            headless EGL context on device 0 is asked ("unavailable: <reason>" without EGL).
+        **extra: more entries of the block.
+    """
+    return {
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "nice": os.nice(0),
+        "libraries": library_versions(),
+        "gl_renderer": gl_renderer(renderer),
+        **extra,
+    }

@@ -18,6 +18,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from _procs import machine_info
 
 from toolsight.data.synth_rig import make_rig_camera
 from toolsight.data.synth_sensor import DepthNoise, apply_depth_sensor
@@ -92,6 +93,7 @@ def run(poses: int, seed: int, config: CoarsePoseConfig) -> dict[str, object]:
         "2 views RGB": ([1, 2], False),
     }
     report: dict[str, object] = {
+        "machine": machine_info(renderer),
         "poses": poses,
         "seed": seed,
         "config": asdict(config),

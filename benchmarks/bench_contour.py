@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from _procs import machine_info
 
 from toolsight.data.synth_rig import make_rig_camera
 from toolsight.data.synth_sensor import DepthNoise, apply_depth_sensor
@@ -111,7 +112,7 @@ def run(poses: int, seed: int, deg: float, mm: float, config: ContourRefineConfi
     }
     report: dict[str, object] = {
         "load_average_at_start": list(os.getloadavg()),
-        "cpu_count": os.cpu_count(),
+        "machine": machine_info(renderer),
         "poses": poses,
         "seed": seed,
         "start_perturbation": {"deg": deg, "mm": mm},

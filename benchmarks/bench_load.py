@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import tempfile
 import time
@@ -30,7 +28,7 @@ from typing import Any
 
 import httpx
 import redis
-from _procs import free_port, proc_cpu_s
+from _procs import free_port, machine_info, proc_cpu_s
 
 from services.client import GatewayClient, estimate_parts
 from services.launch import Stack, StackConfig, parse_replicas
@@ -166,7 +164,7 @@ def main() -> int:
         busy = [c["s"] for c in calls if c["status"] == 429]
         bad = [c for c in calls if c["status"] not in (200, 429)]
         result = {
-            "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+            "machine": machine_info(),
             "config": {
                 **{k: v for k, v in vars(args).items() if k != "out"},
                 "processes": len(stack.procs),

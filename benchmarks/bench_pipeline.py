@@ -37,7 +37,6 @@ import cProfile
 import io
 import json
 import os
-import platform
 import pstats
 import resource
 import signal
@@ -53,7 +52,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import free_port, proc_cpu_s
+from _procs import free_port, machine_info, proc_cpu_s
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
@@ -444,7 +443,7 @@ def profile(root: Path, runs: int, samples: int, seed: int, top: int) -> None:
     n = len(fss) * runs
     summary: dict[str, Any] = {
         "case": "5 views, 640x480, 2 instruments (scalpel, forceps), classical backends, RGB-D",
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "machine": machine_info(),
         "load_avg_at_end": _load(),
         "seed": seed,
         "frame_sets": len(fss),
@@ -530,12 +529,7 @@ def main() -> None:
 
     t_start = time.perf_counter()
     out: dict[str, Any] = {
-        "machine": {
-            "cpus": os.cpu_count(),
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-            "nice": os.nice(0),
-        },
+        "machine": machine_info(),
         "load_avg_at_start": _load(),
         "args": vars(args),
         "configs": [],

@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from _procs import machine_info
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
@@ -75,6 +76,7 @@ def run(dataset: Path, cams: list[int], use_depth: bool, limit: int | None) -> d
                     "n_views": float(res.n_views),
                 }
             )
+    machine = machine_info(renderer)
     renderer.release()
     report: dict[str, object] = {
         "dataset": str(dataset),
@@ -83,7 +85,7 @@ def run(dataset: Path, cams: list[int], use_depth: bool, limit: int | None) -> d
         "instances": len(rows),
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
-        "cpu_count": os.cpu_count(),
+        "machine": machine,
         "mean_refinements_per_instance": float(np.mean([r["n_refined"] for r in rows])),
     }
     for k in ("wall_coarse", "wall_refine", "wall_total", "cpu_coarse", "cpu_refine", "cpu_total"):

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from _procs import machine_info
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import View
@@ -249,9 +250,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:14s} per-object oracle AP {per}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(
-            json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "rows": rows}, indent=2)
-        )
+        args_ = {k: str(v) for k, v in vars(args).items()}
+        report = {"machine": machine_info(), "args": args_, "rows": rows}
+        args.out.write_text(json.dumps(report, indent=2))
     return 0
 
 

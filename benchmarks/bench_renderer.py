@@ -16,13 +16,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import trimesh
+from _procs import machine_info
 
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import make_T
@@ -135,9 +135,7 @@ def main() -> None:
     meta = {
         "backend": args.backend,
         "gl": info,
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
-        "python": platform.python_version(),
+        "machine": machine_info(renderer),
         "mesh_faces": int(len(mesh.faces)),
         "n": n,
         "n_batch_calls": n_batch,

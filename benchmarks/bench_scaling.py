@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import tempfile
 import threading
@@ -40,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import proc_cpu_s
+from _procs import machine_info, proc_cpu_s
 from bench_pipeline import _child_pids, _load, launched_stack, make_dataset
 
 from services.client import GatewayClient, estimate_parts
@@ -247,7 +245,7 @@ def main() -> None:
             summary[lab]["median_throughput_jobs_per_min"] / base
         )
     out = {
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "nice": os.nice(0)},
+        "machine": machine_info(),
         "scene": "synthetic 640x480, 5 views, 2 instruments (scalpel, forceps), RGB-D",
         "seed": args.seed,
         "frame_sets": args.frame_sets,

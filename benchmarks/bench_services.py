@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -35,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import free_port, proc_cpu_s
+from _procs import free_port, machine_info, proc_cpu_s
 
 from services.client import GatewayClient, estimate_parts, pose_matrix
 from services.launch import Stack, StackConfig, parse_replicas
@@ -190,7 +189,7 @@ def main() -> None:
     sv_cpu = _median([c for _, c in svc_runs])
     n_raw = sum(len(b) for _, (_, b, _) in files)
     out = {
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "machine": machine_info(),
         "load_avg_at_end": list(os.getloadavg()),
         "frame_set": {"views": len(sample), "width": 640, "height": 480, "seed": args.seed},
         "instruments": len(ids),

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from _procs import machine_info
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.detection.descriptors import create_descriptor, crop_masklet
@@ -197,7 +198,10 @@ def main() -> None:
     args = ap.parse_args()
     renderer = create_renderer("egl")
     desc = create_descriptor("classical")
-    report: dict[str, object] = {"descriptor": f"{desc.name} {desc.version}"}
+    report: dict[str, object] = {
+        "machine": machine_info(renderer),
+        "descriptor": f"{desc.name} {desc.version}",
+    }
     report["registration"] = registration_timing(renderer, args.views)
     report["rendered_queries"] = rendered_accuracy(
         renderer, desc, args.views, args.queries, args.seed

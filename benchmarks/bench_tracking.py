@@ -37,6 +37,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
+from _procs import machine_info
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
@@ -164,6 +165,7 @@ def main() -> None:
         t0 = time.perf_counter()
         full = predict_dataset(ds, renderer, masks="gt", use_depth=not args.no_depth)
         full_s = time.perf_counter() - t0
+        machine = machine_info(renderer)
     finally:
         renderer.release()
     e_trk = errors(ds, trk.estimates, index_of)
@@ -202,7 +204,7 @@ def main() -> None:
 
     result = {
         "load_average_at_start": load0,
-        "cpu_count": os.cpu_count(),
+        "machine": machine,
         "dataset": {
             "seed": args.seed,
             "recordings": args.recordings,

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import tempfile
 import time
@@ -29,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import free_port, proc_cpu_s
+from _procs import free_port, machine_info, proc_cpu_s
 
 from services.client import GatewayClient, pose_matrix
 from services.launch import Stack, StackConfig
@@ -162,7 +161,7 @@ def main() -> None:
 
     paths = [p for r in rows["tracked"] for p in r["paths"]]
     out = {
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
+        "machine": machine_info(),
         "load_avg_at_end": list(os.getloadavg()),
         "sequence": {"seed": args.seed, "frames": len(samples), "views": 5, "size": [640, 480]},
         "full": summary(rows["full"]),

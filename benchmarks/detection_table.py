@@ -48,7 +48,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-from _procs import proc_cpu_s
+from _procs import machine_info, proc_cpu_s
 
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
@@ -308,7 +308,10 @@ def main(argv: list[str] | None = None) -> int:
         alternatives["own"] = replace(config.association, member_blend=0.0, member_promote=0.0)
     if args.ab_two_camera_rescore:
         alternatives["rescore2"] = replace(config.association, member_rescore_min_views=2)
-    result: dict[str, object] = {"args": {k: str(v) for k, v in vars(args).items()}}
+    result: dict[str, object] = {
+        "machine": machine_info(),
+        "args": {k: str(v) for k, v in vars(args).items()},
+    }
     tables: dict[str, object] = {}
     for spec in args.dataset:
         name, _, d = spec.partition("=")

@@ -18,6 +18,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from _procs import machine_info
+
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.bop_types import MultiViewSample
 from toolsight.eval.evaluate import evaluate_poses, report_to_dict
@@ -134,7 +136,8 @@ def main() -> None:
     print(markdown(rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(rows, indent=1))
+        doc = {"machine": machine_info(), "rows": rows}  # the predict runs' machine (same venv)
+        args.json.write_text(json.dumps(doc, indent=1))
 
 
 if __name__ == "__main__":
