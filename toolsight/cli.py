@@ -333,6 +333,7 @@ def _evaluate_with_bar(
 def cmd_eval(args: argparse.Namespace) -> int:
     import json
 
+    from toolsight.eval.answers import AnswerReport, evaluate_answers
     from toolsight.eval.evaluate import (
         DetectionReport,
         PoseReport,
@@ -350,6 +351,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     dataset = _open_dataset(args.dataset, args.split)
     pose_reports: dict[str, PoseReport] = {}
     det_reports: dict[str, DetectionReport] = {}
+    answer_reports: dict[str, AnswerReport] = {}
     many = len(labels) > 1
     try:
         for i, label in enumerate(labels):
@@ -363,6 +365,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
                     f"eval poses {label}", args.quiet, evaluate_poses, dataset, results, args.cams
                 )
                 print(format_report(pose_reports[label]))
+                answer_reports[label] = _evaluate_with_bar(
+                    f"eval answers {label}",
+                    args.quiet,
+                    evaluate_answers,
+                    dataset,
+                    results,
+                    args.cams,
+                )
+                print(format_report(answer_reports[label]))
             if args.detections:
                 from toolsight.eval.coco_results import read_coco_json
 
@@ -384,6 +395,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             d: dict[str, object] = {}
             if label in pose_reports:
                 d["poses"] = report_to_dict(pose_reports[label])
+            if label in answer_reports:
+                d["answers"] = report_to_dict(answer_reports[label])
             if label in det_reports:
                 d["detections"] = report_to_dict(det_reports[label])
             per[label] = d
@@ -705,7 +718,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "eval",
         parents=[common],
-        help="evaluate poses (BOP19 CSV) and detections (COCO JSON)",
+        help="evaluate poses (BOP19 CSV), the answers per frame set, and detections (COCO JSON)",
     )
     p.add_argument("--dataset", required=True)
     p.add_argument("--split", default="test")

@@ -324,7 +324,7 @@ def test_reports_format_and_json(tiny: Tiny) -> None:
     assert "mask" in dtext and "bbox" in dtext
     dd = json.loads(report_to_json(dr))
     assert dd["kind"] == "detection" and dd["mask"]["ap"] == 0.0 and dd["bbox"]["n_ignored"] == 1
-    with pytest.raises(ValueError, match="PoseReport or DetectionReport"):
+    with pytest.raises(ValueError, match="PoseReport, DetectionReport or AnswerReport"):
         format_report("x")  # type: ignore[arg-type]
 
 

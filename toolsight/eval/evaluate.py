@@ -18,7 +18,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import trimesh
@@ -35,6 +35,9 @@ from toolsight.eval.pose_errors import (
     within_mm_deg,
 )
 from toolsight.instruments.model_info import ModelInfo, symmetry_transforms
+
+if TYPE_CHECKING:
+    from toolsight.eval.answers import AnswerReport
 
 
 class EvalDataset(Protocol):
@@ -231,6 +234,52 @@ class _Model:
     diameter: float
 
 
+def _read_estimates(results: Sequence[PoseEstimate] | str | Path) -> list[PoseEstimate]:
+    """Estimates given as a list, or the path of a BOP19 results CSV."""
+    return read_bop_csv(results) if isinstance(results, str | Path) else list(results)
+
+
+def _model_loader(
+    dataset: EvalDataset, cfg: PoseEvalConfig, model_points: Mapping[int, np.ndarray] | None
+) -> Callable[[int], _Model]:
+    """obj_id -> its `_Model` (points, symmetries, diameter), each loaded on first use:
+    `model_points[obj_id]` when given, else the dataset's PLY vertices (`load_model_points`)."""
+    infos = dataset.models_info()
+    models: dict[int, _Model] = {}
+
+    def model(obj_id: int) -> _Model:
+        if obj_id not in models:
+            if obj_id not in infos:
+                raise ValueError(f"object {obj_id} has ground truth but no models_info entry")
+            info = infos[obj_id]
+            if model_points is not None and obj_id in model_points:
+                pts = np.asarray(model_points[obj_id], dtype=np.float64)
+            else:
+                pts = load_model_points(dataset.model_path(obj_id), cfg.max_model_points)
+            models[obj_id] = _Model(
+                pts,
+                info.is_symmetric,
+                symmetry_transforms(info, cfg.max_sym_disc_step),
+                float(info.diameter),
+            )
+        return models[obj_id]
+
+    return model
+
+
+def _visible_gt(
+    dataset: EvalDataset, scene_id: int, im_id: int, visib_fract_min: float
+) -> dict[int, list[GtInstance]]:
+    """obj_id -> the image's GT instances with visib_fract >= `visib_fract_min` (every
+    instance when it has no scene_gt_info entry), in scene_gt order."""
+    groups: dict[int, list[GtInstance]] = {}
+    for g in dataset.gt(scene_id, im_id):
+        if g.info is not None and g.info.visib_fract < visib_fract_min:
+            continue
+        groups.setdefault(int(g.obj_id), []).append(g)
+    return groups
+
+
 def _pose_stats(
     rows: Sequence[TargetResult], n_estimates: int, add_threshold_mm: float
 ) -> PoseStats:
@@ -271,7 +320,7 @@ def evaluate_poses(
         progress: called as progress(images done, images) as the images are evaluated.
     """
     cfg = config if config is not None else PoseEvalConfig()
-    ests = read_bop_csv(results) if isinstance(results, str | Path) else list(results)
+    ests = _read_estimates(results)
     images = _eval_images(dataset, cams, cfg.tol_us)
     image_set = set(images)
 
@@ -286,34 +335,13 @@ def evaluate_poses(
         n_est_obj[e.obj_id] = n_est_obj.get(e.obj_id, 0) + 1
 
     infos = dataset.models_info()
-    models: dict[int, _Model] = {}
-
-    def model(obj_id: int) -> _Model:
-        if obj_id not in models:
-            if obj_id not in infos:
-                raise ValueError(f"object {obj_id} has ground truth but no models_info entry")
-            info = infos[obj_id]
-            if model_points is not None and obj_id in model_points:
-                pts = np.asarray(model_points[obj_id], dtype=np.float64)
-            else:
-                pts = load_model_points(dataset.model_path(obj_id), cfg.max_model_points)
-            models[obj_id] = _Model(
-                pts,
-                info.is_symmetric,
-                symmetry_transforms(info, cfg.max_sym_disc_step),
-                float(info.diameter),
-            )
-        return models[obj_id]
+    model = _model_loader(dataset, cfg, model_points)
 
     rows: list[TargetResult] = []
     for n_done, (scene_id, im_id) in enumerate(images, start=1):
         if progress is not None:
             progress(n_done - 1, len(images))
-        groups: dict[int, list[GtInstance]] = {}
-        for g in dataset.gt(scene_id, im_id):
-            if g.info is not None and g.info.visib_fract < cfg.visib_fract_min:
-                continue
-            groups.setdefault(int(g.obj_id), []).append(g)
+        groups = _visible_gt(dataset, scene_id, im_id, cfg.visib_fract_min)
         for obj_id in sorted(groups):
             tgts = groups[obj_id]
             cands = sorted(by_key.get((scene_id, im_id, obj_id), []), key=lambda e: -e.score)
@@ -557,13 +585,20 @@ def _format_detection(r: DetectionReport) -> str:
     return "\n".join(out)
 
 
-def format_report(report: PoseReport | DetectionReport) -> str:
-    """A plain-text table of a pose or detection report."""
+_REPORT_TYPES = "a PoseReport, DetectionReport or AnswerReport"
+
+
+def format_report(report: PoseReport | DetectionReport | AnswerReport) -> str:
+    """A plain-text table of a pose, detection or answer (`toolsight.eval.answers`) report."""
+    from toolsight.eval.answers import AnswerReport, format_answers
+
     if isinstance(report, PoseReport):
         return _format_pose(report)
     if isinstance(report, DetectionReport):
         return _format_detection(report)
-    raise ValueError(f"report must be a PoseReport or DetectionReport, got {type(report).__name__}")
+    if isinstance(report, AnswerReport):
+        return format_answers(report)
+    raise ValueError(f"report must be {_REPORT_TYPES}, got {type(report).__name__}")
 
 
 def _clean(v: Any) -> Any:
@@ -580,10 +615,13 @@ def _clean(v: Any) -> Any:
 
 
 def report_to_dict(
-    report: PoseReport | DetectionReport, include_targets: bool = False
+    report: PoseReport | DetectionReport | AnswerReport, include_targets: bool = False
 ) -> dict[str, Any]:
     """JSON-ready dict with the figures of `format_report` (NaN / inf as null). For a pose
-    report, `include_targets` adds the per-target list."""
+    report, `include_targets` adds the per-target list; for an answer report, the list of
+    answers and of the missed (recording, index, obj_id) pairs."""
+    from toolsight.eval.answers import AnswerReport, answers_to_dict
+
     if isinstance(report, PoseReport):
         out: dict[str, Any] = {
             "kind": "pose",
@@ -607,16 +645,18 @@ def report_to_dict(
             "bbox": asdict(report.bbox),
             "notes": list(report.notes),
         }
+    elif isinstance(report, AnswerReport):
+        out = answers_to_dict(report, include_targets)
     else:
-        raise ValueError(
-            f"report must be a PoseReport or DetectionReport, got {type(report).__name__}"
-        )
+        raise ValueError(f"report must be {_REPORT_TYPES}, got {type(report).__name__}")
     cleaned: dict[str, Any] = _clean(out)
     return cleaned
 
 
 def report_to_json(
-    report: PoseReport | DetectionReport, include_targets: bool = False, indent: int | None = 2
+    report: PoseReport | DetectionReport | AnswerReport,
+    include_targets: bool = False,
+    indent: int | None = 2,
 ) -> str:
     """`report_to_dict` as strict JSON text (no NaN)."""
     return json.dumps(report_to_dict(report, include_targets), indent=indent, allow_nan=False)
