@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from toolsight.data.bop import BopMultiViewDataset
+    from toolsight.predict import SampleResult
 
 
 class CliError(Exception):
@@ -181,6 +182,7 @@ class _OverlayWriter:
 
 def cmd_predict(args: argparse.Namespace) -> int:
     from toolsight.detection.pipeline import DetectionConfig
+    from toolsight.estimator import EstimatorConfig
     from toolsight.eval.bop_results import write_bop_csv
     from toolsight.pipeline import PipelineConfig
     from toolsight.predict import predict_dataset
@@ -220,6 +222,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 config=config,
                 on_sample=writer,
                 detection_config=DetectionConfig(view_processes=args.view_processes),
+                estimator_config=EstimatorConfig(verify=not args.no_verify),
             )
         finally:
             bar.close()
@@ -247,6 +250,9 @@ def cmd_predict(args: argparse.Namespace) -> int:
         f"{len(run.samples)} multi-view samples, {len(times)} instances ({counts}); "
         f"median {med} s per instance; wrote {len(run.estimates)} rows to {args.out}"
     )
+    if not args.no_verify:
+        answers = ", ".join(f"{k} {v}" for k, v in run.answer_counts().items())
+        print(f"answers (one per registered instrument and frame set): {answers}")
     return 0
 
 
@@ -428,13 +434,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     overlays, poses JSON, evaluate against the scene's ground truth and plot the evaluation."""
     import shutil
 
-    import numpy as np
-
     from toolsight.data.synth import SynthConfig, generate_dataset
     from toolsight.eval.bop_results import write_bop_csv
     from toolsight.eval.evaluate import evaluate_detections, evaluate_poses, format_report
     from toolsight.export import write_poses_json
-    from toolsight.geometry.se3 import rotation_log
     from toolsight.pipeline import PipelineConfig
     from toolsight.predict import predict_dataset
     from toolsight.render import create_renderer
@@ -508,20 +511,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         write_coco_json(out / "detections.json", run.detections)
     for s in run.samples:
         print(f"\nsample {s.sample.recording}/{s.sample.index} ({s.seconds:.2f} s)")
-        print(
-            f"  {'instrument':<14} {'status':<14} {'t_world (mm)':<28} {'rot (deg)':>9}"
-            f"  {'views':>5}  {'residual px':>11}"
-        )
-        for p in s.poses:
-            t = p.T_world_from_obj[:3, 3]
-            ang = float(np.degrees(np.linalg.norm(rotation_log(p.T_world_from_obj[:3, :3]))))
-            res = [v for v in p.contour_residual_px.values() if np.isfinite(v)]
-            res_txt = f"{np.median(res):.2f}" if res else "n/a"
-            print(
-                f"  {names.get(p.obj_id, p.obj_id)!s:<14} {p.status.value:<14} "
-                f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {p.n_views:>5}  "
-                f"{res_txt:>11}"
-            )
+        _print_answers(s, names)
     print()
     pose_report = evaluate_poses(dataset, run.estimates)
     print(format_report(pose_report))
@@ -542,6 +532,40 @@ def cmd_demo(args: argparse.Namespace) -> int:
         f"overlays: {overlay_dir} ({len(writer.written)} images){plots_txt}"
     )
     return 0
+
+
+def _print_answers(s: SampleResult, names: Mapping[int, str]) -> None:
+    """The demo's table for one frame set: the instruments found (`ok`), then one line for
+    those that are not there (absent: not detected; rejected: posed, not verified)."""
+    import numpy as np
+
+    from toolsight.geometry.se3 import rotation_log
+    from toolsight.pose.acceptance import AnswerStatus
+
+    print(
+        f"  {'instrument':<14} {'status':<8} {'t_world (mm)':<28} {'rot (deg)':>9}"
+        f"  {'views':>5}  {'residual px':>11}  {'confidence':>10}"
+    )
+    missing: dict[str, list[str]] = {}
+    for a in s.answers:
+        name = str(names.get(a.obj_id, a.obj_id))
+        if a.status != AnswerStatus.OK or a.pose is None:
+            missing.setdefault(a.status.value, []).append(name)
+            continue
+        p = s.poses[a.pose]
+        t = p.T_world_from_obj[:3, 3]
+        ang = float(np.degrees(np.linalg.norm(rotation_log(p.T_world_from_obj[:3, :3]))))
+        res = [v for v in p.contour_residual_px.values() if np.isfinite(v)]
+        res_txt = f"{np.median(res):.2f}" if res else "n/a"
+        print(
+            f"  {name:<14} {p.status.value:<8} "
+            f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {p.n_views:>5}  "
+            f"{res_txt:>11}  {a.confidence:>10.2f}"
+        )
+    if missing:
+        n = sum(len(v) for v in missing.values())
+        parts = "; ".join(f"{k} {len(v)}: {', '.join(v)}" for k, v in sorted(missing.items()))
+        print(f"  not in view: {n} ({parts})")
 
 
 def cmd_models_check(args: argparse.Namespace) -> int:
@@ -712,6 +736,12 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="--masks pipeline: detect the views in N processes (this one + N-1 workers; "
         "1 = one process)",
+    )
+    p.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="report the contour fit's own status instead of verifying each final pose "
+        "against the images (no per-instrument answers, proposals' masks as detections)",
     )
     p.set_defaults(func=cmd_predict)
 

@@ -118,7 +118,10 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
     """All poses of a prediction run as one JSON-ready document.
 
     Instances are listed with every status (`ok`, `not_converged`, `rejected`); a pose that is
-    not finite (no usable view) is null. `T_cam_from_obj` has one entry per camera of the sample
+    not finite (no usable view) is null. `answers` gives one entry per registered instrument:
+    `ok` (`instance` indexes `instances`), `rejected` (posed, not verified; `reason`) or
+    `absent` (not detected); `confidence` is the verified probability that a pose is right
+    (null when it was not verified). `T_cam_from_obj` has one entry per camera of the sample
     (string cam_id keys); `images` maps cam_id -> [scene_id, im_id] of the BOP dataset.
     """
     names = names or {}
@@ -134,6 +137,7 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
                     "status": p.status.value,
                     "message": p.message,
                     "score": _finite_or_none(p.final_score),
+                    "confidence": _finite_or_none(p.confidence),
                     "n_views": int(p.n_views),
                     "T_world_from_obj": pose_record(p.T_world_from_obj) if finite else None,
                     "T_cam_from_obj": {
@@ -149,6 +153,17 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
                 "images": {str(c): [int(a), int(b)] for c, (a, b) in s.sample.images.items()},
                 "seconds": float(s.seconds),
                 "instances": instances,
+                "answers": [
+                    {
+                        "obj_id": int(a.obj_id),
+                        "name": names.get(a.obj_id, f"obj_{a.obj_id:06d}"),
+                        "status": a.status.value,
+                        "instance": a.pose,
+                        "confidence": float(a.confidence),
+                        "reason": a.reason,
+                    }
+                    for a in s.answers
+                ],
             }
         )
     return {

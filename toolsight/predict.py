@@ -15,11 +15,13 @@ import numpy as np
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
 from toolsight.detection.types import Instance3D
+from toolsight.estimator import DetectionMask, Estimator, EstimatorConfig, proposal_masks
 from toolsight.eval.bop_results import PoseEstimate
 from toolsight.eval.coco_results import Detection, bbox_from_mask
 from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.loading import load_instrument
-from toolsight.pipeline import PipelineConfig, PosePipeline, instances_from_labelled_masks
+from toolsight.pipeline import PipelineConfig, instances_from_labelled_masks
+from toolsight.pose.acceptance import AnswerStatus, InstrumentAnswer
 from toolsight.pose.types import PoseResult, PoseStatus
 from toolsight.render.base import Renderer
 
@@ -52,11 +54,12 @@ def load_dataset_instruments(dataset: BopMultiViewDataset) -> list[Instrument]:
 
 @dataclass
 class SampleResult:
-    """Poses of one multi-view sample."""
+    """Poses of one multi-view sample, and one answer per registered instrument."""
 
     sample: MultiViewSample
     poses: list[PoseResult]
     seconds: float
+    answers: list[InstrumentAnswer] = field(default_factory=list)
 
 
 @dataclass
@@ -66,6 +69,14 @@ class PredictionRun:
     estimates: list[PoseEstimate] = field(default_factory=list)
     detections: list[Detection] = field(default_factory=list)
     samples: list[SampleResult] = field(default_factory=list)
+
+    def answer_counts(self) -> dict[str, int]:
+        """How many per-instrument answers of each status the run gave (all samples)."""
+        counts = {s.value: 0 for s in AnswerStatus}
+        for s in self.samples:
+            for a in s.answers:
+                counts[a.status.value] += 1
+        return counts
 
     def status_counts(self) -> dict[str, int]:
         counts = {s.value: 0 for s in PoseStatus}
@@ -111,13 +122,33 @@ def sample_pose_rows(
 def poses_to_estimates(
     sample: MultiViewSample, poses: Sequence[PoseResult], seconds: float
 ) -> list[PoseEstimate]:
-    """One BOP19 row per estimated instance per image of the sample (pose in that camera)."""
+    """One BOP19 row per estimated instance per image of the sample (pose in that camera),
+    scored by the verified confidence (the final score when the pose was not verified)."""
     rows = []
     for p in poses:
         if p.status == PoseStatus.REJECTED or not np.all(np.isfinite(p.T_world_from_obj)):
             continue
-        rows += sample_pose_rows(sample, p.obj_id, p.final_score, p.T_cam_from_obj, seconds)
+        score = p.confidence if np.isfinite(p.confidence) else p.final_score
+        rows += sample_pose_rows(sample, p.obj_id, score, p.T_cam_from_obj, seconds)
     return rows
+
+
+def masks_to_detections(
+    sample: MultiViewSample, masks: Sequence[DetectionMask], seconds: float
+) -> list[Detection]:
+    """BOP22 detections of `Estimator` masks (rendered for verified poses, the proposals'
+    otherwise); the bbox is the mask's (modal) box in BOP convention."""
+    out = []
+    for d in masks:
+        if d.cam_id not in sample.images:
+            continue
+        scene_id, im_id = sample.images[d.cam_id]
+        out.append(
+            Detection(
+                scene_id, im_id, d.obj_id, float(d.score), bbox_from_mask(d.mask), d.mask, seconds
+            )
+        )
+    return out
 
 
 def instances_to_detections(
@@ -162,6 +193,7 @@ def predict_dataset(
     cache_dir: str | Path | None = None,
     estimate_poses: bool = True,
     on_sample: Callable[[SampleResult, FrameSet, list[Instance3D]], None] | None = None,
+    estimator_config: EstimatorConfig | None = None,
 ) -> PredictionRun:
     """Run the pipeline on every multi-view sample of `dataset` for cameras `cams`.
 
@@ -177,6 +209,8 @@ def predict_dataset(
             instances (masklets per view) the poses came from, aligned with `result.poses`
             (`PosePipeline.select`; all instances when `estimate_poses` is False), e.g. to
             draw overlays without keeping every frame set in memory.
+        estimator_config: verification and acceptance settings (`config` replaces its
+            pipeline settings).
     """
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
@@ -185,17 +219,18 @@ def predict_dataset(
     cfg = config or PipelineConfig()
     use_depth = use_depth and dataset.has_depth()
     cfg = replace(cfg, use_depth=use_depth)
+    est_cfg = replace(estimator_config or EstimatorConfig(), pipeline=cfg)
     instruments = load_dataset_instruments(dataset)
     diameters = {ins.obj_id: ins.diameter for ins in instruments}
-    pipeline = PosePipeline(instruments, renderer, cfg)
-    detector = None
-    if masks == "pipeline":
-        from toolsight.detection.pipeline import DetectionConfig, Detector
+    detect = masks == "pipeline"
+    det_cfg = None
+    if detect:
+        from toolsight.detection.pipeline import DetectionConfig
 
-        det_cfg = detection_config or DetectionConfig()
-        detector = Detector(
-            instruments, renderer, replace(det_cfg, use_depth=use_depth), cache_dir=cache_dir
-        )
+        det_cfg = replace(detection_config or DetectionConfig(), use_depth=use_depth)
+    estimator = Estimator(
+        instruments, renderer, est_cfg, detection=det_cfg, cache_dir=cache_dir, detect=detect
+    )
     samples = dataset.multiview_samples(cams, tol_us=tol_us)
     if limit is not None:
         samples = samples[:limit]
@@ -204,25 +239,28 @@ def predict_dataset(
         for i, sample in enumerate(samples):
             t0 = time.perf_counter()
             frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
-            if detector is None:
+            given = None
+            if not detect:
                 labelled = gt_masks_of_sample(dataset, sample)
-                instances = instances_from_labelled_masks(
+                given = instances_from_labelled_masks(
                     frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
                 )
+            if estimate_poses:
+                est = estimator.estimate(frameset, given)
+                poses, used, answers, dets = est.poses, est.posed, est.answers, est.detections
             else:
-                instances = detector.detect(frameset).instances
-            poses = pipeline.estimate(frameset, instances) if estimate_poses else []
+                found = given if given is not None else estimator.detect(frameset)
+                poses, used, answers = [], list(found), []
+                dets = proposal_masks(found)
             seconds = time.perf_counter() - t0
-            run.samples.append(SampleResult(sample, poses, seconds))
+            run.samples.append(SampleResult(sample, poses, seconds, answers))
             if on_sample is not None:
-                used = pipeline.select(instances) if estimate_poses else list(instances)
                 on_sample(run.samples[-1], frameset, used)
             run.estimates.extend(poses_to_estimates(sample, poses, seconds))
-            if detector is not None:
-                run.detections.extend(instances_to_detections(sample, instances, seconds))
+            if detect:
+                run.detections.extend(masks_to_detections(sample, dets, seconds))
             if progress is not None:
                 progress(i + 1, len(samples))
     finally:
-        if detector is not None:
-            detector.close()  # its view worker processes, if any
+        estimator.close()  # the detector's view worker processes, if any
     return run

@@ -38,6 +38,9 @@ class PoseResult:
             (`CoarseEstimate.candidates_T_world_from_obj`; 0 = the best coarse pose, also
             when the result came from its end-for-end flip, `CandidateSelection`).
         n_refined: contour refinements run for this instance (0 without refinement).
+        confidence: probability that the pose is right from the image verification
+            (`toolsight.pose.acceptance`), nan when it was not verified.
+        verification: the verification figures behind `confidence` (`PoseEvidence.as_dict`).
     """
 
     obj_id: int
@@ -54,6 +57,8 @@ class PoseResult:
     T_world_from_obj_coarse: np.ndarray | None = None
     candidate: int = 0
     n_refined: int = 0
+    confidence: float = float("nan")
+    verification: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

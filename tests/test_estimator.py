@@ -1,0 +1,169 @@
+"""`toolsight.estimator.Estimator`: one answer per registered instrument per frame set, the
+verified status of each pose, and detections rendered from the verified poses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from toolsight.data.frameset import FrameSet, View
+from toolsight.detection.types import Instance3D, Masklet
+from toolsight.estimator import Estimator, EstimatorConfig
+from toolsight.geometry.camera import Camera
+from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp
+from toolsight.instruments.bundled import bundled_instrument
+from toolsight.instruments.instrument import Instrument
+from toolsight.pipeline import instances_from_labelled_masks
+from toolsight.pose.acceptance import AnswerStatus
+from toolsight.pose.types import PoseStatus
+from toolsight.render import RenderItem
+from toolsight.render.base import Renderer
+
+
+@pytest.fixture(scope="module")
+def instruments() -> list[Instrument]:
+    return [bundled_instrument(n) for n in ("drill", "scalpel", "forceps")]
+
+
+def _cameras(n: int = 5) -> list[Camera]:
+    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+    cams = []
+    for i in range(n):
+        az = np.radians(360.0 * i / n + 15.0)
+        el = np.radians(50.0 + 15.0 * (i % 2))
+        eye = 700.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        cams.append(Camera(K, 640, 480, inverse(look_at(eye, np.zeros(3), np.array([0, 0, 1.0])))))
+    return cams
+
+
+def _plane_depth(cam: Camera, z_world: float = -5.0) -> np.ndarray:
+    h, w = cam.height, cam.width
+    ys, xs = np.mgrid[0:h, 0:w]
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3).astype(float)
+    d_cam = rays @ np.linalg.inv(cam.K).T
+    d_w = d_cam @ cam.T_world_from_cam[:3, :3].T
+    s = (z_world - cam.center_world[2]) / d_w[:, 2]
+    return (s * d_cam[:, 2]).reshape(h, w).astype(np.float32)
+
+
+def _frameset(renderer: Renderer, ins: Instrument | None, T: np.ndarray) -> tuple[FrameSet, dict]:
+    """The instrument (or nothing) on a noisy grey plane, RGB-D; GT masks per cam_id."""
+    rng = np.random.default_rng(1)
+    views, masks = [], {}
+    for cam_id, cam in enumerate(_cameras()):
+        bg = rng.integers(90, 120, size=(cam.height, cam.width, 3), dtype=np.uint8)
+        depth = _plane_depth(cam)
+        rgb = bg
+        if ins is not None:
+            key = f"gt_{ins.name}"
+            if not renderer.has_mesh(key):
+                renderer.add_mesh(key, ins.render_mesh)
+            out = renderer.render([RenderItem(key, cam.T_cam_from_world @ T)], cam)
+            assert out.rgb is not None
+            rgb = np.where(out.mask[..., None], out.rgb, bg).astype(np.uint8)
+            depth = np.where(out.mask, out.depth, depth).astype(np.float32)
+            masks[cam_id] = out.mask.copy()
+        views.append(View(cam_id, cam, rgb, depth))
+    return FrameSet(views), masks
+
+
+T_SCALPEL = make_T(rotation_exp(np.array([0.0, 0.0, 0.4])), np.array([10.0, -5.0, 0.0]))
+
+
+def test_the_instrument_in_view_is_ok_the_others_absent(
+    renderer: Renderer, instruments: list[Instrument]
+) -> None:
+    drill, scalpel, forceps = instruments
+    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    est = Estimator(instruments, renderer, detect=False)
+    given = instances_from_labelled_masks(
+        fs, {scalpel.obj_id: masks}, {scalpel.obj_id: scalpel.diameter}
+    )
+    out = est.estimate(fs, given)
+    assert [a.obj_id for a in out.answers] == sorted(i.obj_id for i in instruments)
+    by_obj = {a.obj_id: a for a in out.answers}
+    ok = by_obj[scalpel.obj_id]
+    assert ok.status == AnswerStatus.OK and ok.pose == 0 and ok.confidence >= 0.9
+    p = out.poses[0]
+    assert p.status == PoseStatus.OK and p.confidence == ok.confidence
+    assert np.linalg.norm(p.T_world_from_obj[:3, 3] - T_SCALPEL[:3, 3]) < 2.0
+    assert by_obj[forceps.obj_id].status == AnswerStatus.ABSENT
+    assert by_obj[drill.obj_id].status == AnswerStatus.ABSENT
+    # detections: the rendered visible part of the verified pose in every view, close to GT
+    dets = [d for d in out.detections if d.obj_id == scalpel.obj_id]
+    assert sorted(d.cam_id for d in dets) == [0, 1, 2, 3, 4]
+    for d in dets:
+        gt = masks[d.cam_id]
+        iou = np.count_nonzero(d.mask & gt) / np.count_nonzero(d.mask | gt)
+        assert iou > 0.8, (d.cam_id, iou)
+    assert set(out.timings_s) >= {"detection", "pose", "verification", "total"}
+
+
+def test_a_wrong_instrument_on_the_masks_is_rejected(
+    renderer: Renderer, instruments: list[Instrument]
+) -> None:
+    drill, scalpel, _ = instruments
+    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    est = Estimator(instruments, renderer, detect=False)
+    # the scalpel's masks labelled as the drill: no drill pose explains the images
+    given = instances_from_labelled_masks(fs, {drill.obj_id: masks}, {drill.obj_id: drill.diameter})
+    out = est.estimate(fs, given)
+    by_obj = {a.obj_id: a for a in out.answers}
+    assert by_obj[drill.obj_id].status == AnswerStatus.REJECTED
+    assert by_obj[drill.obj_id].reason.startswith("verification:")
+    assert by_obj[scalpel.obj_id].status == AnswerStatus.ABSENT
+    assert not out.ok_poses()
+
+
+def test_two_classes_on_one_object_give_one_answer(
+    renderer: Renderer, instruments: list[Instrument]
+) -> None:
+    _, scalpel, forceps = instruments
+    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    est = Estimator(instruments, renderer, detect=False)
+    given = instances_from_labelled_masks(
+        fs,
+        {scalpel.obj_id: masks, forceps.obj_id: masks},
+        {scalpel.obj_id: scalpel.diameter, forceps.obj_id: forceps.diameter},
+    )
+    out = est.estimate(fs, given)
+    by_obj = {a.obj_id: a for a in out.answers}
+    assert by_obj[scalpel.obj_id].status == AnswerStatus.OK
+    rejected = by_obj[forceps.obj_id]
+    assert rejected.status == AnswerStatus.REJECTED
+    assert rejected.confidence < by_obj[scalpel.obj_id].confidence
+    assert len(out.ok_poses()) == 1
+
+
+def test_an_empty_frame_set_gives_every_instrument_absent(
+    renderer: Renderer, instruments: list[Instrument]
+) -> None:
+    fs, _ = _frameset(renderer, None, np.eye(4))
+    est = Estimator(instruments, renderer, detect=False)
+    out = est.estimate(fs, [])
+    assert [a.status for a in out.answers] == [AnswerStatus.ABSENT] * 3
+    assert out.poses == [] and out.detections == []
+
+
+def test_without_verification_the_pipeline_status_is_kept(
+    renderer: Renderer, instruments: list[Instrument]
+) -> None:
+    _, scalpel, _ = instruments
+    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    est = Estimator(instruments, renderer, EstimatorConfig(verify=False), detect=False)
+    m = {c: Masklet.from_mask(c, v) for c, v in masks.items()}
+    inst = Instance3D(scalpel.obj_id, T_SCALPEL[:3, 3].copy(), 0.7, m)
+    out = est.estimate(fs, [inst])
+    assert np.isnan(out.poses[0].confidence) and out.evidence == []
+    # proposals' masks as detections, scored by the detection score
+    assert all(d.score == pytest.approx(0.7) for d in out.detections)
+    assert {d.cam_id for d in out.detections} == set(masks)
+
+
+def test_estimate_needs_instances_without_a_detector(
+    renderer: Renderer, instruments: list[Instrument]
+) -> None:
+    fs, _ = _frameset(renderer, None, np.eye(4))
+    est = Estimator(instruments, renderer, detect=False)
+    with pytest.raises(ValueError, match="instances"):
+        est.estimate(fs)

@@ -1,0 +1,239 @@
+"""Which final poses are reported `ok`: a calibrated confidence from image evidence.
+
+`toolsight.pose.verify` measures how well each final pose agrees with the images; this module
+turns those figures into a confidence (a logistic model fitted on tuning data), keeps one pose
+per physical object, and gives every registered instrument one answer per frame set:
+
+- `ok`: a pose whose confidence reaches `VerifiedAcceptance.min_confidence`;
+- `rejected`: candidates were posed, none verified (the reason names the figures);
+- `absent`: the detection stage found no candidate of that instrument.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from enum import Enum
+
+import numpy as np
+
+from toolsight.pose.types import PoseResult, PoseStatus
+from toolsight.pose.verify import PoseEvidence
+
+
+class AnswerStatus(str, Enum):
+    """The answer for one registered instrument in one frame set."""
+
+    OK = "ok"
+    REJECTED = "rejected"
+    ABSENT = "absent"
+
+
+#: Feature order of the logistic models (`features`).
+FEATURES_DEPTH = (
+    "depth_agree",
+    "see_through",
+    "mask_iou",
+    "final_score",
+    "edge_peak",
+    "appearance",
+    "seeing_fraction",
+)
+FEATURES_RGB = ("mask_iou", "final_score", "edge_peak", "appearance", "seeing_fraction")
+
+
+@dataclass(frozen=True)
+class VerifiedAcceptance:
+    """The acceptance rule: confidence = sigmoid(w0 + w . features), `ok` at `min_confidence`.
+
+    The weights are a logistic regression fitted on tuning seeds only (docs/answers.md,
+    `benchmarks/fit_acceptance.py`): 429 RGB-D poses of the detection pipeline on seeds 21,
+    23, 27, 29 (standard) and 25, 31 (hard mode), 9 frame sets each, plus 286 RGB-only poses
+    of seeds 21, 27, 25, 31 for the RGB model; label = ADD(-S) < 0.1 d against the ground
+    truth. The largest weights are the appearance and the mask IoU; depth agreement counts,
+    the see-through fraction less (steel's biased depth makes both noisy). A pose whose seeing
+    views have observed depth at `min_depth_valid` or more of its visible pixels uses the depth
+    model, any other the RGB one.
+
+    Attributes:
+        depth_weights: (w0, w for each of `FEATURES_DEPTH`).
+        rgb_weights: (w0, w for each of `FEATURES_RGB`).
+        min_confidence: `ok` at or above this confidence.
+        min_depth_valid: the depth model needs this fraction of visible pixels with depth.
+        max_overlap: two poses whose renders overlap by more than this (intersection over the
+            smaller, median over the views that see both) are one physical object: the less
+            confident one is rejected.
+        min_seeing: a pose seen (rendered, visible) in fewer views is rejected.
+    """
+
+    depth_weights: tuple[float, ...] = (-7.321, 1.776, -0.765, 3.409, 2.172, 1.269, 3.882, -0.133)
+    rgb_weights: tuple[float, ...] = (-6.238, 3.308, 2.045, 1.914, 4.157, -0.036)
+    min_confidence: float = 0.5
+    min_depth_valid: float = 0.3
+    max_overlap: float = 0.5
+    min_seeing: int = 1
+
+    def __post_init__(self) -> None:
+        if len(self.depth_weights) != len(FEATURES_DEPTH) + 1:
+            raise ValueError(
+                f"depth_weights needs {len(FEATURES_DEPTH) + 1} values, got "
+                f"{len(self.depth_weights)}"
+            )
+        if len(self.rgb_weights) != len(FEATURES_RGB) + 1:
+            raise ValueError(
+                f"rgb_weights needs {len(FEATURES_RGB) + 1} values, got {len(self.rgb_weights)}"
+            )
+        if not 0 <= self.min_confidence <= 1:
+            raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+
+
+def features(pose: PoseResult, ev: PoseEvidence, n_views: int, with_depth: bool) -> np.ndarray:
+    """Feature vector of one pose (`FEATURES_DEPTH` or `FEATURES_RGB` order); a missing figure
+    (nan) counts as 0 (the least favourable value of all but `see_through`, whose missing
+    value means no depth contradicts the pose)."""
+    vals = {
+        "depth_agree": ev.depth_agree,
+        "see_through": ev.see_through,
+        "mask_iou": ev.mask_iou,
+        "final_score": pose.final_score,
+        "edge_peak": ev.edge_peak,
+        "appearance": ev.appearance,
+        "seeing_fraction": ev.n_seeing / max(n_views, 1),
+    }
+    names = FEATURES_DEPTH if with_depth else FEATURES_RGB
+    x = np.array([vals[n] for n in names], dtype=np.float64)
+    return np.where(np.isfinite(x), x, 0.0)
+
+
+def confidence(
+    pose: PoseResult, ev: PoseEvidence, n_views: int, acc: VerifiedAcceptance
+) -> tuple[float, bool]:
+    """(confidence in [0, 1], whether the depth model was used) of one pose."""
+    with_depth = bool(np.isfinite(ev.depth_valid) and ev.depth_valid >= acc.min_depth_valid)
+    w = np.asarray(acc.depth_weights if with_depth else acc.rgb_weights)
+    z = float(w[0] + w[1:] @ features(pose, ev, n_views, with_depth))
+    return float(1.0 / (1.0 + np.exp(-z))), with_depth
+
+
+def _reason(ev: PoseEvidence, conf: float, acc: VerifiedAcceptance) -> str:
+    return (
+        f"verification: confidence {conf:.2f} < {acc.min_confidence} (depth agreement "
+        f"{ev.depth_agree:.2f}, mask IoU {ev.mask_iou:.2f}, edge support {ev.edge_peak:.2f}, "
+        f"seen in {ev.n_seeing} views)"
+    )
+
+
+def accept_poses(
+    poses: Sequence[PoseResult],
+    evidence: Sequence[PoseEvidence],
+    overlap: np.ndarray,
+    n_views: int,
+    acc: VerifiedAcceptance,
+) -> list[PoseResult]:
+    """`poses` with status, confidence and message set by the verification (same order).
+
+    A pose already `rejected` (no coarse pose, no usable view) stays so; otherwise `ok` when its
+    confidence reaches `acc.min_confidence`, it is seen in `acc.min_seeing` views and no more
+    confident `ok` pose overlaps it (`overlap`, (P, P) from `verify_poses`); else `rejected`.
+    """
+    if len(poses) != len(evidence):
+        raise ValueError(f"{len(poses)} poses but {len(evidence)} evidence entries")
+    out: list[PoseResult] = []
+    conf = np.zeros(len(poses))
+    for i, (p, ev) in enumerate(zip(poses, evidence, strict=True)):
+        c, with_depth = (0.0, False)
+        if p.status != PoseStatus.REJECTED and ev.n_seeing >= acc.min_seeing:
+            c, with_depth = confidence(p, ev, n_views, acc)
+        conf[i] = c
+        figures = {**ev.as_dict(), "model": 1.0 if with_depth else 0.0}
+        if p.status == PoseStatus.REJECTED:
+            out.append(replace(p, confidence=0.0, verification=figures))
+        elif ev.n_seeing < acc.min_seeing:
+            msg = f"verification: seen in {ev.n_seeing} views (min {acc.min_seeing})"
+            out.append(
+                replace(
+                    p, status=PoseStatus.REJECTED, message=msg, confidence=0.0, verification=figures
+                )
+            )
+        elif c >= acc.min_confidence:
+            out.append(
+                replace(p, status=PoseStatus.OK, message="", confidence=c, verification=figures)
+            )
+        else:
+            out.append(
+                replace(
+                    p,
+                    status=PoseStatus.REJECTED,
+                    message=_reason(ev, c, acc),
+                    confidence=c,
+                    verification=figures,
+                )
+            )
+    # one pose per physical object: the most confident ok pose keeps the place
+    kept: list[int] = []
+    for i in sorted(range(len(out)), key=lambda k: -conf[k]):
+        if out[i].status != PoseStatus.OK:
+            continue
+        clash = next((j for j in kept if overlap[i, j] > acc.max_overlap), None)
+        if clash is None:
+            kept.append(i)
+            continue
+        out[i] = replace(
+            out[i],
+            status=PoseStatus.REJECTED,
+            message=(
+                f"verification: same place as the more confident obj_id {out[clash].obj_id} "
+                f"(overlap {overlap[i, clash]:.2f} > {acc.max_overlap})"
+            ),
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class InstrumentAnswer:
+    """One registered instrument's answer for one frame set.
+
+    Attributes:
+        obj_id: the instrument.
+        status: ok / rejected / absent (`AnswerStatus`).
+        pose: index into the frame set's poses of the `ok` pose (or of the best rejected one),
+            None when absent.
+        confidence: the chosen pose's confidence (0 when absent).
+        reason: why it is not `ok` ("" when it is).
+    """
+
+    obj_id: int
+    status: AnswerStatus
+    pose: int | None = None
+    confidence: float = 0.0
+    reason: str = ""
+
+
+def answers(obj_ids: Sequence[int], poses: Sequence[PoseResult]) -> list[InstrumentAnswer]:
+    """One answer per registered instrument (in `obj_ids` order) from the verified poses."""
+    out = []
+    for o in obj_ids:
+        idx = [i for i, p in enumerate(poses) if p.obj_id == o]
+        if not idx:
+            out.append(InstrumentAnswer(o, AnswerStatus.ABSENT, reason="not detected in any view"))
+            continue
+        best = max(idx, key=lambda i: (poses[i].status == PoseStatus.OK, poses[i].confidence))
+        p = poses[best]
+        if p.status == PoseStatus.OK:
+            out.append(InstrumentAnswer(o, AnswerStatus.OK, best, p.confidence))
+        else:
+            out.append(InstrumentAnswer(o, AnswerStatus.REJECTED, best, p.confidence, p.message))
+    return out
+
+
+__all__ = [
+    "FEATURES_DEPTH",
+    "FEATURES_RGB",
+    "AnswerStatus",
+    "InstrumentAnswer",
+    "VerifiedAcceptance",
+    "accept_poses",
+    "answers",
+    "confidence",
+    "features",
+]
