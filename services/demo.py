@@ -2,7 +2,8 @@
 
 Synthesises the bundled 5-camera scene, brings up the stack (the `toolsight serve` launcher, or
 uses `--gateway URL`), registers the scene's instrument models over HTTP, posts every
-synchronized frame set to `/v1/estimate`, prints the poses, fetches the gateway's overlay of
+synchronized frame set to `/v1/estimate`, prints the poses of the instruments that are there
+(the `ok` answers) and counts the others, fetches the gateway's overlay of
 every view (`GET /v1/jobs/{id}/views/{cam}/overlay.png`) into `OUT/overlays/`, evaluates poses and
 detections against the scene's ground truth and plots them into `OUT/plots/` (as the in-process
 `toolsight demo`). The same frame set gives the same poses as the
@@ -36,22 +37,34 @@ def _angle_deg(T: np.ndarray) -> float:
 
 
 def print_result(result: dict[str, Any], title: str) -> None:
-    """The poses of one `EstimateResult`, one line per instance (world frame, mm)."""
+    """The `ok` answers of one `EstimateResult`, one line per instrument (world frame, mm),
+    then one line naming the instruments that are not: absent (not detected) or rejected
+    (posed, not verified)."""
     print(f"\n{title} (job {result['job_id']}, {result['timings_s'].get('total', 0.0):.2f} s)")
     print(
-        f"  {'instrument':<14} {'status':<14} {'t_world (mm)':<28} {'rot (deg)':>9}"
-        f"  {'views':>5}  {'score':>5}"
+        f"  {'instrument':<14} {'status':<8} {'t_world (mm)':<28} {'rot (deg)':>9}"
+        f"  {'views':>5}  {'confidence':>10}"
     )
-    for inst in result["instances"]:
+    answers = result["answers"]
+    for a in answers:
+        if a["status"] != "ok":
+            continue
+        inst = result["instances"][a["instance_id"]]
         T = pose_matrix(inst["T_world_from_obj"])
         t = T[:3, 3]
         ang = _angle_deg(T) if np.all(np.isfinite(T)) else float("nan")
         n_views = sum(v["T_cam_from_obj"] is not None for v in inst["views"])
-        score = inst["score"] if inst["score"] is not None else float("nan")
         print(
-            f"  {inst['name']:<14} {inst['status']:<14} "
-            f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {n_views:>5}  {score:5.2f}"
-            + (f"  {inst['path']}" if result.get("tracking") else "")
+            f"  {a['name']:<14} {a['status']:<8} "
+            f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {n_views:>5}  "
+            f"{a['confidence']:10.2f}" + (f"  {inst['path']}" if result.get("tracking") else "")
+        )
+    gone = [a for a in answers if a["status"] != "ok"]
+    if gone:
+        n = {s: sum(a["status"] == s for a in gone) for s in ("absent", "rejected")}
+        names = ", ".join(a["name"] for a in gone)
+        print(
+            f"  not in view: {len(gone)} (absent {n['absent']}, rejected {n['rejected']}): {names}"
         )
     tr = result.get("tracking")
     if tr:
@@ -89,25 +102,30 @@ def fetch_overlays(
 
 
 def results_to_detections(samples: Sequence[Any], results: Sequence[dict[str, Any]]) -> list[Any]:
-    """BOP22 COCO detections (per image: modal mask RLE, its box, the view's detection score)
-    of every instance in the answers, rejected poses included (detection is scored apart)."""
-    from toolsight.eval.coco_results import Detection
+    """BOP22 COCO detections (per image: modal mask RLE, its box in BOP convention) of every
+    instance, rejected poses included (detection is scored apart): an `ok` pose's rendered
+    masks, the proposals' masks otherwise, scored by the view's detection score x the pose's
+    confidence, as `toolsight.estimator.detection_masks` does in process."""
+    from toolsight.eval.coco_results import Detection, bbox_from_mask, decode_rle
 
     dets = []
     for sample, result in zip(samples, results, strict=True):
         for inst in result["instances"]:
+            conf = inst.get("confidence")
+            factor = float(conf) if conf is not None else 1.0
             for v in inst["views"]:
-                if v.get("mask_rle") is None or v.get("bbox_xywh") is None:
+                if v.get("mask_rle") is None:
                     continue
                 scene_id, im_id = sample.images[v["cam_id"]]
                 score = v.get("detection_score")
+                score = float(inst["detection_score"] if score is None else score) * factor
                 dets.append(
                     Detection(
                         scene_id,
                         im_id,
                         int(inst["obj_id"]),
-                        float(inst["detection_score"] if score is None else score),
-                        tuple(float(x) for x in v["bbox_xywh"]),  # type: ignore[arg-type]
+                        score,
+                        bbox_from_mask(decode_rle(v["mask_rle"])),
                         v["mask_rle"],
                     )
                 )
@@ -115,14 +133,17 @@ def results_to_detections(samples: Sequence[Any], results: Sequence[dict[str, An
 
 
 def results_to_estimates(samples: Sequence[Any], results: Sequence[dict[str, Any]]) -> list[Any]:
-    """BOP19 rows (pose per image, camera frame) of the non-rejected instances."""
+    """BOP19 rows (pose per image, camera frame) of the `ok` instances, scored by their
+    confidence (the pose score without one), as `toolsight.predict.poses_to_estimates`."""
     from toolsight.eval.bop_results import PoseEstimate
 
     rows = []
     for sample, result in zip(samples, results, strict=True):
         for inst in result["instances"]:
-            if inst["status"] == "rejected" or inst["T_world_from_obj"] is None:
+            if inst["status"] != "ok" or inst["T_world_from_obj"] is None:
                 continue
+            conf = inst.get("confidence")
+            score = float(conf if conf is not None else inst["score"] or 0.0)
             by_cam = {v["cam_id"]: v for v in inst["views"]}
             for cam_id, (scene_id, im_id) in sorted(sample.images.items()):
                 v = by_cam.get(cam_id)
@@ -133,7 +154,7 @@ def results_to_estimates(samples: Sequence[Any], results: Sequence[dict[str, Any
                         scene_id,
                         im_id,
                         int(inst["obj_id"]),
-                        float(inst["score"] or 0.0),
+                        score,
                         pose_matrix(v["T_cam_from_obj"]),
                         float(result["timings_s"].get("total", -1.0)),
                     )

@@ -4,8 +4,12 @@
 Order of calls = the in-process path (`Detector.detect` then `PosePipeline.estimate`):
 `detect_view` per view (proposals, in parallel), `associate_views` (association),
 `select_instances`, then per selected instance `coarse_instance` (coarse_pose) followed by
-`refine_instance` (refinement), instances in parallel. The result is stored, then the stream
-entry is acked (at-least-once; a redelivered job whose result is stored is only acked).
+`refine_instance` (refinement), instances in parallel, then one `verify_answers` of all the
+final poses (refinement `/v1/verify`, as `toolsight.estimator.Estimator.estimate`): the
+verified status and confidence of each pose, the rendered masks of the `ok` ones, and one
+answer per requested instrument (`toolsight.pose.acceptance.answers`). The result is stored,
+then the stream entry is acked (at-least-once; a redelivered job whose result is stored is
+only acked).
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from services.common.backends import pipeline_config
 from services.common.codec import (
     InstancePayload,
     decode_array,
+    decode_mask,
     encode_array,
     instance_from_payload,
     pose_from_payload,
@@ -50,6 +55,8 @@ from services.common.stage_api import (
     RefineResponse,
     TrackRequest,
     TrackResponse,
+    VerifyRequest,
+    VerifyResponse,
     ViewMasklets,
 )
 from services.common.tracks import (
@@ -66,12 +73,15 @@ from services.gateway.schemas import (
     EstimateResult,
     InstanceResult,
     InstanceView,
+    InstrumentAnswer,
     LostInstrument,
     TrackingInfo,
     pose_model,
 )
-from toolsight.detection.types import Instance3D
+from toolsight.detection.types import Instance3D, Masklet
 from toolsight.pipeline import select_instances
+from toolsight.pose.acceptance import answers as acceptance_answers
+from toolsight.pose.types import PoseResult
 
 T = TypeVar("T")
 
@@ -211,6 +221,7 @@ class EstimateRunner:
         payload_of: dict[int, InstancePayload] = {}
         selected: list[Instance3D] = []
         posed: list[tuple[CoarseResponse, RefineResponse]] = []
+        verified: VerifyResponse | None = None
         if full_objs is None or full_objs:
             t_full = time.perf_counter()
             # detection looks for every instrument even when only some are lost: with fewer
@@ -222,21 +233,28 @@ class EstimateRunner:
             if full_objs is not None:
                 selected = [i for i in selected if i.obj_id in full_objs]
             posed = self._pose(job_id, fs, ids, pose_opts, selected, payload_of, left, timings)
+            if selected:
+                verified = self._verify(
+                    job_id, fs, ids, pose_opts, selected, payload_of, posed, left, timings
+                )
             if track_id is not None:
                 timings["full_path"] = time.perf_counter() - t_full
 
         results: list[InstanceResult] = []
         for k, (inst, (c, r)) in enumerate(zip(selected, posed, strict=True)):
-            res = _full_result(k, inst, payload_of[id(inst)], c, r, by_obj, cam_ids, track_id)
+            assert verified is not None
+            res = _full_result(k, inst, payload_of[id(inst)], c, r, verified, by_obj, cam_ids)
             if inst.obj_id in lost_updates:  # why the tracker let go of it
                 res.diagnostics["tracker_lost"] = lost_updates[inst.obj_id].message
             results.append(res)
+        tracked_results: dict[int, InstanceResult] = {}
         tracking: TrackingInfo | None = None
         if track_id is not None:
             assert track_resp is not None or not tracked
             replica = track_resp.replica if track_resp is not None else ""
             for u in tracked:
                 results.append(_tracked_result(len(results), u, by_obj, cam_ids, replica))
+                tracked_results[u.obj_id] = results[-1]
             tracking = self._finish_tracking(
                 str(track_id),
                 job_id,
@@ -257,10 +275,18 @@ class EstimateRunner:
                 left,
                 timings,
             )
+        obj_of = {i: int(o) for i, o in zip(ids, req["obj_ids"], strict=True)}
+        answers = _answers(
+            [obj_of[i] for i in req.get("requested_ids") or ids],
+            [pose_from_payload(p) for p in verified.poses] if verified is not None else [],
+            by_obj,
+            tracked_results,
+        )
         timings["total"] = time.perf_counter() - t_start
         return EstimateResult(
             job_id=job_id,
             instances=results,
+            answers=answers,
             timings_s=timings,
             diagnostics={
                 "cam_ids": cam_ids,
@@ -392,6 +418,46 @@ class EstimateRunner:
         timings["refinement_compute"] = sum(r.seconds for _, r in posed)
         return posed
 
+    def _verify(
+        self,
+        job_id: str,
+        fs: str,
+        ids: list[str],
+        pose_opts: PoseOptions,
+        selected: list[Instance3D],
+        payload_of: dict[int, InstancePayload],
+        posed: list[tuple[CoarseResponse, RefineResponse]],
+        left: Callable[[], float | None],
+        timings: dict[str, float],
+    ) -> VerifyResponse:
+        """One `/v1/verify` of every posed instance of the full path (each is an occluder of
+        the others, as in `Estimator.estimate`)."""
+        t0 = time.perf_counter()
+        resp = self.refinement.post(
+            "/v1/verify",
+            VerifyRequest(
+                job_id=job_id,
+                frameset_key=fs,
+                instrument_ids=ids,
+                instances=[payload_of[id(i)] for i in selected],
+                poses=[r.pose for _, r in posed],
+                options=pose_opts,
+            ),
+            VerifyResponse,
+            job_id,
+            left(),
+        )
+        if len(resp.poses) != len(selected) or len(resp.masks) != len(selected):
+            raise StageError(
+                "refinement",
+                502,
+                f"/v1/verify answered {len(resp.poses)} poses and {len(resp.masks)} mask sets "
+                f"for {len(selected)} instances",
+            )
+        timings["verification"] = time.perf_counter() - t0
+        timings["verification_compute"] = resp.seconds
+        return resp
+
     def _finish_tracking(
         self,
         track_id: str,
@@ -495,37 +561,50 @@ def _full_result(
     p: InstancePayload,
     c: CoarseResponse,
     r: RefineResponse,
+    verified: VerifyResponse,
     by_obj: dict[int, tuple[str, str]],
     cam_ids: list[int],
-    track_id: Any,
 ) -> InstanceResult:
-    """The public result of one instance of the full path."""
-    pose = pose_from_payload(r.pose)
+    """The public result of the full path's instance `k`: the refined pose with its verified
+    status and confidence (`verified.poses[k]`); the detection of an `ok` pose in each view is
+    its rendered visible mask (`verified.masks[k]`), else the proposals' masklet."""
+    pose = pose_from_payload(verified.poses[k])
+    rendered = {m.cam_id: m.mask for m in verified.masks[k]}
     iid, name = by_obj[inst.obj_id]
     views = []
     for cam in cam_ids:
-        m = inst.masklets.get(cam)
-        mp = next((x for x in p.masklets if x.cam_id == cam), None)
         T = pose.T_cam_from_obj.get(cam)
         res = pose.contour_residual_px.get(cam)
+        bbox: list[int] | None = None
+        rle: RLE | None = None
+        if rendered:  # an ok pose: the detection from the pose
+            rm = rendered.get(cam)
+            if rm is not None:
+                bbox = list(Masklet.from_mask(cam, decode_mask(rm)).bbox_xywh)
+                rle = RLE(size=rm.size, counts=rm.counts)
+        else:
+            m = inst.masklets.get(cam)
+            mp = next((x for x in p.masklets if x.cam_id == cam), None)
+            if m is not None and mp is not None:
+                bbox = [int(v) for v in m.bbox_xywh]
+                rle = RLE(size=mp.mask.size, counts=mp.mask.counts)
         views.append(
             InstanceView(
                 cam_id=cam,
                 T_cam_from_obj=pose_model(T) if T is not None else None,
-                bbox_xywh=[int(v) for v in m.bbox_xywh] if m is not None else None,
-                mask_rle=RLE(size=mp.mask.size, counts=mp.mask.counts) if mp else None,
-                detection_score=float(inst.detection_score(cam)) if m is not None else None,
+                bbox_xywh=bbox,
+                mask_rle=rle,
+                detection_score=float(inst.detection_score(cam)) if rle is not None else None,
                 contour_residual_px=_num(res) if res is not None else None,
             )
         )
-    score = _num(pose.final_score)
     return InstanceResult(
         instance_id=k,
         instrument_id=iid,
         obj_id=inst.obj_id,
         name=name,
         detection_score=float(inst.score),
-        score=score,
+        score=_num(pose.final_score),
         status=pose.status.value,
         message=pose.message,
         T_world_from_obj=pose_model(pose.T_world_from_obj),
@@ -544,14 +623,58 @@ def _full_result(
             "coarse_candidates": int(
                 len(decode_array(c.coarse.candidate_scores, "candidate_scores"))
             ),
-            "served_by": {"coarse_pose": c.replica, "refinement": r.replica},
+            # the image evidence behind `confidence` (toolsight.pose.verify.PoseEvidence)
+            "verification": {k2: _num(v) for k2, v in pose.verification.items()},
+            "served_by": {
+                "coarse_pose": c.replica,
+                "refinement": r.replica,
+                "verification": verified.replica,
+            },
         },
         timings_s={k2: float(v) for k2, v in pose.timings_s.items()},
         path="full",
-        confidence=(
-            float(min(max(score, 0.0), 1.0)) if track_id is not None and score is not None else None
-        ),
+        confidence=_num(pose.confidence),
     )
+
+
+def _answers(
+    obj_ids: list[int],
+    poses: list[PoseResult],
+    by_obj: dict[int, tuple[str, str]],
+    tracked: dict[int, InstanceResult],
+) -> list[InstrumentAnswer]:
+    """One answer per requested instrument, in `obj_ids` order: `toolsight.pose.acceptance.
+    answers` of the verified full-path poses (pose k is `instances[k]`); an instrument the
+    tracker kept (tracking mode) is `ok` with the tracker's confidence and its tracked result."""
+    out = []
+    for a in acceptance_answers(obj_ids, poses):
+        iid, name = by_obj[a.obj_id]
+        t = tracked.get(a.obj_id)
+        if t is not None:
+            conf = t.confidence if t.confidence is not None else float("nan")
+            out.append(
+                InstrumentAnswer(
+                    instrument_id=iid,
+                    obj_id=a.obj_id,
+                    name=name,
+                    status="ok",
+                    instance_id=t.instance_id,
+                    confidence=conf,
+                )
+            )
+            continue
+        out.append(
+            InstrumentAnswer(
+                instrument_id=iid,
+                obj_id=a.obj_id,
+                name=name,
+                status=a.status.value,
+                instance_id=a.pose,
+                confidence=float(a.confidence),
+                reason=a.reason,
+            )
+        )
+    return out
 
 
 def _tracked_result(

@@ -250,6 +250,15 @@ class PosePayload(Payload):
     status: str
     message: str = ""
     timings_s: dict[str, float] = Field(default_factory=dict)
+    # default_factory: a NaN default would put a bare NaN into the OpenAPI document
+    confidence: float = Field(
+        default_factory=lambda: float("nan"),
+        description="verified confidence in [0, 1] (`toolsight.pose.acceptance`); NaN: not "
+        "verified",
+    )
+    verification: dict[str, float] = Field(
+        default_factory=dict, description="the verification figures behind `confidence`"
+    )
 
 
 def pose_to_payload(p: PoseResult) -> PosePayload:
@@ -268,6 +277,8 @@ def pose_to_payload(p: PoseResult) -> PosePayload:
         status=PoseStatus(p.status).value,
         message=p.message,
         timings_s={k: float(v) for k, v in p.timings_s.items()},
+        confidence=float(p.confidence),
+        verification={k: float(v) for k, v in p.verification.items()},
     )
 
 
@@ -284,4 +295,6 @@ def pose_from_payload(p: PosePayload) -> PoseResult:
         status=PoseStatus(p.status),
         message=p.message,
         timings_s=dict(p.timings_s),
+        confidence=float(p.confidence),
+        verification=dict(p.verification),
     )

@@ -66,7 +66,10 @@ def model_file_hashes(models_dir: Path, backends: list[str]) -> dict[str, str]:
 
 def config_of(settings: Settings, opts: dict[str, Any], pose_opts: PoseOptions) -> dict[str, Any]:
     """Everything besides the inputs that shapes a result (dataclass reprs are exact)."""
+    from toolsight.estimator import EstimatorConfig
+
     det = detection_config(settings, opts["proposer"], opts["descriptor"], opts["use_depth"])
+    est = EstimatorConfig()  # the refinement stage's /v1/verify uses the defaults
     return {
         "backends": {
             "proposer": opts["proposer"],
@@ -77,6 +80,8 @@ def config_of(settings: Settings, opts: dict[str, Any], pose_opts: PoseOptions) 
         "template_views": settings.template_views,
         "detection_config": repr(det),
         "pipeline_config": repr(pipeline_config(pose_opts)),
+        "verification_config": repr(est.verification),
+        "acceptance": repr(est.acceptance),
     }
 
 

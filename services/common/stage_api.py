@@ -14,7 +14,7 @@ from services.common.codec import (
     Payload,
     PosePayload,
 )
-from services.common.tracks import TrackPayload, TrackStart, TrackUpdatePayload
+from services.common.tracks import CamMask, TrackPayload, TrackStart, TrackUpdatePayload
 
 
 class Backends(Payload):
@@ -98,6 +98,33 @@ class RefineRequest(StageRequest):
 class RefineResponse(Payload):
     v: Literal[1] = 1
     pose: PosePayload
+    seconds: float
+    replica: str
+
+
+class VerifyRequest(StageRequest):
+    """Verify the final poses of a frame set against its images and decide which are `ok`
+    (`toolsight.estimator.verify_answers`, as `Estimator.estimate` does after the poses)."""
+
+    instances: list[InstancePayload] = Field(
+        description="the posed instances (with their masklets), aligned with `poses`"
+    )
+    poses: list[PosePayload] = Field(description="their final poses (`/v1/refine`), aligned")
+    options: PoseOptions = Field(
+        default_factory=PoseOptions,
+        description="the estimate's pose options (use_depth false: the views' depth is not used)",
+    )
+
+
+class VerifyResponse(Payload):
+    v: Literal[1] = 1
+    poses: list[PosePayload] = Field(
+        description="the poses with the verified status, message, confidence and figures"
+    )
+    masks: list[list[CamMask]] = Field(
+        description="per pose, its rendered visible mask in each view that shows it (other ok "
+        "poses occlude; image grid); empty unless the pose is ok"
+    )
     seconds: float
     replica: str
 

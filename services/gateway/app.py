@@ -254,8 +254,10 @@ def _submit_estimate(
         "cam_ids": frameset.cam_ids,
         "cam_sizes": [[v.camera.width, v.camera.height] for v in frameset.views],
         "track_id": req.track_id,
-        "instrument_ids": [m["id"] for m in metas],
+        "instrument_ids": [m["id"] for m in metas],  # by obj_id: the stages' order
         "obj_ids": [int(m["obj_id"]) for m in metas],
+        # the result's answers follow the order the client asked for
+        "requested_ids": list(dict.fromkeys(o.instrument_ids or [m["id"] for m in metas])),
         "names": [m["name"] for m in metas],
         "options": {
             **backends,

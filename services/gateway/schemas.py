@@ -196,8 +196,13 @@ class RLE(_Model):
 class InstanceView(_Model):
     cam_id: int
     T_cam_from_obj: Pose | None
-    bbox_xywh: list[int] | None = Field(None, description="modal mask bbox, pixels")
-    mask_rle: RLE | None = Field(None, description="modal mask of the instance in this view")
+    bbox_xywh: list[int] | None = Field(None, description="bbox of `mask_rle`, pixels")
+    mask_rle: RLE | None = Field(
+        None,
+        description="modal mask of the instance in this view: for an `ok` pose its rendered "
+        "visible part (the other `ok` poses occlude; none in views showing fewer pixels of it "
+        "than the pipeline's min_mask_px), else the detection's masklet",
+    )
     detection_score: float | None = Field(
         None, description="score of this view's 2D detection (its BOP22 COCO score)"
     )
@@ -214,7 +219,10 @@ class InstanceResult(_Model):
         "detection ran)"
     )
     score: float | None = Field(description="pose score (coverage x matched after refinement)")
-    status: Literal["ok", "not_converged", "rejected"]
+    status: Literal["ok", "not_converged", "rejected"] = Field(
+        description="path full: the verified status (ok, or rejected with the reason in "
+        "`message`); path tracked: the tracker's"
+    )
     message: str = ""
     T_world_from_obj: Pose | None
     views: list[InstanceView]
@@ -227,9 +235,32 @@ class InstanceResult(_Model):
     )
     confidence: float | None = Field(
         None,
-        description="tracking mode: tracked = mask coverage x matched contour fraction of the "
-        "tracked refinement; full = the pose score clipped to [0, 1]",
+        description="probability in [0, 1] that the pose is right: path full = the image "
+        "verification's calibrated confidence (`toolsight.pose.acceptance`; figures in "
+        "`diagnostics.verification`); path tracked = mask coverage x matched contour fraction "
+        "of the tracked refinement",
     )
+
+
+class InstrumentAnswer(_Model):
+    """One requested instrument's answer for the frame set (`toolsight.pose.acceptance`)."""
+
+    instrument_id: str
+    obj_id: int
+    name: str
+    status: Literal["ok", "rejected", "absent"] = Field(
+        description="ok: posed and verified; rejected: candidates were posed, none verified; "
+        "absent: the detection found no candidate of it"
+    )
+    instance_id: int | None = Field(
+        description="index into `instances` of the ok pose (rejected: of the most confident "
+        "rejected one); null when absent"
+    )
+    confidence: float = Field(
+        description="the chosen pose's confidence in [0, 1] (tracking mode, path tracked: the "
+        "tracker's); 0 when absent"
+    )
+    reason: str = Field("", description="why it is not ok (empty when it is)")
 
 
 class LostInstrument(_Model):
@@ -297,6 +328,11 @@ class EstimateResult(_Model):
     job_id: str
     status: Literal["done"] = "done"
     instances: list[InstanceResult]
+    answers: list[InstrumentAnswer] = Field(
+        default_factory=list,
+        description="one per requested instrument, in the request's order: the instruments "
+        "with status ok are the ones in view (their pose is `instances[instance_id]`)",
+    )
     timings_s: dict[str, float] = Field(description="per stage wall time, s")
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     provenance: Provenance | None = None

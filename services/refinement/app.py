@@ -1,5 +1,7 @@
 """Refinement service (ARCHITECTURE step 6): `PosePipeline.refine_instance` of one instance
-from its coarse pose -> the final `PoseResult` with its status; and tracking mode
+from its coarse pose -> the final `PoseResult` with its status; the verification of a frame
+set's final poses against its images (`POST /v1/verify`: `toolsight.estimator.verify_answers`,
+which decides what is reported `ok` and renders the `ok` poses' masks); and tracking mode
 (`POST /v1/track`): `toolsight.tracking.Tracker` restored from the request's track state, one
 tracked update of every track and/or (re)starts, the new state returned (nothing is kept here)."""
 
@@ -10,20 +12,30 @@ import time
 from fastapi import FastAPI, Request
 
 from services.common.app import REPLICA, ServiceContext, context, create_service_app, run_stage
-from services.common.backends import StageBackends
+from services.common.backends import StageBackends, pipeline_config
 from services.common.codec import (
     CamPose,
     coarse_from_payload,
     decode_array,
     decode_mask,
     encode_array,
+    encode_mask,
     instance_from_payload,
+    pose_from_payload,
     pose_to_payload,
 )
 from services.common.frames import FrameStore
 from services.common.settings import Settings
-from services.common.stage_api import RefineRequest, RefineResponse, TrackRequest, TrackResponse
+from services.common.stage_api import (
+    RefineRequest,
+    RefineResponse,
+    TrackRequest,
+    TrackResponse,
+    VerifyRequest,
+    VerifyResponse,
+)
 from services.common.tracks import (
+    CamMask,
     TrackUpdatePayload,
     track_from_payload,
     track_to_payload,
@@ -44,6 +56,41 @@ class _Backend:
         pose = pipe.refine_instance(frameset, instance, coarse_from_payload(req.coarse))
         return RefineResponse(
             pose=pose_to_payload(pose), seconds=time.perf_counter() - t0, replica=REPLICA
+        )
+
+    def verify(self, req: VerifyRequest) -> VerifyResponse:
+        from toolsight.estimator import EstimatorConfig, verify_answers
+
+        t0 = time.perf_counter()
+        if len(req.instances) != len(req.poses):
+            raise ValueError(f"{len(req.instances)} instances but {len(req.poses)} poses")
+        for k, (i, p) in enumerate(zip(req.instances, req.poses, strict=True)):
+            if i.obj_id != p.obj_id:
+                raise ValueError(
+                    f"instances[{k}].obj_id {i.obj_id} != poses[{k}].obj_id {p.obj_id}"
+                )
+        posed = [instance_from_payload(p) for p in req.instances]
+        poses = [pose_from_payload(p) for p in req.poses]
+        # the pipelines upload each instrument's mesh under the render keys verify_answers uses
+        instruments = {
+            o: self.stages.pose_pipeline(req.instrument_ids, o, req.options).instruments[o]
+            for o in sorted({p.obj_id for p in poses})
+        }
+        frameset = self.frames.get(req.frameset_key)
+        if not req.options.use_depth:
+            frameset = frameset.without_depth()
+        config = EstimatorConfig(
+            pipeline=pipeline_config(req.options, self.stages.settings.models_dir)
+        )
+        out = verify_answers(self.stages.renderer, frameset, instruments, posed, poses, config)
+        return VerifyResponse(
+            poses=[pose_to_payload(p) for p in out.poses],
+            masks=[
+                [CamMask(cam_id=c, mask=encode_mask(m)) for c, m in sorted(ms.items())]
+                for ms in out.masks
+            ],
+            seconds=time.perf_counter() - t0,
+            replica=REPLICA,
         )
 
     def track(self, req: TrackRequest) -> TrackResponse:
@@ -94,7 +141,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         "refinement",
         title="toolsight refinement",
         description="Occlusion-aware multi-view contour refinement of one coarse pose; "
-        "tracking-mode updates from previous poses.",
+        "image verification of a frame set's final poses; tracking-mode updates from previous "
+        "poses.",
         init=_Backend,
         settings=settings,
     )
@@ -103,6 +151,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def refine(req: RefineRequest, request: Request) -> RefineResponse:
         ctx = context(request)
         return await run_stage(ctx, ctx.backend.refine, req)
+
+    @app.post("/v1/verify", response_model=VerifyResponse, tags=["stage"])
+    async def verify(req: VerifyRequest, request: Request) -> VerifyResponse:
+        """The verified status, confidence and rendered masks of a frame set's final poses."""
+        ctx = context(request)
+        return await run_stage(ctx, ctx.backend.verify, req)
 
     @app.post("/v1/track", response_model=TrackResponse, tags=["stage"])
     async def track(req: TrackRequest, request: Request) -> TrackResponse:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from services.client import GatewayClient, estimate_parts, instrument_metadata, pose_matrix
-from services.demo import results_to_estimates
+from services.demo import print_result, results_to_detections, results_to_estimates
 from services.gateway.schemas import EstimateRequest, InstrumentMetadata
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
@@ -107,12 +107,74 @@ def test_results_become_bop_rows_per_image(dataset: BopMultiViewDataset) -> None
         "views": [{"cam_id": c, "T_cam_from_obj": pose} for c in sample.cam_ids[:2]],
     }
     rejected = {**inst, "status": "rejected"}
-    result = {"instances": [inst, rejected], "timings_s": {"total": 1.5}}
+    verified = {**inst, "confidence": 0.75}
+    result = {"instances": [inst, rejected, verified], "timings_s": {"total": 1.5}}
     rows = results_to_estimates([sample], [result])
-    assert [(r.scene_id, r.im_id) for r in rows] == [sample.images[c] for c in sample.cam_ids[:2]]
+    images = [sample.images[c] for c in sample.cam_ids[:2]]
+    assert [(r.scene_id, r.im_id) for r in rows] == images * 2  # only the ok poses
     assert all(r.obj_id == 3 and r.time_s == 1.5 for r in rows)
+    assert [r.score for r in rows] == [0.5, 0.5, 0.75, 0.75]  # the confidence, else the score
     np.testing.assert_array_equal(rows[0].T_cam_from_obj, T)
     assert np.isnan(pose_matrix(None)).all()
+
+
+def _answer(name: str, status: str, instance_id: int | None, conf: float) -> dict[str, object]:
+    return {
+        "instrument_id": f"ins_{name}",
+        "obj_id": len(name),
+        "name": name,
+        "status": status,
+        "instance_id": instance_id,
+        "confidence": conf,
+        "reason": "" if status == "ok" else "why",
+    }
+
+
+def test_print_result_shows_only_the_ok_answers(capsys: pytest.CaptureFixture[str]) -> None:
+    T = np.eye(4)
+    T[:3, 3] = [1.0, 2.0, 300.0]
+    view = {"cam_id": 0, "T_cam_from_obj": {"matrix": T.tolist()}}
+    inst = {"name": "scalpel", "status": "ok", "T_world_from_obj": {"matrix": T.tolist()}}
+    rejected = {**inst, "name": "awl", "status": "rejected"}
+    result = {
+        "job_id": "j",
+        "timings_s": {"total": 1.0},
+        "instances": [{**rejected, "views": [view]}, {**inst, "views": [view, view]}],
+        "answers": [
+            _answer("awl", "rejected", 0, 0.2),
+            _answer("scalpel", "ok", 1, 0.93),
+            _answer("forceps", "absent", None, 0.0),
+        ],
+    }
+    print_result(result, "frame")
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert "confidence" in lines[1]
+    (row,) = [ln for ln in lines[2:] if not ln.strip().startswith("not in view")]
+    assert row.split()[:2] == ["scalpel", "ok"] and row.split()[-2:] == ["2", "0.93"]
+    assert lines[-1].strip() == "not in view: 2 (absent 1, rejected 1): awl, forceps"
+
+
+def test_detections_are_the_reported_masks_scored_with_the_confidence(
+    dataset: BopMultiViewDataset,
+) -> None:
+    from toolsight.eval.coco_results import encode_rle
+
+    (sample,) = dataset.multiview_samples()
+    mask = np.zeros((120, 160), bool)
+    mask[10:20, 30:50] = True
+    rle = encode_rle(mask)
+    v = {"cam_id": sample.cam_ids[0], "mask_rle": rle, "bbox_xywh": [30, 10, 20, 10]}
+    inst = {"obj_id": 3, "detection_score": 0.9, "confidence": 0.5}
+    result = {
+        "instances": [
+            {**inst, "views": [{**v, "detection_score": 0.8}, {**v, "mask_rle": None}]},
+            {**inst, "confidence": None, "views": [v]},  # tracked or unverified
+        ]
+    }
+    a, b = results_to_detections([sample], [result])
+    assert a.score == pytest.approx(0.8 * 0.5) and b.score == pytest.approx(0.9)
+    assert a.bbox_xywh == (30.0, 10.0, 19.0, 9.0)  # BOP convention, from the mask
+    assert (a.scene_id, a.im_id) == sample.images[sample.cam_ids[0]]
 
 
 def test_demo_via_services_reports_an_unreachable_gateway(tmp_path: Path) -> None:
@@ -165,6 +227,13 @@ def test_demo_via_services_writes_the_gateway_overlays_and_the_plots(
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     results = json.loads((out / "services_results.json").read_text())
     assert len(results) == 1 and results[0]["instances"]
+    answers = results[0]["answers"]
+    assert {a["status"] for a in answers} <= {"ok", "rejected", "absent"}
+    ok = [a["name"] for a in answers if a["status"] == "ok"]
+    for name in ok:  # the pose table lists exactly the ok answers
+        assert any(ln.split()[:2] == [name, "ok"] for ln in proc.stdout.splitlines()), name
+    gone = [a for a in answers if a["status"] != "ok"]
+    assert ("not in view: " in proc.stdout) == bool(gone)
     dataset = BopMultiViewDataset(out / "dataset", "test")
     (sample,) = dataset.multiview_samples()
     overlays = out / "overlays"

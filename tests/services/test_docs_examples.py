@@ -110,6 +110,9 @@ def _check_api_session_outputs(work: Path) -> None:
     result = json.loads((work / "result.json").read_text())
     (inst,) = [i for i in result["instances"] if i["name"] == "scalpel"]
     assert inst["status"] != "rejected", inst
+    (answer,) = result["answers"]  # one per requested instrument
+    assert answer["instrument_id"] == inst["instrument_id"] and answer["status"] == "ok"
+    assert result["instances"][answer["instance_id"]] == inst
     dataset = BopMultiViewDataset(work / "scene", "test")
     (sample,) = dataset.multiview_samples()
     scene_id, im_id = sample.images[0]

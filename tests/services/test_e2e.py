@@ -2,10 +2,13 @@
 process (two proposals replicas), the templates worker and two pipeline workers.
 
 Registers the two instruments of a synthetic 5-view scene over HTTP, waits for ready, posts
-the frame set and checks the poses equal the in-process pipeline's (`predict_dataset` with the
-detection stage, same template settings, same template cache) to 1e-6; that both proposals
-replicas received work; that every job is processed exactly once (also when retried with the
-same job id); and that bad input gets a 4xx naming the field.
+the frame set and checks the result equals the in-process `toolsight.estimator.Estimator`'s
+(detection, same template settings, same template cache, same options): the poses to 1e-6,
+the verified statuses, confidences to 1e-6, the answers and the rendered masks of the `ok`
+poses; that a frame set showing nothing answers absent or rejected for every instrument; that
+both proposals replicas received work; that every job is processed exactly once (also when
+retried with the same job id); and that bad input gets a 4xx naming the field (also a bad
+`/v1/verify` payload).
 """
 
 from __future__ import annotations
@@ -26,10 +29,14 @@ import pytest
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
+from toolsight.eval.coco_results import decode_rle
+from toolsight.render.base import Renderer
 from toolsight.versions import library_versions
 
 if TYPE_CHECKING:
     from tests.services.conftest import Processes, RedisServer
+    from toolsight.estimator import FrameSetEstimate
+    from toolsight.pipeline import PipelineConfig
 
 
 TEMPLATE_VIEWS = 42
@@ -39,6 +46,7 @@ TEMPLATE_VIEWS = 42
 class Stack:
     gateway: str
     proposals: list[str]
+    refinement: str
     procs: Processes
     namespace: str
     model_store: Path
@@ -85,7 +93,8 @@ def stack(
         dataset = _make_dataset(tmp_path_factory.mktemp("scene"))  # while the processes start
         procs.wait_ready(urls.all)
         prop_urls = urls.by_app["proposals"]
-        yield Stack(urls.gateway, prop_urls, procs, ns, store, dataset, redis_server)
+        (refine_url,) = urls.by_app["refinement"]
+        yield Stack(urls.gateway, prop_urls, refine_url, procs, ns, store, dataset, redis_server)
     finally:
         procs.stop()
 
@@ -175,80 +184,122 @@ def _post(
     )
 
 
-def test_estimate_through_services_equals_in_process(stack: Stack) -> None:
+def test_estimate_through_services_equals_in_process(stack: Stack, renderer: Renderer) -> None:
     ids = _register_all(stack)
-    req, files = _request_parts(stack.dataset)
+    order = [ids[o] for o in sorted(ids, reverse=True)]  # not the registry's order
+    req, files = _request_parts(stack.dataset, {"options": {"instrument_ids": order}})
     r = _post(stack, "/v1/estimate", req, files)
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["status"] == "done" and out["job_id"]
-    for k in ("proposals", "association", "pose", "total"):
+    for k in ("proposals", "association", "pose", "verification", "total"):
         assert out["timings_s"][k] >= 0
+    assert 0 < out["timings_s"]["verification_compute"] <= out["timings_s"]["verification"]
     prov = out["provenance"]  # the worker process runs this venv: the same versions
     assert prov["libraries"] == library_versions() and prov["libraries"]["moderngl"]
     assert prov["gl_renderer"] and isinstance(prov["gl_renderer"], str)
-    expected = _in_process(stack)
-    _assert_same_poses(out["instances"], expected)
+    assert "VerifiedAcceptance(" in prov["config"]["acceptance"]
+    expected = _in_process(stack, renderer)
+    _assert_same_answers(out, expected, order)
     for g in out["instances"]:
         assert g["instrument_id"] == ids[g["obj_id"]]
         q = np.asarray(g["T_world_from_obj"]["quaternion_xyzw"])
         assert abs(np.linalg.norm(q) - 1) < 1e-9
         assert any(v["mask_rle"] is not None for v in g["views"])
+        assert g["diagnostics"]["verification"]["n_seeing"] is not None
 
 
-def _in_process(stack: Stack, **kwargs: Any) -> list[Any]:
+def _in_process(
+    stack: Stack,
+    renderer: Renderer,
+    cams: list[int] | None = None,
+    config: PipelineConfig | None = None,
+) -> FrameSetEstimate:
+    """`Estimator.estimate` of the scene's frame set with the services' settings (with
+    `config.use_depth` False the frame set is loaded without depth, as the stages drop it)."""
     from toolsight.detection.pipeline import DetectionConfig
     from toolsight.detection.templates import TemplateConfig
-    from toolsight.predict import predict_dataset
-    from toolsight.render import create_renderer
+    from toolsight.estimator import Estimator, EstimatorConfig
+    from toolsight.pipeline import PipelineConfig
+    from toolsight.predict import load_dataset_instruments
 
-    run = predict_dataset(
-        stack.dataset,
-        create_renderer("egl"),
-        masks="pipeline",
-        detection_config=DetectionConfig(templates=TemplateConfig(n_views=TEMPLATE_VIEWS)),
+    config = config or PipelineConfig()
+    (sample,) = stack.dataset.multiview_samples(cams)
+    with Estimator(
+        load_dataset_instruments(stack.dataset),
+        renderer,
+        EstimatorConfig(pipeline=config),
+        detection=DetectionConfig(templates=TemplateConfig(n_views=TEMPLATE_VIEWS)),
         cache_dir=stack.model_store / "templates",
-        limit=1,
-        **kwargs,
-    )
-    poses = run.samples[0].poses
-    assert poses, "the in-process pipeline found nothing: the comparison would be empty"
-    return poses
+    ) as est:
+        found = est.estimate(stack.dataset.load_frameset(sample, depth=config.use_depth))
+    assert found.poses, "the in-process pipeline found nothing: the comparison would be empty"
+    return found
 
 
-def _assert_same_poses(got: list[dict[str, Any]], expected: list[Any]) -> None:
-    assert [g["obj_id"] for g in got] == [p.obj_id for p in expected]
-    for g, p in zip(got, expected, strict=True):
-        assert g["status"] == p.status.value
-        if p.status.value == "rejected":
-            assert g["T_world_from_obj"] is None
+def _assert_same_answers(out: dict[str, Any], expected: FrameSetEstimate, order: list[str]) -> None:
+    """The result equals the in-process estimate: the poses (1e-6), their verified status and
+    confidence, the rendered masks of the ok poses, and the answers (in the request's order)."""
+    got = out["instances"]
+    assert [g["obj_id"] for g in got] == [p.obj_id for p in expected.poses]
+    index = {id(inst): k for k, inst in enumerate(expected.instances)}
+    for g, p, inst in zip(got, expected.poses, expected.posed, strict=True):
+        assert g["status"] == p.status.value, (g["message"], p.message)
+        assert g["message"] == p.message
+        assert g["confidence"] == pytest.approx(p.confidence, abs=1e-6)
+        assert g["score"] == pytest.approx(p.final_score, abs=1e-9)
+        if p.status.value == "rejected" and g["T_world_from_obj"] is None:
+            assert not np.all(np.isfinite(p.T_world_from_obj))
             continue
         np.testing.assert_allclose(
             g["T_world_from_obj"]["matrix"], p.T_world_from_obj, atol=1e-6, rtol=0
         )
         t_mm = g["T_world_from_obj"]["t_mm"]
         np.testing.assert_allclose(t_mm, p.T_world_from_obj[:3, 3], atol=1e-6, rtol=0)
-        assert g["score"] == pytest.approx(p.final_score, abs=1e-9)
         for v in g["views"]:
             np.testing.assert_allclose(
                 v["T_cam_from_obj"]["matrix"], p.T_cam_from_obj[v["cam_id"]], atol=1e-6, rtol=0
             )
+        # the 2D detections: rendered visible masks of an ok pose, else the proposals'
+        k = index[id(inst)]
+        masks = {d.cam_id: d.mask for d in expected.detections if d.instance == k}
+        shown = {v["cam_id"]: v for v in g["views"] if v["mask_rle"] is not None}
+        assert set(shown) == set(masks)
+        for cam, v in shown.items():
+            np.testing.assert_array_equal(decode_rle(v["mask_rle"]), masks[cam])
+            assert v["detection_score"] == pytest.approx(inst.detection_score(cam), abs=1e-12)
+            if p.status.value == "ok":  # the box of the rendered mask
+                ys, xs = np.nonzero(masks[cam])
+                x, y = int(xs.min()), int(ys.min())
+                assert v["bbox_xywh"] == [x, y, int(xs.max()) - x + 1, int(ys.max()) - y + 1]
+    by_obj = {a.obj_id: a for a in expected.answers}
+    assert [a["instrument_id"] for a in out["answers"]] == order
+    for a in out["answers"]:
+        e = by_obj[a["obj_id"]]
+        assert (a["status"], a["instance_id"], a["reason"]) == (e.status.value, e.pose, e.reason)
+        assert a["confidence"] == pytest.approx(e.confidence, abs=1e-6)
+        if a["status"] == "ok":
+            assert got[a["instance_id"]]["obj_id"] == a["obj_id"]
+            assert got[a["instance_id"]]["status"] == "ok"
 
 
 def test_options_views_and_refine_off_match_in_process_and_use_both_replicas(
-    stack: Stack,
+    stack: Stack, renderer: Renderer
 ) -> None:
     from toolsight.pipeline import PipelineConfig
 
-    _register_all(stack)
-    req, files = _request_parts(stack.dataset, {"options": {"views": [0, 1, 3], "refine": False}})
+    ids = _register_all(stack)
+    options = {"views": [0, 1, 3], "refine": False, "use_depth": False}
+    req, files = _request_parts(stack.dataset, {"options": options})
     r = _post(stack, "/v1/estimate", req, files)
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["diagnostics"]["cam_ids"] == [0, 1, 3]
-    _assert_same_poses(
-        out["instances"], _in_process(stack, cams=[0, 1, 3], config=PipelineConfig(refine=False))
+    expected = _in_process(
+        stack, renderer, cams=[0, 1, 3], config=PipelineConfig(refine=False, use_depth=False)
     )
+    _assert_same_answers(out, expected, [a["instrument_id"] for a in out["answers"]])
+    assert sorted(a["instrument_id"] for a in out["answers"]) == sorted(ids.values())
     served = set(out["diagnostics"]["proposals_served_by"].values())
     assert len(served) == 2, served
     for url in stack.proposals:
@@ -259,6 +310,76 @@ def test_options_views_and_refine_off_match_in_process_and_use_both_replicas(
             if ln.startswith("toolsight_stage_items_total") and 'outcome="ok"' in ln
         )
         assert float(line.split()[-1]) >= 1
+
+
+def test_a_frame_set_showing_nothing_answers_absent_or_rejected(stack: Stack) -> None:
+    """Black images, no depth: no instrument is there, so none is ok, and the job is done."""
+    import cv2
+
+    ids = _register_all(stack)
+    order = sorted(ids.values())
+    req, files = _request_parts(stack.dataset, {"options": {"instrument_ids": order}})
+    h, w = cv2.imdecode(np.frombuffer(files["rgb_0"][1], np.uint8), cv2.IMREAD_COLOR).shape[:2]
+    black = cv2.imencode(".png", np.zeros((h, w, 3), np.uint8))[1].tobytes()
+    files = {n: (f[0], black) for n, f in files.items() if n.startswith("rgb_")}
+    r = _post(stack, "/v1/estimate", req, files)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert [a["instrument_id"] for a in out["answers"]] == order
+    for a in out["answers"]:
+        assert a["status"] in ("absent", "rejected"), a
+        assert a["reason"], a
+        if a["status"] == "absent":
+            assert a["instance_id"] is None and a["confidence"] == 0.0
+        else:
+            assert out["instances"][a["instance_id"]]["obj_id"] == a["obj_id"]
+    assert all(g["status"] == "rejected" for g in out["instances"])
+
+
+def test_verify_refuses_a_bad_payload_with_422(stack: Stack) -> None:
+    from services.common.codec import PosePayload, encode_array, instance_to_payload
+    from services.common.stage_api import VerifyRequest
+    from toolsight.detection.types import Instance3D, Masklet
+
+    ids = _register_all(stack)
+    obj = min(ids)
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 10:30] = True
+    inst = Instance3D(obj, np.zeros(3), 0.5, {0: Masklet.from_mask(0, mask)})
+    pose = PosePayload(
+        obj_id=obj,
+        T_world_from_obj=encode_array(np.eye(4)),
+        T_cam_from_obj=[],
+        coarse_score=0.5,
+        final_score=0.5,
+        score_margin=0.1,
+        contour_residual_px=[],
+        n_views=1,
+        status="ok",
+    )
+    good = VerifyRequest(
+        frameset_key=uuid.uuid4().hex,  # well formed, never stored
+        instrument_ids=list(ids.values()),
+        instances=[instance_to_payload(inst)],
+        poses=[pose],
+    )
+
+    def post(body: dict[str, Any]) -> httpx.Response:
+        return httpx.post(stack.refinement + "/v1/verify", json=body, timeout=30)
+
+    body = json.loads(good.model_dump_json())
+    r = post({k: v for k, v in body.items() if k != "poses"})  # a missing field
+    assert r.status_code == 422 and "poses" in r.text, r.text
+    r = post({**body, "poses": []})  # not aligned with the instances
+    assert r.status_code == 422 and "1 instances but 0 poses" in r.text, r.text
+    r = post({**body, "poses": [{**body["poses"][0], "obj_id": obj + 100}]})
+    assert r.status_code == 422 and f"instances[0].obj_id {obj} != poses[0].obj_id" in r.text
+    r = post({**body, "poses": [{**body["poses"][0], "status": "fine"}]})
+    assert r.status_code == 422, r.text
+    r = post({**body, "frameset_key": "../x"})
+    assert r.status_code == 422 and "frameset_key" in r.text, r.text
+    r = post(body)  # well formed, but its frame set is not stored
+    assert r.status_code == 410, r.text
 
 
 def test_jobs_are_processed_exactly_once(stack: Stack) -> None:
