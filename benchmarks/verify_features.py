@@ -70,6 +70,9 @@ def main() -> int:
     ap.add_argument("--cache-dir", default=".cache/templates")
     ap.add_argument("--poses-cache", default=None, help="pickle of the unverified poses")
     ap.add_argument("--max-per-class", type=int, default=1, help="instances posed per class")
+    ap.add_argument(
+        "--at-coarse", action="store_true", help="verify the coarse poses (labels stay final)"
+    )
     args = ap.parse_args()
     ds = BopMultiViewDataset(args.dataset, "test")
     instruments = {i.obj_id: i for i in load_dataset_instruments(ds)}
@@ -102,7 +105,9 @@ def main() -> int:
             [
                 PosedInstance(
                     _mesh_key(instruments[p.obj_id]),
-                    p.T_world_from_obj,
+                    p.T_world_from_obj_coarse
+                    if args.at_coarse and p.T_world_from_obj_coarse is not None
+                    else p.T_world_from_obj,
                     {c: m.mask for c, m in inst.masklets.items()},
                 )
                 for inst, p in posed

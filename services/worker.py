@@ -31,11 +31,13 @@ from services.common.auth import internal_headers
 from services.common.backends import pipeline_config
 from services.common.codec import (
     InstancePayload,
+    coarse_from_payload,
     decode_array,
     decode_mask,
     encode_array,
     instance_from_payload,
     pose_from_payload,
+    pose_to_payload,
 )
 from services.common.http import StageClient, StageError
 from services.common.logs import configure_logging, job_id_var
@@ -48,6 +50,8 @@ from services.common.stage_api import (
     AssociateResponse,
     CoarseRequest,
     CoarseResponse,
+    GateRequest,
+    GateResponse,
     PoseOptions,
     ProposeRequest,
     ProposeResponse,
@@ -232,7 +236,9 @@ class EstimateRunner:
             selected = select_instances(instances, pipeline_config(pose_opts))
             if full_objs is not None:
                 selected = [i for i in selected if i.obj_id in full_objs]
-            posed = self._pose(job_id, fs, ids, pose_opts, selected, payload_of, left, timings)
+            posed = self._pose(
+                job_id, fs, ids, cam_ids, pose_opts, selected, payload_of, left, timings
+            )
             if selected:
                 verified = self._verify(
                     job_id, fs, ids, pose_opts, selected, payload_of, posed, left, timings
@@ -372,16 +378,20 @@ class EstimateRunner:
         job_id: str,
         fs: str,
         ids: list[str],
+        cam_ids: list[int],
         pose_opts: PoseOptions,
         selected: list[Instance3D],
         payload_of: dict[int, InstancePayload],
         left: Callable[[], float | None],
         timings: dict[str, float],
     ) -> list[tuple[CoarseResponse, RefineResponse]]:
-        """Coarse pose then refinement per selected instance, instances in parallel."""
+        """Coarse pose per selected instance (in parallel), the coarse gate (`/v1/gate`, as
+        `Estimator.estimate`), then refinement of the instances that pass (in parallel); a
+        gated instance gets `toolsight.estimator.gated_pose` (rejected, not refined)."""
+        from toolsight.estimator import gated_pose
 
-        def pose_one(p: InstancePayload) -> tuple[CoarseResponse, RefineResponse]:
-            c = self.coarse.post(
+        def coarse_one(p: InstancePayload) -> CoarseResponse:
+            return self.coarse.post(
                 "/v1/coarse",
                 CoarseRequest(
                     job_id=job_id,
@@ -394,7 +404,9 @@ class EstimateRunner:
                 job_id,
                 left(),
             )
-            r = self.refinement.post(
+
+        def refine_one(p: InstancePayload, c: CoarseResponse) -> RefineResponse:
+            return self.refinement.post(
                 "/v1/refine",
                 RefineRequest(
                     job_id=job_id,
@@ -408,11 +420,56 @@ class EstimateRunner:
                 job_id,
                 left(),
             )
-            return c, r
 
         t0 = time.perf_counter()
         left()
-        posed = [f.result() for f in [self._submit(pose_one, payload_of[id(i)]) for i in selected]]
+        payloads = [payload_of[id(i)] for i in selected]
+        coarse = [f.result() for f in [self._submit(coarse_one, p) for p in payloads]]
+        gate: GateResponse | None = None
+        if coarse:
+            t1 = time.perf_counter()
+            gate = self.refinement.post(
+                "/v1/gate",
+                GateRequest(
+                    job_id=job_id,
+                    frameset_key=fs,
+                    instrument_ids=ids,
+                    instances=payloads,
+                    coarse=[c.coarse for c in coarse],
+                    options=pose_opts,
+                ),
+                GateResponse,
+                job_id,
+                left(),
+            )
+            if len(gate.confidences) != len(coarse):
+                raise StageError(
+                    "refinement",
+                    502,
+                    f"/v1/gate answered {len(gate.confidences)} confidences for "
+                    f"{len(coarse)} instances",
+                )
+            timings["gate"] = time.perf_counter() - t1
+            timings["gate_compute"] = gate.seconds
+        passed = [
+            gate is None or g >= gate.gate
+            for g in (gate.confidences if gate is not None else [1.0] * len(coarse))
+        ]
+        futs = {
+            k: self._submit(refine_one, payloads[k], coarse[k])
+            for k in range(len(coarse))
+            if passed[k]
+        }
+        posed = []
+        for k, c in enumerate(coarse):
+            if k in futs:
+                posed.append((c, futs[k].result()))
+                continue
+            assert gate is not None
+            pose = gated_pose(
+                cam_ids, coarse_from_payload(c.coarse), gate.confidences[k], gate.gate
+            )
+            posed.append((c, RefineResponse(pose=pose_to_payload(pose), seconds=0.0, replica="")))
         timings["pose"] = time.perf_counter() - t0
         timings["coarse_pose_compute"] = sum(c.seconds for c, _ in posed)
         timings["refinement_compute"] = sum(r.seconds for _, r in posed)

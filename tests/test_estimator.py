@@ -110,7 +110,7 @@ def test_a_wrong_instrument_on_the_masks_is_rejected(
     out = est.estimate(fs, given)
     by_obj = {a.obj_id: a for a in out.answers}
     assert by_obj[drill.obj_id].status == AnswerStatus.REJECTED
-    assert by_obj[drill.obj_id].reason.startswith("verification:")
+    assert by_obj[drill.obj_id].reason.startswith("verification")
     assert by_obj[scalpel.obj_id].status == AnswerStatus.ABSENT
     assert not out.ok_poses()
 
@@ -167,3 +167,32 @@ def test_estimate_needs_instances_without_a_detector(
     est = Estimator(instruments, renderer, detect=False)
     with pytest.raises(ValueError, match="instances"):
         est.estimate(fs)
+
+
+def test_the_coarse_gate_only_skips_hopeless_instances(
+    renderer: Renderer, instruments: list[Instrument]
+) -> None:
+    drill, scalpel, _ = instruments
+    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    given = instances_from_labelled_masks(
+        fs,
+        {scalpel.obj_id: masks, drill.obj_id: masks},
+        {scalpel.obj_id: scalpel.diameter, drill.obj_id: drill.diameter},
+    )
+    gated = Estimator(instruments, renderer, detect=False).estimate(fs, given)
+    full = Estimator(
+        instruments, renderer, EstimatorConfig(coarse_gate=0.0), detect=False
+    ).estimate(fs, given)
+    g = {p.obj_id: p for p in gated.poses}
+    f = {p.obj_id: p for p in full.poses}
+    # the drill on the scalpel's masks is stopped before refinement, with its coarse pose kept
+    assert g[drill.obj_id].n_refined == 0 and "not refined" in g[drill.obj_id].message
+    assert g[drill.obj_id].T_world_from_obj_coarse is not None
+    assert f[drill.obj_id].n_refined >= 1 and f[drill.obj_id].status == PoseStatus.REJECTED
+    # the scalpel is refined either way, to the same pose and status
+    assert g[scalpel.obj_id].status == f[scalpel.obj_id].status == PoseStatus.OK
+    np.testing.assert_allclose(
+        g[scalpel.obj_id].T_world_from_obj, f[scalpel.obj_id].T_world_from_obj, atol=1e-6
+    )
+    with pytest.raises(ValueError, match="coarse_gate"):
+        EstimatorConfig(coarse_gate=1.0)

@@ -22,8 +22,14 @@ from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D
 from toolsight.instruments.instrument import Instrument
 from toolsight.pipeline import PipelineConfig, PosePipeline, _mesh_key
-from toolsight.pose.acceptance import InstrumentAnswer, VerifiedAcceptance, accept_poses, answers
-from toolsight.pose.types import PoseResult, PoseStatus
+from toolsight.pose.acceptance import (
+    InstrumentAnswer,
+    VerifiedAcceptance,
+    accept_poses,
+    answers,
+    confidence,
+)
+from toolsight.pose.types import CoarseEstimate, PoseResult, PoseStatus
 from toolsight.pose.verify import PosedInstance, PoseEvidence, VerificationConfig, verify_poses
 from toolsight.render.base import Renderer, RenderItem
 
@@ -43,6 +49,12 @@ class EstimatorConfig:
             and skips verification and pose-rendered detections.
         rendered_detections: the detection masks of `ok` poses are their rendered visible
             parts (other `ok` poses occlude); False keeps the proposals' masks.
+        coarse_gate: an instance whose coarse pose verifies below this confidence (the same
+            rule as the final poses) is rejected without contour refinement (0 = refine
+            every instance). Measured on tuning seeds 21, 23, 25 (`benchmarks/
+            verify_features.py --at-coarse`): at 0.05, 80 of 216 instances are refined and
+            1 of 41 right answers is lost; most instances of a frame set are classes that are
+            not there, and refinement is the costly part.
     """
 
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
@@ -50,6 +62,11 @@ class EstimatorConfig:
     acceptance: VerifiedAcceptance = field(default_factory=VerifiedAcceptance)
     verify: bool = True
     rendered_detections: bool = True
+    coarse_gate: float = 0.05
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.coarse_gate < 1:
+            raise ValueError(f"coarse_gate must be in [0, 1), got {self.coarse_gate}")
 
 
 @dataclass
@@ -146,10 +163,23 @@ class Estimator:
     ) -> FrameSetEstimate:
         """Answers for `frameset`; `instances` replaces the detection stage when given."""
         t0 = time.perf_counter()
+        if not self.config.pipeline.use_depth:
+            frameset = frameset.without_depth()  # RGB only: neither stage may see depth
         instances = list(self.detect(frameset) if instances is None else instances)
         t1 = time.perf_counter()
         posed = self.pipeline.select(instances)
-        poses = [self.pipeline.estimate_instance(frameset, inst) for inst in posed]
+        coarse = [self.pipeline.coarse_instance(frameset, inst) for inst in posed]
+        gate = [1.0] * len(posed)
+        if self.config.verify and self.config.coarse_gate > 0:
+            gate = coarse_confidence(
+                self.renderer, frameset, self.instruments, posed, coarse, self.config
+            )
+        poses = [
+            self.pipeline.refine_instance(frameset, inst, c)
+            if g >= self.config.coarse_gate
+            else gated_pose(frameset.cam_ids, c, g, self.config.coarse_gate)
+            for inst, c, g in zip(posed, coarse, gate, strict=True)
+        ]
         t2 = time.perf_counter()
         verified = None
         if self.config.verify:
@@ -175,6 +205,78 @@ class Estimator:
                 "total": t4 - t0,
             },
         )
+
+
+def coarse_confidence(
+    renderer: Renderer,
+    frameset: FrameSet,
+    instruments: Mapping[int, Instrument],
+    posed: Sequence[Instance3D],
+    coarse: Sequence[CoarseEstimate],
+    config: EstimatorConfig,
+) -> list[float]:
+    """The verified confidence of each instance's coarse pose (0 without one), for
+    `EstimatorConfig.coarse_gate`."""
+    finite = [i for i, c in enumerate(coarse) if c.ok]
+    out = [0.0] * len(coarse)
+    if not finite:
+        return out
+    ver = verify_poses(
+        renderer,
+        frameset,
+        [
+            PosedInstance(
+                _mesh_key(instruments[coarse[i].obj_id]),
+                coarse[i].T_world_from_obj,
+                {c: m.mask for c, m in posed[i].masklets.items()},
+            )
+            for i in finite
+        ],
+        config.verification,
+    )
+    for k, i in enumerate(finite):
+        c = coarse[i]
+        stand_in = PoseResult(
+            c.obj_id,
+            c.T_world_from_obj,
+            {},
+            c.score,
+            c.score,
+            c.runner_up_margin,
+            {},
+            c.n_views,
+            PoseStatus.OK,
+        )
+        out[i] = confidence(stand_in, ver.evidence[k], len(frameset.views), config.acceptance)[0]
+    return out
+
+
+def gated_pose(
+    cam_ids: Sequence[int], coarse: CoarseEstimate, conf: float, gate: float
+) -> PoseResult:
+    """The `rejected` result of an instance the coarse gate stopped (its frame set's cameras
+    `cam_ids`): no pose (nan), the coarse pose kept in `T_world_from_obj_coarse`."""
+    T = np.full((4, 4), np.nan)
+    msg = (
+        f"verification at the coarse pose: confidence {conf:.3f} < {gate} (not refined)"
+        if coarse.ok
+        else coarse.message or "no coarse pose"
+    )
+    return PoseResult(
+        obj_id=coarse.obj_id,
+        T_world_from_obj=T,
+        T_cam_from_obj={int(c): T.copy() for c in cam_ids},
+        coarse_score=float(coarse.score),
+        final_score=float("nan"),
+        score_margin=float(coarse.runner_up_margin),
+        contour_residual_px={},
+        n_views=int(coarse.n_views),
+        status=PoseStatus.REJECTED,
+        message=msg,
+        timings_s={"coarse": coarse.seconds, "refine": 0.0, "total": coarse.seconds},
+        T_world_from_obj_coarse=coarse.T_world_from_obj.copy() if coarse.ok else None,
+        confidence=float(conf),
+    )
 
 
 @dataclass
@@ -346,7 +448,9 @@ __all__ = [
     "EstimatorConfig",
     "FrameSetEstimate",
     "VerifiedPoses",
+    "coarse_confidence",
     "detection_masks",
+    "gated_pose",
     "proposal_masks",
     "render_visible_masks",
     "verify_answers",

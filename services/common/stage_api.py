@@ -129,6 +129,30 @@ class VerifyResponse(Payload):
     replica: str
 
 
+class GateRequest(StageRequest):
+    """Verify the coarse poses of a frame set's instances before refinement
+    (`toolsight.estimator.coarse_confidence`, `EstimatorConfig.coarse_gate`)."""
+
+    instances: list[InstancePayload] = Field(
+        description="the selected instances (with their masklets), aligned with `coarse`"
+    )
+    coarse: list[CoarsePayload] = Field(description="their coarse poses (`/v1/coarse`), aligned")
+    options: PoseOptions = Field(
+        default_factory=PoseOptions,
+        description="the estimate's pose options (use_depth false: the views' depth is not used)",
+    )
+
+
+class GateResponse(Payload):
+    v: Literal[1] = 1
+    confidences: list[float] = Field(
+        description="per instance, the verified confidence of its coarse pose (0 without one)"
+    )
+    gate: float = Field(description="instances below this confidence are not refined")
+    seconds: float
+    replica: str
+
+
 class TrackRequest(StageRequest):
     """Restore `tracks`, run one tracked update (`update`; lost tracks keep their pose, no
     fallback here), then start / restart a track per `start` entry."""

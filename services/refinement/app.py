@@ -27,8 +27,12 @@ from services.common.codec import (
 from services.common.frames import FrameStore
 from services.common.settings import Settings
 from services.common.stage_api import (
+    GateRequest,
+    GateResponse,
+    PoseOptions,
     RefineRequest,
     RefineResponse,
+    StageRequest,
     TrackRequest,
     TrackResponse,
     VerifyRequest,
@@ -40,6 +44,9 @@ from services.common.tracks import (
     track_from_payload,
     track_to_payload,
 )
+from toolsight.data.frameset import FrameSet
+from toolsight.estimator import EstimatorConfig
+from toolsight.instruments.instrument import Instrument
 
 
 class _Backend:
@@ -58,8 +65,49 @@ class _Backend:
             pose=pose_to_payload(pose), seconds=time.perf_counter() - t0, replica=REPLICA
         )
 
+    def _instruments(
+        self, req: StageRequest, obj_ids: set[int], opts: PoseOptions
+    ) -> dict[int, Instrument]:
+        """obj_id -> instrument; the pipelines upload each instrument's mesh under the render
+        keys the verification uses."""
+        return {
+            o: self.stages.pose_pipeline(req.instrument_ids, o, opts).instruments[o]
+            for o in sorted(obj_ids)
+        }
+
+    def _frameset(self, key: str, opts: PoseOptions) -> FrameSet:
+        frameset = self.frames.get(key)
+        return frameset if opts.use_depth else frameset.without_depth()
+
+    def _config(self, opts: PoseOptions) -> EstimatorConfig:
+        return EstimatorConfig(pipeline=pipeline_config(opts, self.stages.settings.models_dir))
+
+    def gate(self, req: GateRequest) -> GateResponse:
+        from toolsight.estimator import coarse_confidence
+
+        t0 = time.perf_counter()
+        if len(req.instances) != len(req.coarse):
+            raise ValueError(f"{len(req.instances)} instances but {len(req.coarse)} coarse poses")
+        for k, (i, c) in enumerate(zip(req.instances, req.coarse, strict=True)):
+            if i.obj_id != c.obj_id:
+                raise ValueError(
+                    f"instances[{k}].obj_id {i.obj_id} != coarse[{k}].obj_id {c.obj_id}"
+                )
+        posed = [instance_from_payload(p) for p in req.instances]
+        coarse = [coarse_from_payload(c) for c in req.coarse]
+        instruments = self._instruments(req, {c.obj_id for c in coarse}, req.options)
+        frameset = self._frameset(req.frameset_key, req.options)
+        config = self._config(req.options)
+        conf = coarse_confidence(self.stages.renderer, frameset, instruments, posed, coarse, config)
+        return GateResponse(
+            confidences=conf,
+            gate=config.coarse_gate,
+            seconds=time.perf_counter() - t0,
+            replica=REPLICA,
+        )
+
     def verify(self, req: VerifyRequest) -> VerifyResponse:
-        from toolsight.estimator import EstimatorConfig, verify_answers
+        from toolsight.estimator import verify_answers
 
         t0 = time.perf_counter()
         if len(req.instances) != len(req.poses):
@@ -71,17 +119,9 @@ class _Backend:
                 )
         posed = [instance_from_payload(p) for p in req.instances]
         poses = [pose_from_payload(p) for p in req.poses]
-        # the pipelines upload each instrument's mesh under the render keys verify_answers uses
-        instruments = {
-            o: self.stages.pose_pipeline(req.instrument_ids, o, req.options).instruments[o]
-            for o in sorted({p.obj_id for p in poses})
-        }
-        frameset = self.frames.get(req.frameset_key)
-        if not req.options.use_depth:
-            frameset = frameset.without_depth()
-        config = EstimatorConfig(
-            pipeline=pipeline_config(req.options, self.stages.settings.models_dir)
-        )
+        instruments = self._instruments(req, {p.obj_id for p in poses}, req.options)
+        frameset = self._frameset(req.frameset_key, req.options)
+        config = self._config(req.options)
         out = verify_answers(self.stages.renderer, frameset, instruments, posed, poses, config)
         return VerifyResponse(
             poses=[pose_to_payload(p) for p in out.poses],
@@ -151,6 +191,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def refine(req: RefineRequest, request: Request) -> RefineResponse:
         ctx = context(request)
         return await run_stage(ctx, ctx.backend.refine, req)
+
+    @app.post("/v1/gate", response_model=GateResponse, tags=["stage"])
+    async def gate(req: GateRequest, request: Request) -> GateResponse:
+        """The coarse gate: verify the coarse poses; instances below `gate` skip refinement."""
+        ctx = context(request)
+        return await run_stage(ctx, ctx.backend.gate, req)
 
     @app.post("/v1/verify", response_model=VerifyResponse, tags=["stage"])
     async def verify(req: VerifyRequest, request: Request) -> VerifyResponse:

@@ -218,3 +218,16 @@ def test_answers_one_per_registered_instrument() -> None:
     assert [a.status for a in got] == [AnswerStatus.ABSENT, AnswerStatus.OK, AnswerStatus.REJECTED]
     assert got[0].pose is None and got[1].pose == 0 and got[2].pose == 1
     assert got[2].reason.startswith("verification:")
+
+
+def test_one_ok_pose_per_instrument() -> None:
+    poses = [_pose(7), _pose(7), _pose(8)]
+    evidence = [_ev(5, 0.7, 0.6), _ev(5, 0.8, 0.7), _ev(5, 0.8, 0.7)]
+    out = accept_poses(poses, evidence, np.zeros((3, 3)), 5, ACC)
+    assert [p.status for p in out] == [PoseStatus.REJECTED, PoseStatus.OK, PoseStatus.OK]
+    assert "already reported at another place" in out[0].message
+    two = VerifiedAcceptance(
+        depth_weights=ACC.depth_weights, rgb_weights=ACC.rgb_weights, one_per_instrument=False
+    )
+    out = accept_poses(poses, evidence, np.zeros((3, 3)), 5, two)
+    assert [p.status for p in out] == [PoseStatus.OK] * 3

@@ -23,7 +23,7 @@ STAGE_ROUTES = {
     "proposals": ["/v1/propose"],
     "association": ["/v1/associate"],
     "coarse_pose": ["/v1/coarse"],
-    "refinement": ["/v1/refine", "/v1/verify", "/v1/track"],
+    "refinement": ["/v1/refine", "/v1/gate", "/v1/verify", "/v1/track"],
 }
 
 

@@ -382,6 +382,49 @@ def test_verify_refuses_a_bad_payload_with_422(stack: Stack) -> None:
     assert r.status_code == 410, r.text
 
 
+def test_gate_rejects_bad_payloads_with_422(stack: Stack) -> None:
+    from services.common.codec import coarse_to_payload, instance_to_payload
+    from services.common.stage_api import GateRequest
+    from toolsight.detection.types import Instance3D, Masklet
+    from toolsight.pose.types import CoarseEstimate
+
+    ids = _register_all(stack)
+    obj = min(ids)
+    mask = np.zeros((48, 64), bool)
+    mask[10:20, 10:30] = True
+    inst = Instance3D(obj, np.zeros(3), 0.5, {0: Masklet.from_mask(0, mask)})
+    coarse = CoarseEstimate(
+        obj_id=obj,
+        T_world_from_obj=np.eye(4),
+        score=0.5,
+        runner_up_margin=0.1,
+        candidates_T_world_from_obj=np.eye(4)[None],
+        candidate_scores=np.array([0.5]),
+        cam_ids=np.array([0]),
+        n_views=1,
+        seconds=0.01,
+    )
+    good = GateRequest(
+        frameset_key=uuid.uuid4().hex,  # well formed, never stored
+        instrument_ids=list(ids.values()),
+        instances=[instance_to_payload(inst)],
+        coarse=[coarse_to_payload(coarse)],
+    )
+
+    def post(body: dict[str, Any]) -> httpx.Response:
+        return httpx.post(stack.refinement + "/v1/gate", json=body, timeout=30)
+
+    body = json.loads(good.model_dump_json())
+    r = post({k: v for k, v in body.items() if k != "coarse"})  # a missing field
+    assert r.status_code == 422 and "coarse" in r.text, r.text
+    r = post({**body, "coarse": []})  # not aligned with the instances
+    assert r.status_code == 422 and "1 instances but 0 coarse poses" in r.text, r.text
+    r = post({**body, "coarse": [{**body["coarse"][0], "obj_id": obj + 100}]})
+    assert r.status_code == 422 and f"instances[0].obj_id {obj} != coarse[0].obj_id" in r.text
+    r = post(body)  # well formed, but its frame set is not stored
+    assert r.status_code == 410, r.text
+
+
 def test_jobs_are_processed_exactly_once(stack: Stack) -> None:
     _register_all(stack)
     job_ids = [f"once-{uuid.uuid4().hex[:8]}-{i}" for i in range(3)]

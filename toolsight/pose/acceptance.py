@@ -64,6 +64,8 @@ class VerifiedAcceptance:
             smaller, median over the views that see both) are one physical object: the less
             confident one is rejected.
         min_seeing: a pose seen (rendered, visible) in fewer views is rejected.
+        one_per_instrument: at most one `ok` pose per instrument (the most confident); a
+            registered instrument is one physical object on the table.
     """
 
     depth_weights: tuple[float, ...] = (-7.321, 1.776, -0.765, 3.409, 2.172, 1.269, 3.882, -0.133)
@@ -72,6 +74,7 @@ class VerifiedAcceptance:
     min_depth_valid: float = 0.3
     max_overlap: float = 0.5
     min_seeing: int = 1
+    one_per_instrument: bool = True
 
     def __post_init__(self) -> None:
         if len(self.depth_weights) != len(FEATURES_DEPTH) + 1:
@@ -169,23 +172,28 @@ def accept_poses(
                     verification=figures,
                 )
             )
-    # one pose per physical object: the most confident ok pose keeps the place
+    # one pose per physical object (the most confident ok pose keeps the place) and, unless
+    # configured otherwise, one per instrument
     kept: list[int] = []
     for i in sorted(range(len(out)), key=lambda k: -conf[k]):
         if out[i].status != PoseStatus.OK:
             continue
         clash = next((j for j in kept if overlap[i, j] > acc.max_overlap), None)
-        if clash is None:
-            kept.append(i)
-            continue
-        out[i] = replace(
-            out[i],
-            status=PoseStatus.REJECTED,
-            message=(
+        same = next((j for j in kept if out[j].obj_id == out[i].obj_id), None)
+        if clash is not None:
+            msg = (
                 f"verification: same place as the more confident obj_id {out[clash].obj_id} "
                 f"(overlap {overlap[i, clash]:.2f} > {acc.max_overlap})"
-            ),
-        )
+            )
+        elif same is not None and acc.one_per_instrument:
+            msg = (
+                f"verification: obj_id {out[i].obj_id} is already reported at another place "
+                f"with confidence {conf[same]:.2f}"
+            )
+        else:
+            kept.append(i)
+            continue
+        out[i] = replace(out[i], status=PoseStatus.REJECTED, message=msg)
     return out
 
 
