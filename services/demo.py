@@ -104,21 +104,24 @@ def fetch_overlays(
 def results_to_detections(samples: Sequence[Any], results: Sequence[dict[str, Any]]) -> list[Any]:
     """BOP22 COCO detections (per image: modal mask RLE, its box in BOP convention) of every
     instance, rejected poses included (detection is scored apart): an `ok` pose's rendered
-    masks, the proposals' masks otherwise, scored by the view's detection score x the pose's
-    confidence, as `toolsight.estimator.detection_masks` does in process."""
+    masks, the proposals' masks otherwise, scored by `toolsight.estimator.
+    ranked_detection_score` as `detection_masks` does in process (verified masks first)."""
+    from toolsight.estimator import ranked_detection_score
     from toolsight.eval.coco_results import Detection, bbox_from_mask, decode_rle
 
     dets = []
     for sample, result in zip(samples, results, strict=True):
         for inst in result["instances"]:
             conf = inst.get("confidence")
-            factor = float(conf) if conf is not None else 1.0
+            conf = float(conf) if conf is not None else float("nan")
+            ok = inst["status"] == "ok"
             for v in inst["views"]:
                 if v.get("mask_rle") is None:
                     continue
                 scene_id, im_id = sample.images[v["cam_id"]]
                 score = v.get("detection_score")
-                score = float(inst["detection_score"] if score is None else score) * factor
+                score = float(inst["detection_score"] if score is None else score)
+                score = ranked_detection_score(score, conf, ok)
                 dets.append(
                     Detection(
                         scene_id,

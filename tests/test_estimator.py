@@ -196,3 +196,29 @@ def test_the_coarse_gate_only_skips_hopeless_instances(
     )
     with pytest.raises(ValueError, match="coarse_gate"):
         EstimatorConfig(coarse_gate=1.0)
+
+
+def test_detections_rank_verified_masks_first_and_drop_explained_duplicates() -> None:
+    from toolsight.estimator import VerifiedPoses, detection_masks
+    from toolsight.pose.types import PoseResult
+    from toolsight.pose.verify import PoseEvidence
+
+    a = np.zeros((40, 60), bool)
+    a[10:20, 10:40] = True
+    b = np.zeros((40, 60), bool)
+    b[25:35, 5:25] = True
+    verified_inst = Instance3D(1, np.zeros(3), 0.4, {0: Masklet.from_mask(0, a)})
+    duplicate = Instance3D(1, np.zeros(3), 0.9, {0: Masklet.from_mask(0, a)})  # same place
+    elsewhere = Instance3D(2, np.zeros(3), 0.9, {0: Masklet.from_mask(0, b)})
+    ok = PoseResult(1, np.eye(4), {}, 0.5, 0.9, 0.1, {}, 1, PoseStatus.OK, confidence=0.8)
+    nan = float("nan")
+    ev = PoseEvidence(1, nan, nan, nan, nan, nan, nan)
+    rendered = a.copy()
+    rendered[10:20, 38:40] = False  # the verified pose's own (slightly different) mask
+    ver = VerifiedPoses([ok], [ev], [{0: rendered}])
+    dets = detection_masks([verified_inst, duplicate, elsewhere], [verified_inst], ver)
+    assert [(d.instance, d.obj_id) for d in dets] == [(0, 1), (2, 2)]
+    assert dets[0].score == pytest.approx(0.5 + 0.5 * 0.4 * 0.8)
+    assert np.array_equal(dets[0].mask, rendered)
+    assert dets[1].score == pytest.approx(0.5 * 0.9)
+    assert all(0 <= d.score <= 1 for d in dets)

@@ -375,39 +375,72 @@ def render_visible_masks(
     return out
 
 
+def ranked_detection_score(detection_score: float, confidence: float, ok: bool) -> float:
+    """Score of a 2D detection (in [0, 1]): 0.5 + 0.5 x detection score x confidence for the
+    rendered mask of an `ok` pose (in (0.5, 1]); 0.5 x detection score (x the confidence when
+    finite) for any other, so that verified detections rank first."""
+    factor = confidence if np.isfinite(confidence) else 1.0
+    return 0.5 + 0.5 * detection_score * factor if ok else 0.5 * detection_score * factor
+
+
 def detection_masks(
     instances: Sequence[Instance3D],
     posed: Sequence[Instance3D],
     verified: VerifiedPoses | None,
+    max_iou: float = 0.5,
 ) -> list[DetectionMask]:
-    """2D detections of a frame set: the rendered visible masks of `ok` poses, scored by the
-    instance's detection score x the pose's confidence; the proposals' masks of every other
-    instance, scored by the detection score (x the confidence when it was posed and rejected,
-    so that verified detections rank first)."""
+    """2D detections of a frame set (scores in [0, 1]).
+
+    The rendered visible masks of `ok` poses come first (`ranked_detection_score`, in
+    (0.5, 1]). Every other instance keeps its proposals' masks (in [0, 0.5]), except a mask
+    that overlaps a verified mask of its view by IoU > `max_iou`: that object is explained (a
+    lower-ranked duplicate would only be a false positive). Without verification (`verified`
+    None) the proposals' masks with their detection scores.
+    """
     if verified is None:
         return proposal_masks(instances)
     by_id = {id(inst): k for k, inst in enumerate(posed)}
     out: list[DetectionMask] = []
+    rest: list[DetectionMask] = []
     for k, inst in enumerate(instances):
         j = by_id.get(id(inst))
-        if j is None:
+        conf = verified.poses[j].confidence if j is not None else float("nan")
+        if j is not None and verified.masks[j]:
             out += [
-                DetectionMask(c, inst.obj_id, m.mask, inst.detection_score(c), k)
-                for c, m in inst.masklets.items()
-            ]
-            continue
-        conf = verified.poses[j].confidence
-        factor = conf if np.isfinite(conf) else 1.0
-        if verified.masks[j]:
-            out += [
-                DetectionMask(c, inst.obj_id, m, inst.detection_score(c) * factor, k)
+                DetectionMask(
+                    c,
+                    inst.obj_id,
+                    m,
+                    ranked_detection_score(inst.detection_score(c), conf, True),
+                    k,
+                )
                 for c, m in verified.masks[j].items()
             ]
-        else:
-            out += [
-                DetectionMask(c, inst.obj_id, m.mask, inst.detection_score(c) * factor, k)
-                for c, m in inst.masklets.items()
-            ]
+            continue
+        rest += [
+            DetectionMask(
+                c,
+                inst.obj_id,
+                m.mask,
+                ranked_detection_score(inst.detection_score(c), conf, False),
+                k,
+            )
+            for c, m in inst.masklets.items()
+        ]
+    by_view: dict[int, list[np.ndarray]] = {}
+    for d in out:
+        by_view.setdefault(d.cam_id, []).append(d.mask)
+    for d in rest:
+        area = int(np.count_nonzero(d.mask))
+        explained = False
+        for m in by_view.get(d.cam_id, []):
+            inter = int(np.count_nonzero(d.mask & m))
+            union = area + int(np.count_nonzero(m)) - inter
+            if union and inter / union > max_iou:
+                explained = True
+                break
+        if not explained:
+            out.append(d)
     return out
 
 
@@ -452,6 +485,7 @@ __all__ = [
     "detection_masks",
     "gated_pose",
     "proposal_masks",
+    "ranked_detection_score",
     "render_visible_masks",
     "verify_answers",
 ]
