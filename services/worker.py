@@ -78,6 +78,7 @@ from services.gateway.schemas import (
     InstanceResult,
     InstanceView,
     InstrumentAnswer,
+    LeftOutInstrument,
     LostInstrument,
     TrackingInfo,
     pose_model,
@@ -293,6 +294,7 @@ class EstimateRunner:
             job_id=job_id,
             instances=results,
             answers=answers,
+            left_out=[LeftOutInstrument.model_validate(x) for x in req.get("left_out") or []],
             timings_s=timings,
             diagnostics={
                 "cam_ids": cam_ids,

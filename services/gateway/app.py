@@ -258,6 +258,19 @@ def _submit_estimate(
         "obj_ids": [int(m["obj_id"]) for m in metas],
         # the result's answers follow the order the client asked for
         "requested_ids": list(dict.fromkeys(o.instrument_ids or [m["id"] for m in metas])),
+        # with no instrument_ids every ready instrument is used: say which others are not
+        "left_out": []
+        if o.instrument_ids
+        else [
+            {
+                "instrument_id": m["id"],
+                "name": m["name"],
+                "reason": f"registration {m.get('status')}"
+                + (f": {str(m['error'])[:200]}" if m.get("error") else ""),
+            }
+            for m in gw.store.list_all()
+            if m.get("status") != "ready"
+        ],
         "names": [m["name"] for m in metas],
         "options": {
             **backends,

@@ -323,6 +323,12 @@ class Provenance(_Model):
     )
 
 
+class LeftOutInstrument(_Model):
+    instrument_id: str
+    name: str
+    reason: str = Field(description="why it was not looked for, e.g. 'registration building'")
+
+
 class EstimateResult(_Model):
     v: Literal[1] = 1
     job_id: str
@@ -332,6 +338,11 @@ class EstimateResult(_Model):
         default_factory=list,
         description="one per requested instrument, in the request's order: the instruments "
         "with status ok are the ones in view (their pose is `instances[instance_id]`)",
+    )
+    left_out: list[LeftOutInstrument] = Field(
+        default_factory=list,
+        description="registered instruments that were not looked for because they are not "
+        "ready (only when the request named no instrument_ids: then every ready one is used)",
     )
     timings_s: dict[str, float] = Field(description="per stage wall time, s")
     diagnostics: dict[str, Any] = Field(default_factory=dict)

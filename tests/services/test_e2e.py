@@ -382,6 +382,30 @@ def test_verify_refuses_a_bad_payload_with_422(stack: Stack) -> None:
     assert r.status_code == 410, r.text
 
 
+def test_instruments_not_ready_are_left_out_with_the_reason(stack: Stack) -> None:
+    from services.common.model_store import ModelStore
+
+    ids = _register_all(stack)
+    store = ModelStore(stack.model_store)
+    victim = ids[max(ids)]
+    store.update(victim, status="building")
+    try:
+        req, files = _request_parts(stack.dataset)  # no instrument_ids: every ready one
+        r = _post(stack, "/v1/estimate", req, files)
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert [x["instrument_id"] for x in out["left_out"]] == [victim]
+        assert out["left_out"][0]["reason"] == "registration building"
+        assert victim not in [a["instrument_id"] for a in out["answers"]]
+        assert len(out["answers"]) == len(ids) - 1
+        # naming it explicitly is an error that says so, not a silent omission
+        req, files = _request_parts(stack.dataset, {"options": {"instrument_ids": [victim]}})
+        r = _post(stack, "/v1/estimate", req, files)
+        assert r.status_code == 409 and "building" in r.text, r.text
+    finally:
+        store.update(victim, status="ready")
+
+
 def test_gate_rejects_bad_payloads_with_422(stack: Stack) -> None:
     from services.common.codec import coarse_to_payload, instance_to_payload
     from services.common.stage_api import GateRequest
