@@ -87,6 +87,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
             seed=args.seed,
             instruments=instruments,
             hard=args.hard,
+            domain=args.domain,
         )
         motion = SequenceMotion(args.motion_mm, args.motion_deg) if args.sequence else None
     except ValueError as exc:
@@ -659,12 +660,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--instruments",
         type=_str_list,
         default=None,
-        help="comma-separated bundled instrument names or ids (default: all)",
+        help="comma-separated bundled instrument names or ids (default: the tuning set); "
+        "--domain or: its design names or ids 21-26 (default: all of them)",
     )
     p.add_argument(
         "--hard",
         action="store_true",
         help="hard mode: grey steel, shared grip palette, bad depth, dark/over-exposed",
+    )
+    p.add_argument(
+        "--domain",
+        default="standard",
+        help="standard (default) or or: the second validation domain (other designs, specular "
+        "steel under an OR lamp, trays/towels, stacked tools); never tune on it",
     )
     p.add_argument(
         "--sequence",

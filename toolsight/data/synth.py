@@ -28,6 +28,12 @@ The same config gives byte-identical files.
 Held-out split: tune methods on datasets generated with seeds in `TUNING_SEEDS` (1-99) and
 report final figures on seeds in `HELD_OUT_SEEDS` (>= 1000, e.g. `seed=1000`) only; never tune on
 seeds >= 1000.
+
+Domains (`SynthConfig.domain`): "standard" is everything above. "or" (`toolsight.data.synth_or`)
+is a second validation domain with other instrument designs (obj_ids 21..26), specular steel
+under one OR lamp, trays / towels / folded drapes, instruments lying on each other and more
+missing depth on metal; the same rig, writer and ground truth. It is for reporting only: never
+tune on domain "or", whatever the seed.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from toolsight.data import synth_or
 from toolsight.data.bop_types import scene_id_of
 from toolsight.data.bop_writer import BopMultiViewWriter
 from toolsight.data.synth_recording import (
@@ -49,6 +56,7 @@ from toolsight.data.synth_recording import (
     STREAM_SENSOR,
     STREAM_TIME,
     Body,
+    InstrumentAsset,
     Recording,
     Track,
     advance,
@@ -83,6 +91,8 @@ from toolsight.render.base import Renderer
 TUNING_SEEDS: range = range(1, 100)
 #: Seeds of the held-out split (report final numbers only on these; never tune on them).
 HELD_OUT_SEEDS: range = range(1000, 2000)
+#: Names accepted by `SynthConfig.domain`.
+DOMAINS: tuple[str, ...] = ("standard", "or")
 
 
 @dataclass(frozen=True)
@@ -97,7 +107,9 @@ class SynthConfig:
         instruments: registered instruments by bundled name, obj_id, or split name ("tuning",
             "held_out", "all"); None = the 8 tuning instruments.
             Bundled instruments not listed appear as unregistered distractors.
-        hard: hard mode (see the module docstring).
+            Domain "or": its design names (`toolsight.instruments.or_set.OR_NAMES`), obj_ids
+            21..26 or "all"; None = all six.
+        hard: hard mode (see the module docstring); domain "standard" only.
         split: BOP split folder.
         cameras: rig cameras to render (subset of 0..4); the others are not rendered, and the
             images of a camera do not depend on which other cameras are rendered.
@@ -124,6 +136,11 @@ class SynthConfig:
         rig_perturbation: per-recording jitter of the rig.
         drape_texture_px: width of the drape texture (texels over ~2.6 m of cloth).
         fold_mm: amplitude of the drape's folds away from the site, mm.
+        domain: "standard" (this generator as it always was) or "or" (the second validation
+            domain, see the module docstring; never tune on it).
+        or_domain: what domain "or" changes (`synth_or.OrDomain`); unused in "standard". In
+            domain "or" its fields replace instruments_per_frame, air_prob, fold_mm and
+            depth_noise; poles, hard_poles and hard_effects do not apply there.
     """
 
     recordings: int = 4
@@ -157,8 +174,21 @@ class SynthConfig:
     rig_perturbation: RigPerturbation = field(default_factory=RigPerturbation)
     drape_texture_px: int = 1024
     fold_mm: float = 8.0
+    domain: str = "standard"
+    or_domain: synth_or.OrDomain = field(default_factory=synth_or.OrDomain)
 
     def __post_init__(self) -> None:
+        if self.domain not in DOMAINS:
+            raise ValueError(
+                f"domain must be one of {', '.join(repr(d) for d in DOMAINS)}; got {self.domain!r}"
+            )
+        if self.domain == "or" and self.hard:
+            raise ValueError(
+                "hard applies to domain 'standard' only; domain 'or' has its own look "
+                "(SynthConfig.or_domain)"
+            )
+        if not isinstance(self.or_domain, synth_or.OrDomain):
+            raise ValueError(f"or_domain must be a synth_or.OrDomain, got {self.or_domain!r}")
         for name in ("recordings", "frames"):
             v = getattr(self, name)
             if not isinstance(v, int | np.integer) or v < 1:
@@ -409,10 +439,16 @@ def _render_view(
     instance = _warp(r.instance, view.maps, nearest=True)
 
     rng = rng_stream(cfg.seed, STREAM_SENSOR, rec, frame, view.cam_id)
-    hard = cfg.hard_effects if cfg.hard else None
     metal = np.isin(instance, metal_ids)
-    rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, hard)
-    depth_s = apply_depth_sensor(depth, metal, rng, cfg.depth_noise, hard)
+    if cfg.domain == "or":
+        od = cfg.or_domain
+        rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, od.rgb_effects)
+        depth_s = apply_depth_sensor(depth, metal, rng, od.depth_noise, od.depth_effects)
+        depth_s = synth_or.drop_glare(depth_s, rgb, metal, rng, od)
+    else:
+        hard = cfg.hard_effects if cfg.hard else None
+        rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, hard)
+        depth_s = apply_depth_sensor(depth, metal, rng, cfg.depth_noise, hard)
 
     gt: list[tuple[int, np.ndarray]] = []
     masks: list[np.ndarray] = []
@@ -481,7 +517,7 @@ def generate_dataset(
         progress: called as progress(images_done, images_total) after every image.
         motion: moves a recording by one frame, `motion(scene, rng, config)`; None =
             `synth_recording.advance` (small random motion; see `toolsight.data.synth_sequence`
-            for tracking sequences).
+            for tracking sequences), in domain "or" `synth_or.advance` (lying objects stay).
 
     Returns:
         `SynthSummary` (counts, wall time, registered instruments).
@@ -499,7 +535,11 @@ def generate_dataset(
         raise ValueError(
             f"out_dir {out} already holds a dataset ({existing[0]}); use an empty folder"
         )
-    reg_inst, other_inst = _select_instruments(cfg.instruments, cfg.hard)
+    if cfg.domain == "or":
+        reg_inst, reg_look, other_inst = synth_or.select_instruments(cfg.instruments)
+    else:
+        reg_inst, other_inst = _select_instruments(cfg.instruments, cfg.hard)
+        reg_look = reg_inst
     writer = BopMultiViewWriter(out, split=cfg.split, depth_scale=0.1)
     renderer = create_renderer("egl", near=50.0, far=12000.0)
     n_images = n_instances = 0
@@ -514,14 +554,23 @@ def generate_dataset(
             for i in reg_inst
         ]
         writer.write_models(models)
-        registered = [upload_instrument(renderer, i, "reg", cfg.hard) for i in reg_inst]
-        others = [upload_instrument(renderer, i, "oth", cfg.hard) for i in other_inst]
+        build, default_motion = build_recording, advance
+        registered: list[InstrumentAsset]
+        others: list[InstrumentAsset]
+        if cfg.domain == "or":
+            registered = [synth_or.upload_instrument(renderer, i, "reg") for i in reg_look]
+            others = [synth_or.upload_instrument(renderer, i, "oth") for i in other_inst]
+            build, default_motion = synth_or.build_recording, synth_or.advance
+        else:
+            registered = [upload_instrument(renderer, i, "reg", cfg.hard) for i in reg_inst]
+            others = [upload_instrument(renderer, i, "oth", cfg.hard) for i in other_inst]
         for rec in range(cfg.recordings):
             views = _rig(cfg, rec)
-            scene = build_recording(rec, cfg, renderer, registered, others)
+            scene = build(rec, cfg, renderer, registered, others)
             for f in range(cfg.frames):
                 if f > 0:
-                    (motion or advance)(scene, rng_stream(cfg.seed, STREAM_MOTION, rec, f), cfg)
+                    step = motion or default_motion
+                    step(scene, rng_stream(cfg.seed, STREAM_MOTION, rec, f), cfg)
                 bodies = scene.bodies()
                 for view in views:
                     n_instances += _render_view(renderer, writer, cfg, scene, bodies, view, rec, f)
@@ -531,6 +580,8 @@ def generate_dataset(
             for key in scene.keys:
                 renderer.remove_mesh(key)  # type: ignore[attr-defined]
         writer.finish()
+        if cfg.domain == "or":
+            synth_or.write_domain_note(out)
     finally:
         renderer.release()
     return SynthSummary(

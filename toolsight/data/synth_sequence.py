@@ -160,8 +160,14 @@ def generate_sequence(
         progress: called as progress(images_done, images_total).
 
     Raises:
-        ValueError: bad config (naming the field) or `out_dir` already holds a dataset.
+        ValueError: bad config (naming the field), `out_dir` already holds a dataset, or the
+            config's domain is "or" (its lying instruments rest on each other: no sequences).
     """
+    if config is not None and config.domain != "standard":
+        raise ValueError(
+            f"domain {config.domain!r} has no tracking sequences (its lying instruments rest on "
+            "each other and stay put); use domain 'standard'"
+        )
     return generate_dataset(out_dir, config, progress=progress, motion=SequenceMover(motion))
 
 
