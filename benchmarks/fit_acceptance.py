@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize
 
-from toolsight.pose.acceptance import FEATURES_DEPTH, FEATURES_RGB, VerifiedAcceptance
+from toolsight.pose.acceptance import VerifiedAcceptance, feature_names
 
 L2 = 0.001  # ridge on the weights (not the intercept): keeps the fit stable on small sets
 
@@ -79,8 +79,9 @@ def report(rows: list[dict], present: dict, acc: VerifiedAcceptance | None, labe
             ok = r["status"] == "ok"
         else:
             d = uses_depth(r, acc)
-            w = np.asarray(acc.depth_weights if d else acc.rgb_weights)
-            z = w[0] + w[1:] @ x_of(r, FEATURES_DEPTH if d else FEATURES_RGB)
+            app = r.get("appearance") is not None and np.isfinite(r["appearance"])
+            w = np.asarray(acc.weights(d, app))
+            z = w[0] + w[1:] @ x_of(r, feature_names(d, app))
             c = 1.0 / (1.0 + np.exp(-z))
             ok = r["n_seeing"] >= acc.min_seeing and c >= acc.min_confidence
         if ok:
@@ -110,8 +111,10 @@ def main() -> int:
     acc0 = VerifiedAcceptance()
     weights = {}
     for name, feats, sel in (
-        ("depth", FEATURES_DEPTH, lambda r: uses_depth(r, acc0)),
-        ("rgb", FEATURES_RGB, lambda r: True),
+        ("depth", feature_names(True, True), lambda r: uses_depth(r, acc0)),
+        ("rgb", feature_names(False, True), lambda r: True),
+        ("depth_plain", feature_names(True, False), lambda r: uses_depth(r, acc0)),
+        ("rgb_plain", feature_names(False, False), lambda r: True),
     ):
         sub = [r for r in rows if sel(r)]
         X = np.stack([x_of(r, feats) for r in sub])
@@ -121,7 +124,11 @@ def main() -> int:
         print(f"{name}: {len(sub)} poses, {int(y.sum())} right; weights (w0, {', '.join(feats)}) =")
         print(f"    {weights[name]}")
     acc = VerifiedAcceptance(
-        depth_weights=weights["depth"], rgb_weights=weights["rgb"], min_confidence=args.threshold
+        depth_weights=weights["depth"],
+        rgb_weights=weights["rgb"],
+        depth_plain_weights=weights["depth_plain"],
+        rgb_plain_weights=weights["rgb_plain"],
+        min_confidence=args.threshold,
     )
     for p in args.fit.split(",") + [x for x in args.report.split(",") if x]:
         r1, pr1 = load([p])

@@ -127,6 +127,10 @@ def test_demo_forwards_the_track_id_and_prints_paths(monkeypatch, capsys) -> Non
                 "views": [],
             }
         ],
+        "answers": [
+            {"name": "scalpel", "status": "ok", "instance_id": 0, "confidence": 0.9},
+            {"name": "forceps", "status": "rejected", "instance_id": None, "confidence": 0.1},
+        ],
         "tracking": {
             "track_id": "rig-1",
             "state": "continued",
@@ -137,3 +141,4 @@ def test_demo_forwards_the_track_id_and_prints_paths(monkeypatch, capsys) -> Non
     print_result(result, "sample 0")
     out = capsys.readouterr().out
     assert "tracked" in out and "continued" in out and "forceps (tracker: coverage" in out
+    assert "not in view: 1 (absent 0, rejected 1): forceps" in out

@@ -20,6 +20,7 @@ import numpy as np
 
 from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D
+from toolsight.instruments.appearance import is_textured
 from toolsight.instruments.instrument import Instrument
 from toolsight.pipeline import PipelineConfig, PosePipeline, _mesh_key
 from toolsight.pose.acceptance import (
@@ -207,6 +208,10 @@ class Estimator:
         )
 
 
+def _textured(ins: Instrument) -> bool:
+    return is_textured(ins.render_mesh, ins.mesh_hash)
+
+
 def coarse_confidence(
     renderer: Renderer,
     frameset: FrameSet,
@@ -229,6 +234,7 @@ def coarse_confidence(
                 _mesh_key(instruments[coarse[i].obj_id]),
                 coarse[i].T_world_from_obj,
                 {c: m.mask for c, m in posed[i].masklets.items()},
+                _textured(instruments[coarse[i].obj_id]),
             )
             for i in finite
         ],
@@ -318,6 +324,7 @@ def verify_answers(
                 _mesh_key(instruments[poses[i].obj_id]),
                 poses[i].T_world_from_obj,
                 {c: m.mask for c, m in posed[i].masklets.items()},
+                _textured(instruments[poses[i].obj_id]),
             )
             for i in finite
         ],

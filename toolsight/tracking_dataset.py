@@ -19,9 +19,9 @@ import numpy as np
 
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
-from toolsight.detection.types import Instance3D
+from toolsight.estimator import Estimator, EstimatorConfig
 from toolsight.eval.bop_results import PoseEstimate
-from toolsight.pipeline import PipelineConfig, PosePipeline, instances_from_labelled_masks
+from toolsight.pipeline import PipelineConfig, instances_from_labelled_masks
 from toolsight.pose.types import PoseStatus
 from toolsight.predict import (
     MASK_SOURCES,
@@ -126,34 +126,37 @@ def track_dataset(
     pcfg = replace(pipeline_config or PipelineConfig(), use_depth=use_depth)
     instruments = load_dataset_instruments(dataset)
     diameters = {ins.obj_id: ins.diameter for ins in instruments}
-    pipeline = PosePipeline(instruments, renderer, pcfg)
-    detector = None
+    det_cfg = None
     if masks == "pipeline":
-        from toolsight.detection.pipeline import DetectionConfig, Detector
+        from toolsight.detection.pipeline import DetectionConfig
 
-        det_cfg = detection_config or DetectionConfig()
-        detector = Detector(
-            instruments, renderer, replace(det_cfg, use_depth=use_depth), cache_dir=cache_dir
-        )
+        det_cfg = replace(detection_config or DetectionConfig(), use_depth=use_depth)
+    # the full estimation is the product's: verified answers (`toolsight.estimator`)
+    estimator = Estimator(
+        instruments,
+        renderer,
+        EstimatorConfig(pipeline=pcfg),
+        detection=det_cfg,
+        cache_dir=cache_dir,
+        detect=masks == "pipeline",
+    )
     current: list[MultiViewSample] = []
 
-    def instances_of(frameset: FrameSet) -> list[Instance3D]:
-        if detector is None:
+    def full(frameset: FrameSet, obj_ids: Sequence[int] | None) -> dict[int, FullEstimate]:
+        given = None
+        if masks != "pipeline":
             labelled = gt_masks_of_sample(dataset, current[0])
-            return instances_from_labelled_masks(
+            given = instances_from_labelled_masks(
                 frameset, labelled, diameters, min_mask_px=pcfg.min_mask_px
             )
-        return list(detector.detect(frameset).instances)
-
-    def full(frameset: FrameSet, obj_ids: Sequence[int] | None) -> dict[int, FullEstimate]:
-        insts = pipeline.select(instances_of(frameset))
-        if obj_ids is not None:
-            insts = [i for i in insts if i.obj_id in set(obj_ids)]
+        est = estimator.estimate(frameset, given)
         out: dict[int, FullEstimate] = {}
-        for inst in insts:
-            pose = pipeline.estimate_instance(frameset, inst)
+        for a in est.answers:
+            if a.pose is None or (obj_ids is not None and a.obj_id not in set(obj_ids)):
+                continue
+            inst = est.posed[a.pose]
             ms: Mapping[int, np.ndarray] = {c: m.mask for c, m in inst.masklets.items()}
-            out[inst.obj_id] = FullEstimate(pose, ms)
+            out[a.obj_id] = FullEstimate(est.poses[a.pose], ms)
         return out
 
     samples = dataset.multiview_samples(cams, tol_us=tol_us)

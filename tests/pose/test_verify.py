@@ -4,6 +4,8 @@ plane, seen with colour and depth."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -171,6 +173,8 @@ def _ev(n_seeing: int, mask_iou: float, edge: float, see_through: float = 0.0) -
 ACC = VerifiedAcceptance(
     depth_weights=(-6.0, 1.0, -4.0, 4.0, 2.0, 3.0, 2.0, 1.0),
     rgb_weights=(-6.0, 4.0, 2.0, 3.0, 2.0, 1.0),
+    depth_plain_weights=(-6.0, 1.0, -4.0, 4.0, 2.0, 3.0, 1.0),
+    rgb_plain_weights=(-6.0, 4.0, 2.0, 3.0, 1.0),
 )
 
 
@@ -226,8 +230,40 @@ def test_one_ok_pose_per_instrument() -> None:
     out = accept_poses(poses, evidence, np.zeros((3, 3)), 5, ACC)
     assert [p.status for p in out] == [PoseStatus.REJECTED, PoseStatus.OK, PoseStatus.OK]
     assert "already reported at another place" in out[0].message
-    two = VerifiedAcceptance(
-        depth_weights=ACC.depth_weights, rgb_weights=ACC.rgb_weights, one_per_instrument=False
-    )
+    two = replace(ACC, one_per_instrument=False)
     out = accept_poses(poses, evidence, np.zeros((3, 3)), 5, two)
     assert [p.status for p in out] == [PoseStatus.OK] * 3
+
+
+def test_untextured_models_have_no_appearance_figure_and_use_the_plain_model(
+    renderer: Renderer, scalpel: Instrument, scene: tuple
+) -> None:
+    T, fs, masks = scene
+    key = _mesh_key(scalpel)
+    ev = verify_poses(renderer, fs, [PosedInstance(key, T, masks, textured=False)]).evidence[0]
+    assert np.isnan(ev.appearance) and ev.mask_iou > 0.9
+    pose = _pose(3)
+    (plain,) = accept_poses([pose], [ev], np.zeros((1, 1)), 5, ACC)
+    # the depth model without appearance: w0, depth_agree, see_through, mask_iou, final_score,
+    # edge_peak, seen fraction
+    x = [ev.depth_agree, ev.see_through, ev.mask_iou, 0.9, ev.edge_peak, 1.0]
+    z = ACC.depth_plain_weights[0] + float(np.dot(ACC.depth_plain_weights[1:], x))
+    assert plain.confidence == pytest.approx(1.0 / (1.0 + np.exp(-z)))
+
+
+def test_albedo_contrast_tells_plain_cad_from_textured_models(scalpel: Instrument) -> None:
+    import trimesh
+
+    from toolsight.instruments.appearance import albedo_luminance_std, is_textured
+
+    assert is_textured(scalpel.render_mesh)
+    plain = trimesh.creation.box((10.0, 20.0, 30.0))
+    assert albedo_luminance_std(plain) == 0.0 and not is_textured(plain)
+    grey = plain.copy()
+    grey.visual.vertex_colors = np.tile([128, 128, 128, 255], (len(grey.vertices), 1))
+    assert not is_textured(grey)
+    two = plain.copy()
+    cols = np.tile([30, 30, 30, 255], (len(two.vertices), 1))
+    cols[::2] = [230, 230, 230, 255]
+    two.visual.vertex_colors = cols
+    assert is_textured(two)

@@ -42,6 +42,12 @@ FEATURES_DEPTH = (
 FEATURES_RGB = ("mask_iou", "final_score", "edge_peak", "appearance", "seeing_fraction")
 
 
+def feature_names(with_depth: bool, with_appearance: bool) -> tuple[str, ...]:
+    """The features of one of the four models (depth or not, appearance or not)."""
+    names = FEATURES_DEPTH if with_depth else FEATURES_RGB
+    return names if with_appearance else tuple(n for n in names if n != "appearance")
+
+
 @dataclass(frozen=True)
 class VerifiedAcceptance:
     """The acceptance rule: confidence = sigmoid(w0 + w . features), `ok` at `min_confidence`.
@@ -52,12 +58,15 @@ class VerifiedAcceptance:
     of seeds 21, 27, 25, 31 for the RGB model; label = ADD(-S) < 0.1 d against the ground
     truth. The largest weights are the appearance and the mask IoU; depth agreement counts,
     the see-through fraction less (steel's biased depth makes both noisy). A pose whose seeing
-    views have observed depth at `min_depth_valid` or more of its visible pixels uses the depth
-    model, any other the RGB one.
+    views have observed depth at `min_depth_valid` or more of its visible pixels uses a depth
+    model, any other an RGB one; a pose without an appearance figure (an untextured model,
+    `toolsight.instruments.appearance`) uses the "plain" model of its kind, fitted on the same
+    poses without that feature.
 
     Attributes:
         depth_weights: (w0, w for each of `FEATURES_DEPTH`).
         rgb_weights: (w0, w for each of `FEATURES_RGB`).
+        depth_plain_weights, rgb_plain_weights: the same without the appearance feature.
         min_confidence: `ok` at or above this confidence.
         min_depth_valid: the depth model needs this fraction of visible pixels with depth.
         max_overlap: two poses whose renders overlap by more than this (intersection over the
@@ -70,6 +79,8 @@ class VerifiedAcceptance:
 
     depth_weights: tuple[float, ...] = (-7.321, 1.776, -0.765, 3.409, 2.172, 1.269, 3.882, -0.133)
     rgb_weights: tuple[float, ...] = (-6.238, 3.308, 2.045, 1.914, 4.157, -0.036)
+    depth_plain_weights: tuple[float, ...] = (-7.53, 2.382, -1.074, 4.861, 2.053, 1.259, 0.243)
+    rgb_plain_weights: tuple[float, ...] = (-6.244, 5.016, 2.0, 2.368, 0.261)
     min_confidence: float = 0.5
     min_depth_valid: float = 0.3
     max_overlap: float = 0.5
@@ -77,23 +88,35 @@ class VerifiedAcceptance:
     one_per_instrument: bool = True
 
     def __post_init__(self) -> None:
-        if len(self.depth_weights) != len(FEATURES_DEPTH) + 1:
-            raise ValueError(
-                f"depth_weights needs {len(FEATURES_DEPTH) + 1} values, got "
-                f"{len(self.depth_weights)}"
-            )
-        if len(self.rgb_weights) != len(FEATURES_RGB) + 1:
-            raise ValueError(
-                f"rgb_weights needs {len(FEATURES_RGB) + 1} values, got {len(self.rgb_weights)}"
-            )
+        for name, depth, app in (
+            ("depth_weights", True, True),
+            ("rgb_weights", False, True),
+            ("depth_plain_weights", True, False),
+            ("rgb_plain_weights", False, False),
+        ):
+            n = len(feature_names(depth, app)) + 1
+            if len(getattr(self, name)) != n:
+                raise ValueError(f"{name} needs {n} values, got {len(getattr(self, name))}")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
 
+    def weights(self, with_depth: bool, with_appearance: bool) -> tuple[float, ...]:
+        """(w0, w for each of `feature_names(with_depth, with_appearance)`)."""
+        if with_depth:
+            return self.depth_weights if with_appearance else self.depth_plain_weights
+        return self.rgb_weights if with_appearance else self.rgb_plain_weights
 
-def features(pose: PoseResult, ev: PoseEvidence, n_views: int, with_depth: bool) -> np.ndarray:
-    """Feature vector of one pose (`FEATURES_DEPTH` or `FEATURES_RGB` order); a missing figure
-    (nan) counts as 0 (the least favourable value of all but `see_through`, whose missing
-    value means no depth contradicts the pose)."""
+
+def features(
+    pose: PoseResult,
+    ev: PoseEvidence,
+    n_views: int,
+    with_depth: bool,
+    with_appearance: bool = True,
+) -> np.ndarray:
+    """Feature vector of one pose (`feature_names` order); a missing figure (nan) counts as 0
+    (the least favourable value of all but `see_through`, whose missing value means no depth
+    contradicts the pose)."""
     vals = {
         "depth_agree": ev.depth_agree,
         "see_through": ev.see_through,
@@ -103,7 +126,7 @@ def features(pose: PoseResult, ev: PoseEvidence, n_views: int, with_depth: bool)
         "appearance": ev.appearance,
         "seeing_fraction": ev.n_seeing / max(n_views, 1),
     }
-    names = FEATURES_DEPTH if with_depth else FEATURES_RGB
+    names = feature_names(with_depth, with_appearance)
     x = np.array([vals[n] for n in names], dtype=np.float64)
     return np.where(np.isfinite(x), x, 0.0)
 
@@ -111,10 +134,11 @@ def features(pose: PoseResult, ev: PoseEvidence, n_views: int, with_depth: bool)
 def confidence(
     pose: PoseResult, ev: PoseEvidence, n_views: int, acc: VerifiedAcceptance
 ) -> tuple[float, bool]:
-    """(confidence in [0, 1], whether the depth model was used) of one pose."""
+    """(confidence in [0, 1], whether a depth model was used) of one pose."""
     with_depth = bool(np.isfinite(ev.depth_valid) and ev.depth_valid >= acc.min_depth_valid)
-    w = np.asarray(acc.depth_weights if with_depth else acc.rgb_weights)
-    z = float(w[0] + w[1:] @ features(pose, ev, n_views, with_depth))
+    with_app = bool(np.isfinite(ev.appearance))
+    w = np.asarray(acc.weights(with_depth, with_app))
+    z = float(w[0] + w[1:] @ features(pose, ev, n_views, with_depth, with_app))
     return float(1.0 / (1.0 + np.exp(-z))), with_depth
 
 
@@ -235,6 +259,7 @@ def answers(obj_ids: Sequence[int], poses: Sequence[PoseResult]) -> list[Instrum
 
 
 __all__ = [
+    "feature_names",
     "FEATURES_DEPTH",
     "FEATURES_RGB",
     "AnswerStatus",

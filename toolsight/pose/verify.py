@@ -136,12 +136,15 @@ class PoseEvidence:
 
 @dataclass(frozen=True)
 class PosedInstance:
-    """A pose to verify: the render key of its instrument, T_world_from_obj (4, 4) mm, and its
-    masklets per cam_id ((H, W) bool, image grid; may be empty)."""
+    """A pose to verify: the render key of its instrument, T_world_from_obj (4, 4) mm, its
+    masklets per cam_id ((H, W) bool, image grid; may be empty), and whether the model has a
+    texture worth comparing (`toolsight.instruments.appearance.is_textured`; False: the
+    appearance figure is nan)."""
 
     mesh_key: str
     T_world_from_obj: np.ndarray
     masks: Mapping[int, np.ndarray] = field(default_factory=dict)
+    textured: bool = True
 
 
 @dataclass
@@ -365,7 +368,9 @@ def verify_poses(
                 valid,
                 through,
                 iou,
-                _appearance(r.rgb, interior if interior.any() else visible, ov),
+                _appearance(r.rgb, interior if interior.any() else visible, ov)
+                if p.textured
+                else float("nan"),
             )
     result = []
     for views in out:
