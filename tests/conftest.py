@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
+import numpy as np
 import pytest
 
-from toolsight.render import create_renderer
+from toolsight.data.frameset import FrameSet, View
+from toolsight.geometry.camera import Camera
+from toolsight.geometry.se3 import inverse, look_at
+from toolsight.instruments.instrument import Instrument
+from toolsight.render import RenderItem, create_renderer
 from toolsight.render.base import Renderer
 
 
@@ -16,3 +21,59 @@ def renderer() -> Iterator[Renderer]:
     r = create_renderer("egl")
     yield r
     r.release()
+
+
+def _ring_cameras(n: int = 5) -> list[Camera]:
+    """n cameras on a ring 700 mm from the origin, 50-65 degrees up, looking at it."""
+    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+    cams = []
+    for i in range(n):
+        az = np.radians(360.0 * i / n + 15.0)
+        el = np.radians(50.0 + 15.0 * (i % 2))
+        eye = 700.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        cams.append(Camera(K, 640, 480, inverse(look_at(eye, np.zeros(3), np.array([0, 0, 1.0])))))
+    return cams
+
+
+def _plane_depth(cam: Camera, z_world: float = -5.0) -> np.ndarray:
+    """Depth (mm) of the plane z = z_world (world) seen by `cam`."""
+    h, w = cam.height, cam.width
+    ys, xs = np.mgrid[0:h, 0:w]
+    rays = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3).astype(float)
+    d_cam = rays @ np.linalg.inv(cam.K).T
+    d_w = d_cam @ cam.T_world_from_cam[:3, :3].T
+    s = (z_world - cam.center_world[2]) / d_w[:, 2]
+    return (s * d_cam[:, 2]).reshape(h, w).astype(np.float32)
+
+
+PlaneScene = Callable[
+    [Renderer, "Instrument | None", np.ndarray, int], tuple[FrameSet, dict[int, np.ndarray]]
+]
+
+
+@pytest.fixture(scope="session")
+def plane_scene() -> PlaneScene:
+    """make(renderer, instrument or None, T_world_from_obj, seed) -> (5-view RGB-D frame set of
+    the instrument lying on a noisy grey plane 5 mm below the origin, GT masks per cam_id)."""
+
+    def make(
+        renderer: Renderer, ins: Instrument | None, T: np.ndarray, seed: int = 0
+    ) -> tuple[FrameSet, dict[int, np.ndarray]]:
+        rng = np.random.default_rng(seed)
+        views, masks = [], {}
+        for cam_id, cam in enumerate(_ring_cameras()):
+            rgb = rng.integers(90, 120, size=(cam.height, cam.width, 3), dtype=np.uint8)
+            depth = _plane_depth(cam)
+            if ins is not None:
+                key = f"gt_{ins.name}"
+                if not renderer.has_mesh(key):
+                    renderer.add_mesh(key, ins.render_mesh)
+                out = renderer.render([RenderItem(key, cam.T_cam_from_world @ T)], cam)
+                assert out.rgb is not None
+                rgb = np.where(out.mask[..., None], out.rgb, rgb).astype(np.uint8)
+                depth = np.where(out.mask, out.depth, depth).astype(np.float32)
+                masks[cam_id] = out.mask.copy()
+            views.append(View(cam_id, cam, rgb, depth))
+        return FrameSet(views), masks
+
+    return make

@@ -6,17 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from toolsight.data.frameset import FrameSet, View
+from tests.conftest import PlaneScene
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.estimator import Estimator, EstimatorConfig
-from toolsight.geometry.camera import Camera
-from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp
+from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
 from toolsight.pipeline import instances_from_labelled_masks
 from toolsight.pose.acceptance import AnswerStatus
 from toolsight.pose.types import PoseStatus
-from toolsight.render import RenderItem
 from toolsight.render.base import Renderer
 
 
@@ -25,56 +23,14 @@ def instruments() -> list[Instrument]:
     return [bundled_instrument(n) for n in ("drill", "scalpel", "forceps")]
 
 
-def _cameras(n: int = 5) -> list[Camera]:
-    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
-    cams = []
-    for i in range(n):
-        az = np.radians(360.0 * i / n + 15.0)
-        el = np.radians(50.0 + 15.0 * (i % 2))
-        eye = 700.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        cams.append(Camera(K, 640, 480, inverse(look_at(eye, np.zeros(3), np.array([0, 0, 1.0])))))
-    return cams
-
-
-def _plane_depth(cam: Camera, z_world: float = -5.0) -> np.ndarray:
-    h, w = cam.height, cam.width
-    ys, xs = np.mgrid[0:h, 0:w]
-    rays = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3).astype(float)
-    d_cam = rays @ np.linalg.inv(cam.K).T
-    d_w = d_cam @ cam.T_world_from_cam[:3, :3].T
-    s = (z_world - cam.center_world[2]) / d_w[:, 2]
-    return (s * d_cam[:, 2]).reshape(h, w).astype(np.float32)
-
-
-def _frameset(renderer: Renderer, ins: Instrument | None, T: np.ndarray) -> tuple[FrameSet, dict]:
-    """The instrument (or nothing) on a noisy grey plane, RGB-D; GT masks per cam_id."""
-    rng = np.random.default_rng(1)
-    views, masks = [], {}
-    for cam_id, cam in enumerate(_cameras()):
-        bg = rng.integers(90, 120, size=(cam.height, cam.width, 3), dtype=np.uint8)
-        depth = _plane_depth(cam)
-        rgb = bg
-        if ins is not None:
-            key = f"gt_{ins.name}"
-            if not renderer.has_mesh(key):
-                renderer.add_mesh(key, ins.render_mesh)
-            out = renderer.render([RenderItem(key, cam.T_cam_from_world @ T)], cam)
-            assert out.rgb is not None
-            rgb = np.where(out.mask[..., None], out.rgb, bg).astype(np.uint8)
-            depth = np.where(out.mask, out.depth, depth).astype(np.float32)
-            masks[cam_id] = out.mask.copy()
-        views.append(View(cam_id, cam, rgb, depth))
-    return FrameSet(views), masks
-
-
 T_SCALPEL = make_T(rotation_exp(np.array([0.0, 0.0, 0.4])), np.array([10.0, -5.0, 0.0]))
 
 
 def test_the_instrument_in_view_is_ok_the_others_absent(
-    renderer: Renderer, instruments: list[Instrument]
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     drill, scalpel, forceps = instruments
-    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     est = Estimator(instruments, renderer, detect=False)
     given = instances_from_labelled_masks(
         fs, {scalpel.obj_id: masks}, {scalpel.obj_id: scalpel.diameter}
@@ -100,10 +56,10 @@ def test_the_instrument_in_view_is_ok_the_others_absent(
 
 
 def test_a_wrong_instrument_on_the_masks_is_rejected(
-    renderer: Renderer, instruments: list[Instrument]
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     drill, scalpel, _ = instruments
-    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     est = Estimator(instruments, renderer, detect=False)
     # the scalpel's masks labelled as the drill: no drill pose explains the images
     given = instances_from_labelled_masks(fs, {drill.obj_id: masks}, {drill.obj_id: drill.diameter})
@@ -116,10 +72,10 @@ def test_a_wrong_instrument_on_the_masks_is_rejected(
 
 
 def test_two_classes_on_one_object_give_one_answer(
-    renderer: Renderer, instruments: list[Instrument]
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     _, scalpel, forceps = instruments
-    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     est = Estimator(instruments, renderer, detect=False)
     given = instances_from_labelled_masks(
         fs,
@@ -136,9 +92,9 @@ def test_two_classes_on_one_object_give_one_answer(
 
 
 def test_an_empty_frame_set_gives_every_instrument_absent(
-    renderer: Renderer, instruments: list[Instrument]
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
-    fs, _ = _frameset(renderer, None, np.eye(4))
+    fs, _ = plane_scene(renderer, None, np.eye(4), 1)
     est = Estimator(instruments, renderer, detect=False)
     out = est.estimate(fs, [])
     assert [a.status for a in out.answers] == [AnswerStatus.ABSENT] * 3
@@ -146,10 +102,10 @@ def test_an_empty_frame_set_gives_every_instrument_absent(
 
 
 def test_without_verification_the_pipeline_status_is_kept(
-    renderer: Renderer, instruments: list[Instrument]
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     _, scalpel, _ = instruments
-    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     est = Estimator(instruments, renderer, EstimatorConfig(verify=False), detect=False)
     m = {c: Masklet.from_mask(c, v) for c, v in masks.items()}
     inst = Instance3D(scalpel.obj_id, T_SCALPEL[:3, 3].copy(), 0.7, m)
@@ -161,19 +117,19 @@ def test_without_verification_the_pipeline_status_is_kept(
 
 
 def test_estimate_needs_instances_without_a_detector(
-    renderer: Renderer, instruments: list[Instrument]
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
-    fs, _ = _frameset(renderer, None, np.eye(4))
+    fs, _ = plane_scene(renderer, None, np.eye(4), 1)
     est = Estimator(instruments, renderer, detect=False)
     with pytest.raises(ValueError, match="instances"):
         est.estimate(fs)
 
 
 def test_the_coarse_gate_only_skips_hopeless_instances(
-    renderer: Renderer, instruments: list[Instrument]
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     drill, scalpel, _ = instruments
-    fs, masks = _frameset(renderer, scalpel, T_SCALPEL)
+    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     given = instances_from_labelled_masks(
         fs,
         {scalpel.obj_id: masks, drill.obj_id: masks},

@@ -31,7 +31,13 @@ from toolsight.pose.acceptance import (
     confidence,
 )
 from toolsight.pose.types import CoarseEstimate, PoseResult, PoseStatus
-from toolsight.pose.verify import PosedInstance, PoseEvidence, VerificationConfig, verify_poses
+from toolsight.pose.verify import (
+    PosedInstance,
+    PoseEvidence,
+    Verification,
+    VerificationConfig,
+    verify_poses,
+)
 from toolsight.render.base import Renderer, RenderItem
 
 if TYPE_CHECKING:
@@ -208,8 +214,27 @@ class Estimator:
         )
 
 
-def _textured(ins: Instrument) -> bool:
-    return is_textured(ins.render_mesh, ins.mesh_hash)
+def _verify(
+    renderer: Renderer,
+    frameset: FrameSet,
+    instruments: Mapping[int, Instrument],
+    poses: Sequence[tuple[Instance3D, np.ndarray]],
+    config: EstimatorConfig,
+) -> Verification:
+    """`verify_poses` of (instance, T_world_from_obj) pairs: each instrument's render key,
+    the instance's masklets, whether the model is textured."""
+    items = []
+    for inst, T in poses:
+        ins = instruments[inst.obj_id]
+        items.append(
+            PosedInstance(
+                _mesh_key(ins),
+                T,
+                {c: m.mask for c, m in inst.masklets.items()},
+                is_textured(ins.render_mesh, ins.mesh_hash),
+            )
+        )
+    return verify_poses(renderer, frameset, items, config.verification)
 
 
 def coarse_confidence(
@@ -226,19 +251,12 @@ def coarse_confidence(
     out = [0.0] * len(coarse)
     if not finite:
         return out
-    ver = verify_poses(
+    ver = _verify(
         renderer,
         frameset,
-        [
-            PosedInstance(
-                _mesh_key(instruments[coarse[i].obj_id]),
-                coarse[i].T_world_from_obj,
-                {c: m.mask for c, m in posed[i].masklets.items()},
-                _textured(instruments[coarse[i].obj_id]),
-            )
-            for i in finite
-        ],
-        config.verification,
+        instruments,
+        [(posed[i], coarse[i].T_world_from_obj) for i in finite],
+        config,
     )
     for k, i in enumerate(finite):
         c = coarse[i]
@@ -316,19 +334,12 @@ def verify_answers(
     if len(posed) != len(poses):
         raise ValueError(f"{len(posed)} instances but {len(poses)} poses")
     finite = [i for i, p in enumerate(poses) if np.all(np.isfinite(p.T_world_from_obj))]
-    ver = verify_poses(
+    ver = _verify(
         renderer,
         frameset,
-        [
-            PosedInstance(
-                _mesh_key(instruments[poses[i].obj_id]),
-                poses[i].T_world_from_obj,
-                {c: m.mask for c, m in posed[i].masklets.items()},
-                _textured(instruments[poses[i].obj_id]),
-            )
-            for i in finite
-        ],
-        config.verification,
+        instruments,
+        [(posed[i], poses[i].T_world_from_obj) for i in finite],
+        config,
     )
     accepted = accept_poses(
         [poses[i] for i in finite],

@@ -8,6 +8,8 @@ tracked update of every track and/or (re)starts, the new state returned (nothing
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
+from typing import Any
 
 from fastapi import FastAPI, Request
 
@@ -15,6 +17,7 @@ from services.common.app import REPLICA, ServiceContext, context, create_service
 from services.common.backends import StageBackends, pipeline_config
 from services.common.codec import (
     CamPose,
+    InstancePayload,
     coarse_from_payload,
     decode_array,
     decode_mask,
@@ -47,6 +50,17 @@ from services.common.tracks import (
 from toolsight.data.frameset import FrameSet
 from toolsight.estimator import EstimatorConfig
 from toolsight.instruments.instrument import Instrument
+
+
+def _check_aligned(
+    instances: Sequence[InstancePayload], other: Sequence[Any], field: str, what: str
+) -> None:
+    """`other` (a request's `field`) is aligned with `instances`: same length, same obj_ids."""
+    if len(instances) != len(other):
+        raise ValueError(f"{len(instances)} instances but {len(other)} {what}")
+    for k, (i, o) in enumerate(zip(instances, other, strict=True)):
+        if i.obj_id != o.obj_id:
+            raise ValueError(f"instances[{k}].obj_id {i.obj_id} != {field}[{k}].obj_id {o.obj_id}")
 
 
 class _Backend:
@@ -86,13 +100,7 @@ class _Backend:
         from toolsight.estimator import coarse_confidence
 
         t0 = time.perf_counter()
-        if len(req.instances) != len(req.coarse):
-            raise ValueError(f"{len(req.instances)} instances but {len(req.coarse)} coarse poses")
-        for k, (i, c) in enumerate(zip(req.instances, req.coarse, strict=True)):
-            if i.obj_id != c.obj_id:
-                raise ValueError(
-                    f"instances[{k}].obj_id {i.obj_id} != coarse[{k}].obj_id {c.obj_id}"
-                )
+        _check_aligned(req.instances, req.coarse, "coarse", "coarse poses")
         posed = [instance_from_payload(p) for p in req.instances]
         coarse = [coarse_from_payload(c) for c in req.coarse]
         instruments = self._instruments(req, {c.obj_id for c in coarse}, req.options)
@@ -110,13 +118,7 @@ class _Backend:
         from toolsight.estimator import verify_answers
 
         t0 = time.perf_counter()
-        if len(req.instances) != len(req.poses):
-            raise ValueError(f"{len(req.instances)} instances but {len(req.poses)} poses")
-        for k, (i, p) in enumerate(zip(req.instances, req.poses, strict=True)):
-            if i.obj_id != p.obj_id:
-                raise ValueError(
-                    f"instances[{k}].obj_id {i.obj_id} != poses[{k}].obj_id {p.obj_id}"
-                )
+        _check_aligned(req.instances, req.poses, "poses", "poses")
         posed = [instance_from_payload(p) for p in req.instances]
         poses = [pose_from_payload(p) for p in req.poses]
         instruments = self._instruments(req, {p.obj_id for p in poses}, req.options)

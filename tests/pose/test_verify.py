@@ -9,9 +9,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from tests.conftest import PlaneScene
 from toolsight.data.frameset import FrameSet, View
-from toolsight.geometry.camera import Camera
-from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp
+from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
 from toolsight.pipeline import _mesh_key
@@ -23,7 +23,6 @@ from toolsight.pose.acceptance import (
 )
 from toolsight.pose.types import PoseResult, PoseStatus
 from toolsight.pose.verify import PosedInstance, PoseEvidence, VerificationConfig, verify_poses
-from toolsight.render import RenderItem
 from toolsight.render.base import Renderer
 
 
@@ -32,52 +31,19 @@ def scalpel() -> Instrument:
     return bundled_instrument("scalpel")
 
 
-def _cameras(n: int = 5) -> list[Camera]:
-    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
-    cams = []
-    for i in range(n):
-        az = np.radians(360.0 * i / n + 15.0)
-        el = np.radians(50.0 + 15.0 * (i % 2))
-        eye = 700.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        cams.append(Camera(K, 640, 480, inverse(look_at(eye, np.zeros(3), np.array([0, 0, 1.0])))))
-    return cams
-
-
-def _plane_depth(cam: Camera) -> np.ndarray:
-    """Depth (mm) of the plane z = -5 mm (world) in `cam`: the support the instrument lies on."""
-    h, w = cam.height, cam.width
-    ys, xs = np.mgrid[0:h, 0:w]
-    rays = np.stack([xs, ys, np.ones_like(xs)], -1).reshape(-1, 3).astype(float)
-    d_cam = rays @ np.linalg.inv(cam.K).T
-    R_wc = cam.T_world_from_cam[:3, :3]
-    d_w = d_cam @ R_wc.T
-    o = cam.center_world
-    s = (-5.0 - o[2]) / d_w[:, 2]
-    return (s * d_cam[:, 2]).reshape(h, w).astype(np.float32)
-
-
-def _scene(renderer: Renderer, ins: Instrument) -> tuple[np.ndarray, FrameSet, dict]:
-    """The instrument flat on a noisy grey plane: (T_world_from_obj, frame set, GT masks)."""
-    T = make_T(rotation_exp(np.array([0.0, 0.0, 0.4])), np.array([10.0, -5.0, 0.0]))
-    key = _mesh_key(ins)
-    if not renderer.has_mesh(key):
-        renderer.add_mesh(key, ins.render_mesh)
-    rng = np.random.default_rng(0)
-    views, masks = [], {}
-    for cam_id, cam in enumerate(_cameras()):
-        out = renderer.render([RenderItem(key, cam.T_cam_from_world @ T)], cam)
-        assert out.rgb is not None
-        bg = rng.integers(90, 120, size=(cam.height, cam.width, 3), dtype=np.uint8)
-        rgb = np.where(out.mask[..., None], out.rgb, bg).astype(np.uint8)
-        depth = np.where(out.mask, out.depth, _plane_depth(cam)).astype(np.float32)
-        views.append(View(cam_id, cam, rgb, depth))
-        masks[cam_id] = out.mask.copy()
-    return T, FrameSet(views), masks
+T_SCALPEL = make_T(rotation_exp(np.array([0.0, 0.0, 0.4])), np.array([10.0, -5.0, 0.0]))
 
 
 @pytest.fixture(scope="module")
-def scene(renderer: Renderer, scalpel: Instrument) -> tuple[np.ndarray, FrameSet, dict]:
-    return _scene(renderer, scalpel)
+def scene(
+    renderer: Renderer, scalpel: Instrument, plane_scene: PlaneScene
+) -> tuple[np.ndarray, FrameSet, dict]:
+    """The scalpel flat on a noisy grey plane: (T_world_from_obj, frame set, GT masks)."""
+    key = _mesh_key(scalpel)
+    if not renderer.has_mesh(key):
+        renderer.add_mesh(key, scalpel.render_mesh)
+    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 0)
+    return T_SCALPEL, fs, masks
 
 
 def _evidence(
