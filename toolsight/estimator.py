@@ -395,10 +395,13 @@ def render_visible_masks(
 
 def ranked_detection_score(detection_score: float, confidence: float, ok: bool) -> float:
     """Score of a 2D detection (in [0, 1]): 0.5 + 0.5 x detection score x confidence for the
-    rendered mask of an `ok` pose (in (0.5, 1]); 0.5 x detection score (x the confidence when
-    finite) for any other, so that verified detections rank first."""
-    factor = confidence if np.isfinite(confidence) else 1.0
-    return 0.5 + 0.5 * detection_score * factor if ok else 0.5 * detection_score * factor
+    rendered mask of an `ok` pose (in (0.5, 1]), 0.5 x detection score for any other, so that
+    verified detections rank first and the others keep their order. (Lowering a rejected
+    pose's proposals by its confidence too cost 0.04 mask AP on tuning seeds 21 and 25: a
+    right instrument the verification misses then falls behind other places' proposals.)"""
+    if ok:
+        return 0.5 + 0.5 * detection_score * (confidence if np.isfinite(confidence) else 1.0)
+    return 0.5 * detection_score
 
 
 def detection_masks(
