@@ -114,7 +114,7 @@ def results_to_detections(samples: Sequence[Any], results: Sequence[dict[str, An
         for inst in result["instances"]:
             conf = inst.get("confidence")
             conf = float(conf) if conf is not None else float("nan")
-            ok = inst["status"] == "ok"
+            ok = inst.get("status") == "ok"
             for v in inst["views"]:
                 if v.get("mask_rle") is None:
                     continue

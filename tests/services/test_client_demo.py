@@ -167,12 +167,19 @@ def test_detections_are_the_reported_masks_scored_with_the_confidence(
     inst = {"obj_id": 3, "detection_score": 0.9, "confidence": 0.5}
     result = {
         "instances": [
-            {**inst, "views": [{**v, "detection_score": 0.8}, {**v, "mask_rle": None}]},
+            {
+                **inst,
+                "status": "ok",
+                "views": [{**v, "detection_score": 0.8}, {**v, "mask_rle": None}],
+            },
+            {**inst, "status": "rejected", "views": [v]},
             {**inst, "confidence": None, "views": [v]},  # tracked or unverified
         ]
     }
-    a, b = results_to_detections([sample], [result])
-    assert a.score == pytest.approx(0.8 * 0.5) and b.score == pytest.approx(0.9)
+    a, b, c = results_to_detections([sample], [result])
+    # verified masks rank first (0.5 + 0.5 x score x confidence), the others keep their order
+    assert a.score == pytest.approx(0.5 + 0.5 * 0.8 * 0.5)
+    assert b.score == pytest.approx(0.5 * 0.9) and c.score == pytest.approx(0.5 * 0.9)
     assert a.bbox_xywh == (30.0, 10.0, 19.0, 9.0)  # BOP convention, from the mask
     assert (a.scene_id, a.im_id) == sample.images[sample.cam_ids[0]]
 

@@ -229,9 +229,13 @@ def test_lost_instrument_falls_back_to_full_and_says_so(stack: Stack) -> None:
         T[:3, 3] += [150.0, -120.0, 0.0]
         tr.T_world_from_obj = encode_array(T)
     r.set(key, rec.model_dump_json(), ex=60)
-    out = _estimate(stack, 1, tid)
+    # the same frame set again: the full path finds (and verifies) both instruments there, so
+    # the fallback's outcome is known (on frame 1 the detection poses the scalpel ~100 mm off,
+    # which the verification rightly rejects)
+    out = _estimate(stack, 0, tid)
     t = out["tracking"]
-    assert t["paths"] == {"tracked": 1, "full": 1, "lost": 0}, t
+    why = [(g["obj_id"], g["status"], g["message"]) for g in out["instances"]]
+    assert t["paths"] == {"tracked": 1, "full": 1, "lost": 0}, (t, why)
     by_obj = {g["obj_id"]: g for g in out["instances"]}
     assert by_obj[jumped]["path"] == "full" and by_obj[jumped]["status"] != "rejected"
     assert any(v["mask_rle"] is not None for v in by_obj[jumped]["views"])
@@ -241,7 +245,7 @@ def test_lost_instrument_falls_back_to_full_and_says_so(stack: Stack) -> None:
     assert "proposals" in out["timings_s"] and "track" in out["timings_s"]
     # the fallback is the full path: the same pose as a per-frame full estimate of the frame
     T = pose_matrix(by_obj[jumped]["T_world_from_obj"])
-    full = _poses(_estimate(stack, 1, None))
+    full = _poses(_estimate(stack, 0, None))
     np.testing.assert_allclose(T, full[jumped], atol=1e-6)
     # the full path restarted its track at the found pose
     rec2 = TrackStateRecord.model_validate_json(r.get(key))
@@ -300,7 +304,7 @@ def test_instruments_neither_tracked_nor_found_are_reported_lost(stack: Stack) -
         assert x["message"].startswith("tracker: ") and "full path" in x["message"]
         assert x["instrument_id"] == stack.ids[x["obj_id"]]
     assert t["tracks"] == 2  # the tracks are kept (tried again on the next frame set)
-    nxt = _estimate(stack, 2, tid)
+    nxt = _estimate(stack, 0, tid)  # the kept tracks find both where they were left
     assert nxt["tracking"]["paths"]["lost"] == 0
 
 

@@ -53,8 +53,8 @@ class VerifiedAcceptance:
     """The acceptance rule: confidence = sigmoid(w0 + w . features), `ok` at `min_confidence`.
 
     The weights are a logistic regression fitted on tuning seeds only (docs/answers.md,
-    `benchmarks/fit_acceptance.py`): 429 RGB-D poses of the detection pipeline on seeds 21,
-    23, 27, 29 (standard) and 25, 31 (hard mode), 9 frame sets each, plus 286 RGB-only poses
+    `benchmarks/fit_acceptance.py`): 419 RGB-D poses of the detection pipeline on seeds 21,
+    23, 27, 29 (standard) and 25, 31 (hard mode), 9 frame sets each, plus 289 RGB-only poses
     of seeds 21, 27, 25, 31 for the RGB model; label = ADD(-S) < 0.1 d against the ground
     truth. The largest weights are the appearance and the mask IoU; depth agreement counts,
     the see-through fraction less (steel's biased depth makes both noisy). A pose whose seeing
@@ -77,10 +77,10 @@ class VerifiedAcceptance:
             registered instrument is one physical object on the table.
     """
 
-    depth_weights: tuple[float, ...] = (-7.321, 1.776, -0.765, 3.409, 2.172, 1.269, 3.882, -0.133)
-    rgb_weights: tuple[float, ...] = (-6.238, 3.308, 2.045, 1.914, 4.157, -0.036)
-    depth_plain_weights: tuple[float, ...] = (-7.53, 2.382, -1.074, 4.861, 2.053, 1.259, 0.243)
-    rgb_plain_weights: tuple[float, ...] = (-6.244, 5.016, 2.0, 2.368, 0.261)
+    depth_weights: tuple[float, ...] = (-7.468, 1.958, -0.741, 3.62, 1.838, 1.22, 3.546, 0.245)
+    rgb_weights: tuple[float, ...] = (-6.328, 3.494, 1.858, 1.892, 3.963, 0.196)
+    depth_plain_weights: tuple[float, ...] = (-7.428, 2.631, -0.977, 5.032, 1.715, 0.949, 0.403)
+    rgb_plain_weights: tuple[float, ...] = (-6.17, 5.272, 1.755, 2.168, 0.355)
     min_confidence: float = 0.5
     min_depth_valid: float = 0.3
     max_overlap: float = 0.5
@@ -146,7 +146,7 @@ def _reason(ev: PoseEvidence, conf: float, acc: VerifiedAcceptance) -> str:
     return (
         f"verification: confidence {conf:.2f} < {acc.min_confidence} (depth agreement "
         f"{ev.depth_agree:.2f}, mask IoU {ev.mask_iou:.2f}, edge support {ev.edge_peak:.2f}, "
-        f"seen in {ev.n_seeing} views)"
+        f"appearance {ev.appearance:.2f}, seen in {ev.n_seeing} views)"
     )
 
 

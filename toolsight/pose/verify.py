@@ -10,7 +10,8 @@ detected it), with the other posed instances as occluders:
   everywhere) do not pass;
 - depth (where the view has depth): at the model's visible pixels the observed surface is
   at the rendered depth, or in front of it (an occluder) — never clearly behind it (the camera
-  sees through where the model would be);
+  sees through where the model would be); pixels with something in front are left out of
+  every figure (an unmodelled occluder such as a hand shows itself, not the model);
 - masks: the rendered visible part against the instance's masklet (IoU), where it has one.
 
 All figures are computed on renders at `VerificationConfig.scale` of the image size (cheap:
@@ -35,7 +36,10 @@ class VerificationConfig:
     """Settings of `verify_poses` (image evidence; no threshold on the answer lives here).
 
     Attributes:
-        scale: render and compare at this fraction of the image size.
+        scale: render and compare at this fraction of the image size, but never below
+            `min_width_px` pixels of width (a thin instrument must stay a few pixels wide: at
+            320x240 the figures are computed at full size). Pixel figures below are at the
+            scale used.
         min_visible_px: a view "should see" the model when at least this many of its rendered
             pixels (at `scale`) are visible (not hidden by another posed instance).
         edge_tol_px: a rendered boundary pixel is supported by an image edge within this
@@ -53,6 +57,7 @@ class VerificationConfig:
     """
 
     scale: float = 0.5
+    min_width_px: int = 320
     min_visible_px: int = 30
     edge_tol_px: float = 1.5
     canny_low: int = 40
@@ -172,7 +177,7 @@ def _small_camera(cam: Camera, scale: float) -> Camera:
 
 def _observe(view: View, cfg: VerificationConfig) -> _ObservedView:
     cam = view.camera
-    small = _small_camera(cam, cfg.scale)
+    small = _small_camera(cam, max(cfg.scale, min(1.0, cfg.min_width_px / cam.width)))
     size = (small.width, small.height)
     grey = cv2.cvtColor(cam.undistort_image(view.rgb), cv2.COLOR_RGB2GRAY)
     grey = cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
@@ -345,6 +350,11 @@ def verify_poses(
             for j in occluders[i]:
                 np.minimum(front, depths[j], out=front)
             visible = r.mask & (r.depth <= front + 1.0)
+            if ov.depth is not None:
+                # something the poses do not model is in front (a hand, a drape fold): those
+                # pixels show the occluder, not the model
+                tol = np.maximum(cfg.depth_tol_mm, cfg.depth_tol_rel * r.depth)
+                visible &= ~((ov.depth > 0) & (ov.depth < r.depth - tol))
             n_vis = int(visible.sum())
             pts = _boundary(visible)
             support, peak = _edge_figures(visible, pts, ov, cfg)
