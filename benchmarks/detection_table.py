@@ -13,7 +13,7 @@ and turned into detections two ways, for the views {0..4} ("5 views") and {1, 2}
 - "single-view": every kept per-view masklet is a detection of its best class with its score;
 - "multi-view": the 3D instances of `Detector.associate_views` on those views, each supporting
   masklet a detection of the instance's class scored by `Instance3D.detection_score` (as
-  `toolsight.predict.instances_to_detections`: under `ROBUST` its own S_c times the pooled
+  `toolsight.estimator.proposal_masks`: under `ROBUST` its own S_c times the pooled
   class evidence of its co-members relative to its own (`AssociationConfig.member_blend` /
   `member_promote`; oracle masklets carry no class evidence and are not pooled) times
   support(k)).

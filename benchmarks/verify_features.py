@@ -1,8 +1,9 @@
 """Verification evidence of every posed instance of a dataset, labelled right / wrong by GT.
 
 Runs the detection + pose pipeline (`toolsight predict --masks pipeline` path) and, for each
-multi-view sample, `toolsight.pose.verify.verify_poses` on all its finite poses; writes one
-JSON line per pose: obj_id, the pipeline's status and scores, the evidence summary and
+multi-view sample, `toolsight.estimator.verify_instance_poses` on all its finite poses and
+the coarse gate's `coarse_confidence` on their coarse poses; writes one JSON line per pose:
+obj_id, the pipeline's status and scores, the evidence summary, `gate_confidence` and
 `right` (ADD(-S) < 0.1 d against a GT instance of that object in the sample, world frame) and
 `present` (the object has a GT instance with visib >= 0.1 in some view). Used to choose the
 acceptance rule on tuning seeds (< 100) only.
@@ -23,13 +24,34 @@ import numpy as np
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.detection.pipeline import DetectionConfig
-from toolsight.estimator import EstimatorConfig
+from toolsight.estimator import (
+    EstimatorConfig,
+    coarse_confidence,
+    verify_instance_poses,
+)
 from toolsight.eval.evaluate import load_model_points
 from toolsight.eval.pose_errors import add_or_adds
 from toolsight.pipeline import PipelineConfig, _mesh_key
-from toolsight.pose.verify import PosedInstance, verify_poses
+from toolsight.pose.types import CoarseEstimate, PoseResult
 from toolsight.predict import load_dataset_instruments, predict_dataset
 from toolsight.render import create_renderer
+
+
+def _coarse_of(p: PoseResult) -> CoarseEstimate:
+    """The coarse estimate a cached (unverified) pose was refined from, as far as it is
+    kept: its coarse pose and scores (the gate needs no candidates)."""
+    T = p.T_world_from_obj_coarse if p.T_world_from_obj_coarse is not None else np.eye(4)
+    return CoarseEstimate(
+        obj_id=p.obj_id,
+        T_world_from_obj=T,
+        score=p.coarse_score,
+        runner_up_margin=p.score_margin,
+        candidates_T_world_from_obj=T[None],
+        candidate_scores=np.array([p.coarse_score]),
+        cam_ids=np.arange(p.n_views),
+        n_views=p.n_views,
+        seconds=0.0,
+    )
 
 
 def _posed_samples(args: argparse.Namespace, ds: BopMultiViewDataset, renderer) -> list:  # type: ignore[no-untyped-def]
@@ -70,9 +92,6 @@ def main() -> int:
     ap.add_argument("--cache-dir", default=".cache/templates")
     ap.add_argument("--poses-cache", default=None, help="pickle of the unverified poses")
     ap.add_argument("--max-per-class", type=int, default=1, help="instances posed per class")
-    ap.add_argument(
-        "--at-coarse", action="store_true", help="verify the coarse poses (labels stay final)"
-    )
     args = ap.parse_args()
     ds = BopMultiViewDataset(args.dataset, "test")
     instruments = {i.obj_id: i for i in load_dataset_instruments(ds)}
@@ -80,6 +99,7 @@ def main() -> int:
     infos = ds.models_info()
     renderer = create_renderer("egl")
     rows: list[dict] = []
+    est_cfg = EstimatorConfig()
     use_depth = not args.no_depth and ds.has_depth()
     posed_samples = _posed_samples(args, ds, renderer)
     for ins in instruments.values():  # the pipeline uploads them, a cached run does not
@@ -99,21 +119,19 @@ def main() -> int:
                     present.add(g.obj_id)
         posed = [(inst, p) for inst, p in pairs if np.all(np.isfinite(p.T_world_from_obj))]
         t0 = time.perf_counter()
-        ev = verify_poses(
-            renderer,
-            frameset,
-            [
-                PosedInstance(
-                    _mesh_key(instruments[p.obj_id]),
-                    p.T_world_from_obj_coarse
-                    if args.at_coarse and p.T_world_from_obj_coarse is not None
-                    else p.T_world_from_obj,
-                    {c: m.mask for c, m in inst.masklets.items()},
-                )
-                for inst, p in posed
-            ],
+        ev = verify_instance_poses(
+            renderer, frameset, instruments, [(i, p.T_world_from_obj) for i, p in posed], est_cfg
         )
         dt = time.perf_counter() - t0
+        # the coarse gate's figure, as `Estimator.estimate` computes it before refinement
+        gate = coarse_confidence(
+            renderer,
+            frameset,
+            instruments,
+            [i for i, _ in posed],
+            [_coarse_of(p) for _, p in posed],
+            est_cfg,
+        )
         for k, ((inst, p), e) in enumerate(zip(posed, ev.evidence, strict=True)):
             info = infos[p.obj_id]
             sym = bool(info.symmetries_discrete or info.symmetries_continuous)
@@ -136,6 +154,7 @@ def main() -> int:
                     "right": bool(err < 0.1 * info.diameter),
                     "present": p.obj_id in present,
                     "verify_s": dt,
+                    "gate_confidence": gate[k],
                     "n_frameset_views": len(frameset.views),
                     "overlap": {
                         str(posed[j][1].obj_id): float(ev.overlap[k, j])

@@ -427,7 +427,7 @@ class EstimateRunner:
         left()
         payloads = [payload_of[id(i)] for i in selected]
         coarse = [f.result() for f in [self._submit(coarse_one, p) for p in payloads]]
-        gate: GateResponse | None = None
+        confidences, threshold = [1.0] * len(coarse), 0.0
         if coarse:
             t1 = time.perf_counter()
             gate = self.refinement.post(
@@ -451,26 +451,20 @@ class EstimateRunner:
                     f"/v1/gate answered {len(gate.confidences)} confidences for "
                     f"{len(coarse)} instances",
                 )
+            confidences, threshold = gate.confidences, gate.gate
             timings["gate"] = time.perf_counter() - t1
             timings["gate_compute"] = gate.seconds
-        passed = [
-            gate is None or g >= gate.gate
-            for g in (gate.confidences if gate is not None else [1.0] * len(coarse))
-        ]
         futs = {
             k: self._submit(refine_one, payloads[k], coarse[k])
             for k in range(len(coarse))
-            if passed[k]
+            if confidences[k] >= threshold
         }
         posed = []
         for k, c in enumerate(coarse):
             if k in futs:
                 posed.append((c, futs[k].result()))
                 continue
-            assert gate is not None
-            pose = gated_pose(
-                cam_ids, coarse_from_payload(c.coarse), gate.confidences[k], gate.gate
-            )
+            pose = gated_pose(cam_ids, coarse_from_payload(c.coarse), confidences[k], threshold)
             posed.append((c, RefineResponse(pose=pose_to_payload(pose), seconds=0.0, replica="")))
         timings["pose"] = time.perf_counter() - t0
         timings["coarse_pose_compute"] = sum(c.seconds for c, _ in posed)

@@ -58,10 +58,12 @@ class EstimatorConfig:
             parts (other `ok` poses occlude); False keeps the proposals' masks.
         coarse_gate: an instance whose coarse pose verifies below this confidence (the same
             rule as the final poses) is rejected without contour refinement (0 = refine
-            every instance). Measured on tuning seeds 21, 23, 25 (`benchmarks/
-            verify_features.py --at-coarse`): at 0.05, 80 of 216 instances are refined and
-            1 of 41 right answers is lost; most instances of a frame set are classes that are
-            not there, and refinement is the costly part.
+            every instance). Measured on tuning seeds 21, 23, 25 (`gate_confidence` of
+            `benchmarks/verify_features.py`): at 0.05, 75 of 216 instances are refined, and
+            4 of the 43 answers the final rule gets right are stopped; end to end on seed 21
+            (`benchmarks/answers_table.py`) F1 0.84 with the gate vs 0.82 without, 3.4 vs 8.0
+            refinements per frame set. Most instances of a frame set are classes that are not
+            there, and refinement is the costly part.
     """
 
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
@@ -214,15 +216,15 @@ class Estimator:
         )
 
 
-def _verify(
+def verify_instance_poses(
     renderer: Renderer,
     frameset: FrameSet,
     instruments: Mapping[int, Instrument],
     poses: Sequence[tuple[Instance3D, np.ndarray]],
     config: EstimatorConfig,
 ) -> Verification:
-    """`verify_poses` of (instance, T_world_from_obj) pairs: each instrument's render key,
-    the instance's masklets, whether the model is textured."""
+    """`verify_poses` of (instance, T_world_from_obj (4, 4) mm) pairs: each instrument's render
+    key, the instance's masklets, whether the model is textured."""
     items = []
     for inst, T in poses:
         ins = instruments[inst.obj_id]
@@ -251,7 +253,7 @@ def coarse_confidence(
     out = [0.0] * len(coarse)
     if not finite:
         return out
-    ver = _verify(
+    ver = verify_instance_poses(
         renderer,
         frameset,
         instruments,
@@ -334,7 +336,7 @@ def verify_answers(
     if len(posed) != len(poses):
         raise ValueError(f"{len(posed)} instances but {len(poses)} poses")
     finite = [i for i, p in enumerate(poses) if np.all(np.isfinite(p.T_world_from_obj))]
-    ver = _verify(
+    ver = verify_instance_poses(
         renderer,
         frameset,
         instruments,
@@ -509,4 +511,5 @@ __all__ = [
     "ranked_detection_score",
     "render_visible_masks",
     "verify_answers",
+    "verify_instance_poses",
 ]

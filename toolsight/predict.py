@@ -151,33 +151,6 @@ def masks_to_detections(
     return out
 
 
-def instances_to_detections(
-    sample: MultiViewSample, instances: Sequence[Instance3D], seconds: float
-) -> list[Detection]:
-    """BOP22 detections: each instance's masklet in each supporting view, scored by
-    `Instance3D.detection_score` (the instance's multi-view score, or the masklet's own
-    support-weighted score when the association set one). The bbox is the masklet's (modal)
-    box in BOP convention."""
-    out = []
-    for inst in instances:
-        for cam_id, m in inst.masklets.items():
-            if cam_id not in sample.images:
-                continue
-            scene_id, im_id = sample.images[cam_id]
-            out.append(
-                Detection(
-                    scene_id,
-                    im_id,
-                    inst.obj_id,
-                    inst.detection_score(cam_id),
-                    bbox_from_mask(m.mask),
-                    m.mask,
-                    seconds,
-                )
-            )
-    return out
-
-
 def predict_dataset(
     dataset: BopMultiViewDataset,
     renderer: Renderer,

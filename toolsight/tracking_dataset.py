@@ -161,48 +161,51 @@ def track_dataset(
 
     samples = dataset.multiview_samples(cams, tol_us=tol_us)
     run = TrackingRun()
-    tracker: Tracker | None = None
-    rec, n_in_rec = None, 0
-    for sample in samples:
-        if sample.recording != rec:
-            rec, n_in_rec = sample.recording, 0
-            tracker = None
-        if limit is not None and n_in_rec >= limit:
-            continue
-        n_in_rec += 1
-        frameset = dataset.load_frameset(sample, depth=use_depth)
-        current[:] = [sample]
-        t0, c0 = time.perf_counter(), time.process_time()
-        if tracker is None or not tracker.track_ids:  # (re)start from a full estimation
-            tracker = Tracker(instruments, renderer, tcfg, fallback=full)
-            updates = []
-            for obj_id, fe in sorted(full(frameset, None).items()):
-                p = fe.pose
-                ok = p.status != PoseStatus.REJECTED and bool(
-                    np.all(np.isfinite(p.T_world_from_obj))
-                )
-                if ok:
-                    tracker.start(frameset, obj_id, p.T_world_from_obj, masks=fe.masks)
-                fs = float(p.final_score)
-                updates.append(
-                    TrackUpdate(
-                        str(obj_id),
-                        obj_id,
-                        TrackPath.FULL if ok else TrackPath.LOST,
-                        p.T_world_from_obj.copy() if ok else np.full((4, 4), np.nan),
-                        dict(p.T_cam_from_obj) if ok else {},
-                        float(np.clip(fs, 0, 1)) if ok and np.isfinite(fs) else 0.0,
-                        p.status,
-                        p.message,
+    try:
+        tracker: Tracker | None = None
+        rec, n_in_rec = None, 0
+        for sample in samples:
+            if sample.recording != rec:
+                rec, n_in_rec = sample.recording, 0
+                tracker = None
+            if limit is not None and n_in_rec >= limit:
+                continue
+            n_in_rec += 1
+            frameset = dataset.load_frameset(sample, depth=use_depth)
+            current[:] = [sample]
+            t0, c0 = time.perf_counter(), time.process_time()
+            if tracker is None or not tracker.track_ids:  # (re)start from a full estimation
+                tracker = Tracker(instruments, renderer, tcfg, fallback=full)
+                updates = []
+                for obj_id, fe in sorted(full(frameset, None).items()):
+                    p = fe.pose
+                    ok = p.status != PoseStatus.REJECTED and bool(
+                        np.all(np.isfinite(p.T_world_from_obj))
                     )
-                )
-            initial = True
-        else:
-            updates, initial = tracker.update(frameset), False
-        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
-        ts = TrackedSample(sample, updates, seconds, cpu, initial)
-        run.samples.append(ts)
-        run.estimates.extend(updates_to_estimates(sample, updates, seconds))
-        if on_sample is not None:
-            on_sample(ts)
+                    if ok:
+                        tracker.start(frameset, obj_id, p.T_world_from_obj, masks=fe.masks)
+                    fs = float(p.final_score)
+                    updates.append(
+                        TrackUpdate(
+                            str(obj_id),
+                            obj_id,
+                            TrackPath.FULL if ok else TrackPath.LOST,
+                            p.T_world_from_obj.copy() if ok else np.full((4, 4), np.nan),
+                            dict(p.T_cam_from_obj) if ok else {},
+                            float(np.clip(fs, 0, 1)) if ok and np.isfinite(fs) else 0.0,
+                            p.status,
+                            p.message,
+                        )
+                    )
+                initial = True
+            else:
+                updates, initial = tracker.update(frameset), False
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            ts = TrackedSample(sample, updates, seconds, cpu, initial)
+            run.samples.append(ts)
+            run.estimates.extend(updates_to_estimates(sample, updates, seconds))
+            if on_sample is not None:
+                on_sample(ts)
+    finally:
+        estimator.close()  # the detector's view worker processes, if any
     return run

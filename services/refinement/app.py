@@ -1,6 +1,7 @@
 """Refinement service (ARCHITECTURE step 6): `PosePipeline.refine_instance` of one instance
-from its coarse pose -> the final `PoseResult` with its status; the verification of a frame
-set's final poses against its images (`POST /v1/verify`: `toolsight.estimator.verify_answers`,
+from its coarse pose -> the final `PoseResult` with its status; the coarse gate before it
+(`POST /v1/gate`: `toolsight.estimator.coarse_confidence`); the verification of a frame set's
+final poses against its images (`POST /v1/verify`: `toolsight.estimator.verify_answers`,
 which decides what is reported `ok` and renders the `ok` poses' masks); and tracking mode
 (`POST /v1/track`): `toolsight.tracking.Tracker` restored from the request's track state, one
 tracked update of every track and/or (re)starts, the new state returned (nothing is kept here)."""
@@ -48,7 +49,7 @@ from services.common.tracks import (
     track_to_payload,
 )
 from toolsight.data.frameset import FrameSet
-from toolsight.estimator import EstimatorConfig
+from toolsight.estimator import EstimatorConfig, coarse_confidence, verify_answers
 from toolsight.instruments.instrument import Instrument
 
 
@@ -97,8 +98,6 @@ class _Backend:
         return EstimatorConfig(pipeline=pipeline_config(opts, self.stages.settings.models_dir))
 
     def gate(self, req: GateRequest) -> GateResponse:
-        from toolsight.estimator import coarse_confidence
-
         t0 = time.perf_counter()
         _check_aligned(req.instances, req.coarse, "coarse", "coarse poses")
         posed = [instance_from_payload(p) for p in req.instances]
@@ -115,8 +114,6 @@ class _Backend:
         )
 
     def verify(self, req: VerifyRequest) -> VerifyResponse:
-        from toolsight.estimator import verify_answers
-
         t0 = time.perf_counter()
         _check_aligned(req.instances, req.poses, "poses", "poses")
         posed = [instance_from_payload(p) for p in req.instances]

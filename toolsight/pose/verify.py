@@ -319,7 +319,10 @@ def verify_poses(
         T_cw = view.camera.T_cam_from_world
         rs = [
             renderer.render(
-                [RenderItem(p.mesh_key, T_cw @ p.T_world_from_obj)], ov.camera, rgb=True
+                # colour only where the appearance figure is computed
+                [RenderItem(p.mesh_key, T_cw @ p.T_world_from_obj)],
+                ov.camera,
+                rgb=p.textured,
             )
             for p in poses
         ]
@@ -378,9 +381,7 @@ def verify_poses(
                 valid,
                 through,
                 iou,
-                _appearance(r.rgb, interior if interior.any() else visible, ov)
-                if p.textured
-                else float("nan"),
+                _appearance(r.rgb, interior if interior.any() else visible, ov),
             )
     result = []
     for views in out:
