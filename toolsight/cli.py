@@ -71,6 +71,25 @@ def _float_range(text: str) -> tuple[float, float]:
     return values[0], values[1]
 
 
+def _real_rig_of(args: argparse.Namespace) -> Any:
+    """`synth --real-rig` settings (a `RealRig`), or None without the flag."""
+    if not args.real_rig:
+        return None
+    from toolsight.data.synth_real_rig import RealRig
+
+    deg, mm = args.rig_error
+    scale_pct, surface_mm = args.model_error
+    return RealRig(
+        extrinsic_deg=deg,
+        extrinsic_mm=mm,
+        model_scale=scale_pct / 100.0,
+        surface_mm=surface_mm,
+        missing_tip_mm=args.missing_tip_mm,
+        sync_offset_us=args.sync_offset_us,
+        exposure_us=args.exposure_us,
+    )
+
+
 def cmd_synth(args: argparse.Namespace) -> int:
     from toolsight.data.synth import SynthConfig, generate_dataset
     from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
@@ -88,6 +107,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
             instruments=instruments,
             hard=args.hard,
             domain=args.domain,
+            real_rig=_real_rig_of(args),
         )
         motion = SequenceMotion(args.motion_mm, args.motion_deg) if args.sequence else None
     except ValueError as exc:
@@ -681,6 +701,36 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--motion-mm", type=_float_range, default=(5.0, 20.0), metavar="MIN,MAX")
     p.add_argument("--motion-deg", type=_float_range, default=(2.0, 10.0), metavar="MIN,MAX")
+    p.add_argument(
+        "--real-rig",
+        action="store_true",
+        help="a real rig's errors: wrong written extrinsics, a registered model unlike the "
+        "imaged one, per-camera capture offsets (GT in the true camera frames; real_rig.json)",
+    )
+    p.add_argument(
+        "--rig-error",
+        type=_float_range,
+        default=(0.15, 1.5),
+        metavar="DEG,MM",
+        help="--real-rig: extrinsic error per camera (default 0.15,1.5)",
+    )
+    p.add_argument(
+        "--model-error",
+        type=_float_range,
+        default=(0.5, 0.4),
+        metavar="SCALE_PCT,SURFACE_MM",
+        help="--real-rig: registered model scale error (%%), surface deviation (default 0.5,0.4)",
+    )
+    p.add_argument("--missing-tip-mm", type=float, default=0.0, help="--real-rig: shorter tip")
+    p.add_argument(
+        "--sync-offset-us",
+        type=int,
+        default=5000,
+        help="--real-rig: per-camera capture offsets in [0, N) us (default 5000)",
+    )
+    p.add_argument(
+        "--exposure-us", type=int, default=0, help="--real-rig: motion-blur exposure (0 = none)"
+    )
     p.set_defaults(func=cmd_synth)
 
     p = sub.add_parser(

@@ -47,9 +47,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from toolsight.data import synth_or
+from toolsight.data import synth_or, synth_real_rig
 from toolsight.data.bop_types import scene_id_of
 from toolsight.data.bop_writer import BopMultiViewWriter
+from toolsight.data.synth_real_rig import RealRig
 from toolsight.data.synth_recording import (
     STREAM_MOTION,
     STREAM_RIG,
@@ -141,6 +142,11 @@ class SynthConfig:
         or_domain: what domain "or" changes (`synth_or.OrDomain`); unused in "standard". In
             domain "or" its fields replace instruments_per_frame, air_prob, fold_mm and
             depth_noise; poles, hard_poles and hard_effects do not apply there.
+        real_rig: None = exact extrinsics, models and synchronisation (as always); a
+            `synth_real_rig.RealRig` = the errors of a real rig: wrong written extrinsics,
+            a registered model that differs from the imaged one, per-camera capture offsets
+            with moving instruments, optional motion blur (ground truth in the true camera
+            frames; what was injected goes to real_rig.json).
     """
 
     recordings: int = 4
@@ -176,8 +182,17 @@ class SynthConfig:
     fold_mm: float = 8.0
     domain: str = "standard"
     or_domain: synth_or.OrDomain = field(default_factory=synth_or.OrDomain)
+    real_rig: RealRig | None = None
 
     def __post_init__(self) -> None:
+        if self.real_rig is not None:
+            if not isinstance(self.real_rig, RealRig):
+                raise ValueError(f"real_rig must be a RealRig or None, got {self.real_rig!r}")
+            if self.time_jitter_us + self.real_rig.sync_offset_us >= 8000:
+                raise ValueError(
+                    f"time_jitter_us ({self.time_jitter_us}) + real_rig.sync_offset_us "
+                    f"({self.real_rig.sync_offset_us}) must stay below 8000 (one frame set)"
+                )
         if self.domain not in DOMAINS:
             raise ValueError(
                 f"domain must be one of {', '.join(repr(d) for d in DOMAINS)}; got {self.domain!r}"
@@ -419,6 +434,7 @@ def _render_view(
     view: _View,
     rec: int,
     frame: int,
+    real: _RealView | None = None,
 ) -> int:
     """Render, degrade and write one image; returns its number of ground-truth instances."""
     cam = view.camera
@@ -434,7 +450,10 @@ def _render_view(
     if r.rgb is None:
         raise RuntimeError("the renderer returned no colour image")
     amodal = _amodal(renderer, ideal, scene.tracks)
-    rgb = _warp(r.rgb, view.maps, nearest=False)
+    rgb_ideal = r.rgb
+    if real is not None and real.exposure:
+        rgb_ideal = _exposure_rgb(renderer, scene, ideal, real, r.rgb)
+    rgb = _warp(rgb_ideal, view.maps, nearest=False)
     depth = _warp(r.depth, view.maps, nearest=True)
     instance = _warp(r.instance, view.maps, nearest=True)
 
@@ -464,20 +483,103 @@ def _render_view(
         gt.append((tr.asset.inst.obj_id, T_cw @ tr.body.T_world_from_obj))
         masks.append(full)
         masks_visib.append(visib)
-    t_rng = rng_stream(cfg.seed, STREAM_TIME, rec, frame, view.cam_id)
-    jitter = int(t_rng.integers(0, cfg.time_jitter_us)) if cfg.time_jitter_us > 0 else 0
+    offset = _jitter_us(cfg, rec, frame, view.cam_id) + (real.sync_us if real else 0)
     writer.add_image(
         scene_id_of(rec, view.cam_id),
         frame,
-        cam,
+        real.written if real is not None else cam,
         rgb_s,
         depth_s,
-        frame * cfg.frame_period_us + jitter,
+        frame * cfg.frame_period_us + offset,
         gt=gt,
         masks=masks,
         masks_visib=masks_visib,
     )
     return len(gt)
+
+
+def _jitter_us(cfg: SynthConfig, rec: int, frame: int, cam_id: int) -> int:
+    """Capture time jitter of one image, [0, time_jitter_us) microseconds."""
+    t_rng = rng_stream(cfg.seed, STREAM_TIME, rec, frame, cam_id)
+    return int(t_rng.integers(0, cfg.time_jitter_us)) if cfg.time_jitter_us > 0 else 0
+
+
+@dataclass(frozen=True)
+class _RealView:
+    """Real-rig state of one camera in one frame: the camera as written, its capture offset
+    and the exposure (callables that move the scene to 3 times across it; the last one back
+    to the capture time)."""
+
+    written: Camera
+    sync_us: int
+    exposure: tuple[Callable[[], None], ...] = ()
+
+
+def _exposure_rgb(
+    renderer: Renderer, scene: Recording, ideal: Camera, real: _RealView, rgb_now: np.ndarray
+) -> np.ndarray:
+    """Motion-blurred colour image: the mean of renders across the exposure."""
+    T_cw = ideal.T_cam_from_world
+    acc = rgb_now.astype(np.float32)
+    for move in real.exposure[:-1]:
+        move()
+        items = [
+            RenderItem(key, T_cw @ b.T_world_from_obj, iid)
+            for b in scene.bodies()
+            for key, iid, _ in b.parts
+        ]
+        out = renderer.render(
+            items, ideal, rgb=True, light=scene.light_for(T_cw), background=scene.background
+        )
+        assert out.rgb is not None
+        acc += out.rgb.astype(np.float32)
+    real.exposure[-1]()
+    return np.clip(np.rint(acc / len(real.exposure)), 0, 255).astype(np.uint8)
+
+
+def _real_rig_recording(
+    renderer: Renderer,
+    writer: BopMultiViewWriter,
+    cfg: SynthConfig,
+    scene: Recording,
+    views: Sequence[_View],
+    rec: int,
+    step: Callable[[Recording, np.random.Generator, SynthConfig], None],
+    progress: Callable[[], None],
+) -> tuple[int, dict[int, tuple[np.ndarray, int]]]:
+    """Render one recording with real-rig errors (`synth_real_rig`); returns its ground-truth
+    instance count and per camera (T_written_from_true, sync offset us)."""
+    rr = cfg.real_rig
+    assert rr is not None
+    frames = [synth_real_rig.snapshot(scene)]
+    for f in range(1, cfg.frames + 1):  # one frame more: the last frame's views interpolate
+        step(scene, rng_stream(cfg.seed, STREAM_MOTION, rec, f), cfg)
+        frames.append(synth_real_rig.snapshot(scene))
+    injected = {
+        v.cam_id: (
+            synth_real_rig.extrinsic_error(cfg.seed, rec, v.cam_id, rr),
+            synth_real_rig.sync_offset_us(cfg.seed, rec, v.cam_id, rr),
+        )
+        for v in views
+    }
+    n = 0
+    period = float(cfg.frame_period_us)
+    for f in range(cfg.frames):
+        for view in views:
+            D, sync = injected[view.cam_id]
+            alpha = (sync + _jitter_us(cfg, rec, f, view.cam_id)) / period
+            moves: tuple[Callable[[], None], ...] = ()
+            if rr.exposure_us > 0:
+                half = 0.5 * rr.exposure_us / period
+                moves = tuple(
+                    functools.partial(synth_real_rig.set_time, scene, frames, f, alpha + d)
+                    for d in (-half, half, 0.0)
+                )
+            synth_real_rig.set_time(scene, frames, f, alpha)
+            real = _RealView(synth_real_rig.written_camera(view.camera, D), sync, moves)
+            n += _render_view(renderer, writer, cfg, scene, scene.bodies(), view, rec, f, real)
+            progress()
+    return n, injected
 
 
 def _rig(cfg: SynthConfig, rec: int) -> list[_View]:
@@ -549,9 +651,12 @@ def generate_dataset(
         models_dir.mkdir(parents=True, exist_ok=True)
         # the PLY (and its texture PNG, named after it) is written at its final name first:
         # a callable PlySource would be called with a temporary path
+        written = reg_inst
+        if cfg.real_rig is not None:
+            written = [synth_real_rig.registered_model(i, cfg.seed, cfg.real_rig) for i in reg_inst]
         models = [
             (i.obj_id, i.info, save_instrument_ply(i, models_dir / f"obj_{i.obj_id:06d}.ply"))
-            for i in reg_inst
+            for i in written
         ]
         writer.write_models(models)
         build, default_motion = build_recording, advance
@@ -564,10 +669,24 @@ def generate_dataset(
         else:
             registered = [upload_instrument(renderer, i, "reg", cfg.hard) for i in reg_inst]
             others = [upload_instrument(renderer, i, "oth", cfg.hard) for i in other_inst]
+        injected: dict[int, dict[int, tuple[np.ndarray, int]]] = {}
         for rec in range(cfg.recordings):
             views = _rig(cfg, rec)
             scene = build(rec, cfg, renderer, registered, others)
-            for f in range(cfg.frames):
+            if cfg.real_rig is not None:
+
+                def done() -> None:
+                    nonlocal n_images
+                    n_images += 1
+                    if progress is not None:
+                        progress(n_images, total)
+
+                step = motion or default_motion
+                n_rec, injected[rec] = _real_rig_recording(
+                    renderer, writer, cfg, scene, views, rec, step, done
+                )
+                n_instances += n_rec
+            for f in range(cfg.frames if cfg.real_rig is None else 0):
                 if f > 0:
                     step = motion or default_motion
                     step(scene, rng_stream(cfg.seed, STREAM_MOTION, rec, f), cfg)
@@ -582,6 +701,8 @@ def generate_dataset(
         writer.finish()
         if cfg.domain == "or":
             synth_or.write_domain_note(out)
+        if cfg.real_rig is not None:
+            synth_real_rig.write_real_rig_json(out, cfg.real_rig, injected)
     finally:
         renderer.release()
     return SynthSummary(
