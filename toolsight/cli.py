@@ -244,6 +244,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 on_sample=writer,
                 detection_config=DetectionConfig(view_processes=args.view_processes),
                 estimator_config=EstimatorConfig(verify=not args.no_verify),
+                self_calibrate=args.self_calibrate,
             )
         finally:
             bar.close()
@@ -251,6 +252,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     finally:
         renderer.release()
+    if run.calibrations:
+        from toolsight.calibration.report import format_calibrations
+
+        print(format_calibrations(run.calibrations))
     write_bop_csv(Path(args.out), run.estimates)
     if args.detections_out:
         from toolsight.eval.coco_results import write_coco_json
@@ -274,6 +279,41 @@ def cmd_predict(args: argparse.Namespace) -> int:
     if not args.no_verify:
         answers = ", ".join(f"{k} {v}" for k, v in run.answer_counts().items())
         print(f"answers (one per registered instrument and frame set): {answers}")
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    import json
+
+    from toolsight.calibration.report import calibrations_to_dict, format_calibrations
+    from toolsight.estimator import EstimatorConfig
+    from toolsight.predict import predict_dataset
+    from toolsight.render import create_renderer
+
+    dataset = _open_dataset(args.dataset, args.split)
+    renderer = create_renderer("egl")
+    try:
+        run = predict_dataset(
+            dataset,
+            renderer,
+            cams=args.cams,
+            masks=args.masks,
+            use_depth=not args.no_depth,
+            limit=args.limit,
+            cache_dir=args.template_cache,
+            estimator_config=EstimatorConfig(),
+            self_calibrate=True,
+            calibrate_only=True,
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        renderer.release()
+    print(format_calibrations(run.calibrations, dataset_dir=Path(args.dataset)))
+    if args.json:
+        data = calibrations_to_dict(run.calibrations, dataset_dir=Path(args.dataset))
+        Path(args.json).write_text(json.dumps(data, indent=1))
+        print(f"wrote {args.json}")
     return 0
 
 
@@ -801,7 +841,28 @@ def build_parser() -> argparse.ArgumentParser:
         help="report the contour fit's own status instead of verifying each final pose "
         "against the images (no per-instrument answers, proposals' masks as detections)",
     )
+    p.add_argument(
+        "--self-calibrate",
+        action="store_true",
+        help="per recording: correct the cameras' extrinsics from the instruments seen, then "
+        "estimate again in the corrected cameras (prints the corrections)",
+    )
     p.set_defaults(func=cmd_predict)
+
+    p = sub.add_parser(
+        "calibrate",
+        parents=[common],
+        help="per recording: extrinsic corrections of every camera from the instruments seen",
+    )
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--cams", type=_int_list, default=[0, 1, 2, 3, 4])
+    p.add_argument("--masks", choices=["gt", "pipeline"], default="gt")
+    p.add_argument("--no-depth", action="store_true", help="ignore depth (RGB only)")
+    p.add_argument("--limit", type=int, default=None, help="use at most N samples")
+    p.add_argument("--template-cache", default=".cache/templates")
+    p.add_argument("--json", default=None, help="write the corrections as JSON")
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser(
         "eval",
@@ -865,6 +926,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="with --via-services: post the frame sets in tracking mode with this track id",
     )
     p.set_defaults(func=cmd_demo)
+
+    from toolsight.cli_rig import add_rig_parser
+
+    add_rig_parser(sub, common)
 
     p = sub.add_parser("models", help="foundation-model ONNX files: toolsight models check")
     msub = p.add_subparsers(dest="models_command", required=True)

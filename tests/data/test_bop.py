@@ -254,7 +254,13 @@ def test_targets_and_models(tiny: Written, ds: BopMultiViewDataset) -> None:
 
 
 def test_multiview_samples_jitter_and_dropped_image(tiny: Written, ds: BopMultiViewDataset) -> None:
-    samples = ds.multiview_samples()
+    # default: complete samples only; the 2-view one is left out and the grouping says so
+    grouping = ds.multiview_grouping()
+    assert [(s.recording, s.index) for s in grouping.samples] == [(1, 0), (1, 1), (2, 0)]
+    assert [len(s) for s in grouping.samples] == [3, 3, 3]
+    assert grouping.complete and grouping.n_left_out == 2 and grouping.n_images == 11
+    assert "2 of 11 images left out" in grouping.summary()
+    samples = ds.multiview_samples(min_views=1)
     assert [(s.recording, s.index) for s in samples] == [(1, 0), (1, 1), (2, 0), (2, 1)]
     for s in samples:
         ims = list(s.images.values())
@@ -269,9 +275,12 @@ def test_multiview_samples_jitter_and_dropped_image(tiny: Written, ds: BopMultiV
 
 
 def test_camera_subset(ds: BopMultiViewDataset) -> None:
-    samples = ds.multiview_samples(cams=[2, 0])
+    assert [s.cam_ids for s in ds.multiview_samples(cams=[2, 0])] == [[0, 2]] * 3
+    samples = ds.multiview_samples(cams=[2, 0], min_views=1)
     assert [s.cam_ids for s in samples] == [[0, 2], [0, 2], [0, 2], [2]]
     assert [s.cam_ids for s in ds.multiview_samples(cams=[1])] == [[1]] * 4
+    with pytest.raises(ValueError, match="min_views must be between 1 and the number"):
+        ds.multiview_samples(cams=[2, 0], min_views=3)
     with pytest.raises(ValueError, match=r"cams: \[5\]"):
         ds.multiview_samples(cams=[1, 5])
     with pytest.raises(ValueError, match="tol_us"):
@@ -324,7 +333,9 @@ def test_dataset_tolerance_and_no_time(tmp_path: Path) -> None:
     w.add_image(scene_id_of(0, 1), 0, Camera(K, 16, 12), rgb, None, 5_009_000)
     w.finish()
     ds = BopMultiViewDataset(tmp_path / "ds")
-    assert [len(s) for s in ds.multiview_samples()] == [1, 1]
+    assert ds.multiview_samples() == []  # 9 ms apart: no complete sample
+    assert ds.multiview_grouping().n_left_out == 2
+    assert [len(s) for s in ds.multiview_samples(min_views=1)] == [1, 1]
     assert [len(s) for s in ds.multiview_samples(tol_us=9000)] == [2]
     assert not ds.has_depth()
     assert ds.load_depth(0, 0) is None
@@ -333,7 +344,7 @@ def test_dataset_tolerance_and_no_time(tmp_path: Path) -> None:
 
 
 def test_load_frameset(tiny: Written, ds: BopMultiViewDataset) -> None:
-    sample = ds.multiview_samples()[3]
+    sample = ds.multiview_samples(min_views=1)[3]
     fs = ds.load_frameset(sample)
     assert fs.cam_ids == [1, 2]
     for v in fs.views:

@@ -4,8 +4,9 @@ Layout (`scene_id = recording * 1000 + camera`)::
 
     root/camera.json                      optional: cx, cy, fx, fy, width, height, depth_scale
     root/test_targets_bop19.json          optional: [{scene_id, im_id, obj_id, inst_count}]
+    root/{split}/test_targets*.json       optional, the same per split (MVPSP); used first
     root/models/models_info.json          {str(obj_id): BOP models_info entry}, mm
-    root/models/obj_{obj_id:06d}.ply      mm
+    root/models/obj_{obj_id:06d}.ply      mm (models_eval/ when there is no models/: MVPSP)
     root/{split}/{scene_id:06d}/scene_camera.json   {str(im_id): {cam_K, cam_R_w2c, cam_t_w2c,
                                                       depth_scale, time_us,
                                                       [cam_dist | dist_coeffs], [width, height]}}
@@ -21,7 +22,7 @@ Only `scene_camera.json` and the rgb images are required; everything else is rea
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -49,6 +50,8 @@ if TYPE_CHECKING:
 RGB_DIRS: tuple[str, ...] = ("rgb", "gray")
 RGB_EXTS: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 DEPTH_EXTS: tuple[str, ...] = (".png", ".tif")
+#: Model folders searched, in order (BOP: models/ for the method, models_eval/ for scoring).
+MODEL_DIRS: tuple[str, ...] = ("models", "models_eval")
 #: Default time tolerance of a multi-view sample, microseconds (MVPSP: 8 ms).
 DEFAULT_TOL_US = 8000
 
@@ -212,15 +215,133 @@ def group_by_im_id(images: Sequence[tuple[int, int, int]]) -> list[dict[int, tup
     return [by_im[k] for k in sorted(by_im)]
 
 
+def group_complete(
+    images: Sequence[tuple[int, int, int, int]],
+    cams: Sequence[int],
+    tol_us: int = DEFAULT_TOL_US,
+) -> list[dict[int, tuple[int, int]]]:
+    """Complete multi-view samples of one recording: one image of every camera in `cams`,
+    all within `tol_us`, as the MVPSP reference loader forms them.
+
+    Args:
+        images: (cam_id, scene_id, im_id, time_us) per image.
+        cams: the cameras every sample must have (an empty list of samples when one has no
+            image).
+
+    Rule: take every camera's earliest unused image; while they span more than `tol_us`,
+    replace the earliest of them by that camera's next image. Then tighten: for each camera in
+    cam_id order, take its next image instead when the sample still spans at most `tol_us`
+    (counting the images it held before) and the standard deviation of its times drops;
+    repeat until nothing changes. Emit the sample and move past its images. Images not in a
+    sample are left out.
+    """
+    if tol_us < 0:
+        raise ValueError(f"tol_us must be >= 0, got {tol_us}")
+    order = sorted({int(c) for c in cams})
+    per_cam: dict[int, list[tuple[int, int, int]]] = {c: [] for c in order}
+    for cam, scene_id, im_id, t in images:
+        if int(cam) in per_cam:
+            per_cam[int(cam)].append((int(t), int(im_id), int(scene_id)))
+    for lst in per_cam.values():
+        lst.sort()
+    if not order or any(not lst for lst in per_cam.values()):
+        return []
+    idx = dict.fromkeys(order, 0)
+    samples: list[dict[int, tuple[int, int]]] = []
+
+    def time(c: int, i: int) -> int:
+        return per_cam[c][i][0]
+
+    while all(idx[c] < len(per_cam[c]) for c in order):
+        ts = {c: time(c, idx[c]) for c in order}
+        exhausted = False
+        while max(ts.values()) - min(ts.values()) > tol_us:
+            c_min = min(order, key=lambda c: ts[c])
+            idx[c_min] += 1
+            if idx[c_min] >= len(per_cam[c_min]):
+                exhausted = True
+                break
+            ts[c_min] = time(c_min, idx[c_min])
+        if exhausted:
+            break
+        start, end = min(ts.values()), max(ts.values())
+        std = float(np.std(list(ts.values())))
+        improved = True
+        while improved:
+            improved = False
+            for c in order:
+                if idx[c] + 1 >= len(per_cam[c]):
+                    continue
+                t_new = time(c, idx[c] + 1)
+                lo, hi = min(start, t_new), max(end, t_new)
+                if hi - lo > tol_us:
+                    continue
+                cand = {**ts, c: t_new}
+                cand_std = float(np.std(list(cand.values())))
+                if cand_std >= std:
+                    continue
+                idx[c] += 1
+                ts, start, end, std = cand, lo, hi, cand_std
+                improved = True
+        samples.append({c: (per_cam[c][idx[c]][2], per_cam[c][idx[c]][1]) for c in order})
+        for c in order:
+            idx[c] += 1
+    return samples
+
+
+@dataclass(frozen=True)
+class MultiViewGrouping:
+    """How `multiview_grouping` grouped the images of the selected cameras.
+
+    samples: the samples kept; n_images: images of the selected cameras; n_left_out: images in
+    no kept sample; incomplete_recordings: recording -> selected cameras it has no images of
+    (no complete sample can be formed there).
+    """
+
+    samples: list[MultiViewSample]
+    n_images: int
+    n_left_out: int
+    cams: tuple[int, ...]
+    complete: bool
+    incomplete_recordings: dict[int, list[int]]
+
+    def summary(self) -> str:
+        """One line for the CLI: samples, cameras, images left out and why."""
+        kind = "complete" if self.complete else "partial allowed"
+        text = (
+            f"{len(self.samples)} multi-view samples of cameras "
+            f"{','.join(str(c) for c in self.cams)} ({kind}); {self.n_left_out} of "
+            f"{self.n_images} images left out"
+        )
+        if self.incomplete_recordings:
+            text += "; recordings without every camera: " + ", ".join(
+                f"{r} (no cam {','.join(str(c) for c in m)})"
+                for r, m in sorted(self.incomplete_recordings.items())
+            )
+        if self.complete and self.n_left_out:
+            text += " (--min-views N keeps groups of at least N views)"
+        return text
+
+
 class BopMultiViewDataset:
     """Read access to one split of an MVPSP-style BOP dataset (see the module docstring).
 
     JSON files are parsed on first use and cached; images are read on every call.
     """
 
-    def __init__(self, root: str | Path, split: str = "test") -> None:
+    def __init__(
+        self, root: str | Path, split: str = "test", rig: Mapping[int, Camera] | None = None
+    ) -> None:
+        """Args:
+        root: the dataset folder; split: its split folder (test, train, val, ...).
+        rig: cam_id -> camera (a `toolsight.rig.Rig`'s `cameras`, `toolsight predict --rig`)
+            that replaces the K, distortion and extrinsics of every image of that camera in
+            `scene_camera.json`; every camera of the split must be in it and its image size
+            must be the images'.
+        """
         self.root: Path = Path(root)
         self.split: str = split
+        self._rig: dict[int, Camera] | None = None if rig is None else dict(rig)
         if not self.root.is_dir():
             parent = self.root.parent
             raise DatasetError(
@@ -240,6 +361,13 @@ class BopMultiViewDataset:
                 if sid in self._scene_dirs:
                     raise DatasetError(f"{self._split_dir}: scene {sid} appears twice ({p.name})")
                 self._scene_dirs[sid] = p
+        if self._rig is not None:
+            missing = sorted(set(self.cameras()) - set(self._rig))
+            if missing:
+                raise DatasetError(
+                    f"rig: cameras {missing} of {self._split_dir} are not in the rig "
+                    f"(rig cameras: {sorted(self._rig)})"
+                )
         self._cams: dict[int, dict[int, _CamEntry]] = {}
         self._gt: dict[int, dict[int, list[tuple[int, np.ndarray]]]] = {}
         self._gt_info: dict[int, dict[int, list[GtInfo]] | None] = {}
@@ -334,12 +462,23 @@ class BopMultiViewDataset:
         )
 
     def camera(self, scene_id: int, im_id: int) -> Camera:
-        """Camera of one image: K, distortion, `T_cam_from_world` (mm), image size."""
+        """Camera of one image: K, distortion, `T_cam_from_world` (mm), image size (the rig's
+        camera when the dataset was opened with one)."""
         key = (int(scene_id), int(im_id))
         if key not in self._cameras:
             e = self._cam_entry(scene_id, im_id)
             w, h = self._image_size(scene_id, im_id, e)
-            self._cameras[key] = Camera(e.K, w, h, e.T_cam_from_world, e.dist)
+            cam_id = split_scene_id(int(scene_id))[1]
+            if self._rig is not None:
+                rc = self._rig[cam_id]
+                if (rc.width, rc.height) != (w, h):
+                    raise DatasetError(
+                        f"rig camera {cam_id} is {rc.width}x{rc.height}, but scene {scene_id} "
+                        f"image {im_id} is {w}x{h}"
+                    )
+                self._cameras[key] = Camera(rc.K, w, h, rc.T_cam_from_world, rc.dist)
+            else:
+                self._cameras[key] = Camera(e.K, w, h, e.T_cam_from_world, e.dist)
         return self._cameras[key]
 
     def image_info(self, scene_id: int, im_id: int) -> ImageInfo:
@@ -485,25 +624,34 @@ class BopMultiViewDataset:
         self,
         cams: Sequence[int] | None = None,
         tol_us: int = DEFAULT_TOL_US,
-        min_views: int = 1,
+        min_views: int | None = None,
     ) -> list[MultiViewSample]:
-        """Multi-view samples of every recording, sorted by (recording, index).
+        """Multi-view samples of every recording, sorted by (recording, index); see
+        `multiview_grouping` (this is its `samples`)."""
+        return self.multiview_grouping(cams, tol_us, min_views).samples
+
+    def multiview_grouping(
+        self,
+        cams: Sequence[int] | None = None,
+        tol_us: int = DEFAULT_TOL_US,
+        min_views: int | None = None,
+    ) -> MultiViewGrouping:
+        """Group the images of `cams` into multi-view samples, per recording.
 
         Args:
-            cams: camera ids to use (default: all); each must exist in the dataset. A recording
-                lacking some of them gives samples of the others.
+            cams: camera ids to use (default: every camera of the split); each must exist.
             tol_us: maximum time span of a sample, microseconds (MVPSP: 8 ms).
-            min_views: drop samples with fewer views (indices stay those before dropping).
+            min_views: None (default) or the number of cameras: complete samples only, one
+                image of every camera (`group_complete`, the MVPSP reference loader's rule;
+                a recording without some camera gives none). A smaller number: every image in
+                one sample (`group_by_time`), samples with fewer views dropped (indices stay
+                those before dropping).
 
-        Grouping: when every image of the recording's selected cameras has `time_us`,
-        `group_by_time` (greedy from the earliest unassigned image; every sample spans at most
-        `tol_us`; every image is in exactly one sample). When none has `time_us`, images with the
-        same im_id form a sample (`group_by_im_id`). A mix raises `DatasetError`.
+        Images without `time_us` (all of a recording's) are grouped by im_id instead
+        (`group_by_im_id`); a mix raises `DatasetError`.
         """
         if tol_us < 0:
             raise ValueError(f"tol_us must be >= 0, got {tol_us}")
-        if min_views < 1:
-            raise ValueError(f"min_views must be >= 1, got {min_views}")
         all_cams = self.cameras()
         if cams is None:
             wanted = set(all_cams)
@@ -514,12 +662,20 @@ class BopMultiViewDataset:
             missing = sorted(wanted - set(all_cams))
             if missing:
                 raise ValueError(f"cams: {missing} not in the dataset (cameras: {all_cams})")
+        if min_views is not None and not 1 <= min_views <= len(wanted):
+            raise ValueError(
+                f"min_views must be between 1 and the number of cameras ({len(wanted)}), "
+                f"got {min_views}"
+            )
+        complete = min_views is None or min_views == len(wanted)
         by_rec: dict[int, list[int]] = {}
         for sid in self.scene_ids():
             rec, cam = split_scene_id(sid)
             if cam in wanted:
                 by_rec.setdefault(rec, []).append(sid)
         out: list[MultiViewSample] = []
+        n_images = 0
+        incomplete: dict[int, list[int]] = {}
         for rec in sorted(by_rec):
             timed: list[tuple[int, int, int, int]] = []
             untimed: list[tuple[int, int, int]] = []
@@ -530,17 +686,32 @@ class BopMultiViewDataset:
                         untimed.append((cam, sid, im_id))
                     else:
                         timed.append((cam, sid, im_id, e.time_us))
+            n_images += len(timed) + len(untimed)
             if timed and untimed:
                 cam, sid, im_id = untimed[0]
                 raise DatasetError(
                     f"{self.scene_dir(sid) / 'scene_camera.json'} image '{im_id}': no 'time_us', "
                     f"but other images of recording {rec} have one; cannot group views"
                 )
-            groups = group_by_time(timed, tol_us) if timed else group_by_im_id(untimed)
-            out.extend(
-                MultiViewSample(rec, i, g) for i, g in enumerate(groups) if len(g) >= min_views
-            )
-        return out
+            present = {split_scene_id(sid)[1] for sid in by_rec[rec]}
+            if wanted - present:
+                incomplete[rec] = sorted(wanted - present)
+            if complete:
+                if timed:
+                    groups = group_complete(timed, sorted(wanted), tol_us)
+                else:
+                    groups = [g for g in group_by_im_id(untimed) if len(g) == len(wanted)]
+                out.extend(MultiViewSample(rec, i, g) for i, g in enumerate(groups))
+            else:
+                groups = group_by_time(timed, tol_us) if timed else group_by_im_id(untimed)
+                assert min_views is not None
+                out.extend(
+                    MultiViewSample(rec, i, g) for i, g in enumerate(groups) if len(g) >= min_views
+                )
+        n_used = sum(len(s) for s in out)
+        return MultiViewGrouping(
+            out, n_images, n_images - n_used, tuple(sorted(wanted)), complete, incomplete
+        )
 
     def load_frameset(self, sample: MultiViewSample, depth: bool = True) -> FrameSet:
         """The views of `sample` in increasing cam_id order; `View.depth` is None when `depth`
@@ -568,16 +739,22 @@ class BopMultiViewDataset:
 
     # --- models and targets ----------------------------------------------------------------
 
+    def models_dir(self) -> Path:
+        """The models folder: `models/`, else `models_eval/` (the published MVPSP tree has
+        only the latter); `DatasetError` when neither exists."""
+        for name in MODEL_DIRS:
+            if (self.root / name).is_dir():
+                return self.root / name
+        raise DatasetError(
+            f"{self.root}: no models folder ({' or '.join(n + '/' for n in MODEL_DIRS)}); "
+            f"it has: {_listing(self.root)}"
+        )
+
     def models_info(self) -> dict[int, ModelInfo]:
-        """`models/models_info.json` as obj_id -> ModelInfo (mm)."""
+        """`models_info.json` of `models_dir()` as obj_id -> ModelInfo (mm)."""
         from toolsight.instruments.model_info import ModelInfo
 
-        models = self.root / "models"
-        if not models.is_dir():
-            raise DatasetError(
-                f"{models}: no models folder; {self.root} has: {_listing(self.root)}"
-            )
-        path = models / "models_info.json"
+        path = self.models_dir() / "models_info.json"
         out: dict[int, ModelInfo] = {}
         for obj_id, e in sorted(_int_keyed(read_json(path), path).items()):
             if not isinstance(e, dict):
@@ -593,19 +770,38 @@ class BopMultiViewDataset:
         return out
 
     def model_path(self, obj_id: int) -> Path:
-        """`models/obj_{obj_id:06d}.ply`; `DatasetError` when it does not exist."""
-        path = self.root / "models" / f"obj_{int(obj_id):06d}.ply"
+        """`obj_{obj_id:06d}.ply` in `models_dir()`; `DatasetError` when it does not exist."""
+        parent = self.models_dir()
+        path = parent / f"obj_{int(obj_id):06d}.ply"
         if not path.is_file():
-            parent = path.parent
-            have = _listing(parent) if parent.is_dir() else "(no models folder)"
-            raise DatasetError(f"{path}: model of object {obj_id} not found; {parent}: {have}")
+            raise DatasetError(
+                f"{path}: model of object {obj_id} not found; {parent}: {_listing(parent)}"
+            )
         return path
 
-    def targets(self) -> list[dict[str, int]] | None:
-        """`test_targets_bop19.json` entries {scene_id, im_id, obj_id, inst_count}, or None."""
+    def targets_path(self) -> Path | None:
+        """The split's targets file: `{split}/test_targets*.json` (the MVPSP reference loader
+        writes `test_wetlab/test_targets.json`), else the root's `test_targets_bop19.json`
+        (BOP); None when there is none. Several in the split folder: `DatasetError`."""
+        found = sorted(self._split_dir.glob("test_targets*.json"))
+        if len(found) > 1:
+            raise DatasetError(
+                f"{self._split_dir}: several targets files ({', '.join(p.name for p in found)}); "
+                "name one (toolsight eval --targets FILE)"
+            )
+        if found:
+            return found[0]
         path = self.root / "test_targets_bop19.json"
-        if not path.is_file():
+        return path if path.is_file() else None
+
+    def targets(self, path: str | Path | None = None) -> list[dict[str, int]] | None:
+        """Targets entries {scene_id, im_id, obj_id, inst_count} of `path` (default:
+        `targets_path()`), or None when there is no targets file."""
+        path = Path(path) if path is not None else self.targets_path()
+        if path is None:
             return None
+        if not path.is_file():
+            raise DatasetError(f"{path}: targets file not found")
         data = read_json(path)
         if not isinstance(data, list):
             raise DatasetError(f"{path}: expected a JSON list")
