@@ -213,7 +213,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
         raise CliError("--detections-out needs --masks pipeline")
     if args.view_processes < 1:
         raise CliError(f"--view-processes must be >= 1, got {args.view_processes}")
-    dataset = _open_dataset(args.dataset, args.split)
+    dataset = _open_dataset(args.dataset, args.split, args.rig)
+    print(_grouping_line(dataset, args))
     renderer = create_renderer("egl")
     config = PipelineConfig(refine=not args.no_refine)
     writer = None
@@ -235,6 +236,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 dataset,
                 renderer,
                 cams=args.cams,
+                min_views=args.min_views,
                 masks=args.masks,
                 use_depth=not args.no_depth,
                 progress=_bar_callback(bar),
@@ -297,6 +299,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             dataset,
             renderer,
             cams=args.cams,
+            min_views=args.min_views,
             masks=args.masks,
             use_depth=not args.no_depth,
             limit=args.limit,
@@ -322,7 +325,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     from toolsight.render import create_renderer
     from toolsight.tracking_dataset import TrackedSample, track_dataset
 
-    dataset = _open_dataset(args.dataset, args.split)
+    dataset = _open_dataset(args.dataset, args.split, args.rig)
+    print(_grouping_line(dataset, args))
     renderer = create_renderer("egl")
 
     def show(ts: TrackedSample) -> None:
@@ -345,6 +349,7 @@ def cmd_track(args: argparse.Namespace) -> int:
             dataset,
             renderer,
             cams=args.cams,
+            min_views=args.min_views,
             masks=args.masks,
             use_depth=not args.no_depth,
             cache_dir=args.template_cache,
@@ -415,7 +420,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if not args.results and not args.detections:
         raise CliError("eval: give --results CSV and/or --detections JSON")
     labels = _config_labels(args)
-    dataset = _open_dataset(args.dataset, args.split)
+    from toolsight.eval.targets import EvalSelection
+
+    ds = _open_dataset(args.dataset, args.split)
+    try:
+        targets_path = Path(args.targets) if args.targets else ds.targets_path()
+        if args.no_targets:
+            targets_path = None
+        targets = ds.targets(targets_path) if targets_path is not None else None
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    dataset = EvalSelection(ds, targets, args.obj_ids, args.min_views)
+    print(_grouping_line(ds, args))
+    print(dataset.describe(targets_path))
     pose_reports: dict[str, PoseReport] = {}
     det_reports: dict[str, DetectionReport] = {}
     answer_reports: dict[str, AnswerReport] = {}
@@ -427,7 +444,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             if args.results:
                 from toolsight.eval.bop_results import read_bop_csv
 
-                results = read_bop_csv(Path(args.results[i]))
+                results = dataset.keep_obj_ids(read_bop_csv(Path(args.results[i])))
                 pose_reports[label] = _evaluate_with_bar(
                     f"eval poses {label}", args.quiet, evaluate_poses, dataset, results, args.cams
                 )
@@ -444,7 +461,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             if args.detections:
                 from toolsight.eval.coco_results import read_coco_json
 
-                dets = read_coco_json(Path(args.detections[i]))
+                dets = dataset.keep_obj_ids(read_coco_json(Path(args.detections[i])))
                 det_reports[label] = _evaluate_with_bar(
                     f"eval detections {label}",
                     args.quiet,
@@ -481,11 +498,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _open_dataset(root: str, split: str) -> BopMultiViewDataset:
+def _open_dataset(root: str, split: str, rig: str | None = None) -> BopMultiViewDataset:
+    """The dataset's split; with `rig` (a rig.json), its cameras replace scene_camera.json's."""
     from toolsight.data.bop import BopMultiViewDataset
 
     try:
-        return BopMultiViewDataset(Path(root), split)
+        cameras = None
+        if rig is not None:
+            from toolsight.rig import read_rig
+
+            cameras = read_rig(rig).cameras
+        return BopMultiViewDataset(Path(root), split, rig=cameras)
     except (FileNotFoundError, ValueError) as exc:
         raise CliError(str(exc)) from None
 
@@ -694,6 +717,43 @@ def cmd_serve(args: argparse.Namespace, launch_args: Sequence[str]) -> int:
     return _run_child([sys.executable, "-m", "services.launch", *launch_args])
 
 
+def _add_view_options(p: argparse.ArgumentParser) -> None:
+    """--cams and --min-views: which cameras, and which multi-view samples."""
+    p.add_argument(
+        "--cams",
+        type=_int_list,
+        default=None,
+        help="comma-separated camera ids (default: every camera of the dataset's split)",
+    )
+    p.add_argument(
+        "--min-views",
+        type=int,
+        default=None,
+        metavar="N",
+        help="also use partial multi-view samples with at least N views (default: complete "
+        "samples only, one image of every camera within 8 ms; the images left out are counted)",
+    )
+
+
+def _add_rig_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--rig",
+        default=None,
+        metavar="RIG.json",
+        help="cameras of this rig file (toolsight rig import) instead of the K, distortion and "
+        "extrinsics in scene_camera.json",
+    )
+
+
+def _grouping_line(dataset: BopMultiViewDataset, args: argparse.Namespace) -> str:
+    """The dataset's multi-view grouping for --cams/--min-views as one line (CliError on a bad
+    camera or --min-views)."""
+    try:
+        return dataset.multiview_grouping(args.cams, min_views=args.min_views).summary()
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="toolsight",
@@ -780,7 +840,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dataset", required=True)
     p.add_argument("--split", default="test")
-    p.add_argument("--cams", type=_int_list, default=[0, 1, 2, 3, 4])
+    _add_view_options(p)
+    _add_rig_option(p)
     p.add_argument(
         "--masks",
         choices=["gt", "pipeline"],
@@ -800,7 +861,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dataset", required=True)
     p.add_argument("--split", default="test")
-    p.add_argument("--cams", type=_int_list, default=[0, 1, 2, 3, 4])
+    _add_view_options(p)
+    _add_rig_option(p)
     p.add_argument("--masks", choices=["gt", "pipeline"], default="gt")
     p.add_argument("--out", required=True, help="BOP19 results CSV")
     p.add_argument("--detections-out", default=None, help="BOP22 COCO detections JSON")
@@ -856,7 +918,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dataset", required=True)
     p.add_argument("--split", default="test")
-    p.add_argument("--cams", type=_int_list, default=[0, 1, 2, 3, 4])
+    _add_view_options(p)
     p.add_argument("--masks", choices=["gt", "pipeline"], default="gt")
     p.add_argument("--no-depth", action="store_true", help="ignore depth (RGB only)")
     p.add_argument("--limit", type=int, default=None, help="use at most N samples")
@@ -871,7 +933,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--dataset", required=True)
     p.add_argument("--split", default="test")
-    p.add_argument("--cams", type=_int_list, default=[0, 1, 2, 3, 4])
+    _add_view_options(p)
+    p.add_argument(
+        "--targets",
+        default=None,
+        metavar="FILE",
+        help="BOP targets JSON [{scene_id, im_id, obj_id, inst_count}] (default: the split's "
+        "test_targets*.json, else the root's test_targets_bop19.json; without one: every GT "
+        "instance with visib_fract >= 0.1)",
+    )
+    p.add_argument("--no-targets", action="store_true", help="ignore the targets file")
+    p.add_argument(
+        "--obj-ids",
+        type=_int_list,
+        default=None,
+        help="comma-separated object ids to evaluate (GT, estimates and detections of the "
+        "others are left out)",
+    )
     p.add_argument(
         "--results",
         action="append",

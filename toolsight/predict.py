@@ -160,6 +160,7 @@ def predict_dataset(
     use_depth: bool = True,
     config: PipelineConfig | None = None,
     tol_us: int = 8000,
+    min_views: int | None = None,
     progress: Callable[[int, int], None] | None = None,
     limit: int | None = None,
     detection_config: DetectionConfig | None = None,
@@ -175,6 +176,9 @@ def predict_dataset(
             "pipeline" (the detection stage).
         use_depth: False ignores depth (RGB only); datasets without depth are RGB only anyway.
         limit: process at most this many samples (None = all).
+        min_views: None = complete multi-view samples only (every camera of `cams`); a
+            number = also partial ones with at least that many views
+            (`BopMultiViewDataset.multiview_grouping`).
         detection_config: detection-stage settings for masks="pipeline".
         cache_dir: template cache directory (None: templates are rebuilt in memory).
         estimate_poses: False runs detection only (for detection benchmarks).
@@ -204,7 +208,7 @@ def predict_dataset(
     estimator = Estimator(
         instruments, renderer, est_cfg, detection=det_cfg, cache_dir=cache_dir, detect=detect
     )
-    samples = dataset.multiview_samples(cams, tol_us=tol_us)
+    samples = dataset.multiview_samples(cams, tol_us=tol_us, min_views=min_views)
     if limit is not None:
         samples = samples[:limit]
     run = PredictionRun()

@@ -102,6 +102,7 @@ def track_dataset(
     tol_us: int = 8000,
     limit: int | None = None,
     on_sample: Callable[[TrackedSample], None] | None = None,
+    min_views: int | None = None,
 ) -> TrackingRun:
     """Track the instruments of every recording of `dataset` (see the module docstring).
 
@@ -113,6 +114,8 @@ def track_dataset(
         pipeline_config: full-estimation settings.
         detection_config, cache_dir: detection stage settings for masks="pipeline".
         limit: at most this many samples per recording (None = all).
+        min_views: None = complete multi-view samples only; a number = also partial ones
+            with at least that many views (`BopMultiViewDataset.multiview_grouping`).
         on_sample: called after every sample (e.g. to print which path ran).
 
     Raises:
@@ -159,7 +162,7 @@ def track_dataset(
             out[a.obj_id] = FullEstimate(est.poses[a.pose], ms)
         return out
 
-    samples = dataset.multiview_samples(cams, tol_us=tol_us)
+    samples = dataset.multiview_samples(cams, tol_us=tol_us, min_views=min_views)
     run = TrackingRun()
     try:
         tracker: Tracker | None = None
