@@ -44,12 +44,15 @@ if TYPE_CHECKING:
     from services.common.settings import Settings
 
 JOB_ID = re.compile(r"^[A-Za-z0-9_.:\-]{1,128}$")
+#: job id prefixes the services use for their own jobs; a client's id may not start with one.
+RESERVED_JOB_PREFIXES = ("register-",)
 
 #: statuses after which a job never runs again.
 TERMINAL = ("done", "failed", "cancelled", "expired")
 
 # KEYS: job record, stream, in-flight set (member job id, score = deadline, epoch s).
-# ARGV: kind, request, now, ttl, payload version, job id, capacity (0 = unbounded), deadline.
+# ARGV: kind, request, now, ttl, payload version, job id, capacity (0 = unbounded), deadline,
+# fingerprint (hash of what the client sent; "" = none).
 # Returns 1 queued, 0 the id exists (nothing queued), -1 at capacity (nothing queued).
 _SUBMIT = """
 if redis.call('EXISTS', KEYS[1]) == 1 then return 0 end
@@ -60,7 +63,8 @@ if cap > 0 then
   redis.call('ZADD', KEYS[3], ARGV[8], ARGV[6])
 end
 redis.call('HSET', KEYS[1], 'status', 'queued', 'kind', ARGV[1], 'request', ARGV[2],
-           'created_at', ARGV[3], 'updated_at', ARGV[3], 'attempts', 0, 'deadline', ARGV[8])
+           'created_at', ARGV[3], 'updated_at', ARGV[3], 'attempts', 0, 'deadline', ARGV[8],
+           'fingerprint', ARGV[9])
 redis.call('EXPIRE', KEYS[1], ARGV[4])
 local eid = redis.call('XADD', KEYS[2], '*', 'v', ARGV[5], 'job_id', ARGV[6], 'kind', ARGV[1])
 redis.call('HSET', KEYS[1], 'entry_id', eid)
@@ -94,9 +98,23 @@ def consumer_name() -> str:
 
 def check_job_id(job_id: str) -> str:
     if not isinstance(job_id, str) or not JOB_ID.match(job_id):
-        raise ValueError(
-            f"job_id: must be 1-128 characters of letters, digits and _.:- , got {job_id!r}"
+        shown = (
+            repr(job_id[:40]) + f"... ({len(job_id)} characters)"
+            if len(job_id) > 40
+            else (repr(job_id))
         )
+        raise ValueError(
+            f"job_id: must be 1-128 characters of letters, digits and _.:- , got {shown}"
+        )
+    return job_id
+
+
+def check_client_job_id(job_id: str) -> str:
+    """`check_job_id`, and not in a namespace the services reserve (`RESERVED_JOB_PREFIXES`)."""
+    check_job_id(job_id)
+    for prefix in RESERVED_JOB_PREFIXES:
+        if job_id.startswith(prefix):
+            raise ValueError(f"job_id: ids starting with {prefix!r} are reserved")
     return job_id
 
 
@@ -149,11 +167,14 @@ class JobQueue:
         *,
         capacity: int = 0,
         deadline: float | None = None,
+        fingerprint: str = "",
     ) -> bool:
         """Create job `job_id` and queue it; False when the id exists (nothing is queued).
 
         capacity: at most this many unfinished jobs with a live deadline (0 = unbounded).
         deadline: epoch seconds after which the job is dropped unfinished (status expired).
+        fingerprint: a hash of the client's request, stored with the job (an idempotency key
+            reused with another request is told apart by it).
 
         Raises:
             QueueFullError: `capacity` unfinished jobs are queued or running.
@@ -173,6 +194,7 @@ class JobQueue:
                 job_id,
                 int(capacity),
                 f"{deadline:.6f}" if deadline is not None else "0",
+                fingerprint,
             ],
         )
         if int(created) < 0:

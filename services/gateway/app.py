@@ -11,13 +11,21 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 import uuid
 from typing import Annotated, Any
 
-from fastapi import FastAPI, File, Form, HTTPException, Request, Response, UploadFile
+from fastapi import (
+    Depends,
+    FastAPI,
+    File,
+    Form,
+    HTTPException,
+    Request,
+    Response,
+    UploadFile,
+)
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -27,10 +35,13 @@ from services.common.app import ServiceContext, context, create_service_app
 from services.common.auth import install_api_key_auth
 from services.common.frames import FrameStore
 from services.common.model_store import ModelStore, ModelStoreError, UnknownInstrumentError
-from services.common.queue import JobQueue, QueueFullError, check_job_id
+from services.common.queue import JobQueue, QueueFullError, check_client_job_id
+from services.common.redact import redact_paths
 from services.common.settings import Settings
 from services.gateway import ESTIMATE_GROUP, ESTIMATE_STREAM
+from services.gateway.backend_files import missing_backends
 from services.gateway.frames import RequestError, frameset_from_request
+from services.gateway.idempotency import request_fingerprint
 from services.gateway.limits import (
     install_body_limits,
     instrument_provenance,
@@ -49,6 +60,16 @@ from services.gateway.schemas import (
     JobStatus,
 )
 from services.gateway.uploads import mesh_validator
+from services.gateway.validation import (
+    InputError,
+    check_printable,
+    check_symmetries,
+    install_error_shapes,
+    parse_json_part,
+    refuse_duplicate_parts,
+    shorten,
+    validation_detail,
+)
 from services.templates import REGISTRATION_GROUP, REGISTRATION_STREAM
 
 log = logging.getLogger("services.gateway")
@@ -123,6 +144,10 @@ def _err(status: int, field: str, message: str) -> HTTPException:
     return HTTPException(status, detail={"field": field, "message": message})
 
 
+async def _single_registration_parts(request: Request) -> None:
+    await refuse_duplicate_parts(request, ("mesh", "metadata"))
+
+
 def _resolve_instruments(gw: _Gateway, ids: list[str] | None) -> list[dict[str, Any]]:
     if ids is None:
         metas = gw.store.ready()
@@ -135,8 +160,10 @@ def _resolve_instruments(gw: _Gateway, ids: list[str] | None) -> list[dict[str, 
     for iid in ids:
         try:
             meta = gw.store.get(iid)
-        except UnknownInstrumentError:
-            raise _err(404, "options.instrument_ids", f"unknown instrument {iid!r}") from None
+        except (UnknownInstrumentError, ValueError):
+            raise _err(
+                404, "options.instrument_ids", f"unknown instrument {shorten(iid)}"
+            ) from None
         if meta.get("status") != "ready":
             raise _err(409, "options.instrument_ids", f"instrument {iid} is {meta.get('status')}")
         out.append(meta)
@@ -164,8 +191,17 @@ def _check_backends(gw: _Gateway, req: EstimateRequest) -> dict[str, str]:
         if v not in known[k]:
             field = "coarse" if k == "coarse_backend" else k
             raise _err(
-                422, f"options.backends.{field}", f"unknown backend {v!r}; known: {known[k]}"
+                422,
+                f"options.backends.{field}",
+                f"unknown backend {shorten(v)}; known: {known[k]}",
             )
+    for field, name in missing_backends(chosen, s.models_dir):
+        raise _err(
+            422,
+            f"options.backends.{field}",
+            f"backend {name!r} is not available on this deployment (its model files are not "
+            "installed; `toolsight models check` lists what a models directory holds)",
+        )
     return chosen
 
 
@@ -176,28 +212,23 @@ async def _parse_estimate(request: Request) -> tuple[EstimateRequest, dict[str, 
     limit = context(request).settings.max_request_bytes
     await read_body_limited(request, limit)  # 413 beyond the limit, before parsing
     form = await request.form(max_files=256, max_fields=16, max_part_size=limit)
-    raw = form.get("request")
-    if raw is None:
+    parts = form.getlist("request")
+    if not parts:
         raise _err(422, "request", "the multipart body needs a `request` part (JSON)")
+    if len(parts) > 1:
+        raise _err(422, "request", "part sent more than once")
+    raw = parts[0]
     if isinstance(raw, StarletteUpload):
-        raw = (await raw.read()).decode("utf-8", "replace")
+        raw = await raw.read()
     try:
-        data = json.loads(raw)
-    except json.JSONDecodeError as e:
-        raise _err(422, "request", f"not valid JSON: {e}") from None
-    try:
+        data = parse_json_part(raw, "request")
         req = EstimateRequest.model_validate(data)
+    except InputError as e:
+        raise e.http() from None
     except ValidationError as e:
-        first = e.errors()[0]
-        field = "request." + ".".join(str(p) for p in first["loc"])
+        # no echoed input: it may hold NaN/Inf (which JSON cannot carry) or be huge
         raise HTTPException(
-            422,
-            detail={
-                "field": field,
-                "message": first["msg"],
-                # no echoed input: it may hold NaN/Inf, which JSON cannot carry
-                "errors": e.errors(include_url=False, include_input=False, include_context=False),
-            },
+            422, detail=validation_detail(e.errors(include_url=False), "request")
         ) from None
     max_views = context(request).settings.max_views
     if len(req.views) > max_views:
@@ -218,8 +249,10 @@ async def _parse_estimate(request: Request) -> tuple[EstimateRequest, dict[str, 
 def _submit_estimate(
     gw: _Gateway, req: EstimateRequest, files: dict[str, bytes], job_id: str, sync: bool = False
 ) -> str:
+    fingerprint = request_fingerprint(req, files)
     existing = gw.jobs.job(job_id)
     if existing is not None:
+        _check_same_request(existing, job_id, fingerprint)
         if existing["status"] in ("queued", "running", "done"):
             return job_id  # idempotent: the same job (and, once done, its stored result)
         gw.jobs.forget(job_id)  # failed / cancelled / expired: a retry runs it again
@@ -286,13 +319,21 @@ def _submit_estimate(
     body["deadline"] = deadline
     try:
         created = gw.jobs.submit(
-            job_id, "estimate", body, capacity=s.max_queued_jobs, deadline=deadline
+            job_id,
+            "estimate",
+            body,
+            capacity=s.max_queued_jobs,
+            deadline=deadline,
+            fingerprint=fingerprint,
         )
     except QueueFullError:
         gw.frames.delete(fs_id)
         raise _queue_full(s) from None
-    if not created:  # lost a race with a retry: same job
+    if not created:  # lost a race with a retry: the same job, if the same request
         gw.frames.delete(fs_id)
+        raced = gw.jobs.job(job_id)
+        if raced is not None:
+            _check_same_request(raced, job_id, fingerprint)
     else:
         log.info(
             "estimate job queued",
@@ -312,12 +353,24 @@ def _queue_full(s: Settings) -> HTTPException:
     )
 
 
+def _check_same_request(rec: dict[str, Any], job_id: str, fingerprint: str) -> None:
+    """409 when job `job_id` exists for another request (an idempotency key reused)."""
+    stored = rec.get("fingerprint")  # absent on records written before fingerprints
+    if rec.get("kind") != "estimate" or (stored is not None and stored != fingerprint):
+        raise _err(
+            409,
+            "job_id",
+            f"idempotency key {shorten(job_id)} was already used for a different request; "
+            "use a new key (or resend the identical request)",
+        )
+
+
 def _job_id(req: EstimateRequest, request: Request) -> str:
     job_id = req.job_id or request.headers.get("idempotency-key") or uuid.uuid4().hex
     try:
-        return check_job_id(job_id)
+        return check_client_job_id(job_id)
     except ValueError as e:
-        raise _err(422, "job_id", str(e)) from None
+        raise _err(422, "job_id", str(e).split(": ", 1)[-1]) from None
 
 
 def _job_status(rec: dict[str, Any]) -> JobStatus:
@@ -345,9 +398,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         settings=settings,
     )
     install_body_limits(app)
+    install_error_shapes(app)
     install_api_key_auth(app, app.state.ctx.settings, app.state.ctx.log)
-    app.router.responses = {**ERROR_RESPONSES, **app.router.responses}  # routes below
     _with_request_schemas(app)
+    app.router.responses = {**ERROR_RESPONSES, **app.router.responses}  # routes below
 
     # --- instruments -----------------------------------------------------------------------
 
@@ -360,6 +414,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     def register(
         request: Request,
+        _parts: Annotated[None, Depends(_single_registration_parts)],
         mesh: Annotated[
             UploadFile, File(description="the mesh file or a zip with mesh + textures")
         ],
@@ -367,17 +422,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     ) -> InstrumentAccepted:
         gw: _Gateway = context(request).backend
         try:
-            meta_in = InstrumentMetadata.model_validate(json.loads(metadata))
-        except json.JSONDecodeError as e:
-            raise _err(422, "metadata", f"not valid JSON: {e}") from None
+            meta_in = InstrumentMetadata.model_validate(parse_json_part(metadata, "metadata"))
+            check_symmetries(meta_in.symmetries_discrete, meta_in.symmetries_continuous, "metadata")
+            check_printable(mesh.filename or "", "mesh")
+        except InputError as e:
+            raise e.http() from None
         except ValidationError as e:
-            first = e.errors()[0]
-            raise _err(
-                422, "metadata." + ".".join(str(p) for p in first["loc"]), first["msg"]
+            raise HTTPException(
+                422, detail=validation_detail(e.errors(include_url=False), "metadata")
             ) from None
-        for i, S in enumerate(meta_in.symmetries_discrete):
-            if len(S) != 16:
-                raise _err(422, f"metadata.symmetries_discrete[{i}]", "needs 16 values (4x4)")
         data = mesh.file.read(gw.settings.max_mesh_bytes + 1)
         try:
             meta = gw.store.create(
@@ -398,7 +451,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             )
         except ModelStoreError as e:
             status = 409 if e.field == "obj_id" else e.status
-            raise _err(status, e.field, str(e).split(": ", 1)[-1]) from None
+            message = redact_paths(str(e).split(": ", 1)[-1], gw.settings)
+            raise _err(status, e.field, message) from None
         job_id = f"register-{meta['id']}"
         gw.registrations.submit(job_id, "register", {"instrument_id": meta["id"]})
         return InstrumentAccepted(

@@ -119,6 +119,20 @@ def check_image(
     return int(w), int(h)
 
 
+def check_depth_format(data: bytes, part: str) -> None:
+    """A depth part must be a single-channel 16-bit PNG (read from its header).
+
+    Raises:
+        RequestError: 422 naming the part and the mode it has.
+    """
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data), formats=["PNG"]) as im:
+        mode = im.mode
+    if mode not in ("I;16", "I;16B", "I;16L", "I"):
+        raise RequestError(part, f"depth must be a single-channel 16-bit PNG, got mode {mode}")
+
+
 def decode_rgb(data: bytes, part: str) -> np.ndarray:
     """(H, W, 3) uint8 RGB from PNG/JPEG bytes (as `BopMultiViewDataset.load_rgb`)."""
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR) if data else None
@@ -193,6 +207,7 @@ def frameset_from_request(
             dw, dh = check_image(files[depth_part], depth_part, max_pixels, formats=("PNG",))
             if (dw, dh) != (w, h):
                 raise RequestError(depth_part, f"depth is {dw}x{dh} but {rgb_part} is {w}x{h}")
+            check_depth_format(files[depth_part], depth_part)  # also when use_depth is off
         if wanted is not None and v.cam_id not in wanted:
             continue
         rgb = decode_rgb(files[rgb_part], rgb_part)

@@ -1,7 +1,8 @@
 """Request limits, deadlines and terminal job answers of the gateway.
 
 - A body over its limit gets 413 before it is parsed: from `Content-Length` when sent
-  (`install_body_limits`), else while it streams in (`read_body_limited`).
+  (`install_body_limits`), else while it streams in (chunked uploads: the ASGI receive channel
+  is counted, `BodyLimit`), so a 300 MB chunked mesh is cut off at the limit, not read whole.
 - Every estimate job has a deadline (`deadline_s` of the request, capped by
   `TOOLSIGHT_JOB_DEADLINE_S`); a job not finished by then is dropped by the worker (expired).
 """
@@ -14,6 +15,7 @@ from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.common.settings import Settings
 
@@ -39,8 +41,69 @@ def _too_large(limit: int) -> JSONResponse:
     )
 
 
+class BodyTooLarge(HTTPException):
+    """The streamed body passed its route's limit (raised from the receive channel, so
+    whatever is reading the body stops there)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__(
+            413, detail={"field": "body", "message": f"the request body is over {limit} bytes"}
+        )
+
+
+class BodyLimit:
+    """ASGI middleware: count the bytes a route receives; past its `body_limit`, the read
+    raises `BodyTooLarge` (413) instead of handing on more."""
+
+    def __init__(self, app: ASGIApp, settings_of: Callable[[Scope], Settings]) -> None:
+        self.app = app
+        self.settings_of = settings_of
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        limit = body_limit(self.settings_of(scope), scope["method"], scope["path"])
+        if limit is None:
+            await self.app(scope, receive, send)
+            return
+        seen = 0
+        over = started = False
+
+        async def counted() -> Message:
+            nonlocal seen, over
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > limit:
+                    over = True
+                    raise BodyTooLarge(limit)
+            return msg
+
+        async def tracked(msg: Message) -> None:
+            nonlocal started
+            if over:  # whatever the reader made of the cut-off body (e.g. a 400), it is a 413
+                if not started:
+                    started = True
+                    await _too_large(limit)(scope, receive, send)
+                return
+            started = started or msg["type"] == "http.response.start"
+            await send(msg)
+
+        try:
+            await self.app(scope, counted, tracked)
+        except BaseException:
+            # the 413 may come back wrapped (middleware task groups): answer it here
+            if not over:
+                raise
+            if not started:
+                await _too_large(limit)(scope, receive, send)
+
+
 def install_body_limits(app: FastAPI) -> None:
-    """413 from `Content-Length` before anything is read."""
+    """413 from `Content-Length` before anything is read, else once the streamed body passes
+    the limit."""
+    app.add_middleware(BodyLimit, settings_of=lambda scope: scope["app"].state.ctx.settings)
 
     @app.middleware("http")
     async def _limit(

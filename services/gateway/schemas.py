@@ -20,13 +20,22 @@ cameras. BOP's `cam_R_w2c` (9 values row-major, or 3x3) + `cam_t_w2c` (mm) are a
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from services.common.stage_api import Backends
 from services.common.tracks import TRACK_ID_PATTERN
+
+#: largest cam_id (int32; a stage casts ids to C integers).
+MAX_CAM_ID = 2**31 - 1
+#: largest obj_id: BOP names model files `obj_<obj_id:06d>`.
+MAX_OBJ_ID = 999_999
+#: largest |distortion coefficient| (OpenCV's rational-model coefficients stay far below).
+MAX_DIST_COEFF = 1e4
+#: largest depth_scale, mm per depth unit (1000: depth stored in metres).
+MAX_DEPTH_SCALE = 1000.0
 
 
 class _Model(BaseModel):
@@ -50,7 +59,7 @@ class ContinuousSymmetryIn(_Input):
 class InstrumentMetadata(_Input):
     """The `metadata` part of `POST /v1/instruments`."""
 
-    name: str = Field(min_length=1, max_length=128)
+    name: str = Field(min_length=1, max_length=128, description="no control characters")
     units: Literal["mm", "cm", "m"] = Field(description="length unit of the mesh file")
     symmetries_discrete: list[list[float]] = Field(
         default_factory=list,
@@ -58,15 +67,30 @@ class InstrumentMetadata(_Input):
     )
     symmetries_continuous: list[ContinuousSymmetryIn] = Field(default_factory=list)
     obj_id: int | None = Field(
-        None, ge=1, description="BOP object id to use (default: the next free one)"
+        None,
+        ge=1,
+        le=MAX_OBJ_ID,
+        description=f"BOP object id to use, 1..{MAX_OBJ_ID} (default: the next free one)",
     )
     center: bool = Field(True, description="BOP-centre the mesh (bbox centre at the origin)")
-    mesh_file: str | None = Field(None, description="the mesh inside a zip, when it holds several")
+    mesh_file: str | None = Field(
+        None, max_length=255, description="the mesh inside a zip, when it holds several"
+    )
     check_extents: bool = Field(
         True,
         description="refuse (422, with a unit hint) a mesh whose largest extent is outside "
         "20-600 mm in the declared units; false registers it anyway",
     )
+
+    @field_validator("name", "mesh_file")
+    @classmethod
+    def _printable(cls, v: str | None) -> str | None:
+        from services.gateway.validation import control_characters
+
+        bad = control_characters(v) if v is not None else []
+        if bad:
+            raise ValueError(f"must not contain control characters ({', '.join(bad[:5])})")
+        return v
 
 
 class InstrumentAccepted(_Model):
@@ -105,33 +129,49 @@ class InstrumentInfo(_Model):
 class ViewInput(_Input):
     """One calibrated view of the frame set."""
 
-    cam_id: int = Field(ge=0)
-    rgb: str | None = Field(None, description="name of the RGB file part (default rgb_<cam_id>)")
-    depth: str | None = Field(
-        None, description="name of the 16-bit depth PNG part (default depth_<cam_id> if sent)"
+    cam_id: int = Field(ge=0, le=MAX_CAM_ID)
+    rgb: str | None = Field(
+        None, max_length=128, description="name of the RGB file part (default rgb_<cam_id>)"
     )
-    depth_scale: float = Field(1.0, gt=0, description="mm per depth unit")
-    width: int | None = Field(None, ge=1, description="declared image width, px (checked)")
-    height: int | None = Field(None, ge=1, description="declared image height, px (checked)")
+    depth: str | None = Field(
+        None,
+        max_length=128,
+        description="name of the 16-bit depth PNG part (default depth_<cam_id> if sent)",
+    )
+    depth_scale: float = Field(
+        1.0, gt=0, le=MAX_DEPTH_SCALE, description="mm per depth unit (at most 1000)"
+    )
+    width: int | None = Field(
+        None, ge=1, le=65535, description="declared image width, px (checked)"
+    )
+    height: int | None = Field(
+        None, ge=1, le=65535, description="declared image height, px (checked)"
+    )
     K: list[float] | list[list[float]] = Field(description="3x3 intrinsics (or 9 values)")
-    dist: list[float] | None = Field(None, description="OpenCV distortion (4/5/8/12/14)")
+    dist: list[Annotated[float, Field(ge=-MAX_DIST_COEFF, le=MAX_DIST_COEFF)]] | None = Field(
+        None, max_length=14, description="OpenCV distortion (4/5/8/12/14), |value| <= 1e4"
+    )
     T_cam_from_world: list[list[float]] | list[float] | None = Field(
         None, description="4x4 (or 16 values) extrinsics, mm"
     )
     cam_R_w2c: list[float] | list[list[float]] | None = Field(None, description="BOP rotation")
     cam_t_w2c: list[float] | None = Field(None, description="BOP translation, mm")
-    timestamp_us: int = 0
+    timestamp_us: int = Field(0, ge=0, le=2**63 - 1)
 
 
 class EstimateOptions(_Input):
-    instrument_ids: list[str] | None = Field(
-        None, description="instruments to look for (default: every ready instrument)"
+    instrument_ids: list[Annotated[str, Field(max_length=64)]] | None = Field(
+        None,
+        max_length=256,
+        description="instruments to look for (default: every ready instrument)",
     )
-    views: list[int] | None = Field(None, description="cam_ids to use (default: all)")
+    views: list[Annotated[int, Field(ge=0, le=MAX_CAM_ID)]] | None = Field(
+        None, max_length=64, description="cam_ids to use (default: all)"
+    )
     refine: bool = Field(True, description="contour refinement on/off")
     use_depth: bool = Field(True, description="use depth where sent")
     backends: Backends = Field(default_factory=Backends)
-    max_instances_per_class: int | None = Field(1, ge=1)
+    max_instances_per_class: int | None = Field(1, ge=1, le=1000)
     min_instance_score: float = 0.0
 
 
@@ -143,7 +183,11 @@ class EstimateRequest(_Input):
     )
     options: EstimateOptions = Field(default_factory=EstimateOptions)
     job_id: str | None = Field(
-        None, description="idempotency key: a retry with the same id returns the same job"
+        None,
+        max_length=128,
+        description="idempotency key: a retry with the same id (and the same request) returns "
+        "the same job; the same id with another request is refused (409). Ids starting with "
+        "`register-` are reserved",
     )
     timeout_s: float | None = Field(None, gt=0, description="synchronous deadline (capped)")
     deadline_s: float | None = Field(
