@@ -1,5 +1,8 @@
-"""A small synchronous client of the gateway's `/v1` API (httpx), used by the services demo and the
-benchmark; the request encoding is the one `services.gateway.schemas` documents.
+"""The BOP-dataset helper over the light client `toolsight.client` (httpx), used by the services
+demo, the benchmarks and the tests: it sends a dataset's stored image files as they are and
+returns the API's JSON; `toolsight.client.Client` does the HTTP (bounded retries honouring
+`Retry-After`, an idempotency key per estimate call). For numpy images and cameras use
+`toolsight.client.Client` directly.
 
     client = GatewayClient("http://127.0.0.1:8000")
     ids = client.register_dataset_instruments(dataset)        # BOP models/ -> POST /v1/instruments
@@ -13,11 +16,7 @@ benchmark; the request encoding is the one `services.gateway.schemas` documents.
 
 from __future__ import annotations
 
-import io
-import json
 import os
-import time
-import zipfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,18 +25,26 @@ from typing import Any
 import httpx
 import numpy as np
 
+from toolsight.client import ApiError, Client, InstrumentFailedError
+from toolsight.client.calls import Call, check, estimate_call, register_call
+from toolsight.client.sync import new_idempotency_key
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.bop_types import MultiViewSample
 from toolsight.instruments.model_info import ModelInfo
 
+#: The gateway answered with an error status (`status`, `detail`): the light client's error.
+GatewayError = ApiError
 
-class GatewayError(RuntimeError):
-    """The gateway answered with an error status; `status` and `detail` are its answer."""
-
-    def __init__(self, what: str, status: int, detail: Any) -> None:
-        super().__init__(f"{what}: HTTP {status}: {detail}")
-        self.status = status
-        self.detail = detail
+_METADATA_KEYS = {
+    "name",
+    "units",
+    "obj_id",
+    "center",
+    "symmetries_discrete",
+    "symmetries_continuous",
+    "mesh_file",
+    "check_extents",
+}
 
 
 @dataclass
@@ -48,16 +55,6 @@ class EstimateCall:
     request_bytes: int
     response_bytes: int
     seconds: float
-
-
-def _check(resp: httpx.Response, what: str) -> Any:
-    if resp.status_code >= 400:
-        try:
-            detail = resp.json().get("detail", resp.text)
-        except ValueError:
-            detail = resp.text
-        raise GatewayError(what, resp.status_code, detail)
-    return resp.json() if resp.content else None
 
 
 def instrument_metadata(obj_id: int, name: str, info: ModelInfo) -> dict[str, Any]:
@@ -129,7 +126,8 @@ def estimate_parts(
 
 
 class GatewayClient:
-    """Calls of the public API; every error status raises `GatewayError` with the answer."""
+    """Calls of the public API with BOP-dataset inputs and JSON answers; every error status
+    raises `GatewayError` (`toolsight.client.ApiError`) with the answer."""
 
     def __init__(
         self,
@@ -140,21 +138,22 @@ class GatewayClient:
     ) -> None:
         """`api_key` (default `$TOOLSIGHT_API_KEY`): sent as `Authorization: Bearer <key>` when
         the gateway has API keys configured (`TOOLSIGHT_API_KEYS`)."""
-        self.base_url = base_url.rstrip("/")
         key = api_key if api_key is not None else os.environ.get("TOOLSIGHT_API_KEY", "")
-        headers = {"Authorization": f"Bearer {key}"} if key else {}
-        self.http = httpx.Client(
-            base_url=self.base_url, timeout=timeout_s, headers=headers, transport=transport
-        )
+        self.api = Client(base_url, api_key=key or None, timeout_s=timeout_s, transport=transport)
+        self.base_url = self.api.url
+        self.http = self.api.http
 
     def close(self) -> None:
-        self.http.close()
+        self.api.close()
 
     def __enter__(self) -> GatewayClient:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def _json(self, call: Call) -> Any:
+        return check(self.api.send(call), call.what)
 
     # -- instruments ------------------------------------------------------------------------
     def register_dataset_instruments(
@@ -169,80 +168,59 @@ class GatewayClient:
         return ids
 
     def register_instrument(self, mesh: Path, metadata: Mapping[str, Any]) -> dict[str, Any]:
-        """POST /v1/instruments -> `InstrumentAccepted`. A mesh that has sibling files sharing
-        its stem (BOP: `obj_000001.ply` + its texture `obj_000001.png`) is sent as a zip of them
-        all, so the texture travels with it."""
-        siblings = sorted(p for p in mesh.parent.glob(f"{mesh.stem}.*") if p.is_file())
-        if len(siblings) > 1:
-            buf = io.BytesIO()
-            with zipfile.ZipFile(buf, "w") as z:
-                for f in siblings:
-                    z.write(f, f.name)
-            name, data = f"{mesh.stem}.zip", buf.getvalue()
-            metadata = {**metadata, "mesh_file": mesh.name}
-        else:
-            name, data = mesh.name, mesh.read_bytes()
-        files = {"mesh": (name, data, "application/octet-stream")}
-        resp = self.http.post(
-            "/v1/instruments", files=files, data={"metadata": json.dumps(dict(metadata))}
+        """POST /v1/instruments -> `InstrumentAccepted`; `metadata` as `InstrumentMetadata`.
+        A mesh with sibling files sharing its stem (BOP: `obj_000001.ply` + its texture
+        `obj_000001.png`) is sent as a zip of them all, so the texture travels with it."""
+        unknown = sorted(set(metadata) - _METADATA_KEYS)
+        if unknown:
+            raise ValueError(f"metadata: unknown fields {unknown}; known: {sorted(_METADATA_KEYS)}")
+        call = register_call(
+            mesh,
+            str(metadata["name"]),
+            str(metadata["units"]),
+            obj_id=metadata.get("obj_id"),
+            center=bool(metadata.get("center", True)),
+            symmetries_discrete=[
+                np.reshape(S, (4, 4)) for S in metadata.get("symmetries_discrete", [])
+            ],
+            symmetries_continuous=list(metadata.get("symmetries_continuous", [])),
+            mesh_file=metadata.get("mesh_file"),
+            check_extents=bool(metadata.get("check_extents", True)),
         )
-        out: dict[str, Any] = _check(resp, f"POST /v1/instruments ({mesh.name})")
+        out: dict[str, Any] = self._json(call)
         return out
 
     def instruments(self) -> list[dict[str, Any]]:
-        out = _check(self.http.get("/v1/instruments"), "GET /v1/instruments")
-        return list(out["instruments"] if isinstance(out, dict) else out)
+        """Every registered instrument (all pages), as JSON."""
+        return [i.raw for i in self.api.instruments()]
 
     def instrument(self, instrument_id: str) -> dict[str, Any]:
-        out: dict[str, Any] = _check(
-            self.http.get(f"/v1/instruments/{instrument_id}"), f"GET instrument {instrument_id}"
-        )
-        return out
+        return self.api.instrument(instrument_id).raw
 
     def delete_instrument(self, instrument_id: str) -> None:
-        _check(
-            self.http.delete(f"/v1/instruments/{instrument_id}"),
-            f"DELETE instrument {instrument_id}",
-        )
+        self.api.delete_instrument(instrument_id)
 
     def wait_instruments_ready(
         self, ids: Iterable[str], timeout_s: float = 600.0, poll_s: float = 0.5
     ) -> list[dict[str, Any]]:
         """Poll until every instrument is `ready`; `GatewayError` when one fails, TimeoutError
         naming the ones still pending after timeout_s."""
-        pending = list(ids)
-        done: dict[str, dict[str, Any]] = {}
-        deadline = time.monotonic() + timeout_s
-        while pending:
-            still = []
-            for iid in pending:
-                info = self.instrument(iid)
-                if info["status"] == "ready":
-                    done[iid] = info
-                elif info["status"] == "failed":
-                    raise GatewayError(f"instrument {iid} ({info.get('name')})", 500, info)
-                else:
-                    still.append(iid)
-            pending = still
-            if pending:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f"instruments not ready after {timeout_s:g} s: {pending}")
-                time.sleep(poll_s)
-        return list(done.values())
+        try:
+            ready = self.api.wait_ready(list(ids), timeout_s=timeout_s, poll_s=poll_s)
+        except InstrumentFailedError as e:
+            info = self.instrument(e.instrument_id)
+            raise GatewayError(
+                f"instrument {e.instrument_id} ({info.get('name')})", 500, info
+            ) from e
+        return [i.raw for i in ready]
 
     # -- estimate ---------------------------------------------------------------------------
     def estimate(
         self, request: Mapping[str, Any], files: Sequence[tuple[str, tuple[str, bytes, str]]]
     ) -> EstimateCall:
         """POST /v1/estimate (synchronous) with an `EstimateRequest` and its image parts."""
-        body = [("request", (None, json.dumps(dict(request)).encode(), "application/json"))]
-        req = self.http.build_request("POST", "/v1/estimate", files=[*body, *files])
-        t0 = time.perf_counter()
-        resp = self.http.send(req)
-        seconds = time.perf_counter() - t0
-        result: dict[str, Any] = _check(resp, "POST /v1/estimate")
-        size = int(req.headers.get("content-length", 0)) or len(req.read())
-        return EstimateCall(result, size, len(resp.content), seconds)
+        raw = self.api.send_estimate(request, list(files))
+        return EstimateCall(raw.json, raw.request_bytes, raw.response_bytes, raw.seconds)
 
     def submit_estimate(
         self,
@@ -251,43 +229,25 @@ class GatewayClient:
         idempotency_key: str | None = None,
     ) -> dict[str, Any]:
         """POST /v1/jobs/estimate (asynchronous) -> `JobAccepted` {job_id, status, status_url}."""
-        body = [("request", (None, json.dumps(dict(request)).encode(), "application/json"))]
-        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else None
-        resp = self.http.post("/v1/jobs/estimate", files=[*body, *files], headers=headers)
-        out: dict[str, Any] = _check(resp, "POST /v1/jobs/estimate")
+        key = idempotency_key or new_idempotency_key()
+        out: dict[str, Any] = self._json(estimate_call(request, list(files), key, sync=False))
         return out
 
     def job(self, job_id: str) -> dict[str, Any]:
         """GET /v1/jobs/{job_id} -> `JobStatus` (with `result` once `done`)."""
-        out: dict[str, Any] = _check(self.http.get(f"/v1/jobs/{job_id}"), f"GET job {job_id}")
-        return out
+        return self.api.job(job_id)
 
     def wait_job(
         self, job_id: str, timeout_s: float = 300.0, poll_s: float = 0.5
     ) -> dict[str, Any]:
         """Poll GET /v1/jobs/{job_id} until `done` -> its `EstimateResult`; `GatewayError` when
         the job ends `failed`/`cancelled`/`expired`, TimeoutError after timeout_s."""
-        deadline = time.monotonic() + timeout_s
-        while True:
-            status = self.job(job_id)
-            if status["status"] == "done":
-                result: dict[str, Any] = status["result"]
-                return result
-            if status["status"] in ("failed", "cancelled", "expired"):
-                code = int(status.get("error_code") or 500)
-                raise GatewayError(f"job {job_id} {status['status']}", code, status.get("error"))
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"job {job_id} still {status['status']} after {timeout_s:g} s")
-            time.sleep(poll_s)
+        return self.api.wait_job(job_id, timeout_s=timeout_s, poll_s=poll_s).raw
 
     def overlay_png(self, job_id: str, cam_id: int, coarse: bool = False) -> bytes:
         """GET /v1/jobs/{job_id}/views/{cam_id}/overlay.png -> PNG bytes of that camera's overlay
         of a done job (`coarse`: also the coarse pose outline)."""
-        params = {"coarse": "true"} if coarse else None
-        resp = self.http.get(f"/v1/jobs/{job_id}/views/{cam_id}/overlay.png", params=params)
-        if resp.status_code >= 400:
-            _check(resp, f"GET overlay of job {job_id} camera {cam_id}")
-        return resp.content
+        return self.api.overlay_png(job_id, cam_id, coarse=coarse)
 
     def estimate_sample(
         self,

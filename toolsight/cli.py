@@ -107,6 +107,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
             instruments=instruments,
             hard=args.hard,
             domain=args.domain,
+            split=args.split,
+            image_ext=args.image_ext,
+            models_eval=True,
             real_rig=_real_rig_of(args),
         )
         motion = SequenceMotion(args.motion_mm, args.motion_deg) if args.sequence else None
@@ -775,6 +778,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=5, help="frames per recording")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
+    p.add_argument("--split", default="test", help="split folder (MVPSP: test_wetlab, test_orx)")
+    p.add_argument(
+        "--image-ext",
+        choices=[".png", ".jpg"],
+        default=".png",
+        help="rgb image format (the published MVPSP tree: .jpg); models/ is also written as "
+        "models_eval/",
+    )
     p.add_argument("--seed", type=int, default=1)
     p.add_argument(
         "--instruments",

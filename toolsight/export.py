@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from toolsight.geometry.conventions import quaternion_xyzw_from_R
 from toolsight.versions import library_versions
 
 if TYPE_CHECKING:
@@ -49,15 +50,6 @@ def _rotation(R: np.ndarray, name: str = "R") -> np.ndarray:
     if np.abs(R.T @ R - np.eye(3)).max() > 1e-5 or np.linalg.det(R) <= 0:
         raise ValueError(f"{name} is not a rotation matrix (R^T R != I or det <= 0)")
     return R
-
-
-def quaternion_xyzw_from_R(R: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix -> (4,) unit quaternion (x, y, z, w) with w >= 0."""
-    from scipy.spatial.transform import Rotation
-
-    q = np.asarray(Rotation.from_matrix(_rotation(R)).as_quat(), dtype=np.float64)  # x,y,z,w
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0 else q
 
 
 def R_from_quaternion_xyzw(q: np.ndarray) -> np.ndarray:

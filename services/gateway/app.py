@@ -22,6 +22,7 @@ from fastapi import (
     File,
     Form,
     HTTPException,
+    Query,
     Request,
     Response,
     UploadFile,
@@ -49,8 +50,9 @@ from services.gateway.limits import (
     read_body_limited,
     terminal_response,
 )
+from services.gateway.openapi import install_openapi
+from services.gateway.pagination import instruments_page
 from services.gateway.schemas import (
-    ERROR_RESPONSES,
     EstimateRequest,
     EstimateResult,
     InstrumentAccepted,
@@ -401,7 +403,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_shapes(app)
     install_api_key_auth(app, app.state.ctx.settings, app.state.ctx.log)
     _with_request_schemas(app)
-    app.router.responses = {**ERROR_RESPONSES, **app.router.responses}  # routes below
+    install_openapi(app)  # security, Idempotency-Key, Location, each route's errors
 
     # --- instruments -----------------------------------------------------------------------
 
@@ -414,6 +416,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     def register(
         request: Request,
+        response: Response,
         _parts: Annotated[None, Depends(_single_registration_parts)],
         mesh: Annotated[
             UploadFile, File(description="the mesh file or a zip with mesh + textures")
@@ -455,6 +458,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             raise _err(status, e.field, message) from None
         job_id = f"register-{meta['id']}"
         gw.registrations.submit(job_id, "register", {"instrument_id": meta["id"]})
+        response.headers["Location"] = f"/v1/instruments/{meta['id']}"
         return InstrumentAccepted(
             id=meta["id"],
             obj_id=meta["obj_id"],
@@ -463,10 +467,25 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             status_url=f"/v1/instruments/{meta['id']}",
         )
 
-    @app.get("/v1/instruments", response_model=list[InstrumentInfo], tags=["instruments"])
-    def list_instruments(request: Request) -> list[InstrumentInfo]:
+    @app.get(
+        "/v1/instruments",
+        response_model=list[InstrumentInfo],
+        tags=["instruments"],
+        summary="registered instruments by obj_id, a page at a time (Link: rel=next)",
+    )
+    def list_instruments(
+        request: Request,
+        response: Response,
+        limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 100,
+        cursor: Annotated[
+            str | None, Query(max_length=16, description="the next page's cursor (Link header)")
+        ] = None,
+    ) -> list[InstrumentInfo]:
         gw: _Gateway = context(request).backend
-        return [InstrumentInfo.model_validate(m) for m in gw.store.list_all()]
+        page, link = instruments_page(gw.store.list_all(), limit, cursor, request.url.path)
+        if link is not None:
+            response.headers["Link"] = link
+        return [InstrumentInfo.model_validate(m) for m in page]
 
     @app.get("/v1/instruments/{instrument_id}", response_model=InstrumentInfo, tags=["instruments"])
     def get_instrument(instrument_id: str, request: Request) -> InstrumentInfo:
@@ -528,12 +547,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="queue an estimate job (same body as /v1/estimate)",
         openapi_extra=_MULTIPART_DOC,
     )
-    async def submit_job(request: Request) -> JobAccepted:
+    async def submit_job(request: Request, response: Response) -> JobAccepted:
         gw: _Gateway = context(request).backend
         req, files = await _parse_estimate(request)
         job_id = _job_id(req, request)
         await run_in_threadpool(_submit_estimate, gw, req, files, job_id)
         rec = gw.jobs.job(job_id)
+        response.headers["Location"] = f"/v1/jobs/{job_id}"
         return JobAccepted(
             job_id=job_id,
             status=rec["status"] if rec else "queued",

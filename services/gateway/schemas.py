@@ -212,18 +212,20 @@ class Pose(_Model):
 
     R: list[list[float]] = Field(description="3x3 rotation")
     t_mm: list[float] = Field(description="translation, mm")
-    quaternion_xyzw: list[float] = Field(description="the rotation as a unit quaternion (x,y,z,w)")
+    quaternion_xyzw: list[float] = Field(
+        description="the rotation as a unit quaternion (x, y, z, w), canonical: w >= 0"
+    )
     matrix: list[list[float]] = Field(description="4x4 homogeneous matrix")
 
 
 def pose_model(T: np.ndarray) -> Pose | None:
     """The public form of a (4, 4) transform; None when it is not finite (no pose)."""
-    from scipy.spatial.transform import Rotation
+    from toolsight.geometry.conventions import quaternion_xyzw_from_R
 
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return None
-    q = Rotation.from_matrix(T[:3, :3]).as_quat()
+    q = quaternion_xyzw_from_R(T[:3, :3])
     return Pose(
         R=T[:3, :3].tolist(),
         t_mm=T[:3, 3].tolist(),

@@ -28,6 +28,7 @@ from services.gateway.overlays import (
     OverlayUnavailableError,
     template_preview_png,
 )
+from services.gateway.pagination import check_stream_cursor, next_link
 
 if TYPE_CHECKING:
     from services.gateway.app import _Gateway
@@ -148,21 +149,34 @@ def create_router() -> APIRouter:
         "/v1/jobs",
         response_model=list[JobSummary],
         tags=["jobs"],
-        summary="the most recent estimate jobs, newest first",
+        summary="the most recent estimate jobs, newest first, a page at a time (Link: rel=next)",
     )
     def recent_jobs(
-        request: Request, limit: int = Query(20, ge=1, le=200, description="at most this many")
+        request: Request,
+        response: Response,
+        limit: int = Query(20, ge=1, le=200, description="at most this many"),
+        cursor: str | None = Query(
+            None, max_length=41, description="the next page's cursor (Link header)"
+        ),
     ) -> list[JobSummary]:
         gw: _Gateway = context(request).backend
         r = gw.jobs.r
-        entries: Any = r.xrevrange(gw.jobs.stream, count=limit * 2)
+        entries: Any = r.xrevrange(gw.jobs.stream, max=check_stream_cursor(cursor), count=limit * 2)
         seen: list[str] = []
-        for _, fields in entries or []:
+        last_id: str | None = None  # the last entry this page covers: the next page's cursor
+        stopped = False
+        for entry_id, fields in entries or []:
             f = {_s(k): _s(v) for k, v in (fields or {}).items()}
             if f.get("kind") == "estimate" and f.get("job_id") and f["job_id"] not in seen:
+                if len(seen) == limit:
+                    stopped = True
+                    break
                 seen.append(f["job_id"])
+            last_id = _s(entry_id)
+        if last_id is not None and (stopped or len(entries or []) == limit * 2):
+            response.headers["Link"] = next_link(request.url.path, limit, last_id)
         out: list[JobSummary] = []
-        for jid in seen[:limit]:
+        for jid in seen:
             raw = r.hmget(gw.jobs.job_key(jid), ["status", "created_at", "updated_at", "error"])
             status, created, updated, error = (_s(v) if v is not None else None for v in raw)
             if status is None:  # expired
@@ -189,11 +203,15 @@ def create_router() -> APIRouter:
         tags=["viewer"],
         summary="run the bundled demo scene: registers its instruments, then queues a job",
     )
-    async def run_demo(request: Request) -> DemoStatus:
+    async def run_demo(request: Request, response: Response) -> DemoStatus:
+        """202 either way: `queued` (Location: the job) or `registering` (Location: the
+        instrument list; post again once they are ready)."""
         ctx = context(request)
         gw: _Gateway = ctx.backend
         t0 = time.perf_counter()
-        return await ctx.run(_demo, gw, ctx, t0)
+        out = await ctx.run(_demo, gw, ctx, t0)
+        response.headers["Location"] = out.status_url or "/v1/instruments"
+        return out
 
     @router.get("/", include_in_schema=False)
     def root() -> RedirectResponse:

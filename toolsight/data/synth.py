@@ -39,6 +39,7 @@ tune on domain "or", whatever the seed.
 from __future__ import annotations
 
 import functools
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -147,6 +148,9 @@ class SynthConfig:
             a registered model that differs from the imaged one, per-camera capture offsets
             with moving instruments, optional motion blur (ground truth in the true camera
             frames; what was injected goes to real_rig.json).
+        image_ext: ".png" (lossless) or ".jpg" (as the published MVPSP tree) for rgb/.
+        models_eval: also write `models_eval/` (a copy of `models/`) as the MVPSP reference
+            loader reads it.
     """
 
     recordings: int = 4
@@ -183,8 +187,12 @@ class SynthConfig:
     domain: str = "standard"
     or_domain: synth_or.OrDomain = field(default_factory=synth_or.OrDomain)
     real_rig: RealRig | None = None
+    image_ext: str = ".png"
+    models_eval: bool = False
 
     def __post_init__(self) -> None:
+        if self.image_ext not in (".png", ".jpg"):
+            raise ValueError(f"image_ext must be '.png' or '.jpg', got {self.image_ext!r}")
         if self.real_rig is not None:
             if not isinstance(self.real_rig, RealRig):
                 raise ValueError(f"real_rig must be a RealRig or None, got {self.real_rig!r}")
@@ -642,7 +650,7 @@ def generate_dataset(
     else:
         reg_inst, other_inst = _select_instruments(cfg.instruments, cfg.hard)
         reg_look = reg_inst
-    writer = BopMultiViewWriter(out, split=cfg.split, depth_scale=0.1)
+    writer = BopMultiViewWriter(out, split=cfg.split, depth_scale=0.1, image_ext=cfg.image_ext)
     renderer = create_renderer("egl", near=50.0, far=12000.0)
     n_images = n_instances = 0
     total = cfg.recordings * cfg.frames * len(cfg.cameras)
@@ -659,6 +667,8 @@ def generate_dataset(
             for i in written
         ]
         writer.write_models(models)
+        if cfg.models_eval:
+            shutil.copytree(models_dir, out / "models_eval", dirs_exist_ok=True)
         build, default_motion = build_recording, advance
         registered: list[InstrumentAsset]
         others: list[InstrumentAsset]

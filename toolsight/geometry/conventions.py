@@ -83,3 +83,26 @@ def gl_projection_from_K(
 def flip_gl_image(img: np.ndarray) -> np.ndarray:
     """OpenGL framebuffer rows (bottom first) -> image rows (top first)."""
     return np.ascontiguousarray(img[::-1])
+
+
+def quaternion_xyzw_from_R(R: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation -> (4,) unit quaternion (x, y, z, w), canonical: w >= 0.
+
+    q and -q are the same rotation; toolsight reports the one with w >= 0 (and, when w = 0,
+    the first non-zero of z, y, x positive), the order of ROS `geometry_msgs/Quaternion` and
+    scipy's `as_quat()` (docs/conventions.md). Raises ValueError for a matrix that is not a
+    rotation (R^T R != I beyond 1e-5 or det <= 0).
+    """
+    from scipy.spatial.transform import Rotation
+
+    M = np.asarray(R, dtype=np.float64)
+    if M.shape != (3, 3) or not np.all(np.isfinite(M)):
+        raise ValueError(f"R must be a finite (3, 3) rotation matrix, got shape {M.shape}")
+    if np.abs(M.T @ M - np.eye(3)).max() > 1e-5 or np.linalg.det(M) <= 0:
+        raise ValueError("R is not a rotation matrix (R^T R != I or det <= 0)")
+    q = np.asarray(Rotation.from_matrix(M).as_quat(), dtype=np.float64)
+    q /= np.linalg.norm(q)
+    for i in (3, 2, 1, 0):  # the first non-zero component from w down decides the sign
+        if q[i] != 0.0:
+            return -q if q[i] < 0 else q
+    return q
