@@ -219,9 +219,8 @@ async def _parse_estimate(request: Request) -> tuple[EstimateRequest, dict[str, 
         raise _err(422, "request", "the multipart body needs a `request` part (JSON)")
     if len(parts) > 1:
         raise _err(422, "request", "part sent more than once")
-    raw = parts[0]
-    if isinstance(raw, StarletteUpload):
-        raw = await raw.read()
+    part = parts[0]
+    raw = await part.read() if isinstance(part, StarletteUpload) else part
     try:
         data = parse_json_part(raw, "request")
         req = EstimateRequest.model_validate(data)

@@ -145,7 +145,7 @@ def _bounded(detail: Any) -> Any:
     if isinstance(detail, str):
         return detail[:_MAX_MESSAGE_CHARS]
     if isinstance(detail, dict):
-        out = {}
+        out: dict[str, Any] = {}
         for k, v in detail.items():
             if isinstance(v, str):
                 out[k] = v[: _MAX_FIELD_CHARS if k == "field" else _MAX_MESSAGE_CHARS]
