@@ -1,0 +1,773 @@
+"""One instrument's tracking step on sparse viewpoint models: region + depth modalities, all
+cameras in one Gauss-Newton system (after ICG, Stoiber et al. 2022, sections 4.2-4.4).
+
+Per correspondence round and camera: the model's viewpoint nearest to the camera direction
+gives contour points; each projects to a correspondence line along its image normal. The
+pixels on the line are classified with the track's per-camera colour histograms
+(P(object | colour)); a step model (object inwards, background outwards) gives a discrete
+posterior over the contour's position on the line, whose mean and variance are the
+measurement (region modality). The viewpoint's surface points, projected, meet the measured
+depth: point-to-plane residuals (depth modality). A few Gauss-Newton steps (Tikhonov-damped)
+solve for the 6-DoF object-frame update of `T_world_from_obj` from every camera together.
+
+Robustness: line samples beyond the model's own object / background extent (thin shafts,
+gaps), outside the image, in front of which the measured depth shows something nearer
+(unmodelled occluders: hands, drapes) or where another tracked instrument lies in front
+(`Occluder`) carry no information; depth points without a measurement (missing depth on metal)
+or far from the prediction are left out, as are those occluded.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from toolsight.geometry.se3 import make_T, rotation_exp
+from toolsight.pose.sparse_model import SparseModel
+
+__all__ = [
+    "FrameStack",
+    "SparseRound",
+    "SparseTrackConfig",
+    "SparseTrackResult",
+    "LineSamples",
+    "TrackInputs",
+    "colour_bins",
+    "coarse_translation",
+    "histograms",
+    "frame_stack",
+    "learn_histograms",
+    "occluder_maps",
+    "track_sparse",
+]
+
+
+@dataclass(frozen=True)
+class SparseRound:
+    """One correspondence round: line sample spacing (px), samples per side, the depth
+    modality's outlier distance (mm) and Gauss-Newton steps on these correspondences."""
+
+    stride_px: float
+    half_samples: int
+    depth_tol_mm: float
+    steps: int = 1
+
+
+def _default_rounds() -> tuple[SparseRound, ...]:
+    return (
+        SparseRound(4.0, 8, 40.0, 1),
+        SparseRound(2.0, 8, 20.0, 1),
+        SparseRound(1.0, 8, 10.0, 1),
+        SparseRound(1.0, 6, 6.0, 2),
+    )
+
+
+@dataclass(frozen=True)
+class SparseTrackConfig:
+    """Settings of the sparse tracking step (defaults tuned on tuning seeds < 100).
+
+    Attributes:
+        rounds: correspondence rounds, coarse to fine.
+        p_clip: P(object | colour) is clipped to [p_clip, 1 - p_clip] (no pixel decides alone).
+        line_sigma_px: added to every line's posterior standard deviation, pixels.
+        max_line_sigma_px: lines whose posterior is wider are left out, pixels (per stride).
+        depth_sigma_mm: standard deviation of a depth point's residual, mm.
+        occlusion_mm: measured depth this much nearer than the model means an occluder, mm.
+        damping_rot, damping_trans: Tikhonov terms of the normal equations (rad^-2, mm^-2),
+            relative to the data terms' scale.
+        max_lines, max_points: per camera, at most this many contour / surface points.
+        occluder_cell_px: cell size of the other instruments' occlusion maps, pixels.
+        score_px: the final quality looks this far to either side of the contour, pixels.
+        coarse_always: start every step with `coarse_translation` (else only a retry after
+            a step that was not accepted runs it).
+        coarse_radius_px: its search radius, pixels.
+    """
+
+    rounds: tuple[SparseRound, ...] = field(default_factory=_default_rounds)
+    p_clip: float = 0.1
+    line_sigma_px: float = 0.5
+    max_line_sigma_px: float = 4.0
+    depth_sigma_mm: float = 2.0
+    occlusion_mm: float = 10.0
+    damping_rot: float = 1e3
+    damping_trans: float = 1.0
+    max_lines: int = 160
+    max_points: int = 200
+    occluder_cell_px: int = 4
+    score_px: int = 3
+    coarse_always: bool = False
+    coarse_radius_px: int = 32
+
+    def __post_init__(self) -> None:
+        if not self.rounds:
+            raise ValueError("rounds must not be empty")
+        for r in self.rounds:
+            if not (
+                r.stride_px > 0 and r.half_samples >= 2 and r.depth_tol_mm > 0 and r.steps >= 1
+            ):
+                raise ValueError(f"bad round {r}")
+        if not 0.0 <= self.p_clip < 0.5:
+            raise ValueError(f"p_clip must be in [0, 0.5), got {self.p_clip}")
+        for name in (
+            "line_sigma_px",
+            "max_line_sigma_px",
+            "depth_sigma_mm",
+            "occlusion_mm",
+            "damping_rot",
+            "damping_trans",
+        ):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_lines", "max_points", "occluder_cell_px", "score_px"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class FrameStack:
+    """A frame set's cameras for vectorised sampling (C cameras).
+
+    Attributes:
+        cam_ids: (C,) camera ids, frame-set order.
+        K: (C, 3, 3) ideal pinhole intrinsics; T_cam_from_world: (C, 4, 4) mm.
+        size: (C, 2) int64 (width, height).
+        rgb: C (H, W, 3) uint8 images.
+        depth: C (H, W) float32 mm depth images (0 = missing) or None per camera, or None
+            without depth.
+    """
+
+    cam_ids: tuple[int, ...]
+    K: np.ndarray
+    T_cam_from_world: np.ndarray
+    size: np.ndarray
+    rgb: tuple[np.ndarray, ...]
+    depth: tuple[np.ndarray | None, ...] | None
+
+    @property
+    def max_size(self) -> tuple[int, int]:
+        """(width, height) of the largest image."""
+        return int(self.size[:, 0].max()), int(self.size[:, 1].max())
+
+
+def frame_stack(
+    cam_ids: Sequence[int],
+    K: Sequence[np.ndarray],
+    T_cam_from_world: Sequence[np.ndarray],
+    rgb: Sequence[np.ndarray],
+    depth: Sequence[np.ndarray | None] | None,
+) -> FrameStack:
+    """One frame set's views (depth None, or a camera's None: no depth there)."""
+    size = np.array([[im.shape[1], im.shape[0]] for im in rgb], np.int64)
+    dep = None
+    if depth is not None and any(d is not None for d in depth):
+        dep = tuple(depth)
+    return FrameStack(
+        tuple(int(c) for c in cam_ids),
+        np.stack([np.asarray(k, np.float64) for k in K]),
+        np.stack([np.asarray(t, np.float64) for t in T_cam_from_world]),
+        size,
+        tuple(rgb),
+        dep,
+    )
+
+
+def _segments(ci: np.ndarray, C: int) -> list[tuple[int, int, int]]:
+    """(camera, start, stop) of the runs of a sorted camera-index array."""
+    bounds = np.searchsorted(ci, np.arange(C + 1))
+    return [(k, int(bounds[k]), int(bounds[k + 1])) for k in range(C) if bounds[k + 1] > bounds[k]]
+
+
+def _gather(
+    images: Sequence[np.ndarray | None], ci: np.ndarray, y: np.ndarray, x: np.ndarray, fill: float
+) -> np.ndarray:
+    """images[ci][y, x] for rows sorted by camera (`y`, `x`: (N, ...) clipped pixel indices);
+    `fill` where a camera has no image."""
+    first = next(im for im in images if im is not None)
+    out = np.empty(y.shape + first.shape[2:], first.dtype)
+    for k, a, b in _segments(ci, len(images)):
+        im = images[k]
+        if im is None:
+            out[a:b] = fill
+        else:
+            out[a:b] = im[y[a:b], x[a:b]]
+    return out
+
+
+@dataclass
+class TrackInputs:
+    """What one track brings to a frame (C cameras of the `FrameStack`).
+
+    Attributes:
+        p_object: (C, B) P(object | colour bin) per camera (B = bins**3).
+        has_colour: (C,) bool: cameras with a colour model (region modality).
+        occluder_z: (C, h, w) float32 nearest depth of the other tracks per cell of
+            `occluder_cell` pixels (inf = none), or None.
+    """
+
+    p_object: np.ndarray
+    has_colour: np.ndarray
+    occluder_z: np.ndarray | None = None
+    occluder_cell: int = 4
+
+
+@dataclass
+class SparseTrackResult:
+    """The refined pose and the figures loss detection uses.
+
+    Attributes:
+        T_world_from_obj: (4, 4) mm.
+        region_score: mean over usable lines of P(object) just inside and P(background) just
+            outside the projected contour (0.5 = chance; at most 1 - p_clip).
+        line_fraction: usable lines over projected contour points (visibility).
+        n_lines: usable lines (all cameras).
+        residual_px: median |posterior mean| of the last round's lines, pixels.
+        depth_agree: of the surface points with a measured depth that is not occluded, the
+            fraction within the last round's tolerance (nan without depth).
+        see_through: of those, the fraction whose measured depth lies behind the model by
+            more than the tolerance (the model floats in front of what the camera sees).
+        n_depth: surface points with a measured, unoccluded depth.
+        n_views: cameras with usable lines.
+        per_view_score: cam_id -> that camera's region score.
+    """
+
+    T_world_from_obj: np.ndarray
+    region_score: float
+    line_fraction: float
+    n_lines: int
+    residual_px: float
+    depth_agree: float
+    see_through: float
+    n_depth: int
+    n_views: int
+    per_view_score: dict[int, float]
+    samples: LineSamples | None = None
+
+
+@dataclass(frozen=True)
+class LineSamples:
+    """Colour bins of correspondence-line pixels near a pose (for learning the histograms).
+
+    Attributes:
+        ci: (N,) camera index per line; bins: (N, S) colour bin per sample;
+        inside, outside: (N, S) bool: informative samples inside / outside the contour.
+    """
+
+    ci: np.ndarray
+    bins: np.ndarray
+    inside: np.ndarray
+    outside: np.ndarray
+
+
+def histograms(
+    samples: LineSamples, n_cams: int, bins: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per camera (C, B) normalised object / background histograms of `samples` and (C,)
+    bool: enough pixels of both."""
+    nb = bins**3
+    idx = samples.ci[:, None] * nb + samples.bins
+    hf = np.bincount(idx[samples.inside], minlength=n_cams * nb).astype(np.float64)
+    hb = np.bincount(idx[samples.outside], minlength=n_cams * nb).astype(np.float64)
+    hf, hb = hf.reshape(n_cams, nb), hb.reshape(n_cams, nb)
+    nf, nbk = hf.sum(axis=1), hb.sum(axis=1)
+    ok = (nf >= 10) & (nbk >= 10)
+    hf /= np.maximum(nf, 1.0)[:, None]
+    hb /= np.maximum(nbk, 1.0)[:, None]
+    return hf, hb, ok
+
+
+def _learn_samples(c: _Contour, p: np.ndarray, b: np.ndarray, offs: np.ndarray) -> LineSamples:
+    info = ~np.isnan(p)
+    return LineSamples(c.ci, b, info & (offs[None, :] < -0.6), info & (offs[None, :] > 0.6))
+
+
+def colour_bins(rgb: np.ndarray, bins: int) -> np.ndarray:
+    """Histogram bin of uint8 RGB values (..., 3) -> (...) int64, `bins` per channel."""
+    s = 8 - int(np.log2(bins))
+    q = (rgb >> s).astype(np.intp)
+    return (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
+
+
+def _sample_offsets(stride: float, half: int) -> np.ndarray:
+    """(2 half,) sample offsets along a line, px (none at the origin; inside < 0)."""
+    return stride * (np.arange(2 * half) + 0.5 - half)
+
+
+def _view_indices(model: SparseModel, T_co: np.ndarray) -> np.ndarray:
+    """(C,) nearest viewpoint per camera pose `T_co` (C, 4, 4)."""
+    R, t = T_co[:, :3, :3], T_co[:, :3, 3]
+    cam_in_obj = -np.einsum("cji,cj->ci", R, t)
+    return np.argmax((cam_in_obj - model.center) @ model.directions.T, axis=1)
+
+
+def _to_cam(T_co: np.ndarray, ci: np.ndarray, P: np.ndarray) -> np.ndarray:
+    return np.einsum("nij,nj->ni", T_co[ci, :3, :3], P) + T_co[ci, :3, 3]
+
+
+def _project(K: np.ndarray, ci: np.ndarray, X: np.ndarray) -> np.ndarray:
+    z = np.maximum(X[:, 2], 1e-3)
+    k = K[ci]
+    u = k[:, 0, 0] * X[:, 0] / z + k[:, 0, 1] * X[:, 1] / z + k[:, 0, 2]
+    v = k[:, 1, 1] * X[:, 1] / z + k[:, 1, 2]
+    return np.stack([u, v], axis=1)
+
+
+@dataclass
+class _Contour:
+    """Projected contour points of all cameras (N points)."""
+
+    ci: np.ndarray  # (N,) camera index
+    P: np.ndarray  # (N, 3) object frame
+    uv: np.ndarray  # (N, 2) px
+    n: np.ndarray  # (N, 2) unit outward image normal
+    z: np.ndarray  # (N,) camera depth, mm
+    fg_px: np.ndarray  # (N,) object extent inwards, px
+    bg_px: np.ndarray  # (N,) background extent outwards, px
+
+
+def _columns(n: int, n_max: int) -> np.ndarray:
+    """Indices (min(n, n_max),) spread evenly over range(n)."""
+    if n <= n_max:
+        return np.arange(n)
+    return np.floor(np.arange(n_max) * (n / n_max)).astype(np.intp)
+
+
+def _contour(
+    model: SparseModel,
+    fs: FrameStack,
+    T_co: np.ndarray,
+    views: np.ndarray,
+    use: np.ndarray,
+    max_lines: int,
+) -> _Contour:
+    cols = _columns(model.contour_valid.shape[1], max_lines)
+    v2 = views[:, None], cols[None, :]
+    valid = model.contour_valid[v2] & use[:, None]
+    ci = np.nonzero(valid)[0]
+    P = model.contour_xyz[v2][valid].astype(np.float64)
+    N = model.contour_normal[v2][valid].astype(np.float64)
+    X = _to_cam(T_co, ci, P)
+    n3 = np.einsum("nij,nj->ni", T_co[ci, :3, :3], N)
+    n2 = n3[:, :2]
+    nn = np.linalg.norm(n2, axis=1)
+    keep = (nn > 0.3) & (X[:, 2] > 1e-3)
+    uv = _project(fs.K, ci, X)
+    f_over_z = fs.K[ci, 0, 0] / np.maximum(X[:, 2], 1e-3)
+    fg = model.fg_mm[v2][valid] * f_over_z
+    bg = model.bg_mm[v2][valid] * f_over_z
+    k = keep
+    return _Contour(ci[k], P[k], uv[k], n2[k] / nn[k, None], X[k, 2], fg[k], bg[k])
+
+
+def _line_samples(
+    fs: FrameStack,
+    tin: TrackInputs,
+    c: _Contour,
+    offs: np.ndarray,
+    cfg: SparseTrackConfig,
+    bins: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N, S) P(object) per line sample (nan = no information) and (N, S) colour bins."""
+    pts = c.uv[:, None, :] + offs[None, :, None] * c.n[:, None, :]
+    x = np.rint(pts[..., 0]).astype(np.int64)
+    y = np.rint(pts[..., 1]).astype(np.int64)
+    w, h = fs.size[c.ci, 0][:, None], fs.size[c.ci, 1][:, None]
+    inb = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    xc, yc = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+    ci2 = np.broadcast_to(c.ci[:, None], x.shape)
+    b = colour_bins(_gather(fs.rgb, c.ci, yc, xc, 0), bins)
+    p = tin.p_object[ci2, b]
+    info = inb & (offs[None, :] >= -c.fg_px[:, None]) & (offs[None, :] <= c.bg_px[:, None])
+    if fs.depth is not None:
+        d = _gather(fs.depth, c.ci, yc, xc, 0.0)
+        info &= ~((d > 0) & (d < c.z[:, None] - cfg.occlusion_mm))
+    if tin.occluder_z is not None:
+        oz, cell = tin.occluder_z, tin.occluder_cell
+        zo = oz[
+            ci2, np.minimum(yc // cell, oz.shape[1] - 1), np.minimum(xc // cell, oz.shape[2] - 1)
+        ]
+        info &= ~(zo < c.z[:, None] - 0.5 * cfg.occlusion_mm)
+    return np.where(info, p, np.nan), b
+
+
+def _posterior(
+    p: np.ndarray, stride: float, half: int, cfg: SparseTrackConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per line (N,): posterior mean and variance of the contour offset (px) under the step
+    model (object inwards, background outwards), and whether the line is usable (information
+    on both sides near the origin, a posterior narrow enough)."""
+    known = ~np.isnan(p)
+    pc = np.clip(np.where(known, p, 0.5), cfg.p_clip, 1.0 - cfg.p_clip)
+    lf = np.where(known, np.log(pc), 0.0)
+    lb = np.where(known, np.log1p(-pc), 0.0)
+    n, S = p.shape
+    ll = np.zeros((n, S + 1))
+    np.cumsum(lf, axis=1, out=ll[:, 1:])
+    ll[:, :S] += np.cumsum(lb[:, ::-1], axis=1)[:, ::-1]
+    ll -= ll.max(axis=1, keepdims=True)
+    post = np.exp(ll)
+    post /= post.sum(axis=1, keepdims=True)
+    cand = stride * (np.arange(S + 1) - half)
+    mu = post @ cand
+    var = np.maximum(post @ (cand**2) - mu**2, 0.0)
+    var += (cfg.line_sigma_px + stride / np.sqrt(12.0)) ** 2
+    usable = known[:, half - 2 : half].any(axis=1) & known[:, half : half + 2].any(axis=1)
+    usable &= var < (cfg.max_line_sigma_px * max(stride, 1.0)) ** 2
+    return mu, var, usable
+
+
+def _near_score(p: np.ndarray, offs: np.ndarray, within: float) -> np.ndarray:
+    """(N,) mean of P(object) inside and P(background) outside within `within` px (nan where a
+    side has no information)."""
+    known = ~np.isnan(p)
+    pz = np.where(known, p, 0.0)
+    inside = known & ((offs < 0) & (offs >= -within))[None, :]
+    outside = known & ((offs > 0) & (offs <= within))[None, :]
+    ni, no = inside.sum(axis=1), outside.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        si = (pz * inside).sum(axis=1) / ni
+        so = ((1.0 - pz) * outside).sum(axis=1) / no
+    return 0.5 * (si + so)
+
+
+def _jacobian(
+    T_co: np.ndarray, K: np.ndarray, ci: np.ndarray, P: np.ndarray, n: np.ndarray, X: np.ndarray
+) -> np.ndarray:
+    """(N, 6) d(n . uv) / d(omega, v) for object-frame perturbations exp(omega, v) of the
+    contour points P (X = their camera-frame positions)."""
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
+    fx, fy = K[ci, 0, 0], K[ci, 1, 1]
+    a = np.stack(
+        [n[:, 0] * fx / z, n[:, 1] * fy / z, -(n[:, 0] * fx * x + n[:, 1] * fy * y) / (z * z)],
+        axis=1,
+    )
+    b = np.einsum("nji,nj->ni", T_co[ci, :3, :3], a)  # R_co^T a
+    return np.concatenate([np.cross(P, b), b], axis=1)
+
+
+@dataclass
+class _Depth:
+    ci: np.ndarray
+    Q: np.ndarray  # (M, 3) object-frame surface points used
+    QN: np.ndarray  # (M, 3) their object-frame normals
+    q: np.ndarray  # (M, 3) measured points, camera frame
+    n_seen: int
+    n_behind: int
+
+
+def _depth_points(
+    model: SparseModel,
+    fs: FrameStack,
+    tin: TrackInputs,
+    T_co: np.ndarray,
+    views: np.ndarray,
+    tol_mm: float,
+    cfg: SparseTrackConfig,
+) -> _Depth:
+    assert fs.depth is not None
+    cols = _columns(model.surface_valid.shape[1], cfg.max_points)
+    v2 = views[:, None], cols[None, :]
+    valid = model.surface_valid[v2]
+    ci = np.nonzero(valid)[0]
+    Q = model.surface_xyz[v2][valid].astype(np.float64)
+    QN = model.surface_normal[v2][valid].astype(np.float64)
+    X = _to_cam(T_co, ci, Q)
+    uv = _project(fs.K, ci, X)
+    xi, yi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    w, h = fs.size[ci, 0], fs.size[ci, 1]
+    ok = (X[:, 2] > 1e-3) & (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    xi, yi = np.clip(xi, 0, w - 1), np.clip(yi, 0, h - 1)
+    d = np.where(ok, _gather(fs.depth, ci, yi, xi, 0.0), 0.0)
+    z = X[:, 2]
+    has = d > 0
+    occluded = has & (d < z - tol_mm)
+    if tin.occluder_z is not None:
+        oz, cell = tin.occluder_z, tin.occluder_cell
+        zo = oz[
+            ci, np.minimum(yi // cell, oz.shape[1] - 1), np.minimum(xi // cell, oz.shape[2] - 1)
+        ]
+        occluded |= has & (zo < z - 0.5 * cfg.occlusion_mm)
+    behind = has & ~occluded & (d > z + tol_mm)
+    use = has & ~occluded & ~behind
+    k = fs.K[ci]
+    qx = (xi - k[:, 0, 2]) / k[:, 0, 0] * d
+    qy = (yi - k[:, 1, 2]) / k[:, 1, 1] * d
+    q = np.stack([qx, qy, d], axis=1)
+    return _Depth(
+        ci[use],
+        Q[use],
+        QN[use],
+        q[use],
+        int(np.count_nonzero(has & ~occluded)),
+        int(np.count_nonzero(behind)),
+    )
+
+
+def _camera_poses(fs: FrameStack, T: np.ndarray) -> np.ndarray:
+    return fs.T_cam_from_world @ T
+
+
+def track_sparse(
+    model: SparseModel,
+    fs: FrameStack,
+    tin: TrackInputs,
+    T_world_from_obj: np.ndarray,
+    config: SparseTrackConfig,
+    bins: int,
+    history: list[np.ndarray] | None = None,
+) -> SparseTrackResult:
+    """Refine `T_world_from_obj` ((4, 4) mm) against the frame (see the module docstring);
+    `history`, when given, receives the pose after every Gauss-Newton step."""
+    cfg = config
+    T = np.asarray(T_world_from_obj, np.float64).copy()
+    damp = np.diag([cfg.damping_rot] * 3 + [cfg.damping_trans] * 3)
+    wd = 1.0 / cfg.depth_sigma_mm**2
+    last: tuple[_Contour, np.ndarray, np.ndarray] | None = None
+    last_depth: _Depth | None = None
+    samples: LineSamples | None = None
+    n_proj = 0
+    fields = ("ci", "P", "uv", "n", "z", "fg_px", "bg_px")
+    for i_round, rnd in enumerate(cfg.rounds):
+        final = i_round == len(cfg.rounds) - 1
+        offs = _sample_offsets(rnd.stride_px, rnd.half_samples)
+        T_co = _camera_poses(fs, T)
+        views = _view_indices(model, T_co)
+        c = _contour(model, fs, T_co, views, tin.has_colour, cfg.max_lines)
+        n_proj = len(c.P)
+        p, b = _line_samples(fs, tin, c, offs, cfg, bins)
+        mu, var, usable = _posterior(p, rnd.stride_px, rnd.half_samples, cfg)
+        if final:
+            samples = _learn_samples(c, p, b, offs)
+        c = _Contour(*(getattr(c, f)[usable] for f in fields))
+        mu, w_line = mu[usable], 1.0 / var[usable]
+        if final:
+            last = (c, mu, _near_score(p[usable], offs, max(cfg.score_px, rnd.stride_px)))
+        dep = None
+        if fs.depth is not None:
+            dep = _depth_points(model, fs, tin, T_co, views, rnd.depth_tol_mm, cfg)
+            last_depth = dep
+        for _ in range(rnd.steps):
+            T_co = _camera_poses(fs, T)
+            H = np.zeros((6, 6))
+            g = np.zeros(6)
+            if len(c.P):
+                X = _to_cam(T_co, c.ci, c.P)
+                uv = _project(fs.K, c.ci, X)
+                r = np.sum((uv - c.uv) * c.n, axis=1) - mu
+                J = _jacobian(T_co, fs.K, c.ci, c.P, c.n, X)
+                Jw = J * w_line[:, None]
+                H += Jw.T @ J
+                g -= Jw.T @ r
+            if dep is not None and len(dep.Q):
+                X = _to_cam(T_co, dep.ci, dep.Q)
+                nc = np.einsum("nij,nj->ni", T_co[dep.ci, :3, :3], dep.QN)
+                r = np.sum(nc * (X - dep.q), axis=1)
+                a = np.abs(r) * np.sqrt(wd)
+                w = wd * np.where(a > 2.0, 2.0 / np.maximum(a, 1e-9), 1.0)
+                J = np.concatenate([np.cross(dep.Q, dep.QN), dep.QN], axis=1)
+                Jw = J * w[:, None]
+                H += Jw.T @ J
+                g -= Jw.T @ r
+            if not np.any(H):
+                break
+            try:
+                delta = np.linalg.solve(H + damp, g)
+            except np.linalg.LinAlgError:
+                break
+            T = T @ make_T(rotation_exp(delta[:3]), delta[3:])
+            if history is not None:
+                history.append(T.copy())
+    res = _figures(T, fs, last, last_depth, n_proj)
+    res.samples = samples
+    return res
+
+
+def _figures(
+    T: np.ndarray,
+    fs: FrameStack,
+    last: tuple[_Contour, np.ndarray, np.ndarray] | None,
+    dep: _Depth | None,
+    n_proj: int,
+) -> SparseTrackResult:
+    per_view: dict[int, float] = {}
+    region, n_lines, resid = 0.0, 0, float("nan")
+    if last is not None and len(last[0].P):
+        c, mu, score = last
+        fin = np.isfinite(score)
+        n_lines = len(c.P)
+        region = float(score[fin].mean()) if fin.any() else 0.0
+        resid = float(np.median(np.abs(mu)))
+        for k in np.unique(c.ci):
+            s = score[(c.ci == k) & fin]
+            per_view[fs.cam_ids[int(k)]] = float(s.mean()) if s.size else float("nan")
+    n_d = 0 if dep is None else dep.n_seen
+    return SparseTrackResult(
+        T_world_from_obj=T,
+        region_score=region,
+        line_fraction=n_lines / n_proj if n_proj else 0.0,
+        n_lines=n_lines,
+        residual_px=resid,
+        depth_agree=len(dep.Q) / n_d if dep is not None and n_d else float("nan"),
+        see_through=dep.n_behind / n_d if dep is not None and n_d else float("nan"),
+        n_depth=n_d,
+        n_views=len(per_view),
+        per_view_score=per_view,
+    )
+
+
+def occluder_maps(
+    models: Sequence[SparseModel],
+    fs: FrameStack,
+    poses: Sequence[np.ndarray],
+    cell: int,
+) -> list[np.ndarray | None]:
+    """Per track k: (C, h, w) float32 nearest depth of all *other* tracks per cell of `cell`
+    pixels (their nearest viewpoints' surface and contour points at `poses`, splatted and
+    dilated by one cell; inf = none), or None when there is no other track."""
+    C = len(fs.cam_ids)
+    W, H = fs.max_size
+    h, w = -(-H // cell), -(-W // cell)
+    own = []
+    for m, T in zip(models, poses, strict=True):
+        T_co = _camera_poses(fs, T)
+        views = _view_indices(m, T_co)
+        pts, cis = [], []
+        for xyz, val in ((m.surface_xyz, m.surface_valid), (m.contour_xyz, m.contour_valid)):
+            v = val[views]
+            cis.append(np.nonzero(v)[0])
+            pts.append(xyz[views][v].astype(np.float64))
+        ci, P = np.concatenate(cis), np.concatenate(pts)
+        X = _to_cam(T_co, ci, P)
+        uv = _project(fs.K, ci, X)
+        cx, cy = (
+            np.floor(uv[:, 0] / cell).astype(np.int64),
+            np.floor(uv[:, 1] / cell).astype(np.int64),
+        )
+        ok = (X[:, 2] > 1e-3) & (cx >= 0) & (cx < w) & (cy >= 0) & (cy < h)
+        z = np.full((C, h, w), np.inf, np.float32)
+        np.minimum.at(z, (ci[ok], cy[ok], cx[ok]), X[ok, 2].astype(np.float32))
+        for k in range(C):
+            z[k] = cv2.erode(z[k], np.ones((3, 3), np.uint8))
+        own.append(z)
+    out: list[np.ndarray | None] = []
+    for k in range(len(models)):
+        others = [own[j] for j in range(len(models)) if j != k]
+        out.append(np.minimum.reduce(others) if others else None)
+    return out
+
+
+def learn_histograms(
+    model: SparseModel,
+    fs: FrameStack,
+    tin: TrackInputs,
+    T_world_from_obj: np.ndarray,
+    bins: int,
+    cfg: SparseTrackConfig,
+    masks: Sequence[np.ndarray | None] | None = None,
+    reach_px: int = 8,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per camera (C, B) normalised colour histograms of the object (line samples inside,
+    within the model's object extent) and of the background (outside, within its background
+    extent) at a pose, occluded samples left out; with `masks` (per camera (H, W) bool or
+    None) only pixels they agree with. Returns (fg, bg, ok (C,) bool: enough pixels)."""
+    T_co = _camera_poses(fs, T_world_from_obj)
+    views = _view_indices(model, T_co)
+    C = len(fs.cam_ids)
+    c = _contour(model, fs, T_co, views, np.ones(C, bool), cfg.max_lines)
+    offs = _sample_offsets(1.0, reach_px)
+    p, b = _line_samples(fs, tin, c, offs, cfg, bins)
+    ls = _learn_samples(c, p, b, offs)
+    inside, outside = ls.inside.copy(), ls.outside.copy()
+    if masks is not None and any(m is not None for m in masks):
+        pts = c.uv[:, None, :] + offs[None, :, None] * c.n[:, None, :]
+        x = np.rint(pts[..., 0]).astype(np.int64)
+        y = np.rint(pts[..., 1]).astype(np.int64)
+        for k, m in enumerate(masks):
+            if m is None:
+                continue
+            sel = c.ci == k
+            xs = np.clip(x[sel], 0, m.shape[1] - 1)
+            ys = np.clip(y[sel], 0, m.shape[0] - 1)
+            mm = m[ys, xs]
+            inside[sel] &= mm
+            outside[sel] &= ~mm
+    return histograms(LineSamples(c.ci, b, inside, outside), C, bins)
+
+
+def coarse_translation(
+    model: SparseModel,
+    fs: FrameStack,
+    tin: TrackInputs,
+    T_world_from_obj: np.ndarray,
+    bins: int,
+    radius_px: int = 32,
+    step_px: int = 2,
+) -> np.ndarray | None:
+    """A translated `T_world_from_obj` ((4, 4) mm) that best lays the model's silhouette on
+    the object-coloured pixels, for starts beyond the correspondence lines' reach (a thin
+    instrument that moved more than its width): per camera, the projected surface points
+    (a sparse silhouette) are matched over shifts within `radius_px` against the colour
+    log-odds (`cv2.matchTemplate` on a `step_px` grid); the shifts of all cameras give one
+    world translation (least squares on the projected centre). None when fewer than two
+    cameras give a clear peak."""
+    T_co = _camera_poses(fs, T_world_from_obj)
+    views = _view_indices(model, T_co)
+    s = step_px
+    rows, rhs, wts = [], [], []
+    for k in range(len(fs.cam_ids)):
+        if not tin.has_colour[k]:
+            continue
+        v = views[k]
+        P = model.surface_xyz[v][model.surface_valid[v]].astype(np.float64)
+        if len(P) < 10:
+            continue
+        R, t = T_co[k, :3, :3], T_co[k, :3, 3]
+        X = P @ R.T + t
+        if np.any(X[:, 2] <= 1e-3):
+            continue
+        ci = np.full(len(P), k)
+        uv = _project(fs.K, ci, X)
+        W, H = int(fs.size[k, 0]), int(fs.size[k, 1])
+        lo = np.floor(uv.min(axis=0)).astype(int)
+        hi = np.ceil(uv.max(axis=0)).astype(int) + 1
+        x0, y0 = lo[0] - radius_px, lo[1] - radius_px
+        x1, y1 = hi[0] + radius_px, hi[1] + radius_px
+        if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
+            continue  # near the border: a shifted template would leave the image
+        img = fs.rgb[k][y0:y1:s, x0:x1:s]
+        p = np.clip(tin.p_object[k][colour_bins(img, bins)], 0.05, 0.95)
+        logodds = np.log(p / (1.0 - p)).astype(np.float32)
+        th, tw = -(-(hi[1] - lo[1]) // s), -(-(hi[0] - lo[0]) // s)
+        tmpl = np.zeros((th, tw), np.float32)
+        tx = np.clip(((uv[:, 0] - lo[0]) / s).astype(int), 0, tw - 1)
+        ty = np.clip(((uv[:, 1] - lo[1]) / s).astype(int), 0, th - 1)
+        tmpl[ty, tx] = 1.0
+        tmpl = cv2.dilate(tmpl, np.ones((3, 3), np.uint8))
+        if logodds.shape[0] < th or logodds.shape[1] < tw:
+            continue
+        resp = cv2.matchTemplate(logodds, tmpl, cv2.TM_CCORR)
+        _, best, _, (bx, by) = cv2.minMaxLoc(resp)
+        spread = float(resp.std())
+        cy, cx = (resp.shape[0] - 1) / 2, (resp.shape[1] - 1) / 2
+        if spread <= 0 or (best - float(resp.mean())) / spread < 2.0:
+            continue
+        du, dv = (bx - cx) * s, (by - cy) * s
+        # d(uv of the object centre) / d(world translation)
+        Xc = R @ model.center + t
+        fx, fy = fs.K[k, 0, 0], fs.K[k, 1, 1]
+        Jp = np.array(
+            [[fx / Xc[2], 0, -fx * Xc[0] / Xc[2] ** 2], [0, fy / Xc[2], -fy * Xc[1] / Xc[2] ** 2]]
+        )
+        rows.append(Jp @ fs.T_cam_from_world[k, :3, :3])
+        rhs.append([du, dv])
+        wts.append((best - float(resp.mean())) / spread)
+    if len(rows) < 2:
+        return None
+    A = np.concatenate([r * np.sqrt(w) for r, w in zip(rows, wts, strict=True)])
+    b = np.concatenate([np.asarray(v) * np.sqrt(w) for v, w in zip(rhs, wts, strict=True)])
+    dt = np.linalg.solve(A.T @ A + 1e-6 * np.eye(3), A.T @ b)
+    out = np.asarray(T_world_from_obj, np.float64).copy()
+    out[:3, 3] += dt
+    return out
