@@ -4,6 +4,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 paths=(toolsight tests benchmarks)
+[ -d examples ] && paths+=(examples)
 [ -d services ] && [ -n "$(find services -name '*.py' -print -quit)" ] && paths+=(services)
 echo "[test] ruff"
 .venv/bin/ruff check "${paths[@]}"
