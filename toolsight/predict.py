@@ -28,6 +28,10 @@ from toolsight.render.base import Renderer
 MASK_SOURCES = ("gt", "pipeline")
 
 if TYPE_CHECKING:
+    from toolsight.calibration.self_calibration import (
+        SelfCalibrationConfig,
+        SelfCalibrationResult,
+    )
     from toolsight.detection.pipeline import DetectionConfig
 
 
@@ -69,6 +73,7 @@ class PredictionRun:
     estimates: list[PoseEstimate] = field(default_factory=list)
     detections: list[Detection] = field(default_factory=list)
     samples: list[SampleResult] = field(default_factory=list)
+    calibrations: dict[int, SelfCalibrationResult] = field(default_factory=dict)
 
     def answer_counts(self) -> dict[str, int]:
         """How many per-instrument answers of each status the run gave (all samples)."""
@@ -168,6 +173,9 @@ def predict_dataset(
     estimate_poses: bool = True,
     on_sample: Callable[[SampleResult, FrameSet, list[Instance3D]], None] | None = None,
     estimator_config: EstimatorConfig | None = None,
+    self_calibrate: bool = False,
+    self_calibration: SelfCalibrationConfig | None = None,
+    calibrate_only: bool = False,
 ) -> PredictionRun:
     """Run the pipeline on every multi-view sample of `dataset` for cameras `cams`.
 
@@ -188,6 +196,12 @@ def predict_dataset(
             draw overlays without keeping every frame set in memory.
         estimator_config: verification and acceptance settings (`config` replaces its
             pipeline settings).
+        self_calibrate: per recording, first estimate every sample, then correct the
+            cameras' extrinsics from the `ok` instruments (`toolsight.calibration`), then
+            estimate every sample again in the corrected cameras (poses in the corrected
+            camera frames; `PredictionRun.calibrations` per recording). False: unchanged.
+        self_calibration: its settings (None = `SelfCalibrationConfig()`).
+        calibrate_only: with `self_calibrate`, stop after the calibration (no second pass).
     """
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
@@ -212,16 +226,37 @@ def predict_dataset(
     if limit is not None:
         samples = samples[:limit]
     run = PredictionRun()
+
+    def given_of(frameset: FrameSet, sample: MultiViewSample) -> list[Instance3D] | None:
+        if detect:
+            return None
+        labelled = gt_masks_of_sample(dataset, sample)
+        return instances_from_labelled_masks(
+            frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
+        )
+
     try:
+        if self_calibrate and estimate_poses:
+            run.calibrations = _calibrate_recordings(
+                dataset,
+                samples,
+                estimator,
+                renderer,
+                instruments,
+                given_of,
+                use_depth,
+                self_calibration,
+            )
+            if calibrate_only:
+                return run
         for i, sample in enumerate(samples):
             t0 = time.perf_counter()
             frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
-            given = None
-            if not detect:
-                labelled = gt_masks_of_sample(dataset, sample)
-                given = instances_from_labelled_masks(
-                    frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
-                )
+            if sample.recording in run.calibrations:
+                from toolsight.calibration.targets import corrected_frameset
+
+                frameset = corrected_frameset(frameset, run.calibrations[sample.recording])
+            given = given_of(frameset, sample)
             if estimate_poses:
                 est = estimator.estimate(frameset, given)
                 poses, used, answers, dets = est.poses, est.posed, est.answers, est.detections
@@ -241,3 +276,35 @@ def predict_dataset(
     finally:
         estimator.close()  # the detector's view worker processes, if any
     return run
+
+
+def _calibrate_recordings(
+    dataset: BopMultiViewDataset,
+    samples: Sequence[MultiViewSample],
+    estimator: Estimator,
+    renderer: Renderer,
+    instruments: Sequence[Instrument],
+    given_of: Callable[[FrameSet, MultiViewSample], list[Instance3D] | None],
+    use_depth: bool,
+    config: SelfCalibrationConfig | None,
+) -> dict[int, SelfCalibrationResult]:
+    """Per recording: estimate its samples in the written cameras, then self-calibrate the
+    rig from the `ok` instruments (`toolsight.calibration.self_calibrate`)."""
+    from toolsight.calibration.self_calibration import self_calibrate
+    from toolsight.calibration.targets import calibration_targets
+    from toolsight.pipeline import _mesh_key
+
+    by_id = {ins.obj_id: ins for ins in instruments}
+    keys = {ins.obj_id: _mesh_key(ins) for ins in instruments}
+    out = {}
+    for rec in sorted({s.recording for s in samples}):
+        targets = []
+        cams: set[int] = set()
+        for k, sample in enumerate(s for s in samples if s.recording == rec):
+            frameset = dataset.load_frameset(sample, depth=use_depth)
+            cams.update(frameset.cam_ids)
+            est = estimator.estimate(frameset, given_of(frameset, sample))
+            views = [estimator.pipeline.pose_views(frameset, inst) for inst in est.posed]
+            targets += calibration_targets(k, est.poses, views, by_id, keys)
+        out[rec] = self_calibrate(renderer, targets, sorted(cams), config)
+    return out

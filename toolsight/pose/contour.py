@@ -346,7 +346,7 @@ def refine_contour(
         if it >= cfg.iterations:
             stop = "iterations"
             break
-        cost, w = robust(r, cfg)
+        cost, w = robust(r, cfg, problem.row_weights)
         T_start = T.copy()
         for _ in range(min(cfg.rematch_every, cfg.iterations - it)):
             Js = J * inv_scale
@@ -356,7 +356,7 @@ def refine_contour(
             delta = -np.linalg.solve(A, g) * inv_scale
             T_new = apply_update(T, center_obj, delta)
             r_new, J_new = problem(T_new)
-            cost_new, w_new = robust(r_new, cfg)
+            cost_new, w_new = robust(r_new, cfg, problem.row_weights)
             it += 1
             if cost_new < cost:
                 small = is_small(T, T_new, corners, center_obj, cfg, cfg.step_tol_frac)
@@ -372,7 +372,7 @@ def refine_contour(
                     r, J = problem(T)
                     if r.size < 6:
                         break
-                    cost, w = robust(r, cfg)
+                    cost, w = robust(r, cfg, problem.row_weights)
             else:
                 lam = min(lam * 4.0, 1e9)
                 if lam >= 1e9:

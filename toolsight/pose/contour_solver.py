@@ -33,6 +33,7 @@ class Rig:
         R_cw: (V, 3, 3), t_cw: (V, 3) extrinsics; K: (V, 3, 3) ideal intrinsics.
         uv: (O, 2) observed contour points of all views, ideal pixels; normal: (O, 2).
         view: (O,) view index of each observed point; start: (V + 1,) offsets into uv.
+        weight: (V,) residual weight per view (`PoseView.weight`), None when all are 1.
     """
 
     def __init__(self, observed: Sequence[ObservedView]) -> None:
@@ -45,6 +46,8 @@ class Rig:
         counts = [ov.uv.shape[0] for ov in observed]
         self.view = np.repeat(np.arange(len(observed)), counts)
         self.start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        w = np.array([ov.weight for ov in observed], np.float64)
+        self.weight: np.ndarray | None = None if np.all(w == 1.0) else w
 
     def project(self, T: np.ndarray, X_obj: np.ndarray, start: np.ndarray) -> np.ndarray:
         """Object points (N, 3) mm, grouped by view (view v is rows start[v]:start[v+1]), at
@@ -208,6 +211,12 @@ class Problem:
         self.d_X, self.d_P, self.d_N = rnd.d_X[:n_d], rnd.d_P[:n_d], rnd.d_N[:n_d]
         self.d_scale = rnd.d_scale[:n_d]
         self.d_R_cw, self.d_t_cw = rig.R_cw[rnd.d_view[:n_d]], rig.t_cw[rnd.d_view[:n_d]]
+        # per residual row, in the order of __call__'s rows (None: all 1)
+        self.row_weights: np.ndarray | None = None
+        if rig.weight is not None:
+            per_pair = rig.weight[v]
+            rows = [per_pair] if residual == "line" else [per_pair, per_pair]
+            self.row_weights = np.concatenate([*rows, rig.weight[rnd.d_view[:n_d]]])
 
     @property
     def n_contour(self) -> int:
@@ -260,13 +269,20 @@ class Problem:
         return np.concatenate(rs), np.vstack(Js)
 
 
-def robust(r: np.ndarray, cfg: ContourRefineConfig) -> tuple[float, np.ndarray]:
-    """Robust cost and IRLS weights (R,) of residuals r (R,) px."""
+def robust(
+    r: np.ndarray, cfg: ContourRefineConfig, weights: np.ndarray | None = None
+) -> tuple[float, np.ndarray]:
+    """Robust cost and IRLS weights (R,) of residuals r (R,) px; `weights` (R,) scale each
+    row's cost (None = 1)."""
     if cfg.loss == "l2":
-        return float(np.sum(r * r)), np.ones_like(r)
+        if weights is None:
+            return float(np.sum(r * r)), np.ones_like(r)
+        return float(np.sum(weights * r * r)), weights.copy()
     c = cfg.l1_smoothing_px
     q = np.sqrt(1.0 + (r / c) ** 2)
-    return float(np.sum(2.0 * c * c * (q - 1.0))), 1.0 / q
+    if weights is None:
+        return float(np.sum(2.0 * c * c * (q - 1.0))), 1.0 / q
+    return float(np.sum(weights * 2.0 * c * c * (q - 1.0))), weights / q
 
 
 def rho_l1(r: np.ndarray, c: float) -> np.ndarray:

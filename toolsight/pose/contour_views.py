@@ -31,6 +31,7 @@ class ObservedView:
         uv: (O, 2) float64 observed contour points, ideal pixels; normal: (O, 2) outward unit.
         mask: (H, W) bool masklet (image grid); mask_area: its pixel count.
         depth: (H, W) float32 mm (0 = missing) when the depth term is on, else None.
+        weight: the view's residual weight (`PoseView.weight`).
     """
 
     cam_id: int
@@ -42,6 +43,7 @@ class ObservedView:
     mask: np.ndarray  # (H, W) bool, image grid
     mask_area: int
     depth: np.ndarray | None
+    weight: float = 1.0
 
 
 @dataclass
@@ -86,6 +88,8 @@ def check_views(views: Sequence[PoseView]) -> None:
                 f"views[cam_id={v.cam_id}].depth must have shape {(cam.height, cam.width)}, "
                 f"got {np.asarray(v.depth).shape}"
             )
+        if not (np.isfinite(v.weight) and v.weight > 0):
+            raise ValueError(f"views[cam_id={v.cam_id}].weight must be > 0, got {v.weight}")
         if v.cam_id in seen:
             raise ValueError(f"views has cam_id {v.cam_id} twice")
         seen.add(v.cam_id)
@@ -117,6 +121,7 @@ def prepare_observed(view: PoseView, cfg: ContourRefineConfig) -> ObservedView:
         mask=mask,
         mask_area=int(mask.sum()),
         depth=depth,
+        weight=float(view.weight),
     )
 
 

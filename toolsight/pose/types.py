@@ -182,6 +182,8 @@ class PoseView:
         mask: (H, W) bool modal masklet of the instance in this view.
         rgb: (H, W, 3) uint8 or None.
         depth: (H, W) float32 mm (0 = missing) or None for RGB only.
+        weight: weight of this view's residuals in the contour refinement (1 = as every
+            view; lower for a camera the calibration check flags, `toolsight.calibration`).
     """
 
     cam_id: int
@@ -189,3 +191,4 @@ class PoseView:
     mask: np.ndarray
     rgb: np.ndarray | None = None
     depth: np.ndarray | None = None
+    weight: float = 1.0

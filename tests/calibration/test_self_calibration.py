@@ -1,0 +1,154 @@
+"""Self-calibration on rendered masks: injected extrinsic errors recovered, a camera that sees
+little left alone, bad input leaves the calibration unchanged."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+
+from toolsight.calibration.corrections import correction_errors, exp_about
+from toolsight.calibration.self_calibration import (
+    CalibrationTarget,
+    SelfCalibrationConfig,
+    self_calibrate,
+)
+from toolsight.data.synth_rig import make_rig_camera
+from toolsight.geometry.camera import Camera
+from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
+from toolsight.instruments.bundled import bundled_instrument
+from toolsight.pose.types import PoseView
+from toolsight.render import RenderItem, create_renderer
+from toolsight.render.base import Renderer
+
+NAMES = ("drill", "screwdriver", "forceps", "retractor")
+
+
+@pytest.fixture(scope="module")
+def renderer() -> Iterator[Renderer]:
+    r = create_renderer("egl")
+    for name in NAMES:
+        ins = bundled_instrument(name)
+        r.add_mesh(name, ins.render_mesh)
+    yield r
+    r.release()
+
+
+def _true_cameras() -> dict[int, Camera]:
+    return {c: make_rig_camera(c, 640, 480, None) for c in range(5)}
+
+
+def _injected(rng: np.random.Generator, deg: float, mm: float) -> dict[int, np.ndarray]:
+    out = {}
+    for c in range(5):
+        axis = rng.normal(size=3)
+        direction = rng.normal(size=3)
+        out[c] = make_T(
+            rotation_exp(np.radians(deg) * axis / np.linalg.norm(axis)),
+            mm * direction / np.linalg.norm(direction),
+        )
+    return out
+
+
+def _scene(
+    renderer: Renderer,
+    rng: np.random.Generator,
+    written: dict[int, Camera],
+    true: dict[int, Camera],
+    n_sets: int,
+    pose_noise: bool = True,
+) -> list[CalibrationTarget]:
+    """Instruments spread over the site, masks rendered in the true cameras, views carrying
+    the written cameras, initial poses off by ~1 mm / 0.3 deg (as a pose stage gives)."""
+    targets = []
+    for k in range(n_sets):
+        for j, name in enumerate(NAMES):
+            ins = bundled_instrument(name)
+            xy = rng.uniform(-150, 150, 2)
+            T_wo = make_T(random_rotation(rng), np.array([xy[0], xy[1], rng.uniform(30, 150)]))
+            views = []
+            for c, cam in true.items():
+                r = renderer.render([RenderItem(name, cam.T_cam_from_world @ T_wo)], cam, rgb=False)
+                if r.mask.sum() > 200:
+                    views.append(PoseView(c, written[c], r.mask))
+            T0 = T_wo
+            if pose_noise:
+                T0 = (
+                    exp_about(np.r_[rng.normal(0, 0.005, 3), rng.normal(0, 1.0, 3)], T_wo[:3, 3])
+                    @ T_wo
+                )
+            targets.append(CalibrationTarget(k, j + 1, name, ins.info, T0, views))
+    return targets
+
+
+def test_injected_extrinsic_errors_are_recovered(renderer: Renderer) -> None:
+    rng = np.random.default_rng(3)
+    true = _true_cameras()
+    D = _injected(rng, 0.15, 1.5)
+    written = {
+        c: Camera(cam.K, cam.width, cam.height, D[c] @ cam.T_cam_from_world)
+        for c, cam in true.items()
+    }
+    targets = _scene(renderer, rng, written, true, n_sets=3)
+    # exact models: the rig's scale is observable here, so it is not held fixed
+    res = self_calibrate(renderer, targets, list(true), SelfCalibrationConfig(keep_scale=False))
+    assert not res.warnings
+    corrected = {c: res.corrected_camera(written[c], c).T_cam_from_world for c in true}
+    errs = correction_errors({c: true[c].T_cam_from_world for c in true}, corrected, np.zeros(3))
+    before = correction_errors(
+        {c: true[c].T_cam_from_world for c in true},
+        {c: written[c].T_cam_from_world for c in true},
+        np.zeros(3),
+    )
+    for c, (deg, mm) in errs.items():
+        assert deg <= 0.05 and mm <= 0.5, (c, deg, mm, before[c])
+    for cal in res.cameras.values():
+        assert cal.status == "corrected"
+        assert cal.residual_px_after < cal.residual_px_before
+
+
+def _written(true: dict[int, Camera], D: dict[int, np.ndarray]) -> dict[int, Camera]:
+    return {
+        c: Camera(cam.K, cam.width, cam.height, D[c] @ cam.T_cam_from_world)
+        for c, cam in true.items()
+    }
+
+
+def test_a_camera_that_sees_little_is_left_alone(renderer: Renderer) -> None:
+    rng = np.random.default_rng(4)
+    true = _true_cameras()
+    written = _written(true, _injected(rng, 0.15, 1.5))
+    targets = _scene(renderer, rng, written, true, n_sets=1)
+    # camera 4 sees one instrument once
+    first = next(k for k, t in enumerate(targets) if any(v.cam_id == 4 for v in t.views))
+    for k, t in enumerate(targets):
+        if k != first:
+            t.views = [v for v in t.views if v.cam_id != 4]
+    res = self_calibrate(renderer, targets, list(true))
+    assert res.cameras[4].status == "insufficient"
+    assert np.array_equal(res.cameras[4].E, np.eye(4))
+    assert all(res.cameras[c].status == "corrected" for c in range(4))
+
+
+def test_bad_input_leaves_the_calibration_unchanged(renderer: Renderer) -> None:
+    rng = np.random.default_rng(5)
+    true = _true_cameras()
+    empty = self_calibrate(renderer, [], list(true))
+    assert empty.warnings and all(np.array_equal(c.E, np.eye(4)) for c in empty.cameras.values())
+    # one camera: every target has one view, nothing relates the cameras
+    one = {0: true[0]}
+    targets = _scene(renderer, rng, one, one, n_sets=1)
+    res = self_calibrate(renderer, targets, [0])
+    assert res.warnings and np.array_equal(res.cameras[0].E, np.eye(4))
+    with pytest.raises(ValueError, match="not in cameras"):
+        self_calibrate(renderer, _scene(renderer, rng, true, true, n_sets=1), [0, 1])
+
+
+def test_corrections_beyond_the_bound_warn(renderer: Renderer) -> None:
+    rng = np.random.default_rng(6)
+    true = _true_cameras()
+    written = _written(true, _injected(rng, 0.15, 1.5))
+    targets = _scene(renderer, rng, written, true, n_sets=1)
+    res = self_calibrate(renderer, targets, list(true), SelfCalibrationConfig(bound_deg=0.01))
+    assert any("exceeds the bound" in w for w in res.warnings)
