@@ -2,8 +2,18 @@
 
 `python -m services.launch [--replicas proposals=2,...] [--port-base 8000] [--model-store DIR]`
 (also `toolsight serve ...`). Starts everything, waits until every `/readyz` answers 200 (or fails
-naming the service and showing its log tail), then runs until SIGINT/SIGTERM and stops every
-process it started, workers first and its own Redis last.
+naming the service and showing its log tail), then supervises until SIGINT/SIGTERM and stops
+every process it started, workers first and its own Redis last.
+
+Supervision: a child that exits after startup is restarted with exponential backoff
+(0.5 s doubling to 30 s; a child that ran 60 s starts over), logged with its restart count; the
+stack never stops because one child died. The launcher-run Redis is restarted the same way; an
+external Redis is waited for (the children reconnect on their own). The children's states go
+to Redis (`services.supervision`): the gateway's `/readyz` names a child that is down and its
+`/metrics` counts restarts.
+
+Every start generates an internal token (`TOOLSIGHT_INTERNAL_TOKEN`, unless one is given) that
+the stage services require and the pipeline worker sends.
 
 Replicas of a stage listen on consecutive ports `port_base + 10*k + offset` (k = 0, 1, ...); the
 comma-separated list of a stage's URLs is passed to every process as `TOOLSIGHT_<STAGE>_URL`
@@ -17,6 +27,7 @@ import contextlib
 import json
 import os
 import random
+import secrets
 import shutil
 import signal
 import socket
@@ -30,6 +41,7 @@ from typing import IO, Any
 from urllib.parse import urlsplit
 
 from services.common.settings import DEFAULT_PORTS
+from services.supervision import Backoff, ChildState, publish
 
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -120,7 +132,10 @@ def service_ports(port_base: int, replicas: Mapping[str, int]) -> dict[str, list
 
 
 def _port_free(host: str, port: int) -> bool:
+    """Whether a server could listen on `port` now. SO_REUSEADDR as uvicorn and redis-server
+    bind: sockets of a stack just stopped linger in TIME-WAIT, which does not block them."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind((host, port))
         except OSError:
@@ -177,7 +192,7 @@ def _set_pdeathsig() -> None:
 
 @dataclass
 class Proc:
-    """One started process with its log file."""
+    """One started process with its log file, and its supervision state."""
 
     name: str
     argv: list[str]
@@ -185,6 +200,11 @@ class Proc:
     popen: subprocess.Popen[bytes]
     url: str | None = None
     log_file: IO[bytes] | None = None
+    env: dict[str, str] = field(default_factory=dict)
+    started_at: float = field(default_factory=time.monotonic)
+    restart_at: float | None = None  # monotonic time of the pending restart (None: running)
+    backoff: Backoff = field(default_factory=Backoff)
+    state: ChildState = field(default_factory=ChildState)
 
 
 @dataclass
@@ -214,6 +234,8 @@ class Stack:
         self.port_base: int | None = None
         self.urls: dict[str, list[str]] = {}
         self.env: dict[str, str] = {}
+        self._state_client: Any = None
+        self._waiting_for_redis = False
 
     # -- public ----------------------------------------------------------------------------
     @property
@@ -289,6 +311,72 @@ class Stack:
                     + _tail(proc.log_path)
                 )
 
+    def supervise(self) -> None:
+        """One supervision step: note children that exited, restart those whose backoff is
+        over, wait for an external Redis, publish the states. Call it every ~0.25 s."""
+        now = time.monotonic()
+        for proc in ([self.redis_proc] if self.redis_proc else []) + self.procs:
+            if proc.restart_at is None:
+                rc = proc.popen.poll()
+                if rc is None:
+                    continue
+                ran = now - proc.started_at
+                delay = proc.backoff.delay(ran)
+                proc.restart_at = now + delay
+                proc.state.up = False
+                proc.state.exit_code = rc
+                proc.state.down_since = time.time()
+                _say(
+                    f"{proc.name} exited with code {rc} after {ran:.1f} s; restart "
+                    f"#{proc.state.restarts + 1} in {delay:.1f} s (log {proc.log_path})"
+                )
+            elif now >= proc.restart_at:
+                self._restart(proc)
+        if self.redis_proc is None:
+            up = redis_reachable(self.config.redis_url, timeout_s=0.3)
+            if not up and not self._waiting_for_redis:
+                _say(f"Redis at {self.config.redis_url} is not answering; waiting for it")
+            elif up and self._waiting_for_redis:
+                _say(f"Redis at {self.config.redis_url} is back")
+            self._waiting_for_redis = not up
+        self.publish_states()
+
+    def publish_states(self) -> None:
+        """Write every child's state where the gateway reads it (best effort)."""
+        if self._state_client is None:
+            import redis
+
+            self._state_client = redis.Redis.from_url(
+                self.config.redis_url, socket_timeout=0.5, socket_connect_timeout=0.5
+            )
+        states = {p.name: p.state for p in self.procs}
+        if self.redis_proc is not None:
+            states["redis"] = self.redis_proc.state
+        publish(self._state_client, self.env.get("TOOLSIGHT_NAMESPACE", "toolsight"), states)
+
+    def _restart(self, proc: Proc) -> None:
+        if proc.log_file is not None:
+            proc.log_file.close()
+        log_file = proc.log_path.open("ab")
+        log_file.write(f"\n[serve] restart #{proc.state.restarts + 1}\n".encode())
+        log_file.flush()
+        proc.popen = subprocess.Popen(
+            proc.argv,
+            env=proc.env,
+            stdin=subprocess.DEVNULL,
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_set_pdeathsig,
+        )
+        proc.log_file = log_file
+        proc.started_at = time.monotonic()
+        proc.restart_at = None
+        proc.state.restarts += 1
+        proc.state.up = True
+        proc.state.pid = proc.popen.pid
+        _say(f"{proc.name} restarted (pid {proc.popen.pid}, restart #{proc.state.restarts})")
+
     def stop(self, grace_s: float = 10.0) -> None:
         """SIGTERM workers, then services, then our Redis; SIGKILL what is left after grace_s."""
         workers = [p for p in self.procs if p.url is None]
@@ -310,6 +398,13 @@ class Stack:
                     proc.log_file.close()
         self.procs = []
         self.redis_proc = None
+        if self._state_client is not None:
+            with contextlib.suppress(Exception):
+                self._state_client.delete(
+                    f"{self.env.get('TOOLSIGHT_NAMESPACE', 'toolsight')}:supervisor"
+                )
+                self._state_client.close()
+            self._state_client = None
 
     def describe(self) -> dict[str, Any]:
         """JSON-able summary: URLs, pids, Redis, log directory."""
@@ -342,6 +437,9 @@ class Stack:
             env["TOOLSIGHT_NAMESPACE"] = cfg.namespace
         env["TOOLSIGHT_LOG_LEVEL"] = cfg.log_level.upper()
         env["TOOLSIGHT_HOST"] = cfg.host
+        env.setdefault("TOOLSIGHT_NAMESPACE", "toolsight")
+        if not env.get("TOOLSIGHT_INTERNAL_TOKEN"):  # a fresh one per start: stages need it
+            env["TOOLSIGHT_INTERNAL_TOKEN"] = secrets.token_urlsafe(32)
         for spec in SERVICES:
             if spec.url_env is not None:
                 env[spec.url_env] = ",".join(self.urls[spec.name])
@@ -361,7 +459,8 @@ class Stack:
             start_new_session=True,  # Ctrl-C reaches the launcher only; it stops children in order
             preexec_fn=_set_pdeathsig,
         )
-        proc = Proc(name, argv, log_path, popen, url=url, log_file=log_file)
+        proc = Proc(name, argv, log_path, popen, url=url, log_file=log_file, env=env)
+        proc.state.pid = popen.pid
         if name == "redis":
             self.redis_proc = proc
         else:
@@ -455,6 +554,10 @@ class Stack:
                     )
                 time.sleep(0.25)
         self.check_alive()  # workers have no /readyz: at least they must still be running
+
+
+def _say(message: str) -> None:
+    print(f"[serve] {message}", file=sys.stderr, flush=True)
 
 
 @contextlib.contextmanager
@@ -571,8 +674,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for name, urls in stack.urls.items():
                 print(f"[serve]   {name:<12} {', '.join(urls)}", flush=True)
             while True:
-                stack.check_alive()
-                time.sleep(0.5)
+                stack.supervise()  # restarts what exits; the stack itself keeps running
+                time.sleep(0.25)
         except _StopRequested as stop:
             print(f"[serve] {stop.args[0]}: stopping", file=sys.stderr, flush=True)
             return 0

@@ -27,7 +27,7 @@ import numpy as np
 import redis
 
 from services.common.app import redis_client
-from services.common.auth import internal_headers
+from services.common.auth import check_internal_auth, internal_headers
 from services.common.backends import pipeline_config
 from services.common.codec import (
     InstancePayload,
@@ -816,6 +816,7 @@ def handle(
 
 def run(settings: Settings, stop: threading.Event) -> None:
     log = configure_logging("worker", settings.log_level)
+    check_internal_auth(settings, "pipeline worker")  # fails fast: the stages would refuse it
     metrics = ServiceMetrics("worker")
     if settings.worker_metrics_port:
         from prometheus_client import start_http_server

@@ -24,7 +24,7 @@ from fastapi.responses import JSONResponse
 
 from services.common.auth import install_internal_token
 from services.common.logs import configure_logging, job_id_var
-from services.common.metrics import ServiceMetrics, install_metrics
+from services.common.metrics import ServiceMetrics, install_metrics, keep_metrics_outermost
 from services.common.settings import Settings, get_settings
 
 T = TypeVar("T")
@@ -61,6 +61,8 @@ class ServiceContext:
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix=service)
         self.backend: Any = None
         self.load_error: str | None = None
+        #: more readiness checks (None = fine, else the reason), asked after Redis
+        self.readiness_checks: list[Callable[[], str | None]] = []
 
     async def run(self, fn: Callable[..., T], *args: Any) -> T:
         """Run `fn(*args)` on the compute thread, keeping the caller's job id in the logs."""
@@ -81,7 +83,12 @@ class ServiceContext:
             return f"backends failed to load: {self.load_error}"
         if self.backend is None:
             return "backends are loading"
-        return redis_ok(self.redis)
+        reason = redis_ok(self.redis)
+        for check in self.readiness_checks:
+            if reason is not None:
+                break
+            reason = check()
+        return reason
 
 
 def create_service_app(
@@ -116,7 +123,7 @@ def create_service_app(
     app.state.ctx = ctx
     install_metrics(app, ctx.metrics)
     if service != "gateway":
-        install_internal_token(app, settings)
+        install_internal_token(app, settings, service)
 
     @app.exception_handler(redis.RedisError)
     async def _redis_down(request: Request, exc: redis.RedisError) -> JSONResponse:
@@ -140,7 +147,7 @@ def create_service_app(
 
     @app.get("/healthz", tags=["health"], summary="the process is alive")
     def healthz() -> dict[str, str]:
-        return {"status": "alive", "service": service, "replica": REPLICA}
+        return {"status": "alive", "service": service}  # no host or pid: it is public
 
     @app.get(
         "/readyz",
@@ -151,9 +158,14 @@ def create_service_app(
     def readyz() -> JSONResponse:
         reason = ctx.not_ready_reason()
         if reason is not None:
-            return JSONResponse({"status": "not_ready", "reason": reason}, status_code=503)
-        return JSONResponse({"status": "ready", "service": service, "replica": REPLICA})
+            return JSONResponse(
+                {"status": "not_ready", "reason": reason},
+                status_code=503,
+                headers={"Retry-After": str(settings.retry_after_s)},
+            )
+        return JSONResponse({"status": "ready", "service": service})
 
+    keep_metrics_outermost(app)  # the gateway calls it again after its own middlewares
     return app
 
 

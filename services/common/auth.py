@@ -19,7 +19,11 @@ comments; e.g. a mounted Kubernetes/Docker secret). An entry is `<scopes>:<key>`
 
 Stage services are cluster-internal: they bind loopback by default and are reached only by the
 pipeline worker. With `TOOLSIGHT_INTERNAL_TOKEN` set, every stage endpoint except the open
-health paths also requires `X-Internal-Token: <token>` (the worker sends it).
+health paths also requires `X-Internal-Token: <token>` (the worker sends it). When auth is
+required (`TOOLSIGHT_REQUIRE_AUTH=true` or API keys configured) the token is mandatory: a stage
+service or pipeline worker without one refuses to start (`check_internal_auth`) instead of
+trusting the network. `toolsight serve` generates a token per start when none is given;
+compose and Kubernetes take it from a secret.
 """
 
 from __future__ import annotations
@@ -190,8 +194,35 @@ def install_api_key_auth(app: FastAPI, settings: Settings, log: logging.Logger) 
         return await call_next(request)
 
 
-def install_internal_token(app: FastAPI, settings: Settings) -> None:
-    """With `settings.internal_token`, require `X-Internal-Token` on a stage service."""
+def internal_auth_required(settings: Settings) -> bool:
+    """Auth is required of this deployment: `require_auth`, or API keys are configured."""
+    return settings.require_auth or bool(load_api_keys(settings))
+
+
+def check_internal_auth(settings: Settings, who: str) -> None:
+    """Fail fast when auth is required but no (or a short) internal token is configured.
+
+    Raises:
+        ValueError: naming `who` and the setting to provide.
+    """
+    tok = settings.internal_token.get_secret_value() if settings.internal_token else ""
+    if tok and len(tok) < MIN_KEY_CHARS:
+        raise ValueError(
+            f"{who}: TOOLSIGHT_INTERNAL_TOKEN must have at least {MIN_KEY_CHARS} characters"
+        )
+    if not tok and internal_auth_required(settings):
+        raise ValueError(
+            f"{who}: auth is required (TOOLSIGHT_REQUIRE_AUTH or API keys configured) but "
+            "TOOLSIGHT_INTERNAL_TOKEN is not set: the stage services would answer anyone. Set "
+            "it (the same secret value for the stages and the workers; `toolsight serve` "
+            "generates one)"
+        )
+
+
+def install_internal_token(app: FastAPI, settings: Settings, service: str) -> None:
+    """Require `X-Internal-Token` on a stage service when a token is configured; refuse to
+    start without one when auth is required (`check_internal_auth`)."""
+    check_internal_auth(settings, service)
     if settings.internal_token is None or not settings.internal_token.get_secret_value():
         return
     want = _digest(settings.internal_token.get_secret_value())

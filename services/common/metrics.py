@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Iterable
 
-from fastapi import FastAPI, Request, Response
+from fastapi import FastAPI, Response
 from prometheus_client import (
     CONTENT_TYPE_LATEST,
     CollectorRegistry,
@@ -13,6 +13,8 @@ from prometheus_client import (
     Histogram,
     generate_latest,
 )
+from starlette.routing import BaseRoute, Match
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 
 class ServiceMetrics:
@@ -52,22 +54,64 @@ class ServiceMetrics:
         return generate_latest(self.registry)
 
 
+def route_template(routes: Iterable[BaseRoute], scope: Scope) -> str:
+    """The path template of the route `scope` goes to (`/v1/jobs/{job_id}`), also for a request
+    answered before routing (401/403/413 of a middleware); "unmatched" when none."""
+    for r in routes:
+        match, child = r.matches(scope)
+        if match == Match.NONE:
+            continue
+        for candidate in (child.get("route"), r):
+            path = getattr(candidate, "path", None)
+            if path:
+                return str(path)
+        inner = getattr(getattr(r, "original_router", None), "routes", None)
+        if inner is not None:
+            return route_template(inner, scope)
+    return "unmatched"
+
+
+class RequestMetrics:
+    """ASGI middleware counting / timing every request by route template and status. It is
+    kept outermost (`keep_metrics_outermost`), so the answers of the auth and body-limit
+    middlewares (401, 403, 413) and of backpressure (429) are counted too."""
+
+    def __init__(self, app: ASGIApp, metrics: ServiceMetrics) -> None:
+        self.app = app
+        self.metrics = metrics
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+        status = 500  # an exception that escapes every handler
+
+        async def observed(msg: Message) -> None:
+            nonlocal status
+            if msg["type"] == "http.response.start":
+                status = int(msg["status"])
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, observed)
+        finally:
+            app = scope.get("app")
+            path = route_template(app.routes, scope) if app is not None else "unmatched"
+            m = self.metrics
+            m.requests.labels(m.service, path, scope["method"], str(status)).inc()
+            m.latency.labels(m.service, path).observe(time.perf_counter() - t0)
+
+
+def keep_metrics_outermost(app: FastAPI) -> None:
+    """Move `RequestMetrics` to the outside of every middleware installed so far."""
+    mine = [m for m in app.user_middleware if m.cls is RequestMetrics]
+    app.user_middleware = mine + [m for m in app.user_middleware if m.cls is not RequestMetrics]
+
+
 def install_metrics(app: FastAPI, metrics: ServiceMetrics) -> None:
     """Count/time every request and serve `GET /metrics`."""
-
-    @app.middleware("http")
-    async def _observe(
-        request: Request, call_next: Callable[[Request], Awaitable[Response]]
-    ) -> Response:
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        metrics.requests.labels(
-            metrics.service, path, request.method, str(response.status_code)
-        ).inc()
-        metrics.latency.labels(metrics.service, path).observe(time.perf_counter() - t0)
-        return response
+    app.add_middleware(RequestMetrics, metrics=metrics)
 
     @app.get("/metrics", include_in_schema=False)
     def _metrics() -> Response:

@@ -54,7 +54,9 @@ class UnknownInstrumentError(LookupError):
 
 def check_instrument_id(instrument_id: str) -> str:
     if not isinstance(instrument_id, str) or not INSTRUMENT_ID.match(instrument_id):
-        raise UnknownInstrumentError(f"instrument id {instrument_id!r} is malformed")
+        text = str(instrument_id)
+        shown = text[:40] + "..." if len(text) > 40 else text
+        raise UnknownInstrumentError(f"instrument id {shown!r} is malformed")
     return instrument_id
 
 

@@ -14,6 +14,10 @@
 - `complete` stores the result, *then* acks (XACK) and wakes waiters; `fail` likewise. A job
   whose result is already stored (redelivered after a crash between store and ack) is only
   acked (`already_done`), so its work is done once.
+- The stream stays bounded: after a job finishes, `trim` (at most once a second per process)
+  drops entries every group has both delivered and acked (XTRIM MINID below the oldest
+  pending or undelivered entry: a pending entry is never trimmed), keeping the newest
+  `keep_recent` for listings. Job records expire `job_ttl_s` after their last change.
 
 Job record `ns:job:<id>` (hash): status (queued/running/done/failed/cancelled/expired), kind,
 request (JSON), created_at, updated_at, deadline (epoch s, 0 = none), attempts, consumer,
@@ -87,6 +91,12 @@ return 1
 """
 
 
+def _entry_id(raw: bytes | str) -> tuple[int, int]:
+    text = raw.decode() if isinstance(raw, bytes) else raw
+    ms, _, seq = text.partition("-")
+    return int(ms), int(seq or 0)
+
+
 class QueueFullError(RuntimeError):
     """The queue holds its capacity of unfinished jobs; retry later."""
 
@@ -139,6 +149,7 @@ class JobQueue:
         *,
         job_ttl_s: int = 86400,
         claim_idle_ms: int = 60000,
+        keep_recent: int = 400,
     ) -> None:
         self.r = client
         self.ns = namespace
@@ -148,6 +159,8 @@ class JobQueue:
         self.claim_idle_ms = int(claim_idle_ms)
         self.inflight_key = f"{namespace}:inflight:{name}"
         self.consumers_key = f"{namespace}:consumers:{name}"
+        self.keep_recent = int(keep_recent)
+        self._last_trim = 0.0
         self._submit = self.r.register_script(_SUBMIT)
         self._terminate = self.r.register_script(_TERMINATE)
 
@@ -400,6 +413,9 @@ class JobQueue:
 
     def _finish(self, d: Delivery, consumer: str, fields: dict[str, Any]) -> None:
         key = self.job_key(d.job_id)
+        if not self.r.exists(key):  # forgotten meanwhile (its instrument deleted): no revival
+            self.ack(d)
+            return
         raw = self.r.hget(key, "processed_by")
         done_by = json.loads(raw) if raw else []
         done_by.append(consumer)
@@ -412,9 +428,45 @@ class JobQueue:
         pipe.rpush(self._done_key(d.job_id), b"1")
         pipe.expire(self._done_key(d.job_id), 60)
         pipe.execute()
+        self.maybe_trim()
 
     def ack(self, d: Delivery) -> None:
         self.r.xack(self.stream, self.group, d.entry_id)
+
+    def trim(self) -> int:
+        """Drop stream entries that every consumer group has delivered and acked, keeping the
+        newest `keep_recent`; returns how many were dropped. Safe against concurrent use: ids
+        only grow, pending entries only shrink, so the bound computed here stays safe."""
+        groups: Any = self.r.xinfo_groups(self.stream)
+        if not groups:
+            return 0
+        bound: tuple[int, int] | None = None
+        for g in groups:
+            name = g["name"].decode() if isinstance(g["name"], bytes) else g["name"]
+            last = _entry_id(g["last-delivered-id"])
+            nxt = (last[0], last[1] + 1)  # everything up to last-delivered was delivered
+            summary: Any = self.r.xpending(self.stream, name)
+            if summary and int(summary.get("pending", 0)) > 0 and summary.get("min"):
+                nxt = min(nxt, _entry_id(summary["min"]))  # ... and is acked below the oldest
+            bound = nxt if bound is None else min(bound, nxt)
+        assert bound is not None
+        if self.keep_recent > 0:
+            recent: Any = self.r.xrevrange(self.stream, count=self.keep_recent)
+            if len(recent) < self.keep_recent:
+                return 0
+            bound = min(bound, _entry_id(recent[-1][0]))
+        return int(self.r.xtrim(self.stream, minid=f"{bound[0]}-{bound[1]}", approximate=False))
+
+    def maybe_trim(self, period_s: float = 1.0) -> None:
+        """`trim`, at most once per `period_s` in this process (best effort)."""
+        now = time.monotonic()
+        if now - self._last_trim < period_s:
+            return
+        self._last_trim = now
+        try:
+            self.trim()
+        except redis.ResponseError:
+            pass  # no stream / group (yet)
 
     def beat(self, consumer: str) -> None:
         """Record that `consumer` is alive (`ns:consumers:<name>`, scored by time): every

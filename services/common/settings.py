@@ -114,6 +114,12 @@ class Settings(BaseSettings):
     #: period of the templates worker's re-queueing of unfinished registrations from the model
     #: store (recovers registrations lost with Redis), s.
     registry_resync_s: float = Field(30.0, gt=0)
+    #: the gateway's /readyz also probes every stage's /readyz (and reads `toolsight serve`'s
+    #: supervision record): 503 naming a stage that does not answer within
+    #: `stage_probe_timeout_s`, or a supervised child that is down.
+    readiness_probes_stages: bool = True
+    #: bound of one stage health probe of the gateway's /readyz, s.
+    stage_probe_timeout_s: float = Field(1.0, gt=0, le=30)
 
     @field_validator("log_level")
     @classmethod

@@ -35,6 +35,7 @@ from starlette.datastructures import UploadFile as StarletteUpload
 from services.common.app import ServiceContext, context, create_service_app
 from services.common.auth import install_api_key_auth
 from services.common.frames import FrameStore
+from services.common.metrics import keep_metrics_outermost
 from services.common.model_store import ModelStore, ModelStoreError, UnknownInstrumentError
 from services.common.queue import JobQueue, QueueFullError, check_client_job_id
 from services.common.redact import redact_paths
@@ -52,6 +53,7 @@ from services.gateway.limits import (
 )
 from services.gateway.openapi import install_openapi
 from services.gateway.pagination import instruments_page
+from services.gateway.readiness import StackReadiness
 from services.gateway.schemas import (
     EstimateRequest,
     EstimateResult,
@@ -72,6 +74,7 @@ from services.gateway.validation import (
     shorten,
     validation_detail,
 )
+from services.supervision import SupervisorCollector
 from services.templates import REGISTRATION_GROUP, REGISTRATION_STREAM
 
 log = logging.getLogger("services.gateway")
@@ -131,6 +134,10 @@ class _Gateway:
         probe = self.store.root / ".write-probe"
         probe.write_text("ok")  # readiness needs a writable store
         probe.unlink()
+        if s.readiness_probes_stages:  # /readyz names a stage or supervised child that is down
+            ctx.readiness_checks.append(StackReadiness(s, ctx.redis).reason)
+        # restarts and states of `toolsight serve`'s children in /metrics
+        ctx.metrics.registry.register(SupervisorCollector(ctx.redis, s.namespace))
         self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
         self.jobs = JobQueue(
             ctx.redis, s.namespace, ESTIMATE_STREAM, ESTIMATE_GROUP, job_ttl_s=s.job_ttl_s
@@ -501,6 +508,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             gw.store.delete(instrument_id)
         except UnknownInstrumentError as e:
             raise _err(404, "instrument_id", str(e)) from None
+        gw.registrations.forget(f"register-{instrument_id}")  # its record goes with it
         return Response(status_code=204)
 
     # --- estimate --------------------------------------------------------------------------
@@ -590,6 +598,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from services.gateway.viewer import create_router as viewer_router
 
     app.include_router(viewer_router())
+    keep_metrics_outermost(app)  # 401/403/413 of the middlewares above are counted by route
     return app
 
 

@@ -55,7 +55,12 @@ def test_readiness_follows_redis(
         assert c.get("/healthz").status_code == 200
         r = c.get("/readyz")
         assert r.status_code == 503 and "redis unreachable" in r.json()["reason"]
-    live = Settings(redis_url=redis_server.url, model_store=tmp_path, namespace="t-ready")
+    live = Settings(
+        redis_url=redis_server.url,
+        model_store=tmp_path,
+        namespace="t-ready",
+        readiness_probes_stages=False,  # the gateway alone: no stages to probe
+    )
     with TestClient(create_app(live)) as c:
         assert c.get("/readyz").status_code == 200
         assert c.get("/v1/instruments").json() == []

@@ -8,6 +8,7 @@ from __future__ import annotations
 import hmac
 import json
 import logging
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -43,6 +44,7 @@ def settings(redis_server: RedisServer, namespace: str, tmp_path: Path) -> Setti
         model_store=tmp_path / "store",
         api_keys=f"estimate:{EST}",
         api_keys_file=keys_file,
+        readiness_probes_stages=False,  # the gateway alone: no stages to probe
     )
 
 
@@ -178,3 +180,59 @@ def test_stage_services_require_the_internal_token_when_set(tmp_path: Path) -> N
         assert ok.status_code == 200 and ok.json() == []
     with TestClient(create_app(Settings(model_store=tmp_path))) as c:
         assert c.get("/v1/templates").status_code == 200  # trusted network without a token
+
+
+def test_the_internal_token_is_mandatory_when_auth_is_required(tmp_path: Path) -> None:
+    """Issue 16 item 2: with API keys or require_auth, a stage service (and the pipeline
+    worker) refuses to start without an internal token instead of answering anyone."""
+    from services.templates.app import create_app
+    from services.worker import run as worker_run
+
+    keys = f"estimate:{EST}"
+    for s in (
+        Settings(model_store=tmp_path, api_keys=keys),
+        Settings(model_store=tmp_path, api_keys=keys, require_auth=True),
+    ):
+        with pytest.raises(ValueError, match="TOOLSIGHT_INTERNAL_TOKEN is not set"):
+            create_app(s)
+        with pytest.raises(ValueError, match="TOOLSIGHT_INTERNAL_TOKEN is not set"):
+            worker_run(s, threading.Event())
+    with pytest.raises(ValueError, match="at least 16 characters"):
+        create_app(Settings(model_store=tmp_path, internal_token="short"))
+    s = Settings(model_store=tmp_path, api_keys=keys, internal_token="internal-0123456789")
+    with TestClient(create_app(s)) as c:
+        assert c.get("/v1/templates").status_code == 401
+        assert c.get("/v1/templates", headers=auth.internal_headers(s)).status_code == 200
+        assert c.get("/healthz").status_code == 200
+        # the stage's own /metrics counts the refusals by route
+        text = c.get("/metrics").text
+        assert 'route="/v1/templates"' in text and 'code="401"' in text, text
+
+
+def test_denials_and_limits_are_counted_by_route(settings: Settings) -> None:
+    """Issue 16 item 7: 401/403/413 answered by middlewares appear in the gateway's /metrics."""
+    with _gateway(settings) as c:
+        assert c.get("/v1/instruments").status_code == 401
+        assert c.delete("/v1/instruments/x", headers=_h(EST)).status_code == 403
+        big = {"content-length": str(settings.max_request_bytes + 1)}
+        assert c.post("/v1/estimate", headers={**_h(EST), **big}).status_code == 413
+        text = c.get("/metrics").text
+    for route, method, code in (
+        ("/v1/instruments", "GET", "401"),
+        ("/v1/instruments/{instrument_id}", "DELETE", "403"),
+        ("/v1/estimate", "POST", "413"),
+    ):
+        line = (
+            f'toolsight_http_requests_total{{code="{code}",method="{method}",'
+            f'route="{route}",service="gateway"}} 1.0'
+        )
+        assert line in text, (line, [t for t in text.splitlines() if "requests_total{" in t])
+
+
+def test_public_healthz_shows_no_host_or_pid(settings: Settings) -> None:
+    import os
+    import socket
+
+    with _gateway(settings) as c:
+        body = c.get("/healthz").text
+    assert socket.gethostname() not in body and str(os.getpid()) not in body, body
