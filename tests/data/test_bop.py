@@ -325,6 +325,54 @@ def test_group_by_time_partition(items: list[tuple[int, int]], tol: int) -> None
     assert starts == sorted(starts)
 
 
+def test_group_complete_reference_rule() -> None:
+    from toolsight.data.bop_reader import group_complete
+
+    # A at 0 and 7 ms, B at 6 ms: {A0, B6} spans 6 ms, but {A7, B6} is tighter and wins
+    images = [(0, 10, 0, 0), (0, 10, 1, 7000), (1, 11, 0, 6000)]
+    assert group_complete(images, [0, 1], 8000) == [{0: (10, 1), 1: (11, 0)}]
+    # a camera 12 ms late: no complete sample at that frame, the next frame is one
+    images = [(0, 10, 0, 2000), (1, 11, 0, 14_000), (0, 10, 1, 35_333), (1, 11, 1, 36_333)]
+    assert group_complete(images, [0, 1], 8000) == [{0: (10, 1), 1: (11, 1)}]
+    # a camera without images: nothing
+    assert group_complete(images, [0, 1, 2], 8000) == []
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.integers(0, 2), st.integers(0, 150_000)), min_size=0, max_size=30, unique=True
+    ),
+    st.integers(0, 20_000),
+)
+def test_group_complete_properties(items: list[tuple[int, int]], tol: int) -> None:
+    """Every sample has one image of every camera within tol; no image is used twice; each
+    camera's images are used in time order."""
+    from toolsight.data.bop_reader import group_complete
+
+    images = [(cam, 100 + cam, k, t) for k, (cam, t) in enumerate(items)]
+    t_of = {(100 + cam, k): t for k, (cam, t) in enumerate(items)}
+    samples = group_complete(images, [0, 1, 2], tol)
+    used = [v for s in samples for v in s.values()]
+    assert len(used) == len(set(used))
+    last = dict.fromkeys(range(3), -1)
+    for s in samples:
+        assert sorted(s) == [0, 1, 2]
+        ts = [t_of[v] for v in s.values()]
+        assert max(ts) - min(ts) <= tol
+        for c, v in s.items():
+            assert t_of[v] > last[c]
+            last[c] = t_of[v]
+    # a group of every camera within tol exists whenever the images allow one at all
+    cams_of = {c: sorted(t for cc, t in items if cc == c) for c in range(3)}
+    possible = any(
+        all(any(t0 <= t <= t0 + tol for t in cams_of[c]) for c in range(3))
+        for c0 in range(3)
+        for t0 in cams_of[c0]
+    )
+    assert bool(samples) == possible
+
+
 def test_dataset_tolerance_and_no_time(tmp_path: Path) -> None:
     K = np.array([[50.0, 0, 8], [0, 50.0, 6], [0, 0, 1]])
     w = BopMultiViewWriter(tmp_path / "ds")

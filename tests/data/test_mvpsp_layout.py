@@ -250,3 +250,25 @@ def test_help_shows_the_camera_default(capsys) -> None:  # type: ignore[no-untyp
         text = " ".join(capsys.readouterr().out.split())
         assert "default: every camera of the dataset's split" in text
         assert "--min-views" in text
+
+
+def test_predict_with_a_rig_file_on_orx(mvpsp: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """A rig file (the static OR-X cameras, as `toolsight rig import` writes it) in place of
+    scene_camera.json: predict runs on it and its poses match the GT as with the dataset's."""
+    from toolsight.eval.evaluate import evaluate_poses
+    from toolsight.rig import Rig, write_rig
+
+    ds = BopMultiViewDataset(mvpsp, "test_orx")
+    rig = write_rig(
+        tmp_path / "rig.json",
+        Rig({c: ds.camera(scene_id_of(0, c), 0) for c in ds.cameras()}),
+    )
+    csv = tmp_path / "res.csv"
+    rc = main(
+        ["predict", "--dataset", str(mvpsp), "--split", "test_orx", "--rig", str(rig)]
+        + ["--masks", "gt", "--limit", "1", "--no-verify", "--out", str(csv), "--quiet"]
+    )
+    assert rc == 0
+    assert "cameras 0,1,2,3,7 (complete)" in capsys.readouterr().out
+    report = evaluate_poses(BopMultiViewDataset(mvpsp, "test_orx"), csv)
+    assert report.overall.n_estimates > 0 and report.overall.add_s_mm.median < 5.0
