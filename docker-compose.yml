@@ -16,9 +16,11 @@ x-env: &env
   TOOLSIGHT_COARSE_POSE_URL: http://coarse-pose:8004
   TOOLSIGHT_REFINEMENT_URL: http://refinement:8005
   # auth off unless set in the calling shell: gateway API keys ("admin+estimate:<key>", ...)
-  # and the token the worker must send to the stages
   TOOLSIGHT_API_KEYS: ${TOOLSIGHT_API_KEYS:-}
+  # the token the worker sends to the stages (they refuse calls without it): generated once
+  # into the internal-token volume by the internal-token service, unless set in the shell
   TOOLSIGHT_INTERNAL_TOKEN: ${TOOLSIGHT_INTERNAL_TOKEN:-}
+  TOOLSIGHT_INTERNAL_TOKEN_FILE: /data/secrets/internal_token
 
 # the tag is pyproject.toml's version; the image holds the locked set of uv.lock with the CPU ONNX
 # Runtime (the GPU variant, ONNX_EXTRA=onnx-gpu, is for deploy/k8s/overlays/gpu)
@@ -32,6 +34,7 @@ x-toolsight: &toolsight
   restart: unless-stopped
   volumes:
     - model-store:/data/model_store
+    - internal-token:/data/secrets
     - ${TOOLSIGHT_MODELS_HOST_DIR:-./models}:/models:ro
 
 x-ready: &ready
@@ -43,8 +46,16 @@ x-ready: &ready
 x-redis-healthy: &redis-healthy
   redis:
     condition: service_healthy
+  internal-token:
+    condition: service_completed_successfully
 
 services:
+  # one-shot: writes a random internal token into the shared volume (kept across restarts)
+  internal-token:
+    <<: *toolsight
+    restart: "no"
+    command: ["python", "-c", "import pathlib, secrets; p = pathlib.Path('/data/secrets/internal_token'); p.exists() or p.write_text(secrets.token_urlsafe(32)); p.chmod(0o600)"]
+
   redis:
     image: redis:7.4.2-alpine
     command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--save", ""]
@@ -124,6 +135,7 @@ services:
     environment: *env
     depends_on:
       redis: {condition: service_healthy}
+      internal-token: {condition: service_completed_successfully}
       templates: {condition: service_healthy}
       proposals: {condition: service_healthy}
       association: {condition: service_healthy}
@@ -137,8 +149,10 @@ services:
     environment: *env
     depends_on:
       redis: {condition: service_healthy}
+      internal-token: {condition: service_completed_successfully}
       templates: {condition: service_healthy}
 
 volumes:
   model-store:
   redis-data:
+  internal-token:

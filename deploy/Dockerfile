@@ -60,7 +60,7 @@ COPY --from=build /opt/venv /opt/venv
 
 WORKDIR /app
 RUN useradd --system --uid 10001 --home-dir /app toolsight \
-    && mkdir -p /data/model_store /models \
+    && mkdir -p /data/model_store /data/secrets /models \
     && chown -R toolsight /data
 USER 10001
 

@@ -199,13 +199,29 @@ def internal_auth_required(settings: Settings) -> bool:
     return settings.require_auth or bool(load_api_keys(settings))
 
 
+def internal_token(settings: Settings) -> str:
+    """The internal token: `TOOLSIGHT_INTERNAL_TOKEN`, else the content of
+    `TOOLSIGHT_INTERNAL_TOKEN_FILE` ("" when neither is set).
+
+    Raises:
+        ValueError: the token file is set but cannot be read.
+    """
+    tok = settings.internal_token.get_secret_value() if settings.internal_token else ""
+    if tok or settings.internal_token_file is None:
+        return tok
+    try:
+        return settings.internal_token_file.read_text().strip()
+    except OSError as e:
+        raise ValueError(f"TOOLSIGHT_INTERNAL_TOKEN_FILE: cannot read it: {e.strerror}") from None
+
+
 def check_internal_auth(settings: Settings, who: str) -> None:
     """Fail fast when auth is required but no (or a short) internal token is configured.
 
     Raises:
         ValueError: naming `who` and the setting to provide.
     """
-    tok = settings.internal_token.get_secret_value() if settings.internal_token else ""
+    tok = internal_token(settings)
     if tok and len(tok) < MIN_KEY_CHARS:
         raise ValueError(
             f"{who}: TOOLSIGHT_INTERNAL_TOKEN must have at least {MIN_KEY_CHARS} characters"
@@ -223,9 +239,10 @@ def install_internal_token(app: FastAPI, settings: Settings, service: str) -> No
     """Require `X-Internal-Token` on a stage service when a token is configured; refuse to
     start without one when auth is required (`check_internal_auth`)."""
     check_internal_auth(settings, service)
-    if settings.internal_token is None or not settings.internal_token.get_secret_value():
+    token = internal_token(settings)
+    if not token:
         return
-    want = _digest(settings.internal_token.get_secret_value())
+    want = _digest(token)
     public = PUBLIC_PATHS if settings.public_health else frozenset()
 
     @app.middleware("http")
@@ -245,7 +262,5 @@ def install_internal_token(app: FastAPI, settings: Settings, service: str) -> No
 
 def internal_headers(settings: Settings) -> dict[str, str]:
     """Headers the pipeline worker sends to the stages."""
-    tok = settings.internal_token
-    if tok is None or not tok.get_secret_value():
-        return {}
-    return {INTERNAL_TOKEN_HEADER: tok.get_secret_value()}
+    tok = internal_token(settings)
+    return {INTERNAL_TOKEN_HEADER: tok} if tok else {}

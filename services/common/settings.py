@@ -95,6 +95,9 @@ class Settings(BaseSettings):
     #: shared token the pipeline worker sends to the stage services (`X-Internal-Token`);
     #: None = stages trust the cluster network (they bind loopback by default).
     internal_token: SecretStr | None = None
+    #: a file holding the internal token (a mounted secret), used when `internal_token` is
+    #: empty (compose generates one into a shared volume)
+    internal_token_file: Path | None = None
 
     # --- backpressure and deadlines -----------------------------------------------------------
     #: estimate jobs queued or running at once; beyond -> 429 with Retry-After.

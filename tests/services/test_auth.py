@@ -236,3 +236,18 @@ def test_public_healthz_shows_no_host_or_pid(settings: Settings) -> None:
     with _gateway(settings) as c:
         body = c.get("/healthz").text
     assert socket.gethostname() not in body and str(os.getpid()) not in body, body
+
+
+def test_the_internal_token_can_come_from_a_mounted_file(tmp_path: Path) -> None:
+    from services.templates.app import create_app
+
+    token = tmp_path / "internal_token"
+    token.write_text("file-token-0123456789abcdef\n")
+    s = Settings(model_store=tmp_path, api_keys=f"estimate:{EST}", internal_token_file=token)
+    assert auth.internal_headers(s) == {"x-internal-token": "file-token-0123456789abcdef"}
+    with TestClient(create_app(s)) as c:
+        assert c.get("/v1/templates").status_code == 401
+        assert c.get("/v1/templates", headers=auth.internal_headers(s)).status_code == 200
+    missing = Settings(model_store=tmp_path, internal_token_file=tmp_path / "nope")
+    with pytest.raises(ValueError, match="TOOLSIGHT_INTERNAL_TOKEN_FILE: cannot read it"):
+        create_app(missing)

@@ -171,9 +171,12 @@ def test_compose_depends_on_healthy_services(compose: dict[str, Any]) -> None:
         assert isinstance(deps, dict), f"{name}: depends_on must use conditions"
         for dep, cond in deps.items():
             assert dep in services, f"{name} depends on unknown {dep}"
+            if services[dep].get("restart") == "no":  # a one-shot (internal-token): its exit
+                assert cond == {"condition": "service_completed_successfully"}, (name, dep)
+                continue
             assert cond == {"condition": "service_healthy"}, f"{name} -> {dep}: {cond}"
             assert "healthcheck" in services[dep], f"{name} waits for {dep} without healthcheck"
-        if name != "redis":
+        if name not in ("redis", "internal-token"):
             assert "redis" in deps, f"{name} does not wait for redis"
     stages = {_dns(s.name) for s in SERVICES} - {"gateway"}
     assert stages <= set(services["worker"]["depends_on"])
@@ -590,6 +593,37 @@ def test_compose_passes_the_auth_settings_through(compose: dict[str, Any]) -> No
         env = services[name]["environment"]
         assert env["TOOLSIGHT_INTERNAL_TOKEN"] == "${TOOLSIGHT_INTERNAL_TOKEN:-}", name
         assert env["TOOLSIGHT_API_KEYS"] == "${TOOLSIGHT_API_KEYS:-}", name
+
+
+def test_compose_generates_the_internal_token_into_a_shared_secret_volume(
+    compose: dict[str, Any],
+) -> None:
+    """Issue 16 item 2: the stages refuse calls without the internal token, so compose must give
+    every stage and worker the same one without the user setting it: a one-shot service writes
+    a random token into a named volume that they mount and read (TOOLSIGHT_INTERNAL_TOKEN_FILE)."""
+    services = compose["services"]
+    init = services["internal-token"]
+    assert init["restart"] == "no"
+    code = init["command"][-1]
+    assert "secrets.token_urlsafe" in code and "p.exists() or" in code, code
+    for name in [_dns(s.name) for s in SERVICES if s.name != "gateway"] + [
+        _dns(w.name) for w in WORKERS
+    ]:
+        svc = services[name]
+        path = Path(svc["environment"]["TOOLSIGHT_INTERNAL_TOKEN_FILE"])
+        assert f"'{path}'" in code, (name, path)
+        mounts = {v.split(":")[1]: v.split(":")[0] for v in svc["volumes"]}
+        assert mounts.get(str(path.parent)) == "internal-token", (name, mounts)
+        assert mounts == {v.split(":")[1]: v.split(":")[0] for v in init["volumes"]}, (
+            "the one-shot writes where the services read"
+        )
+        assert svc["depends_on"]["internal-token"] == {
+            "condition": "service_completed_successfully"
+        }, name
+    assert "internal-token" in compose["volumes"]
+    # the image creates the directory for the user it runs as, so the volume is writable
+    dockerfile = (ROOT / "deploy" / "Dockerfile").read_text()
+    assert "/data/secrets" in dockerfile and "chown -R toolsight /data" in dockerfile
 
 
 # -- Kubernetes: schemas, pinned images, replicas owned by the HPAs ------------------------------
