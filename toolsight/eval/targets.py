@@ -8,7 +8,8 @@
   visible ones); images not listed have no GT. The visibility threshold
   (`PoseEvalConfig.visib_fract_min`) still applies on top, as in the BOP toolkit.
 - with `obj_ids`, only those objects' GT (and, through `keep_obj_ids`, estimates and
-  detections) are scored.
+  detections) are scored; with targets, only the objects the targets list (an estimate of an
+  object the targets never name is out of scope, not a false answer).
 - `min_views` is passed to `multiview_samples` (None: complete samples only).
 """
 
@@ -88,11 +89,19 @@ class EvalSelection:
     def model_path(self, obj_id: int) -> Path:
         return self.dataset.model_path(obj_id)
 
+    def scored_obj_ids(self) -> frozenset[int] | None:
+        """The objects scored: `obj_ids`, intersected with the targets' objects; None = all."""
+        keep = self.obj_ids
+        if self.targets is not None:
+            listed = frozenset(o for per in self.targets.values() for o in per)
+            keep = listed if keep is None else keep & listed
+        return keep
+
     def keep_obj_ids(self, rows: Sequence[_Row]) -> list[_Row]:
-        """Estimates or detections (anything with `obj_id`) of the selected objects."""
-        if self.obj_ids is None:
+        """Estimates or detections (anything with `obj_id`) of the scored objects."""
+        keep: Any = self.scored_obj_ids()
+        if keep is None:
             return list(rows)
-        keep: Any = self.obj_ids
         return [r for r in rows if int(getattr(r, "obj_id")) in keep]  # noqa: B009
 
     def describe(self, targets_path: Path | None = None) -> str:
@@ -106,6 +115,7 @@ class EvalSelection:
             )
         else:
             parts.append("no targets file: every GT instance above the visibility threshold")
-        if self.obj_ids is not None:
-            parts.append(f"objects {','.join(str(o) for o in sorted(self.obj_ids))}")
+        keep = self.scored_obj_ids()
+        if keep is not None:
+            parts.append(f"objects {','.join(str(o) for o in sorted(keep)) or 'none'}")
         return "; ".join(parts)
