@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 #: `toolsight.rig.FORMATS`, spelled out so that building the parser imports no cv2.
@@ -68,6 +67,7 @@ def format_rig(rig: object) -> str:
 
 def cmd_rig_show(args: argparse.Namespace) -> int:
     from toolsight.rig import RigError, read_rig, rig_to_dict
+    from toolsight.rig.rig_file import dumps_rig_json
 
     try:
         rig = read_rig(args.rig)
@@ -75,7 +75,7 @@ def cmd_rig_show(args: argparse.Namespace) -> int:
         raise _error(exc) from None
     if args.json:
         doc = rig_to_dict(rig)
-        print(json.dumps({"cameras": doc["cameras"]}, indent=2))
+        print(dumps_rig_json({"cameras": doc["cameras"]}))
     else:
         print(format_rig(rig))
     return 0

@@ -18,6 +18,7 @@ Format (`toolsight rig show --json` prints the same document)::
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -114,11 +115,20 @@ def rig_to_dict(rig: Rig) -> dict[str, Any]:
     }
 
 
+_NUMBER_LIST = re.compile(r"\[\s+([-+0-9.eE,\s]+?)\s+\]")
+
+
+def dumps_rig_json(doc: Any) -> str:
+    """JSON text with every list of numbers on one line (a matrix row per line)."""
+    text = json.dumps(doc, indent=2)
+    return _NUMBER_LIST.sub(lambda m: "[" + " ".join(m.group(1).split()) + "]", text)
+
+
 def write_rig(path: str | Path, rig: Rig) -> Path:
     """Write `rig` as JSON to `path` (parent folders are created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(rig_to_dict(rig), indent=2) + "\n")
+    path.write_text(dumps_rig_json(rig_to_dict(rig)) + "\n")
     return path
 
 
