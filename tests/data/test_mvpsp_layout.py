@@ -185,9 +185,12 @@ def test_eval_uses_the_splits_targets_and_obj_ids(mvpsp: Path, tmp_path: Path, c
     assert "test_targets.json" in out and "6 of 18 images left out" in out
     poses = json.loads(report.read_text())["poses"]
     assert poses["overall"]["n_targets"] == expected
-    # the other instrument's estimates are out of scope: the targets never name it
-    assert {k: v["n_targets"] for k, v in poses["per_object"].items()} == {str(obj): expected}
-    assert f"objects {obj}" in out
+    # the other instrument has estimates but no targets
+    assert {k: v["n_targets"] for k, v in poses["per_object"].items()} == {
+        str(obj): expected,
+        str(max(ds.models_info())): 0,
+    }
+    assert f"target objects {obj}" in out
     assert poses["overall"]["recall_add"] == 1.0
     # without the targets file every visible GT of both instruments is scored
     rc = main(

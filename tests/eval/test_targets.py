@@ -36,11 +36,11 @@ def test_targets_select_objects_and_most_visible_instances() -> None:
     assert [g.gt_idx for g in sel.gt(1, 0)] == [2, 3]  # the two most visible of object 1
     assert [g.gt_idx for g in sel.gt(1, 5)] == [0]
     assert sel.gt(1, 9) == []  # not a target image
-    assert sel.keep_obj_ids([_Row(1), _Row(2)]) == [_Row(1)]  # object 2 is never a target
-    assert "2 (image, object) entries in 2 images; objects 1" in sel.describe()
+    assert sel.keep_obj_ids([_Row(1), _Row(2)]) == [_Row(1), _Row(2)]  # a false answer stays
+    assert "2 (image, object) entries in 2 images; target objects 1" in sel.describe()
     only2 = EvalSelection(_Fake(), None, obj_ids=[2])  # type: ignore[arg-type]
     assert [g.obj_id for g in only2.gt(1, 0)] == [2]
     assert only2.keep_obj_ids([_Row(1), _Row(2)]) == [_Row(2)]
     everything = EvalSelection(_Fake())  # type: ignore[arg-type]
-    assert len(everything.gt(1, 0)) == 4 and everything.scored_obj_ids() is None
+    assert len(everything.gt(1, 0)) == 4
     assert targets_index(targets + targets[:1])[(1, 0)] == {1: 4}

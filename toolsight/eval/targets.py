@@ -8,8 +8,8 @@
   visible ones); images not listed have no GT. The visibility threshold
   (`PoseEvalConfig.visib_fract_min`) still applies on top, as in the BOP toolkit.
 - with `obj_ids`, only those objects' GT (and, through `keep_obj_ids`, estimates and
-  detections) are scored; with targets, only the objects the targets list (an estimate of an
-  object the targets never name is out of scope, not a false answer).
+  detections) are scored. Without it, a reported instrument the targets never name still
+  counts as a false answer in `evaluate_answers` (it was registered and is not there).
 - `min_views` is passed to `multiview_samples` (None: complete samples only).
 """
 
@@ -89,17 +89,9 @@ class EvalSelection:
     def model_path(self, obj_id: int) -> Path:
         return self.dataset.model_path(obj_id)
 
-    def scored_obj_ids(self) -> frozenset[int] | None:
-        """The objects scored: `obj_ids`, intersected with the targets' objects; None = all."""
-        keep = self.obj_ids
-        if self.targets is not None:
-            listed = frozenset(o for per in self.targets.values() for o in per)
-            keep = listed if keep is None else keep & listed
-        return keep
-
     def keep_obj_ids(self, rows: Sequence[_Row]) -> list[_Row]:
-        """Estimates or detections (anything with `obj_id`) of the scored objects."""
-        keep: Any = self.scored_obj_ids()
+        """Estimates or detections (anything with `obj_id`) of the `obj_ids` objects."""
+        keep: Any = self.obj_ids
         if keep is None:
             return list(rows)
         return [r for r in rows if int(getattr(r, "obj_id")) in keep]  # noqa: B009
@@ -115,7 +107,9 @@ class EvalSelection:
             )
         else:
             parts.append("no targets file: every GT instance above the visibility threshold")
-        keep = self.scored_obj_ids()
-        if keep is not None:
-            parts.append(f"objects {','.join(str(o) for o in sorted(keep)) or 'none'}")
+        if self.targets is not None:
+            listed = sorted({o for per in self.targets.values() for o in per})
+            parts.append(f"target objects {','.join(str(o) for o in listed) or 'none'}")
+        if self.obj_ids is not None:
+            parts.append(f"--obj-ids {','.join(str(o) for o in sorted(self.obj_ids))}")
         return "; ".join(parts)
