@@ -25,6 +25,7 @@ from fastapi.responses import JSONResponse
 from services.common.auth import install_internal_token
 from services.common.logs import configure_logging, job_id_var
 from services.common.metrics import ServiceMetrics, install_metrics, keep_metrics_outermost
+from services.common.redact import redact_paths
 from services.common.settings import Settings, get_settings
 
 T = TypeVar("T")
@@ -207,7 +208,8 @@ async def run_stage(ctx: ServiceContext, fn: Callable[..., T], *args: Any) -> T:
         ctx.metrics.work.labels(ctx.service, "error").inc()
         if code >= 500:
             ctx.log.exception("stage failed")
-        raise HTTPException(code, detail=f"{type(e).__name__}: {e}") from e
+        detail = redact_paths(f"{type(e).__name__}: {e}", ctx.settings)  # no directory layout
+        raise HTTPException(code, detail=detail) from e
     dt = time.perf_counter() - t0
     ctx.metrics.work.labels(ctx.service, "ok").inc()
     ctx.metrics.work_seconds.labels(ctx.service).observe(dt)

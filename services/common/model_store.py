@@ -52,6 +52,10 @@ class UnknownInstrumentError(LookupError):
     """No instrument with that id."""
 
 
+#: largest obj_id: BOP names model files `obj_<obj_id:06d>`.
+MAX_OBJ_ID = 999_999
+
+
 def check_instrument_id(instrument_id: str) -> str:
     if not isinstance(instrument_id, str) or not INSTRUMENT_ID.match(instrument_id):
         text = str(instrument_id)
@@ -192,8 +196,14 @@ class ModelStore:
                 taken = {int(m["obj_id"]) for m in self.list_all()}
                 if obj_id is None:
                     obj_id = max(taken, default=0) + 1
+                    if obj_id > MAX_OBJ_ID:  # BOP file names hold 6 digits
+                        obj_id = next((k for k in range(1, MAX_OBJ_ID + 1) if k not in taken), None)
+                        if obj_id is None:
+                            raise ModelStoreError("obj_id", f"no free obj_id <= {MAX_OBJ_ID}")
                 elif obj_id in taken:
                     raise ModelStoreError("obj_id", f"obj_id {obj_id} is already registered")
+                elif not 1 <= obj_id <= MAX_OBJ_ID:
+                    raise ModelStoreError("obj_id", f"obj_id must be 1..{MAX_OBJ_ID}")
                 now = time.time()
                 meta = {
                     "version": META_VERSION,

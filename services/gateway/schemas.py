@@ -25,13 +25,12 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from services.common.model_store import MAX_OBJ_ID
 from services.common.stage_api import Backends
 from services.common.tracks import TRACK_ID_PATTERN
 
 #: largest cam_id (int32; a stage casts ids to C integers).
 MAX_CAM_ID = 2**31 - 1
-#: largest obj_id: BOP names model files `obj_<obj_id:06d>`.
-MAX_OBJ_ID = 999_999
 #: largest |distortion coefficient| (OpenCV's rational-model coefficients stay far below).
 MAX_DIST_COEFF = 1e4
 #: largest depth_scale, mm per depth unit (1000: depth stored in metres).

@@ -420,3 +420,21 @@ def test_every_route_answers_adversarial_values_without_5xx(gateway: Gateway) ->
                     failures.append((method, path, value[:30], r.status_code, r.text[:200]))
     assert calls > 100
     assert failures == [], failures
+
+
+def test_obj_ids_stay_within_bop_digits(gateway: Gateway) -> None:
+    """After obj_id 999999 the next free id is a small one, never 1000000 (BOP names model files
+    with 6 digits)."""
+    meta = {"name": "top", "units": "mm", "obj_id": 999_999}
+    mesh = ("t.obj", _box_obj())
+    r = gateway.client.post(
+        "/v1/instruments", data={"metadata": json.dumps(meta)}, files={"mesh": mesh}
+    )
+    assert r.status_code == 202 and r.json()["obj_id"] == 999_999, r.text
+    r = gateway.client.post(
+        "/v1/instruments",
+        data={"metadata": json.dumps({"name": "next", "units": "mm"})},
+        files={"mesh": mesh},
+    )
+    assert r.status_code == 202, r.text
+    assert r.json()["obj_id"] == 2  # "tool" has 1
