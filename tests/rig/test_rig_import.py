@@ -439,3 +439,27 @@ def test_rig_file_round_trip_and_errors(tmp_path: Path) -> None:
         read_rig(tmp_path / "nope.json")
     with pytest.raises(RigError, match="3 ids for 4 cameras"):
         _truth().relabelled([0, 1, 2])
+
+
+def test_ros_hand_checked_fixture(tmp_path: Path) -> None:
+    """tf semantics: the transform world -> left is the pose of `left` in `world`: a camera
+    0.1 m along world x, turned 90 degrees about world z, has its centre at (100, 0, 0) mm
+    and its x axis along world y."""
+    (tmp_path / "left.yaml").write_text(
+        _CAMERA_INFO.format(
+            name="left", fx=600.0, fy=601.0, cx=639.5, cy=359.5, d0=0.0, d1=0.0, d2=0.0, d3=0.0
+        )
+    )
+    (tmp_path / "extrinsics.yaml").write_text(
+        """transforms:
+  - frame_id: world
+    child_frame_id: left_optical_frame
+    translation: [0.1, 0.0, 0.0]
+    rotation: [0.0, 0.0, 0.7071067811865476, 0.7071067811865476]
+"""
+    )
+    rig = import_rig("ros", [tmp_path / "left.yaml", tmp_path / "extrinsics.yaml"])
+    cam = rig.cameras[0]
+    np.testing.assert_allclose(cam.center_world, [100.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(cam.T_world_from_cam[:3, 0], [0.0, 1.0, 0.0], atol=1e-12)
+    assert not cam.has_distortion and cam.K[0, 0] == 600.0
