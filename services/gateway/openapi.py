@@ -124,7 +124,8 @@ def _operation(method: str, path: str, op: dict[str, Any]) -> None:
     for code in own - allowed:
         del responses[str(code)]
     for code in sorted(allowed):
-        responses[str(code)] = _error_response(code, responses.get(str(code)))
+        if path.startswith("/v1/"):  # the API's error shape (health probes answer their own)
+            responses[str(code)] = _error_response(code, responses.get(str(code)))
     if path not in PUBLIC_PATHS:
         op["security"] = SECURITY
         scope = required_scope(method.upper(), path.replace("{", "").replace("}", ""))

@@ -1,9 +1,9 @@
 """Fuzzing the gateway's OpenAPI with schemathesis (issue 6, item 7), bounded: every operation
 gets `MAX_EXAMPLES` generated requests (valid and invalid by the schema); no response may be a
 server error (a 503 with Retry-After, e.g. "no pipeline worker", is the declared answer, not a
-crash) and every response must match its documented schema and content type. In-process app on
-a real redis-server with one ready instrument; no worker runs. `POST /v1/estimate`'s `request`
-part is generated from the `EstimateRequest` schema (the OpenAPI declares it as JSON)."""
+crash) and every response must match its documented status, schema and content type. In-process
+app on a real redis-server with one ready instrument; no worker runs. `POST /v1/estimate`'s
+`request` part is generated from the `EstimateRequest` schema (the OpenAPI declares it as JSON)."""
 
 from __future__ import annotations
 
@@ -67,6 +67,8 @@ def test_gateway_fuzz_no_server_errors_and_responses_match_the_schema(
         no_unexpected_server_error,
         schemathesis.checks.response_schema_conformance,
         schemathesis.checks.content_type_conformance,
+        # every status answered is one the route declares (services.gateway.openapi)
+        schemathesis.checks.status_code_conformance,
     ]
     # POST /v1/demo takes no input and synthesises a whole scene: not worth fuzzing
     ops = [r.ok() for r in gateway_schema.get_all_operations() if r.ok().label != "POST /v1/demo"]

@@ -194,6 +194,33 @@ class AsyncClient:
         size = int(resp.request.headers.get("content-length", 0))
         return RawAnswer(out, size, len(resp.content), seconds)
 
+    async def submit(
+        self,
+        images: Mapping[int, np.ndarray],
+        *,
+        depths: Mapping[int, np.ndarray] | None = None,
+        cameras: Mapping[int, Camera | Mapping[str, Any]] | None = None,
+        rig: str | Path | Mapping[str, Any] | None = None,
+        instrument_ids: Sequence[str] | None = None,
+        options: Mapping[str, Any] | None = None,
+        timestamps_us: Mapping[int, int] | None = None,
+        deadline_s: float | None = None,
+        track_id: str | None = None,
+        idempotency_key: str | None = None,
+    ) -> Job:
+        request, parts = estimate_request(
+            images,
+            depths=depths,
+            cameras=cameras,
+            rig=rig,
+            instrument_ids=instrument_ids,
+            options=options,
+            timestamps_us=timestamps_us,
+            deadline_s=deadline_s,
+            track_id=track_id,
+        )
+        return await self.submit_parts(request, parts, idempotency_key=idempotency_key)
+
     async def submit_parts(
         self,
         request: Mapping[str, Any],
