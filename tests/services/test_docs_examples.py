@@ -60,6 +60,8 @@ def stack(
         "TOOLSIGHT_MODEL_STORE": str(tmp_path_factory.mktemp("model_store")),
         "TOOLSIGHT_TEMPLATE_VIEWS": "42",
         "TOOLSIGHT_API_KEYS": f"admin+estimate:{key}",
+        # with keys, the stages refuse to start without one (issue 16)
+        "TOOLSIGHT_INTERNAL_TOKEN": secrets.token_urlsafe(32),
     }
     procs = processes(env, tmp_path_factory.mktemp("logs"))
     try:
