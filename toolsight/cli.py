@@ -186,7 +186,7 @@ class _OverlayWriter:
         self.written: list[Path] = []
 
     def __call__(self, result: Any, frameset: Any, instances: Any) -> None:
-        from toolsight.viz import sample_overlays, write_sample_overlays
+        from toolsight.viz import draw_calibration_warning, sample_overlays, write_sample_overlays
 
         overlays = sample_overlays(
             frameset,
@@ -200,6 +200,9 @@ class _OverlayWriter:
             coarse=self.coarse,
             min_mask_px=self.min_mask_px,
         )
+        for c, check in getattr(result, "calibration_check", {}).items():
+            if check.flagged and c in overlays:
+                draw_calibration_warning(overlays[c], check.residual_px, check.others_px)
         stem = f"sample_{result.sample.recording:03d}_{result.sample.index:03d}"
         self.written += write_sample_overlays(self.out_dir, stem, overlays)
 

@@ -115,6 +115,8 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
     `absent` (not detected); `confidence` is the verified probability that a pose is right
     (null when it was not verified). `T_cam_from_obj` has one entry per camera of the sample
     (string cam_id keys); `images` maps cam_id -> [scene_id, im_id] of the BOP dataset.
+    `calibration_check` lists per camera its residual against the fused poses (px), the
+    other cameras' median and whether it is `flagged` (`toolsight.calibration.check`).
     """
     names = names or {}
     samples = []
@@ -145,6 +147,7 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
                 "images": {str(c): [int(a), int(b)] for c, (a, b) in s.sample.images.items()},
                 "seconds": float(s.seconds),
                 "instances": instances,
+                "calibration_check": [k.as_dict() for _, k in sorted(s.calibration_check.items())],
                 "answers": [
                     {
                         "obj_id": int(a.obj_id),

@@ -28,6 +28,7 @@ from toolsight.render.base import Renderer
 MASK_SOURCES = ("gt", "pipeline")
 
 if TYPE_CHECKING:
+    from toolsight.calibration.check import CalibrationCheckConfig, CameraCheck
     from toolsight.calibration.self_calibration import (
         SelfCalibrationConfig,
         SelfCalibrationResult,
@@ -64,6 +65,7 @@ class SampleResult:
     poses: list[PoseResult]
     seconds: float
     answers: list[InstrumentAnswer] = field(default_factory=list)
+    calibration_check: dict[int, CameraCheck] = field(default_factory=dict)
 
 
 @dataclass
@@ -176,6 +178,7 @@ def predict_dataset(
     self_calibrate: bool = False,
     self_calibration: SelfCalibrationConfig | None = None,
     calibrate_only: bool = False,
+    calibration_check: CalibrationCheckConfig | None = None,
 ) -> PredictionRun:
     """Run the pipeline on every multi-view sample of `dataset` for cameras `cams`.
 
@@ -202,6 +205,10 @@ def predict_dataset(
             camera frames; `PredictionRun.calibrations` per recording). False: unchanged.
         self_calibration: its settings (None = `SelfCalibrationConfig()`).
         calibrate_only: with `self_calibrate`, stop after the calibration (no second pass).
+        calibration_check: settings of the per-frame-set calibration check
+            (`toolsight.calibration.check`; None = its defaults): every sample gets
+            `SampleResult.calibration_check`, and a flagged camera's views are down-weighted
+            in a second fusion of the accepted poses.
     """
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
@@ -226,6 +233,9 @@ def predict_dataset(
     if limit is not None:
         samples = samples[:limit]
     run = PredictionRun()
+    from toolsight.calibration.check import CalibrationCheckConfig
+
+    check_cfg = calibration_check or CalibrationCheckConfig()
 
     def given_of(frameset: FrameSet, sample: MultiViewSample) -> list[Instance3D] | None:
         if detect:
@@ -257,15 +267,17 @@ def predict_dataset(
 
                 frameset = corrected_frameset(frameset, run.calibrations[sample.recording])
             given = given_of(frameset, sample)
+            checks: dict[int, CameraCheck] = {}
             if estimate_poses:
                 est = estimator.estimate(frameset, given)
                 poses, used, answers, dets = est.poses, est.posed, est.answers, est.detections
+                poses, checks = _checked(frameset, poses, used, estimator, renderer, check_cfg)
             else:
                 found = given if given is not None else estimator.detect(frameset)
                 poses, used, answers = [], list(found), []
                 dets = proposal_masks(found)
             seconds = time.perf_counter() - t0
-            run.samples.append(SampleResult(sample, poses, seconds, answers))
+            run.samples.append(SampleResult(sample, poses, seconds, answers, checks))
             if on_sample is not None:
                 on_sample(run.samples[-1], frameset, used)
             run.estimates.extend(poses_to_estimates(sample, poses, seconds))
@@ -276,6 +288,31 @@ def predict_dataset(
     finally:
         estimator.close()  # the detector's view worker processes, if any
     return run
+
+
+def _checked(
+    frameset: FrameSet,
+    poses: list[PoseResult],
+    posed: Sequence[Instance3D],
+    estimator: Estimator,
+    renderer: Renderer,
+    config: CalibrationCheckConfig,
+) -> tuple[list[PoseResult], dict[int, CameraCheck]]:
+    """The calibration check of one frame set; poses fused again with a flagged camera's
+    views down-weighted (`toolsight.calibration.check`)."""
+    from toolsight.calibration.check import check_cameras, flagged_cameras, refuse_with_weights
+    from toolsight.pipeline import _mesh_key
+
+    checks = check_cameras(poses, frameset.cam_ids, config)
+    flagged = flagged_cameras(checks)
+    if not flagged:
+        return poses, checks
+    instruments = estimator.pipeline.instruments
+    views = [estimator.pipeline.pose_views(frameset, inst) for inst in posed]
+    keys = {i: _mesh_key(ins) for i, ins in instruments.items()}
+    weights = {c: config.weight for c in flagged}
+    contour = estimator.pipeline.config.contour
+    return refuse_with_weights(renderer, poses, views, instruments, keys, weights, contour), checks
 
 
 def _calibrate_recordings(

@@ -351,6 +351,15 @@ def sample_overlays(
     }
 
 
+def draw_calibration_warning(overlay: np.ndarray, residual_px: float, others_px: float) -> None:
+    """Mark a view whose camera the calibration check flags (`toolsight.calibration.check`):
+    a red frame and its residual against the fused poses next to the other cameras'."""
+    h, w = overlay.shape[:2]
+    cv2.rectangle(overlay, (1, 1), (w - 2, h - 2), (255, 40, 40), 3)
+    text = f"calibration? {residual_px:.1f} px vs {others_px:.1f} px (others)"
+    _text(overlay, text, (8, h - 10), (255, 40, 40), 0.5)
+
+
 def write_sample_overlays(
     out_dir: str | Path, stem: str, overlays: Mapping[int, np.ndarray], cols: int = 3
 ) -> list[Path]:

@@ -27,7 +27,7 @@ the same contour samples, occlusion-aware matching, point-to-line residuals, rob
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -305,6 +305,7 @@ def self_calibrate(
     targets: Sequence[CalibrationTarget],
     cameras: Sequence[int],
     config: SelfCalibrationConfig | None = None,
+    initial: Mapping[int, np.ndarray] | None = None,
 ) -> SelfCalibrationResult:
     """Jointly refine the targets' poses and one extrinsic correction per camera.
 
@@ -314,6 +315,9 @@ def self_calibrate(
         cameras: the rig's cam_ids (each gets a `CameraCalibration`, identity when it sees too
             little).
         config: settings; None = `SelfCalibrationConfig()`.
+        initial: cam_id -> (4, 4) world-frame correction to start from (an earlier
+            calibration of the same rig; the targets' poses are then in its corrected world);
+            None = identity. Cameras that see too little keep it.
 
     Returns:
         The corrections (world frame and camera frame, deg / mm), per-camera residuals before
@@ -332,7 +336,10 @@ def self_calibrate(
         bad = [v.cam_id for v in tg.views if v.cam_id not in cams]
         if bad:
             raise ValueError(f"targets[{k}] has views of cameras {bad} not in cameras {cams}")
-    E: dict[int, np.ndarray] = {c: np.eye(4) for c in cams}
+    E: dict[int, np.ndarray] = {
+        c: np.asarray(initial[c], np.float64).copy() if initial and c in initial else np.eye(4)
+        for c in cams
+    }
     warnings: list[str] = []
     state = [_Target(t, ccfg) for t in targets]
     if not any(len(t.cam_ids) >= 2 for t in state):
