@@ -117,7 +117,10 @@ def test_colmap_errors(tmp_path: Path) -> None:
     extra = data[0].split()
     extra[0], extra[-1] = "99", "cam0/000001.jpg"
     (model / "images.txt").write_text("\n".join([*text, " ".join(extra), ""]) + "\n")
-    with pytest.raises(RigError, match="second image"):
+    with pytest.raises(RigError, match=r"no rig holds every camera \[1, 2, 3, 4\]"):
+        import_rig("colmap", [model], units="m")  # pycolmap wrote one trivial rig per camera
+    (model / "rigs.txt").unlink()
+    with pytest.raises(RigError, match="camera 1 has 2 images and the model has no rigs.txt"):
         import_rig("colmap", [model], units="m")
     cams = tmp_path / "f" / "cameras.txt"
     cams.parent.mkdir()
@@ -125,6 +128,59 @@ def test_colmap_errors(tmp_path: Path) -> None:
     (cams.parent / "images.txt").write_text("1 1 0 0 0 0 0 0 1 a.jpg\n\n")
     with pytest.raises(RigError, match="OPENCV_FISHEYE is not supported"):
         import_rig("colmap", [cams.parent], units="m")
+
+
+def test_colmap_rig_calibration_of_many_frames(tmp_path: Path) -> None:
+    """A COLMAP model of three frames of the rig (COLMAP's rig support, written by pycolmap):
+    the cameras come from rigs.txt with the reference camera as the world (as Kalibr's)."""
+    pycolmap = pytest.importorskip("pycolmap")
+    truth = _truth()
+    rec = pycolmap.Reconstruction()
+    for c, cam in truth.cameras.items():
+        K = cam.K
+        params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5, *cam.dist]
+        rec.add_camera(
+            pycolmap.Camera(
+                model="OPENCV", width=cam.width, height=cam.height, params=params, camera_id=c + 1
+            )
+        )
+    rig = pycolmap.Rig(rig_id=1)
+    rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, 1))
+    rel = _relative(truth)
+    for c in list(truth.cameras)[1:]:
+        T = rel[c]
+        rig.add_sensor(
+            pycolmap.sensor_t(pycolmap.SensorType.CAMERA, c + 1),
+            pycolmap.Rigid3d(np.hstack([T[:3, :3], T[:3, 3:4] / 1000.0])),
+        )
+    rec.add_rig(rig)
+    image_id = 1
+    for f in range(3):
+        frame = pycolmap.Frame(frame_id=f + 1, rig_id=1)
+        R = cv2.Rodrigues(np.array([0.1 * f, -0.2, 0.05 * f]))[0]
+        frame.rig_from_world = pycolmap.Rigid3d(np.hstack([R, [[0.3 * f], [0.1], [1.0]]]))
+        ids = {c: image_id + c for c in truth.cameras}
+        for c, i in ids.items():
+            frame.add_data_id(
+                pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, c + 1), i)
+            )
+        rec.add_frame(frame)
+        for c, i in ids.items():
+            im = pycolmap.Image(name=f"cam{c}/{f:06d}.jpg", camera_id=c + 1, image_id=i)
+            im.frame_id = f + 1
+            rec.add_image(im)
+        image_id += len(ids)
+    model = tmp_path / "rig_model"
+    model.mkdir()
+    rec.write_text(str(model))
+    rig_in = import_rig("colmap", [model], units="m")
+    np.testing.assert_allclose(rig_in.cameras[0].T_cam_from_world, np.eye(4), atol=1e-12)
+    assert rig_in.names[1] == "cam1/000000.jpg"
+    chain = tmp_path / "camchain.yaml"
+    chain.write_text(yaml.safe_dump(_kalibr_camchain(truth)))
+    assert_same_rig(rig_in, import_rig("kalibr", [chain]))
+    for c in rig_in.cameras:
+        np.testing.assert_allclose(rig_in.cameras[c].T_cam_from_world, rel[c], atol=1e-9)
 
 
 # --- Kalibr ------------------------------------------------------------------------------

@@ -8,8 +8,10 @@
 - COLMAP puts the centre of the top-left pixel at (0.5, 0.5), toolsight (OpenCV) at (0, 0): the
   principal point moves by -0.5 px.
 - A COLMAP model has no scale: the caller says in which unit its translations are.
-- Every camera needs exactly one image (a model of one frame of the rig); `cam_id` = COLMAP
-  camera id - 1 and the camera's name is its image's NAME.
+- A model of one frame of the rig (one image per camera): the images' poses. A model of many
+  frames: the rig calibration of `rigs.txt` (COLMAP >= 3.12), whose reference camera becomes
+  the world frame; every camera must be a sensor of that one rig, with a pose.
+- `cam_id` = COLMAP camera id - 1; the camera's name is its (first) image's NAME.
 """
 
 from __future__ import annotations
@@ -92,7 +94,8 @@ def camera_from_colmap(
         raise RigError(f"{where}: {exc}") from None
 
 
-def _model_files(paths: list[Path]) -> tuple[Path, Path]:
+def _model_files(paths: list[Path]) -> tuple[Path, Path, Path | None]:
+    """cameras.txt, images.txt and rigs.txt (None when absent)."""
     if len(paths) == 1 and paths[0].is_dir():
         folder = paths[0]
         if not (folder / "cameras.txt").is_file() and (folder / "cameras.bin").is_file():
@@ -101,23 +104,76 @@ def _model_files(paths: list[Path]) -> tuple[Path, Path]:
                 "(colmap model_converter --output_type TXT, or pycolmap "
                 "Reconstruction(path).write_text(out))"
             )
-        return folder / "cameras.txt", folder / "images.txt"
+        rigs = folder / "rigs.txt"
+        return folder / "cameras.txt", folder / "images.txt", rigs if rigs.is_file() else None
     by_name = {p.name: p for p in paths}
-    if set(by_name) != {"cameras.txt", "images.txt"} or len(paths) != 2:
+    needed = {"cameras.txt", "images.txt"}
+    if not needed <= set(by_name) or set(by_name) - needed - {"rigs.txt"} or len(paths) > 3:
         raise RigError(
-            "--format colmap: give the model folder or its cameras.txt and images.txt, got "
-            + ", ".join(str(p) for p in paths)
+            "--format colmap: give the model folder or its cameras.txt and images.txt "
+            "(and rigs.txt), got " + ", ".join(str(p) for p in paths)
         )
-    return by_name["cameras.txt"], by_name["images.txt"]
+    return by_name["cameras.txt"], by_name["images.txt"], by_name.get("rigs.txt")
+
+
+def _T_from_colmap(q_wxyz: np.ndarray, t: np.ndarray, scale: float, where: str) -> np.ndarray:
+    """COLMAP `QW QX QY QZ TX TY TZ` (translation in the model's unit) -> (4, 4) mm."""
+    from toolsight.export import R_from_quaternion_xyzw
+
+    T = np.eye(4)
+    try:
+        T[:3, :3] = R_from_quaternion_xyzw(np.r_[q_wxyz[1:], q_wxyz[0]])
+    except ValueError as exc:
+        raise RigError(f"{where}: {exc}") from None
+    T[:3, 3] = t * scale
+    return T
+
+
+def _rig_calibration(path: Path, cams: set[int], scale: float) -> dict[int, np.ndarray]:
+    """T_cam_from_ref (mm) of every camera in `cams` from the one rig of `rigs.txt` that holds
+    them all (`RIG_ID NUM_SENSORS REF_TYPE REF_ID` then per other sensor
+    `TYPE ID HAS_POSE [QW QX QY QZ TX TY TZ]`)."""
+    found = []
+    for n, line in _data_lines(path):
+        if not line:
+            continue
+        where = f"{path} line {n}"
+        parts = line.split()
+        try:
+            if len(parts) < 4 or parts[2] != "CAMERA":
+                continue  # a rig whose reference is not a camera
+            poses = {int(parts[3]): np.eye(4)}
+            k = 4
+            while k < len(parts):
+                kind, sid, has_pose = parts[k], int(parts[k + 1]), parts[k + 2] == "1"
+                k += 3
+                T = None
+                if has_pose:
+                    vals = _floats(parts[k : k + 7], where)
+                    if vals.size != 7:
+                        raise RigError(f"{where}: a sensor pose needs 7 numbers")
+                    T = _T_from_colmap(vals[:4], vals[4:], scale, where)
+                    k += 7
+                if kind == "CAMERA" and T is not None:
+                    poses[sid] = T
+        except (ValueError, IndexError):
+            raise RigError(f"{where}: not a rigs.txt line") from None
+        if cams <= set(poses):
+            found.append(poses)
+    if len(found) != 1:
+        raise RigError(
+            f"{path}: {'no' if not found else 'more than one'} rig holds every camera "
+            f"{sorted(cams)} with a pose; a rig import of a model with many frames needs one "
+            "rig calibration of all cameras"
+        )
+    return {c: found[0][c] for c in sorted(cams)}
 
 
 def read_colmap_rig(paths: list[Path], units: str) -> Rig:
     """A COLMAP text model (folder, or `cameras.txt` + `images.txt`) whose translations are in
     `units` ("mm", "cm", "m") -> `Rig` (mm)."""
-    from toolsight.export import R_from_quaternion_xyzw
-
     scale = units_to_mm(units)
-    cameras_txt, images_txt = _model_files([Path(p) for p in paths])
+    cameras_txt, images_txt, rigs_txt = _model_files([Path(p) for p in paths])
     intrinsics: dict[int, Camera] = {}
     for n, line in _data_lines(cameras_txt):
         if not line:
@@ -136,7 +192,7 @@ def read_colmap_rig(paths: list[Path], units: str) -> Rig:
     if not intrinsics:
         raise RigError(f"{cameras_txt}: no cameras")
     lines = _data_lines(images_txt)
-    poses: dict[int, tuple[np.ndarray, str, str]] = {}
+    poses: dict[int, list[tuple[np.ndarray, str]]] = {}
     k = 0
     while k < len(lines):
         n, line = lines[k]
@@ -155,29 +211,28 @@ def read_colmap_rig(paths: list[Path], units: str) -> Rig:
             raise RigError(f"{where}: CAMERA_ID must be an integer, got {parts[8]!r}") from None
         if cid not in intrinsics:
             raise RigError(f"{where}: camera {cid} is not in {cameras_txt.name}")
-        if cid in poses:
-            raise RigError(
-                f"{where}: camera {cid} has a second image ({parts[9]!r} after "
-                f"{poses[cid][1]!r}); rig import needs a model of one frame of the rig "
-                "(one image per camera)"
-            )
-        T = np.eye(4)
-        try:
-            T[:3, :3] = R_from_quaternion_xyzw(np.r_[q_wxyz[1:], q_wxyz[0]])
-        except ValueError as exc:
-            raise RigError(f"{where}: {exc}") from None
-        T[:3, 3] = t * scale
-        poses[cid] = (T, parts[9], where)
+        poses.setdefault(cid, []).append((_T_from_colmap(q_wxyz, t, scale, where), parts[9]))
         k += 2  # the POINTS2D line follows every image line
     missing = sorted(set(intrinsics) - set(poses))
     if missing:
         raise RigError(f"{images_txt}: cameras {missing} of {cameras_txt.name} have no image")
+    extrinsics = {cid: lst[0][0] for cid, lst in poses.items()}
+    many = sorted(cid for cid, lst in poses.items() if len(lst) > 1)
+    if many:
+        if rigs_txt is None:
+            cid = many[0]
+            raise RigError(
+                f"{images_txt}: camera {cid} has {len(poses[cid])} images and the model has no "
+                "rigs.txt; rig import needs a model of one frame of the rig (one image per "
+                "camera) or a rig calibration (rigs.txt, COLMAP >= 3.12)"
+            )
+        extrinsics = _rig_calibration(rigs_txt, set(intrinsics), scale)
     cams: dict[int, Camera] = {}
     names: dict[int, str] = {}
-    for cid, (T, name, _) in sorted(poses.items()):
+    for cid in sorted(poses):
         if cid < 1:
             raise RigError(f"{cameras_txt}: camera id {cid}: COLMAP ids start at 1")
         c = intrinsics[cid]
-        cams[cid - 1] = Camera(c.K, c.width, c.height, T, c.dist)
-        names[cid - 1] = name
+        cams[cid - 1] = Camera(c.K, c.width, c.height, extrinsics[cid], c.dist)
+        names[cid - 1] = poses[cid][0][1]
     return Rig(cams, names)
