@@ -5,6 +5,7 @@ often, and a stage that hangs must not hold every probe for the bound."""
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -15,9 +16,14 @@ import redis
 from services.common.settings import Settings
 from services.supervision import down_children, read_states
 
-#: the stages the pipeline worker calls, by settings name.
-STAGES = ("templates", "proposals", "association", "coarse_pose", "refinement")
+#: the stages the pipeline worker calls, by settings name (the templates service serves
+#: template sets on request; no estimate depends on it).
+STAGES = ("proposals", "association", "coarse_pose", "refinement")
 _CACHE_S = 1.0
+
+
+def _not_a_probe(record: logging.LogRecord) -> bool:
+    return "/readyz" not in record.getMessage()
 
 
 class StackReadiness:
@@ -33,6 +39,8 @@ class StackReadiness:
         self._http = httpx.Client(timeout=httpx.Timeout(self.timeout_s))
         self._lock = threading.Lock()
         self._cached: tuple[float, str | None] = (-1e9, None)
+        # httpx logs every request at INFO: the probes would flood the gateway's log
+        logging.getLogger("httpx").addFilter(_not_a_probe)
 
     def _probe(self, url: str) -> str | None:
         """None when the stage answers its /readyz (200, or 401 when health is closed)."""
