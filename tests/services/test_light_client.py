@@ -52,12 +52,13 @@ def stack(
         "TOOLSIGHT_LOG_LEVEL": "WARNING",
     }
     root = tmp_path_factory.mktemp("lc") / "ds"
-    cfg = SynthConfig(recordings=1, frames=1, width=160, height=120, seed=3, instruments=("awl",))
+    # 320x240: the verification judges no smaller image (toolsight.pose.verify)
+    cfg = SynthConfig(recordings=1, frames=1, width=320, height=240, seed=3, instruments=("awl",))
     generate_dataset(root, cfg)
     procs = processes(env, tmp_path_factory.mktemp("logs"))
     try:
         urls = procs.start_stack(free_port)
-        procs.wait_ready(urls.all)
+        procs.wait_ready(urls.all, timeout_s=300)  # the stages load their backends first
         yield Stack(urls.gateway, key, BopMultiViewDataset(root, "test"))
     finally:
         procs.stop()
@@ -104,10 +105,11 @@ def test_estimate_round_trips_and_matches_the_dataset_helper(stack: Stack) -> No
     assert isinstance(result, EstimateResult)
     (answer,) = result.answers
     assert answer.instrument_id == awl.id and answer.status in ("ok", "rejected", "absent")
-    assert result.instances, "the awl in view is posed"
-    for inst in result.instances:
-        assert inst.T_world_from_obj is not None and inst.T_world_from_obj.shape == (4, 4)
-        np.testing.assert_allclose(inst.T_world_from_obj[3], [0, 0, 0, 1])
+    assert result.instances, "the awl in view is a candidate"
+    for inst in result.instances:  # a candidate stopped before refinement has no pose
+        if inst.T_world_from_obj is not None:
+            assert inst.T_world_from_obj.shape == (4, 4)
+            np.testing.assert_allclose(inst.T_world_from_obj[3], [0, 0, 0, 1])
     # the stored files through the dataset helper: the same frame set, so the same answer
     (sample,) = ds.multiview_samples()
     with GatewayClient(stack.gateway, api_key=stack.key) as helper:
@@ -116,11 +118,17 @@ def test_estimate_round_trips_and_matches_the_dataset_helper(stack: Stack) -> No
     assert [a["status"] for a in ref["answers"]] == [a.status for a in result.answers]
     assert len(ref["instances"]) == len(result.instances)
     for inst, want in zip(result.instances, ref["instances"], strict=True):
+        assert (inst.status, inst.message) == (want["status"], want["message"])
+        if want["T_world_from_obj"] is None:
+            assert inst.T_world_from_obj is None
+            continue
         assert inst.T_world_from_obj is not None
         np.testing.assert_allclose(
             inst.T_world_from_obj, np.asarray(want["T_world_from_obj"]["matrix"]), atol=1e-6
         )
-    for pose in _poses(result.raw) + _poses(ref):
+    poses = _poses(result.raw) + _poses(ref)
+    assert poses, "no pose to check"
+    for pose in poses:
         q = np.asarray(pose["quaternion_xyzw"])
         assert q[3] >= 0, q
         R = np.asarray(pose["matrix"])[:3, :3]
