@@ -9,8 +9,10 @@ residual exceeds both `min_px` and `ratio` times the median residual of the othe
 views then get `weight` in a second fusion (`refuse_with_weights`), so that it no longer drags
 the poses the other cameras agree on.
 
-The thresholds were chosen on tuning seeds (`docs/calibration.md`): clean and real-rig
-(0.15 deg / 1.5 mm) recordings flag no camera, a camera bumped by 1 deg is flagged.
+The thresholds were chosen on tuning seed 41 (2 recordings x 5 frame sets x 5 cameras, GT
+masks): clean, the largest residual 0.55 px and ratio 1.4; `--real-rig` (0.15 deg / 1.5 mm on
+every camera, CAD and time errors) 2.2 px and 4.5; camera 2 turned by 1 deg: 7.1-11.1 px and
+ratio 18-32. Thresholds 3 px and 5x flag none of the first two and every frame set of the third.
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ class CalibrationCheckConfig:
         weight: fusion weight of a flagged camera's views in the second fusion.
     """
 
-    min_px: float = 1.5
-    ratio: float = 3.0
+    min_px: float = 3.0
+    ratio: float = 5.0
     min_poses: int = 1
     weight: float = 0.1
 
