@@ -14,12 +14,18 @@ instruments). Both runs use the same frames:
 Reports the latency of the tracked frames (wall median / p95 and CPU, per frame = one 5-view
 update of all its instruments, and per instrument), path counts, ADD(-S) of both runs (median,
 mean, p90, recall < 0.1 d, and the paired difference tracking - full) and the drift (median
-ADD(-S) by frame index). With `--profile` the tracked updates (`Tracker.update`) run under
+ADD(-S) by frame index). With `--drift-frames N` (default 300; 0 skips it) a second, long
+sequence (`--drift-seed`, one recording of N frames, same motion) is tracked the same way and
+its ADD(-S) against the ground truth is reported per block of 50 frames (`drift_sequence`):
+drift is what the tracked error does over the sequence (re-detections through the fallback
+included and counted). Sparse viewpoint models are cached in `--model-cache` (default
+.cache/sparse-models). With `--profile` the tracked updates (`Tracker.update`) run under
 cProfile and the top functions by cumulative and own time are stored (timings then include the
 profiler's overhead). Writes benchmarks/results/tracking.json.
 
     nice -n 5 .venv/bin/python benchmarks/bench_tracking.py [--seed 1000] [--recordings 3] \
-        [--frames 12] [--dataset DIR] [--no-depth] [--profile] [--out FILE]
+        [--frames 12] [--dataset DIR] [--no-depth] [--profile] [--out FILE] \
+        [--drift-frames 300] [--drift-seed 1002] [--drift-dataset DIR] [--model-cache DIR]
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
 from toolsight.eval.bop_results import PoseEstimate
 from toolsight.eval.evaluate import load_model_points
 from toolsight.eval.pose_errors import add_or_adds
+from toolsight.pose.sparse_model import SparseModelStore
 from toolsight.predict import predict_dataset
 from toolsight.render import create_renderer
 from toolsight.tracking import Tracker, TrackingConfig, TrackUpdate
@@ -107,6 +114,98 @@ def with_overrides(cfg: TrackingConfig, items: list[str]) -> TrackingConfig:
     return cfg
 
 
+def ensure_sequence(
+    root: Path, seed: int, recordings: int, frames: int, motion: SequenceMotion
+) -> None:
+    """Generate the sequence dataset at `root` unless it is there."""
+    if (root / "test").exists():
+        return
+    cfg = SynthConfig(
+        recordings=recordings,
+        frames=frames,
+        seed=seed,
+        instruments=("all",) if seed >= 1000 else None,
+    )
+    t0 = time.perf_counter()
+    generate_sequence(root, cfg, motion)
+    print(f"generated {root} in {time.perf_counter() - t0:.0f} s")
+
+
+def drift_sequence(
+    root: Path,
+    seed: int,
+    frames: int,
+    motion: SequenceMotion,
+    renderer: object,
+    tcfg: TrackingConfig,
+    models: SparseModelStore,
+    use_depth: bool,
+    block: int = 50,
+) -> dict[str, object]:
+    """Track one long recording; ADD(-S) against the ground truth per block of frames."""
+    ensure_sequence(root, seed, 1, frames, motion)
+    ds = BopMultiViewDataset(root)
+    samples = ds.multiview_samples()
+    index_of = {img: (s.recording, s.index) for s in samples for img in s.images.values()}
+    diam = {o: i.diameter for o, i in ds.models_info().items()}
+    t0 = time.perf_counter()
+    run = track_dataset(
+        ds,
+        renderer,
+        use_depth=use_depth,
+        config=tcfg,
+        models=models,  # type: ignore[arg-type]
+    )
+    wall = time.perf_counter() - t0
+    e = errors(ds, run.estimates, index_of)
+    present = {
+        (index_of[img][0], index_of[img][1], g.obj_id)
+        for s in samples
+        for img in list(s.images.values())[:1]
+        for g in ds.gt(*img)
+    }
+    started = {k[2] for k in e if k[1] == 0}
+    targets = sorted(k for k in present if k[1] > 0 and k[2] in started)
+    path_of = {
+        (s.sample.recording, s.sample.index, u.obj_id): u.path.value
+        for s in run.samples
+        for u in s.updates
+    }
+    blocks = []
+    for b0 in range(1, frames, block):
+        ks = [k for k in targets if b0 <= k[1] < b0 + block]
+        errs = [e[k] for k in ks if k in e]
+        blocks.append(
+            {
+                "frames": [b0, min(b0 + block, frames) - 1],
+                "targets": len(ks),
+                "posed": len(errs),
+                "median_mm": float(np.median(errs)) if errs else None,
+                "p90_mm": float(np.percentile(errs, 90)) if errs else None,
+                "recall_0.1d": float(np.mean([k in e and e[k] < 0.1 * diam[k[2]] for k in ks]))
+                if ks
+                else None,
+                "paths": {
+                    p: sum(path_of.get(k) == p for k in ks) for p in ("tracked", "full", "lost")
+                },
+            }
+        )
+    tracked = [s for s in run.samples if not s.initial]
+    only = [s for s in tracked if all(u.path.value == "tracked" for u in s.updates)]
+    return {
+        "seed": seed,
+        "frames": frames,
+        "instruments_started": sorted(started),
+        "paths": run.path_counts(),
+        "wall_s": wall,
+        "latency_per_frame_s": {"cpu": stats([s.cpu_seconds for s in only])},
+        "accuracy_mm": stats([e[k] for k in targets if k in e]),
+        "blocks": blocks,
+        "note": "ADD(-S) of every (frame, started instrument) present in the frame against the "
+        "ground truth; paths: which path posed it (lost = no pose)",
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seed", type=int, default=1000)
@@ -116,6 +215,10 @@ def main() -> None:
     ap.add_argument("--no-depth", action="store_true")
     ap.add_argument("--profile", action="store_true")
     ap.add_argument("--out", default=str(RESULTS))
+    ap.add_argument("--drift-frames", type=int, default=300)
+    ap.add_argument("--drift-seed", type=int, default=1002)
+    ap.add_argument("--drift-dataset", default=None, help="use (or create) this drift sequence")
+    ap.add_argument("--model-cache", default=".cache/sparse-models")
     ap.add_argument(
         "--set",
         action="append",
@@ -132,16 +235,7 @@ def main() -> None:
         root = Path(tmp.name) / "seq"
     else:
         root = Path(args.dataset)
-    if not (root / "test").exists():
-        cfg = SynthConfig(
-            recordings=args.recordings,
-            frames=args.frames,
-            seed=args.seed,
-            instruments=("all",) if args.seed >= 1000 else None,
-        )
-        t0 = time.perf_counter()
-        generate_sequence(root, cfg, motion)
-        print(f"generated {root} in {time.perf_counter() - t0:.0f} s")
+    ensure_sequence(root, args.seed, args.recordings, args.frames, motion)
     ds = BopMultiViewDataset(root)
     samples = ds.multiview_samples()
     index_of = {img: (s.recording, s.index) for s in samples for img in s.images.values()}
@@ -160,12 +254,32 @@ def main() -> None:
                 prof.disable()  # type: ignore[union-attr]
 
         Tracker.update = profiled  # type: ignore[method-assign]
+    models = SparseModelStore(args.model_cache, tcfg.sparse_model)
+    drift_out = None
     try:
-        trk = track_dataset(ds, renderer, use_depth=not args.no_depth, config=tcfg)
+        trk = track_dataset(ds, renderer, use_depth=not args.no_depth, config=tcfg, models=models)
         t0 = time.perf_counter()
         full = predict_dataset(ds, renderer, masks="gt", use_depth=not args.no_depth)
         full_s = time.perf_counter() - t0
         machine = machine_info(renderer)
+        if args.drift_frames > 0:
+            if args.drift_dataset is None:
+                assert tmp is not None or args.dataset is not None
+                droot = (Path(tmp.name) if tmp is not None else Path(args.dataset).parent) / (
+                    f"drift{args.drift_seed}"
+                )
+            else:
+                droot = Path(args.drift_dataset)
+            drift_out = drift_sequence(
+                droot,
+                args.drift_seed,
+                args.drift_frames,
+                motion,
+                renderer,
+                tcfg,
+                models,
+                not args.no_depth,
+            )
     finally:
         renderer.release()
     e_trk = errors(ds, trk.estimates, index_of)
@@ -243,6 +357,8 @@ def main() -> None:
             "recall_0.1d_full": recall(keys, e_full),
         },
         "drift_by_frame_index": drift,
+        "drift_sequence": drift_out,
+        "sparse_models": {"cache": args.model_cache, **models.stats},
     }
     if prof is not None:
         for order in ("cumulative", "tottime"):
@@ -259,6 +375,8 @@ def main() -> None:
     print("per instrument", result["latency_per_instrument_s"])
     print("stages", {k: v.get("median") for k, v in result["stage_s_per_instrument"].items()})
     print("drift", drift)
+    if drift_out is not None:
+        print("drift sequence", json.dumps(drift_out, indent=1))
     if tmp is not None:
         tmp.cleanup()
 

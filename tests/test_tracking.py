@@ -70,7 +70,8 @@ def _start(tracker: Tracker, data, obj_id: int) -> str:  # type: ignore[no-untyp
     return tracker.start(framesets[0], obj_id, gts[0], masks=masks)
 
 
-def test_tracks_a_moving_instrument_within_tolerance(data, renderer) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize("method", ["sparse", "render"])
+def test_tracks_a_moving_instrument_within_tolerance(data, renderer, method: str) -> None:  # type: ignore[no-untyped-def]
     ds, instruments, framesets, gts = data
     (ins,) = instruments
     calls: list[Sequence[int]] = []
@@ -79,7 +80,7 @@ def test_tracks_a_moving_instrument_within_tolerance(data, renderer) -> None:  #
         calls.append(obj_ids)
         return {}
 
-    tracker = Tracker(instruments, renderer, TrackingConfig(), fallback=fallback)
+    tracker = Tracker(instruments, renderer, TrackingConfig(method=method), fallback=fallback)
     tid = _start(tracker, data, ins.obj_id)
     pts = np.asarray(ins.mesh.vertices)[::20]
     moved = [np.linalg.norm(b[:3, 3] - a[:3, 3]) for a, b in zip(gts[:-1], gts[1:], strict=True)]
@@ -89,11 +90,12 @@ def test_tracks_a_moving_instrument_within_tolerance(data, renderer) -> None:  #
         assert u.track_id == tid and u.obj_id == ins.obj_id
         assert u.path == TrackPath.TRACKED, u.message
         assert u.status == PoseStatus.OK
-        assert 0.5 < u.confidence <= 1.0
+        assert (0.3 if method == "sparse" else 0.5) < u.confidence <= 1.0
         assert u.n_views == 5
         assert adds(u.T_world_from_obj, T_gt, pts) < 2.0
         assert set(u.T_cam_from_obj) == set(fs.cam_ids)
-        assert {"segment", "refine", "total"} <= set(u.timings_s)
+        stages = {"segment", "refine"} if method == "render" else {"predict", "refine"}
+        assert stages | {"total"} <= set(u.timings_s)
     assert calls == []
     # without tracking (previous pose held) the error would be the motion itself
     assert adds(gts[-2], gts[-1], pts) > 4.0
@@ -171,7 +173,7 @@ def test_reusing_renders_tracks_like_rendering_again(data, renderer, reuse) -> N
     calls = {}
     for k, opts in enumerate((reuse, {"reuse_renders": False})):
         counting = _CountingRenderer(renderer)
-        tracker = Tracker(instruments, counting, TrackingConfig(**opts))  # type: ignore[arg-type]
+        tracker = Tracker(instruments, counting, TrackingConfig(method="render", **opts))  # type: ignore[arg-type]
         _start(tracker, data, ins.obj_id)
         counting.calls = 0
         for fs, T_gt in zip(framesets[1:], gts[1:], strict=True):
@@ -249,7 +251,8 @@ def test_lost_without_fallback_reports_lost(data, renderer) -> None:  # type: ig
     assert u.status == PoseStatus.REJECTED
     assert not np.isfinite(u.T_world_from_obj).any()
     assert u.confidence == 0.0
-    assert "0 view" in u.message and "no fallback" in u.message
+    assert "no fallback" in u.message
+    assert "0 usable contour lines" in u.message  # nothing of it projects into any view
 
 
 def test_bad_inputs_name_the_argument(data, renderer) -> None:  # type: ignore[no-untyped-def]

@@ -57,11 +57,27 @@ from toolsight.pose.contour import (
     ContourRender,
     refine_contour,
 )
+from toolsight.pose.sparse_model import SparseModel, SparseModelConfig, SparseModelStore
+from toolsight.pose.sparse_tracking import (
+    FrameStack,
+    LineSamples,
+    SparseTrackConfig,
+    SparseTrackResult,
+    TrackInputs,
+    coarse_translation,
+    frame_stack,
+    histograms,
+    learn_histograms,
+    occluder_maps,
+    track_sparse,
+)
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
 
 __all__ = [
+    "TRACKING_METHODS",
     "FullEstimate",
+    "SparseAcceptance",
     "TrackAcceptance",
     "TrackPath",
     "TrackUpdate",
@@ -148,10 +164,66 @@ class TrackAcceptance:
 
 
 @dataclass(frozen=True)
+class SparseAcceptance:
+    """When a sparse-model tracked pose is kept (all must hold), else the instrument is lost.
+
+    Attributes:
+        min_region_score: `SparseTrackResult.region_score` (0.5 = chance, 1 = perfect).
+        min_line_fraction: usable correspondence lines over projected contour points.
+        min_lines: usable lines over all cameras.
+        min_depth_agree: with at least `min_depth_points` measured depth points, the fraction
+            that agrees with the model ...
+        max_see_through: ... and at most this fraction lies behind it.
+        min_depth_points: below this many measured depth points the depth figures are not
+            judged (metal without depth).
+        min_view_score: a camera whose region score is below this is inconsistent ...
+        max_bad_views: ... and at most this many such cameras are accepted.
+        max_jump_mm, max_jump_deg: largest move away from the prediction.
+    """
+
+    min_region_score: float = 0.72
+    min_line_fraction: float = 0.3
+    min_lines: int = 40
+    min_depth_agree: float = 0.6
+    max_see_through: float = 0.15
+    min_depth_points: int = 30
+    min_view_score: float = 0.6
+    max_bad_views: int = 1
+    max_jump_mm: float = 40.0
+    max_jump_deg: float = 25.0
+
+    def __post_init__(self) -> None:
+        for name in (
+            "min_region_score",
+            "min_line_fraction",
+            "min_depth_agree",
+            "max_see_through",
+            "min_view_score",
+        ):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise TrackingError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+        for name in ("max_jump_mm", "max_jump_deg"):
+            if not getattr(self, name) > 0:
+                raise TrackingError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("min_lines", "min_depth_points", "max_bad_views"):
+            if getattr(self, name) < 0:
+                raise TrackingError(f"{name} must be >= 0, got {getattr(self, name)}")
+
+
+#: "sparse": sparse viewpoint models, no rendering in the loop (default); "render": the
+#: colour segmentation + rendered contour refinement.
+TRACKING_METHODS = ("sparse", "render")
+
+
+@dataclass(frozen=True)
 class TrackingConfig:
     """Tracking-mode settings (frozen; defaults tuned on tuning seeds < 100 only).
 
     Attributes:
+        method: one of `TRACKING_METHODS`; the settings below up to `acceptance` are the
+            "render" method's (colour models: `color_bins`, `model_update` serve both).
+        sparse: the "sparse" method's tracking step; sparse_model: how its models are built;
+        sparse_acceptance: when its tracked pose is kept.
         velocity_gain: constant-velocity prediction, as a fraction of the last frame-to-frame
             motion (object frame); 0 = start from the previous pose.
         search_mm: the segmentation looks this far (projected at the object's distance) beyond
@@ -184,6 +256,10 @@ class TrackingConfig:
         acceptance: when a tracked pose is kept.
     """
 
+    method: str = "sparse"
+    sparse: SparseTrackConfig = field(default_factory=SparseTrackConfig)
+    sparse_model: SparseModelConfig = field(default_factory=SparseModelConfig)
+    sparse_acceptance: SparseAcceptance = field(default_factory=SparseAcceptance)
     velocity_gain: float = 0.5
     search_mm: float = 25.0
     search_min_px: int = 6
@@ -208,6 +284,8 @@ class TrackingConfig:
     acceptance: TrackAcceptance = field(default_factory=TrackAcceptance)
 
     def __post_init__(self) -> None:
+        if self.method not in TRACKING_METHODS:
+            raise TrackingError(f"method must be one of {TRACKING_METHODS}, got {self.method!r}")
         if not 0.0 <= self.velocity_gain <= 1.5:
             raise TrackingError(f"velocity_gain must be in [0, 1.5], got {self.velocity_gain}")
         if not self.search_mm > 0:
@@ -340,14 +418,22 @@ class Tracker:
         renderer: Renderer,
         config: TrackingConfig | None = None,
         fallback: Fallback | None = None,
+        models: SparseModelStore | None = None,
     ) -> None:
         """Args:
         instruments: the registered instruments (unique obj_ids).
-        renderer: offscreen renderer (a `render_many` one draws all crops in one pass).
+        renderer: offscreen renderer (a `render_many` one draws all crops in one pass; the
+            "sparse" method renders only to build its models and never while tracking).
         config: settings; default `TrackingConfig()`.
         fallback: full estimation for lost instruments; None = lost instruments stay lost.
+        models: sparse viewpoint models (shared between trackers, e.g. a service's requests;
+            its `config` must equal `config.sparse_model`); default: a store of this tracker's
+            own, built on first use.
         """
         self.config = config or TrackingConfig()
+        if models is not None and models.config != self.config.sparse_model:
+            raise TrackingError("models: its config differs from config.sparse_model")
+        self.models = models or SparseModelStore(config=self.config.sparse_model)
         self.renderer = renderer
         self.fallback = fallback
         self.instruments = {ins.obj_id: ins for ins in instruments}
@@ -407,7 +493,6 @@ class Tracker:
         _check_frameset(frameset)
         tid = str(obj_id) if track_id is None else str(track_id)
         tr = _Track(tid, int(obj_id), T.copy(), None)
-        renders = self._render([(tr, T)], frameset)[0]
         own: dict[int, np.ndarray] = {}
         for v in frameset.views:
             m = None if masks is None else masks.get(v.cam_id)
@@ -419,7 +504,11 @@ class Tracker:
                         f"{(v.camera.height, v.camera.width)}, got {m.shape}"
                     )
                 own[v.cam_id] = m
-        self._learn(tr, frameset, renders, own, first=True)
+        if self.config.method == "sparse":
+            self._learn_sparse(tr, self._stack(frameset), T, own, first=True)
+        else:
+            renders = self._render([(tr, T)], frameset)[0]
+            self._learn(tr, frameset, renders, own, first=True)
         self._tracks[tid] = tr
         return tid
 
@@ -439,6 +528,8 @@ class Tracker:
         if not self._tracks:
             raise TrackingError("no track started: call Tracker.start first")
         _check_frameset(frameset)
+        if self.config.method == "sparse":
+            return self._update_sparse(frameset)
         t0 = time.perf_counter()
         tracks = list(self._tracks.values())
         preds = [self._predict(tr) for tr in tracks]
@@ -468,6 +559,167 @@ class Tracker:
         if lost:
             self._run_fallback(frameset, [out[k] for k in lost], [tracks[k] for k in lost])
         return out
+
+    # --- the "sparse" method: sparse viewpoint models, no rendering in the loop ---
+
+    def model_of(self, obj_id: int) -> SparseModel:
+        """The instrument's sparse viewpoint model (built with the renderer on first use)."""
+        ins = self.instruments[obj_id]
+        return self.models.get(self.renderer, _mesh_key(ins), ins)
+
+    def _stack(self, frameset: FrameSet) -> FrameStack:
+        vs = frameset.views
+        return frame_stack(
+            [v.cam_id for v in vs],
+            [v.camera.K for v in vs],
+            [v.camera.T_cam_from_world for v in vs],
+            [v.rgb for v in vs],
+            [v.depth for v in vs] if self.config.use_depth else None,
+        )
+
+    def _inputs(self, tr: _Track, fs: FrameStack, occluder_z: np.ndarray | None) -> TrackInputs:
+        """The track's colour posteriors per camera of `fs` (0.5 without a model)."""
+        nb = self.config.color_bins**3
+        eps = 1e-5
+        p = np.full((len(fs.cam_ids), nb), 0.5)
+        has = np.zeros(len(fs.cam_ids), bool)
+        for k, cam_id in enumerate(fs.cam_ids):
+            m = tr.models.get(cam_id)
+            if m is not None:
+                p[k] = (m.fg + eps) / (m.fg + m.bg + 2 * eps)
+                has[k] = True
+        return TrackInputs(p, has, occluder_z, self.config.sparse.occluder_cell_px)
+
+    def _learn_sparse(
+        self,
+        tr: _Track,
+        fs: FrameStack,
+        T: np.ndarray,
+        masks: Mapping[int, np.ndarray],
+        first: bool,
+        samples: LineSamples | None = None,
+    ) -> None:
+        """Update the track's colour models from the correspondence lines at pose `T` (or
+        from `samples`: those of the tracking step's last round)."""
+        cfg = self.config
+        if samples is not None:
+            hf, hb, ok = histograms(samples, len(fs.cam_ids), cfg.color_bins)
+        else:
+            tin = self._inputs(tr, fs, None)
+            ms = [masks.get(c) for c in fs.cam_ids]
+            hf, hb, ok = learn_histograms(
+                self.model_of(tr.obj_id), fs, tin, T, cfg.color_bins, cfg.sparse, ms
+            )
+        u = cfg.model_update
+        for k, cam_id in enumerate(fs.cam_ids):
+            if not ok[k]:
+                continue
+            old = tr.models.get(cam_id)
+            if old is None or first:
+                tr.models[cam_id] = _ColourModel(hf[k], hb[k])
+            else:
+                tr.models[cam_id] = _ColourModel(
+                    (1 - u) * old.fg + u * hf[k], (1 - u) * old.bg + u * hb[k]
+                )
+
+    def _update_sparse(self, frameset: FrameSet) -> list[TrackUpdate]:
+        cfg = self.config
+        t0 = time.perf_counter()
+        tracks = list(self._tracks.values())
+        preds = [self._predict(tr) for tr in tracks]
+        models = [self.model_of(tr.obj_id) for tr in tracks]
+        fs = self._stack(frameset)
+        # per track: the other tracks' nearest depth at their predicted poses
+        occ = occluder_maps(models, fs, preds, cfg.sparse.occluder_cell_px)
+        t_pred = (time.perf_counter() - t0) / len(tracks)
+        out: list[TrackUpdate] = []
+        lost: list[int] = []
+        for k, (tr, T_pred, model) in enumerate(zip(tracks, preds, models, strict=True)):
+            t1 = time.perf_counter()
+            tin = self._inputs(tr, fs, occ[k])
+            sc = cfg.sparse
+            T_start = T_pred
+            if sc.coarse_always:
+                T_c = coarse_translation(
+                    model, fs, tin, T_pred, cfg.color_bins, sc.coarse_radius_px
+                )
+                T_start = T_pred if T_c is None else T_c
+            res = track_sparse(model, fs, tin, T_start, sc, cfg.color_bins)
+            upd = self._judge_sparse(tr, res, T_pred, frameset)
+            if upd.path != TrackPath.TRACKED and not sc.coarse_always:
+                # beyond the correspondence lines' reach? search, then once more
+                T_c = coarse_translation(
+                    model, fs, tin, T_pred, cfg.color_bins, sc.coarse_radius_px
+                )
+                if T_c is not None:
+                    res2 = track_sparse(model, fs, tin, T_c, sc, cfg.color_bins)
+                    upd2 = self._judge_sparse(tr, res2, T_pred, frameset)
+                    if upd2.path == TrackPath.TRACKED:
+                        upd, res = upd2, res2
+                    else:
+                        upd.message += f"; after a coarse search: {upd2.message}"
+            t2 = time.perf_counter()
+            upd.timings_s = {"predict": t_pred, "refine": t2 - t1}
+            if upd.path == TrackPath.TRACKED:
+                tr.T_before, tr.T = tr.T, upd.T_world_from_obj.copy()
+                self._learn_sparse(tr, fs, tr.T, {}, first=False, samples=res.samples)
+                upd.timings_s["update"] = time.perf_counter() - t2
+            else:
+                lost.append(k)
+            upd.timings_s["total"] = t_pred + time.perf_counter() - t1
+            out.append(upd)
+        if lost:
+            self._run_fallback(frameset, [out[k] for k in lost], [tracks[k] for k in lost])
+        return out
+
+    def _judge_sparse(
+        self, tr: _Track, res: SparseTrackResult, T_pred: np.ndarray, frameset: FrameSet
+    ) -> TrackUpdate:
+        acc = self.config.sparse_acceptance
+        ins = self.instruments[tr.obj_id]
+        T = res.T_world_from_obj
+        jump_mm, jump_deg = _jump(ins, T, T_pred)
+        why = []
+        if res.n_lines < acc.min_lines or res.line_fraction < acc.min_line_fraction:
+            why.append(
+                f"{res.n_lines} usable contour lines ({res.line_fraction:.2f} of projected; "
+                f"min {acc.min_lines}, {acc.min_line_fraction})"
+            )
+        if res.region_score < acc.min_region_score:
+            why.append(f"region score {res.region_score:.2f} < {acc.min_region_score}")
+        bad = [c for c, sc in res.per_view_score.items() if not sc >= acc.min_view_score]
+        if len(bad) > acc.max_bad_views:
+            why.append(f"region score < {acc.min_view_score} in cameras {sorted(bad)}")
+        if res.n_depth >= acc.min_depth_points:
+            if res.depth_agree < acc.min_depth_agree:
+                why.append(f"depth agreement {res.depth_agree:.2f} < {acc.min_depth_agree}")
+            if res.see_through > acc.max_see_through:
+                why.append(f"see-through depth {res.see_through:.2f} > {acc.max_see_through}")
+        if not np.all(np.isfinite(T)):
+            why.append("non-finite pose")
+        elif jump_mm > acc.max_jump_mm or jump_deg > acc.max_jump_deg:
+            why.append(f"jump {jump_mm:.1f} mm / {jump_deg:.1f} deg from the prediction")
+        ok = not why
+        # region score 0.5 (chance) -> 0, 0.9 (the best of a real contour) -> 1
+        conf = float(np.clip((res.region_score - 0.5) / 0.4, 0.0, 1.0))
+        if res.n_depth >= acc.min_depth_points and np.isfinite(res.depth_agree):
+            conf *= res.depth_agree
+        return TrackUpdate(
+            track_id=tr.track_id,
+            obj_id=tr.obj_id,
+            path=TrackPath.TRACKED if ok else TrackPath.LOST,
+            T_world_from_obj=T.copy() if ok else np.full((4, 4), np.nan),
+            T_cam_from_obj=(
+                {v.cam_id: v.camera.T_cam_from_world @ T for v in frameset.views} if ok else {}
+            ),
+            confidence=conf if ok else 0.0,
+            status=PoseStatus.OK if ok else PoseStatus.REJECTED,
+            message="; ".join(why),
+            coverage=float(res.region_score),
+            matched_fraction=float(res.line_fraction),
+            residual_px=float(res.residual_px),
+            n_views=res.n_views,
+        )
 
     def _run_fallback(
         self, frameset: FrameSet, updates: Sequence[TrackUpdate], tracks: Sequence[_Track]
@@ -596,12 +848,7 @@ class Tracker:
         acc = self.config.acceptance
         cov, matched, res = ref.mean_mask_coverage, ref.matched_fraction, ref.median_residual_px
         T = ref.T_world_from_obj
-        c = np.asarray(ins.info.min_xyz) + 0.5 * np.asarray(ins.info.size_xyz)
-        jump_mm = float(
-            np.linalg.norm(transform_points(T, c[None]) - transform_points(T_pred, c[None]))
-        )
-        R_rel = T_pred[:3, :3].T @ T[:3, :3]
-        jump_deg = float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1))))
+        jump_mm, jump_deg = _jump(ins, T, T_pred)
         why = []
         if cov < acc.min_coverage:
             why.append(f"coverage {cov:.2f} < {acc.min_coverage}")
@@ -977,6 +1224,17 @@ def _nearer_to_others(
     if not other.any():
         return other
     return _distance_outside(other) + 1.0 < d_own
+
+
+def _jump(ins: Instrument, T: np.ndarray, T_pred: np.ndarray) -> tuple[float, float]:
+    """(mm, degrees) move of the object's bounding-box centre and rotation from `T_pred`."""
+    c = np.asarray(ins.info.min_xyz) + 0.5 * np.asarray(ins.info.size_xyz)
+    jump_mm = float(
+        np.linalg.norm(transform_points(T, c[None]) - transform_points(T_pred, c[None]))
+    )
+    R_rel = T_pred[:3, :3].T @ T[:3, :3]
+    jump_deg = float(np.degrees(np.arccos(np.clip((np.trace(R_rel) - 1) / 2, -1, 1))))
+    return jump_mm, jump_deg
 
 
 def _bbox_corners(ins: Instrument) -> np.ndarray:

@@ -22,6 +22,7 @@ from toolsight.data.frameset import FrameSet
 from toolsight.estimator import Estimator, EstimatorConfig
 from toolsight.eval.bop_results import PoseEstimate
 from toolsight.pipeline import PipelineConfig, instances_from_labelled_masks
+from toolsight.pose.sparse_model import SparseModelStore
 from toolsight.pose.types import PoseStatus
 from toolsight.predict import (
     MASK_SOURCES,
@@ -103,6 +104,7 @@ def track_dataset(
     limit: int | None = None,
     on_sample: Callable[[TrackedSample], None] | None = None,
     min_views: int | None = None,
+    models: SparseModelStore | None = None,
 ) -> TrackingRun:
     """Track the instruments of every recording of `dataset` (see the module docstring).
 
@@ -117,6 +119,8 @@ def track_dataset(
         min_views: None = complete multi-view samples only; a number = also partial ones
             with at least that many views (`BopMultiViewDataset.multiview_grouping`).
         on_sample: called after every sample (e.g. to print which path ran).
+        models: the sparse viewpoint models (default: one store for the whole run, cached
+            under `cache_dir` next to the templates when given).
 
     Raises:
         ValueError: bad `masks`, or a dataset the full estimation cannot read (named).
@@ -128,6 +132,8 @@ def track_dataset(
     tcfg = replace(tcfg, use_depth=tcfg.use_depth and use_depth)
     pcfg = replace(pipeline_config or PipelineConfig(), use_depth=use_depth)
     instruments = load_dataset_instruments(dataset)
+    if models is None:
+        models = SparseModelStore(cache_dir, tcfg.sparse_model)
     diameters = {ins.obj_id: ins.diameter for ins in instruments}
     det_cfg = None
     if masks == "pipeline":
@@ -178,7 +184,7 @@ def track_dataset(
             current[:] = [sample]
             t0, c0 = time.perf_counter(), time.process_time()
             if tracker is None or not tracker.track_ids:  # (re)start from a full estimation
-                tracker = Tracker(instruments, renderer, tcfg, fallback=full)
+                tracker = Tracker(instruments, renderer, tcfg, fallback=full, models=models)
                 updates = []
                 for obj_id, fe in sorted(full(frameset, None).items()):
                     p = fe.pose

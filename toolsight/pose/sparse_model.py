@@ -46,7 +46,8 @@ class SparseModelConfig:
     """How sparse viewpoint models are built.
 
     Attributes:
-        n_views: icosphere viewpoints (642 or 2562; ICG uses 2562).
+        n_views: icosphere viewpoints (162, 642 or 2562; ICG uses 2562; 642 builds in about
+            4 s per instrument on the CPU renderer, 2562 in about 16 s).
         n_contour: contour points per viewpoint.
         n_surface: surface points per viewpoint.
         image_px: side of the square model renders, pixels.
@@ -54,7 +55,7 @@ class SparseModelConfig:
         max_line_mm: `fg_mm` / `bg_mm` are measured up to this distance, mm.
     """
 
-    n_views: int = 2562
+    n_views: int = 642
     n_contour: int = 160
     n_surface: int = 200
     image_px: int = 320

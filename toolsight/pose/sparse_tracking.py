@@ -57,9 +57,11 @@ class SparseRound:
 
 
 def _default_rounds() -> tuple[SparseRound, ...]:
+    # tuning seed 5 (2 x 10 frames): two steps in the coarse rounds lost 3 of 45 updates
+    # instead of 8 at a CPU cost of about 10 %
     return (
-        SparseRound(4.0, 8, 40.0, 1),
-        SparseRound(2.0, 8, 20.0, 1),
+        SparseRound(4.0, 8, 40.0, 2),
+        SparseRound(2.0, 8, 20.0, 2),
         SparseRound(1.0, 8, 10.0, 1),
         SparseRound(1.0, 6, 6.0, 2),
     )
@@ -74,7 +76,8 @@ class SparseTrackConfig:
         p_clip: P(object | colour) is clipped to [p_clip, 1 - p_clip] (no pixel decides alone).
         line_sigma_px: added to every line's posterior standard deviation, pixels.
         max_line_sigma_px: lines whose posterior is wider are left out, pixels (per stride).
-        depth_sigma_mm: standard deviation of a depth point's residual, mm.
+        depth_sigma_mm: standard deviation of a depth point's residual, mm ...
+        depth_sigma_frac: ... at least this fraction of the round's `depth_tol_mm`.
         occlusion_mm: measured depth this much nearer than the model means an occluder, mm.
         damping_rot, damping_trans: Tikhonov terms of the normal equations (rad^-2, mm^-2),
             relative to the data terms' scale.
@@ -91,11 +94,12 @@ class SparseTrackConfig:
     line_sigma_px: float = 0.5
     max_line_sigma_px: float = 4.0
     depth_sigma_mm: float = 2.0
+    depth_sigma_frac: float = 0.25
     occlusion_mm: float = 10.0
     damping_rot: float = 1e3
     damping_trans: float = 1.0
-    max_lines: int = 160
-    max_points: int = 200
+    max_lines: int = 100
+    max_points: int = 100
     occluder_cell_px: int = 4
     score_px: int = 3
     coarse_always: bool = False
@@ -523,7 +527,6 @@ def track_sparse(
     cfg = config
     T = np.asarray(T_world_from_obj, np.float64).copy()
     damp = np.diag([cfg.damping_rot] * 3 + [cfg.damping_trans] * 3)
-    wd = 1.0 / cfg.depth_sigma_mm**2
     last: tuple[_Contour, np.ndarray, np.ndarray] | None = None
     last_depth: _Depth | None = None
     samples: LineSamples | None = None
@@ -561,6 +564,8 @@ def track_sparse(
                 H += Jw.T @ J
                 g -= Jw.T @ r
             if dep is not None and len(dep.Q):
+                # coarse rounds trust depth less: projective associations are loose there
+                wd = 1.0 / max(cfg.depth_sigma_mm, cfg.depth_sigma_frac * rnd.depth_tol_mm) ** 2
                 X = _to_cam(T_co, dep.ci, dep.Q)
                 nc = np.einsum("nij,nj->ni", T_co[dep.ci, :3, :3], dep.QN)
                 r = np.sum(nc * (X - dep.q), axis=1)
