@@ -60,7 +60,12 @@ CAMERA_STATUSES = ("corrected", "reference", "insufficient")
 
 @dataclass(frozen=True)
 class SelfCalibrationConfig:
-    """Settings of `self_calibrate` (defaults chosen on tuning seed 41, `--real-rig`).
+    """Settings of `self_calibrate`.
+
+    `points_per_view` was chosen on tuning seed 41 (`--real-rig`, 2 recordings x 5 frame sets,
+    GT masks; median ADD-S / translation error after the second pass): 5 -> 1.19 / 1.04 mm,
+    10 -> 1.08 / 0.94 mm, 30 -> 1.21 / 1.06 mm, 100 -> 1.32 / 1.23 mm (without: 2.66 / 3.31 mm);
+    a tighter prior (0.2 deg / 2 mm) stopped the corrections (2.61 / 3.22 mm).
 
     Attributes:
         rounds: render + match rounds (at most).
@@ -93,7 +98,7 @@ class SelfCalibrationConfig:
     tol_deg: float = 0.002
     tol_mm: float = 0.02
     depth_weight: float = 0.0
-    points_per_view: int = 30
+    points_per_view: int = 10
     keep_scale: bool = True
     contour: ContourRefineConfig = field(default_factory=ContourRefineConfig)
 
