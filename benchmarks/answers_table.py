@@ -9,7 +9,9 @@ pipeline (`--masks pipeline`), then `toolsight.eval.answers.evaluate_answers` an
 - `pipeline`: the contour fit's own status, proposals' masks (`EstimatorConfig(verify=False)`);
 - `verified`: the default `Estimator` (verification, coarse gate, rendered detections);
 - `verified_nogate`: the same without the coarse gate;
-- `verified_top2`: two instances posed per class (`max_instances_per_class=2`).
+- `verified_top2`: two instances posed per class (`max_instances_per_class=2`);
+- `verified_place1` / `verified_place3` / `verified_noplace`: 1 / 3 / any number of classes
+  posed per place instead of the default 2 (`max_classes_per_place`).
 
     nice -n 5 .venv/bin/python benchmarks/answers_table.py --datasets DIR[,DIR...] \
         [--configs pipeline,verified] [--no-depth] [--out benchmarks/results/answers.json]
@@ -40,6 +42,14 @@ CONFIGS: dict[str, EstimatorConfig] = {
     "verified": EstimatorConfig(),
     "verified_nogate": EstimatorConfig(coarse_gate=0.0),
     "verified_top2": EstimatorConfig(pipeline=PipelineConfig(max_instances_per_class=2)),
+    # classes posed per place (`PipelineConfig.max_classes_per_place`; default 2)
+    "verified_place1": EstimatorConfig(pipeline=PipelineConfig(max_classes_per_place=1)),
+    "verified_place3": EstimatorConfig(pipeline=PipelineConfig(max_classes_per_place=3)),
+    "verified_noplace": EstimatorConfig(pipeline=PipelineConfig(max_classes_per_place=None)),
+    # ... and only instances scoring >= this fraction of the frame set's best
+    "verified_rel05": EstimatorConfig(pipeline=PipelineConfig(min_relative_score=0.5)),
+    "verified_rel06": EstimatorConfig(pipeline=PipelineConfig(min_relative_score=0.6)),
+    "verified_rel07": EstimatorConfig(pipeline=PipelineConfig(min_relative_score=0.7)),
 }
 
 

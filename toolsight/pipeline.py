@@ -109,6 +109,23 @@ class PipelineConfig:
     Attributes:
         max_instances_per_class: pose only the best-scored instances of each class (None: all).
         min_instance_score: pose only instances scoring at least this (detection score).
+        min_relative_score: pose only instances scoring at least this fraction of the frame
+            set's best instance (0 = all). Without it every registered instrument's best
+            instance is posed wherever it lies (mostly on clutter), so the pose stage's cost
+            grows with the number registered.
+        max_classes_per_place: pose at most this many classes at one place (instances whose
+            masks overlap, `same_place`), the best-scored first, counting the classes posed
+            there (None: no limit). A place holds one physical object: the classes competing
+            for it beyond the first few are answered `rejected` anyway, and a tray's colour
+            and size variants all compete for the same place.
+            Both chosen on tuning seeds 21 (standard) / 25 (hard), 9 frame sets each,
+            `benchmarks/answers_table.py`: F1 of `ok` 0.84 / 0.67 with neither, 0.86 / 0.67
+            with 2 classes per place and a floor of 0.5 (1 class: 0.89 / 0.62; 3: 0.84 / 0.67;
+            a floor of 0.6 or 0.7: 0.86 / 0.62, a right answer of the hard seed lost).
+            Instances posed on a 2-instrument scene with 6 / 12 / 24 registered (seed 1003):
+            6 / 11.5 / 22 with neither, 5.5 / 7 / 9 with both.
+        place_overlap: two instances are at the same place when, in the views both have,
+            the median intersection over the smaller mask is at least this.
         coarse: coarse-pose settings (backend, hypotheses, iterations).
         contour: contour-refinement settings.
         refine: run the contour refinement after the coarse pose.
@@ -130,6 +147,9 @@ class PipelineConfig:
 
     max_instances_per_class: int | None = 1
     min_instance_score: float = 0.0
+    min_relative_score: float = 0.5
+    max_classes_per_place: int | None = 2
+    place_overlap: float = 0.5
     coarse: CoarsePoseConfig = field(default_factory=CoarsePoseConfig)
     contour: ContourRefineConfig = field(default_factory=ContourRefineConfig)
     refine: bool = True
@@ -143,6 +163,14 @@ class PipelineConfig:
     def __post_init__(self) -> None:
         if self.few_views < 0:
             raise ValueError(f"few_views must be >= 0, got {self.few_views}")
+        if self.max_classes_per_place is not None and self.max_classes_per_place < 1:
+            raise ValueError(
+                f"max_classes_per_place must be >= 1 or None, got {self.max_classes_per_place}"
+            )
+        if not 0.0 <= self.min_relative_score <= 1.0:
+            raise ValueError(f"min_relative_score must be in [0, 1], got {self.min_relative_score}")
+        if not 0.0 < self.place_overlap <= 1.0:
+            raise ValueError(f"place_overlap must be in (0, 1], got {self.place_overlap}")
         if not self.few_views_depth_weight >= 0:
             raise ValueError(
                 f"few_views_depth_weight must be >= 0, got {self.few_views_depth_weight}"
@@ -216,19 +244,62 @@ def instances_from_labelled_masks(
 
 
 def select_instances(instances: Sequence[Instance3D], config: PipelineConfig) -> list[Instance3D]:
-    """The instances worth a pose: score >= `config.min_instance_score`, best per class first,
-    at most `config.max_instances_per_class` each (needs no renderer, e.g. in a service)."""
+    """The instances worth a pose: score >= `config.min_instance_score` and >=
+    `config.min_relative_score` x the best instance's, best first, at most
+    `config.max_instances_per_class` per class and `config.max_classes_per_place` classes per
+    place (counting the classes posed there; needs no renderer, e.g. in a service)."""
+    ranked = sorted(instances, key=lambda i: -i.score)
+    if not ranked:
+        return []
+    floor = max(config.min_instance_score, config.min_relative_score * ranked[0].score)
     kept: list[Instance3D] = []
     per_class: dict[int, int] = {}
-    for inst in sorted(instances, key=lambda i: -i.score):
-        if inst.score < config.min_instance_score:
-            continue
+    places: list[list[Instance3D]] = []  # the posed instances of each place, best first
+    limit = config.max_classes_per_place
+    for inst in ranked:
+        if inst.score < floor:
+            break
         n = per_class.get(inst.obj_id, 0)
         if config.max_instances_per_class is not None and n >= config.max_instances_per_class:
             continue
+        if limit is not None:
+            place = next((p for p in places if same_place(p[0], inst, config.place_overlap)), None)
+            if place is None:
+                places.append([inst])
+            elif len({i.obj_id for i in place} | {inst.obj_id}) > limit:
+                continue
+            else:
+                place.append(inst)
         per_class[inst.obj_id] = n + 1
         kept.append(inst)
     return kept
+
+
+def same_place(a: Instance3D, b: Instance3D, min_overlap: float) -> bool:
+    """Whether `a` and `b` show one object: in the views both have, the median of their
+    masks' intersection over the smaller mask is >= `min_overlap` (False without a shared
+    view)."""
+    shared = sorted(set(a.masklets) & set(b.masklets))
+    if not shared:
+        return False
+    overlaps = [_overlap_of_smaller(a.masklets[c], b.masklets[c]) for c in shared]
+    return float(np.median(overlaps)) >= min_overlap
+
+
+def _overlap_of_smaller(a: Masklet, b: Masklet) -> float:
+    """|a & b| / min(|a|, |b|) of two masklets of one view, computed inside their boxes."""
+    ax, ay, aw, ah = a.bbox_xywh
+    bx, by, bw, bh = b.bbox_xywh
+    x0, y0 = max(ax, bx), max(ay, by)
+    x1, y1 = min(ax + aw, bx + bw), min(ay + ah, by + bh)
+    if x1 <= x0 or y1 <= y0:
+        return 0.0
+    inter = int(np.count_nonzero(a.mask[y0:y1, x0:x1] & b.mask[y0:y1, x0:x1]))
+    if inter == 0:
+        return 0.0
+    na = int(np.count_nonzero(a.mask[ay : ay + ah, ax : ax + aw]))
+    nb = int(np.count_nonzero(b.mask[by : by + bh, bx : bx + bw]))
+    return inter / max(min(na, nb), 1)
 
 
 class PosePipeline:

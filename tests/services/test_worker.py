@@ -104,5 +104,10 @@ def test_select_instances_keeps_the_best_per_class_above_the_threshold() -> None
     cfg = PipelineConfig(max_instances_per_class=1, min_instance_score=0.08)
     got = select_instances(items, cfg)
     assert [(i.obj_id, i.score) for i in got] == [(2, 0.9), (1, 0.7)]
-    got = select_instances(items, PipelineConfig(max_instances_per_class=None))
+    got = select_instances(
+        items, PipelineConfig(max_instances_per_class=None, min_relative_score=0.0)
+    )
     assert [i.score for i in got] == [0.9, 0.7, 0.5, 0.1, 0.05]
+    # the default floor: half the best instance's score
+    got = select_instances(items, PipelineConfig(max_instances_per_class=None))
+    assert [i.score for i in got] == [0.9, 0.7, 0.5]
