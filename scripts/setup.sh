@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up toolsight on a fresh Debian/Ubuntu machine: system libraries for headless EGL rendering
 # and Redis (when missing and we may install them), Chromium + chromedriver for the viewer's browser test, then .venv with the locked
-# package set (uv.lock): the package, its service, ONNX and viz extras and the dev group. Safe to run again: it only installs what is missing.
+# package set (uv.lock): the package, its service, ONNX, viz and rerun extras and the dev group. Safe to run again: it only installs what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -46,5 +46,5 @@ fi
 py_args=()
 [ -n "${PYTHON:-}" ] && py_args=(--python "$PYTHON")
 echo "[setup] uv sync --locked (toolsight[services,onnx,viz] + the dev group) into .venv"
-"$UV" sync --locked --extra services --extra onnx --extra viz "${py_args[@]}"
+"$UV" sync --locked --extra services --extra onnx --extra viz --extra rerun "${py_args[@]}"
 echo "[setup] ready: .venv/bin/toolsight"
