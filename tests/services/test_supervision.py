@@ -289,3 +289,26 @@ def test_a_stack_started_right_after_stop_comes_up(serve: dict[str, Any]) -> Non
     assert "ports already in use" not in second.log()
     assert time.monotonic() - t0 < 240
     assert _env_of(second.info["pids"]["proposals-0"])["TOOLSIGHT_INTERNAL_TOKEN"] != token
+
+
+def test_an_external_redis_is_waited_for(
+    redis_class: Any, capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    """Serve does not own an external Redis: it says it is waiting while it is away, and that
+    it is back (the children reconnect by themselves)."""
+    from services.launch import Stack, StackConfig
+
+    server = redis_class()
+    stack = Stack(StackConfig(redis_url=server.url, data_dir=tmp_path))
+    try:
+        stack.supervise()
+        server.stop()
+        stack.supervise()
+        assert "is not answering; waiting for it" in capsys.readouterr().err
+        server.start()
+        stack.supervise()
+        assert f"Redis at {server.url} is back" in capsys.readouterr().err
+        assert stack.redis_proc is None  # not started by serve, not restarted by it
+    finally:
+        stack.stop()
+        server.stop()
