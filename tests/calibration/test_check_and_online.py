@@ -67,6 +67,8 @@ def _frame_set(
             )
             if r.mask.sum() > 200:
                 vs.append(PoseView(c, used[c], r.mask))
+        if not vs:
+            continue
         T0 = exp_about(np.r_[rng.normal(0, 0.005, 3), rng.normal(0, 1.0, 3)], T_wo[:3, 3]) @ T_wo
         ref = refine_contour(renderer, KEYS[obj_id], ins.info, vs, T0)
         T_cam = {c: used[c].T_cam_from_world @ ref.T_world_from_obj for c in used}
@@ -126,10 +128,15 @@ def test_a_bumped_camera_is_flagged_then_corrected(renderer: Renderer) -> None:
     assert flags[:bump_at] == [[]] * bump_at  # a good rig flags nothing
     assert flags[bump_at] == [2]  # the bump is flagged in the first frame set after it
     assert rig.resets >= 1
-    # corrected within a few frame sets: camera 2 within 0.1 deg of where it now is (relative
+    # corrected within a few frame sets: camera 2 within 0.05 deg of where it now is (relative
     # to the others), and the check is quiet again
+    # frame sets without instruments change nothing
+    before = {c: E.copy() for c, E in rig.E.items()}
+    for _ in range(3):
+        assert rig.add(renderer, [], None) is None
+    assert all(np.array_equal(rig.E[c], before[c]) for c in before)
     assert errors[bump_at] > 0.7  # 1 deg, less its share of the common motion
-    assert errors[-1] < 0.1, errors
+    assert errors[-1] < 0.05, errors
     assert flags[-1] == [], flags
 
 
@@ -152,3 +159,14 @@ def test_the_flagged_camera_weighs_less_in_the_fusion(renderer: Renderer) -> Non
         )
         if 2 in p.contour_residual_px:
             assert q.contour_residual_px[2] > p.contour_residual_px[2]
+
+
+def test_a_one_camera_rig_is_left_unchanged(renderer: Renderer) -> None:
+    rng = np.random.default_rng(13)
+    cam = {0: make_rig_camera(0, 640, 480, None)}
+    rig = RigCalibration([0])
+    for k in range(4):
+        poses, views = _frame_set(renderer, rng, cam, cam, k)
+        rig.add(renderer, _targets(k, poses, views, cam), check_cameras(poses, [0]))
+    assert np.array_equal(rig.E[0], np.eye(4))
+    assert rig.result is not None and rig.result.warnings

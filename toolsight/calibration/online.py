@@ -64,6 +64,7 @@ class RigCalibration:
         self.result: SelfCalibrationResult | None = None
         self.resets = 0
         self.flagged: set[int] = set()
+        self.moved: set[int] = set()  # flagged since the window began: wide prior
 
     def corrected_camera(self, camera: Camera, cam_id: int) -> Camera:
         """`camera` (written extrinsics) with the current correction of `cam_id`."""
@@ -78,6 +79,7 @@ class RigCalibration:
         self.frames = []
         self.result = None
         self.flagged = set()
+        self.moved = set()
 
     def add(
         self,
@@ -98,14 +100,19 @@ class RigCalibration:
         if flagged - self.flagged and self.frames:
             self.frames = []  # a camera newly disagrees: the older frame sets show another rig
             self.resets += 1
+        if flagged - self.flagged:
+            self.moved = flagged | (self.moved if self.frames else set())
         self.flagged = flagged
-        if targets:
-            self.frames.append(list(targets))
+        if not targets:  # nothing new to learn from: no re-solve, no drift
+            return None
+        self.frames.append(list(targets))
         self.frames = self.frames[-self.config.window :]
         if len(self.frames) < self.config.min_frame_sets:
             return None
         flat = [t for f in self.frames for t in f]
-        res = self_calibrate(renderer, flat, self.cam_ids, self.config.solver, initial=self.E)
+        res = self_calibrate(
+            renderer, flat, self.cam_ids, self.config.solver, initial=self.E, loose=self.moved
+        )
         self.result = res
         if res.rounds == 0:  # input insufficient: corrections unchanged
             return res

@@ -27,7 +27,7 @@ the same contour samples, occlusion-aware matching, point-to-line residuals, rob
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -81,6 +81,7 @@ class SelfCalibrationConfig:
         depth_weight: weight of the depth term where views have depth (0 = contours only).
         points_per_view: a target's contour points in one view count as at most this many
             independent observations (`_Target.row_weights`).
+        loose_prior_factor: how much wider the prior of a `loose` camera is.
         keep_scale: keep the rig's scale (no mean radial motion of the cameras): contours
             cannot tell a registered model that is too large from cameras that are too far.
         contour: contour sampling / matching / loss settings (the refinement's).
@@ -100,6 +101,7 @@ class SelfCalibrationConfig:
     depth_weight: float = 0.0
     points_per_view: int = 10
     keep_scale: bool = True
+    loose_prior_factor: float = 10.0
     contour: ContourRefineConfig = field(default_factory=ContourRefineConfig)
 
     def __post_init__(self) -> None:
@@ -311,6 +313,7 @@ def self_calibrate(
     cameras: Sequence[int],
     config: SelfCalibrationConfig | None = None,
     initial: Mapping[int, np.ndarray] | None = None,
+    loose: Collection[int] = (),
 ) -> SelfCalibrationResult:
     """Jointly refine the targets' poses and one extrinsic correction per camera.
 
@@ -323,6 +326,8 @@ def self_calibrate(
         initial: cam_id -> (4, 4) world-frame correction to start from (an earlier
             calibration of the same rig; the targets' poses are then in its corrected world);
             None = identity. Cameras that see too little keep it.
+        loose: cameras known to have moved (the calibration check flagged them): their prior
+            is `loose_prior_factor` times wider, so a bump is not held back.
 
     Returns:
         The corrections (world frame and camera frame, deg / mm), per-camera residuals before
@@ -372,6 +377,8 @@ def self_calibrate(
     n_cam = 6 * len(free)
     n = n_cam + 6 * len(state)
     prior = np.array([1.0 / np.radians(cfg.prior_deg)] * 3 + [1.0 / cfg.prior_mm] * 3) ** 2
+    loose_set = {int(c) for c in loose}
+    prior_of = {c: prior / (cfg.loose_prior_factor**2 if c in loose_set else 1.0) for c in cams}
     lam = 1e-3
     converged = False
     rounds = 0
@@ -385,7 +392,7 @@ def self_calibrate(
                 cost += robust(r, ccfg, t.row_weights(p, rows, cfg.points_per_view))[0]
         for c in free:
             xi = log_about(E_[c], pivot)
-            cost += float(np.sum(prior * xi * xi))
+            cost += float(np.sum(prior_of[c] * xi * xi))
         return cost
 
     for round_no in range(1, cfg.rounds + 1):
@@ -418,8 +425,8 @@ def self_calibrate(
             for c in free:
                 a = col[c]
                 xi = log_about(E[c], pivot)
-                H[a : a + 6, a : a + 6] += np.diag(prior)
-                g[a : a + 6] += prior * xi
+                H[a : a + 6, a : a + 6] += np.diag(prior_of[c])
+                g[a : a + 6] += prior_of[c] * xi
             # gauge, as stiff penalties on linearised constraints of the total twists xi + delta:
             # "mean": zero mean twist (6 rows); always: no change of the rig's scale, i.e.
             # no mean radial motion of the camera centres (1 row; a registered model that is
