@@ -207,6 +207,31 @@ class _OverlayWriter:
         self.written += write_sample_overlays(self.out_dir, stem, overlays)
 
 
+def _rerun_recorder(dataset: BopMultiViewDataset, path: Path) -> Any:
+    """The `--rerun` recorder of a dataset's samples (`toolsight.rerun_view`)."""
+    from toolsight.predict import load_dataset_instruments
+
+    try:
+        from toolsight.rerun_view import PredictRecorder
+
+        return PredictRecorder(path, load_dataset_instruments(dataset))
+    except ImportError as exc:
+        raise CliError(f"--rerun: {exc}") from None
+
+
+def _each(*callbacks: Any) -> Any:
+    """One `on_sample` callback calling every given one (None: none given)."""
+    given = [c for c in callbacks if c is not None]
+    if not given:
+        return None
+
+    def call(*a: Any) -> None:
+        for c in given:
+            c(*a)
+
+    return call
+
+
 def cmd_predict(args: argparse.Namespace) -> int:
     from toolsight.detection.pipeline import DetectionConfig
     from toolsight.estimator import EstimatorConfig
@@ -224,6 +249,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     renderer = create_renderer("egl")
     config = PipelineConfig(refine=not args.no_refine)
     writer = None
+    recorder = None
     try:
         if args.masks == "pipeline":
             _prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
@@ -236,6 +262,8 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 coarse=args.viz_coarse,
                 min_mask_px=config.min_mask_px,
             )
+        if args.rerun:
+            recorder = _rerun_recorder(dataset, Path(args.rerun))
         bar = _progress("predict samples", quiet=args.quiet)
         try:
             run = predict_dataset(
@@ -249,7 +277,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
                 limit=args.limit,
                 cache_dir=args.template_cache,
                 config=config,
-                on_sample=writer,
+                on_sample=_each(writer, recorder),
                 detection_config=DetectionConfig(view_processes=args.view_processes),
                 estimator_config=EstimatorConfig(verify=not args.no_verify),
                 self_calibrate=args.self_calibrate,
@@ -260,6 +288,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     finally:
         renderer.release()
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None:
+        print(f"wrote the 3D view of {recorder.recording.frames} frame sets to {args.rerun}")
     if run.calibrations:
         from toolsight.calibration.report import format_calibrations
 
@@ -891,6 +923,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--viz-coarse", action="store_true", help="overlays also show the coarse pose outline"
+    )
+    p.add_argument(
+        "--rerun",
+        metavar="FILE.rrd",
+        help="write a 3D view (camera frusta with images and masks, meshes at the final and "
+        "coarse poses, per-camera residuals) for the rerun viewer; needs toolsight[rerun]",
     )
     p.add_argument(
         "--poses-json",
