@@ -4,7 +4,9 @@ from its coarse pose -> the final `PoseResult` with its status; the coarse gate 
 final poses against its images (`POST /v1/verify`: `toolsight.estimator.verify_answers`,
 which decides what is reported `ok` and renders the `ok` poses' masks); and tracking mode
 (`POST /v1/track`): `toolsight.tracking.Tracker` restored from the request's track state, one
-tracked update of every track and/or (re)starts, the new state returned (nothing is kept here)."""
+tracked update of every track and/or (re)starts, the new state returned (no track is kept
+here; the instruments' sparse viewpoint models are, loaded once from the template cache where
+registration built them)."""
 
 from __future__ import annotations
 
@@ -51,6 +53,7 @@ from services.common.tracks import (
 from toolsight.data.frameset import FrameSet
 from toolsight.estimator import EstimatorConfig, coarse_confidence, verify_answers
 from toolsight.instruments.instrument import Instrument
+from toolsight.pose.sparse_model import SparseModelStore
 
 
 def _check_aligned(
@@ -69,6 +72,7 @@ class _Backend:
         s = ctx.settings
         self.stages = StageBackends(s)
         self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
+        self.sparse_models = SparseModelStore(self.stages.store.templates_dir)
 
     def refine(self, req: RefineRequest) -> RefineResponse:
         t0 = time.perf_counter()
@@ -139,7 +143,10 @@ class _Backend:
         frameset = self.frames.get(req.frameset_key)
         items = self.stages.instruments(req.instrument_ids)
         tracker = Tracker(
-            [ins for _, ins in items], self.stages.renderer, TrackingConfig(use_depth=req.use_depth)
+            [ins for _, ins in items],
+            self.stages.renderer,
+            TrackingConfig(use_depth=req.use_depth),
+            models=self.sparse_models,
         )
         tracker.restore_tracks([track_from_payload(t) for t in req.tracks])
         updates = tracker.update(frameset) if req.update and tracker.track_ids else []

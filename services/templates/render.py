@@ -1,5 +1,6 @@
 """Registration of one instrument: load its mesh, render + describe its templates into the
-model store's TemplateCache, and track status pending -> rendering -> ready / failed."""
+model store's TemplateCache, build its sparse viewpoint model for tracking next to them, and
+track status pending -> rendering -> ready / failed."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from services.common.backends import template_config
 from services.common.model_store import ModelStore
 from services.common.settings import Settings
 from toolsight.detection.templates import TemplateCache
+from toolsight.pose.sparse_model import SparseModelStore
 from toolsight.render import Renderer
 
 log = logging.getLogger("services.templates")
@@ -21,7 +23,8 @@ def register_instrument(
     """Render the templates of a pending instrument; returns its final metadata.
 
     Progress: 0.05 started, 0.3 mesh loaded (models_info known), 0.3-0.95 while the templates
-    are rendered and described (per chunk of views), 1.0 templates cached.
+    are rendered and described (per chunk of views), 1.0 templates and the sparse viewpoint
+    model cached.
     A mesh that does not load, or a render that fails, leaves status `failed` with `error`.
     """
     from toolsight.detection.descriptors import create_descriptor
@@ -50,6 +53,8 @@ def register_instrument(
 
         ts = cache.get_or_build(ins, renderer, config, descriptor, progress=on_progress)
         key = cache.key_for(ins, config, descriptor)
+        # tracking's sparse viewpoint model (toolsight.tracking, method "sparse")
+        SparseModelStore(store.templates_dir).get(renderer, f"sparse:{ins.mesh_hash[:16]}", ins)
         return store.update(
             instrument_id,
             status="ready",

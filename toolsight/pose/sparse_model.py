@@ -272,13 +272,16 @@ class SparseModelStore:
         self.stats = {"built": 0, "loaded": 0}
 
     def get(self, renderer: Renderer, mesh_key: str, instrument: Instrument) -> SparseModel:
-        """The instrument's model (built with `renderer` on the first request)."""
+        """The instrument's model (built with `renderer` on the first request; its render mesh
+        is uploaded under `mesh_key` unless the renderer has that key)."""
         key = sparse_cache_key(instrument.mesh_hash, self.config)
         m = self._models.get(key)
         if m is not None:
             return m
         m = self._load(key, instrument)
         if m is None:
+            if not renderer.has_mesh(mesh_key):
+                renderer.add_mesh(mesh_key, instrument.render_mesh)
             m = build_sparse_model(renderer, mesh_key, instrument, self.config)
             self.stats["built"] += 1
             self._save(key, m)

@@ -63,7 +63,7 @@ def _default_rounds() -> tuple[SparseRound, ...]:
         SparseRound(4.0, 8, 40.0, 2),
         SparseRound(2.0, 8, 20.0, 2),
         SparseRound(1.0, 8, 10.0, 1),
-        SparseRound(1.0, 6, 6.0, 2),
+        SparseRound(1.0, 6, 6.0, 3),
     )
 
 
