@@ -55,6 +55,7 @@ from toolsight.eval.pose_errors import add_or_adds
 from toolsight.pose.sparse_model import SparseModelStore
 from toolsight.predict import predict_dataset
 from toolsight.render import create_renderer
+from toolsight.render.base import Renderer
 from toolsight.tracking import Tracker, TrackingConfig, TrackUpdate
 from toolsight.tracking_dataset import track_dataset
 
@@ -136,7 +137,7 @@ def drift_sequence(
     seed: int,
     frames: int,
     motion: SequenceMotion,
-    renderer: object,
+    renderer: Renderer,
     tcfg: TrackingConfig,
     models: SparseModelStore,
     use_depth: bool,
