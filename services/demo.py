@@ -19,7 +19,7 @@ import shutil
 import sys
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -183,6 +183,74 @@ def _drop_namespace(stack: Stack) -> None:
         client.close()
 
 
+def _posed_instruments(
+    result: Mapping[str, Any],
+) -> tuple[list[Any], dict[int, dict[str, np.ndarray]]]:
+    """The posed instances of an `EstimateResult` JSON as `PosedInstrument`s (the coarse pose
+    from `diagnostics.T_world_from_obj_coarse`), and per camera the instances' masks (label ->
+    (H, W) bool, decoded from their COCO RLE)."""
+    from pycocotools import mask as mask_utils
+
+    from toolsight.rerun_view import PosedInstrument, instance_labels
+
+    insts = list(result.get("instances", []))
+    labels = instance_labels([str(i["name"]) for i in insts])
+    out: list[Any] = []
+    masks: dict[int, dict[str, np.ndarray]] = {}
+    for lab, inst in zip(labels, insts, strict=True):
+        pose = inst.get("T_world_from_obj")
+        coarse = (inst.get("diagnostics") or {}).get("T_world_from_obj_coarse")
+        residuals: dict[int, float] = {}
+        for v in inst.get("views", []):
+            if v.get("contour_residual_px") is not None:
+                residuals[int(v["cam_id"])] = float(v["contour_residual_px"])
+            rle = v.get("mask_rle")
+            if rle is not None:
+                m = mask_utils.decode({"size": rle["size"], "counts": rle["counts"].encode()})
+                masks.setdefault(int(v["cam_id"]), {})[lab] = np.asarray(m, bool)
+        out.append(
+            PosedInstrument(
+                label=lab,
+                obj_id=int(inst["obj_id"]),
+                status=str(inst["status"]),
+                T_world_from_obj=None if pose is None else np.asarray(pose["matrix"]),
+                T_world_from_obj_coarse=None if coarse is None else np.asarray(coarse),
+                residual_px=residuals,
+                confidence=inst.get("confidence"),
+            )
+        )
+    return out, masks
+
+
+def write_rerun(
+    path: Path, dataset: Any, samples: Sequence[Any], results: Sequence[dict[str, Any]]
+) -> int:
+    """The 3D view of the demo's answers (`toolsight.rerun_view`): per frame set the cameras
+    with their images and the answered masks, the meshes at the final and coarse poses, the
+    per-camera contour residuals. Returns the number of frame sets written."""
+    from toolsight.predict import load_dataset_instruments
+    from toolsight.rerun_view import CameraFrame, RerunRecording, instrument_meshes
+
+    recording = RerunRecording(path, instrument_meshes(load_dataset_instruments(dataset)))
+    try:
+        for k, (sample, result) in enumerate(zip(samples, results, strict=True)):
+            instruments, masks = _posed_instruments(result)
+            cameras = []
+            for cam_id in sample.cam_ids:
+                scene_id, im_id = sample.images[cam_id]
+                cam = dataset.camera(scene_id, im_id)
+                rgb = dataset.load_rgb(scene_id, im_id)
+                cameras.append(
+                    CameraFrame(
+                        int(cam_id), cam.K, cam.T_cam_from_world, rgb, masks.get(int(cam_id), {})
+                    )
+                )
+            recording.log_frame_set(k, cameras, instruments)
+    finally:
+        recording.close()
+    return recording.frames
+
+
 def run_demo(args: argparse.Namespace) -> int:
     from toolsight.data.bop import BopMultiViewDataset
     from toolsight.data.synth import SynthConfig, generate_dataset
@@ -297,6 +365,13 @@ def run_demo(args: argparse.Namespace) -> int:
         f"detections: {out / 'detections.json'}; "
         f"overlays: {overlay_dir} ({len(overlays)} images){plots_txt}"
     )
+    if args.rerun:
+        try:
+            n = write_rerun(Path(args.rerun), dataset, samples, results)
+        except ImportError as exc:
+            print(f"toolsight demo: error: --rerun: {exc}", file=sys.stderr)
+            return 1
+        print(f"[demo] 3D view of {n} frame sets: {args.rerun} (open it with `rerun {args.rerun}`)")
     return 0
 
 
@@ -324,6 +399,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--track-id",
         default=None,
         help="tracking mode: post the frame sets with this track id (each reports its path)",
+    )
+    p.add_argument(
+        "--rerun",
+        metavar="FILE.rrd",
+        default=None,
+        help="also write a 3D view of the answers for the rerun viewer (toolsight[rerun])",
     )
     return p
 

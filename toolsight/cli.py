@@ -207,14 +207,16 @@ class _OverlayWriter:
         self.written += write_sample_overlays(self.out_dir, stem, overlays)
 
 
-def _rerun_recorder(dataset: BopMultiViewDataset, path: Path) -> Any:
+def _rerun_recorder(
+    dataset: BopMultiViewDataset, path: Path, names: dict[int, str] | None = None
+) -> Any:
     """The `--rerun` recorder of a dataset's samples (`toolsight.rerun_view`)."""
     from toolsight.predict import load_dataset_instruments
 
     try:
         from toolsight.rerun_view import PredictRecorder
 
-        return PredictRecorder(path, load_dataset_instruments(dataset))
+        return PredictRecorder(path, load_dataset_instruments(dataset), names)
     except ImportError as exc:
         raise CliError(f"--rerun: {exc}") from None
 
@@ -595,6 +597,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     dataset = _open_dataset(str(data_dir), "test")
     renderer = create_renderer("egl")
     pipe_cfg = PipelineConfig()
+    recorder = _rerun_recorder(dataset, Path(args.rerun), names) if args.rerun else None
     try:
         what = "GT modal masks as detections" if args.masks == "gt" else "detection pipeline"
         print(f"[demo] estimating poses ({what})")
@@ -619,12 +622,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 cache_dir=args.template_cache,
                 config=pipe_cfg,
                 progress=_bar_callback(bar),
-                on_sample=writer,
+                on_sample=_each(writer, recorder),
             )
         finally:
             bar.close()
     finally:
         renderer.release()
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None:
+        print(f"[demo] 3D view of {recorder.recording.frames} frame sets: {args.rerun}")
     write_bop_csv(out / "results.csv", run.estimates)
     write_poses_json(out / "poses.json", run, names)
     if args.masks == "pipeline":
@@ -725,6 +732,8 @@ def _demo_via_services(args: argparse.Namespace) -> int:
         argv += ["--gateway", args.gateway]
     if args.track_id:
         argv += ["--track-id", args.track_id]
+    if args.rerun:
+        argv += ["--rerun", args.rerun]
     return _run_child([sys.executable, "-m", "services.demo", *argv])
 
 
@@ -1054,6 +1063,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--track-id",
         default=None,
         help="with --via-services: post the frame sets in tracking mode with this track id",
+    )
+    p.add_argument(
+        "--rerun",
+        metavar="FILE.rrd",
+        help="also write a 3D view for the rerun viewer (see predict --rerun)",
     )
     p.set_defaults(func=cmd_demo)
 

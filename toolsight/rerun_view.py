@@ -220,38 +220,3 @@ class PredictRecorder:
     def close(self) -> None:
         self.recording.close()
 
-
-def api_instruments(
-    result: Mapping[str, Any],
-) -> tuple[list[PosedInstrument], dict[int, dict[str, np.ndarray]]]:
-    """The posed instances of a gateway `EstimateResult` JSON as `PosedInstrument`s, and per
-    camera the instances' masks (label -> (H, W) bool, decoded from their COCO RLE)."""
-    from pycocotools import mask as mask_utils
-
-    insts = list(result.get("instances", []))
-    labels = instance_labels([str(i["name"]) for i in insts])
-    out: list[PosedInstrument] = []
-    masks: dict[int, dict[str, np.ndarray]] = {}
-    for lab, inst in zip(labels, insts, strict=True):
-        pose = inst.get("T_world_from_obj")
-        coarse = (inst.get("diagnostics") or {}).get("T_world_from_obj_coarse")
-        residuals: dict[int, float] = {}
-        for v in inst.get("views", []):
-            if v.get("contour_residual_px") is not None:
-                residuals[int(v["cam_id"])] = float(v["contour_residual_px"])
-            rle = v.get("mask_rle")
-            if rle is not None:
-                m = mask_utils.decode({"size": rle["size"], "counts": rle["counts"].encode()})
-                masks.setdefault(int(v["cam_id"]), {})[lab] = np.asarray(m, bool)
-        out.append(
-            PosedInstrument(
-                label=lab,
-                obj_id=int(inst["obj_id"]),
-                status=str(inst["status"]),
-                T_world_from_obj=None if pose is None else np.asarray(pose["matrix"]),
-                T_world_from_obj_coarse=None if coarse is None else np.asarray(coarse),
-                residual_px=residuals,
-                confidence=inst.get("confidence"),
-            )
-        )
-    return out, masks

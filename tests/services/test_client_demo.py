@@ -218,13 +218,17 @@ def test_demo_via_services_writes_the_gateway_overlays_and_the_plots(
     """The README demo end to end (`toolsight demo --via-services`, small and fast): the stack
     is started by the demo itself, each view's overlay comes from the gateway, plots are
     written as by the in-process demo."""
+    import importlib.util
     import os
 
     out = tmp_path / "demo"
     env = {**os.environ, "TOOLSIGHT_TEMPLATE_VIEWS": "42"}
+    # the 3D view where the rerun extra is installed (tests/test_rerun_view.py reads it back)
+    view = out / "view.rrd" if importlib.util.find_spec("rerun") else None
     proc = subprocess.run(
         [sys.executable, "-m", "services.demo", "--out", str(out), "--frames", "1"]
-        + ["--width", "160", "--height", "120", "--redis-url", redis_server.url],  # type: ignore[attr-defined]
+        + ["--width", "160", "--height", "120", "--redis-url", redis_server.url]  # type: ignore[attr-defined]
+        + (["--rerun", str(view)] if view is not None else []),
         cwd=ROOT,
         env=env,
         capture_output=True,
@@ -258,3 +262,12 @@ def test_demo_via_services_writes_the_gateway_overlays_and_the_plots(
         _is_png(out / "plots" / name)
     assert json.loads((out / "detections.json").read_text()), "COCO detections are written"
     assert "overlays:" in proc.stdout and "plots:" in proc.stdout
+    if view is not None:
+        from rerun.chunk import RrdReader
+
+        entities = {str(c.entity_path) for c in RrdReader(view).stream()}
+        assert {f"/world/cam{c}/image/rgb" for c in sample.cam_ids} <= entities, entities
+        posed = [i for i in results[0]["instances"] if i["T_world_from_obj"] is not None]
+        finals = {e for e in entities if e.endswith("/final/mesh")}
+        assert len(finals) == len(posed), (finals, len(posed))
+        assert f"3D view of 1 frame sets: {view}" in proc.stdout
