@@ -40,7 +40,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -56,9 +55,6 @@ from toolsight.models.onnx_session import (
     load_session_any,
 )
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
-
-if TYPE_CHECKING:
-    from toolsight.pose.backends.foundationpose import FoundationPoseBackend
 
 CROP_SIZE = 160
 ROT_NORMALIZER = 0.349066  # rad, 20 degrees: FoundationPose's `rot_normalizer`
@@ -820,14 +816,6 @@ class FoundationPoseScorer:
         ]
 
 
-def create_coarse_backend(**kwargs: Any) -> FoundationPoseBackend:
-    """Factory used by `toolsight.pose.backends.create_coarse_backend("foundationpose")`; see
-    `toolsight.pose.backends.foundationpose.FoundationPoseBackend` for the arguments."""
-    from toolsight.pose.backends.foundationpose import FoundationPoseBackend
-
-    return FoundationPoseBackend(**kwargs)
-
-
 __all__ = [
     "CROP_SIZE",
     "ROT_NORMALIZER",
@@ -839,7 +827,6 @@ __all__ = [
     "apply_refiner_update",
     "bilateral_filter_depth",
     "contracts",
-    "create_coarse_backend",
     "crop_camera",
     "crop_window_tf",
     "depth_to_xyz",
