@@ -31,7 +31,7 @@ from toolsight.estimator import (
 )
 from toolsight.eval.evaluate import load_model_points
 from toolsight.eval.pose_errors import add_or_adds
-from toolsight.pipeline import PipelineConfig, _mesh_key
+from toolsight.pipeline import PipelineConfig
 from toolsight.pose.types import CoarseEstimate, PoseResult
 from toolsight.predict import load_dataset_instruments, predict_dataset
 from toolsight.render import create_renderer
@@ -103,8 +103,8 @@ def main() -> int:
     use_depth = not args.no_depth and ds.has_depth()
     posed_samples = _posed_samples(args, ds, renderer)
     for ins in instruments.values():  # the pipeline uploads them, a cached run does not
-        if not renderer.has_mesh(_mesh_key(ins)):
-            renderer.add_mesh(_mesh_key(ins), ins.render_mesh)
+        if not renderer.has_mesh(ins.render_key):
+            renderer.add_mesh(ins.render_key, ins.render_mesh)
     for sample, pairs in posed_samples:
         frameset = ds.load_frameset(sample, depth=use_depth)
         gts: dict[int, list[np.ndarray]] = {}

@@ -171,11 +171,10 @@ class _OverlayWriter:
         coarse: bool = False,
         min_mask_px: int = 20,
     ) -> None:
-        from toolsight.pipeline import _mesh_key
         from toolsight.predict import load_dataset_instruments
 
         instruments = load_dataset_instruments(dataset)
-        self.keys = {ins.obj_id: _mesh_key(ins) for ins in instruments}
+        self.keys = {ins.obj_id: ins.render_key for ins in instruments}
         self.infos = {ins.obj_id: ins.info for ins in instruments}
         self.renderer = renderer
         self.out_dir = out_dir

@@ -22,7 +22,7 @@ from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D
 from toolsight.instruments.appearance import is_textured
 from toolsight.instruments.instrument import Instrument
-from toolsight.pipeline import PipelineConfig, PosePipeline, _mesh_key
+from toolsight.pipeline import PipelineConfig, PosePipeline
 from toolsight.pose.acceptance import (
     InstrumentAnswer,
     VerifiedAcceptance,
@@ -230,7 +230,7 @@ def verify_instance_poses(
         ins = instruments[inst.obj_id]
         items.append(
             PosedInstance(
-                _mesh_key(ins),
+                ins.render_key,
                 T,
                 {c: m.mask for c, m in inst.masklets.items()},
                 is_textured(ins.render_mesh, ins.mesh_hash),
@@ -380,7 +380,7 @@ def render_visible_masks(
     for view in frameset.views:
         items = [
             RenderItem(
-                _mesh_key(instruments[p.obj_id]),
+                instruments[p.obj_id].render_key,
                 view.camera.T_cam_from_world @ p.T_world_from_obj,
                 instance_id=i + 1,
             )

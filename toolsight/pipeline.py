@@ -177,10 +177,6 @@ class PipelineConfig:
             )
 
 
-def _mesh_key(instrument: Instrument) -> str:
-    return f"obj{instrument.obj_id}:{instrument.mesh_hash[:16]}"
-
-
 def triangulate_center(
     masklets: Sequence[Masklet], frameset: FrameSet, diameter: float
 ) -> tuple[np.ndarray, list[float]]:
@@ -321,7 +317,7 @@ class PosePipeline:
         if len(self.instruments) != len(instruments):
             raise ValueError("instruments: obj_ids must be unique")
         for ins in instruments:
-            key = _mesh_key(ins)
+            key = ins.render_key
             if not renderer.has_mesh(key):
                 renderer.add_mesh(key, ins.render_mesh)
         coarse_cfg = self.config.coarse
@@ -380,7 +376,7 @@ class PosePipeline:
                 seconds=time.perf_counter() - t0,
                 message="no view with a usable mask",
             )
-        coarse = self._coarse.estimate(_mesh_key(ins), ins, views, instance.center_world)
+        coarse = self._coarse.estimate(ins.render_key, ins, views, instance.center_world)
         return CoarseEstimate(
             obj_id=ins.obj_id,
             T_world_from_obj=coarse.T_world_from_obj,
@@ -409,7 +405,7 @@ class PosePipeline:
         views = self.pose_views(frameset, instance)
         if not views:
             return self._failed(frameset, instance, "no view with a usable mask")
-        key = _mesh_key(ins)
+        key = ins.render_key
         T = coarse.T_world_from_obj
         residual: dict[int, float] = {}
         final_score = coarse.score

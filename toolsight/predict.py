@@ -301,7 +301,6 @@ def _checked(
     """The calibration check of one frame set; poses fused again with a flagged camera's
     views down-weighted (`toolsight.calibration.check`)."""
     from toolsight.calibration.check import check_cameras, flagged_cameras, refuse_with_weights
-    from toolsight.pipeline import _mesh_key
 
     checks = check_cameras(poses, frameset.cam_ids, config)
     flagged = flagged_cameras(checks)
@@ -309,7 +308,7 @@ def _checked(
         return poses, checks
     instruments = estimator.pipeline.instruments
     views = [estimator.pipeline.pose_views(frameset, inst) for inst in posed]
-    keys = {i: _mesh_key(ins) for i, ins in instruments.items()}
+    keys = {i: ins.render_key for i, ins in instruments.items()}
     weights = {c: config.weight for c in flagged}
     contour = estimator.pipeline.config.contour
     return refuse_with_weights(renderer, poses, views, instruments, keys, weights, contour), checks
@@ -329,10 +328,9 @@ def _calibrate_recordings(
     rig from the `ok` instruments (`toolsight.calibration.self_calibrate`)."""
     from toolsight.calibration.self_calibration import self_calibrate
     from toolsight.calibration.targets import calibration_targets
-    from toolsight.pipeline import _mesh_key
 
     by_id = {ins.obj_id: ins for ins in instruments}
-    keys = {ins.obj_id: _mesh_key(ins) for ins in instruments}
+    keys = {ins.obj_id: ins.render_key for ins in instruments}
     out = {}
     for rec in sorted({s.recording for s in samples}):
         targets = []

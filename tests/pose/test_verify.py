@@ -14,7 +14,6 @@ from toolsight.data.frameset import FrameSet, View
 from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
-from toolsight.pipeline import _mesh_key
 from toolsight.pose.acceptance import (
     AnswerStatus,
     VerifiedAcceptance,
@@ -39,7 +38,7 @@ def scene(
     renderer: Renderer, scalpel: Instrument, plane_scene: PlaneScene
 ) -> tuple[np.ndarray, FrameSet, dict]:
     """The scalpel flat on a noisy grey plane: (T_world_from_obj, frame set, GT masks)."""
-    key = _mesh_key(scalpel)
+    key = scalpel.render_key
     if not renderer.has_mesh(key):
         renderer.add_mesh(key, scalpel.render_mesh)
     fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 0)
@@ -49,7 +48,7 @@ def scene(
 def _evidence(
     renderer: Renderer, ins: Instrument, fs: FrameSet, T: np.ndarray, masks: dict
 ) -> PoseEvidence:
-    return verify_poses(renderer, fs, [PosedInstance(_mesh_key(ins), T, masks)]).evidence[0]
+    return verify_poses(renderer, fs, [PosedInstance(ins.render_key, T, masks)]).evidence[0]
 
 
 def test_true_pose_agrees_with_every_view(
@@ -103,7 +102,7 @@ def test_overlap_of_two_poses_at_one_place(
     renderer: Renderer, scalpel: Instrument, scene: tuple
 ) -> None:
     T, fs, masks = scene
-    key = _mesh_key(scalpel)
+    key = scalpel.render_key
     apart = T.copy()
     apart[:3, 3] += np.array([0.0, 120.0, 0.0])
     ver = verify_poses(
@@ -205,7 +204,7 @@ def test_untextured_models_have_no_appearance_figure_and_use_the_plain_model(
     renderer: Renderer, scalpel: Instrument, scene: tuple
 ) -> None:
     T, fs, masks = scene
-    key = _mesh_key(scalpel)
+    key = scalpel.render_key
     ev = verify_poses(renderer, fs, [PosedInstance(key, T, masks, textured=False)]).evidence[0]
     assert np.isnan(ev.appearance) and ev.mask_iou > 0.9
     pose = _pose(3)

@@ -74,6 +74,12 @@ class Instrument:
         """Max distance between two model vertices, mm."""
         return float(self.info.diameter)
 
+    @property
+    def render_key(self) -> str:
+        """The name of this model's `render_mesh` in a renderer (`Renderer.add_mesh`): its
+        obj_id and mesh hash, so that two versions of one instrument never share a mesh."""
+        return f"obj{self.obj_id}:{self.mesh_hash[:16]}"
+
     def points(self, n: int, rng: np.random.Generator) -> np.ndarray:
         """`n` points sampled uniformly (by area) on the surface: (n, 3) float64, mm."""
         return self.points_with_normals(n, rng)[0]
