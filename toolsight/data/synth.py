@@ -397,7 +397,7 @@ def _amodal(
     out: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(tracks)
     if not items:
         return out
-    renders = renderer.render_many(items, cams, rgb=False)  # type: ignore[attr-defined]
+    renders = renderer.render_many(items, cams, rgb=False)
     for i, (x0, y0, cw, ch), r in zip(which, crops, renders, strict=True):
         d = r.depth.reshape(ch, s, cw, s)
         hit = d > 0
@@ -707,7 +707,7 @@ def generate_dataset(
                     if progress is not None:
                         progress(n_images, total)
             for key in scene.keys:
-                renderer.remove_mesh(key)  # type: ignore[attr-defined]
+                renderer.remove_mesh(key)
         writer.finish()
         if cfg.domain == "or":
             synth_or.write_domain_note(out)

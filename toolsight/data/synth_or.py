@@ -273,7 +273,7 @@ class OrInstrumentAsset(InstrumentAsset):
                     assert isinstance(part, trimesh.Trimesh)
                     sub = _crop_texture(part)
                 key = f"{self._prefix}/{inst.obj_id}/{kind}"
-                self._renderer.add_mesh(key, sub, material=OR_PART_MATERIALS[kind])  # type: ignore[call-arg]
+                self._renderer.add_mesh(key, sub, material=OR_PART_MATERIALS[kind])
                 self._parts.append((key, kind))
         return self._parts
 

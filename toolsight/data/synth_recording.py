@@ -185,7 +185,7 @@ class InstrumentAsset:
                     mat = M_STEEL_HARD if self._hard else M_STEEL
                 else:
                     mat = _PART_MATERIAL[kind]
-                self._renderer.add_mesh(key, mesh, material=mat)  # type: ignore[call-arg]
+                self._renderer.add_mesh(key, mesh, material=mat)
                 self._parts.append((key, kind))
                 if kind == "grip":
                     self.grip_mesh = mesh
@@ -305,7 +305,7 @@ class _Builder:
 
     def upload(self, name: str, mesh: trimesh.Trimesh, material: Material) -> str:
         key = f"{self.prefix}/{name}"
-        self.renderer.add_mesh(key, mesh, material=material)  # type: ignore[call-arg]
+        self.renderer.add_mesh(key, mesh, material=material)
         self.keys.append(key)
         return key
 

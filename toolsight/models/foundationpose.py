@@ -419,11 +419,7 @@ def prepare_observation(
 def _render(
     renderer: Renderer, items: list[list[RenderItem]], cams: list[Camera]
 ) -> list[RenderOutput]:
-    many = getattr(renderer, "render_many", None)
-    if callable(many):
-        result: list[RenderOutput] = many(items, cams, rgb=True, normals=False)
-        return result
-    return [renderer.render(it, c, rgb=True) for it, c in zip(items, cams, strict=True)]
+    return renderer.render_many(items, cams, rgb=True, normals=False)
 
 
 def make_pair_batch(

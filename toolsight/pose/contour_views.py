@@ -184,14 +184,7 @@ def render_all(
         ov = observed[i]
         cams.append(Camera(ov.K, ov.camera.width, ov.camera.height).crop(left, top, W, H))
         items.append([RenderItem(mesh_key, T_cos[i], 1)])
-    render_many = getattr(renderer, "render_many", None)
-    if callable(render_many):
-        outs = list(render_many(items, cams, rgb=False, normals=True))
-    else:
-        outs = [
-            renderer.render(it, c, rgb=False, normals=True)
-            for it, c in zip(items, cams, strict=True)
-        ]
+    outs = renderer.render_many(items, cams, rgb=False, normals=True)
     for i, o in zip(valid, outs, strict=True):
         out[i] = (o, wins[i][0], wins[i][1])  # type: ignore[index]
     return out

@@ -10,6 +10,7 @@ import numpy as np
 import trimesh
 
 from toolsight.geometry.camera import Camera
+from toolsight.render.material import Material
 
 
 @dataclass(frozen=True)
@@ -57,11 +58,16 @@ class RenderOutput:
 
 class Renderer(Protocol):
     """Offscreen renderer. Meshes (mm, trimesh with texture or vertex colours) are uploaded once
-    under a key, then rendered any number of times with any intrinsics and image size."""
+    under a key, then rendered any number of times with any intrinsics and image size.
+    `toolsight.render.moderngl_renderer.ModernGLRenderer` documents each method."""
 
-    def add_mesh(self, key: str, mesh: trimesh.Trimesh) -> None: ...
+    def add_mesh(
+        self, key: str, mesh: trimesh.Trimesh, material: Material | None = None
+    ) -> None: ...
 
     def has_mesh(self, key: str) -> bool: ...
+
+    def remove_mesh(self, key: str) -> None: ...
 
     def render(
         self,
@@ -73,5 +79,16 @@ class Renderer(Protocol):
         light: Light | None = None,
         background: tuple[int, int, int] = (0, 0, 0),
     ) -> RenderOutput: ...
+
+    def render_many(
+        self,
+        items_per_render: Sequence[Sequence[RenderItem]],
+        cameras: Camera | Sequence[Camera],
+        *,
+        rgb: bool = True,
+        normals: bool = False,
+        light: Light | None = None,
+        background: tuple[int, int, int] = (0, 0, 0),
+    ) -> list[RenderOutput]: ...
 
     def release(self) -> None: ...

@@ -789,14 +789,7 @@ class ClassicalSession:
 def _render_many(
     renderer: Renderer, items: list[list[RenderItem]], cams: list[Camera]
 ) -> list[RenderOutput]:
-    many = getattr(renderer, "render_many", None)  # batched path of the moderngl renderer
-    if callable(many):
-        result: list[RenderOutput] = many(items, cams, rgb=False, normals=False)
-        return result
-    return [
-        renderer.render(it, cam, rgb=False, normals=False)
-        for it, cam in zip(items, cams, strict=True)
-    ]
+    return renderer.render_many(items, cams, rgb=False, normals=False)
 
 
 def _compare(r: RenderOutput, vd: _ViewData, cfg: ClassicalBackendConfig) -> float:
