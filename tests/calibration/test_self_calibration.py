@@ -8,7 +8,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from toolsight.calibration.corrections import correction_errors, exp_about
+from toolsight.calibration.corrections import angle_deg, correction_errors, exp_about
 from toolsight.calibration.self_calibration import (
     CalibrationTarget,
     SelfCalibrationConfig,
@@ -152,3 +152,25 @@ def test_corrections_beyond_the_bound_warn(renderer: Renderer) -> None:
     targets = _scene(renderer, rng, written, true, n_sets=1)
     res = self_calibrate(renderer, targets, list(true), SelfCalibrationConfig(bound_deg=0.01))
     assert any("exceeds the bound" in w for w in res.warnings)
+
+
+def test_a_reference_camera_keeps_its_calibration(renderer: Renderer) -> None:
+    rng = np.random.default_rng(7)
+    true = _true_cameras()
+    D = _injected(rng, 0.15, 1.5)
+    D[0] = np.eye(4)  # the reference camera's written calibration is right
+    written = _written(true, D)
+    targets = _scene(renderer, rng, written, true, n_sets=2)
+    cfg = SelfCalibrationConfig(gauge=0, keep_scale=False)
+    res = self_calibrate(renderer, targets, list(true), cfg)
+    assert res.cameras[0].status == "reference"
+    assert np.array_equal(res.cameras[0].E, np.eye(4))
+    # in the reference camera's gauge the corrections are absolute
+    for c in range(1, 5):
+        err = res.corrected_camera(written[c], c).T_cam_from_world @ np.linalg.inv(
+            true[c].T_cam_from_world
+        )
+        before = written[c].T_cam_from_world @ np.linalg.inv(true[c].T_cam_from_world)
+        assert angle_deg(err) < angle_deg(before)
+    with pytest.raises(ValueError, match="gauge camera"):
+        self_calibrate(renderer, targets, list(true), SelfCalibrationConfig(gauge=9))

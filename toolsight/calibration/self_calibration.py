@@ -16,7 +16,9 @@ the same contour samples, occlusion-aware matching, point-to-line residuals, rob
   matches over all unknowns at once (6 per camera + 6 per target; the Jacobian of a camera's
   correction is the target's own Jacobian moved to the pivot point).
 * Gauge: zero mean world-frame twist of the corrected cameras' corrections (`gauge="mean"`),
-  or a reference camera whose correction stays identity (`gauge=cam_id`).
+  or a reference camera whose correction stays identity (`gauge=cam_id`); and the rig's scale
+  is kept (`keep_scale`: no mean radial motion of the cameras).
+* Each view of a target counts as at most `points_per_view` independent points.
 * A camera that sees little (< `min_points` matched contour points over all targets, or fewer
   than `min_targets` targets) gets no correction and stays out of the gauge; a weak prior
   (`prior_deg`, `prior_mm`) keeps weakly observed directions from drifting.
@@ -117,6 +119,11 @@ class SelfCalibrationConfig:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         if self.depth_weight < 0 or self.min_points < 0:
             raise ValueError("depth_weight and min_points must be >= 0")
+        if self.points_per_view < 1 or not self.loose_prior_factor >= 1:
+            raise ValueError(
+                f"points_per_view must be >= 1 and loose_prior_factor >= 1, got "
+                f"{self.points_per_view}, {self.loose_prior_factor}"
+            )
 
 
 @dataclass
