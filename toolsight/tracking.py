@@ -1,5 +1,20 @@
 """Tracking mode: refine each instrument from its previous pose instead of detecting it again.
 
+Two methods (`TrackingConfig.method`):
+
+* "sparse" (default; after ICG / M3T, Stoiber et al.): no rendering in the loop. Each
+  instrument's sparse viewpoint model (`toolsight.pose.sparse_model`, built once per mesh and
+  cached) gives per camera the contour and surface points of the viewpoint nearest to the
+  predicted pose; `toolsight.pose.sparse_tracking.track_sparse` refines the constant-velocity
+  prediction with correspondence lines (colour posteriors from per-track, per-camera
+  histograms learnt on the lines of accepted poses) and depth points, all cameras in one
+  Gauss-Newton system; line samples hidden by another track (its predicted points) or by
+  anything the depth shows in front are left out. A result that fails `SparseAcceptance` is
+  retried once from a coarse translation search (`coarse_translation`); then the fallback runs
+  as below. Starting a track learns the colour models on the lines of the start pose (and
+  the given masks).
+* "render": the steps below.
+
 Per frame set and track (one instrument instance with a previous pose `T_world_from_obj`):
 
 1. Predict the pose: the previous one, or constant velocity (the last frame-to-frame motion in
@@ -346,14 +361,16 @@ class TrackUpdate:
         path: which path produced the pose (`TrackPath`).
         T_world_from_obj: (4, 4) float64 mm (all nan when `path` is LOST).
         T_cam_from_obj: cam_id -> (4, 4) mm for every view of the frame set (empty when LOST).
-        confidence: in [0, 1], mean mask coverage x matched contour fraction of the tracked
-            refinement (of the fallback's pose when `path` is FULL; 0 when LOST).
+        confidence: in [0, 1]; "sparse": the region score mapped from [0.5, 0.9] to [0, 1]
+            x the depth agreement; "render": mean mask coverage x matched contour fraction
+            (the fallback's pose's score when `path` is FULL; 0 when LOST).
         status: `PoseStatus` (OK for accepted tracked poses; the fallback's own status).
         message: why the tracker let go (empty when tracked).
         coverage, matched_fraction, residual_px, n_views: the tracked refinement's figures
-            (nan / 0 when it did not run).
-        timings_s: stage -> seconds ("predict_render", "segment", "refine", "update",
-            "fallback", "total": this track's share of the frame).
+            (nan / 0 when it did not run); "sparse": region score, usable contour lines over
+            projected ones, median line offset (px), cameras with usable lines.
+        timings_s: stage -> seconds ("predict_render" / "predict", "segment", "refine",
+            "update", "fallback", "total": this track's share of the frame).
     """
 
     track_id: str
@@ -401,10 +418,6 @@ class _Render:
     crop: tuple[RenderOutput, int, int] | None = None
 
 
-def _mesh_key(ins: Instrument) -> str:
-    return f"obj{ins.obj_id}:{ins.mesh_hash[:16]}"
-
-
 class Tracker:
     """Frame-to-frame tracking of registered instruments (see the module docstring).
 
@@ -440,7 +453,7 @@ class Tracker:
         if len(self.instruments) != len(instruments):
             raise TrackingError("instruments: obj_ids must be unique")
         for ins in instruments:
-            key = _mesh_key(ins)
+            key = ins.render_key
             if not renderer.has_mesh(key):
                 renderer.add_mesh(key, ins.render_mesh)
         self._tracks: dict[str, _Track] = {}
@@ -565,7 +578,7 @@ class Tracker:
     def model_of(self, obj_id: int) -> SparseModel:
         """The instrument's sparse viewpoint model (built with the renderer on first use)."""
         ins = self.instruments[obj_id]
-        return self.models.get(self.renderer, _mesh_key(ins), ins)
+        return self.models.get(self.renderer, ins.render_key, ins)
 
     def _stack(self, frameset: FrameSet) -> FrameStack:
         vs = frameset.views
@@ -784,7 +797,7 @@ class Tracker:
             lost.timings_s = {"segment": t_seg}
             return lost, seg, None
         t1 = time.perf_counter()
-        key = _mesh_key(ins)
+        key = ins.render_key
         first, first_views = cfg.contour, views
         if cfg.second_pass:
             first = cfg.first_contour
@@ -941,7 +954,7 @@ class Tracker:
                     continue
                 # the ideal camera: the contour refinement works on ideal pixels too
                 ideal.setdefault(v.cam_id, Camera(K, cam.width, cam.height, cam.T_cam_from_world))
-                jobs.append((k, v.cam_id, pad, tight, T_co, _mesh_key(ins)))
+                jobs.append((k, v.cam_id, pad, tight, T_co, ins.render_key))
         out: list[dict[int, _Render]] = [{} for _ in poses]
         if not jobs:
             return out
