@@ -277,7 +277,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--size-gate", type=float, default=None, help="ScoringConfig.size_gate (default: off)"
     )
-    p.add_argument("--view-workers", type=int, default=None, help="DetectionConfig.view_workers")
     p.add_argument(
         "--view-processes", type=int, default=None, help="DetectionConfig.view_processes"
     )
@@ -299,8 +298,6 @@ def main(argv: list[str] | None = None) -> int:
     config = DetectionConfig()
     if args.size_gate is not None:
         config = replace(config, scoring=replace(config.scoring, size_gate=args.size_gate))
-    if args.view_workers is not None:
-        config = replace(config, view_workers=args.view_workers)
     if args.view_processes is not None:
         config = replace(config, view_processes=args.view_processes)
     alternatives = {}

@@ -166,27 +166,6 @@ def test_onnx_stand_ins_run_through_the_same_detector_code_path(
     assert "dinov2*.onnx" in msg and "input: float32 [B, 3, 224, 224]" in msg
 
 
-def test_threaded_detect_equals_sequential_detect(
-    scene: tuple[BopMultiViewDataset, FrameSet], renderer
-) -> None:
-    ds, fs = scene
-    cfg = DetectionConfig(templates=replace(TemplateConfig(), n_views=42))
-    seq = Detector(load_dataset_instruments(ds), renderer, replace(cfg, view_workers=1))
-    par = Detector(load_dataset_instruments(ds), renderer, replace(cfg, view_workers=2))
-    a = seq.detect(fs)
-    assert sum(len(v) for v in a.masklets.values()) > 0
-    for _ in range(2):  # and deterministic across runs
-        b = par.detect(fs)
-        assert list(b.masklets) == list(a.masklets) == fs.cam_ids
-        for cam in a.masklets:
-            assert [_masklet_key(m) for m in b.masklets[cam]] == [
-                _masklet_key(m) for m in a.masklets[cam]
-            ]
-        assert [_instance_key(i) for i in b.instances] == [_instance_key(i) for i in a.instances]
-    with pytest.raises(ValueError, match="view_workers"):
-        DetectionConfig(view_workers=0)
-
-
 def test_detect_in_worker_processes_equals_sequential_detect(
     scene: tuple[BopMultiViewDataset, FrameSet], renderer
 ) -> None:

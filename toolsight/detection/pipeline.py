@@ -7,7 +7,7 @@ import multiprocessing
 import pickle
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -40,21 +40,16 @@ class DetectionConfig:
         association: association settings (default: ROBUST gates + monocular fallback +
             support re-scoring).
         use_depth: use depth where the frame set has it.
-        view_workers: threads `Detector.detect` runs the views on (proposals + scoring of each
-            view; OpenCV and numpy release the GIL). Results do not depend on it (every view
-            is computed independently and collected in frame-set order); 1 = sequential
-            (default: on the 2-core dev machine 2 threads were slower when it was quiet, wall
-            1.01 vs 0.89 s and CPU 1.55 vs 1.41 s median per 5-view frame set, as OpenCV and
-            BLAS already use both cores, and faster under load 13 from other jobs, wall 4.8
-            vs 7.0 s).
         view_processes: processes `Detector.detect` runs the views on: this one plus
             view_processes - 1 worker processes (spawned on the first `detect`, holding copies
             of the backends and templates), which get every view_processes-th view. The GIL
             keeps threads from using a second core (the per-proposal work is many small numpy
             calls); processes do. Results equal the sequential ones (same code per view, masks
-            sent back cropped to their bbox); 1 = off (default). Takes precedence over
-            `view_workers`. The backends must pickle (the classical ones do); `Detector.close`
-            stops the workers (they also stop when the detector is garbage-collected).
+            sent back cropped to their bbox); 1 = off (default). (Threads were measured and
+            dropped: on the 2-core dev machine 2 threads were slower when it was quiet, wall
+            1.01 vs 0.89 s per 5-view frame set.) The backends must pickle (the classical ones
+            do); `Detector.close` stops the workers (they also stop when the detector is
+            garbage-collected).
     """
 
     proposer: str = "classical"
@@ -64,12 +59,9 @@ class DetectionConfig:
     scoring: ScoringConfig = field(default_factory=lambda: ScoringConfig(keep_all_classes=True))
     association: AssociationConfig = ROBUST
     use_depth: bool = True
-    view_workers: int = 1
     view_processes: int = 1
 
     def __post_init__(self) -> None:
-        if self.view_workers < 1:
-            raise ValueError(f"view_workers must be >= 1, got {self.view_workers}")
         if self.view_processes < 1:
             raise ValueError(f"view_processes must be >= 1, got {self.view_processes}")
 
@@ -279,18 +271,14 @@ class Detector:
         )
 
     def detect(self, frameset: FrameSet) -> DetectionOutput:
-        """Steps 2-4 on a frame set: `detect_view` per view (on `config.view_workers` threads),
-        then `associate_views`. `timings_s`: "proposals" and "scoring" sum the views'
-        wall times of each (with threads their sum can exceed "total", the wall time of the
-        call), "association" its wall time, s."""
+        """Steps 2-4 on a frame set: `detect_view` per view (in `config.view_processes`
+        processes), then `associate_views`. `timings_s`: "proposals" and "scoring" sum the
+        views' wall times of each (with processes their sum can exceed "total", the wall time
+        of the call), "association" its wall time, s."""
         t0 = time.perf_counter()
         views = list(frameset.views)
-        workers = min(self.config.view_workers, len(views))
         if self.config.view_processes > 1 and len(views) > 1:
             results = self._detect_views_in_processes(views)
-        elif workers > 1:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                results = list(pool.map(self._detect_view_timed, views))
         else:
             results = [self._detect_view_timed(v) for v in views]
         scored: dict[int, list[Masklet]] = {}
