@@ -275,9 +275,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-keep-own-class", action="store_true")
     p.add_argument("--speed", type=int, default=0, help="frame sets for the speed benchmark")
     p.add_argument(
-        "--size-gate", type=float, default=None, help="ScoringConfig.size_gate (default: off)"
-    )
-    p.add_argument(
         "--view-processes", type=int, default=None, help="DetectionConfig.view_processes"
     )
     p.add_argument(
@@ -296,8 +293,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--markdown", action="store_true", help="print the table as markdown")
     args = p.parse_args(argv)
     config = DetectionConfig()
-    if args.size_gate is not None:
-        config = replace(config, scoring=replace(config.scoring, size_gate=args.size_gate))
     if args.view_processes is not None:
         config = replace(config, view_processes=args.view_processes)
     alternatives = {}

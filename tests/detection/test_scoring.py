@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 import pytest
 
@@ -17,7 +15,6 @@ from toolsight.detection.scoring import (
     mask_iou_matrix,
     nms,
     score_view,
-    size_plausible,
 )
 from toolsight.detection.templates import TemplateConfig, TemplateSet, build_templates
 from toolsight.detection.types import Masklet
@@ -206,60 +203,3 @@ def test_lazy_nms_equals_greedy_nms_on_the_full_iou_matrix(mode: str) -> None:
             ref.append(int(i))
     got = nms(ms, scores, 0.3, mode)  # type: ignore[arg-type]
     assert got == ref and len(got) < len(ms)
-
-
-def _sized_set(obj_id: int, lengths_mm: list[float]) -> TemplateSet:
-    ts = _fake_set(obj_id, _unit_rows([0.9] * len(lengths_mm)))
-    ext = np.array([[L, 5.0] for L in lengths_mm], np.float32)
-    return replace(ts, extents_mm=ext)
-
-
-def test_size_gate_drops_masklets_no_instrument_can_match() -> None:
-    bank = TemplateBank.from_sets([_sized_set(1, [40.0, 100.0]), _sized_set(2, [60.0, 150.0])])
-    assert bank.length_ranges_mm == ((40.0, 100.0), (60.0, 150.0))
-    f, z = 500.0, 1000.0  # 1 px = 2 mm at the masklets' depth
-    cam = Camera(np.array([[f, 0, 199.5], [0, f, 149.5], [0, 0, 1]]), 400, 300)
-    depth = np.full((300, 400), z, np.float32)
-
-    def bar(length_px: int, row: int) -> Masklet:
-        m = np.zeros((300, 400), bool)
-        m[row : row + 3, 20 : 20 + length_px] = True
-        return Masklet.from_mask(0, m, 0.9)
-
-    # 50 px = 100 mm (fits both), 100 px = 200 mm (> 150 * 1.2), 10 px = 20 mm (< 40 / 1.2),
-    # 70 px = 140 mm (fits instrument 2 only), 85 px = 170 mm (<= 150 * 1.2: inside the gate)
-    ms = [bar(50, 10), bar(100, 40), bar(10, 70), bar(70, 100), bar(85, 130)]
-    view = View(0, cam, np.zeros((300, 400, 3), np.uint8), depth)
-    np.testing.assert_array_equal(
-        size_plausible(ms, view, bank, 1.2), [True, False, False, True, True]
-    )
-    # without depth (or with no valid depth under the mask) nothing is dropped
-    assert size_plausible(ms, View(0, cam, view.rgb, None), bank, 1.2).all()
-    holes = View(0, cam, view.rgb, np.zeros_like(depth))
-    assert size_plausible(ms, holes, bank, 1.2).all()
-    # score_view applies the gate before describing; off by default
-    d = _ConstDescriptor()
-    bank_d = replace(bank, descriptor_name=d.name, descriptor_version=d.version)
-    cfg = ScoringConfig(threshold=0.0, nms_iou=None, size_gate=1.2)
-    kept = score_view(ms, view, d, bank_d, cfg)
-    assert {id(m) for m in kept} == {id(ms[i]) for i in (0, 3, 4)}
-    assert d.described == 3
-    assert len(score_view(ms, view, d, bank_d, replace(cfg, size_gate=None))) == 5
-    with pytest.raises(ValueError, match="size_gate"):
-        ScoringConfig(size_gate=0.5)
-
-
-class _ConstDescriptor:
-    """Every crop -> e0 (cosine 0.9 to the `_unit_rows([0.9])` templates); counts crops."""
-
-    name = "fake"
-    version = "1"
-
-    def __init__(self) -> None:
-        self.described = 0
-
-    def describe(self, crops: list[object]) -> np.ndarray:
-        self.described += len(crops)
-        out = np.zeros((len(crops), 3), np.float32)
-        out[:, 0] = 1.0
-        return out

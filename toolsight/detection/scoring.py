@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from toolsight.data.frameset import View
-from toolsight.detection.descriptors.base import Descriptor, crop_masklet, median_masked_depth
+from toolsight.detection.descriptors.base import Descriptor, crop_masklet
 from toolsight.detection.templates import TemplateSet
 from toolsight.detection.types import Masklet
 
@@ -41,12 +41,9 @@ class ScoringConfig:
             mild tie-breaker between equally similar masklets (classes never change). 0.1 was
             chosen on tuning seeds 7 and 8 (0.1-0.25 raised single-view mask AP on all three
             tuning sets, 0.5 lowered the hard-mode one); 0 = plain CNOS.
-        size_gate: metric-size pre-filter (None: off). With depth, a masklet whose major
-            extent (principal-axis length of the mask, px, times its median depth / f, mm) is
-            above every registered instrument's longest template extent times `size_gate`, or
-            below every instrument's shortest one divided by `size_gate`, is dropped before it
-            is described (it cannot match any instrument). Masklets without valid depth are
-            always kept. Needs a bank built with `TemplateBank.from_sets`.
+
+    (A metric-size pre-filter before describing was measured and removed: it kept 1 192 of
+    1 201 proposals on a tuning set, benchmarks/RESULTS.md.)
     """
 
     top_k: int = 5
@@ -58,11 +55,8 @@ class ScoringConfig:
     crop_margin: float = 0.08
     use_depth: bool = True
     proposal_weight: float = 0.1
-    size_gate: float | None = None
 
     def __post_init__(self) -> None:
-        if self.size_gate is not None and not self.size_gate >= 1.0:
-            raise ValueError(f"size_gate must be >= 1 or None, got {self.size_gate}")
         if not 0.0 <= self.proposal_weight <= 1.0:
             raise ValueError(f"proposal_weight must be in [0, 1], got {self.proposal_weight}")
         if self.top_k < 1:
@@ -85,8 +79,6 @@ class TemplateBank:
         n_variants: (C,) variants per template V_c (a template's similarity is the best of its
             variants).
         descriptor_name, descriptor_version: the backend all sets were described with.
-        length_ranges_mm: (C,) (min, max) major extent of each instrument's template masks, mm
-            (`TemplateSet.length_range_mm`), or None when unknown (no size gate).
     """
 
     obj_ids: tuple[int, ...]
@@ -95,7 +87,6 @@ class TemplateBank:
     n_variants: tuple[int, ...]
     descriptor_name: str
     descriptor_version: str
-    length_ranges_mm: tuple[tuple[float, float], ...] | None = None
 
     @classmethod
     def from_sets(
@@ -126,7 +117,6 @@ class TemplateBank:
             n_variants=tuple(int(ts.descriptor_variants.shape[1]) for ts in sets),
             descriptor_name=name,
             descriptor_version=version,
-            length_ranges_mm=tuple(ts.length_range_mm for ts in sets),
         )
 
     def check_descriptor(self, descriptor: Descriptor) -> None:
@@ -337,42 +327,6 @@ def describe_masklets(
     return np.asarray(descriptor.describe(crops), dtype=np.float32)
 
 
-def size_plausible(
-    masklets: Sequence[Masklet],
-    view: View,
-    bank: TemplateBank,
-    gate: float,
-) -> np.ndarray:
-    """(N,) bool: which masklets pass the metric-size gate (`ScoringConfig.size_gate`).
-
-    A masklet passes when the view has no depth, its mask has < 10 valid depth pixels, the bank
-    has no length ranges, or its metric major extent L (mm) lies in [min_c / gate, max_c * gate]
-    for some instrument c (min_c, max_c: `bank.length_ranges_mm[c]`).
-    """
-    from toolsight.detection.descriptors.classical import canonical_frame
-
-    keep = np.ones(len(masklets), dtype=bool)
-    if view.depth is None or bank.length_ranges_mm is None or not masklets:
-        return keep
-    depth = np.asarray(view.depth)
-    f = float(np.sqrt(view.camera.K[0, 0] * view.camera.K[1, 1]))
-    lo = np.array([r[0] for r in bank.length_ranges_mm]) / gate
-    hi = np.array([r[1] for r in bank.length_ranges_mm]) * gate
-    for i, m in enumerate(masklets):
-        x, y, w, h = (int(v) for v in m.bbox_xywh)
-        x, y = max(x, 0), max(y, 0)
-        sub = m.mask[y : y + h, x : x + w]
-        z = median_masked_depth(depth[y : y + h, x : x + w], sub)
-        if z is None or z <= 0:
-            continue
-        fr = canonical_frame(sub)
-        if fr is None:
-            continue
-        length = fr.length_px * z / f
-        keep[i] = bool(np.any((length >= lo) & (length <= hi)))
-    return keep
-
-
 def score_view(
     masklets: Sequence[Masklet],
     view: View,
@@ -382,13 +336,9 @@ def score_view(
 ) -> list[Masklet]:
     """Describe, score (CNOS S_c times proposal quality ** `proposal_weight`), threshold and
     NMS one view's masklets; returns the kept ones with `class_scores` and `class_evidence`
-    (S_c without the quality factor) filled (in place), best first. With `config.size_gate`,
-    masklets failing `size_plausible` are dropped first."""
+    (S_c without the quality factor) filled (in place), best first."""
     config = config or ScoringConfig()
     bank.check_descriptor(descriptor)
-    if config.size_gate is not None and config.use_depth and masklets:
-        ok = size_plausible(masklets, view, bank, config.size_gate)
-        masklets = [m for m, k in zip(masklets, ok, strict=True) if k]
     if not masklets:
         return []
     q = describe_masklets(masklets, view, descriptor, config)
