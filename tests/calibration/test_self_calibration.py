@@ -90,7 +90,7 @@ def test_injected_extrinsic_errors_are_recovered(renderer: Renderer) -> None:
         c: Camera(cam.K, cam.width, cam.height, D[c] @ cam.T_cam_from_world)
         for c, cam in true.items()
     }
-    targets = _scene(renderer, rng, written, true, n_sets=3)
+    targets = _scene(renderer, rng, written, true, n_sets=5)
     # exact models: the rig's scale is observable here, so it is not held fixed
     res = self_calibrate(renderer, targets, list(true), SelfCalibrationConfig(keep_scale=False))
     assert not res.warnings
