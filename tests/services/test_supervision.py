@@ -270,8 +270,9 @@ def test_the_serve_run_redis_is_restarted(serve: dict[str, Any]) -> None:
 
     _until("redis restarted", back, 30)
     assert re.search(r"redis exited with code -9", serve["serve"].log())
+    # the record is rewritten by the launcher's next supervision step (every 0.25 s)
+    _until("redis restart recorded", lambda: _child(serve, "redis").get("restarts") == 1, 10)
     _until("ready again", lambda: _readyz(serve).status_code == 200, 60)
-    assert _child(serve, "redis")["restarts"] == 1
 
 
 def test_a_stack_started_right_after_stop_comes_up(serve: dict[str, Any]) -> None:
