@@ -149,14 +149,11 @@ def test_miss_distance_and_depth_gates_reject_chance_crossings() -> None:
     assert len(associate([a, c], cams, {1: 150.0}, cfg, depths={0: depth0, 1: None})) == 1
 
 
-def test_working_volume_and_behind_camera_gates() -> None:
+def test_behind_camera_gate() -> None:
     cams = _rig(2)
     a = _masklet(0, cams[0], np.array([0.0, 0.0, 0.0]), {1: 0.9})
     b = _masklet(1, cams[1], np.array([0.0, 0.0, 0.0]), {1: 0.9})
-    box = AssociationConfig(working_volume=((-500, -500, 100), (500, 500, 600)))
-    assert associate([a, b], cams, {1: 150.0}, box) == []
-    box_ok = AssociationConfig(working_volume=((-500, -500, -100), (500, 500, 600)))
-    assert len(associate([a, b], cams, {1: 150.0}, box_ok)) == 1
+    assert len(associate([a, b], cams, {1: 150.0}, AssociationConfig())) == 1
     near = AssociationConfig(min_depth_mm=1500.0)  # the point is ~1000 mm from both cameras
     assert associate([a, b], cams, {1: 150.0}, near) == []
 
@@ -226,22 +223,6 @@ def test_invalid_inputs_name_the_argument() -> None:
         associate([m, _masklet(1, cams[1], np.zeros(3), {1: 0.9})], cams, {})
     with pytest.raises(ValueError, match="rescore"):
         AssociationConfig(rescore="vote")
-
-
-def test_size_gate_rejects_pairs_whose_triangulated_size_is_implausible() -> None:
-    cams = _rig(2)
-    p = np.zeros(3)
-    a = _masklet(0, cams[0], p, {1: 0.9}, r=20)  # 41 px long at ~1000 mm: ~68 mm
-    b = _masklet(1, cams[1], p, {1: 0.9}, r=20)
-    cfg = AssociationConfig(size_tolerance=0.25)
-    ok = associate([a, b], cams, {1: 150.0}, cfg, length_ranges_mm={1: (40.0, 150.0)})
-    assert len(ok) == 1
-    too_small = associate([a, b], cams, {1: 150.0}, cfg, length_ranges_mm={1: (300.0, 400.0)})
-    assert too_small == []  # 68 mm < 300 * 0.3 / 1.25
-    too_big = associate([a, b], cams, {1: 150.0}, cfg, length_ranges_mm={1: (10.0, 30.0)})
-    assert too_big == []
-    with pytest.raises(ValueError, match="length_ranges_mm"):
-        associate([a, b], cams, {1: 150.0}, cfg)
 
 
 def test_metric_rescore_uses_the_triangulated_distance_and_keeps_classes() -> None:
@@ -343,82 +324,6 @@ def test_member_detection_scores_are_own_score_times_support() -> None:
     # without "support" the instance score is every member's detection score
     paper = associate(ms, cams, {1: 150.0})
     assert all(paper[0].detection_score(c) == paper[0].score for c in sc)
-
-
-def test_support_of_visible_counts_the_views_that_could_see_the_instance() -> None:
-    cams = _rig(4)
-    p = np.array([0.0, 0.0, 0.0])  # in every camera's image
-    ms = [_masklet(c, cams[c], p, {1: 0.8}) for c in (0, 1, 2)]
-    fixed = AssociationConfig(rescore="support", support_views=3)
-    vis = AssociationConfig(rescore="support", support_views=3, support_of_visible=True)
-    assert associate(ms, cams, {1: 150.0}, fixed)[0].score == pytest.approx(0.64)
-    # 3 of the 4 views that see the centre: support = 0.5 ** ((4 - 3) / 3)
-    assert associate(ms, cams, {1: 150.0}, vis)[0].score == pytest.approx(0.64 * 0.5 ** (1 / 3))
-    # with only the 3 supporting cameras in the frame set, support is full
-    sub = {c: cams[c] for c in (0, 1, 2)}
-    assert associate(ms, sub, {1: 150.0}, vis)[0].score == pytest.approx(0.64)
-
-
-def _depth_of(cam: Camera, m: Masklet, X: np.ndarray, offset_mm: float = 0.0) -> np.ndarray:
-    """A depth image with the camera depth of world point X (+ offset) under m's mask."""
-    z = float((cam.T_cam_from_world @ np.append(X, 1.0))[2])
-    d = np.zeros((H, W), np.float32)
-    d[m.mask] = z + offset_mm
-    return d
-
-
-def test_consensus_outvotes_a_view_that_confused_two_classes() -> None:
-    """Views 0-2 score the object class 1 best, view 3 class 2 (by a little): own-class
-    clustering leaves view 3 as a class-2 single-view instance; class consensus merges it into
-    the class-1 instance (summed S_c 0.8*3 + 0.72 > 0.7*3 + 0.75), keeping one masklet per view."""
-    cams = _rig(4)
-    p = np.array([20.0, -30.0, 10.0])
-    ms = [_masklet(c, cams[c], p, {1: 0.8, 2: 0.7}) for c in (0, 1, 2)]
-    ms.append(_masklet(3, cams[3], p, {1: 0.72, 2: 0.75}))
-    depths = {c: _depth_of(cams[c], m, p) for c, m in enumerate(ms)}
-    diam = {1: 150.0, 2: 150.0}
-    own = associate(ms, cams, diam, ROBUST, depths=depths)
-    assert sorted((i.obj_id, tuple(i.cam_ids)) for i in own) == [(1, (0, 1, 2)), (2, (3,))]
-    cfg = replace(ROBUST, consensus_miss_fraction=0.2, member_blend=0.0)
-    inst = associate(ms, cams, diam, cfg, depths=depths)
-    assert len(inst) == 1 and inst[0].obj_id == 1 and inst[0].cam_ids == [0, 1, 2, 3]
-    assert inst[0].detection_score(3) == pytest.approx(0.72)  # its own S_c for the new class
-    # without depth the multi-view anchor still absorbs the single view (ray test only)
-    inst = associate(ms, cams, diam, cfg)
-    assert len(inst) == 1 and inst[0].cam_ids == [0, 1, 2, 3]
-    # a margin larger than the vote's lead keeps the classes apart
-    strict = replace(cfg, consensus_margin=1.0)
-    assert len(associate(ms, cams, diam, strict, depths=depths)) == 2
-
-
-def test_consensus_needs_geometric_agreement() -> None:
-    """A nearby object of the other class (ray off by more than the miss fraction), or one on
-    the ray at the wrong measured depth (a chance crossing), is not merged; neither are two
-    instances that share a view."""
-    cams = _rig(4)
-    p = np.array([0.0, 0.0, 0.0])
-    ms = [_masklet(c, cams[c], p, {1: 0.8, 2: 0.7}) for c in (0, 1, 2)]
-    depths: dict[int, np.ndarray | None] = {c: _depth_of(cams[c], m, p) for c, m in enumerate(ms)}
-    q = np.array([60.0, 0.0, 0.0])  # 60 mm away: > 0.2 * 150 mm
-    far = _masklet(3, cams[3], q, {1: 0.6, 2: 0.75})
-    depths[3] = _depth_of(cams[3], far, q)
-    cfg = replace(ROBUST, consensus_miss_fraction=0.2)
-    diam = {1: 150.0, 2: 150.0}
-    inst = associate([*ms, far], cams, diam, cfg, depths=depths)
-    assert sorted((i.obj_id, tuple(i.cam_ids)) for i in inst) == [(1, (0, 1, 2)), (2, (3,))]
-    on_ray = _masklet(3, cams[3], p, {1: 0.6, 2: 0.75})
-    depths[3] = _depth_of(cams[3], on_ray, p, offset_mm=200.0)
-    inst = associate([*ms, on_ray], cams, diam, cfg, depths=depths)
-    assert len(inst) == 2
-    # a class-2 masklet in view 0 next to the class-1 one: view 0 is taken, no merge
-    twin = _masklet(0, cams[0], p + np.array([0.0, 0.0, 5.0]), {1: 0.5, 2: 0.9}, r=4)
-    inst = associate([*ms, twin], cams, diam, cfg)
-    for i in inst:
-        assert len(i.masklets) == len({m.cam_id for m in i.masklets.values()})
-    clustered = [id(m) for i in inst for m in i.masklets.values()]
-    assert len(clustered) == len(set(clustered)) == 4
-    with pytest.raises(ValueError, match="consensus_miss_fraction"):
-        AssociationConfig(consensus_miss_fraction=0.0)
 
 
 def test_member_blend_pools_the_views_evidence_from_three_views_on() -> None:

@@ -13,13 +13,14 @@ overall and then testing (1)-(3) would split instances next to another instrumen
 centre is the mean of its accepted pair midpoints, its score the best pair score.
 
 Beyond the paper (all off by default, see `AssociationConfig`): geometric pair gates (ray miss
-distance, midpoint in front of both cameras, inside a working volume, consistent with the
-masklets' measured depth), a monocular fallback for masklets confidently seen in one view only,
-re-scoring of instances by multi-view support, and pooling of the members' class evidence into
-each member's detection score (`member_blend`, `member_promote`). None of these changes a
+distance, midpoint in front of both cameras, consistent with the masklets' measured depth), a
+monocular fallback for masklets confidently seen in one view only, re-scoring of instances by
+multi-view support, and pooling of the members' class evidence into each member's detection
+score (`member_blend`, `member_promote`). None of these changes a
 masklet's class: a pair only forms in a class both masklets were scored for, and re-scoring
-changes scores only. The one option that does, cross-class consensus (`consensus_miss_fraction`), is
-off in `ROBUST` too.
+changes scores only. (Options measured useless were removed: cross-class consensus, a
+metric-size pair gate, support relative to the visible views, a working volume and a minimum
+pair score.)
 """
 
 from __future__ import annotations
@@ -43,13 +44,10 @@ class AssociationConfig:
     """Association settings; the defaults are the paper's algorithm.
 
     Attributes:
-        min_pair_score: pairs with S_p below this are ignored.
         max_miss_fraction: reject a pair whose ray miss distance exceeds this fraction of the
             class's diameter (None: no gate).
         min_depth_mm: reject a pair whose midpoint lies less than this in front of either camera
             (None: no gate; the triangulation clamps points behind a camera to its centre).
-        working_volume: ((x0, y0, z0), (x1, y1, z1)) world box in mm; pairs whose midpoint lies
-            outside are rejected (None: no gate).
         depth_tolerance_fraction: with depth images, reject a pair when the midpoint's depth in
             a view differs from that masklet's median measured depth by more than this fraction
             of the diameter (None: no gate; masklets without valid depth pass).
@@ -74,34 +72,8 @@ class AssociationConfig:
         own_class_only: True: a masklet pairs only in its own best class (S_p of the other
             classes is 0), so association never changes a masklet's class: a cross-view vote
             through a chance ray crossing cannot flip it, multi-view support only re-ranks.
-        support_of_visible: True: under "support", an instance gets full score when it is
-            seen in every view of the frame set whose image its centre projects into (at least
-            2; `support_views` is then not used), so support is relative to the views that
-            could see it: with 5 cameras on the site, 3 of 5 views rank below 5 of 5.
         monocular_factor: score factor of single-view instances (also under rescore "none",
             where a monocular instance scores S_c^2 * monocular_factor).
-        size_tolerance: with `length_ranges_mm`, reject a pair when a masklet's major extent at
-            the midpoint's depth is longer than the class's longest template extent times
-            (1 + tolerance), or shorter than its shortest one times min_visible_fraction /
-            (1 + tolerance) (occlusion shortens masks). Works without depth (None: no gate).
-        min_visible_fraction: see `size_tolerance`.
-        consensus_miss_fraction: class consensus across views (None: off). After the
-            own-class clustering and the monocular fallback, instances are merged across
-            classes where the geometry leaves no doubt that they are one object: an anchor
-            instance (best score first; multi-view, or one view with valid depth) absorbs a
-            lower-ranked instance seen in none of its views when every ray through that
-            instance's bbox centres passes within this fraction of the smaller diameter of the
-            anchor's centre, (with depth) the anchor's centre lies within
-            `consensus_depth_fraction` of the smaller diameter of each member's median depth,
-            and a multi-view instance's centre lies within that distance of the anchor's. The
-            merged instance takes the class with the highest summed S_c over its members (each
-            masklet carries every class's S_c with `ScoringConfig.keep_all_classes`), so a
-            minority of views that confused two similar instruments is outvoted by the rest.
-            Off in `ROBUST`: on tuning seeds 7-9 (5 views, RGB-D) it moved mask AP by +0.000
-            to +0.006 on normal data and -0.004 to -0.015 in hard mode (bad depth): one object
-            mostly yields a full cluster of each confused class (per-class NMS keeps both
-            masks in every view), so there is rarely a lone minority view to outvote.
-        consensus_depth_fraction: see `consensus_miss_fraction`.
         member_blend: under "support", a member's detection score is its own S_c times
             (E / e)^w (w = member_blend) times support(k), e the member's own class evidence
             for the instance's class and E the members' mean of it (`Masklet.class_evidence`:
@@ -130,29 +102,18 @@ class AssociationConfig:
             -0.001 on 1 of 14; promote-only pooling without support: -0.001 on 4; promote
             1.0: up to -0.017); with 3 the 2-camera detections equal the single-view ones,
             and the instances (for the pose stage) keep their multi-view scores.
-        consensus_margin: a merge that changes some member's class is made only when the
-            merged class's summed S_c exceeds that of the member's own best class, summed over
-            the merged members, by at least this (summed S_c units); 0 = plain argmax.
     """
 
-    min_pair_score: float = 0.0
     max_miss_fraction: float | None = None
     min_depth_mm: float | None = None
-    working_volume: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     depth_tolerance_fraction: float | None = None
     monocular: bool = False
     monocular_min_score: float = 0.0
     rescore: str = "none"
     support_views: int = 3
     monocular_factor: float = 0.5
-    size_tolerance: float | None = None
-    min_visible_fraction: float = 0.3
-    support_of_visible: bool = False
     own_class_only: bool = False
     member_factor: float | None = None
-    consensus_miss_fraction: float | None = None
-    consensus_depth_fraction: float = 0.25
-    consensus_margin: float = 0.0
     member_blend: float = 0.0
     member_blend_views: int = 3
     member_promote: float = 0.0
@@ -175,21 +136,12 @@ class AssociationConfig:
             )
         if self.member_blend_views < 2:
             raise ValueError(f"member_blend_views must be >= 2, got {self.member_blend_views}")
-        if self.consensus_margin < 0:
-            raise ValueError(f"consensus_margin must be >= 0, got {self.consensus_margin}")
         if not 0.0 <= self.monocular_factor <= 1.0:
             raise ValueError(f"monocular_factor must be in [0, 1], got {self.monocular_factor}")
-        if not 0.0 < self.min_visible_fraction <= 1.0:
-            raise ValueError(
-                f"min_visible_fraction must be in (0, 1], got {self.min_visible_fraction}"
-            )
         for name in (
             "max_miss_fraction",
             "min_depth_mm",
             "depth_tolerance_fraction",
-            "size_tolerance",
-            "consensus_miss_fraction",
-            "consensus_depth_fraction",
         ):
             v = getattr(self, name)
             if v is not None and not v > 0:
@@ -249,8 +201,6 @@ def _pair_table(
     diameters: Mapping[int, float],
     cfg: AssociationConfig,
     depth_of: Sequence[float | None],
-    extent_px: Sequence[float] | None = None,
-    length_ranges_mm: Mapping[int, tuple[float, float]] | None = None,
 ) -> list[_Pair]:
     """All admissible cross-view pairs with their class, score, midpoint and miss distance,
     best score first (vectorised over pairs)."""
@@ -281,7 +231,7 @@ def _pair_table(
     Sp = S[I] * S[J]
     best = np.argmax(Sp, axis=1)
     score = Sp[np.arange(len(I)), best]
-    keep = (score > 0.0) & (score >= cfg.min_pair_score)
+    keep = score > 0.0
     I, J, best, score = I[keep], J[keep], best[keep], score[keep]
     if len(I) == 0:
         return []
@@ -290,15 +240,7 @@ def _pair_table(
     ok = np.ones(len(I), bool)
     if cfg.max_miss_fraction is not None:
         ok &= miss <= cfg.max_miss_fraction * diam
-    if cfg.working_volume is not None:
-        lo, hi = (np.asarray(v, dtype=np.float64) for v in cfg.working_volume)
-        ok &= np.all((mid >= lo) & (mid <= hi), axis=1)
-    need_z = (
-        cfg.min_depth_mm is not None
-        or cfg.depth_tolerance_fraction is not None
-        or (cfg.size_tolerance is not None and extent_px is not None)
-    )
-    if need_z:
+    if cfg.min_depth_mm is not None or cfg.depth_tolerance_fraction is not None:
         depth = np.array([np.nan if d is None else d for d in depth_of], dtype=np.float64)
         for side in (I, J):
             z = np.zeros(len(I))
@@ -311,58 +253,12 @@ def _pair_table(
             if cfg.depth_tolerance_fraction is not None:
                 d = depth[side]
                 ok &= np.isnan(d) | (np.abs(z - d) <= cfg.depth_tolerance_fraction * diam)
-            if cfg.size_tolerance is not None and extent_px is not None:
-                ok &= _size_ok(
-                    z,
-                    side,
-                    cam_of,
-                    cameras,
-                    cfg,
-                    np.asarray(extent_px),
-                    obj_ids,
-                    best,
-                    length_ranges_mm or {},
-                )
     idx = np.flatnonzero(ok)
     order = idx[np.lexsort((J[idx], I[idx], -score[idx]))]
     return [
         _Pair(int(I[p]), int(J[p]), int(obj_ids[best[p]]), float(score[p]), mid[p], float(miss[p]))
         for p in order
     ]
-
-
-def _size_ok(
-    z: np.ndarray,
-    side: np.ndarray,
-    cam_of: np.ndarray,
-    cameras: Mapping[int, Camera],
-    cfg: AssociationConfig,
-    extent_px: np.ndarray,
-    obj_ids: Sequence[int],
-    best: np.ndarray,
-    length_ranges_mm: Mapping[int, tuple[float, float]],
-) -> np.ndarray:
-    """(P,) bool: the masklet's major extent at depth z fits the class's length range."""
-    f = np.array([np.sqrt(cameras[int(c)].K[0, 0] * cameras[int(c)].K[1, 1]) for c in cam_of])
-    length = extent_px[side] * np.maximum(z, 0.0) / f[side]
-    tol = 1.0 + float(cfg.size_tolerance or 0.0)
-    inf = float("inf")
-    ranges = np.array([length_ranges_mm.get(o, (0.0, inf)) for o in obj_ids], dtype=np.float64)
-    lo = ranges[best, 0] * cfg.min_visible_fraction / tol
-    hi = ranges[best, 1] * tol
-    return (z > 0) & (length >= lo) & (length <= hi)
-
-
-def major_extent_px(mask: np.ndarray) -> float:
-    """Extent of a mask (H, W) bool along its principal axis, pixels (0 for < 3 pixels)."""
-    ys, xs = np.nonzero(mask)
-    if xs.size < 3:
-        return 0.0
-    p = np.stack([xs, ys], axis=1).astype(np.float64)
-    p -= p.mean(axis=0)
-    _, vecs = np.linalg.eigh(p.T @ p)
-    u = p @ vecs[:, 1]
-    return float(u.max() - u.min() + 1.0)
 
 
 def _cluster(
@@ -448,7 +344,6 @@ def associate(
     config: AssociationConfig | None = None,
     depths: Mapping[int, np.ndarray | None] | None = None,
     lengths_mm: Mapping[int, float] | None = None,
-    length_ranges_mm: Mapping[int, tuple[float, float]] | None = None,
 ) -> list[Instance3D]:
     """Cluster scored masklets of several views into 3D instances.
 
@@ -461,8 +356,6 @@ def associate(
             monocular fallback.
         lengths_mm: obj_id -> typical apparent length (e.g. `TemplateSet.median_length_mm`) for
             the monocular fallback without depth; default the diameter.
-        length_ranges_mm: obj_id -> (shortest, longest) apparent length over the templates
-            (`TemplateSet.length_range_mm`), for `size_tolerance`.
     Returns:
         Instances, best score first; each has one masklet per supporting view and the miss
         distances of its accepted pairs (mm).
@@ -482,12 +375,7 @@ def associate(
                 depth_of[k] = median_masked_depth(
                     d[y : y + h, x : x + w], m.mask[y : y + h, x : x + w]
                 )
-    extent_px = None
-    if cfg.size_tolerance is not None:
-        if length_ranges_mm is None:
-            raise ValueError("size_tolerance needs length_ranges_mm (obj_id -> (min, max) mm)")
-        extent_px = [major_extent_px(m.mask) for m in ms]
-    pairs = _pair_table(ms, cameras, diameters, cfg, depth_of, extent_px, length_ranges_mm)
+    pairs = _pair_table(ms, cameras, diameters, cfg, depth_of)
     groups = _cluster(pairs, ms, diameters)
     if cfg.monocular:
         used = {k for c in groups for k in c.members.values()}
@@ -503,8 +391,6 @@ def associate(
             if center is None:
                 continue
             groups.append(_Cluster(obj, {m.cam_id: k}, best=sc * sc, total=center))
-    if cfg.consensus_miss_fraction is not None:
-        groups = _consensus(groups, ms, cameras, diameters, depth_of, cfg)
     instances = [_instance(c, ms, cameras, cfg) for c in groups]
     instances.sort(key=lambda inst: -inst.score)
     return instances
@@ -518,9 +404,8 @@ def _instance(
     member_scores: dict[int, float] = {}
     if cfg.rescore == "support":
         mean_sc = float(np.mean([m.class_scores.get(c.obj_id, 0.0) for m in members.values()]))
-        n_vis = _n_visible(c.center, cameras)
-        score = mean_sc**2 * _support(len(members), cfg, n_vis)
-        sup = _support(len(members), cfg, n_vis, cfg.member_factor)
+        score = mean_sc**2 * _support(len(members), cfg)
+        sup = _support(len(members), cfg, cfg.member_factor)
         promote = 2 <= len(members) < cfg.member_blend_views
         w = cfg.member_promote if promote else cfg.member_blend
         if len(cameras) < cfg.member_rescore_min_views:
@@ -551,97 +436,19 @@ def _evidence(m: Masklet, obj_id: int) -> float | None:
     return float(m.class_evidence[obj_id])
 
 
-def _ray_miss(center: np.ndarray, m: Masklet, camera: Camera) -> float:
-    """Distance (mm) of the world point `center` (3,) from the ray through m's bbox centre."""
-    o, d = camera.rays_world(m.bbox_center[None])
-    v = np.asarray(center, dtype=np.float64) - o[0]
-    return float(np.linalg.norm(v - (v @ d[0]) * d[0]))
-
-
-def _consensus(
-    groups: list[_Cluster],
-    ms: Sequence[Masklet],
-    cameras: Mapping[int, Camera],
-    diameters: Mapping[int, float],
-    depth_of: Sequence[float | None],
-    cfg: AssociationConfig,
-) -> list[_Cluster]:
-    """Merge clusters across classes where the geometry says they are one object; the merged
-    cluster takes the class of the highest summed S_c (see `consensus_miss_fraction`)."""
-    frac = float(cfg.consensus_miss_fraction or 0.0)
-
-    def rank(c: _Cluster) -> float:
-        return _instance(c, ms, cameras, cfg).score
-
-    def summed(members: Mapping[int, int], obj: int) -> float:
-        return float(sum(ms[k].class_scores.get(obj, 0.0) for k in members.values()))
-
-    def fits(anchor: _Cluster, other: _Cluster) -> bool:
-        d = min(float(diameters[anchor.obj_id]), float(diameters[other.obj_id]))
-        center = anchor.center
-        if len(other.members) > 1 and np.linalg.norm(other.center - center) > frac * d:
-            return False
-        for cam, k in other.members.items():
-            camera = cameras[cam]
-            z = float(transform_points(camera.T_cam_from_world, center[None])[0, 2])
-            if z <= float(cfg.min_depth_mm or 0.0):
-                return False
-            if _ray_miss(center, ms[k], camera) > frac * d:
-                return False
-            dk = depth_of[k]
-            if dk is not None and abs(z - dk) > cfg.consensus_depth_fraction * d:
-                return False
-        return True
-
-    order = sorted(range(len(groups)), key=lambda g: -rank(groups[g]))
-    absorbed: set[int] = set()
-    out: list[_Cluster] = []
-    for pos, a in enumerate(order):
-        if a in absorbed:
-            continue
-        anchor = groups[a]
-        only = next(iter(anchor.members.values()))
-        if len(anchor.members) < 2 and depth_of[only] is None:
-            out.append(anchor)  # a centre from the apparent size alone is no anchor
-            continue
-        members = dict(anchor.members)
-        obj = anchor.obj_id
-        for b in order[pos + 1 :]:
-            other = groups[b]
-            if b in absorbed or set(other.members) & set(members) or not fits(anchor, other):
-                continue
-            merged = {**members, **other.members}
-            classes = {o for k in merged.values() for o in ms[k].class_scores}
-            new_obj = max(sorted(classes), key=lambda o: summed(merged, o))
-            own = {int((ms[k].best_class or (new_obj, 0.0))[0]) for k in merged.values()}
-            if any(
-                o != new_obj and summed(merged, new_obj) - summed(merged, o) < cfg.consensus_margin
-                for o in own
-            ):
-                continue
-            members, obj = merged, new_obj
-            absorbed.add(b)
-        if len(members) > len(anchor.members):
-            anchor = _Cluster(obj, members, list(anchor.misses), anchor.best, anchor.total.copy())
-        out.append(anchor)
-    return out
-
-
 def instance_score(
     obj_id: int,
     members: Mapping[int, Masklet],
     config: AssociationConfig,
-    n_visible: int | None = None,
 ) -> float:
     """Score of an instance from its members' S_c under `config` (as `associate` scores them,
     with the best pair taken as the two best members): "none": product of the two best S_c
-    (one member: S_c^2 * monocular_factor); "support": mean S_c squared times support(k)
-    (n_visible: views whose image the centre projects into, for `support_of_visible`)."""
+    (one member: S_c^2 * monocular_factor); "support": mean S_c squared times support(k)."""
     scs = sorted((float(m.class_scores.get(obj_id, 0.0)) for m in members.values()), reverse=True)
     if not scs:
         return 0.0
     if config.rescore == "support":
-        return float(np.mean(scs)) ** 2 * _support(len(scs), config, n_visible)
+        return float(np.mean(scs)) ** 2 * _support(len(scs), config)
     if len(scs) == 1:
         return scs[0] ** 2 * config.monocular_factor
     return scs[0] * scs[1]
@@ -696,11 +503,10 @@ def metric_rescore(
             changed = True
         if changed:
             member_scores = {}
-            n_vis = _n_visible(inst.center_world, {c: v.camera for c, v in views.items()})
             if cfg.rescore == "support":
                 sup = 1.0
                 if len(views) >= cfg.member_rescore_min_views:
-                    sup = _support(len(inst.masklets), cfg, n_vis, cfg.member_factor)
+                    sup = _support(len(inst.masklets), cfg, cfg.member_factor)
                 member_scores = {
                     cam: float(m.class_scores.get(inst.obj_id, 0.0))
                     * (1.0 if m.class_evidence is None else sup)
@@ -709,7 +515,7 @@ def metric_rescore(
             inst = Instance3D(
                 inst.obj_id,
                 inst.center_world,
-                instance_score(inst.obj_id, inst.masklets, cfg, n_vis),
+                instance_score(inst.obj_id, inst.masklets, cfg),
                 inst.masklets,
                 inst.miss_distances,
                 member_scores,
@@ -719,25 +525,11 @@ def metric_rescore(
     return out
 
 
-def _n_visible(center_world: np.ndarray, cameras: Mapping[int, Camera]) -> int:
-    """Number of cameras whose image the world point (3,) mm projects into (in front)."""
-    n = 0
-    for cam in cameras.values():
-        uv, z = cam.project(np.asarray(center_world, dtype=np.float64)[None])
-        u, v = uv[0]
-        n += bool(z[0] > 0 and -0.5 <= u <= cam.width - 0.5 and -0.5 <= v <= cam.height - 0.5)
-    return n
-
-
-def _support(
-    k: int, cfg: AssociationConfig, n_visible: int | None = None, factor: float | None = None
-) -> float:
-    """factor ** ((n - k) / (n - 1)) for k < n views, 1 from n views on; n = support_views, or
-    the visible views (>= 2) under `support_of_visible`; factor: monocular_factor by default."""
+def _support(k: int, cfg: AssociationConfig, factor: float | None = None) -> float:
+    """factor ** ((n - k) / (n - 1)) for k < n views, 1 from n views on; n = support_views;
+    factor: monocular_factor by default."""
     f = cfg.monocular_factor if factor is None else factor
     n = cfg.support_views
-    if cfg.support_of_visible and n_visible is not None:
-        n = max(int(n_visible), 2)
     if k >= n:
         return 1.0
     return float(f ** ((n - k) / (n - 1)))
