@@ -167,7 +167,7 @@ class OverlayRenderer:
         self._meshes[key] = ins.info
         while len(self._meshes) > 32:
             old, _ = self._meshes.popitem(last=False)
-            renderer.remove_mesh(old)  # type: ignore[attr-defined]
+            renderer.remove_mesh(old)
         return key, ins.info
 
     def cached(self, job_id: str, cam_id: int, coarse: bool) -> bytes | None:
