@@ -353,3 +353,23 @@ def test_rig_file_gives_the_cameras(tmp_path: Path) -> None:
         Client("http://gw").estimate({3: np.zeros((4, 4, 3), np.uint8)}, rig=path)
     with pytest.raises(ValueError, match=r"cameras\[0\] needs a 'cam_id'"):
         rig_cameras({"cameras": [{"K": K.tolist()}]})
+
+
+def test_a_rig_file_of_toolsight_rig_import_gives_its_cameras(tmp_path: Path) -> None:
+    from toolsight.geometry.camera import Camera as CoreCamera
+    from toolsight.rig.rig_file import Rig, write_rig
+
+    T = _T(650.0)
+    T[:3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]
+    dist = np.array([0.1, -0.02, 0.001, 0.0, 0.003])
+    rig = Rig(
+        {2: CoreCamera(K, 160, 120, T, dist), 5: CoreCamera(K * [[2], [2], [1]], 320, 240)},
+        {2: "left"},
+    )
+    path = write_rig(tmp_path / "rig.json", rig)
+    cams = rig_cameras(path)
+    assert sorted(cams) == [2, 5]
+    np.testing.assert_array_equal(cams[2].T_cam_from_world, T)
+    np.testing.assert_array_equal(cams[2].dist, dist)
+    np.testing.assert_array_equal(cams[5].K, rig.cameras[5].K)
+    assert (cams[5].width, cams[5].height) == (320, 240) and cams[5].dist is None
