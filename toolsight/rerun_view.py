@@ -219,4 +219,3 @@ class PredictRecorder:
 
     def close(self) -> None:
         self.recording.close()
-
