@@ -116,7 +116,9 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
     (null when it was not verified). `T_cam_from_obj` has one entry per camera of the sample
     (string cam_id keys); `images` maps cam_id -> [scene_id, im_id] of the BOP dataset.
     `calibration_check` lists per camera its residual against the fused poses (px), the
-    other cameras' median and whether it is `flagged` (`toolsight.calibration.check`).
+    other cameras' median and whether it is `flagged` (`toolsight.calibration.check`). With
+    self-calibration, `calibrations` gives per recording each camera's correction (deg, mm,
+    `T_true_from_written`) and residuals before/after (px).
     """
     names = names or {}
     samples = []
@@ -161,7 +163,7 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
                 ],
             }
         )
-    return {
+    doc: dict[str, Any] = {
         "format": POSES_FORMAT,
         "units": {"matrix_4x4_mm": "mm", "t_mm": "mm", "t_m": "m", "ros_pose.position": "m"},
         "quaternion_order": QUATERNION_ORDER,
@@ -169,6 +171,11 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
         "versions": library_versions(),
         "samples": samples,
     }
+    if run.calibrations:  # predict --self-calibrate: the corrections per recording
+        from toolsight.calibration.report import calibrations_to_dict
+
+        doc["calibrations"] = calibrations_to_dict(run.calibrations)["recordings"]
+    return doc
 
 
 def write_poses_json(

@@ -52,6 +52,8 @@ def test_predict_self_calibrate_writes_poses(real_rig: Path, tmp_path: Path, cap
     doc = json.loads(poses.read_text())
     checks = doc["samples"][0]["calibration_check"]
     assert [c["cam_id"] for c in checks] == [0, 1, 2, 3, 4]
+    cal = doc["calibrations"]["0"]["cameras"]
+    assert [c["cam_id"] for c in cal] == [0, 1, 2, 3, 4]
 
 
 def test_bad_real_rig_option_is_a_clear_error(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]

@@ -79,11 +79,14 @@ def format_calibrations(
             + ("" if r["converged"] else " (not converged)")
         )
         for c in r["cameras"]:
+            before, after = (
+                "n/a" if v is None else f"{v:.2f}"
+                for v in (c["residual_px_before"], c["residual_px_after"])
+            )
             line = (
                 f"  cam {c['cam_id']}: {c['status']:<12} correction {c['angle_deg']:.3f} deg "
-                f"{c['translation_mm']:.2f} mm; residual {c['residual_px_before']:.2f} -> "
-                f"{c['residual_px_after']:.2f} px ({c['n_points']} points, "
-                f"{c['n_targets']} targets)"
+                f"{c['translation_mm']:.2f} mm; residual {before} -> {after} px "
+                f"({c['n_points']} points, {c['n_targets']} targets)"
             )
             if "error_deg" in c:
                 line += f"; vs injected {c['error_deg']:.3f} deg {c['error_mm']:.2f} mm"

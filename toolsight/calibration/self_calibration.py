@@ -184,8 +184,8 @@ class CameraCalibration:
             "status": self.status,
             "angle_deg": self.angle_deg,
             "translation_mm": self.translation_mm,
-            "residual_px_before": self.residual_px_before,
-            "residual_px_after": self.residual_px_after,
+            "residual_px_before": _finite_or_none(self.residual_px_before),
+            "residual_px_after": _finite_or_none(self.residual_px_after),
             "n_points": self.n_points,
             "n_targets": self.n_targets,
             "T_true_from_written": np.asarray(self.T_true_from_written).tolist(),
@@ -215,6 +215,10 @@ class SelfCalibrationResult:
         if c is None:
             return camera
         return replace(camera, T_cam_from_world=camera.T_cam_from_world @ c.E)
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
