@@ -11,7 +11,9 @@ pipeline (`--masks pipeline`), then `toolsight.eval.answers.evaluate_answers` an
 - `verified_nogate`: the same without the coarse gate;
 - `verified_top2`: two instances posed per class (`max_instances_per_class=2`);
 - `verified_place1` / `verified_place3` / `verified_noplace`: 1 / 3 / any number of classes
-  posed per place instead of the default 2 (`max_classes_per_place`).
+  posed per place instead of the default 2 (`max_classes_per_place`);
+- `verified_rel05` / `_rel06` / `_rel07`: a relative score floor of 0.5 (the default) / 0.6 / 0.7;
+- `verified_cand1`: only the best coarse candidate refined (no second candidate, no flip).
 
     nice -n 5 .venv/bin/python benchmarks/answers_table.py --datasets DIR[,DIR...] \
         [--configs pipeline,verified] [--no-depth] [--out benchmarks/results/answers.json]
@@ -33,7 +35,7 @@ from toolsight.detection.pipeline import DetectionConfig
 from toolsight.estimator import EstimatorConfig
 from toolsight.eval.answers import evaluate_answers
 from toolsight.eval.evaluate import evaluate_detections
-from toolsight.pipeline import PipelineConfig
+from toolsight.pipeline import CandidateSelection, PipelineConfig
 from toolsight.predict import predict_dataset
 from toolsight.render import create_renderer
 
@@ -50,6 +52,10 @@ CONFIGS: dict[str, EstimatorConfig] = {
     "verified_rel05": EstimatorConfig(pipeline=PipelineConfig(min_relative_score=0.5)),
     "verified_rel06": EstimatorConfig(pipeline=PipelineConfig(min_relative_score=0.6)),
     "verified_rel07": EstimatorConfig(pipeline=PipelineConfig(min_relative_score=0.7)),
+    # only the best coarse candidate refined (no second/third candidate, no end-for-end flip)
+    "verified_cand1": EstimatorConfig(
+        pipeline=PipelineConfig(candidates=CandidateSelection(max_candidates=1, flip_max_views=0))
+    ),
 }
 
 
