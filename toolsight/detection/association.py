@@ -496,7 +496,7 @@ def metric_rescore(
             z = float(transform_points(view.camera.T_cam_from_world, inst.center_world[None])[0, 2])
             if z <= 0:
                 continue
-            q = describe_masklets([m], view, descriptor, scfg, distances_mm=[z])
+            q = describe_masklets([m], view, descriptor, bank, scfg, distances_mm=[z])
             m.class_scores[inst.obj_id] = float(class_scores(q, bank, scfg.top_k)[0, col])
             if m.class_evidence is not None:
                 m.class_evidence[inst.obj_id] = m.class_scores[inst.obj_id]

@@ -34,7 +34,6 @@ class ScoringConfig:
         nms_mode: overlap measure, "mask" IoU or "bbox" IoU.
         keep_all_classes: False (CNOS): `class_scores` holds only the best class. True: it holds
             every instrument's S_c (multi-view association then takes the argmax of products).
-        crop_size, crop_margin: query crops (see `crop_masklet`); match the templates'.
         use_depth: describe with the metric scale from the view's depth when present.
         proposal_weight: `score_view` multiplies every class score by the masklet's proposal
             quality (`Masklet.score`, in [0, 1]) to this power before threshold and NMS: a
@@ -51,8 +50,6 @@ class ScoringConfig:
     nms_iou: float | None = 0.5
     nms_mode: Literal["mask", "bbox"] = "mask"
     keep_all_classes: bool = False
-    crop_size: int = 128
-    crop_margin: float = 0.08
     use_depth: bool = True
     proposal_weight: float = 0.1
 
@@ -79,6 +76,8 @@ class TemplateBank:
         n_variants: (C,) variants per template V_c (a template's similarity is the best of its
             variants).
         descriptor_name, descriptor_version: the backend all sets were described with.
+        crop_size, crop_margin: the templates' crop settings (`TemplateConfig`); query crops
+            are cut the same way (`describe_masklets`), so the two always match.
     """
 
     obj_ids: tuple[int, ...]
@@ -87,6 +86,8 @@ class TemplateBank:
     n_variants: tuple[int, ...]
     descriptor_name: str
     descriptor_version: str
+    crop_size: int
+    crop_margin: float
 
     @classmethod
     def from_sets(
@@ -108,7 +109,11 @@ class TemplateBank:
         dims = {ts.descriptor_variants.shape[2] for ts in sets}
         if len(dims) != 1:
             raise ValueError(f"template descriptors have different lengths {sorted(dims)}")
+        crops = {(ts.config.crop_size, ts.config.crop_margin) for ts in sets}
+        if len(crops) != 1:
+            raise ValueError(f"template sets were cropped differently: {sorted(crops)}")
         name, version = keys.pop()
+        crop_size, crop_margin = crops.pop()
         rows = [ts.descriptor_variants.reshape(-1, ts.descriptor_variants.shape[2]) for ts in sets]
         return cls(
             obj_ids=tuple(ids),
@@ -117,6 +122,8 @@ class TemplateBank:
             n_variants=tuple(int(ts.descriptor_variants.shape[1]) for ts in sets),
             descriptor_name=name,
             descriptor_version=version,
+            crop_size=int(crop_size),
+            crop_margin=float(crop_margin),
         )
 
     def check_descriptor(self, descriptor: Descriptor) -> None:
@@ -297,10 +304,12 @@ def describe_masklets(
     masklets: Sequence[Masklet],
     view: View,
     descriptor: Descriptor,
+    bank: TemplateBank,
     config: ScoringConfig | None = None,
     distances_mm: Sequence[float | None] | None = None,
 ) -> np.ndarray:
-    """(N, D) float32 descriptors of a view's masklets (crops via `crop_masklet`).
+    """(N, D) float32 descriptors of a view's masklets (crops via `crop_masklet`, cut like
+    the templates of `bank`).
 
     distances_mm: optional known camera-frame depth of each masklet's object (e.g. from a
     triangulated instance), mm; overrides the depth image for that masklet.
@@ -315,8 +324,8 @@ def describe_masklets(
             m.mask,
             depth,
             view.camera,
-            crop_size=config.crop_size,
-            margin=config.crop_margin,
+            crop_size=bank.crop_size,
+            margin=bank.crop_margin,
             distance_mm=None if distances_mm is None else distances_mm[i],
             bbox_xywh=m.bbox_xywh,
         )
@@ -341,7 +350,7 @@ def score_view(
     bank.check_descriptor(descriptor)
     if not masklets:
         return []
-    q = describe_masklets(masklets, view, descriptor, config)
+    q = describe_masklets(masklets, view, descriptor, bank, config)
     S = evidence = class_scores(q, bank, config.top_k)
     if config.proposal_weight > 0:
         quality = np.clip(np.array([m.score for m in masklets], dtype=np.float32), 0.0, 1.0)
