@@ -408,3 +408,19 @@ def test_backend_kwargs_reach_the_backend_factory(tmp_path) -> None:
     )
     with pytest.raises(Exception, match="no_models_here"):
         CoarsePoseEstimator(None, cfg)  # type: ignore[arg-type]
+
+
+def test_the_coarse_backend_is_created_on_first_use(renderer: Renderer, tmp_path) -> None:
+    """A process that only refines (the refinement service) never loads the coarse backend:
+    with FoundationPose configured and no model files, construction succeeds and the clear
+    missing-file error comes on first use."""
+    from toolsight.models.onnx_session import ModelFileError
+    from toolsight.pipeline import PipelineConfig, PosePipeline
+
+    cfg = CoarsePoseConfig(
+        backend="foundationpose", backend_kwargs={"foundationpose": {"models_dir": str(tmp_path)}}
+    )
+    est = CoarsePoseEstimator(renderer, cfg)
+    PosePipeline([bundled_instrument("scalpel")], renderer, PipelineConfig(coarse=cfg))
+    with pytest.raises(ModelFileError, match="refine"):
+        _ = est.backend

@@ -389,16 +389,22 @@ class CoarsePoseEstimator:
     ) -> None:
         self.renderer = renderer
         self.config = config or CoarsePoseConfig()
-        self.backend = (
-            backend
-            if backend is not None
-            else create_coarse_backend(
-                self.config.backend, **self.config.backend_kwargs.get(self.config.backend, {})
-            )
-        )
+        self._backend = backend
         self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = (
             OrderedDict()
         )
+
+    @property
+    def backend(self) -> CoarseBackend:
+        """The coarse backend (`config.backend`), created on first use: a process that only
+        refines coarse poses made elsewhere (the refinement service) never loads it, e.g. a
+        FoundationPose backend configured for the coarse-pose service's GPU."""
+        if self._backend is None:
+            cfg = self.config
+            self._backend = create_coarse_backend(
+                cfg.backend, **cfg.backend_kwargs.get(cfg.backend, {})
+            )
+        return self._backend
 
     def prepare(self, instrument: Instrument) -> None:
         """Build the per-instrument caches now (deduplicated hypotheses; for the classical
