@@ -83,6 +83,7 @@ from services.gateway.schemas import (
     TrackingInfo,
     pose_model,
 )
+from services.rig_worker import rig_update
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.pipeline import select_instances
 from toolsight.pose.acceptance import answers as acceptance_answers
@@ -289,6 +290,22 @@ class EstimateRunner:
             by_obj,
             tracked_results,
         )
+        calibration = None
+        if req.get("rig_id"):  # the rig's corrections learn from this frame set
+            calibration = rig_update(
+                self.refinement,
+                self.settings.model_store,
+                job_id,
+                fs,
+                ids,
+                pose_opts,
+                req,
+                selected,
+                payload_of,
+                verified,
+                left,
+                timings,
+            )
         timings["total"] = time.perf_counter() - t_start
         return EstimateResult(
             job_id=job_id,
@@ -307,6 +324,7 @@ class EstimateRunner:
             },
             provenance=provenance(self.settings, req, pose_opts),
             tracking=tracking,
+            calibration=calibration,
         )
 
     def _post_track(self, req: TrackRequest, left: Callable[[], float | None]) -> TrackResponse:

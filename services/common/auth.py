@@ -117,6 +117,8 @@ def required_scope(method: str, path: str) -> str | None:
         return "admin"
     if path.startswith("/v1/instruments/") and method == "DELETE":
         return "admin"
+    if path.startswith("/v1/rigs") and method in ("POST", "DELETE"):  # register, reset, delete
+        return "admin"
     if path == "/v1/demo":  # registers the demo instruments (and queues a job)
         return "admin"
     if path == "/v1/estimate" or path.startswith("/v1/jobs"):

@@ -39,6 +39,7 @@ from services.common.metrics import keep_metrics_outermost
 from services.common.model_store import ModelStore, ModelStoreError, UnknownInstrumentError
 from services.common.queue import JobQueue, QueueFullError, check_client_job_id
 from services.common.redact import redact_paths
+from services.common.rig_store import RigStore
 from services.common.settings import Settings
 from services.gateway import ESTIMATE_GROUP, ESTIMATE_STREAM
 from services.gateway.backend_files import missing_backends
@@ -54,6 +55,8 @@ from services.gateway.limits import (
 from services.gateway.openapi import install_openapi
 from services.gateway.pagination import instruments_page
 from services.gateway.readiness import StackReadiness
+from services.gateway.rigs import FlaggedCameras, rig_request
+from services.gateway.rigs import create_router as rigs_router
 from services.gateway.schemas import (
     EstimateRequest,
     EstimateResult,
@@ -138,6 +141,8 @@ class _Gateway:
             ctx.readiness_checks.append(StackReadiness(s, ctx.redis).reason)
         # restarts and states of `toolsight serve`'s children in /metrics
         ctx.metrics.registry.register(SupervisorCollector(ctx.redis, s.namespace))
+        self.rigs = RigStore(s.model_store)
+        ctx.metrics.registry.register(FlaggedCameras(self.rigs))  # the calibration check
         self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
         self.jobs = JobQueue(
             ctx.redis, s.namespace, ESTIMATE_STREAM, ESTIMATE_GROUP, job_ttl_s=s.job_ttl_s
@@ -274,6 +279,7 @@ def _submit_estimate(
         )
     metas = _resolve_instruments(gw, req.options.instrument_ids)
     backends = _check_backends(gw, req)
+    req = rig_request(gw.rigs, req)  # the views' cameras from the rig (rig_id)
     try:
         frameset = frameset_from_request(req, files, gw.settings.max_pixels_per_view)
     except RequestError as e:
@@ -295,6 +301,7 @@ def _submit_estimate(
         "cam_ids": frameset.cam_ids,
         "cam_sizes": [[v.camera.width, v.camera.height] for v in frameset.views],
         "track_id": req.track_id,
+        "rig_id": req.rig_id,
         "instrument_ids": [m["id"] for m in metas],  # by obj_id: the stages' order
         "obj_ids": [int(m["obj_id"]) for m in metas],
         # the result's answers follow the order the client asked for
@@ -598,6 +605,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from services.gateway.viewer import create_router as viewer_router
 
     app.include_router(viewer_router())
+    app.include_router(rigs_router())  # /v1/rigs (services/gateway/rigs.py)
     keep_metrics_outermost(app)  # 401/403/413 of the middlewares above are counted by route
     return app
 

@@ -73,6 +73,8 @@ def _extrinsics(v: ViewInput, where: str) -> np.ndarray:
 
 
 def _intrinsics(v: ViewInput, where: str) -> np.ndarray:
+    if v.K is None:
+        raise RequestError(f"{where}.K", "needs K (3x3 intrinsics), or a request rig_id")
     K = _matrix(v.K, (3, 3), f"{where}.K")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise RequestError(f"{where}.K", f"focal lengths must be > 0, got {K[0, 0]}, {K[1, 1]}")

@@ -56,6 +56,11 @@ ROUTE_ERRORS: dict[tuple[str, str], tuple[int, ...]] = {
     ("delete", "/v1/jobs/{job_id}"): (404, 422),
     ("get", "/v1/jobs/{job_id}/views/{cam_id}/overlay.png"): (404, 409, 422),
     ("post", "/v1/demo"): (409, 429, 502),
+    ("post", "/v1/rigs"): (400, 413, 422),
+    ("get", "/v1/rigs"): (422,),
+    ("get", "/v1/rigs/{rig_id}"): (404, 422),
+    ("delete", "/v1/rigs/{rig_id}"): (404, 422),
+    ("post", "/v1/rigs/{rig_id}/reset"): (404, 422),
 }
 
 #: What each status means on this API (the text of `schemas.ERROR_RESPONSES`, plus 500).
@@ -64,7 +69,7 @@ ERROR_TEXT: dict[int, str] = {
     500: "the job failed without a more specific status (see `detail.message`)",
 }
 
-_PAGINATED = ("/v1/instruments", "/v1/jobs")
+_PAGINATED = ("/v1/instruments", "/v1/jobs", "/v1/rigs")
 _LINK_HEADER = {
     "Link": {
         "description": 'the next page: `<URL>; rel="next"` (absent on the last page)',

@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from services.common.model_store import MAX_OBJ_ID
 from services.common.stage_api import Backends
 from services.common.tracks import TRACK_ID_PATTERN
+from services.gateway.rig_schemas import RigCalibrationInfo, RigCreate, RigCreated, RigInfo
 
 #: largest cam_id (int32; a stage casts ids to C integers).
 MAX_CAM_ID = 2**31 - 1
@@ -146,7 +147,9 @@ class ViewInput(_Input):
     height: int | None = Field(
         None, ge=1, le=65535, description="declared image height, px (checked)"
     )
-    K: list[float] | list[list[float]] = Field(description="3x3 intrinsics (or 9 values)")
+    K: list[float] | list[list[float]] | None = Field(
+        None, description="3x3 intrinsics (or 9 values); required unless the request has a rig_id"
+    )
     dist: list[Annotated[float, Field(ge=-MAX_DIST_COEFF, le=MAX_DIST_COEFF)]] | None = Field(
         None, max_length=14, description="OpenCV distortion (4/5/8/12/14), |value| <= 1e4"
     )
@@ -203,6 +206,13 @@ class EstimateRequest(_Input):
         "detection for the instruments it loses or does not track yet; the state expires "
         "TOOLSIGHT_TRACK_TTL_S after the last frame set (then the next one starts afresh). "
         "Needs options.max_instances_per_class 1",
+    )
+    rig_id: str | None = Field(
+        None,
+        max_length=64,
+        description="a registered rig (`POST /v1/rigs`): the views' cameras come from it, with "
+        "its current corrections, and this frame set updates them; the views then carry no "
+        "camera fields (K, dist, width, height, extrinsics)",
     )
 
 
@@ -393,6 +403,9 @@ class EstimateResult(_Model):
     diagnostics: dict[str, Any] = Field(default_factory=dict)
     provenance: Provenance | None = None
     tracking: TrackingInfo | None = Field(None, description="with a request track_id")
+    calibration: RigCalibrationInfo | None = Field(
+        None, description="with a request rig_id: the rig's corrections after this frame set"
+    )
 
 
 class JobAccepted(_Model):
@@ -439,7 +452,7 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         (400, "malformed request"),
         (401, "no or unknown API key"),
         (403, "the API key lacks the scope"),
-        (404, "unknown instrument or job"),
+        (404, "unknown instrument, job or rig"),
         (409, "instrument not ready / obj_id taken / job cancelled"),
         (410, "the frame set expired"),
         (413, "over a configured limit (views, pixels, bytes)"),
@@ -462,4 +475,7 @@ PUBLIC_MODELS: tuple[type[BaseModel], ...] = (
     EstimateResult,
     JobAccepted,
     JobStatus,
+    RigCreate,
+    RigCreated,
+    RigInfo,
 )

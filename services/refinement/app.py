@@ -50,6 +50,7 @@ from services.common.tracks import (
     track_from_payload,
     track_to_payload,
 )
+from services.refinement.calibrate import CalibrateRequest, CalibrateResponse, calibrate
 from toolsight.data.frameset import FrameSet
 from toolsight.estimator import EstimatorConfig, coarse_confidence, verify_answers
 from toolsight.instruments.instrument import Instrument
@@ -215,6 +216,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         """Tracking mode: one tracked update of the request's tracks and/or (re)starts."""
         ctx = context(request)
         return await run_stage(ctx, ctx.backend.track, req)
+
+    @app.post("/v1/calibrate", response_model=CalibrateResponse, tags=["stage"])
+    async def calibrate_rig(req: CalibrateRequest, request: Request) -> CalibrateResponse:
+        """Add a frame set's verified poses to a rig's calibration (services/refinement/
+        calibrate.py)."""
+        ctx = context(request)
+        return await run_stage(ctx, calibrate, ctx.backend, req, REPLICA)
 
     return app
 
