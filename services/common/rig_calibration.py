@@ -11,7 +11,7 @@ import numpy as np
 from services.common.codec import RLEPayload, decode_mask, encode_mask
 from toolsight.calibration.check import CameraCheck
 from toolsight.calibration.corrections import angle_deg, camera_frame_correction, translation_mm
-from toolsight.calibration.online import RigCalibration
+from toolsight.calibration.online import RigCalibration, RigCalibrationConfig
 from toolsight.calibration.self_calibration import CalibrationTarget
 from toolsight.geometry.camera import Camera
 from toolsight.instruments.instrument import Instrument
@@ -134,6 +134,7 @@ def add_frame_set(
     instrument_of: Mapping[int, str],
     targets: Callable[[int, Mapping[int, Camera]], Sequence[CalibrationTarget]],
     checks: Mapping[int, CameraCheck],
+    config: RigCalibrationConfig | None = None,
 ) -> tuple[dict[str, Any], bool, str]:
     """`rec` with one frame set added to its calibration (`RigCalibration.add`): returns (the
     new record, whether the corrections changed, why not).
@@ -144,10 +145,11 @@ def add_frame_set(
         targets: (frame set index, written cameras) -> the frame set's targets (views with the
             written cameras, poses in the corrected world).
         checks: the frame set's calibration check.
+        config: window and solver settings (None: the defaults).
     """
     cal = rec["calibration"]
     cams = written_cameras(rec)
-    rig = RigCalibration(sorted(cams))
+    rig = RigCalibration(sorted(cams), config)
     rig.E = {c: E for c, E in corrections(rec).items() if c in cams}
     for c in cams:
         rig.E.setdefault(c, np.eye(4))

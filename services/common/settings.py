@@ -67,6 +67,10 @@ class Settings(BaseSettings):
     #: tracking state of a track id (`/v1/estimate` with `track_id`) expires this long after its
     #: last frame set, s (the next frame set then starts the track afresh).
     track_ttl_s: int = Field(300, ge=1)
+    #: rig calibration (`/v1/rigs`): frame sets kept, and needed before the first solve
+    #: (`toolsight.calibration.online.RigCalibrationConfig`; min_frame_sets <= window).
+    rig_window: int = Field(12, ge=1, le=100)
+    rig_min_frame_sets: int = Field(3, ge=1, le=100)
     #: Prometheus port of a worker process (0 = no metrics server).
     worker_metrics_port: int = Field(0, ge=0, le=65535)
 

@@ -277,9 +277,9 @@ def _submit_estimate(
             "options.max_instances_per_class",
             "tracking mode (track_id) follows one instance per instrument: needs 1",
         )
+    req = rig_request(gw.rigs, req)  # the views' cameras from the rig (rig_id)
     metas = _resolve_instruments(gw, req.options.instrument_ids)
     backends = _check_backends(gw, req)
-    req = rig_request(gw.rigs, req)  # the views' cameras from the rig (rig_id)
     try:
         frameset = frameset_from_request(req, files, gw.settings.max_pixels_per_view)
     except RequestError as e:

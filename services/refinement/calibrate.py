@@ -27,6 +27,7 @@ from services.common.rig_calibration import add_frame_set, calibration_info, sto
 from services.common.rig_store import RigStore
 from services.common.stage_api import PoseOptions, StageRequest
 from toolsight.calibration.check import check_cameras
+from toolsight.calibration.online import RigCalibrationConfig
 from toolsight.calibration.self_calibration import CalibrationTarget
 from toolsight.calibration.targets import calibration_targets
 from toolsight.geometry.camera import Camera
@@ -63,6 +64,10 @@ def calibrate(backend: Any, req: CalibrateRequest, replica: str) -> CalibrateRes
     for meta, ins in backend.stages.instruments(req.instrument_ids):
         ids_of[str(meta["id"])] = ins.obj_id
     result: dict[str, Any] = {}
+    s = backend.stages.settings
+    config = RigCalibrationConfig(
+        window=s.rig_window, min_frame_sets=min(s.rig_min_frame_sets, s.rig_window)
+    )
 
     def change(rec: dict[str, Any]) -> dict[str, Any]:
         known = {str(m["id"]) for m in backend.stages.store.list_all()}
@@ -92,7 +97,7 @@ def calibrate(backend: Any, req: CalibrateRequest, replica: str) -> CalibrateRes
             return calibration_targets(k, poses, views, instruments, keys)
 
         new, updated, why = add_frame_set(
-            rec, backend.stages.renderer, instruments, instrument_of, targets, checks
+            rec, backend.stages.renderer, instruments, instrument_of, targets, checks, config
         )
         result["updated"], result["message"] = updated, why
         return new
