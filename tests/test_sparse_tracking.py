@@ -17,6 +17,15 @@ from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.sparse_model import SparseModelConfig, SparseModelStore
+from toolsight.pose.sparse_tracking import (
+    FrameStack,
+    SparseTrackConfig,
+    TrackInputs,
+    frame_stack,
+    learn_histograms,
+    track_sparse,
+    track_sparse_many,
+)
 from toolsight.pose.types import PoseStatus
 from toolsight.render.base import Renderer, RenderItem
 from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath
@@ -216,3 +225,56 @@ def test_bad_settings_name_the_field(kwargs: dict[str, object], field: str) -> N
             TrackingConfig(**kwargs)  # type: ignore[arg-type]
         else:
             SparseModelConfig(**kwargs)  # type: ignore[arg-type]
+
+
+def test_many_tracks_in_one_pass_equal_separate_steps(
+    renderer: Renderer, forceps: Instrument, store: SparseModelStore, plane_scene: PlaneScene
+) -> None:
+    """`track_sparse_many` (all tracks' lines in one vectorised pass, as `Tracker.update`
+    runs them) gives each track the pose and figures of its own `track_sparse` call: tracks
+    with different starts, colour models and occluder maps (one without)."""
+    fs0, masks0 = plane_scene(renderer, forceps, T0, 1)
+    fs1, _ = plane_scene(renderer, forceps, T0 @ MOTION, 2)
+    model = Tracker([forceps], renderer, models=store).model_of(forceps.obj_id)
+    cfg, bins = SparseTrackConfig(), TrackingConfig().color_bins
+
+    def stack(fset: FrameSet) -> FrameStack:
+        vs = fset.views
+        return frame_stack(
+            [v.cam_id for v in vs],
+            [v.camera.K for v in vs],
+            [v.camera.T_cam_from_world for v in vs],
+            [v.rgb for v in vs],
+            [v.depth for v in vs],
+        )
+
+    s0, s1 = stack(fs0), stack(fs1)
+    C = len(s0.cam_ids)
+    flat = TrackInputs(np.full((C, bins**3), 0.5), np.ones(C, bool))
+    ms = [masks0.get(c) for c in s0.cam_ids]
+    hf, hb, ok = learn_histograms(model, s0, flat, T0, bins, cfg, ms)
+    assert ok.all()
+    p = (hf + 1e-5) / (hf + hb + 2e-5)
+    # a card nearer than the instrument over the left half of camera 1 (occluder map cells)
+    oz = np.full((C, -(-480 // 4), -(-640 // 4)), np.inf, np.float32)
+    oz[1, :, :80] = 100.0
+    tins = [
+        TrackInputs(p, np.ones(C, bool)),
+        TrackInputs(p, np.ones(C, bool), oz),
+        TrackInputs(np.clip(p, 0.2, 0.8), np.array([True, True, False, True, True])),
+    ]
+    starts = [T0, T0 @ make_T(rotation_exp(np.array([0.0, 0.01, 0.0])), [1.0, 0.0, 0.0]), T0]
+    many = track_sparse_many([model] * 3, s1, tins, starts, cfg, bins)
+    for tin, T, got in zip(tins, starts, many, strict=True):
+        ref = track_sparse(model, s1, tin, T, cfg, bins)
+        np.testing.assert_allclose(got.T_world_from_obj, ref.T_world_from_obj, atol=1e-9)
+        assert (got.n_lines, got.n_depth, got.n_views) == (ref.n_lines, ref.n_depth, ref.n_views)
+        assert got.region_score == pytest.approx(ref.region_score)
+        assert got.per_view_score == pytest.approx(ref.per_view_score)
+        assert got.samples is not None and ref.samples is not None
+        np.testing.assert_array_equal(got.samples.bins, ref.samples.bins)
+        np.testing.assert_array_equal(got.samples.ci, ref.samples.ci)
+    # the three tracks differ: the test compares different systems, not one three times
+    assert many[1].n_lines < many[0].n_lines and many[2].n_views == 4
+    with pytest.raises(ValueError, match="same"):
+        track_sparse_many([model], s1, tins, starts, cfg, bins)

@@ -85,6 +85,7 @@ from toolsight.pose.sparse_tracking import (
     learn_histograms,
     occluder_maps,
     track_sparse,
+    track_sparse_many,
 )
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
@@ -645,19 +646,23 @@ class Tracker:
         # per track: the other tracks' nearest depth at their predicted poses
         occ = occluder_maps(models, fs, preds, cfg.sparse.occluder_cell_px)
         t_pred = (time.perf_counter() - t0) / len(tracks)
-        out: list[TrackUpdate] = []
-        lost: list[int] = []
-        for k, (tr, T_pred, model) in enumerate(zip(tracks, preds, models, strict=True)):
-            t1 = time.perf_counter()
-            tin = self._inputs(tr, fs, occ[k])
-            sc = cfg.sparse
-            T_start = T_pred
-            if sc.coarse_always:
+        sc = cfg.sparse
+        tins = [self._inputs(tr, fs, occ[k]) for k, tr in enumerate(tracks)]
+        starts = list(preds)
+        if sc.coarse_always:
+            for k, (model, tin, T_pred) in enumerate(zip(models, tins, preds, strict=True)):
                 T_c = coarse_translation(
                     model, fs, tin, T_pred, cfg.color_bins, sc.coarse_radius_px
                 )
-                T_start = T_pred if T_c is None else T_c
-            res = track_sparse(model, fs, tin, T_start, sc, cfg.color_bins)
+                starts[k] = T_pred if T_c is None else T_c
+        # all tracks' correspondence lines and depth points in one vectorised pass
+        results = track_sparse_many(models, fs, tins, starts, sc, cfg.color_bins)
+        t_batch = (time.perf_counter() - t0) / len(tracks) - t_pred
+        out: list[TrackUpdate] = []
+        lost: list[int] = []
+        for k, (tr, T_pred, model) in enumerate(zip(tracks, preds, models, strict=True)):
+            t1 = time.perf_counter() - t_batch
+            tin, res = tins[k], results[k]
             upd = self._judge_sparse(tr, res, T_pred, frameset)
             if upd.path != TrackPath.TRACKED and not sc.coarse_always:
                 # beyond the correspondence lines' reach? search, then once more

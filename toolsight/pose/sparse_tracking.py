@@ -20,7 +20,7 @@ or far from the prediction are left out, as are those occluded.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import cv2
 import numpy as np
@@ -42,6 +42,7 @@ __all__ = [
     "learn_histograms",
     "occluder_maps",
     "track_sparse",
+    "track_sparse_many",
 ]
 
 
@@ -178,25 +179,27 @@ def frame_stack(
     )
 
 
-def _segments(ci: np.ndarray, C: int) -> list[tuple[int, int, int]]:
-    """(camera, start, stop) of the runs of a sorted camera-index array."""
-    bounds = np.searchsorted(ci, np.arange(C + 1))
-    return [(k, int(bounds[k]), int(bounds[k + 1])) for k in range(C) if bounds[k + 1] > bounds[k]]
-
-
 def _gather(
-    images: Sequence[np.ndarray | None], ci: np.ndarray, y: np.ndarray, x: np.ndarray, fill: float
+    images: Sequence[np.ndarray | None],
+    ci: np.ndarray,
+    C: int,
+    flat: np.ndarray,
+    fill: float,
 ) -> np.ndarray:
-    """images[ci][y, x] for rows sorted by camera (`y`, `x`: (N, ...) clipped pixel indices);
-    `fill` where a camera has no image."""
+    """images[ci % C].flat-pixel[flat] for rows sorted by virtual camera `ci` (N,); `flat`:
+    (N, ...) clipped flat pixel indices (y W + x); `fill` where a camera has no image."""
     first = next(im for im in images if im is not None)
-    out = np.empty(y.shape + first.shape[2:], first.dtype)
-    for k, a, b in _segments(ci, len(images)):
-        im = images[k]
+    out = np.empty(flat.shape + first.shape[2:], first.dtype)
+    bounds = np.searchsorted(ci, np.arange(int(ci[-1]) + 2)) if len(ci) else [0]
+    for v in range(len(bounds) - 1):
+        a, b = bounds[v], bounds[v + 1]
+        if b == a:
+            continue
+        im = images[v % C]
         if im is None:
             out[a:b] = fill
         else:
-            out[a:b] = im[y[a:b], x[a:b]]
+            out[a:b] = np.take(im.reshape((-1,) + im.shape[2:]), flat[a:b], axis=0)
     return out
 
 
@@ -215,6 +218,27 @@ class TrackInputs:
     has_colour: np.ndarray
     occluder_z: np.ndarray | None = None
     occluder_cell: int = 4
+
+
+def _stack_inputs(tins: Sequence[TrackInputs], fs: FrameStack) -> TrackInputs:
+    """Several tracks' inputs as one over K * C virtual cameras (track k, camera c at k C + c)."""
+    if len(tins) == 1:
+        return tins[0]
+    oz = None
+    if any(t.occluder_z is not None for t in tins):
+        shape = next(t.occluder_z.shape for t in tins if t.occluder_z is not None)
+        oz = np.concatenate(
+            [
+                np.full(shape, np.inf, np.float32) if t.occluder_z is None else t.occluder_z
+                for t in tins
+            ]
+        )
+    return TrackInputs(
+        np.concatenate([t.p_object for t in tins]),
+        np.concatenate([t.has_colour for t in tins]),
+        oz,
+        tins[0].occluder_cell,
+    )
 
 
 @dataclass
@@ -284,7 +308,7 @@ def histograms(
 
 def _learn_samples(c: _Contour, p: np.ndarray, b: np.ndarray, offs: np.ndarray) -> LineSamples:
     info = ~np.isnan(p)
-    return LineSamples(c.ci, b, info & (offs[None, :] < -0.6), info & (offs[None, :] > 0.6))
+    return LineSamples(c.cam, b, info & (offs[None, :] < -0.6), info & (offs[None, :] > 0.6))
 
 
 def colour_bins(rgb: np.ndarray, bins: int) -> np.ndarray:
@@ -306,6 +330,14 @@ def _view_indices(model: SparseModel, T_co: np.ndarray) -> np.ndarray:
     return np.argmax((cam_in_obj - model.center) @ model.directions.T, axis=1)
 
 
+def _views_many(models: Sequence[SparseModel], T_co: np.ndarray) -> np.ndarray:
+    """(K C,) nearest viewpoint per virtual camera (track k, camera c at k C + c)."""
+    C = len(T_co) // len(models)
+    return np.concatenate(
+        [_view_indices(m, T_co[k * C : (k + 1) * C]) for k, m in enumerate(models)]
+    )
+
+
 def _to_cam(T_co: np.ndarray, ci: np.ndarray, P: np.ndarray) -> np.ndarray:
     return np.einsum("nij,nj->ni", T_co[ci, :3, :3], P) + T_co[ci, :3, 3]
 
@@ -320,15 +352,19 @@ def _project(K: np.ndarray, ci: np.ndarray, X: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Contour:
-    """Projected contour points of all cameras (N points)."""
+    """Projected contour points of all (virtual) cameras (N points, sorted by `ci`)."""
 
-    ci: np.ndarray  # (N,) camera index
+    ci: np.ndarray  # (N,) virtual camera index: track k, camera c at k C + c
+    cam: np.ndarray  # (N,) camera index (ci % C)
     P: np.ndarray  # (N, 3) object frame
     uv: np.ndarray  # (N, 2) px
     n: np.ndarray  # (N, 2) unit outward image normal
     z: np.ndarray  # (N,) camera depth, mm
     fg_px: np.ndarray  # (N,) object extent inwards, px
     bg_px: np.ndarray  # (N,) background extent outwards, px
+
+    def take(self, sel: np.ndarray) -> _Contour:
+        return _Contour(*(getattr(self, f.name)[sel] for f in fields(self)))
 
 
 def _columns(n: int, n_max: int) -> np.ndarray:
@@ -338,31 +374,65 @@ def _columns(n: int, n_max: int) -> np.ndarray:
     return np.floor(np.arange(n_max) * (n / n_max)).astype(np.intp)
 
 
+def _model_rows(
+    models: Sequence[SparseModel],
+    views: np.ndarray,
+    use: np.ndarray,
+    n_max: int,
+    surface: bool,
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Virtual camera index (M,) and the models' per-point arrays (M, ...) of the valid
+    contour (or surface) points of each virtual camera's viewpoint, at most `n_max` each."""
+    C = len(views) // len(models)
+    cis: list[np.ndarray] = []
+    cols_out: list[list[np.ndarray]] = []
+    for k, m in enumerate(models):
+        arrays: tuple[np.ndarray, ...]
+        if surface:
+            valid_all, arrays = m.surface_valid, (m.surface_xyz, m.surface_normal)
+        else:
+            valid_all = m.contour_valid
+            arrays = (m.contour_xyz, m.contour_normal, m.fg_mm, m.bg_mm)
+        cols = _columns(valid_all.shape[1], n_max)
+        v2 = views[k * C : (k + 1) * C, None], cols[None, :]
+        valid = valid_all[v2] & use[k * C : (k + 1) * C, None]
+        cis.append(np.nonzero(valid)[0] + k * C)
+        cols_out.append([a[v2][valid] for a in arrays])
+    if len(models) == 1:
+        return cis[0], cols_out[0]
+    return np.concatenate(cis), [np.concatenate(a) for a in zip(*cols_out, strict=True)]
+
+
 def _contour(
-    model: SparseModel,
+    models: Sequence[SparseModel],
     fs: FrameStack,
     T_co: np.ndarray,
     views: np.ndarray,
     use: np.ndarray,
     max_lines: int,
 ) -> _Contour:
-    cols = _columns(model.contour_valid.shape[1], max_lines)
-    v2 = views[:, None], cols[None, :]
-    valid = model.contour_valid[v2] & use[:, None]
-    ci = np.nonzero(valid)[0]
-    P = model.contour_xyz[v2][valid].astype(np.float64)
-    N = model.contour_normal[v2][valid].astype(np.float64)
+    """Contour points of the K tracks' viewpoints (`T_co`, `views`, `use`: per virtual camera,
+    (K C, 4, 4) / (K C,) / (K C,) bool)."""
+    ci, (P, N, fg, bg) = _model_rows(models, views, use, max_lines, surface=False)
+    cam = ci % len(fs.cam_ids)
+    P, N = P.astype(np.float64), N.astype(np.float64)
     X = _to_cam(T_co, ci, P)
     n3 = np.einsum("nij,nj->ni", T_co[ci, :3, :3], N)
     n2 = n3[:, :2]
     nn = np.linalg.norm(n2, axis=1)
-    keep = (nn > 0.3) & (X[:, 2] > 1e-3)
-    uv = _project(fs.K, ci, X)
-    f_over_z = fs.K[ci, 0, 0] / np.maximum(X[:, 2], 1e-3)
-    fg = model.fg_mm[v2][valid] * f_over_z
-    bg = model.bg_mm[v2][valid] * f_over_z
-    k = keep
-    return _Contour(ci[k], P[k], uv[k], n2[k] / nn[k, None], X[k, 2], fg[k], bg[k])
+    k = (nn > 0.3) & (X[:, 2] > 1e-3)
+    uv = _project(fs.K, cam, X)
+    f_over_z = fs.K[cam, 0, 0] / np.maximum(X[:, 2], 1e-3)
+    return _Contour(
+        ci[k],
+        cam[k],
+        P[k],
+        uv[k],
+        n2[k] / nn[k, None],
+        X[k, 2],
+        (fg * f_over_z)[k],
+        (bg * f_over_z)[k],
+    )
 
 
 def _line_samples(
@@ -377,20 +447,23 @@ def _line_samples(
     pts = c.uv[:, None, :] + offs[None, :, None] * c.n[:, None, :]
     x = np.rint(pts[..., 0]).astype(np.int64)
     y = np.rint(pts[..., 1]).astype(np.int64)
-    w, h = fs.size[c.ci, 0][:, None], fs.size[c.ci, 1][:, None]
+    w, h = fs.size[c.cam, 0][:, None], fs.size[c.cam, 1][:, None]
     inb = (x >= 0) & (x < w) & (y >= 0) & (y < h)
     xc, yc = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
-    ci2 = np.broadcast_to(c.ci[:, None], x.shape)
-    b = colour_bins(_gather(fs.rgb, c.ci, yc, xc, 0), bins)
-    p = tin.p_object[ci2, b]
+    C = len(fs.cam_ids)
+    flat = yc * w + xc
+    b = colour_bins(_gather(fs.rgb, c.ci, C, flat, 0), bins)
+    p = tin.p_object[c.ci[:, None], b]
     info = inb & (offs[None, :] >= -c.fg_px[:, None]) & (offs[None, :] <= c.bg_px[:, None])
     if fs.depth is not None:
-        d = _gather(fs.depth, c.ci, yc, xc, 0.0)
+        d = _gather(fs.depth, c.ci, C, flat, 0.0)
         info &= ~((d > 0) & (d < c.z[:, None] - cfg.occlusion_mm))
     if tin.occluder_z is not None:
         oz, cell = tin.occluder_z, tin.occluder_cell
         zo = oz[
-            ci2, np.minimum(yc // cell, oz.shape[1] - 1), np.minimum(xc // cell, oz.shape[2] - 1)
+            c.ci[:, None],
+            np.minimum(yc // cell, oz.shape[1] - 1),
+            np.minimum(xc // cell, oz.shape[2] - 1),
         ]
         info &= ~(zo < c.z[:, None] - 0.5 * cfg.occlusion_mm)
     return np.where(info, p, np.nan), b
@@ -437,12 +510,18 @@ def _near_score(p: np.ndarray, offs: np.ndarray, within: float) -> np.ndarray:
 
 
 def _jacobian(
-    T_co: np.ndarray, K: np.ndarray, ci: np.ndarray, P: np.ndarray, n: np.ndarray, X: np.ndarray
+    T_co: np.ndarray,
+    K: np.ndarray,
+    ci: np.ndarray,
+    cam: np.ndarray,
+    P: np.ndarray,
+    n: np.ndarray,
+    X: np.ndarray,
 ) -> np.ndarray:
     """(N, 6) d(n . uv) / d(omega, v) for object-frame perturbations exp(omega, v) of the
-    contour points P (X = their camera-frame positions)."""
+    contour points P (X = their camera-frame positions; `ci` virtual, `cam` real cameras)."""
     x, y, z = X[:, 0], X[:, 1], X[:, 2]
-    fx, fy = K[ci, 0, 0], K[ci, 1, 1]
+    fx, fy = K[cam, 0, 0], K[cam, 1, 1]
     a = np.stack(
         [n[:, 0] * fx / z, n[:, 1] * fy / z, -(n[:, 0] * fx * x + n[:, 1] * fy * y) / (z * z)],
         axis=1,
@@ -453,16 +532,16 @@ def _jacobian(
 
 @dataclass
 class _Depth:
-    ci: np.ndarray
+    ci: np.ndarray  # (M,) virtual camera index
     Q: np.ndarray  # (M, 3) object-frame surface points used
     QN: np.ndarray  # (M, 3) their object-frame normals
     q: np.ndarray  # (M, 3) measured points, camera frame
-    n_seen: int
-    n_behind: int
+    n_seen: np.ndarray  # (K,) per track: points with a measured, unoccluded depth
+    n_behind: np.ndarray  # (K,) per track: of those, measured behind the model
 
 
 def _depth_points(
-    model: SparseModel,
+    models: Sequence[SparseModel],
     fs: FrameStack,
     tin: TrackInputs,
     T_co: np.ndarray,
@@ -471,19 +550,17 @@ def _depth_points(
     cfg: SparseTrackConfig,
 ) -> _Depth:
     assert fs.depth is not None
-    cols = _columns(model.surface_valid.shape[1], cfg.max_points)
-    v2 = views[:, None], cols[None, :]
-    valid = model.surface_valid[v2]
-    ci = np.nonzero(valid)[0]
-    Q = model.surface_xyz[v2][valid].astype(np.float64)
-    QN = model.surface_normal[v2][valid].astype(np.float64)
+    C = len(fs.cam_ids)
+    ci, (Q, QN) = _model_rows(models, views, np.ones(len(views), bool), cfg.max_points, True)
+    cam = ci % C
+    Q, QN = Q.astype(np.float64), QN.astype(np.float64)
     X = _to_cam(T_co, ci, Q)
-    uv = _project(fs.K, ci, X)
+    uv = _project(fs.K, cam, X)
     xi, yi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
-    w, h = fs.size[ci, 0], fs.size[ci, 1]
+    w, h = fs.size[cam, 0], fs.size[cam, 1]
     ok = (X[:, 2] > 1e-3) & (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
     xi, yi = np.clip(xi, 0, w - 1), np.clip(yi, 0, h - 1)
-    d = np.where(ok, _gather(fs.depth, ci, yi, xi, 0.0), 0.0)
+    d = np.where(ok, _gather(fs.depth, ci, C, yi * w + xi, 0.0), 0.0)
     z = X[:, 2]
     has = d > 0
     occluded = has & (d < z - tol_mm)
@@ -495,22 +572,38 @@ def _depth_points(
         occluded |= has & (zo < z - 0.5 * cfg.occlusion_mm)
     behind = has & ~occluded & (d > z + tol_mm)
     use = has & ~occluded & ~behind
-    k = fs.K[ci]
+    k = fs.K[cam]
     qx = (xi - k[:, 0, 2]) / k[:, 0, 0] * d
     qy = (yi - k[:, 1, 2]) / k[:, 1, 1] * d
     q = np.stack([qx, qy, d], axis=1)
+    inst = ci // C
     return _Depth(
         ci[use],
         Q[use],
         QN[use],
         q[use],
-        int(np.count_nonzero(has & ~occluded)),
-        int(np.count_nonzero(behind)),
+        np.bincount(inst[has & ~occluded], minlength=len(models)),
+        np.bincount(inst[behind], minlength=len(models)),
     )
 
 
 def _camera_poses(fs: FrameStack, T: np.ndarray) -> np.ndarray:
-    return fs.T_cam_from_world @ T
+    """(C, 4, 4) T_cam_from_obj of one pose (4, 4), or (K C, 4, 4) of K poses (K, 4, 4)."""
+    if T.ndim == 2:
+        return fs.T_cam_from_world @ T
+    return (fs.T_cam_from_world[None] @ T[:, None]).reshape(-1, 4, 4)
+
+
+def _accumulate(
+    H: np.ndarray, g: np.ndarray, bounds: np.ndarray, J: np.ndarray, w: np.ndarray, r: np.ndarray
+) -> None:
+    """H[k] += J_k^T W J_k, g[k] -= J_k^T W r_k over the rows bounds[k]:bounds[k + 1]."""
+    Jw = J * w[:, None]
+    for k in range(len(H)):
+        a, b = bounds[k], bounds[k + 1]
+        if b > a:
+            H[k] += Jw[a:b].T @ J[a:b]
+            g[k] -= Jw[a:b].T @ r[a:b]
 
 
 def track_sparse(
@@ -524,45 +617,65 @@ def track_sparse(
 ) -> SparseTrackResult:
     """Refine `T_world_from_obj` ((4, 4) mm) against the frame (see the module docstring);
     `history`, when given, receives the pose after every Gauss-Newton step."""
+    return track_sparse_many([model], fs, [tin], [T_world_from_obj], config, bins, history)[0]
+
+
+def track_sparse_many(
+    models: Sequence[SparseModel],
+    fs: FrameStack,
+    tins: Sequence[TrackInputs],
+    T_world_from_obj: Sequence[np.ndarray],
+    config: SparseTrackConfig,
+    bins: int,
+    history: list[np.ndarray] | None = None,
+) -> list[SparseTrackResult]:
+    """`track_sparse` for K tracks at once: every array op runs once over all tracks' lines
+    and points (track k's camera c is virtual camera k C + c), each track keeps its own 6-DoF
+    system; the same result per track as K separate calls. `history` receives the first
+    track's pose after every step."""
     cfg = config
-    T = np.asarray(T_world_from_obj, np.float64).copy()
+    K, C = len(models), len(fs.cam_ids)
+    if not (len(tins) == len(T_world_from_obj) == K) or K == 0:
+        raise ValueError("models, tins and T_world_from_obj must have one (same) length >= 1")
+    tin = _stack_inputs(tins, fs)
+    T = np.stack([np.asarray(t, np.float64) for t in T_world_from_obj]).copy()
     damp = np.diag([cfg.damping_rot] * 3 + [cfg.damping_trans] * 3)
     last: tuple[_Contour, np.ndarray, np.ndarray] | None = None
     last_depth: _Depth | None = None
-    samples: LineSamples | None = None
-    n_proj = 0
-    fields = ("ci", "P", "uv", "n", "z", "fg_px", "bg_px")
+    learn: tuple[_Contour, np.ndarray, np.ndarray, np.ndarray] | None = None
+    n_proj = np.zeros(K, np.int64)
+    ks = np.arange(K + 1)
     for i_round, rnd in enumerate(cfg.rounds):
         final = i_round == len(cfg.rounds) - 1
         offs = _sample_offsets(rnd.stride_px, rnd.half_samples)
         T_co = _camera_poses(fs, T)
-        views = _view_indices(model, T_co)
-        c = _contour(model, fs, T_co, views, tin.has_colour, cfg.max_lines)
-        n_proj = len(c.P)
+        views = _views_many(models, T_co)
+        c = _contour(models, fs, T_co, views, tin.has_colour, cfg.max_lines)
+        n_proj = np.bincount(c.ci // C, minlength=K)
         p, b = _line_samples(fs, tin, c, offs, cfg, bins)
         mu, var, usable = _posterior(p, rnd.stride_px, rnd.half_samples, cfg)
         if final:
-            samples = _learn_samples(c, p, b, offs)
-        c = _Contour(*(getattr(c, f)[usable] for f in fields))
+            learn = (c, p, b, offs)
+        c = c.take(usable)
         mu, w_line = mu[usable], 1.0 / var[usable]
+        lb = np.searchsorted(c.ci // C, ks)
         if final:
             last = (c, mu, _near_score(p[usable], offs, max(cfg.score_px, rnd.stride_px)))
         dep = None
         if fs.depth is not None:
-            dep = _depth_points(model, fs, tin, T_co, views, rnd.depth_tol_mm, cfg)
+            dep = _depth_points(models, fs, tin, T_co, views, rnd.depth_tol_mm, cfg)
             last_depth = dep
+            db = np.searchsorted(dep.ci // C, ks)
         for _ in range(rnd.steps):
             T_co = _camera_poses(fs, T)
-            H = np.zeros((6, 6))
-            g = np.zeros(6)
+            H = np.zeros((K, 6, 6))
+            g = np.zeros((K, 6))
             if len(c.P):
                 X = _to_cam(T_co, c.ci, c.P)
-                uv = _project(fs.K, c.ci, X)
+                uv = _project(fs.K, c.cam, X)
                 r = np.sum((uv - c.uv) * c.n, axis=1) - mu
-                J = _jacobian(T_co, fs.K, c.ci, c.P, c.n, X)
-                Jw = J * w_line[:, None]
-                H += Jw.T @ J
-                g -= Jw.T @ r
+                J = _jacobian(T_co, fs.K, c.ci, c.cam, c.P, c.n, X)
+                _accumulate(H, g, lb, J, w_line, r)
             if dep is not None and len(dep.Q):
                 # coarse rounds trust depth less: projective associations are loose there
                 wd = 1.0 / max(cfg.depth_sigma_mm, cfg.depth_sigma_frac * rnd.depth_tol_mm) ** 2
@@ -572,30 +685,49 @@ def track_sparse(
                 a = np.abs(r) * np.sqrt(wd)
                 w = wd * np.where(a > 2.0, 2.0 / np.maximum(a, 1e-9), 1.0)
                 J = np.concatenate([np.cross(dep.Q, dep.QN), dep.QN], axis=1)
-                Jw = J * w[:, None]
-                H += Jw.T @ J
-                g -= Jw.T @ r
-            if not np.any(H):
+                _accumulate(H, g, db, J, w, r)
+            active = np.any(H.reshape(K, -1) != 0, axis=1)
+            if not active.any():
                 break
             try:
-                delta = np.linalg.solve(H + damp, g)
+                delta = np.linalg.solve(H[active] + damp, g[active][..., None])[..., 0]
             except np.linalg.LinAlgError:
                 break
-            T = T @ make_T(rotation_exp(delta[:3]), delta[3:])
+            for j, d in zip(np.nonzero(active)[0], delta, strict=True):
+                T[j] = T[j] @ make_T(rotation_exp(d[:3]), d[3:])
             if history is not None:
-                history.append(T.copy())
-    res = _figures(T, fs, last, last_depth, n_proj)
-    res.samples = samples
-    return res
+                history.append(T[0].copy())
+    out = []
+    for k in range(K):
+        lk = None
+        if last is not None:
+            sel = last[0].ci // C == k
+            lk = (last[0].take(sel), last[1][sel], last[2][sel])
+        dk = None
+        if last_depth is not None:
+            sel = last_depth.ci // C == k
+            dk = (
+                int(np.count_nonzero(sel)),
+                int(last_depth.n_seen[k]),
+                int(last_depth.n_behind[k]),
+            )
+        res = _figures(T[k], fs, lk, dk, int(n_proj[k]))
+        if learn is not None:
+            lc, lp, lbins, loffs = learn
+            sel = lc.ci // C == k
+            res.samples = _learn_samples(lc.take(sel), lp[sel], lbins[sel], loffs)
+        out.append(res)
+    return out
 
 
 def _figures(
     T: np.ndarray,
     fs: FrameStack,
     last: tuple[_Contour, np.ndarray, np.ndarray] | None,
-    dep: _Depth | None,
+    dep: tuple[int, int, int] | None,
     n_proj: int,
 ) -> SparseTrackResult:
+    """One track's figures (`dep`: its depth points used, seen and behind, or None)."""
     per_view: dict[int, float] = {}
     region, n_lines, resid = 0.0, 0, float("nan")
     if last is not None and len(last[0].P):
@@ -604,18 +736,18 @@ def _figures(
         n_lines = len(c.P)
         region = float(score[fin].mean()) if fin.any() else 0.0
         resid = float(np.median(np.abs(mu)))
-        for k in np.unique(c.ci):
-            s = score[(c.ci == k) & fin]
+        for k in np.unique(c.cam):
+            s = score[(c.cam == k) & fin]
             per_view[fs.cam_ids[int(k)]] = float(s.mean()) if s.size else float("nan")
-    n_d = 0 if dep is None else dep.n_seen
+    n_used, n_d, n_behind = (0, 0, 0) if dep is None else dep
     return SparseTrackResult(
         T_world_from_obj=T,
         region_score=region,
         line_fraction=n_lines / n_proj if n_proj else 0.0,
         n_lines=n_lines,
         residual_px=resid,
-        depth_agree=len(dep.Q) / n_d if dep is not None and n_d else float("nan"),
-        see_through=dep.n_behind / n_d if dep is not None and n_d else float("nan"),
+        depth_agree=n_used / n_d if dep is not None and n_d else float("nan"),
+        see_through=n_behind / n_d if dep is not None and n_d else float("nan"),
         n_depth=n_d,
         n_views=len(per_view),
         per_view_score=per_view,
@@ -680,7 +812,7 @@ def learn_histograms(
     T_co = _camera_poses(fs, T_world_from_obj)
     views = _view_indices(model, T_co)
     C = len(fs.cam_ids)
-    c = _contour(model, fs, T_co, views, np.ones(C, bool), cfg.max_lines)
+    c = _contour([model], fs, T_co, views, np.ones(C, bool), cfg.max_lines)
     offs = _sample_offsets(1.0, reach_px)
     p, b = _line_samples(fs, tin, c, offs, cfg, bins)
     ls = _learn_samples(c, p, b, offs)
