@@ -436,7 +436,7 @@ class Tracker:
     ) -> None:
         """Args:
         instruments: the registered instruments (unique obj_ids).
-        renderer: offscreen renderer (a `render_many` one draws all crops in one pass; the
+        renderer: offscreen renderer (`render_many` draws all crops in one pass; the
             "sparse" method renders only to build its models and never while tracking).
         config: settings; default `TrackingConfig()`.
         fallback: full estimation for lost instruments; None = lost instruments stay lost.
@@ -968,14 +968,7 @@ class Tracker:
         H = -(-max(j[3][3] - j[3][1] for j in jobs) // a) * a
         cams = [ideal[j[1]].crop(j[3][0], j[3][1], W, H) for j in jobs]
         items = [[RenderItem(j[5], j[4], 1)] for j in jobs]
-        render_many = getattr(self.renderer, "render_many", None)
-        if callable(render_many):
-            rs = list(render_many(items, cams, rgb=False, normals=contour_crops))
-        else:
-            rs = [
-                self.renderer.render(it, c, rgb=False, normals=contour_crops)
-                for it, c in zip(items, cams, strict=True)
-            ]
+        rs = list(self.renderer.render_many(items, cams, rgb=False, normals=contour_crops))
         for j, r in zip(jobs, rs, strict=True):
             (pl, pt, pr, pb), (tl, tt, tr_, tb) = j[2], j[3]
             mask = np.zeros((pb - pt, pr - pl), bool)

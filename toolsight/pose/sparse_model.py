@@ -189,11 +189,7 @@ def build_sparse_model(
             t = np.array([0.0, 0.0, dist]) - R @ center
             Ts.append(make_T(R, t))
         items = [[RenderItem(mesh_key, T, 1)] for T in Ts]
-        render_many = getattr(renderer, "render_many", None)
-        if callable(render_many):
-            outs = list(render_many(items, cam, rgb=False, normals=True))
-        else:
-            outs = [renderer.render(it, cam, rgb=False, normals=True) for it in items]
+        outs = list(renderer.render_many(items, cam, rgb=False, normals=True))
         for i, T, o in zip(idx, Ts, outs, strict=True):
             mask = np.asarray(o.mask, bool)
             depth = np.asarray(o.depth, np.float64)
