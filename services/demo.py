@@ -30,42 +30,37 @@ from services.client import GatewayClient, GatewayError, pose_matrix
 from services.launch import DEFAULT_REDIS_URL, LaunchError, Stack, StackConfig, parse_replicas
 
 
-def _angle_deg(T: np.ndarray) -> float:
-    from toolsight.geometry.se3 import rotation_log
-
-    return float(np.degrees(np.linalg.norm(rotation_log(T[:3, :3]))))
-
-
 def print_result(result: dict[str, Any], title: str) -> None:
     """The `ok` answers of one `EstimateResult`, one line per instrument (world frame, mm),
     then one line naming the instruments that are not: absent (not detected) or rejected
-    (posed, not verified)."""
+    (posed, not verified) — the table of `toolsight.answer_table`, as the in-process demo."""
+    from toolsight.answer_table import AnswerRow, answer_table_lines
+
     print(f"\n{title} (job {result['job_id']}, {result['timings_s'].get('total', 0.0):.2f} s)")
-    print(
-        f"  {'instrument':<14} {'status':<8} {'t_world (mm)':<28} {'rot (deg)':>9}"
-        f"  {'views':>5}  {'confidence':>10}"
-    )
-    answers = result["answers"]
-    for a in answers:
+    rows: list[AnswerRow] = []
+    not_ok: dict[str, list[str]] = {}
+    for a in result["answers"]:
         if a["status"] != "ok":
+            not_ok.setdefault(a["status"], []).append(a["name"])
             continue
         inst = result["instances"][a["instance_id"]]
-        T = pose_matrix(inst["T_world_from_obj"])
-        t = T[:3, 3]
-        ang = _angle_deg(T) if np.all(np.isfinite(T)) else float("nan")
-        n_views = sum(v["T_cam_from_obj"] is not None for v in inst["views"])
-        print(
-            f"  {a['name']:<14} {a['status']:<8} "
-            f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {n_views:>5}  "
-            f"{a['confidence']:10.2f}" + (f"  {inst['path']}" if result.get("tracking") else "")
+        res = [
+            float(r)
+            for v in inst["views"]
+            for r in [v.get("contour_residual_px")]
+            if r is not None and np.isfinite(r)
+        ]
+        rows.append(
+            AnswerRow(
+                a["name"],
+                pose_matrix(inst["T_world_from_obj"]),
+                sum(v["T_cam_from_obj"] is not None for v in inst["views"]),
+                float(a["confidence"]),
+                float(np.median(res)) if res else None,
+                str(inst["path"]) if result.get("tracking") else "",
+            )
         )
-    gone = [a for a in answers if a["status"] != "ok"]
-    if gone:
-        n = {s: sum(a["status"] == s for a in gone) for s in ("absent", "rejected")}
-        names = ", ".join(a["name"] for a in gone)
-        print(
-            f"  not in view: {len(gone)} (absent {n['absent']}, rejected {n['rejected']}): {names}"
-        )
+    print("\n".join(answer_table_lines(rows, not_ok)))
     tr = result.get("tracking")
     if tr:
         lost = ", ".join(f"{x['name']} ({x['message']})" for x in tr["lost"]) or "none"

@@ -141,4 +141,4 @@ def test_demo_forwards_the_track_id_and_prints_paths(monkeypatch, capsys) -> Non
     print_result(result, "sample 0")
     out = capsys.readouterr().out
     assert "tracked" in out and "continued" in out and "forceps (tracker: coverage" in out
-    assert "not in view: 1 (absent 0, rejected 1): forceps" in out
+    assert "not in view: 1 (rejected 1: forceps)" in out

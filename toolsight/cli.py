@@ -663,37 +663,31 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _print_answers(s: SampleResult, names: Mapping[int, str]) -> None:
-    """The demo's table for one frame set: the instruments found (`ok`), then one line for
-    those that are not there (absent: not detected; rejected: posed, not verified)."""
+    """The demo's table for one frame set (`toolsight.answer_table`)."""
     import numpy as np
 
-    from toolsight.geometry.se3 import rotation_log
+    from toolsight.answer_table import AnswerRow, answer_table_lines
     from toolsight.pose.acceptance import AnswerStatus
 
-    print(
-        f"  {'instrument':<14} {'status':<8} {'t_world (mm)':<28} {'rot (deg)':>9}"
-        f"  {'views':>5}  {'residual px':>11}  {'confidence':>10}"
-    )
-    missing: dict[str, list[str]] = {}
+    rows: list[AnswerRow] = []
+    not_ok: dict[str, list[str]] = {}
     for a in s.answers:
         name = str(names.get(a.obj_id, a.obj_id))
         if a.status != AnswerStatus.OK or a.pose is None:
-            missing.setdefault(a.status.value, []).append(name)
+            not_ok.setdefault(a.status.value, []).append(name)
             continue
         p = s.poses[a.pose]
-        t = p.T_world_from_obj[:3, 3]
-        ang = float(np.degrees(np.linalg.norm(rotation_log(p.T_world_from_obj[:3, :3]))))
         res = [v for v in p.contour_residual_px.values() if np.isfinite(v)]
-        res_txt = f"{np.median(res):.2f}" if res else "n/a"
-        print(
-            f"  {name:<14} {p.status.value:<8} "
-            f"{t[0]:8.1f} {t[1]:8.1f} {t[2]:8.1f}    {ang:9.1f}  {p.n_views:>5}  "
-            f"{res_txt:>11}  {a.confidence:>10.2f}"
+        rows.append(
+            AnswerRow(
+                name,
+                p.T_world_from_obj,
+                p.n_views,
+                a.confidence,
+                float(np.median(res)) if res else None,
+            )
         )
-    if missing:
-        n = sum(len(v) for v in missing.values())
-        parts = "; ".join(f"{k} {len(v)}: {', '.join(v)}" for k, v in sorted(missing.items()))
-        print(f"  not in view: {n} ({parts})")
+    print("\n".join(answer_table_lines(rows, not_ok)))
 
 
 def cmd_models_check(args: argparse.Namespace) -> int:

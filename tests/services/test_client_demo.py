@@ -150,8 +150,9 @@ def test_print_result_shows_only_the_ok_answers(capsys: pytest.CaptureFixture[st
     lines = capsys.readouterr().out.strip().splitlines()
     assert "confidence" in lines[1]
     (row,) = [ln for ln in lines[2:] if not ln.strip().startswith("not in view")]
-    assert row.split()[:2] == ["scalpel", "ok"] and row.split()[-2:] == ["2", "0.93"]
-    assert lines[-1].strip() == "not in view: 2 (absent 1, rejected 1): awl, forceps"
+    # views 2, residual unknown, confidence 0.93 (the in-process demo's table)
+    assert row.split()[:2] == ["scalpel", "ok"] and row.split()[-3:] == ["2", "n/a", "0.93"]
+    assert lines[-1].strip() == "not in view: 2 (absent 1: forceps; rejected 1: awl)"
 
 
 def test_detections_are_the_reported_masks_scored_with_the_confidence(
