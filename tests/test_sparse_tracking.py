@@ -4,7 +4,6 @@ wrong pose `ok`), the model cache and bad input."""
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -112,20 +111,19 @@ def _tracker(renderer: Renderer, ins: Instrument, store: SparseModelStore) -> Tr
     return Tracker([ins], renderer, TrackingConfig(method="sparse"), models=store)
 
 
-def test_known_small_motion_is_recovered(renderer: Renderer, plane_scene: PlaneScene) -> None:
+def test_known_small_motion_is_recovered(
+    renderer: Renderer, plane_scene: PlaneScene, store: SparseModelStore
+) -> None:
     """1.5 mm / 0.8 degrees between two frame sets of the drill, recovered to 0.2 mm / 0.1
-    degrees with settings for clean depth: ICG's 2562 viewpoints, 1 mm depth noise and a 4 mm
-    outlier distance in the last round (the defaults, 642 viewpoints, 2 mm and 6 mm, give
-    0.24 mm / 0.16 degrees here; 2562 viewpoints and 1 mm alone 0.14 mm / 0.10 degrees)."""
+    degrees with the default settings (642 viewpoints; 0.15 mm / 0.09 degrees when written;
+    the earlier defaults, 2 mm depth noise and a 6 mm last-round outlier distance, gave
+    0.27 mm / 0.19 degrees)."""
     drill = bundled_instrument("drill")
-    base = TrackingConfig()
-    last = replace(base.sparse.rounds[-1], depth_tol_mm=4.0)
-    sparse = replace(base.sparse, depth_sigma_mm=1.0, rounds=(*base.sparse.rounds[:-1], last))
-    cfg = replace(base, sparse_model=SparseModelConfig(n_views=2562), sparse=sparse)
+    cfg = TrackingConfig()
     fs0, masks0 = plane_scene(renderer, drill, T0, 1)
     T1 = T0 @ MOTION
     fs1, _ = plane_scene(renderer, drill, T1, 2)
-    tracker = Tracker([drill], renderer, cfg)
+    tracker = Tracker([drill], renderer, cfg, models=store)
     tracker.start(fs0, drill.obj_id, T0, masks=masks0)
     assert _errors(drill, T0, T1)[0] > 1.0  # the motion is real
     (u,) = tracker.update(fs1)

@@ -59,12 +59,16 @@ class SparseRound:
 
 def _default_rounds() -> tuple[SparseRound, ...]:
     # tuning seed 5 (2 x 10 frames): two steps in the coarse rounds lost 3 of 45 updates
-    # instead of 8 at a CPU cost of about 10 %
+    # instead of 8 at a CPU cost of about 10 %; tuning seeds 5 and 8 (3 instruments x 80
+    # frames): 6 samples per side and 1 / 2 steps in the second / last round instead of 8 and
+    # 2 / 3 lose 4 / 103 instead of 7 / 107 updates, ADD(-S) median 0.50 / 0.72 mm instead of
+    # 0.56 / 0.71, at 25 instead of 30 ms CPU per 3-instrument update; a last-round outlier
+    # distance of 4 mm (with depth_sigma_mm 1): 0.42 / 0.54 mm instead of 0.50 / 0.72
     return (
-        SparseRound(4.0, 8, 40.0, 2),
-        SparseRound(2.0, 8, 20.0, 2),
-        SparseRound(1.0, 8, 10.0, 1),
-        SparseRound(1.0, 6, 6.0, 3),
+        SparseRound(4.0, 6, 40.0, 2),
+        SparseRound(2.0, 6, 20.0, 1),
+        SparseRound(1.0, 6, 10.0, 1),
+        SparseRound(1.0, 6, 4.0, 2),
     )
 
 
@@ -94,7 +98,7 @@ class SparseTrackConfig:
     p_clip: float = 0.1
     line_sigma_px: float = 0.5
     max_line_sigma_px: float = 4.0
-    depth_sigma_mm: float = 2.0
+    depth_sigma_mm: float = 1.0  # tuning seeds 5, 8: see _default_rounds
     depth_sigma_frac: float = 0.25
     occlusion_mm: float = 10.0
     damping_rot: float = 1e3
@@ -444,29 +448,29 @@ def _line_samples(
     bins: int,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(N, S) P(object) per line sample (nan = no information) and (N, S) colour bins."""
-    pts = c.uv[:, None, :] + offs[None, :, None] * c.n[:, None, :]
-    x = np.rint(pts[..., 0]).astype(np.int64)
-    y = np.rint(pts[..., 1]).astype(np.int64)
+    x = np.rint(c.uv[:, 0, None] + offs[None, :] * c.n[:, 0, None]).astype(np.int64)
+    y = np.rint(c.uv[:, 1, None] + offs[None, :] * c.n[:, 1, None]).astype(np.int64)
     w, h = fs.size[c.cam, 0][:, None], fs.size[c.cam, 1][:, None]
-    inb = (x >= 0) & (x < w) & (y >= 0) & (y < h)
     xc, yc = np.clip(x, 0, w - 1), np.clip(y, 0, h - 1)
+    info = (xc == x) & (yc == y)  # inside the image
+    info &= (offs[None, :] >= -c.fg_px[:, None]) & (offs[None, :] <= c.bg_px[:, None])
     C = len(fs.cam_ids)
     flat = yc * w + xc
     b = colour_bins(_gather(fs.rgb, c.ci, C, flat, 0), bins)
-    p = tin.p_object[c.ci[:, None], b]
-    info = inb & (offs[None, :] >= -c.fg_px[:, None]) & (offs[None, :] <= c.bg_px[:, None])
+    nb = tin.p_object.shape[1]
+    p = np.take(tin.p_object, c.ci[:, None] * nb + b)
     if fs.depth is not None:
         d = _gather(fs.depth, c.ci, C, flat, 0.0)
         info &= ~((d > 0) & (d < c.z[:, None] - cfg.occlusion_mm))
     if tin.occluder_z is not None:
         oz, cell = tin.occluder_z, tin.occluder_cell
-        zo = oz[
-            c.ci[:, None],
-            np.minimum(yc // cell, oz.shape[1] - 1),
-            np.minimum(xc // cell, oz.shape[2] - 1),
-        ]
-        info &= ~(zo < c.z[:, None] - 0.5 * cfg.occlusion_mm)
-    return np.where(info, p, np.nan), b
+        _, oh, ow = oz.shape
+        cells = (c.ci[:, None] * oh + np.minimum(yc // cell, oh - 1)) * ow + np.minimum(
+            xc // cell, ow - 1
+        )
+        info &= ~(np.take(oz, cells) < c.z[:, None] - 0.5 * cfg.occlusion_mm)
+    p[~info] = np.nan
+    return p, b
 
 
 def _posterior(
