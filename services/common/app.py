@@ -180,16 +180,17 @@ def context(request: Request) -> ServiceContext:
 
 def error_status(e: Exception) -> int:
     """HTTP status of a stage failure: 410 frames expired, 409 instrument not ready, 404
-    unknown instrument, 422 bad input, 500 otherwise."""
+    unknown instrument or rig, 422 bad input, 500 otherwise."""
     from services.common.backends import NotReadyError
     from services.common.frames import FramesExpiredError
     from services.common.model_store import UnknownInstrumentError
+    from services.common.rig_store import UnknownRigError
 
     if isinstance(e, FramesExpiredError):
         return 410
     if isinstance(e, NotReadyError):
         return 409
-    if isinstance(e, UnknownInstrumentError):
+    if isinstance(e, UnknownInstrumentError | UnknownRigError):
         return 404
     if isinstance(e, ValueError):
         return 422

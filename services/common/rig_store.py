@@ -60,6 +60,7 @@ def empty_calibration(cam_ids: list[int]) -> dict[str, Any]:
         "cameras": {},
         "checks": {},
         "warnings": [],
+        "job_ids": [],
     }
 
 

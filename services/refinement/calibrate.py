@@ -4,7 +4,8 @@ calibration (`toolsight.calibration.online.RigCalibration`) and store it in the 
 The frame set was estimated in the rig's corrected cameras; the targets get the rig's *written*
 cameras with the observed masks (the instances' masklets, not the rendered ones), as
 `RigCalibration.add` expects. The read-solve-write holds the rig's lock (`RigStore.update`):
-concurrent jobs on one rig are serialised and none of their frame sets is lost.
+concurrent jobs on one rig are serialised and none of their frame sets is lost; the rig
+remembers the job ids it added, so a retried call or a redelivered job adds its frame set once.
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ from toolsight.calibration.online import RigCalibrationConfig
 from toolsight.calibration.self_calibration import CalibrationTarget
 from toolsight.calibration.targets import calibration_targets
 from toolsight.geometry.camera import Camera
+
+#: job ids remembered per rig, so that a frame set is added once (retries, redeliveries)
+MAX_JOB_IDS = 256
 
 
 class CalibrateRequest(StageRequest):
@@ -69,7 +73,11 @@ def calibrate(backend: Any, req: CalibrateRequest, replica: str) -> CalibrateRes
         window=s.rig_window, min_frame_sets=min(s.rig_min_frame_sets, s.rig_window)
     )
 
-    def change(rec: dict[str, Any]) -> dict[str, Any]:
+    def change(rec: dict[str, Any]) -> dict[str, Any] | None:
+        done = list(rec["calibration"].get("job_ids", []))
+        if req.job_id and req.job_id in done:  # a retried call or redelivered job: once only
+            result["updated"], result["message"] = False, "this job's frame set was already added"
+            return None
         known = {str(m["id"]) for m in backend.stages.store.list_all()}
         stored = [i for i in stored_instrument_ids(rec) if i in known and i not in ids_of]
         all_ids = sorted(set(ids_of) | set(stored))
@@ -100,6 +108,7 @@ def calibrate(backend: Any, req: CalibrateRequest, replica: str) -> CalibrateRes
             rec, backend.stages.renderer, instruments, instrument_of, targets, checks, config
         )
         result["updated"], result["message"] = updated, why
+        new["calibration"]["job_ids"] = [*done, req.job_id][-MAX_JOB_IDS:] if req.job_id else done
         return new
 
     rec = store.update(req.rig_id, change)

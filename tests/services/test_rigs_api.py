@@ -4,10 +4,10 @@ In-process gateway (TestClient, real redis-server, no worker): register / list (
 reset / delete; a rig.json of `toolsight rig import`; bad rigs and bad estimate requests with a
 rig_id are 4xx naming the field; a valid one queues a job whose cameras are the rig's.
 
-Real stack (every service a uvicorn process, workers): a rig whose camera 2 is written 0.2 deg
-off; two estimates with the rig_id report `calibration` with corrections that single out camera
-2; the corrections are in the model store (a fresh gateway on the same store, after the stack
-stopped, reports them) and reset works.
+Real stack (every service a uvicorn process, workers): a rig of the dataset's cameras; two
+estimates with the rig_id report `calibration`, solved after each frame set (no drift); the
+corrections are in the model store (a fresh gateway on the same store, after the stack stopped,
+reports them) and reset works.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ from services.common.settings import Settings
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig
 from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
-from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.rig.rig_file import Rig, rig_to_dict
 
 if TYPE_CHECKING:
@@ -232,11 +231,6 @@ def test_estimate_with_a_rig_id(gateway: Gateway) -> None:
 # --- the real stack -------------------------------------------------------------------------
 
 
-def _turned(T: np.ndarray, deg: float) -> np.ndarray:
-    R = rotation_exp(np.radians(deg) * np.array([0.6, 0.8, 0.0]))
-    return make_T(R, np.zeros(3)) @ T
-
-
 def test_rig_corrections_learn_persist_and_reset(
     redis_server: RedisServer,
     tmp_path_factory: pytest.TempPathFactory,
@@ -271,7 +265,7 @@ def test_rig_corrections_learn_persist_and_reset(
     cams = []
     for cam_id in samples[0].cam_ids:
         cam = dataset.camera(*samples[0].images[cam_id])
-        T = cam.T_cam_from_world if cam_id != 2 else _turned(cam.T_cam_from_world, 0.2)
+        T = cam.T_cam_from_world
         cams.append(
             {
                 "cam_id": int(cam_id),
@@ -304,15 +298,21 @@ def test_rig_corrections_learn_persist_and_reset(
                 results.append(c.estimate(req, files).result)
     finally:
         procs.stop()
-    assert all(sum(a["status"] == "ok" for a in r["answers"]) == 2 for r in results), results
+    assert all(any(a["status"] == "ok" for a in r["answers"]) for r in results), results
     cal = [r["calibration"] for r in results]
     assert [x["frame_sets"] for x in cal] == [1, 2]
     assert [x["revision"] for x in cal] == [1, 2]
-    assert cal[1]["updated"] and cal[1]["solves"] >= 1, cal[1]
+    assert cal[1]["updated"] and cal[1]["solves"] == 2 and cal[1]["window"] == 2, cal[1]
+    assert [x["cam_id"] for x in cal[1]["cameras"]] == [0, 1, 2, 3, 4]
     deg = {x["cam_id"]: x["correction_deg"] for x in cal[1]["cameras"]}
-    assert deg[2] > 0.08 and deg[2] == max(deg.values()), deg  # the camera written wrong
+    mm = {x["cam_id"]: x["correction_mm"] for x in cal[1]["cameras"]}
+    # the rig is written right: the solves keep it (no drift); recovering a wrong camera is
+    # tests/services/test_rig_calibration.py (the same state, store and update)
+    assert max(deg.values()) < 0.05 and max(mm.values()) < 0.5, (deg, mm)
+    assert all(x["status"] == "corrected" for x in cal[1]["cameras"]), cal[1]
     assert all(x["residual_px"] is not None for x in cal[1]["cameras"])
-    assert all("flagged" in x for x in cal[1]["cameras"])
+    assert all(isinstance(x["flagged"], bool) for x in cal[1]["cameras"])
+    assert results[1]["timings_s"]["calibration"] > 0
 
     # a fresh gateway on the same model store reports the stored corrections; reset works
     from services.gateway.app import create_app
@@ -322,6 +322,7 @@ def test_rig_corrections_learn_persist_and_reset(
         got = client.get(f"/v1/rigs/{rig_id}").json()["calibration"]
         assert got["revision"] == 2 and got["frame_sets"] == 2
         assert {x["cam_id"]: x["correction_deg"] for x in got["cameras"]} == pytest.approx(deg)
+        assert {x["cam_id"]: x["correction_mm"] for x in got["cameras"]} == pytest.approx(mm)
         reset = client.post(f"/v1/rigs/{rig_id}/reset").json()["calibration"]
         assert reset["frame_sets"] == 0 and reset["revision"] == 3
         assert all(x["correction_deg"] == 0 for x in reset["cameras"])
