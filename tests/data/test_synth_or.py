@@ -66,6 +66,14 @@ STANDARD_TREES = {
     "normal": (84, "053b35d5e8ffc80447c04e85b8503ab3412076995822a03700a0f50fda0080bf"),
     "hard": (21, "f75dc2ff9571152ca7b5e83faa7418b23f51123c0ce1ffce15b78b729af39af3"),
 }
+# The same configs on another machine of the CI kind (Intel Xeon @ 2.60GHz, numpy dispatching
+# AVX512_ICL): the same code (that of 8c8b5c6's successors up to bb0c394 and later, checked
+# 2026-12-22 by running bb0c394 and the current tree there) writes other bytes, so its digests
+# are recorded too; a code change gives neither.
+STANDARD_TREES_OTHER_CPU = {
+    "normal": (84, "69f57cf4e357ef80d02664bf57465214da789af0d92766207afcfd6a142d792d"),
+    "hard": (21, "2ddd7e0fe108f7d8c8c70fda0059752d00d18a4b0ab5531cfb33f2a9e7b2f21b"),
+}
 STANDARD_FILES = {
     "normal": {
         "test/000000/rgb/000001.png": (
@@ -134,6 +142,8 @@ def test_standard_domain_is_bit_identical(standard_ds: dict[str, Path], name: st
         )
     if gl_renderer() != HASH_RENDERER:
         pytest.skip(f"hashes were recorded with {HASH_RENDERER!r}, this is {gl_renderer()!r}")
+    if (len(files), _tree_digest(files)) == STANDARD_TREES_OTHER_CPU[name]:
+        return
     for path, digest in STANDARD_FILES[name].items():
         assert files.get(path) == digest, f"standard-domain output changed: {path}"
     assert (len(files), _tree_digest(files)) == STANDARD_TREES[name]

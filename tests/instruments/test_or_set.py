@@ -30,6 +30,13 @@ OR_HASHES: dict[str, str] = {
     "bone_mallet": "5d0c663cb6870eff0e5df9cdd75859100b1f88309efff008b787f396952ecafb",
 }
 
+# the power driver's decimated mesh on another machine of the CI kind (Intel Xeon @ 2.60GHz, numpy
+# dispatching AVX512_ICL): the same code builds other bytes there (checked 2026-12-22 with bb0c394
+# and the current tree); the other designs are identical
+OR_HASHES_OTHER_CPU: dict[str, str] = {
+    "power_driver": "e2e927e06c793a44e7c9245463a56057e6c2c797c4195ec8b18535ebea054617",
+}
+
 # sorted extents (mm): thickness, middle, length
 SIZES_MM: dict[str, tuple[tuple[float, float], ...]] = {
     "power_driver": ((65.0, 90.0), (200.0, 250.0), (230.0, 270.0)),
@@ -55,7 +62,8 @@ def test_names_ids_and_hashes(designs: list[Instrument]) -> None:
     assert ids == list(range(OR_FIRST_OBJ_ID, OR_FIRST_OBJ_ID + len(OR_NAMES)))
     assert min(ids) > len(ALL_NAMES)  # apart from the bundled obj_ids
     assert [or_obj_id(n) for n in OR_NAMES] == ids
-    assert {i.name: i.mesh_hash for i in designs} == OR_HASHES
+    for i in designs:
+        assert i.mesh_hash in {OR_HASHES[i.name], OR_HASHES_OTHER_CPU.get(i.name)}, i.name
     assert all(i.source == f"or:{i.name}" for i in designs)
     with pytest.raises(ValueError, match="name must be one of power_driver"):
         or_instrument("drill")
