@@ -45,6 +45,6 @@ fi
 # the interpreter: .python-version (3.11) unless PYTHON names one
 py_args=()
 [ -n "${PYTHON:-}" ] && py_args=(--python "$PYTHON")
-echo "[setup] uv sync --locked (toolsight[services,onnx,viz] + the dev group) into .venv"
+echo "[setup] uv sync --locked (toolsight[services,onnx,viz,rerun] + the dev group) into .venv"
 "$UV" sync --locked --extra services --extra onnx --extra viz --extra rerun "${py_args[@]}"
 echo "[setup] ready: .venv/bin/toolsight"
