@@ -4,6 +4,7 @@ wrong pose `ok`), the model cache and bad input."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -115,11 +116,14 @@ def test_known_small_motion_is_recovered(
     renderer: Renderer, plane_scene: PlaneScene, store: SparseModelStore
 ) -> None:
     """1.5 mm / 0.8 degrees between two frame sets of the drill, recovered to 0.2 mm / 0.1
-    degrees with the default settings (642 viewpoints; 0.15 mm / 0.09 degrees when written;
-    the earlier defaults, 2 mm depth noise and a 6 mm last-round outlier distance, gave
-    0.27 mm / 0.19 degrees)."""
+    degrees with the default 642 viewpoints and settings for clean depth: 1 mm depth noise and
+    a 4 mm outlier distance in the last round (0.15 mm / 0.09 degrees when written; the
+    defaults, 2 mm and 6 mm, give 0.27 mm / 0.19 degrees here)."""
     drill = bundled_instrument("drill")
-    cfg = TrackingConfig()
+    base = TrackingConfig()
+    last = replace(base.sparse.rounds[-1], depth_tol_mm=4.0)
+    sparse = replace(base.sparse, depth_sigma_mm=1.0, rounds=(*base.sparse.rounds[:-1], last))
+    cfg = replace(base, sparse=sparse)
     fs0, masks0 = plane_scene(renderer, drill, T0, 1)
     T1 = T0 @ MOTION
     fs1, _ = plane_scene(renderer, drill, T1, 2)

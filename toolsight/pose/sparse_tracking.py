@@ -59,16 +59,17 @@ class SparseRound:
 
 def _default_rounds() -> tuple[SparseRound, ...]:
     # tuning seed 5 (2 x 10 frames): two steps in the coarse rounds lost 3 of 45 updates
-    # instead of 8 at a CPU cost of about 10 %; tuning seeds 5 and 8 (3 instruments x 80
-    # frames): 6 samples per side and 1 / 2 steps in the second / last round instead of 8 and
-    # 2 / 3 lose 4 / 103 instead of 7 / 107 updates, ADD(-S) median 0.50 / 0.72 mm instead of
-    # 0.56 / 0.71, at 25 instead of 30 ms CPU per 3-instrument update; a last-round outlier
-    # distance of 4 mm (with depth_sigma_mm 1): 0.42 / 0.54 mm instead of 0.50 / 0.72
+    # instead of 8 at a CPU cost of about 10 %; 6 samples per side instead of 8: 6 lost
+    # instead of 7, ADD(-S) median 0.53 instead of 0.56 mm. (Also 1 / 2 steps in the second /
+    # last round: tuning seeds 5 and 8 lose 4 / 103 instead of 7 / 107 updates at 25 instead
+    # of 30 ms CPU per 3-instrument update, but the occluded-forceps test then keeps a 1.001
+    # degree pose; a last-round outlier distance of 4 mm with depth_sigma_mm 1 gives ADD(-S)
+    # 0.42 / 0.54 mm but lowers the services' tracked confidence below 0.5: not defaults.)
     return (
         SparseRound(4.0, 6, 40.0, 2),
-        SparseRound(2.0, 6, 20.0, 1),
+        SparseRound(2.0, 6, 20.0, 2),
         SparseRound(1.0, 6, 10.0, 1),
-        SparseRound(1.0, 6, 4.0, 2),
+        SparseRound(1.0, 6, 6.0, 3),
     )
 
 
@@ -83,6 +84,9 @@ class SparseTrackConfig:
         max_line_sigma_px: lines whose posterior is wider are left out, pixels (per stride).
         depth_sigma_mm: standard deviation of a depth point's residual, mm ...
         depth_sigma_frac: ... at least this fraction of the round's `depth_tol_mm`.
+        figure_depth_tol_mm: the depth figures (`depth_agree`, `see_through`) count a point
+            within / behind this distance, mm (the acceptance's scale; the last round's
+            `depth_tol_mm` is the solver's outlier distance).
         occlusion_mm: measured depth this much nearer than the model means an occluder, mm.
         damping_rot, damping_trans: Tikhonov terms of the normal equations (rad^-2, mm^-2),
             relative to the data terms' scale.
@@ -98,7 +102,8 @@ class SparseTrackConfig:
     p_clip: float = 0.1
     line_sigma_px: float = 0.5
     max_line_sigma_px: float = 4.0
-    depth_sigma_mm: float = 1.0  # tuning seeds 5, 8: see _default_rounds
+    depth_sigma_mm: float = 2.0
+    figure_depth_tol_mm: float = 6.0
     depth_sigma_frac: float = 0.25
     occlusion_mm: float = 10.0
     damping_rot: float = 1e3
@@ -124,6 +129,7 @@ class SparseTrackConfig:
             "line_sigma_px",
             "max_line_sigma_px",
             "depth_sigma_mm",
+            "figure_depth_tol_mm",
             "occlusion_mm",
             "damping_rot",
             "damping_trans",
@@ -257,7 +263,7 @@ class SparseTrackResult:
         n_lines: usable lines (all cameras).
         residual_px: median |posterior mean| of the last round's lines, pixels.
         depth_agree: of the surface points with a measured depth that is not occluded, the
-            fraction within the last round's tolerance (nan without depth).
+            fraction within `figure_depth_tol_mm` (nan without depth).
         see_through: of those, the fraction whose measured depth lies behind the model by
             more than the tolerance (the model floats in front of what the camera sees).
         n_depth: surface points with a measured, unoccluded depth.
@@ -540,8 +546,11 @@ class _Depth:
     Q: np.ndarray  # (M, 3) object-frame surface points used
     QN: np.ndarray  # (M, 3) their object-frame normals
     q: np.ndarray  # (M, 3) measured points, camera frame
-    n_seen: np.ndarray  # (K,) per track: points with a measured, unoccluded depth
-    n_behind: np.ndarray  # (K,) per track: of those, measured behind the model
+    # per track (K,), at `figure_depth_tol_mm`: points with a measured, unoccluded depth; of
+    # those, measured behind the model; within the tolerance
+    n_seen: np.ndarray
+    n_behind: np.ndarray
+    n_agree: np.ndarray
 
 
 def _depth_points(
@@ -568,14 +577,20 @@ def _depth_points(
     z = X[:, 2]
     has = d > 0
     occluded = has & (d < z - tol_mm)
+    # the figures' own tolerance (acceptance), independent of the solver's outlier distance
+    ftol = cfg.figure_depth_tol_mm
+    f_occluded = has & (d < z - ftol)
     if tin.occluder_z is not None:
         oz, cell = tin.occluder_z, tin.occluder_cell
         zo = oz[
             ci, np.minimum(yi // cell, oz.shape[1] - 1), np.minimum(xi // cell, oz.shape[2] - 1)
         ]
         occluded |= has & (zo < z - 0.5 * cfg.occlusion_mm)
+        f_occluded |= has & (zo < z - 0.5 * cfg.occlusion_mm)
     behind = has & ~occluded & (d > z + tol_mm)
     use = has & ~occluded & ~behind
+    f_seen = has & ~f_occluded
+    f_behind = f_seen & (d > z + ftol)
     k = fs.K[cam]
     qx = (xi - k[:, 0, 2]) / k[:, 0, 0] * d
     qy = (yi - k[:, 1, 2]) / k[:, 1, 1] * d
@@ -586,8 +601,9 @@ def _depth_points(
         Q[use],
         QN[use],
         q[use],
-        np.bincount(inst[has & ~occluded], minlength=len(models)),
-        np.bincount(inst[behind], minlength=len(models)),
+        np.bincount(inst[f_seen], minlength=len(models)),
+        np.bincount(inst[f_behind], minlength=len(models)),
+        np.bincount(inst[f_seen & ~f_behind], minlength=len(models)),
     )
 
 
@@ -731,7 +747,7 @@ def _figures(
     dep: tuple[int, int, int] | None,
     n_proj: int,
 ) -> SparseTrackResult:
-    """One track's figures (`dep`: its depth points used, seen and behind, or None)."""
+    """One track's figures (`dep`: its depth points agreeing, seen and behind, or None)."""
     per_view: dict[int, float] = {}
     region, n_lines, resid = 0.0, 0, float("nan")
     if last is not None and len(last[0].P):
@@ -743,14 +759,14 @@ def _figures(
         for k in np.unique(c.cam):
             s = score[(c.cam == k) & fin]
             per_view[fs.cam_ids[int(k)]] = float(s.mean()) if s.size else float("nan")
-    n_used, n_d, n_behind = (0, 0, 0) if dep is None else dep
+    n_agree, n_d, n_behind = (0, 0, 0) if dep is None else dep
     return SparseTrackResult(
         T_world_from_obj=T,
         region_score=region,
         line_fraction=n_lines / n_proj if n_proj else 0.0,
         n_lines=n_lines,
         residual_px=resid,
-        depth_agree=n_used / n_d if dep is not None and n_d else float("nan"),
+        depth_agree=n_agree / n_d if dep is not None and n_d else float("nan"),
         see_through=n_behind / n_d if dep is not None and n_d else float("nan"),
         n_depth=n_d,
         n_views=len(per_view),
