@@ -407,7 +407,7 @@ def test_backend_kwargs_reach_the_backend_factory(tmp_path) -> None:
         backend="foundationpose", backend_kwargs={"foundationpose": {"models_dir": str(empty)}}
     )
     with pytest.raises(Exception, match="no_models_here"):
-        CoarsePoseEstimator(None, cfg)  # type: ignore[arg-type]
+        _ = CoarsePoseEstimator(None, cfg).backend  # type: ignore[arg-type]
 
 
 def test_the_coarse_backend_is_created_on_first_use(renderer: Renderer, tmp_path) -> None:

@@ -31,7 +31,12 @@ from toolsight.geometry.rotations import average_rotations
 from toolsight.geometry.se3 import rotation_exp, rotation_log
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.axis_center import AxisCenterConfig, axis_line_center
-from toolsight.pose.backends import CoarseBackend, RefineOutput, create_coarse_backend
+from toolsight.pose.backends import (
+    CoarseBackend,
+    RefineOutput,
+    available_coarse_backends,
+    create_coarse_backend,
+)
 from toolsight.pose.hypotheses import (
     pose_hypotheses_world,
     rotation_hypotheses_dedup,
@@ -389,6 +394,11 @@ class CoarsePoseEstimator:
     ) -> None:
         self.renderer = renderer
         self.config = config or CoarsePoseConfig()
+        if backend is None and self.config.backend not in available_coarse_backends():
+            raise ValueError(
+                f"unknown coarse pose backend {self.config.backend!r}; known backends: "
+                f"{available_coarse_backends()}"
+            )
         self._backend = backend
         self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = (
             OrderedDict()
