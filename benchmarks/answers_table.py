@@ -35,7 +35,7 @@ from toolsight.detection.pipeline import DetectionConfig
 from toolsight.estimator import EstimatorConfig
 from toolsight.eval.answers import evaluate_answers
 from toolsight.eval.evaluate import evaluate_detections
-from toolsight.pipeline import CandidateSelection, PipelineConfig
+from toolsight.pose.pipeline import CandidateSelection, PipelineConfig
 from toolsight.predict import predict_dataset
 from toolsight.render import create_renderer
 

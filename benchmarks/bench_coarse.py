@@ -1,7 +1,7 @@
 """Speed and accuracy of the multi-view coarse pose (classical backend).
 
 Synthetic scenes: one bundled instrument at a random rotation near the site of the MVPSP-like
-rig (`toolsight.data.synth_rig`), 640x480 images, masks and depth from the renderer (depth with
+rig (`toolsight.data.synth.rig`), 640x480 images, masks and depth from the renderer (depth with
 the synthetic sensor's noise), the triangulated centre perturbed by up to 15 mm. Reports the
 median time per instance and the symmetry-aware rotation / translation errors for 5 and 2 views,
 RGB-D and RGB only, and writes benchmarks/results/coarse.json.
@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 from _procs import machine_info
 
-from toolsight.data.synth_rig import make_rig_camera
-from toolsight.data.synth_sensor import DepthNoise, apply_depth_sensor
+from toolsight.data.synth.rig import make_rig_camera
+from toolsight.data.synth.sensor import DepthNoise, apply_depth_sensor
 from toolsight.eval.pose_errors import adds, mssd
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import symmetric_pose_error

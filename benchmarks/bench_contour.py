@@ -1,7 +1,7 @@
 """Speed and accuracy of the multi-view contour refinement (ARCHITECTURE step 6).
 
 Synthetic scenes: one bundled instrument at a random pose near the site of the MVPSP-like rig
-(`toolsight.data.synth_rig`, cameras 1.1-1.3 m away), 640x480 images; masklets = the renderer's
+(`toolsight.data.synth.rig`, cameras 1.1-1.3 m away), 640x480 images; masklets = the renderer's
 instance pass (GT modal masks), depth with the synthetic sensor's noise. The refinement starts
 from the ground truth perturbed by `--deg` degrees about a random axis and `--mm` mm in a random
 direction. Reports, for 5 and 2 views, RGB only and with the optional depth term: the median
@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 from _procs import machine_info
 
-from toolsight.data.synth_rig import make_rig_camera
-from toolsight.data.synth_sensor import DepthNoise, apply_depth_sensor
+from toolsight.data.synth.rig import make_rig_camera
+from toolsight.data.synth.sensor import DepthNoise, apply_depth_sensor
 from toolsight.eval.pose_errors import adds
 from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
 from toolsight.instruments.bundled import bundled_instruments

@@ -59,7 +59,7 @@ from toolsight.data.frameset import FrameSet
 from toolsight.data.synth import SynthConfig, generate_dataset
 from toolsight.detection.pipeline import DetectionConfig, Detector
 from toolsight.detection.templates import TemplateCache
-from toolsight.pipeline import PipelineConfig, PosePipeline
+from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.predict import load_dataset_instruments
 from toolsight.render import create_renderer
 from toolsight.render.base import Renderer

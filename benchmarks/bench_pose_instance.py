@@ -25,7 +25,7 @@ from _procs import machine_info
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
-from toolsight.pipeline import PipelineConfig, PosePipeline, instances_from_labelled_masks
+from toolsight.pose.pipeline import PipelineConfig, PosePipeline, instances_from_labelled_masks
 from toolsight.predict import gt_masks_of_sample, load_dataset_instruments
 from toolsight.render import create_renderer
 

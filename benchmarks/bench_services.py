@@ -41,7 +41,7 @@ from services.launch import Stack, StackConfig, parse_replicas
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 from toolsight.detection.pipeline import DetectionConfig, Detector
-from toolsight.pipeline import PipelineConfig, PosePipeline
+from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.predict import load_dataset_instruments
 from toolsight.render import create_renderer
 

@@ -1,12 +1,12 @@
 """Tracking mode (issue 7, item 3): latency per 5-view update and accuracy / drift against
 per-frame full estimation with GT masks, on a synthetic sequence with realistic motion.
 
-The sequence (`toolsight.data.synth_sequence`): `--recordings` recordings x `--frames` frames,
+The sequence (`toolsight.data.synth.sequence`): `--recordings` recordings x `--frames` frames,
 5 cameras, 640x480, instruments moving 5-20 mm and turning 2-10 deg between frames. Held-out by
 default (`--seed 1000`, all 12 instruments); tune only with `--seed` < 100 (the 8 tuning
 instruments). Both runs use the same frames:
 
-* tracking (`toolsight.tracking_dataset.track_dataset`, masks="gt"): the first frame of each
+* tracking (`toolsight.tracking.dataset.track_dataset`, masks="gt"): the first frame of each
   recording by full estimation with GT masks, then tracking (masks segmented from the images,
   never GT), with full estimation as the fallback for lost instruments;
 * per-frame full estimation with GT modal masks (`predict_dataset`, masks="gt").
@@ -48,16 +48,16 @@ from _procs import machine_info
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
 from toolsight.data.synth import SynthConfig
-from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.eval.bop_results import PoseEstimate
 from toolsight.eval.evaluate import load_model_points
 from toolsight.eval.pose_errors import add_or_adds
-from toolsight.pose.sparse_model import SparseModelStore
 from toolsight.predict import predict_dataset
 from toolsight.render import create_renderer
 from toolsight.render.base import Renderer
 from toolsight.tracking import Tracker, TrackingConfig, TrackUpdate
-from toolsight.tracking_dataset import track_dataset
+from toolsight.tracking.dataset import track_dataset
+from toolsight.tracking.sparse_model import SparseModelStore
 
 RESULTS = Path(__file__).parent / "results" / "tracking.json"
 

@@ -1,7 +1,7 @@
 """Tracking mode through the services: per-frame latency of a tracked `/v1/estimate` (with a
 `track_id`) vs a full one on the same frame sets, and the accuracy of both.
 
-A synthetic tracking sequence (`toolsight.data.synth_sequence`, `--seed`, one recording of
+A synthetic tracking sequence (`toolsight.data.synth.sequence`, `--seed`, one recording of
 `--runs + 1` frames, 5 views 640x480 RGB-D, two instruments moving 5-20 mm / 2-10 deg per frame);
 a `toolsight serve` stack (1 replica per stage, private redis-server, default settings:
 classical backends, 162-view templates), both instruments registered over HTTP. Frame 0 is
@@ -34,7 +34,7 @@ from services.client import GatewayClient, pose_matrix
 from services.launch import Stack, StackConfig
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig
-from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.eval.pose_errors import adds
 from toolsight.predict import load_dataset_instruments
 

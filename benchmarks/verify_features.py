@@ -31,7 +31,7 @@ from toolsight.estimator import (
 )
 from toolsight.eval.evaluate import load_model_points
 from toolsight.eval.pose_errors import add_or_adds
-from toolsight.pipeline import PipelineConfig
+from toolsight.pose.pipeline import PipelineConfig
 from toolsight.pose.types import CoarseEstimate, PoseResult
 from toolsight.predict import load_dataset_instruments, predict_dataset
 from toolsight.render import create_renderer

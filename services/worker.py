@@ -85,8 +85,8 @@ from services.gateway.schemas import (
 )
 from services.rig_worker import rig_update
 from toolsight.detection.types import Instance3D, Masklet
-from toolsight.pipeline import select_instances
 from toolsight.pose.acceptance import answers as acceptance_answers
+from toolsight.pose.pipeline import select_instances
 from toolsight.pose.types import PoseResult
 
 T = TypeVar("T")

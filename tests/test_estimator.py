@@ -12,8 +12,8 @@ from toolsight.estimator import Estimator, EstimatorConfig
 from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
-from toolsight.pipeline import instances_from_labelled_masks
 from toolsight.pose.acceptance import AnswerStatus
+from toolsight.pose.pipeline import instances_from_labelled_masks
 from toolsight.pose.types import PoseStatus
 from toolsight.render.base import Renderer
 

@@ -16,8 +16,11 @@ from toolsight.data.frameset import FrameSet, View
 from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
-from toolsight.pose.sparse_model import SparseModelConfig, SparseModelStore
-from toolsight.pose.sparse_tracking import (
+from toolsight.pose.types import PoseStatus
+from toolsight.render.base import Renderer, RenderItem
+from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath
+from toolsight.tracking.sparse_model import SparseModelConfig, SparseModelStore
+from toolsight.tracking.sparse_tracking import (
     FrameStack,
     SparseTrackConfig,
     TrackInputs,
@@ -26,9 +29,6 @@ from toolsight.pose.sparse_tracking import (
     track_sparse,
     track_sparse_many,
 )
-from toolsight.pose.types import PoseStatus
-from toolsight.render.base import Renderer, RenderItem
-from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath
 
 T0 = make_T(rotation_exp(np.array([0.0, 0.0, 0.4])), np.array([10.0, -5.0, 20.0]))
 #: the known motion between the two frame sets: 1.5 mm and 0.8 degrees (object frame)

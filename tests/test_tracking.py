@@ -13,7 +13,7 @@ from toolsight.cli import main
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
 from toolsight.data.synth import SynthConfig
-from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.eval.bop_results import read_bop_csv
 from toolsight.eval.pose_errors import adds
 from toolsight.instruments.instrument import Instrument

@@ -14,7 +14,7 @@ from services.common.tracks import TrackPayload, track_from_payload, track_to_pa
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
 from toolsight.data.synth import SynthConfig
-from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.instruments.instrument import Instrument
 from toolsight.predict import gt_masks_of_sample, load_dataset_instruments
 from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath

@@ -75,7 +75,7 @@ def _real_rig_of(args: argparse.Namespace) -> Any:
     """`synth --real-rig` settings (a `RealRig`), or None without the flag."""
     if not args.real_rig:
         return None
-    from toolsight.data.synth_real_rig import RealRig
+    from toolsight.data.synth.config import RealRig
 
     deg, mm = args.rig_error
     scale_pct, surface_mm = args.model_error
@@ -92,7 +92,7 @@ def _real_rig_of(args: argparse.Namespace) -> Any:
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from toolsight.data.synth import SynthConfig, generate_dataset
-    from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+    from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 
     instruments: tuple[str | int, ...] | None = None
     if args.instruments:
@@ -237,7 +237,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from toolsight.detection.pipeline import DetectionConfig
     from toolsight.estimator import EstimatorConfig
     from toolsight.eval.bop_results import write_bop_csv
-    from toolsight.pipeline import PipelineConfig
+    from toolsight.pose.pipeline import PipelineConfig
     from toolsight.predict import predict_dataset
     from toolsight.render import create_renderer
 
@@ -362,7 +362,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 def cmd_track(args: argparse.Namespace) -> int:
     from toolsight.eval.bop_results import write_bop_csv
     from toolsight.render import create_renderer
-    from toolsight.tracking_dataset import TrackedSample, track_dataset
+    from toolsight.tracking.dataset import TrackedSample, track_dataset
 
     dataset = _open_dataset(args.dataset, args.split, args.rig)
     print(_grouping_line(dataset, args))
@@ -561,7 +561,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from toolsight.eval.bop_results import write_bop_csv
     from toolsight.eval.evaluate import evaluate_detections, evaluate_poses, format_report
     from toolsight.export import write_poses_json
-    from toolsight.pipeline import PipelineConfig
+    from toolsight.pose.pipeline import PipelineConfig
     from toolsight.predict import predict_dataset
     from toolsight.render import create_renderer
 

@@ -22,7 +22,6 @@ from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D
 from toolsight.instruments.appearance import is_textured
 from toolsight.instruments.instrument import Instrument
-from toolsight.pipeline import PipelineConfig, PosePipeline
 from toolsight.pose.acceptance import (
     InstrumentAnswer,
     VerifiedAcceptance,
@@ -30,6 +29,7 @@ from toolsight.pose.acceptance import (
     answers,
     confidence,
 )
+from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.pose.types import CoarseEstimate, PoseResult, PoseStatus
 from toolsight.pose.verify import (
     PosedInstance,
@@ -332,7 +332,8 @@ def verify_answers(
 ) -> VerifiedPoses:
     """Verify `poses` (of the instances `posed`, aligned) against `frameset`, decide which are
     `ok` (`accept_poses`) and render the `ok` ones' visible masks. The renderer must hold each
-    instrument's mesh under `toolsight.pipeline` render keys (a `PosePipeline` uploads them)."""
+    instrument's mesh under `toolsight.pose.pipeline` render keys (a `PosePipeline` uploads
+    them)."""
     if len(posed) != len(poses):
         raise ValueError(f"{len(posed)} instances but {len(poses)} poses")
     finite = [i for i, p in enumerate(poses) if np.all(np.isfinite(p.T_world_from_obj))]

@@ -20,8 +20,8 @@ from toolsight.eval.bop_results import PoseEstimate
 from toolsight.eval.coco_results import Detection, bbox_from_mask
 from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.loading import load_instrument
-from toolsight.pipeline import PipelineConfig, instances_from_labelled_masks
 from toolsight.pose.acceptance import AnswerStatus, InstrumentAnswer
+from toolsight.pose.pipeline import PipelineConfig, instances_from_labelled_masks
 from toolsight.pose.types import PoseResult, PoseStatus
 from toolsight.render.base import Renderer
 

@@ -19,7 +19,7 @@ from services.common.stage_api import PoseOptions
 from toolsight.detection.pipeline import DetectionConfig, Detector
 from toolsight.detection.templates import TemplateConfig
 from toolsight.instruments import Instrument
-from toolsight.pipeline import PipelineConfig, PosePipeline
+from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.render import Renderer, create_renderer
 
 _WEIGHTED = {"sam2", "dinov2", "foundationpose"}

@@ -28,7 +28,8 @@ class Backends(Payload):
 
 
 class PoseOptions(Payload):
-    """What the pose stages need of the estimate options (`toolsight.pipeline.PipelineConfig`)."""
+    """What the pose stages need of the estimate options
+    (`toolsight.pose.pipeline.PipelineConfig`)."""
 
     refine: bool = Field(True, description="run contour refinement after the coarse pose")
     use_depth: bool = Field(True, description="use depth where views have it")

@@ -226,7 +226,7 @@ class OverlayRenderer:
     def _render(
         self, job_id: str, req: dict[str, Any], result: dict[str, Any], coarse: bool
     ) -> dict[int, bytes]:
-        from toolsight.pipeline import PipelineConfig
+        from toolsight.pose.pipeline import PipelineConfig
         from toolsight.viz import encode_png, sample_overlays
 
         try:

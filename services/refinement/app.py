@@ -54,7 +54,7 @@ from services.refinement.calibrate import CalibrateRequest, CalibrateResponse, c
 from toolsight.data.frameset import FrameSet
 from toolsight.estimator import EstimatorConfig, coarse_confidence, verify_answers
 from toolsight.instruments.instrument import Instrument
-from toolsight.pose.sparse_model import SparseModelStore
+from toolsight.tracking.sparse_model import SparseModelStore
 
 
 def _check_aligned(

@@ -11,8 +11,8 @@ from services.common.backends import template_config
 from services.common.model_store import ModelStore
 from services.common.settings import Settings
 from toolsight.detection.templates import TemplateCache
-from toolsight.pose.sparse_model import SparseModelStore
 from toolsight.render import Renderer
+from toolsight.tracking.sparse_model import SparseModelStore
 
 log = logging.getLogger("services.templates")
 

@@ -18,7 +18,7 @@ from toolsight.calibration.check import (
 from toolsight.calibration.corrections import correction_errors, exp_about
 from toolsight.calibration.online import RigCalibration
 from toolsight.calibration.self_calibration import CalibrationTarget
-from toolsight.data.synth_rig import make_rig_camera
+from toolsight.data.synth.rig import make_rig_camera
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument

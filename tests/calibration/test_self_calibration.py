@@ -14,7 +14,7 @@ from toolsight.calibration.self_calibration import (
     SelfCalibrationConfig,
     self_calibrate,
 )
-from toolsight.data.synth_rig import make_rig_camera
+from toolsight.data.synth.rig import make_rig_camera
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument

@@ -12,7 +12,8 @@ import pytest
 import trimesh
 
 from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import HELD_OUT_SEEDS, TUNING_SEEDS, SynthConfig, generate_dataset
+from toolsight.data.synth import SynthConfig, generate_dataset
+from toolsight.data.synth.config import HELD_OUT_SEEDS, TUNING_SEEDS
 from toolsight.geometry.se3 import inverse, transform_points
 
 # three registered instruments (the other bundled ones become distractors): fewer PLYs to write

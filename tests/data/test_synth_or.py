@@ -17,13 +17,14 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from toolsight.cli import main
-from toolsight.data import synth_or
-from toolsight.data import synth_scene as sc
 from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import DOMAINS, SynthConfig, generate_dataset
-from toolsight.data.synth_or import OrDomain, OrSupport, _HeightField, _OrBuilder
-from toolsight.data.synth_recording import rng_stream
-from toolsight.data.synth_sequence import generate_sequence
+from toolsight.data.synth import SynthConfig, generate_dataset
+from toolsight.data.synth import or_domain as synth_or
+from toolsight.data.synth import scene as sc
+from toolsight.data.synth.config import DOMAINS, OrDomain
+from toolsight.data.synth.or_domain import OrSupport, _HeightField, _OrBuilder
+from toolsight.data.synth.recording import rng_stream
+from toolsight.data.synth.sequence import generate_sequence
 from toolsight.geometry.se3 import inverse, transform_points
 from toolsight.instruments.instrument import sample_surface
 from toolsight.instruments.or_set import OR_FIRST_OBJ_ID, OR_NAMES

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from toolsight.data import synth_scene as sc
-from toolsight.data.synth_rig import MVPSP_RIG, camera_elevation_deg, make_rig_camera
-from toolsight.data.synth_sensor import (
+from toolsight.data.synth import scene as sc
+from toolsight.data.synth.rig import MVPSP_RIG, camera_elevation_deg, make_rig_camera
+from toolsight.data.synth.sensor import (
     DepthNoise,
     HardEffects,
     RgbNoise,
@@ -176,7 +176,7 @@ def test_lying_and_air_poses_touch_or_clear_the_drape() -> None:
 
 
 def test_instrument_selection_by_name_or_id() -> None:
-    from toolsight.data.synth import _select_instruments
+    from toolsight.data.synth.dataset import _select_instruments
 
     reg, others = _select_instruments((2, "drill"), hard=False)
     assert [i.obj_id for i in reg] == [1, 2]

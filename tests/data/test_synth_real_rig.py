@@ -11,7 +11,7 @@ import pytest
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
-from toolsight.data.synth_real_rig import (
+from toolsight.data.synth.real_rig import (
     RealRig,
     extrinsic_error,
     interpolate_pose,

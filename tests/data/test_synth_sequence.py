@@ -9,7 +9,7 @@ import pytest
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig
-from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 
 
 @pytest.fixture(scope="module")

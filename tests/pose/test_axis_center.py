@@ -10,9 +10,9 @@ from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Masklet
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp
-from toolsight.pipeline import triangulate_center
 from toolsight.pose.axis_center import AxisCenterConfig, axis_line, axis_line_center
 from toolsight.pose.coarse import _triangulate_mask_centroids
+from toolsight.pose.pipeline import triangulate_center
 from toolsight.pose.types import PoseView
 
 LENGTH, RADIUS = 150.0, 3.0  # mm: a scalpel-like rod along the object x axis

@@ -415,7 +415,7 @@ def test_the_coarse_backend_is_created_on_first_use(renderer: Renderer, tmp_path
     with FoundationPose configured and no model files, construction succeeds and the clear
     missing-file error comes on first use."""
     from toolsight.models.onnx_session import ModelFileError
-    from toolsight.pipeline import PipelineConfig, PosePipeline
+    from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 
     cfg = CoarsePoseConfig(
         backend="foundationpose", backend_kwargs={"foundationpose": {"models_dir": str(tmp_path)}}

@@ -25,8 +25,8 @@ from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, look_at, make_T, random_rotation
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
-from toolsight.pipeline import PipelineConfig, PosePipeline
 from toolsight.pose.backends.classical import exact_distance_transform
+from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.render import RendererUnavailableError, RenderItem, create_renderer
 from toolsight.render.base import Renderer
 

@@ -16,7 +16,7 @@ from toolsight.geometry.rotations import symmetric_pose_error
 from toolsight.geometry.se3 import inverse, look_at, make_T, random_rotation, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
-from toolsight.pipeline import CandidateSelection, PipelineConfig, PosePipeline
+from toolsight.pose.pipeline import CandidateSelection, PipelineConfig, PosePipeline
 from toolsight.pose.types import CoarseEstimate, PoseStatus
 from toolsight.render import RendererUnavailableError, RenderItem, create_renderer
 from toolsight.render.base import Renderer

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from toolsight.detection.types import Instance3D, Masklet
-from toolsight.pipeline import PipelineConfig, same_place, select_instances
+from toolsight.pose.pipeline import PipelineConfig, same_place, select_instances
 
 H, W = 60, 80
 

@@ -36,7 +36,7 @@ from toolsight.versions import library_versions
 if TYPE_CHECKING:
     from tests.services.conftest import Processes, RedisServer
     from toolsight.estimator import FrameSetEstimate
-    from toolsight.pipeline import PipelineConfig
+    from toolsight.pose.pipeline import PipelineConfig
 
 
 TEMPLATE_VIEWS = 42
@@ -220,7 +220,7 @@ def _in_process(
     from toolsight.detection.pipeline import DetectionConfig
     from toolsight.detection.templates import TemplateConfig
     from toolsight.estimator import Estimator, EstimatorConfig
-    from toolsight.pipeline import PipelineConfig
+    from toolsight.pose.pipeline import PipelineConfig
     from toolsight.predict import load_dataset_instruments
 
     config = config or PipelineConfig()
@@ -286,7 +286,7 @@ def _assert_same_answers(out: dict[str, Any], expected: FrameSetEstimate, order:
 def test_options_views_and_refine_off_match_in_process_and_use_both_replicas(
     stack: Stack, renderer: Renderer
 ) -> None:
-    from toolsight.pipeline import PipelineConfig
+    from toolsight.pose.pipeline import PipelineConfig
 
     ids = _register_all(stack)
     options = {"views": [0, 1, 3], "refine": False, "use_depth": False}

@@ -35,7 +35,7 @@ from toolsight.calibration.corrections import correction_errors
 from toolsight.calibration.online import RigCalibration
 from toolsight.calibration.self_calibration import CalibrationTarget
 from toolsight.calibration.targets import calibration_targets
-from toolsight.data.synth_rig import make_rig_camera
+from toolsight.data.synth.rig import make_rig_camera
 from toolsight.geometry.camera import Camera
 from toolsight.render import create_renderer
 from toolsight.render.base import Renderer

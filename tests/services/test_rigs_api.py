@@ -29,7 +29,7 @@ from services.common.model_store import ModelStore
 from services.common.settings import Settings
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig
-from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.rig.rig_file import Rig, rig_to_dict
 
 if TYPE_CHECKING:

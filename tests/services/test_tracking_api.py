@@ -29,7 +29,7 @@ from services.common.codec import decode_array, encode_array
 from services.common.tracks import TrackStateRecord
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.synth import SynthConfig
-from toolsight.data.synth_sequence import SequenceMotion, generate_sequence
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.eval.pose_errors import adds
 from toolsight.predict import load_dataset_instruments
 

@@ -95,7 +95,7 @@ def test_select_instances_keeps_the_best_per_class_above_the_threshold() -> None
     import numpy as np
 
     from toolsight.detection.types import Instance3D
-    from toolsight.pipeline import PipelineConfig, select_instances
+    from toolsight.pose.pipeline import PipelineConfig, select_instances
 
     def inst(obj_id: int, score: float) -> Instance3D:
         return Instance3D(obj_id, np.zeros(3), score, {})

@@ -7,7 +7,7 @@ A correction of camera c is a small world-frame motion `E_c` (4, 4) with
 i.e. the camera sees the world moved by `E_c`. Reported in the camera's own frame it is
 `T_true_from_written = T_written @ E_c @ inverse(T_written)` (rotation degrees, translation mm):
 the transform that takes the written camera frame to the corrected one, the inverse of an
-injected `T_written_from_true` (`toolsight.data.synth_real_rig`).
+injected `T_written_from_true` (`toolsight.data.synth.real_rig`).
 
 Gauge: the instruments fix the cameras only relative to each other; moving the whole world by G
 (`E_c -> E_c @ inverse(G)` for every camera, instrument poses `G @ T_world_from_obj`) changes no

@@ -35,7 +35,7 @@ def injected_errors(
 def _injected(dataset_dir: Path | None) -> dict[int, dict[int, np.ndarray]] | None:
     if dataset_dir is None:
         return None
-    from toolsight.data.synth_real_rig import read_real_rig
+    from toolsight.data.synth.real_rig import read_real_rig
 
     return read_real_rig(dataset_dir)
 

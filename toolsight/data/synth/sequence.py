@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from toolsight.data import synth_scene as sc
-from toolsight.data.synth import SynthConfig, SynthSummary, generate_dataset
-from toolsight.data.synth_recording import Recording, Track
+from toolsight.data.synth import scene as sc
+from toolsight.data.synth.config import SynthConfig
+from toolsight.data.synth.dataset import SynthSummary, generate_dataset
+from toolsight.data.synth.recording import Recording, Track
 from toolsight.geometry.se3 import make_T, rotation_exp
 
 

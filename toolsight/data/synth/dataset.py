@@ -1,17 +1,17 @@
 """Synthetic MVPSP-like multi-view benchmark (the paper's synthetic ablation set).
 
 `generate_dataset(out_dir, SynthConfig(...))` renders recordings of a surgical site seen by five
-static RGB-D cameras (`toolsight.data.synth_rig`: 0 left, 1 opposite-left, 2 opposite-right,
+static RGB-D cameras (`toolsight.data.synth.rig`: 0 left, 1 opposite-left, 2 opposite-right,
 3 right, 4 ceiling; {1, 2} is the 2-camera subset opposite the surgeon) and writes an MVPSP-style
 BOP dataset (`toolsight.data.bop`): `scene_id = recording * 1000 + camera`, `im_id` = frame,
 `time_us = frame * 33333 + per-camera jitter (< 3 ms)`, depth in mm (depth_scale 0.1).
 
-Scene content per recording (`toolsight.data.synth_scene`): a folded, textured drape over a
+Scene content per recording (`toolsight.data.synth.scene`): a folded, textured drape over a
 table in a tiled room; 1-3 registered instruments (one instance per instrument) lying on the
 drape or held 30-200 mm above it, moving a few mm / degrees per frame; unregistered
 distractors (the bundled instruments not registered, gauze, sponges, tubes, clamps),
 tripod-leg-like poles and gloved hands that occlude; one light per recording with per-part
-materials (steel parts shiny). Sensor models (`toolsight.data.synth_sensor`): RGB noise, blur,
+materials (steel parts shiny). Sensor models (`toolsight.data.synth.sensor`): RGB noise, blur,
 JPEG artefacts, vignetting; depth noise growing with z**2, random / depth-edge / metal dropouts.
 `hard=True`: grey steel instruments whose grips share one palette (colour does not identify an
 instrument), steel distractors and poles near the site, clustered depth holes and multipath bias
@@ -29,7 +29,8 @@ Held-out split: tune methods on datasets generated with seeds in `TUNING_SEEDS` 
 report final figures on seeds in `HELD_OUT_SEEDS` (>= 1000, e.g. `seed=1000`) only; never tune on
 seeds >= 1000.
 
-Domains (`SynthConfig.domain`): "standard" is everything above. "or" (`toolsight.data.synth_or`)
+Domains (`SynthConfig.domain`): "standard" is everything above. "or"
+(`toolsight.data.synth.or_domain`)
 is a second validation domain with other instrument designs (obj_ids 21..26), specular steel
 under one OR lamp, trays / towels / folded drapes, instruments lying on each other and more
 missing depth on metal; the same rig, writer and ground truth. It is for reporting only: never
@@ -42,17 +43,17 @@ import functools
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from toolsight.data import synth_or, synth_real_rig
 from toolsight.data.bop_types import scene_id_of
 from toolsight.data.bop_writer import BopMultiViewWriter
-from toolsight.data.synth_real_rig import RealRig
-from toolsight.data.synth_recording import (
+from toolsight.data.synth import or_domain, real_rig
+from toolsight.data.synth.config import SynthConfig
+from toolsight.data.synth.recording import (
     STREAM_MOTION,
     STREAM_RIG,
     STREAM_SENSOR,
@@ -66,11 +67,8 @@ from toolsight.data.synth_recording import (
     rng_stream,
     upload_instrument,
 )
-from toolsight.data.synth_rig import MVPSP_RIG, RigPerturbation, make_rig_camera
-from toolsight.data.synth_sensor import (
-    DepthNoise,
-    HardEffects,
-    RgbNoise,
+from toolsight.data.synth.rig import MVPSP_RIG, make_rig_camera
+from toolsight.data.synth.sensor import (
     apply_depth_sensor,
     apply_rgb_sensor,
 )
@@ -88,172 +86,6 @@ from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.loading import save_instrument_ply
 from toolsight.render import RenderItem, create_renderer
 from toolsight.render.base import Renderer
-
-#: Seeds of the tuning split (datasets used while developing / tuning a method).
-TUNING_SEEDS: range = range(1, 100)
-#: Seeds of the held-out split (report final numbers only on these; never tune on them).
-HELD_OUT_SEEDS: range = range(1000, 2000)
-#: Names accepted by `SynthConfig.domain`.
-DOMAINS: tuple[str, ...] = ("standard", "or")
-
-
-@dataclass(frozen=True)
-class SynthConfig:
-    """What `generate_dataset` renders.
-
-    Attributes:
-        recordings: number of recordings (each: one static rig, one scene).
-        frames: frames per recording (multi-view samples), 33.3 ms apart.
-        width, height: image size, pixels (focal lengths scale with width / 640).
-        seed: master seed; see `TUNING_SEEDS` / `HELD_OUT_SEEDS`.
-        instruments: registered instruments by bundled name, obj_id, or split name ("tuning",
-            "held_out", "all"); None = the 8 tuning instruments.
-            Bundled instruments not listed appear as unregistered distractors.
-            Domain "or": its design names (`toolsight.instruments.or_set.OR_NAMES`), obj_ids
-            21..26 or "all"; None = all six.
-        hard: hard mode (see the module docstring); domain "standard" only.
-        split: BOP split folder.
-        cameras: rig cameras to render (subset of 0..4); the others are not rendered, and the
-            images of a camera do not depend on which other cameras are rendered.
-        instruments_per_frame: (min, max) registered instruments per recording (present in
-            every frame of it), at most one instance each.
-        air_prob: probability that an instrument is held above the drape instead of lying.
-        air_height_mm: (min, max) height of a held instrument's lowest point above the drape.
-        air_pitch_deg: (min, max) tilt of a held instrument's long axis, degrees.
-        hold_prob: probability that a held instrument has a gloved hand on it.
-        motion_mm, motion_deg: per-frame motion of instruments (sigma per axis), mm / degrees.
-        distractors: (min, max) unregistered objects on the drape per recording.
-        poles: (min, max) tripod-leg-like poles per recording (normal mode: beside the table).
-        hard_poles: (min, max) steel poles standing on the drape near the site in hard mode.
-        occluders: (min, max) free gloved hands above the site per recording.
-        glove_clearance_mm: horizontal distance a free hand's palm centre keeps from every
-            registered instrument, mm (hands occlude parts of instruments, not whole ones).
-        site_radius_mm: (x, y) half size of the area where registered instruments are placed.
-        rgb_noise, depth_noise: sensor models.
-        hard_effects: hard-mode degradations (used only when `hard`).
-        distortion: 0 = ideal pinhole cameras; > 0 = small lens distortion (~1: k1 ~ -0.1),
-            rendered by warping the ideal images.
-        frame_period_us: time between frames, microseconds.
-        time_jitter_us: per-camera capture time jitter, [0, value) microseconds (< 8 ms).
-        rig_perturbation: per-recording jitter of the rig.
-        drape_texture_px: width of the drape texture (texels over ~2.6 m of cloth).
-        fold_mm: amplitude of the drape's folds away from the site, mm.
-        domain: "standard" (this generator as it always was) or "or" (the second validation
-            domain, see the module docstring; never tune on it).
-        or_domain: what domain "or" changes (`synth_or.OrDomain`); unused in "standard". In
-            domain "or" its fields replace instruments_per_frame, air_prob, fold_mm and
-            depth_noise; poles, hard_poles and hard_effects do not apply there.
-        real_rig: None = exact extrinsics, models and synchronisation (as always); a
-            `synth_real_rig.RealRig` = the errors of a real rig: wrong written extrinsics,
-            a registered model that differs from the imaged one, per-camera capture offsets
-            with moving instruments, optional motion blur (ground truth in the true camera
-            frames; what was injected goes to real_rig.json).
-        image_ext: ".png" (lossless) or ".jpg" (as the published MVPSP tree) for rgb/.
-        models_eval: also write `models_eval/` (a copy of `models/`) as the MVPSP reference
-            loader reads it.
-    """
-
-    recordings: int = 4
-    frames: int = 5
-    width: int = 640
-    height: int = 480
-    seed: int = 1
-    instruments: tuple[str | int, ...] | None = None
-    hard: bool = False
-    split: str = "test"
-    cameras: tuple[int, ...] = (0, 1, 2, 3, 4)
-    instruments_per_frame: tuple[int, int] = (1, 3)
-    air_prob: float = 0.35
-    air_height_mm: tuple[float, float] = (30.0, 200.0)
-    air_pitch_deg: tuple[float, float] = (10.0, 55.0)
-    hold_prob: float = 0.6
-    motion_mm: float = 2.0
-    motion_deg: float = 1.5
-    distractors: tuple[int, int] = (1, 4)
-    poles: tuple[int, int] = (0, 2)
-    hard_poles: tuple[int, int] = (1, 3)
-    occluders: tuple[int, int] = (0, 2)
-    glove_clearance_mm: float = 60.0
-    site_radius_mm: tuple[float, float] = (200.0, 150.0)
-    rgb_noise: RgbNoise = field(default_factory=RgbNoise)
-    depth_noise: DepthNoise = field(default_factory=DepthNoise)
-    hard_effects: HardEffects = field(default_factory=HardEffects)
-    distortion: float = 0.0
-    frame_period_us: int = 33333
-    time_jitter_us: int = 2500
-    rig_perturbation: RigPerturbation = field(default_factory=RigPerturbation)
-    drape_texture_px: int = 1024
-    fold_mm: float = 8.0
-    domain: str = "standard"
-    or_domain: synth_or.OrDomain = field(default_factory=synth_or.OrDomain)
-    real_rig: RealRig | None = None
-    image_ext: str = ".png"
-    models_eval: bool = False
-
-    def __post_init__(self) -> None:
-        if self.image_ext not in (".png", ".jpg"):
-            raise ValueError(f"image_ext must be '.png' or '.jpg', got {self.image_ext!r}")
-        if self.real_rig is not None:
-            if not isinstance(self.real_rig, RealRig):
-                raise ValueError(f"real_rig must be a RealRig or None, got {self.real_rig!r}")
-            if self.time_jitter_us + self.real_rig.sync_offset_us >= 8000:
-                raise ValueError(
-                    f"time_jitter_us ({self.time_jitter_us}) + real_rig.sync_offset_us "
-                    f"({self.real_rig.sync_offset_us}) must stay below 8000 (one frame set)"
-                )
-        if self.domain not in DOMAINS:
-            raise ValueError(
-                f"domain must be one of {', '.join(repr(d) for d in DOMAINS)}; got {self.domain!r}"
-            )
-        if self.domain == "or" and self.hard:
-            raise ValueError(
-                "hard applies to domain 'standard' only; domain 'or' has its own look "
-                "(SynthConfig.or_domain)"
-            )
-        if not isinstance(self.or_domain, synth_or.OrDomain):
-            raise ValueError(f"or_domain must be a synth_or.OrDomain, got {self.or_domain!r}")
-        for name in ("recordings", "frames"):
-            v = getattr(self, name)
-            if not isinstance(v, int | np.integer) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-        if self.width < 32 or self.height < 32:
-            raise ValueError(f"width and height must be >= 32, got {self.width}x{self.height}")
-        cams = tuple(int(c) for c in self.cameras)
-        if (
-            not cams
-            or len(set(cams)) != len(cams)
-            or any(not 0 <= c < len(MVPSP_RIG) for c in cams)
-        ):
-            raise ValueError(
-                f"cameras must be distinct ids in [0, {len(MVPSP_RIG)}), got {self.cameras!r}"
-            )
-        for name in ("instruments_per_frame", "distractors", "poles", "hard_poles", "occluders"):
-            lo, hi = getattr(self, name)
-            if not 0 <= lo <= hi:
-                raise ValueError(f"{name} must be (min, max) with 0 <= min <= max, got {(lo, hi)}")
-        if self.instruments_per_frame[0] < 1:
-            raise ValueError(
-                f"instruments_per_frame min must be >= 1, got {self.instruments_per_frame}"
-            )
-        for name in ("air_prob", "hold_prob"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {v}")
-        lo, hi = self.air_height_mm
-        if not 0 <= lo <= hi:
-            raise ValueError(
-                f"air_height_mm must be (min, max) with 0 <= min <= max, got {(lo, hi)}"
-            )
-        if not 0 <= self.time_jitter_us < 8000:
-            raise ValueError(f"time_jitter_us must be in [0, 8000), got {self.time_jitter_us}")
-        if self.frame_period_us <= self.time_jitter_us + 8000:
-            raise ValueError(
-                f"frame_period_us ({self.frame_period_us}) must exceed time_jitter_us + 8 ms"
-            )
-        if self.distortion < 0:
-            raise ValueError(f"distortion must be >= 0, got {self.distortion}")
-        if self.seed < 0:
-            raise ValueError(f"seed must be >= 0, got {self.seed}")
 
 
 @dataclass(frozen=True)
@@ -471,7 +303,7 @@ def _render_view(
         od = cfg.or_domain
         rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, od.rgb_effects)
         depth_s = apply_depth_sensor(depth, metal, rng, od.depth_noise, od.depth_effects)
-        depth_s = synth_or.drop_glare(depth_s, rgb, metal, rng, od)
+        depth_s = or_domain.drop_glare(depth_s, rgb, metal, rng, od)
     else:
         hard = cfg.hard_effects if cfg.hard else None
         rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, hard)
@@ -559,14 +391,14 @@ def _real_rig_recording(
     instance count and per camera (T_written_from_true, sync offset us)."""
     rr = cfg.real_rig
     assert rr is not None
-    frames = [synth_real_rig.snapshot(scene)]
+    frames = [real_rig.snapshot(scene)]
     for f in range(1, cfg.frames + 1):  # one frame more: the last frame's views interpolate
         step(scene, rng_stream(cfg.seed, STREAM_MOTION, rec, f), cfg)
-        frames.append(synth_real_rig.snapshot(scene))
+        frames.append(real_rig.snapshot(scene))
     injected = {
         v.cam_id: (
-            synth_real_rig.extrinsic_error(cfg.seed, rec, v.cam_id, rr),
-            synth_real_rig.sync_offset_us(cfg.seed, rec, v.cam_id, rr),
+            real_rig.extrinsic_error(cfg.seed, rec, v.cam_id, rr),
+            real_rig.sync_offset_us(cfg.seed, rec, v.cam_id, rr),
         )
         for v in views
     }
@@ -580,11 +412,11 @@ def _real_rig_recording(
             if rr.exposure_us > 0:
                 half = 0.5 * rr.exposure_us / period
                 moves = tuple(
-                    functools.partial(synth_real_rig.set_time, scene, frames, f, alpha + d)
+                    functools.partial(real_rig.set_time, scene, frames, f, alpha + d)
                     for d in (-half, half, 0.0)
                 )
-            synth_real_rig.set_time(scene, frames, f, alpha)
-            real = _RealView(synth_real_rig.written_camera(view.camera, D), sync, moves)
+            real_rig.set_time(scene, frames, f, alpha)
+            real = _RealView(real_rig.written_camera(view.camera, D), sync, moves)
             n += _render_view(renderer, writer, cfg, scene, scene.bodies(), view, rec, f, real)
             progress()
     return n, injected
@@ -626,8 +458,8 @@ def generate_dataset(
         config: what to render; None = `SynthConfig()`.
         progress: called as progress(images_done, images_total) after every image.
         motion: moves a recording by one frame, `motion(scene, rng, config)`; None =
-            `synth_recording.advance` (small random motion; see `toolsight.data.synth_sequence`
-            for tracking sequences), in domain "or" `synth_or.advance` (lying objects stay).
+            `synth_recording.advance` (small random motion; see `toolsight.data.synth.sequence`
+            for tracking sequences), in domain "or" `or_domain.advance` (lying objects stay).
 
     Returns:
         `SynthSummary` (counts, wall time, registered instruments).
@@ -646,7 +478,7 @@ def generate_dataset(
             f"out_dir {out} already holds a dataset ({existing[0]}); use an empty folder"
         )
     if cfg.domain == "or":
-        reg_inst, reg_look, other_inst = synth_or.select_instruments(cfg.instruments)
+        reg_inst, reg_look, other_inst = or_domain.select_instruments(cfg.instruments)
     else:
         reg_inst, other_inst = _select_instruments(cfg.instruments, cfg.hard)
         reg_look = reg_inst
@@ -661,7 +493,7 @@ def generate_dataset(
         # a callable PlySource would be called with a temporary path
         written = reg_inst
         if cfg.real_rig is not None:
-            written = [synth_real_rig.registered_model(i, cfg.seed, cfg.real_rig) for i in reg_inst]
+            written = [real_rig.registered_model(i, cfg.seed, cfg.real_rig) for i in reg_inst]
         models = [
             (i.obj_id, i.info, save_instrument_ply(i, models_dir / f"obj_{i.obj_id:06d}.ply"))
             for i in written
@@ -673,9 +505,9 @@ def generate_dataset(
         registered: list[InstrumentAsset]
         others: list[InstrumentAsset]
         if cfg.domain == "or":
-            registered = [synth_or.upload_instrument(renderer, i, "reg") for i in reg_look]
-            others = [synth_or.upload_instrument(renderer, i, "oth") for i in other_inst]
-            build, default_motion = synth_or.build_recording, synth_or.advance
+            registered = [or_domain.upload_instrument(renderer, i, "reg") for i in reg_look]
+            others = [or_domain.upload_instrument(renderer, i, "oth") for i in other_inst]
+            build, default_motion = or_domain.build_recording, or_domain.advance
         else:
             registered = [upload_instrument(renderer, i, "reg", cfg.hard) for i in reg_inst]
             others = [upload_instrument(renderer, i, "oth", cfg.hard) for i in other_inst]
@@ -710,9 +542,9 @@ def generate_dataset(
                 renderer.remove_mesh(key)
         writer.finish()
         if cfg.domain == "or":
-            synth_or.write_domain_note(out)
+            or_domain.write_domain_note(out)
         if cfg.real_rig is not None:
-            synth_real_rig.write_real_rig_json(out, cfg.real_rig, injected)
+            real_rig.write_real_rig_json(out, cfg.real_rig, injected)
     finally:
         renderer.release()
     return SynthSummary(

@@ -2,7 +2,7 @@
 gloves, gauze, sponges, tubes, clamps) and pose samplers for objects lying on the drape or
 held above it.
 
-World frame as in `toolsight.data.synth_rig`: the table top is z = 0 (mm), z up, the surgeon on
+World frame as in `toolsight.data.synth.rig`: the table top is z = 0 (mm), z up, the surgeon on
 the -y side, the floor at z = -`TABLE_HEIGHT_MM`. Meshes are in mm with vertex colours or a
 texture (trimesh), ready for `Renderer.add_mesh`.
 """

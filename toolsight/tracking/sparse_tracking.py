@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from toolsight.geometry.se3 import make_T, rotation_exp
-from toolsight.pose.sparse_model import SparseModel
+from toolsight.tracking.sparse_model import SparseModel
 
 __all__ = [
     "FrameStack",

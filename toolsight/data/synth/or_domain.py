@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -35,8 +35,9 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from toolsight.data import synth_scene as sc
-from toolsight.data.synth_recording import (
+from toolsight.data.synth import scene as sc
+from toolsight.data.synth.config import OR_BACKGROUNDS, OrDomain
+from toolsight.data.synth.recording import (
     _T,
     IDS_PER_INSTRUMENT,
     Body,
@@ -47,7 +48,6 @@ from toolsight.data.synth_recording import (
     _crop_texture,
     rng_stream,
 )
-from toolsight.data.synth_sensor import DepthNoise, HardEffects
 from toolsight.geometry.se3 import make_T, rotation_exp, transform_points
 from toolsight.instruments._shapes import sweep
 from toolsight.instruments.instrument import PART_NAMES, Instrument, sample_surface
@@ -56,10 +56,8 @@ from toolsight.render.base import Light, Renderer
 from toolsight.render.material import Material
 
 if TYPE_CHECKING:
-    from toolsight.data.synth import SynthConfig
+    from toolsight.data.synth.config import SynthConfig
 
-#: Background kinds of domain "or" (one drawn per recording).
-OR_BACKGROUNDS: tuple[str, ...] = ("drape", "tray", "towel")
 #: First element of the spawn key of the domain's scene stream (the standard streams are 0-4).
 STREAM_OR_SCENE = 5
 
@@ -94,105 +92,6 @@ OR_PART_MATERIALS: dict[str, Material] = {
 }
 _METAL_KINDS = ("steel", "satin")
 _STEEL_RGB = (176, 179, 184)
-
-
-def _default_depth_noise() -> DepthNoise:
-    return DepthNoise(sigma_at_1m_mm=1.2, dropout=0.008, metal_dropout=0.3)
-
-
-def _default_rgb_effects() -> HardEffects:
-    return HardEffects(dark_prob=0.15, dark_gain=(0.35, 0.6), bright_prob=0.0, motion_blur_prob=0.0)
-
-
-def _default_depth_effects() -> HardEffects:
-    return HardEffects(
-        metal_blob_fraction=0.3, metal_blob_scale_px=6.0, multipath_bias_mm=(1.0, 6.0)
-    )
-
-
-@dataclass(frozen=True)
-class OrDomain:
-    """What domain "or" changes (`SynthConfig.or_domain`; unused in the standard domain).
-
-    The clutter and hand counts, held-instrument pose and hold settings, motion, RGB sensor
-    noise, rig and timing of `SynthConfig` apply to both domains; its `instruments_per_frame`,
-    `air_prob`, `fold_mm`, `depth_noise`, `poles`, `hard_poles` and `hard_effects` are
-    standard-only (the fields below replace them here; there are no poles).
-
-    Attributes:
-        instruments_per_frame: (min, max) registered instruments per recording (more than in
-            the standard domain, so that they lie on each other).
-        air_prob: probability that an instrument is held above the site instead of lying.
-        backgrounds: kinds drawn per recording (uniformly): "drape" (drape only), "tray" (a
-            steel instrument tray on the drape, instruments in it), "towel" (a patterned towel
-            on the drape).
-        fold_mm: amplitude of the drape's folds, mm.
-        flat_radius_mm: radius around the site within which the folds are damped, mm.
-        stack_prob: probability that a lying instrument (or unregistered design) is put down
-            on top of something already lying (an instrument, clutter, the tray rim) instead
-            of on a free spot.
-        lamp_elevation_deg: (min, max) elevation of the OR lamp (a directional key light).
-        lamp_diffuse, lamp_ambient: (min, max) intensities of the lamp and the ambient light.
-        rgb_effects: exposure effects of the colour images (dark frames; `HardEffects`, of which
-            only the exposure and motion blur fields are used).
-        depth_noise: depth sensor model (more dropouts on metal than the standard one).
-        depth_effects: clustered dropouts and multipath bias on metal (`HardEffects`, of which
-            only the metal fields are used).
-        glare_level: a metal pixel whose rendered colour reaches this (any channel, 0-255) is a
-            specular highlight ...
-        glare_dropout: ... and loses its depth with this probability.
-    """
-
-    instruments_per_frame: tuple[int, int] = (2, 4)
-    air_prob: float = 0.2
-    backgrounds: tuple[str, ...] = OR_BACKGROUNDS
-    fold_mm: float = 22.0
-    flat_radius_mm: float = 140.0
-    stack_prob: float = 0.6
-    lamp_elevation_deg: tuple[float, float] = (65.0, 89.0)
-    lamp_diffuse: tuple[float, float] = (0.95, 1.25)
-    lamp_ambient: tuple[float, float] = (0.08, 0.18)
-    rgb_effects: HardEffects = field(default_factory=_default_rgb_effects)
-    depth_noise: DepthNoise = field(default_factory=_default_depth_noise)
-    depth_effects: HardEffects = field(default_factory=_default_depth_effects)
-    glare_level: int = 240
-    glare_dropout: float = 0.85
-
-    def __post_init__(self) -> None:
-        kinds = tuple(self.backgrounds)
-        if (
-            not kinds
-            or len(set(kinds)) != len(kinds)
-            or any(k not in OR_BACKGROUNDS for k in kinds)
-        ):
-            raise ValueError(
-                f"or_domain.backgrounds must be distinct kinds of {OR_BACKGROUNDS}, got {kinds!r}"
-            )
-        lo, hi = self.instruments_per_frame
-        if not 1 <= lo <= hi:
-            raise ValueError(
-                f"or_domain.instruments_per_frame must be (min, max) with 1 <= min <= max, "
-                f"got {(lo, hi)}"
-            )
-        for name in ("air_prob", "stack_prob", "glare_dropout"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"or_domain.{name} must be in [0, 1], got {v}")
-        for name in ("lamp_elevation_deg", "lamp_diffuse", "lamp_ambient"):
-            lo, hi = getattr(self, name)
-            if not 0 <= lo <= hi:
-                raise ValueError(
-                    f"or_domain.{name} must be (min, max) with 0 <= min <= max, got {(lo, hi)}"
-                )
-        if self.lamp_elevation_deg[1] > 90.0:
-            raise ValueError(
-                f"or_domain.lamp_elevation_deg must be <= 90, got {self.lamp_elevation_deg}"
-            )
-        if self.fold_mm < 0 or self.flat_radius_mm <= 0:
-            raise ValueError(
-                f"or_domain.fold_mm must be >= 0 and flat_radius_mm > 0, got "
-                f"{self.fold_mm}, {self.flat_radius_mm}"
-            )
 
 
 # --- instruments ---------------------------------------------------------------------------------

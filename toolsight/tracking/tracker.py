@@ -3,9 +3,9 @@
 Two methods (`TrackingConfig.method`):
 
 * "sparse" (default; after ICG / M3T, Stoiber et al.): no rendering in the loop. Each
-  instrument's sparse viewpoint model (`toolsight.pose.sparse_model`, built once per mesh and
+  instrument's sparse viewpoint model (`toolsight.tracking.sparse_model`, built once per mesh and
   cached) gives per camera the contour and surface points of the viewpoint nearest to the
-  predicted pose; `toolsight.pose.sparse_tracking.track_sparse` refines the constant-velocity
+  predicted pose; `toolsight.tracking.sparse_tracking.track_sparse` refines the constant-velocity
   prediction with correspondence lines (colour posteriors from per-track, per-camera
   histograms learnt on the lines of accepted poses) and depth points, all cameras in one
   Gauss-Newton system; line samples hidden by another track (its predicted points) or by
@@ -72,8 +72,10 @@ from toolsight.pose.contour import (
     ContourRender,
     refine_contour,
 )
-from toolsight.pose.sparse_model import SparseModel, SparseModelConfig, SparseModelStore
-from toolsight.pose.sparse_tracking import (
+from toolsight.pose.types import PoseResult, PoseStatus, PoseView
+from toolsight.render.base import Renderer, RenderItem, RenderOutput
+from toolsight.tracking.sparse_model import SparseModel, SparseModelConfig, SparseModelStore
+from toolsight.tracking.sparse_tracking import (
     FrameStack,
     LineSamples,
     SparseTrackConfig,
@@ -87,8 +89,6 @@ from toolsight.pose.sparse_tracking import (
     track_sparse,
     track_sparse_many,
 )
-from toolsight.pose.types import PoseResult, PoseStatus, PoseView
-from toolsight.render.base import Renderer, RenderItem, RenderOutput
 
 __all__ = [
     "TRACKING_METHODS",

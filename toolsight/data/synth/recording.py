@@ -16,7 +16,7 @@ import trimesh
 from PIL import Image
 from scipy.spatial import cKDTree
 
-from toolsight.data import synth_scene as sc
+from toolsight.data.synth import scene as sc
 from toolsight.geometry.se3 import make_T, rotation_exp, transform_points
 from toolsight.instruments.bundled import STEEL_GRIP_RGB
 from toolsight.instruments.instrument import PART_NAMES, Instrument
@@ -24,7 +24,7 @@ from toolsight.render.base import Light, Renderer
 from toolsight.render.material import Material
 
 if TYPE_CHECKING:
-    from toolsight.data.synth import SynthConfig
+    from toolsight.data.synth.config import SynthConfig
 
 #: Grip colours shared by all instruments in hard mode (RGB uint8): black, the models' neutral
 #: grey, grey-blue, muted blue. Drawn per recording and instrument: colour does not identify one.

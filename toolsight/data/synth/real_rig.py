@@ -26,13 +26,14 @@ What was injected is written to `real_rig.json` at the dataset root (`read_real_
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from toolsight.data.synth_recording import Body, Recording, rng_stream
+from toolsight.data.synth.config import RealRig
+from toolsight.data.synth.recording import Body, Recording, rng_stream
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import make_T, rotation_exp, rotation_log
 from toolsight.instruments.instrument import Instrument, compute_mesh_hash
@@ -42,48 +43,6 @@ from toolsight.instruments.loading import compute_model_info
 STREAM_REAL_RIG = 7
 #: Name of the file that records the injected errors.
 REAL_RIG_FILE = "real_rig.json"
-
-
-@dataclass(frozen=True)
-class RealRig:
-    """What a real rig gets wrong (defaults: the errors measured in issue 15).
-
-    Attributes:
-        extrinsic_deg: rotation error of every camera's written extrinsics, degrees.
-        extrinsic_mm: translation error of every camera's written extrinsics, mm.
-        model_scale: relative scale error of the registered model (0.005 = 0.5 %).
-        surface_mm: amplitude of the smooth surface deviation of the registered model, mm.
-        missing_tip_mm: the registered model's tip along its longest axis is this much
-            shorter than the imaged instrument's, mm (0 = nothing missing).
-        sync_offset_us: per-camera capture offsets are drawn in [0, value), microseconds;
-            with `SynthConfig.time_jitter_us` they stay below 8 ms.
-        exposure_us: motion-blur exposure, microseconds (0 = no blur).
-    """
-
-    extrinsic_deg: float = 0.15
-    extrinsic_mm: float = 1.5
-    model_scale: float = 0.005
-    surface_mm: float = 0.4
-    missing_tip_mm: float = 0.0
-    sync_offset_us: int = 5000
-    exposure_us: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("extrinsic_deg", "extrinsic_mm", "surface_mm", "missing_tip_mm"):
-            v = getattr(self, name)
-            if not np.isfinite(v) or v < 0:
-                raise ValueError(f"real_rig.{name} must be finite and >= 0, got {v}")
-        if not -0.2 < self.model_scale < 0.2:
-            raise ValueError(f"real_rig.model_scale must be in (-0.2, 0.2), got {self.model_scale}")
-        if not 0 <= self.sync_offset_us < 8000:
-            raise ValueError(
-                f"real_rig.sync_offset_us must be in [0, 8000), got {self.sync_offset_us}"
-            )
-        if not 0 <= self.exposure_us <= 30000:
-            raise ValueError(f"real_rig.exposure_us must be in [0, 30000], got {self.exposure_us}")
-
-
-# --- calibration error ---------------------------------------------------------------------------
 
 
 def extrinsic_error(seed: int, rec: int, cam_id: int, rr: RealRig) -> np.ndarray:

@@ -21,8 +21,7 @@ from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
 from toolsight.estimator import Estimator, EstimatorConfig
 from toolsight.eval.bop_results import PoseEstimate
-from toolsight.pipeline import PipelineConfig, instances_from_labelled_masks
-from toolsight.pose.sparse_model import SparseModelStore
+from toolsight.pose.pipeline import PipelineConfig, instances_from_labelled_masks
 from toolsight.pose.types import PoseStatus
 from toolsight.predict import (
     MASK_SOURCES,
@@ -32,6 +31,7 @@ from toolsight.predict import (
 )
 from toolsight.render.base import Renderer
 from toolsight.tracking import FullEstimate, Tracker, TrackingConfig, TrackPath, TrackUpdate
+from toolsight.tracking.sparse_model import SparseModelStore
 
 if TYPE_CHECKING:
     from toolsight.detection.pipeline import DetectionConfig

@@ -1,0 +1,17 @@
+"""Tracking mode: a frame set whose instruments were posed in the previous one is refined from
+the prediction instead of detected again. `Tracker` (tracker.py) keeps the tracks; the default
+update is the sparse one (sparse_model.py: contour and surface points precomputed per viewpoint
+at registration; sparse_tracking.py: correspondence lines and depth points, Gauss-Newton over
+all cameras, no rendering in the loop); dataset.py runs it over a BOP sequence.
+docs/architecture.md."""
+
+from toolsight.tracking.tracker import (
+    FullEstimate,
+    Tracker,
+    TrackingConfig,
+    TrackingError,
+    TrackPath,
+    TrackUpdate,
+)
+
+__all__ = ["FullEstimate", "TrackPath", "TrackUpdate", "Tracker", "TrackingConfig", "TrackingError"]
