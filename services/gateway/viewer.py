@@ -259,7 +259,7 @@ def _json(v: Any) -> dict[str, Any]:
 def _demo(gw: _Gateway, ctx: ServiceContext, t0: float) -> DemoStatus:
     """Set up the demo (on the compute thread: synthesis renders) and queue its job."""
     from services.gateway import demo_scene
-    from services.gateway.app import _submit_estimate
+    from services.gateway.estimate_jobs import submit_estimate
     from services.gateway.schemas import EstimateRequest
 
     with demo_scene.demo_lock(ctx.redis, gw.settings.namespace):
@@ -294,7 +294,7 @@ def _demo(gw: _Gateway, ctx: ServiceContext, t0: float) -> DemoStatus:
         return DemoStatus(status="registering", instruments=listed, scene=scene)
     request, files = demo_scene.demo_request(root, [m["id"] for m in ins.metas.values()])
     req = EstimateRequest.model_validate(request)
-    job_id = _submit_estimate(gw, req, files, str(req.job_id))
+    job_id = submit_estimate(gw, req, files, str(req.job_id))
     return DemoStatus(
         status="queued",
         instruments=listed,
