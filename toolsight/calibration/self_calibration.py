@@ -351,12 +351,7 @@ def self_calibrate(
     cfg = config or SelfCalibrationConfig()
     ccfg = replace(cfg.contour, depth_weight=cfg.depth_weight)
     cams = sorted({int(c) for c in cameras})
-    if cfg.gauge != "mean" and int(cfg.gauge) not in cams:
-        raise ValueError(f"gauge camera {cfg.gauge} is not one of the cameras {cams}")
-    for k, tg in enumerate(targets):
-        bad = [v.cam_id for v in tg.views if v.cam_id not in cams]
-        if bad:
-            raise ValueError(f"targets[{k}] has views of cameras {bad} not in cameras {cams}")
+    _check_cameras(cfg, targets, cams)
     E: dict[int, np.ndarray] = {
         c: np.asarray(initial[c], np.float64).copy() if initial and c in initial else np.eye(4)
         for c in cams
@@ -379,120 +374,8 @@ def self_calibrate(
             f"fewer than two cameras see enough of the instruments ({free}): calibration unchanged"
         )
         return _result(cams, E, before, state, free, 0, False, warnings, n_targets, counts)
-    col = {c: 6 * i for i, c in enumerate(free)}
-    radial = {}
-    for t in state:
-        for c, T_w in zip(t.cam_ids, t.T_written, strict=True):
-            d = inverse(T_w)[:3, 3] - pivot
-            radial[c] = d / max(float(np.linalg.norm(d)), 1e-9)
-    n_cam = 6 * len(free)
-    n = n_cam + 6 * len(state)
-    prior = np.array([1.0 / np.radians(cfg.prior_deg)] * 3 + [1.0 / cfg.prior_mm] * 3) ** 2
-    loose_set = {int(c) for c in loose}
-    prior_of = {c: prior / (cfg.loose_prior_factor**2 if c in loose_set else 1.0) for c in cams}
-    lam = 1e-3
-    converged = False
-    rounds = 0
-    with_depth = cfg.depth_weight > 0
-
-    def total_cost(E_: dict[int, np.ndarray], Ts: Sequence[np.ndarray]) -> float:
-        cost = 0.0
-        for t, T in zip(state, Ts, strict=True):
-            if t.obs_idx.size:
-                p, r, _, rows = t.problem(E_, T, with_depth)
-                cost += robust(r, ccfg, t.row_weights(p, rows, cfg.points_per_view))[0]
-        for c in free:
-            xi = log_about(E_[c], pivot)
-            cost += float(np.sum(prior_of[c] * xi * xi))
-        return cost
-
-    for round_no in range(1, cfg.rounds + 1):
-        rounds = round_no
-        E_start = {c: E[c].copy() for c in cams}
-        cost = total_cost(E, [t.T for t in state])
-        for _ in range(cfg.iterations):
-            H = np.zeros((n, n))
-            g = np.zeros(n)
-            for k, t in enumerate(state):
-                if t.obs_idx.size == 0:
-                    continue
-                p, r, J, rows = t.problem(E, t.T, with_depth)
-                _, w = robust(r, ccfg, t.row_weights(p, rows, cfg.points_per_view))
-                o = n_cam + 6 * k
-                c_w = t.T[:3, :3] @ t.center + t.T[:3, 3]
-                A = np.eye(6)
-                A[3:, :3] = -_skew(c_w - pivot)
-                blocks: list[tuple[int, np.ndarray]] = [(o, J)]
-                for i, c in enumerate(t.cam_ids):
-                    sel = rows == i
-                    if c in col and sel.any():
-                        Jc = np.zeros_like(J)
-                        Jc[sel] = J[sel] @ A
-                        blocks.append((col[c], Jc))
-                for a, Ja in blocks:
-                    g[a : a + 6] += Ja.T @ (w * r)
-                    for b, Jb in blocks:
-                        H[a : a + 6, b : b + 6] += Ja.T @ (w[:, None] * Jb)
-            for c in free:
-                a = col[c]
-                xi = log_about(E[c], pivot)
-                H[a : a + 6, a : a + 6] += np.diag(prior_of[c])
-                g[a : a + 6] += prior_of[c] * xi
-            # gauge, as stiff penalties on linearised constraints of the total twists xi + delta:
-            # "mean": zero mean twist (6 rows); always: no change of the rig's scale, i.e.
-            # no mean radial motion of the camera centres (1 row; a registered model that is
-            # too large would otherwise move every camera back)
-            S = np.zeros((7, n))
-            s_now = np.zeros(7)
-            sq = np.sqrt(prior)
-            for c in free:
-                a = col[c]
-                xi = log_about(E[c], pivot)
-                if cfg.gauge == "mean":
-                    S[:6, a : a + 6] = np.diag(sq)
-                    s_now[:6] += sq * xi
-                if cfg.keep_scale:
-                    S[6, a + 3 : a + 6] = radial[c] * sq[3:]
-                    s_now[6] += float(radial[c] @ (sq[3:] * xi[3:]))
-            k_g = 1e4 * max(float(np.trace(H)) / n, 1.0)
-            H += k_g * S.T @ S
-            g += k_g * S.T @ s_now
-            accepted = False
-            while lam < 1e8:
-                A_lm = H + lam * np.diag(np.diag(H)) + 1e-9 * np.eye(n)
-                delta = -np.linalg.solve(A_lm, g)
-                E_new = dict(E)
-                for c in free:
-                    E_new[c] = E[c] @ exp_about(delta[col[c] : col[c] + 6], pivot)
-                T_new = [
-                    apply_update(t.T, t.center, delta[n_cam + 6 * k : n_cam + 6 * k + 6])
-                    for k, t in enumerate(state)
-                ]
-                cost_new = total_cost(E_new, T_new)
-                if cost_new < cost:
-                    E = E_new
-                    for t, T in zip(state, T_new, strict=True):
-                        t.T = T
-                    cost = cost_new
-                    lam = max(lam / 3.0, 1e-9)
-                    accepted = True
-                    break
-                lam *= 4.0
-            if not accepted:
-                break
-        # re-render at the new state and shrink each target's gates to its matches
-        for t in state:
-            if t.obs_idx.size and ccfg.gate_shrink > 0:
-                p, r, _, rows = t.problem(E, t.T, with_depth=False)
-                t.gates = shrunk_gates(
-                    p.contour_distance(r), rows[: p.n_contour], len(t.cam_ids), ccfg
-                )
-            t.rematch(renderer, E, ccfg)
-        moved_deg = max(angle_deg(inverse(E_start[c]) @ E[c]) for c in cams)
-        moved_mm = max(_pivot_shift_mm(E_start[c], E[c], pivot) for c in cams)
-        if moved_deg < cfg.tol_deg and moved_mm < cfg.tol_mm:
-            converged = True
-            break
+    joint = _Joint.build(state, free, cams, pivot, cfg, ccfg, loose)
+    E, rounds, converged = _refine(joint, renderer, E, cams)
     if cfg.gauge == "mean":
         G = zero_mean_gauge({c: E[c] for c in free}, pivot)
         G_inv = inverse(G)
@@ -505,6 +388,203 @@ def self_calibrate(
     return _result(
         cams, E, before, state, free, rounds, converged, warnings, n_targets, counts, cfg
     )
+
+
+def _check_cameras(
+    cfg: SelfCalibrationConfig, targets: Sequence[CalibrationTarget], cams: Sequence[int]
+) -> None:
+    """Refuse a reference camera or a target view's camera that is not one of `cams`."""
+    if cfg.gauge != "mean" and int(cfg.gauge) not in cams:
+        raise ValueError(f"gauge camera {cfg.gauge} is not one of the cameras {cams}")
+    for k, tg in enumerate(targets):
+        bad = [v.cam_id for v in tg.views if v.cam_id not in cams]
+        if bad:
+            raise ValueError(f"targets[{k}] has views of cameras {bad} not in cameras {cams}")
+
+
+@dataclass
+class _Joint:
+    """The fixed layout of the joint problem: unknowns (6 per free camera, then 6 per
+    target), the prior on each correction and the cameras' radial directions (scale gauge)."""
+
+    state: list[_Target]
+    free: list[int]
+    pivot: np.ndarray
+    cfg: SelfCalibrationConfig
+    ccfg: ContourRefineConfig
+    col: dict[int, int]
+    radial: dict[int, np.ndarray]
+    prior: np.ndarray
+    prior_of: dict[int, np.ndarray]
+    n_cam: int
+    n: int
+    with_depth: bool
+
+    @classmethod
+    def build(
+        cls,
+        state: list[_Target],
+        free: list[int],
+        cams: Sequence[int],
+        pivot: np.ndarray,
+        cfg: SelfCalibrationConfig,
+        ccfg: ContourRefineConfig,
+        loose: Collection[int],
+    ) -> _Joint:
+        col = {c: 6 * i for i, c in enumerate(free)}
+        radial = {}
+        for t in state:
+            for c, T_w in zip(t.cam_ids, t.T_written, strict=True):
+                d = inverse(T_w)[:3, 3] - pivot
+                radial[c] = d / max(float(np.linalg.norm(d)), 1e-9)
+        n_cam = 6 * len(free)
+        n = n_cam + 6 * len(state)
+        prior = np.array([1.0 / np.radians(cfg.prior_deg)] * 3 + [1.0 / cfg.prior_mm] * 3) ** 2
+        loose_set = {int(c) for c in loose}
+        prior_of = {c: prior / (cfg.loose_prior_factor**2 if c in loose_set else 1.0) for c in cams}
+        return cls(
+            state,
+            free,
+            pivot,
+            cfg,
+            ccfg,
+            col,
+            radial,
+            prior,
+            prior_of,
+            n_cam,
+            n,
+            cfg.depth_weight > 0,
+        )
+
+    def total_cost(self, E: dict[int, np.ndarray], Ts: Sequence[np.ndarray]) -> float:
+        """Robust contour (and depth) cost of all targets plus the corrections' prior."""
+        cost = 0.0
+        for t, T in zip(self.state, Ts, strict=True):
+            if t.obs_idx.size:
+                p, r, _, rows = t.problem(E, T, self.with_depth)
+                cost += robust(r, self.ccfg, t.row_weights(p, rows, self.cfg.points_per_view))[0]
+        for c in self.free:
+            xi = log_about(E[c], self.pivot)
+            cost += float(np.sum(self.prior_of[c] * xi * xi))
+        return cost
+
+    def normal_equations(self, E: dict[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(H (n, n), g (n,)) of the targets' fixed matches and the prior; a camera's
+        Jacobian is its target's moved to the pivot."""
+        n, n_cam = self.n, self.n_cam
+        H = np.zeros((n, n))
+        g = np.zeros(n)
+        for k, t in enumerate(self.state):
+            if t.obs_idx.size == 0:
+                continue
+            p, r, J, rows = t.problem(E, t.T, self.with_depth)
+            _, w = robust(r, self.ccfg, t.row_weights(p, rows, self.cfg.points_per_view))
+            o = n_cam + 6 * k
+            c_w = t.T[:3, :3] @ t.center + t.T[:3, 3]
+            A = np.eye(6)
+            A[3:, :3] = -_skew(c_w - self.pivot)
+            blocks: list[tuple[int, np.ndarray]] = [(o, J)]
+            for i, c in enumerate(t.cam_ids):
+                sel = rows == i
+                if c in self.col and sel.any():
+                    Jc = np.zeros_like(J)
+                    Jc[sel] = J[sel] @ A
+                    blocks.append((self.col[c], Jc))
+            for a, Ja in blocks:
+                g[a : a + 6] += Ja.T @ (w * r)
+                for b, Jb in blocks:
+                    H[a : a + 6, b : b + 6] += Ja.T @ (w[:, None] * Jb)
+        for c in self.free:
+            a = self.col[c]
+            xi = log_about(E[c], self.pivot)
+            H[a : a + 6, a : a + 6] += np.diag(self.prior_of[c])
+            g[a : a + 6] += self.prior_of[c] * xi
+        return H, g
+
+    def add_gauge(self, H: np.ndarray, g: np.ndarray, E: dict[int, np.ndarray]) -> None:
+        """Add the gauge to H and g in place."""
+        # gauge, as stiff penalties on linearised constraints of the total twists xi + delta:
+        # "mean": zero mean twist (6 rows); always: no change of the rig's scale, i.e.
+        # no mean radial motion of the camera centres (1 row; a registered model that is
+        # too large would otherwise move every camera back)
+        S = np.zeros((7, self.n))
+        s_now = np.zeros(7)
+        sq = np.sqrt(self.prior)
+        for c in self.free:
+            a = self.col[c]
+            xi = log_about(E[c], self.pivot)
+            if self.cfg.gauge == "mean":
+                S[:6, a : a + 6] = np.diag(sq)
+                s_now[:6] += sq * xi
+            if self.cfg.keep_scale:
+                S[6, a + 3 : a + 6] = self.radial[c] * sq[3:]
+                s_now[6] += float(self.radial[c] @ (sq[3:] * xi[3:]))
+        k_g = 1e4 * max(float(np.trace(H)) / self.n, 1.0)
+        H += k_g * S.T @ S
+        g += k_g * S.T @ s_now
+
+    def lm_step(
+        self,
+        E: dict[int, np.ndarray],
+        H: np.ndarray,
+        g: np.ndarray,
+        cost: float,
+        lam: float,
+    ) -> tuple[dict[int, np.ndarray], float, float, bool]:
+        """One Levenberg-Marquardt step: (E, cost, lam, accepted); an accepted step also
+        moves the targets' poses."""
+        n, n_cam = self.n, self.n_cam
+        while lam < 1e8:
+            A_lm = H + lam * np.diag(np.diag(H)) + 1e-9 * np.eye(n)
+            delta = -np.linalg.solve(A_lm, g)
+            E_new = dict(E)
+            for c in self.free:
+                E_new[c] = E[c] @ exp_about(delta[self.col[c] : self.col[c] + 6], self.pivot)
+            T_new = [
+                apply_update(t.T, t.center, delta[n_cam + 6 * k : n_cam + 6 * k + 6])
+                for k, t in enumerate(self.state)
+            ]
+            cost_new = self.total_cost(E_new, T_new)
+            if cost_new < cost:
+                for t, T in zip(self.state, T_new, strict=True):
+                    t.T = T
+                return E_new, cost_new, max(lam / 3.0, 1e-9), True
+            lam *= 4.0
+        return E, cost, lam, False
+
+
+def _refine(
+    joint: _Joint, renderer: Renderer, E: dict[int, np.ndarray], cams: Sequence[int]
+) -> tuple[dict[int, np.ndarray], int, bool]:
+    """The rounds (LM steps on fixed matches, then shrink the gates and re-render):
+    (corrections, rounds run, converged)."""
+    cfg, ccfg = joint.cfg, joint.ccfg
+    lam = 1e-3
+    rounds = 0
+    for round_no in range(1, cfg.rounds + 1):
+        rounds = round_no
+        E_start = {c: E[c].copy() for c in cams}
+        cost = joint.total_cost(E, [t.T for t in joint.state])
+        for _ in range(cfg.iterations):
+            H, g = joint.normal_equations(E)
+            joint.add_gauge(H, g, E)
+            E, cost, lam, accepted = joint.lm_step(E, H, g, cost, lam)
+            if not accepted:
+                break
+        # re-render at the new state and shrink each target's gates to its matches
+        for t in joint.state:
+            if t.obs_idx.size and ccfg.gate_shrink > 0:
+                p, r, _, rows = t.problem(E, t.T, with_depth=False)
+                t.gates = shrunk_gates(
+                    p.contour_distance(r), rows[: p.n_contour], len(t.cam_ids), ccfg
+                )
+            t.rematch(renderer, E, ccfg)
+        moved_deg = max(angle_deg(inverse(E_start[c]) @ E[c]) for c in cams)
+        moved_mm = max(_pivot_shift_mm(E_start[c], E[c], joint.pivot) for c in cams)
+        if moved_deg < cfg.tol_deg and moved_mm < cfg.tol_mm:
+            return E, rounds, True
+    return E, rounds, False
 
 
 def _pivot_shift_mm(E_a: np.ndarray, E_b: np.ndarray, pivot: np.ndarray) -> float:
