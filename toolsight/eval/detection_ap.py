@@ -123,6 +123,49 @@ def detection_ap(
         else sorted({g.obj_id for objs in gts.values() for g in objs})
     )
     cat_set = set(cats)
+    annotations, ignore_ids, sizes, n_gt = _gt_annotations(
+        gts, img_index, cat_set, iou_type, visib_fract_min
+    )
+    results = _detection_results(detections, img_index, cat_set, iou_type, sizes)
+    if not cats or n_gt == 0:
+        nan = math.nan
+        return APResult(
+            iou_type, nan, nan, nan, nan, {c: nan for c in cats}, 0, len(ignore_ids), len(results)
+        )
+    ev = _evaluate(img_index, sizes, cats, annotations, results, iou_type, ignore_ids)
+    p = ev.params
+    a_all = p.areaRngLbl.index("all")
+    m_100 = p.maxDets.index(100)
+    prec = ev.eval["precision"][:, :, :, a_all, m_100]  # (T, R, K)
+    rec = ev.eval["recall"][:, :, a_all, m_100]  # (T, K)
+    t50 = int(np.argmin(np.abs(p.iouThrs - 0.5)))
+    t75 = int(np.argmin(np.abs(p.iouThrs - 0.75)))
+    per_class = {c: _mean_valid(prec[:, :, k]) for k, c in enumerate(cats)}
+    return APResult(
+        iou_type=iou_type,
+        ap=_mean_valid(prec),
+        ap50=_mean_valid(prec[t50]),
+        ap75=_mean_valid(prec[t75]),
+        ar=_mean_valid(rec),
+        per_class_ap=per_class,
+        n_gt=n_gt,
+        n_ignored=len(ignore_ids),
+        n_detections=len(results),
+        ap_per_iou=tuple(
+            (round(float(t), 2), _mean_valid(prec[i])) for i, t in enumerate(p.iouThrs)
+        ),
+    )
+
+
+def _gt_annotations(
+    gts: Mapping[tuple[int, int], Sequence[GtObject]],
+    img_index: Mapping[tuple[int, int], int],
+    cat_set: set[int],
+    iou_type: IouType,
+    visib_fract_min: float,
+) -> tuple[list[dict[str, Any]], set[int], dict[int, tuple[int, int]], int]:
+    """COCO GT annotations of the evaluated categories: (annotations, ids of the ignored ones,
+    image id -> mask (height, width), number of GTs counted)."""
     annotations: list[dict[str, Any]] = []
     ignore_ids: set[int] = set()
     sizes: dict[int, tuple[int, int]] = {}
@@ -160,7 +203,18 @@ def detection_ap(
             annotations.append(ann)
         if hw is not None:
             sizes[img_id] = hw
+    return annotations, ignore_ids, sizes, n_gt
 
+
+def _detection_results(
+    detections: Sequence[Detection],
+    img_index: Mapping[tuple[int, int], int],
+    cat_set: set[int],
+    iou_type: IouType,
+    sizes: dict[int, tuple[int, int]],
+) -> list[dict[str, Any]]:
+    """COCO results of the detections on evaluated images and categories; an image without
+    GT masks takes its size from its first detection mask (added to `sizes`)."""
     results: list[dict[str, Any]] = []
     for d in detections:
         img_id_d = img_index.get((int(d.scene_id), int(d.im_id)))
@@ -192,13 +246,19 @@ def detection_ap(
         else:
             res["area"] = _bbox_area(res["bbox"])
         results.append(res)
+    return results
 
-    if not cats or n_gt == 0:
-        nan = math.nan
-        return APResult(
-            iou_type, nan, nan, nan, nan, {c: nan for c in cats}, 0, len(ignore_ids), len(results)
-        )
 
+def _evaluate(
+    img_index: Mapping[tuple[int, int], int],
+    sizes: Mapping[int, tuple[int, int]],
+    cats: list[int],
+    annotations: list[dict[str, Any]],
+    results: list[dict[str, Any]],
+    iou_type: IouType,
+    ignore_ids: set[int],
+) -> _BopCOCOeval:
+    """Run COCOeval (evaluate + accumulate) with its prints silenced."""
     # pycocotools' annToRLE reads every image's height/width, even for RLE annotations.
     images = [
         {"id": i, "height": sizes.get(i, (0, 0))[0], "width": sizes.get(i, (0, 0))[1]}
@@ -215,28 +275,7 @@ def detection_ap(
         ev.params.catIds = cats
         ev.evaluate()
         ev.accumulate()
-    p = ev.params
-    a_all = p.areaRngLbl.index("all")
-    m_100 = p.maxDets.index(100)
-    prec = ev.eval["precision"][:, :, :, a_all, m_100]  # (T, R, K)
-    rec = ev.eval["recall"][:, :, a_all, m_100]  # (T, K)
-    t50 = int(np.argmin(np.abs(p.iouThrs - 0.5)))
-    t75 = int(np.argmin(np.abs(p.iouThrs - 0.75)))
-    per_class = {c: _mean_valid(prec[:, :, k]) for k, c in enumerate(cats)}
-    return APResult(
-        iou_type=iou_type,
-        ap=_mean_valid(prec),
-        ap50=_mean_valid(prec[t50]),
-        ap75=_mean_valid(prec[t75]),
-        ar=_mean_valid(rec),
-        per_class_ap=per_class,
-        n_gt=n_gt,
-        n_ignored=len(ignore_ids),
-        n_detections=len(results),
-        ap_per_iou=tuple(
-            (round(float(t), 2), _mean_valid(prec[i])) for i, t in enumerate(p.iouThrs)
-        ),
-    )
+    return ev
 
 
 __all__ = ["APResult", "GtObject", "IouType", "detection_ap"]
