@@ -3,11 +3,16 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet, View
+from toolsight.data.synth import SynthConfig
+from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, look_at
 from toolsight.instruments.instrument import Instrument
@@ -75,5 +80,32 @@ def plane_scene() -> PlaneScene:
                 masks[cam_id] = out.mask.copy()
             views.append(View(cam_id, cam, rgb, depth))
         return FrameSet(views), masks
+
+    return make
+
+
+TwoToolSequence = Callable[..., BopMultiViewDataset]
+
+
+@pytest.fixture(scope="session")
+def two_tool_sequence() -> TwoToolSequence:
+    """make(out, frames, seed, clutter=True) -> a synthetic sequence (`SequenceMotion()`) of one
+    recording with scalpel and forceps in every frame, never in the air, no occluders
+    (`clutter=False`: no distractors or poles either), written to `out`."""
+
+    def make(out: Path, frames: int, seed: int, clutter: bool = True) -> BopMultiViewDataset:
+        bare: dict[str, Any] = {} if clutter else {"distractors": (0, 0), "poles": (0, 0)}
+        cfg = SynthConfig(
+            recordings=1,
+            frames=frames,
+            seed=seed,
+            instruments=("scalpel", "forceps"),
+            instruments_per_frame=(2, 2),
+            occluders=(0, 0),
+            air_prob=0.0,
+            **bare,
+        )
+        generate_sequence(out, cfg, SequenceMotion())
+        return BopMultiViewDataset(out)
 
     return make

@@ -11,10 +11,9 @@ import numpy as np
 import pytest
 
 from services.common.tracks import TrackPayload, track_from_payload, track_to_payload
+from tests.conftest import TwoToolSequence
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
-from toolsight.data.synth import SynthConfig
-from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.instruments.instrument import Instrument
 from toolsight.predict import gt_masks_of_sample, load_dataset_instruments
 from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath
@@ -22,20 +21,10 @@ from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath
 
 @pytest.fixture(scope="module")
 def data(
-    tmp_path_factory: pytest.TempPathFactory,
+    tmp_path_factory: pytest.TempPathFactory, two_tool_sequence: TwoToolSequence
 ) -> tuple[BopMultiViewDataset, list[Instrument], list[FrameSet], list[dict[int, np.ndarray]]]:
     out: Path = tmp_path_factory.mktemp("trackstate") / "ds"
-    cfg = SynthConfig(
-        recordings=1,
-        frames=3,
-        seed=22,
-        instruments=("scalpel", "forceps"),
-        instruments_per_frame=(2, 2),
-        occluders=(0, 0),
-        air_prob=0.0,
-    )
-    generate_sequence(out, cfg, SequenceMotion())
-    ds = BopMultiViewDataset(out)
+    ds = two_tool_sequence(out, frames=3, seed=22)
     samples = ds.multiview_samples()
     framesets = [ds.load_frameset(s) for s in samples]
     gts = []

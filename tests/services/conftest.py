@@ -1,9 +1,11 @@
 """Real infrastructure for service tests (STYLE rule 12): a private redis-server and
 uvicorn/worker subprocesses on free loopback ports, each with its own log file. Tests get them
-through fixtures (pytest runs with --import-mode=importlib, so helpers are not importable)."""
+through fixtures: `run_stack` starts the whole stack, and the classes are fixtures too, for a
+test that starts processes of its own; plain helpers (`model_zip`) are imported from here."""
 
 from __future__ import annotations
 
+import io
 import os
 import shutil
 import socket
@@ -12,13 +14,17 @@ import sys
 import tempfile
 import time
 import uuid
+import zipfile
 from collections.abc import Callable, Iterator, Mapping
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
 import pytest
 import redis
+
+from toolsight.data.bop import BopMultiViewDataset
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -208,6 +214,37 @@ class Processes:
                 p.wait(5)
 
 
+def model_zip(dataset: BopMultiViewDataset, obj_id: int) -> bytes:
+    """The model's `.ply` and its `.png` texture in a zip, as `POST /v1/instruments` takes it."""
+    ply = dataset.model_path(obj_id)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as z:
+        for f in sorted(ply.parent.glob(f"{ply.stem}.*")):
+            if f.suffix in (".ply", ".png"):
+                z.write(f, f.name)
+    return buf.getvalue()
+
+
+@dataclass
+class LiveStack:
+    """A stack started by `run_stack`: its processes, URLs, Redis namespace and model store."""
+
+    procs: Processes
+    urls: StackUrls
+    namespace: str
+    model_store: Path
+
+    @property
+    def gateway(self) -> str:
+        return self.urls.gateway
+
+    def wait_ready(self, timeout_s: float = 120.0) -> None:
+        self.procs.wait_ready(self.urls.all, timeout_s)
+
+
+RunStack = Callable[..., AbstractContextManager[LiveStack]]
+
+
 @pytest.fixture(scope="session")
 def redis_server() -> Iterator[RedisServer]:
     if shutil.which("redis-server") is None:
@@ -239,3 +276,37 @@ def redis_class_fixture() -> type[RedisServer]:
     if shutil.which("redis-server") is None:
         pytest.skip("needs redis-server")
     return RedisServer
+
+
+@pytest.fixture(scope="session")
+def run_stack(redis_server: RedisServer, tmp_path_factory: pytest.TempPathFactory) -> RunStack:
+    """`with run_stack(prefix, env, replicas=..., pipeline_workers=...) as live:` starts the
+    gateway, every stage and the workers (`Processes.start_stack`) on `redis_server`, in the
+    namespace `<prefix>-<8 hex>` with a fresh model store and 42 template views (`env` adds to
+    or overrides those variables), and stops them on leaving. Not waited for: `live.wait_ready()`.
+    """
+
+    @contextmanager
+    def run(
+        prefix: str,
+        env: Mapping[str, str] | None = None,
+        replicas: Mapping[str, int] | None = None,
+        pipeline_workers: int = 1,
+    ) -> Iterator[LiveStack]:
+        ns = f"{prefix}-{uuid.uuid4().hex[:8]}"
+        store = tmp_path_factory.mktemp("model_store")
+        full_env = {
+            "TOOLSIGHT_REDIS_URL": redis_server.url,
+            "TOOLSIGHT_NAMESPACE": ns,
+            "TOOLSIGHT_MODEL_STORE": str(store),
+            "TOOLSIGHT_TEMPLATE_VIEWS": "42",
+            **(env or {}),
+        }
+        procs = Processes(full_env, tmp_path_factory.mktemp("logs"))
+        try:
+            urls = procs.start_stack(free_port, replicas, pipeline_workers)
+            yield LiveStack(procs, urls, ns, store)
+        finally:
+            procs.stop()
+
+    return run

@@ -9,8 +9,7 @@ from __future__ import annotations
 import importlib.util
 import secrets
 import sys
-import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING
@@ -19,7 +18,7 @@ import httpx
 import pytest
 
 if TYPE_CHECKING:
-    from tests.services.conftest import Processes, RedisServer
+    from tests.services.conftest import RunStack
 
 ROOT = Path(__file__).resolve().parents[2]
 DOC_URL = "http://127.0.0.1:8000"
@@ -47,29 +46,16 @@ class DocStack:
 
 
 @pytest.fixture(scope="module")
-def stack(
-    redis_server: RedisServer,
-    tmp_path_factory: pytest.TempPathFactory,
-    free_port: Callable[[], int],
-    processes: type[Processes],
-) -> Iterator[DocStack]:
+def stack(run_stack: RunStack) -> Iterator[DocStack]:
     key = secrets.token_hex(16)
     env = {
-        "TOOLSIGHT_REDIS_URL": redis_server.url,
-        "TOOLSIGHT_NAMESPACE": f"docs-{uuid.uuid4().hex[:8]}",
-        "TOOLSIGHT_MODEL_STORE": str(tmp_path_factory.mktemp("model_store")),
-        "TOOLSIGHT_TEMPLATE_VIEWS": "42",
         "TOOLSIGHT_API_KEYS": f"admin+estimate:{key}",
         # with keys, the stages refuse to start without one (issue 16)
         "TOOLSIGHT_INTERNAL_TOKEN": secrets.token_urlsafe(32),
     }
-    procs = processes(env, tmp_path_factory.mktemp("logs"))
-    try:
-        urls = procs.start_stack(free_port)
-        procs.wait_ready(urls.all)
-        yield DocStack(urls.gateway, key)
-    finally:
-        procs.stop()
+    with run_stack("docs", env) as live:
+        live.wait_ready()
+        yield DocStack(live.gateway, key)
 
 
 def test_the_stack_requires_the_documented_key(stack: DocStack) -> None:

@@ -13,12 +13,10 @@ retried with the same job id); and that bad input gets a 4xx naming the field (a
 
 from __future__ import annotations
 
-import io
 import json
 import time
 import uuid
-import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -27,6 +25,7 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.services.conftest import model_zip
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 from toolsight.eval.coco_results import decode_rle
@@ -34,7 +33,7 @@ from toolsight.render.base import Renderer
 from toolsight.versions import library_versions
 
 if TYPE_CHECKING:
-    from tests.services.conftest import Processes, RedisServer
+    from tests.services.conftest import Processes, RedisServer, RunStack
     from toolsight.estimator import FrameSetEstimate
     from toolsight.pose.pipeline import PipelineConfig
 
@@ -72,41 +71,24 @@ def _make_dataset(out: Path) -> BopMultiViewDataset:
 
 @pytest.fixture(scope="module")
 def stack(
-    redis_server: RedisServer,
-    tmp_path_factory: pytest.TempPathFactory,
-    free_port: Callable[[], int],
-    processes: type[Processes],
+    redis_server: RedisServer, tmp_path_factory: pytest.TempPathFactory, run_stack: RunStack
 ) -> Iterator[Stack]:
-    ns = f"e2e-{uuid.uuid4().hex[:8]}"
-    store = tmp_path_factory.mktemp("model_store")
-    logs = tmp_path_factory.mktemp("logs")
-    env = {
-        "TOOLSIGHT_REDIS_URL": redis_server.url,
-        "TOOLSIGHT_NAMESPACE": ns,
-        "TOOLSIGHT_MODEL_STORE": str(store),
-        "TOOLSIGHT_TEMPLATE_VIEWS": str(TEMPLATE_VIEWS),
-        "TOOLSIGHT_LOG_LEVEL": "INFO",
-    }
-    procs = processes(env, logs)
-    try:
-        urls = procs.start_stack(free_port, replicas={"proposals": 2}, pipeline_workers=2)
+    env = {"TOOLSIGHT_TEMPLATE_VIEWS": str(TEMPLATE_VIEWS), "TOOLSIGHT_LOG_LEVEL": "INFO"}
+    with run_stack("e2e", env, replicas={"proposals": 2}, pipeline_workers=2) as live:
         dataset = _make_dataset(tmp_path_factory.mktemp("scene"))  # while the processes start
-        procs.wait_ready(urls.all)
-        prop_urls = urls.by_app["proposals"]
-        (refine_url,) = urls.by_app["refinement"]
-        yield Stack(urls.gateway, prop_urls, refine_url, procs, ns, store, dataset, redis_server)
-    finally:
-        procs.stop()
-
-
-def _model_zip(dataset: BopMultiViewDataset, obj_id: int) -> bytes:
-    ply = dataset.model_path(obj_id)
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as z:
-        for f in sorted(ply.parent.glob(f"{ply.stem}.*")):
-            if f.suffix in (".ply", ".png"):
-                z.write(f, f.name)
-    return buf.getvalue()
+        live.wait_ready()
+        prop_urls = live.urls.by_app["proposals"]
+        (refine_url,) = live.urls.by_app["refinement"]
+        yield Stack(
+            live.gateway,
+            prop_urls,
+            refine_url,
+            live.procs,
+            live.namespace,
+            live.model_store,
+            dataset,
+            redis_server,
+        )
 
 
 def _register_all(stack: Stack) -> dict[int, str]:
@@ -127,7 +109,7 @@ def _register_all(stack: Stack) -> dict[int, str]:
         }
         r = c.post(
             "/v1/instruments",
-            files={"mesh": (f"obj_{obj_id:06d}.zip", _model_zip(stack.dataset, obj_id))},
+            files={"mesh": (f"obj_{obj_id:06d}.zip", model_zip(stack.dataset, obj_id))},
             data={"metadata": json.dumps(meta)},
         )
         assert r.status_code == 202, r.text

@@ -13,11 +13,9 @@ is back a retry with the same idempotency key succeeds.
 
 from __future__ import annotations
 
-import io
 import json
 import time
 import uuid
-import zipfile
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -26,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import pytest
 
+from tests.services.conftest import model_zip
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 
@@ -121,13 +120,7 @@ def stack(
 
 def _mesh_zip(dataset: BopMultiViewDataset) -> bytes:
     (obj_id,) = dataset.models_info()
-    ply = dataset.model_path(obj_id)
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as z:
-        for f in sorted(ply.parent.glob(f"{ply.stem}.*")):
-            if f.suffix in (".ply", ".png"):
-                z.write(f, f.name)
-    return buf.getvalue()
+    return model_zip(dataset, obj_id)
 
 
 def _register(st: Stack, wait: bool = True) -> str:

@@ -7,8 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import secrets
-import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -24,7 +23,7 @@ from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 
 if TYPE_CHECKING:
-    from tests.services.conftest import Processes, RedisServer
+    from tests.services.conftest import RunStack
 
 
 @dataclass
@@ -35,18 +34,9 @@ class Stack:
 
 
 @pytest.fixture(scope="module")
-def stack(
-    redis_server: RedisServer,
-    tmp_path_factory: pytest.TempPathFactory,
-    free_port: Callable[[], int],
-    processes: type[Processes],
-) -> Iterator[Stack]:
+def stack(tmp_path_factory: pytest.TempPathFactory, run_stack: RunStack) -> Iterator[Stack]:
     key = secrets.token_hex(16)
     env = {
-        "TOOLSIGHT_REDIS_URL": redis_server.url,
-        "TOOLSIGHT_NAMESPACE": f"lc-{uuid.uuid4().hex[:8]}",
-        "TOOLSIGHT_MODEL_STORE": str(tmp_path_factory.mktemp("model_store")),
-        "TOOLSIGHT_TEMPLATE_VIEWS": "42",
         "TOOLSIGHT_API_KEYS": f"admin+estimate:{key}",
         "TOOLSIGHT_INTERNAL_TOKEN": secrets.token_hex(16),  # stages behind the worker only
         "TOOLSIGHT_LOG_LEVEL": "WARNING",
@@ -55,13 +45,9 @@ def stack(
     # 320x240: the verification judges no smaller image (toolsight.pose.verify)
     cfg = SynthConfig(recordings=1, frames=1, width=320, height=240, seed=3, instruments=("awl",))
     generate_dataset(root, cfg)
-    procs = processes(env, tmp_path_factory.mktemp("logs"))
-    try:
-        urls = procs.start_stack(free_port)
-        procs.wait_ready(urls.all, timeout_s=300)  # the stages load their backends first
-        yield Stack(urls.gateway, key, BopMultiViewDataset(root, "test"))
-    finally:
-        procs.stop()
+    with run_stack("lc", env) as live:
+        live.wait_ready(timeout_s=300)  # the stages load their backends first
+        yield Stack(live.gateway, key, BopMultiViewDataset(root, "test"))
 
 
 def _frame(ds: BopMultiViewDataset) -> dict[str, Any]:

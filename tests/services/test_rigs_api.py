@@ -13,7 +13,6 @@ reports them) and reset works.
 from __future__ import annotations
 
 import json
-import uuid
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,13 +26,11 @@ from fastapi.testclient import TestClient
 from services.client import GatewayClient, estimate_parts
 from services.common.model_store import ModelStore
 from services.common.settings import Settings
-from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import SynthConfig
-from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.rig.rig_file import Rig, rig_to_dict
 
 if TYPE_CHECKING:
-    from tests.services.conftest import Processes, RedisServer
+    from tests.conftest import TwoToolSequence
+    from tests.services.conftest import RedisServer, RunStack
 
 W, H = 64, 48
 K = [[50.0, 0.0, W / 2], [0.0, 50.0, H / 2], [0.0, 0.0, 1.0]]
@@ -234,33 +231,15 @@ def test_estimate_with_a_rig_id(gateway: Gateway) -> None:
 def test_rig_corrections_learn_persist_and_reset(
     redis_server: RedisServer,
     tmp_path_factory: pytest.TempPathFactory,
-    free_port: Callable[[], int],
-    processes: type[Processes],
+    run_stack: RunStack,
+    two_tool_sequence: TwoToolSequence,
 ) -> None:
-    ns = f"rig-{uuid.uuid4().hex[:8]}"
-    store = tmp_path_factory.mktemp("model_store")
     env = {
-        "TOOLSIGHT_REDIS_URL": redis_server.url,
-        "TOOLSIGHT_NAMESPACE": ns,
-        "TOOLSIGHT_MODEL_STORE": str(store),
-        "TOOLSIGHT_TEMPLATE_VIEWS": "42",
         "TOOLSIGHT_RIG_MIN_FRAME_SETS": "1",  # a solve with every frame set
         "TOOLSIGHT_LOG_LEVEL": "WARNING",
     }
     out: Path = tmp_path_factory.mktemp("seq") / "ds"
-    cfg = SynthConfig(
-        recordings=1,
-        frames=2,
-        seed=23,
-        instruments=("scalpel", "forceps"),
-        instruments_per_frame=(2, 2),
-        distractors=(0, 0),
-        poles=(0, 0),
-        occluders=(0, 0),
-        air_prob=0.0,
-    )
-    generate_sequence(out, cfg, SequenceMotion())
-    dataset = BopMultiViewDataset(out)
+    dataset = two_tool_sequence(out, frames=2, seed=23, clutter=False)
     samples = dataset.multiview_samples()
     cams = []
     for cam_id in samples[0].cam_ids:
@@ -276,15 +255,13 @@ def test_rig_corrections_learn_persist_and_reset(
                 "T_cam_from_world": T.tolist(),
             }
         )
-    procs = processes(env, tmp_path_factory.mktemp("logs"))
     results = []
-    try:
-        urls = procs.start_stack(free_port)
-        procs.wait_ready(urls.all)
-        with GatewayClient(urls.gateway, timeout_s=180) as c:
+    with run_stack("rig", env) as live:
+        live.wait_ready()
+        with GatewayClient(live.gateway, timeout_s=180) as c:
             ids = c.register_dataset_instruments(dataset)
             c.wait_instruments_ready(ids.values(), timeout_s=240)
-            r = c.http.post(f"{urls.gateway}/v1/rigs", json={"name": "or", "cameras": cams})
+            r = c.http.post(f"{live.gateway}/v1/rigs", json={"name": "or", "cameras": cams})
             assert r.status_code == 201, r.text
             rig_id = r.json()["id"]
             for s in samples:
@@ -296,8 +273,7 @@ def test_rig_corrections_learn_persist_and_reset(
                         v.pop(k, None)
                 req["rig_id"] = rig_id
                 results.append(c.estimate(req, files).result)
-    finally:
-        procs.stop()
+    ns, store = live.namespace, live.model_store
     assert all(any(a["status"] == "ok" for a in r["answers"]) for r in results), results
     cal = [r["calibration"] for r in results]
     assert [x["frame_sets"] for x in cal] == [1, 2]

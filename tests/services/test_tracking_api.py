@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -28,13 +28,12 @@ from services.client import GatewayClient, estimate_parts, pose_matrix
 from services.common.codec import decode_array, encode_array
 from services.common.tracks import TrackStateRecord
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
-from toolsight.data.synth import SynthConfig
-from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 from toolsight.eval.pose_errors import adds
 from toolsight.predict import load_dataset_instruments
 
 if TYPE_CHECKING:
-    from tests.services.conftest import Processes, RedisServer
+    from tests.conftest import TwoToolSequence
+    from tests.services.conftest import Processes, RedisServer, RunStack
 
 TEMPLATE_VIEWS = 42
 TRACK_TTL_S = 120
@@ -56,47 +55,34 @@ class Stack:
 def stack(
     redis_server: RedisServer,
     tmp_path_factory: pytest.TempPathFactory,
-    free_port: Callable[[], int],
-    processes: type[Processes],
+    run_stack: RunStack,
+    two_tool_sequence: TwoToolSequence,
 ) -> Iterator[Stack]:
-    ns = f"trk-{uuid.uuid4().hex[:8]}"
-    store = tmp_path_factory.mktemp("model_store")
-    logs = tmp_path_factory.mktemp("logs")
     env = {
-        "TOOLSIGHT_REDIS_URL": redis_server.url,
-        "TOOLSIGHT_NAMESPACE": ns,
-        "TOOLSIGHT_MODEL_STORE": str(store),
         "TOOLSIGHT_TEMPLATE_VIEWS": str(TEMPLATE_VIEWS),
         "TOOLSIGHT_TRACK_TTL_S": str(TRACK_TTL_S),
         "TOOLSIGHT_LOG_LEVEL": "WARNING",
     }
-    procs = processes(env, logs)
-    try:
-        urls = procs.start_stack(free_port, replicas={"refinement": 2}, pipeline_workers=2)
+    with run_stack("trk", env, replicas={"refinement": 2}, pipeline_workers=2) as live:
         out: Path = tmp_path_factory.mktemp("seq") / "ds"
-        cfg = SynthConfig(
-            recordings=1,
-            frames=3,
-            seed=23,
-            instruments=("scalpel", "forceps"),
-            instruments_per_frame=(2, 2),
-            distractors=(0, 0),
-            poles=(0, 0),
-            occluders=(0, 0),
-            air_prob=0.0,
-        )
-        generate_sequence(out, cfg, SequenceMotion())
-        dataset = BopMultiViewDataset(out)
+        dataset = two_tool_sequence(out, frames=3, seed=23, clutter=False)
         samples = dataset.multiview_samples()
         assert len(samples) == 3
-        procs.wait_ready(urls.all)
-        with GatewayClient(urls.gateway, timeout_s=60) as c:
+        live.wait_ready()
+        with GatewayClient(live.gateway, timeout_s=60) as c:
             ids = c.register_dataset_instruments(dataset)
             c.wait_instruments_ready(ids.values(), timeout_s=240)
-        refinement = urls.by_app["refinement"]
-        yield Stack(urls.gateway, refinement, procs, ns, redis_server, dataset, samples, ids)
-    finally:
-        procs.stop()
+        refinement = live.urls.by_app["refinement"]
+        yield Stack(
+            live.gateway,
+            refinement,
+            live.procs,
+            live.namespace,
+            redis_server,
+            dataset,
+            samples,
+            ids,
+        )
 
 
 def _estimate(stack: Stack, k: int, track_id: str | None) -> dict[str, Any]:

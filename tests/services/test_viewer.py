@@ -10,7 +10,7 @@ import json
 import os
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 if TYPE_CHECKING:
-    from tests.services.conftest import Processes, RedisServer
+    from tests.services.conftest import Processes, RedisServer, RunStack
 
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = ROOT / "test-artifacts"
@@ -39,28 +39,10 @@ class Stack:
 
 
 @pytest.fixture(scope="module")
-def stack(
-    redis_server: RedisServer,
-    tmp_path_factory: pytest.TempPathFactory,
-    free_port: Callable[[], int],
-    processes: type[Processes],
-) -> Iterator[Stack]:
-    ns = f"viewer-{uuid.uuid4().hex[:8]}"
-    store = tmp_path_factory.mktemp("model_store")
-    logs = tmp_path_factory.mktemp("logs")
-    env = {
-        "TOOLSIGHT_REDIS_URL": redis_server.url,
-        "TOOLSIGHT_NAMESPACE": ns,
-        "TOOLSIGHT_MODEL_STORE": str(store),
-        "TOOLSIGHT_TEMPLATE_VIEWS": "42",
-    }
-    procs = processes(env, logs)
-    try:
-        urls = procs.start_stack(free_port)
-        procs.wait_ready(urls.all)
-        yield Stack(urls.gateway, procs, ns, store, redis_server)
-    finally:
-        procs.stop()
+def stack(redis_server: RedisServer, run_stack: RunStack) -> Iterator[Stack]:
+    with run_stack("viewer") as live:
+        live.wait_ready()
+        yield Stack(live.gateway, live.procs, live.namespace, live.model_store, redis_server)
 
 
 def _run_demo(c: httpx.Client, timeout_s: float = 240.0) -> dict[str, Any]:
