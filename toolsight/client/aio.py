@@ -1,5 +1,6 @@
 """`AsyncClient`: the twin of `Client` for asyncio (httpx.AsyncClient); the same calls,
-retries and idempotency keys, as coroutines."""
+retries and idempotency keys (all built and read by `toolsight.client.calls`), as
+coroutines."""
 
 from __future__ import annotations
 
@@ -7,24 +8,38 @@ import asyncio
 import time
 from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import httpx
 import numpy as np
 
 from toolsight.client.calls import (
     Call,
+    FrameSetOptions,
+    JobWait,
+    ReadyWait,
+    RegisterOptions,
+    accepted_job,
+    auth_headers,
     check,
+    delete_instrument_call,
     estimate_call,
     estimate_request,
-    next_url,
+    instrument_call,
+    instruments_call,
+    job_call,
+    new_idempotency_key,
+    next_page_call,
+    raw_answer,
     register_call,
+    registered_id,
 )
-from toolsight.client.encoding import Camera, FilePart
-from toolsight.client.errors import ApiError, InstrumentFailedError
-from toolsight.client.results import EstimateResult, Instrument, Job
-from toolsight.client.retry import RETRYABLE_STATUS, RetryPolicy, retry_after_s, retryable_error
-from toolsight.client.sync import RawAnswer, auth_headers, new_idempotency_key
+from toolsight.client.encoding import FilePart
+from toolsight.client.results import EstimateResult, Instrument, Job, RawAnswer
+from toolsight.client.retry import Attempts, RetryPolicy
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 
 class AsyncClient:
@@ -59,73 +74,41 @@ class AsyncClient:
 
     async def send(self, call: Call) -> httpx.Response:
         """One call with the bounded retries; the last answer (any status)."""
-        attempt = 0
+        attempts = Attempts(self.retry, call.idempotent)
         while True:
             try:
                 resp = await self.http.request(call.method, call.path, **call.kwargs())
             except httpx.TransportError as e:
-                if attempt >= self.retry.max_retries or not retryable_error(e, call.idempotent):
+                if (wait := attempts.after_error(e)) is None:
                     raise
-                wait = self.retry.wait_s(attempt)
             else:
-                retry = call.idempotent and resp.status_code in RETRYABLE_STATUS
-                if not retry or attempt >= self.retry.max_retries:
+                if (wait := attempts.after_answer(resp)) is None:
                     return resp
-                wait = self.retry.wait_s(attempt, retry_after_s(resp))
             await self._sleep(wait)
-            attempt += 1
 
     async def _json(self, call: Call) -> Any:
         return check(await self.send(call), call.what)
 
     async def register(
-        self,
-        mesh_path: str | Path,
-        name: str,
-        units: str,
-        *,
-        obj_id: int | None = None,
-        center: bool = True,
-        symmetries_discrete: Sequence[np.ndarray] = (),
-        symmetries_continuous: Sequence[Mapping[str, Sequence[float]]] = (),
-        mesh_file: str | None = None,
-        check_extents: bool = True,
+        self, mesh_path: str | Path, name: str, units: str, **options: Unpack[RegisterOptions]
     ) -> Instrument:
-        call = register_call(
-            mesh_path,
-            name,
-            units,
-            obj_id=obj_id,
-            center=center,
-            symmetries_discrete=symmetries_discrete,
-            symmetries_continuous=symmetries_continuous,
-            mesh_file=mesh_file,
-            check_extents=check_extents,
-        )
-        accepted = await self._json(call)
-        return await self.instrument(accepted["id"])
+        accepted = await self._json(register_call(mesh_path, name, units, **options))
+        return await self.instrument(registered_id(accepted))
 
     async def instrument(self, instrument_id: str) -> Instrument:
-        call = Call(
-            "GET", f"/v1/instruments/{instrument_id}", f"GET instrument {instrument_id}", True
-        )
-        return Instrument.from_json(await self._json(call))
+        return Instrument.from_json(await self._json(instrument_call(instrument_id)))
 
     async def instruments(self, page_size: int = 100) -> list[Instrument]:
         out: list[Instrument] = []
-        call: Call | None = Call(
-            "GET", "/v1/instruments", "GET /v1/instruments", True, params={"limit": page_size}
-        )
+        call: Call | None = instruments_call(page_size)
         while call is not None:
             resp = await self.send(call)
             out += [Instrument.from_json(d) for d in check(resp, call.what)]
-            url = next_url(resp)
-            call = Call("GET", url, "GET /v1/instruments", True) if url else None
+            call = next_page_call(resp)
         return out
 
     async def delete_instrument(self, instrument_id: str) -> None:
-        path = f"/v1/instruments/{instrument_id}"
-        await self._json(Call("DELETE", path, f"DELETE instrument {instrument_id}", True))
+        await self._json(delete_instrument_call(instrument_id))
 
     async def wait_ready(
         self,
@@ -133,49 +116,23 @@ class AsyncClient:
         timeout_s: float = 600.0,
         poll_s: float = 0.5,
     ) -> list[Instrument]:
-        items = [ids] if isinstance(ids, (str, Instrument)) else list(ids)
-        order = [i.id if isinstance(i, Instrument) else str(i) for i in items]
-        done: dict[str, Instrument] = {}
-        deadline = time.monotonic() + timeout_s
+        wait = ReadyWait(ids, timeout_s)
         while True:
-            for iid in [i for i in order if i not in done]:
-                info = await self.instrument(iid)
-                if info.status == "failed":
-                    raise InstrumentFailedError(iid, info.name, info.error)
-                if info.status == "ready":
-                    done[iid] = info
-            pending = [i for i in order if i not in done]
-            if not pending:
-                return [done[i] for i in order]
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"instruments not ready after {timeout_s:g} s: {pending}")
+            for iid in wait.pending():
+                wait.record(iid, await self.instrument(iid))
+            if (ready := wait.finished()) is not None:
+                return ready
             await self._sleep(poll_s)
 
     async def estimate(
         self,
         images: Mapping[int, np.ndarray],
         *,
-        depths: Mapping[int, np.ndarray] | None = None,
-        cameras: Mapping[int, Camera | Mapping[str, Any]] | None = None,
-        rig: str | Path | Mapping[str, Any] | None = None,
-        instrument_ids: Sequence[str] | None = None,
-        options: Mapping[str, Any] | None = None,
-        timestamps_us: Mapping[int, int] | None = None,
         timeout_s: float | None = None,
-        track_id: str | None = None,
         idempotency_key: str | None = None,
+        **frame_set: Unpack[FrameSetOptions],
     ) -> EstimateResult:
-        request, parts = estimate_request(
-            images,
-            depths=depths,
-            cameras=cameras,
-            rig=rig,
-            instrument_ids=instrument_ids,
-            options=options,
-            timestamps_us=timestamps_us,
-            timeout_s=timeout_s,
-            track_id=track_id,
-        )
+        request, parts = estimate_request(images, timeout_s=timeout_s, **frame_set)
         raw = await self.send_estimate(request, parts, idempotency_key=idempotency_key)
         return EstimateResult.from_json(raw.json)
 
@@ -189,36 +146,17 @@ class AsyncClient:
         call = estimate_call(request, parts, idempotency_key or new_idempotency_key(), sync=True)
         t0 = time.perf_counter()
         resp = await self.send(call)
-        seconds = time.perf_counter() - t0
-        out: dict[str, Any] = check(resp, call.what)
-        size = int(resp.request.headers.get("content-length", 0))
-        return RawAnswer(out, size, len(resp.content), seconds)
+        return raw_answer(resp, call.what, time.perf_counter() - t0)
 
     async def submit(
         self,
         images: Mapping[int, np.ndarray],
         *,
-        depths: Mapping[int, np.ndarray] | None = None,
-        cameras: Mapping[int, Camera | Mapping[str, Any]] | None = None,
-        rig: str | Path | Mapping[str, Any] | None = None,
-        instrument_ids: Sequence[str] | None = None,
-        options: Mapping[str, Any] | None = None,
-        timestamps_us: Mapping[int, int] | None = None,
         deadline_s: float | None = None,
-        track_id: str | None = None,
         idempotency_key: str | None = None,
+        **frame_set: Unpack[FrameSetOptions],
     ) -> Job:
-        request, parts = estimate_request(
-            images,
-            depths=depths,
-            cameras=cameras,
-            rig=rig,
-            instrument_ids=instrument_ids,
-            options=options,
-            timestamps_us=timestamps_us,
-            deadline_s=deadline_s,
-            track_id=track_id,
-        )
+        request, parts = estimate_request(images, deadline_s=deadline_s, **frame_set)
         return await self.submit_parts(request, parts, idempotency_key=idempotency_key)
 
     async def submit_parts(
@@ -229,25 +167,16 @@ class AsyncClient:
         idempotency_key: str | None = None,
     ) -> Job:
         call = estimate_call(request, parts, idempotency_key or new_idempotency_key(), sync=False)
-        d = await self._json(call)
-        return Job(str(d["job_id"]), str(d["status"]), str(d["status_url"]))
+        return accepted_job(await self._json(call))
 
     async def job(self, job_id: str) -> dict[str, Any]:
-        call = Call("GET", f"/v1/jobs/{job_id}", f"GET job {job_id}", True)
-        out: dict[str, Any] = await self._json(call)
+        out: dict[str, Any] = await self._json(job_call(job_id))
         return out
 
     async def wait_job(
         self, job_id: str, timeout_s: float = 300.0, poll_s: float = 0.5
     ) -> EstimateResult:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            status = await self.job(job_id)
-            if status["status"] == "done":
-                return EstimateResult.from_json(status["result"])
-            if status["status"] in ("failed", "cancelled", "expired"):
-                code = int(status.get("error_code") or 500)
-                raise ApiError(f"job {job_id} {status['status']}", code, status.get("error"))
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"job {job_id} still {status['status']} after {timeout_s:g} s")
+        wait = JobWait(job_id, timeout_s)
+        while (result := wait.outcome(await self.job(job_id))) is None:
             await self._sleep(poll_s)
+        return result

@@ -25,6 +25,17 @@ def _quat(pose: Mapping[str, Any] | None) -> np.ndarray | None:
 
 
 @dataclass(frozen=True)
+class RawAnswer:
+    """A successful estimate call as received: its JSON, the request's and the answer's
+    sizes (bytes) and the wall time of the last attempt (s)."""
+
+    json: dict[str, Any]
+    request_bytes: int
+    response_bytes: int
+    seconds: float
+
+
+@dataclass(frozen=True)
 class Instrument:
     """A registered instrument (`GET /v1/instruments/{id}`); status pending, rendering, ready
     or failed (`error` says why)."""

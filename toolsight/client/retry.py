@@ -59,3 +59,30 @@ def retryable_error(e: httpx.TransportError, idempotent: bool) -> bool:
     return idempotent and isinstance(
         e, (httpx.ReadError, httpx.WriteError, httpx.RemoteProtocolError, httpx.PoolTimeout)
     )
+
+
+class Attempts:
+    """The retry decisions of one call (sans-I/O): after each failed attempt, the seconds to
+    wait before the next one, or None when the call ends there."""
+
+    def __init__(self, policy: RetryPolicy, idempotent: bool) -> None:
+        self.policy = policy
+        self.idempotent = idempotent
+        self.attempt = 0
+
+    def _next(self, wait: float) -> float:
+        self.attempt += 1
+        return wait
+
+    def after_error(self, e: httpx.TransportError) -> float | None:
+        """A lost connection: the wait, or None when the error is to be raised."""
+        if self.attempt >= self.policy.max_retries or not retryable_error(e, self.idempotent):
+            return None
+        return self._next(self.policy.wait_s(self.attempt))
+
+    def after_answer(self, resp: httpx.Response) -> float | None:
+        """An answer: the wait before repeating a retryable one, or None to return it."""
+        retry = self.idempotent and resp.status_code in RETRYABLE_STATUS
+        if not retry or self.attempt >= self.policy.max_retries:
+            return None
+        return self._next(self.policy.wait_s(self.attempt, retry_after_s(resp)))
