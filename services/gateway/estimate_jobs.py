@@ -21,7 +21,7 @@ from services.gateway.schemas import EstimateRequest
 from services.gateway.validation import shorten
 
 if TYPE_CHECKING:
-    from services.gateway.app import _Gateway
+    from services.gateway.state import GatewayState as _Gateway
 
 log = logging.getLogger("services.gateway")
 

@@ -45,7 +45,12 @@ class InputError(ValueError):
         self.status = status
 
     def http(self) -> HTTPException:
-        return HTTPException(self.status, detail={"field": self.field, "message": self.message})
+        return field_error(self.status, self.field, self.message)
+
+
+def field_error(status: int, field: str, message: str) -> HTTPException:
+    """The gateway's error shape: `{"detail": {"field": ..., "message": ...}}`."""
+    return HTTPException(status, detail={"field": field, "message": message})
 
 
 def shorten(value: object, n: int = MAX_ECHO_CHARS) -> str:

@@ -14,24 +14,26 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
-from fastapi import APIRouter, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import FileResponse, RedirectResponse
 from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 
 from services.common.app import ServiceContext, context
 from services.common.model_store import UnknownInstrumentError
+from services.gateway.estimate_jobs import submit_estimate
+from services.gateway.estimates import estimate_job
 from services.gateway.overlays import (
     OverlayRenderer,
     OverlayUnavailableError,
     template_preview_png,
 )
 from services.gateway.pagination import check_stream_cursor, next_link
-
-if TYPE_CHECKING:
-    from services.gateway.app import _Gateway
+from services.gateway.schemas import EstimateRequest
+from services.gateway.state import GatewayState, gateway_state
+from services.gateway.validation import field_error
 
 STATIC_DIR = Path(__file__).resolve().parent / "viewer"
 #: The viewer's files (served by name; nothing else under STATIC_DIR is reachable).
@@ -73,21 +75,28 @@ class DemoStatus(BaseModel):
     scene: dict[str, Any] = Field(default_factory=dict)
 
 
-def _err(status: int, field: str, message: str) -> HTTPException:
-    return HTTPException(status, detail={"field": field, "message": message})
-
-
 def _png(data: bytes) -> Response:
     return Response(data, media_type="image/png", headers={"Cache-Control": "private, max-age=600"})
 
 
 def create_router() -> APIRouter:
+    """The viewer's routes, in this order: overlays and previews, recent jobs, the demo, the
+    web viewer's files."""
+    router = APIRouter()
+    router.include_router(_image_router())
+    router.include_router(_recent_jobs_router())
+    router.include_router(_demo_router())
+    router.include_router(_static_router())
+    return router
+
+
+def _image_router() -> APIRouter:
     router = APIRouter()
     state: dict[str, OverlayRenderer] = {}
 
     def overlays(ctx: ServiceContext) -> OverlayRenderer:
         if "r" not in state:
-            gw: _Gateway = ctx.backend
+            gw: GatewayState = ctx.backend
             s = gw.settings
             state["r"] = OverlayRenderer(
                 ctx.redis, s.namespace, gw.frames, gw.store, s.job_ttl_s, s.frame_ttl_s
@@ -112,20 +121,15 @@ def create_router() -> APIRouter:
         coarse: bool = Query(False, description="also draw the coarse pose's outline (grey)"),
     ) -> Response:
         ctx = context(request)
-        gw: _Gateway = ctx.backend
+        gw: GatewayState = ctx.backend
         ov = overlays(ctx)
-        try:
-            rec = await run_in_threadpool(gw.jobs.job, job_id)
-        except ValueError as e:
-            raise _err(422, "job_id", str(e)) from None
-        if rec is None or rec.get("kind") != "estimate":
-            raise _err(404, "job_id", f"no estimate job {job_id} (unknown, or expired)")
+        rec = await run_in_threadpool(estimate_job, gw, job_id, " (unknown, or expired)")
         hit = await run_in_threadpool(ov.cached, job_id, cam_id, coarse)
         if hit is None:
             try:
                 hit = await ctx.run(ov.png, rec, cam_id, coarse)
             except OverlayUnavailableError as e:
-                raise _err(e.status, e.field, str(e)) from None
+                raise field_error(e.status, e.field, str(e)) from None
         return _png(hit)
 
     @router.get(
@@ -136,14 +140,20 @@ def create_router() -> APIRouter:
         responses={**_PNG, 404: {"description": "unknown"}, 409: {"description": "not ready"}},
     )
     def instrument_preview(instrument_id: str, request: Request) -> Response:
-        gw: _Gateway = context(request).backend
+        gw = gateway_state(request)
         try:
             meta = gw.store.get(instrument_id)
             return _png(template_preview_png(gw.store, meta))
         except UnknownInstrumentError as e:
-            raise _err(404, "instrument_id", str(e)) from None
+            raise field_error(404, "instrument_id", str(e)) from None
         except OverlayUnavailableError as e:
-            raise _err(e.status, e.field, str(e)) from None
+            raise field_error(e.status, e.field, str(e)) from None
+
+    return router
+
+
+def _recent_jobs_router() -> APIRouter:
+    router = APIRouter()
 
     @router.get(
         "/v1/jobs",
@@ -159,42 +169,66 @@ def create_router() -> APIRouter:
             None, max_length=41, description="the next page's cursor (Link header)"
         ),
     ) -> list[JobSummary]:
-        gw: _Gateway = context(request).backend
-        r = gw.jobs.r
-        entries: Any = r.xrevrange(gw.jobs.stream, max=check_stream_cursor(cursor), count=limit * 2)
-        seen: list[str] = []
-        last_id: str | None = None  # the last entry this page covers: the next page's cursor
-        stopped = False
-        for entry_id, fields in entries or []:
-            f = {_s(k): _s(v) for k, v in (fields or {}).items()}
-            if f.get("kind") == "estimate" and f.get("job_id") and f["job_id"] not in seen:
-                if len(seen) == limit:
-                    stopped = True
-                    break
-                seen.append(f["job_id"])
-            last_id = _s(entry_id)
-        if last_id is not None and (stopped or len(entries or []) == limit * 2):
+        gw = gateway_state(request)
+        jids, last_id = _recent_job_ids(gw, limit, cursor)
+        if last_id is not None:
             response.headers["Link"] = next_link(request.url.path, limit, last_id)
-        out: list[JobSummary] = []
-        for jid in seen:
-            raw = r.hmget(gw.jobs.job_key(jid), ["status", "created_at", "updated_at", "error"])
-            status, created, updated, error = (_s(v) if v is not None else None for v in raw)
-            if status is None:  # expired
-                continue
-            req = gw.jobs.r.hget(gw.jobs.job_key(jid), "request")
-            body: dict[str, Any] = _json(req)
-            out.append(
-                JobSummary(
-                    job_id=jid,
-                    status=status,
-                    created_at=float(created or 0.0),
-                    updated_at=float(updated or 0.0),
-                    cam_ids=[int(c) for c in body.get("cam_ids", [])],
-                    instruments=[str(n) for n in body.get("names", [])],
-                    error=error or None,
-                )
+        return _job_summaries(gw, jids)
+
+    return router
+
+
+def _recent_job_ids(
+    gw: GatewayState, limit: int, cursor: str | None
+) -> tuple[list[str], str | None]:
+    """Up to `limit` estimate job ids from the job stream, newest first (before `cursor`), and
+    the next page's cursor (None on the last page)."""
+    entries: Any = gw.jobs.r.xrevrange(
+        gw.jobs.stream, max=check_stream_cursor(cursor), count=limit * 2
+    )
+    seen: list[str] = []
+    last_id: str | None = None  # the last entry this page covers: the next page's cursor
+    stopped = False
+    for entry_id, fields in entries or []:
+        f = {_s(k): _s(v) for k, v in (fields or {}).items()}
+        if f.get("kind") == "estimate" and f.get("job_id") and f["job_id"] not in seen:
+            if len(seen) == limit:
+                stopped = True
+                break
+            seen.append(f["job_id"])
+        last_id = _s(entry_id)
+    if last_id is not None and (stopped or len(entries or []) == limit * 2):
+        return seen, last_id
+    return seen, None
+
+
+def _job_summaries(gw: GatewayState, job_ids: list[str]) -> list[JobSummary]:
+    """The summaries of those jobs whose records have not expired, in the given order."""
+    r = gw.jobs.r
+    out: list[JobSummary] = []
+    for jid in job_ids:
+        raw = r.hmget(gw.jobs.job_key(jid), ["status", "created_at", "updated_at", "error"])
+        status, created, updated, error = (_s(v) if v is not None else None for v in raw)
+        if status is None:  # expired
+            continue
+        req = gw.jobs.r.hget(gw.jobs.job_key(jid), "request")
+        body: dict[str, Any] = _json(req)
+        out.append(
+            JobSummary(
+                job_id=jid,
+                status=status,
+                created_at=float(created or 0.0),
+                updated_at=float(updated or 0.0),
+                cam_ids=[int(c) for c in body.get("cam_ids", [])],
+                instruments=[str(n) for n in body.get("names", [])],
+                error=error or None,
             )
-        return out
+        )
+    return out
+
+
+def _demo_router() -> APIRouter:
+    router = APIRouter()
 
     @router.post(
         "/v1/demo",
@@ -207,25 +241,31 @@ def create_router() -> APIRouter:
         """202 either way: `queued` (Location: the job) or `registering` (Location: the
         instrument list; post again once they are ready)."""
         ctx = context(request)
-        gw: _Gateway = ctx.backend
+        gw: GatewayState = ctx.backend
         t0 = time.perf_counter()
         out = await ctx.run(_demo, gw, ctx, t0)
         response.headers["Location"] = out.status_url or "/v1/instruments"
         return out
 
-    @router.get("/", include_in_schema=False)
+    return router
+
+
+def _static_router() -> APIRouter:
+    router = APIRouter(include_in_schema=False)
+
+    @router.get("/")
     def root() -> RedirectResponse:
         return RedirectResponse("viewer/")  # relative: works behind a prefix
 
-    @router.get("/viewer", include_in_schema=False)
+    @router.get("/viewer")
     def viewer_slash() -> RedirectResponse:
         return RedirectResponse("viewer/")  # relative: works behind a prefix
 
-    @router.get("/viewer/", include_in_schema=False)
+    @router.get("/viewer/")
     def viewer_index() -> FileResponse:
         return _static("index.html")
 
-    @router.get("/viewer/{name}", include_in_schema=False)
+    @router.get("/viewer/{name}")
     def viewer_file(name: str) -> FileResponse:
         return _static(name)
 
@@ -234,7 +274,7 @@ def create_router() -> APIRouter:
 
 def _static(name: str) -> FileResponse:
     if name not in STATIC_FILES:
-        raise _err(404, "path", f"no viewer file {name!r}")
+        raise field_error(404, "path", f"no viewer file {name!r}")
     return FileResponse(
         STATIC_DIR / name, media_type=STATIC_FILES[name], headers={"Cache-Control": "no-cache"}
     )
@@ -256,11 +296,9 @@ def _json(v: Any) -> dict[str, Any]:
     return d if isinstance(d, dict) else {}
 
 
-def _demo(gw: _Gateway, ctx: ServiceContext, t0: float) -> DemoStatus:
+def _demo(gw: GatewayState, ctx: ServiceContext, t0: float) -> DemoStatus:
     """Set up the demo (on the compute thread: synthesis renders) and queue its job."""
     from services.gateway import demo_scene
-    from services.gateway.estimate_jobs import submit_estimate
-    from services.gateway.schemas import EstimateRequest
 
     with demo_scene.demo_lock(ctx.redis, gw.settings.namespace):
         root = demo_scene.ensure_dataset(gw.store)
@@ -284,7 +322,7 @@ def _demo(gw: _Gateway, ctx: ServiceContext, t0: float) -> DemoStatus:
     }
     if ins.failed:
         bad = ins.failed[0]
-        raise _err(
+        raise field_error(
             502,
             "instruments",
             f"demo instrument {bad['id']} ({bad['name']}) failed to register: {bad.get('error')}; "
