@@ -247,20 +247,22 @@ def test_eval_label_count_must_match(dataset: Path, tmp_path: Path, capsys) -> N
 def test_progress_bars_only_on_a_terminal(
     dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from toolsight import cli
+    import sys
+
+    from toolsight.cli.common import progress_bar
 
     tty = _Tty()
-    monkeypatch.setattr(cli.sys, "stderr", tty)
+    monkeypatch.setattr(sys, "stderr", tty)
     rc = main(["predict", "--dataset", str(dataset), "--out", str(tmp_path / "r.csv")])
     assert rc == 0
     assert "predict samples" in tty.getvalue()
     rc = main(["eval", "--dataset", str(dataset), "--results", str(tmp_path / "r.csv")])
     assert rc == 0 and "eval poses" in tty.getvalue()
-    assert cli._progress("x", 3, quiet=True).disable  # --quiet, even on a terminal
-    assert not cli._progress("x", 3).disable
+    assert progress_bar("x", 3, quiet=True).disable  # --quiet, even on a terminal
+    assert not progress_bar("x", 3).disable
     pipe = io.StringIO()  # not a terminal
-    monkeypatch.setattr(cli.sys, "stderr", pipe)
-    assert cli._progress("x", 3).disable and not pipe.getvalue()
+    monkeypatch.setattr(sys, "stderr", pipe)
+    assert progress_bar("x", 3).disable and not pipe.getvalue()
 
 
 def test_demo_writes_overlays_poses_and_plots(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]

@@ -98,7 +98,7 @@ def test_demo_forwards_the_track_id_and_prints_paths(monkeypatch, capsys) -> Non
     from services.demo import build_parser, print_result
 
     seen: list[list[str]] = []
-    monkeypatch.setattr(cli, "_run_child", lambda cmd: seen.append(cmd) or 0)
+    monkeypatch.setattr(cli.child, "run_child", lambda cmd: seen.append(cmd) or 0)
     assert cli.main(["demo", "--via-services", "--track-id", "rig-1"]) == 0
     (cmd,) = seen
     assert cmd[cmd.index("--track-id") + 1] == "rig-1"

@@ -6,10 +6,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from toolsight.geometry.se3 import rotation_log
+
+if TYPE_CHECKING:
+    from toolsight.predict import SampleResult
 
 
 @dataclass(frozen=True)
@@ -66,3 +70,29 @@ def answer_table_lines(rows: Sequence[AnswerRow], not_ok: Mapping[str, Sequence[
         parts = "; ".join(f"{k} {len(v)}: {', '.join(v)}" for k, v in groups.items())
         lines.append(f"  not in view: {n} ({parts})")
     return lines
+
+
+def sample_answer_lines(s: SampleResult, names: Mapping[int, str]) -> list[str]:
+    """The table of one in-process frame set (`toolsight.predict.SampleResult`): its `ok`
+    answers with the pose's views and median finite contour residual, the others by status."""
+    from toolsight.pose.acceptance import AnswerStatus
+
+    rows: list[AnswerRow] = []
+    not_ok: dict[str, list[str]] = {}
+    for a in s.answers:
+        name = str(names.get(a.obj_id, a.obj_id))
+        if a.status != AnswerStatus.OK or a.pose is None:
+            not_ok.setdefault(a.status.value, []).append(name)
+            continue
+        p = s.poses[a.pose]
+        res = [v for v in p.contour_residual_px.values() if np.isfinite(v)]
+        rows.append(
+            AnswerRow(
+                name,
+                p.T_world_from_obj,
+                p.n_views,
+                a.confidence,
+                float(np.median(res)) if res else None,
+            )
+        )
+    return answer_table_lines(rows, not_ok)

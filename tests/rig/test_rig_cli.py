@@ -10,7 +10,7 @@ import pytest
 import yaml
 
 from toolsight.cli import main
-from toolsight.cli_rig import RIG_FORMATS
+from toolsight.cli.rig import RIG_FORMATS
 from toolsight.data.bop import BopMultiViewDataset, BopMultiViewWriter, DatasetError
 from toolsight.geometry.camera import Camera
 from toolsight.rig import FORMATS, Rig, read_rig, write_rig

@@ -5,17 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from toolsight.cli.common import CliError
+from toolsight.cli.options import int_list
+
 #: `toolsight.rig.FORMATS`, spelled out so that building the parser imports no cv2.
 RIG_FORMATS = ("colmap", "kalibr", "opencv", "ros")
 
 
-def _error(exc: Exception) -> Exception:
-    from toolsight.cli import CliError
-
-    return CliError(str(exc))
-
-
-def cmd_rig_import(args: argparse.Namespace) -> int:
+def run_import(args: argparse.Namespace) -> int:
     from toolsight.rig import RigError, import_rig, write_rig
 
     try:
@@ -25,7 +22,7 @@ def cmd_rig_import(args: argparse.Namespace) -> int:
         if args.world_cam is not None:
             rig = rig.relative_to(args.world_cam)
     except RigError as exc:
-        raise _error(exc) from None
+        raise CliError(str(exc)) from None
     out = write_rig(Path(args.out), rig)
     print(f"wrote {len(rig)} cameras ({', '.join(str(c) for c in rig.cameras)}) to {out}")
     return 0
@@ -65,14 +62,14 @@ def format_rig(rig: object) -> str:
     return "\n".join(lines)
 
 
-def cmd_rig_show(args: argparse.Namespace) -> int:
+def run_show(args: argparse.Namespace) -> int:
     from toolsight.rig import RigError, read_rig, rig_to_dict
     from toolsight.rig.rig_file import dumps_rig_json
 
     try:
         rig = read_rig(args.rig)
     except RigError as exc:
-        raise _error(exc) from None
+        raise CliError(str(exc)) from None
     if args.json:
         doc = rig_to_dict(rig)
         print(dumps_rig_json({"cameras": doc["cameras"]}))
@@ -81,10 +78,8 @@ def cmd_rig_show(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_rig_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """`toolsight rig import|show` on the top-level subparsers `sub`."""
-    from toolsight.cli import _int_list
-
     p = sub.add_parser("rig", help="camera rigs: import a calibration, show a rig file")
     rsub = p.add_subparsers(dest="rig_command", required=True)
     p = rsub.add_parser(
@@ -110,7 +105,7 @@ def add_rig_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentPar
     )
     p.add_argument(
         "--cam-ids",
-        type=_int_list,
+        type=int_list,
         default=None,
         help="comma-separated dataset camera ids for the cameras in import order "
         "(default: colmap camera id - 1, kalibr camN -> N, opencv/ros file order)",
@@ -123,7 +118,7 @@ def add_rig_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentPar
         help="move the world frame to this camera (default: the files' world frame)",
     )
     p.add_argument("--out", required=True, help="rig file to write (JSON)")
-    p.set_defaults(func=cmd_rig_import)
+    p.set_defaults(func=run_import)
     p = rsub.add_parser("show", parents=[common], help="print the cameras of a rig file")
     p.add_argument("rig", help="rig.json")
     p.add_argument(
@@ -131,4 +126,4 @@ def add_rig_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentPar
         action="store_true",
         help='print {"cameras": [{cam_id, K, dist, width, height, T_cam_from_world (mm)}]}',
     )
-    p.set_defaults(func=cmd_rig_show)
+    p.set_defaults(func=run_show)

@@ -1,0 +1,66 @@
+"""`toolsight calibrate`: per recording, extrinsic corrections from the instruments seen."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from toolsight.cli.common import CliError, open_dataset
+from toolsight.cli.options import (
+    add_dataset_options,
+    add_limit_option,
+    add_masks_option,
+    add_no_depth_option,
+    add_template_cache_option,
+)
+
+
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        parents=[common],
+        help="per recording: extrinsic corrections of every camera from the instruments seen",
+    )
+    add_dataset_options(p)
+    add_masks_option(p)
+    add_no_depth_option(p)
+    add_limit_option(p, "use at most N samples")
+    add_template_cache_option(p)
+    p.add_argument("--json", default=None, help="write the corrections as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from toolsight.calibration.report import calibrations_to_dict, format_calibrations
+    from toolsight.estimator import EstimatorConfig
+    from toolsight.predict import predict_dataset
+    from toolsight.render import create_renderer
+
+    dataset = open_dataset(args.dataset, args.split)
+    renderer = create_renderer("egl")
+    try:
+        result = predict_dataset(
+            dataset,
+            renderer,
+            cams=args.cams,
+            min_views=args.min_views,
+            masks=args.masks,
+            use_depth=not args.no_depth,
+            limit=args.limit,
+            cache_dir=args.template_cache,
+            estimator_config=EstimatorConfig(),
+            self_calibrate=True,
+            calibrate_only=True,
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        renderer.release()
+    print(format_calibrations(result.calibrations, dataset_dir=Path(args.dataset)))
+    if args.json:
+        data = calibrations_to_dict(result.calibrations, dataset_dir=Path(args.dataset))
+        Path(args.json).write_text(json.dumps(data, indent=1))
+        print(f"wrote {args.json}")
+    return 0

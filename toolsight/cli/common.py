@@ -1,0 +1,93 @@
+"""What the commands share: the user-facing error, progress bars, opening a dataset."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from toolsight.data.bop import BopMultiViewDataset
+
+
+class CliError(Exception):
+    """A user-facing error: printed as `toolsight: error: ...`, exit code 2."""
+
+
+def progress_bar(desc: str, total: int | None = None, quiet: bool = False) -> Any:
+    """A tqdm bar on stderr (returned as Any: tqdm's stubs are optional); disabled with
+    `--quiet` and when stderr is not a terminal (logs, pipes, tests)."""
+    from tqdm import tqdm
+
+    disable = quiet or not (hasattr(sys.stderr, "isatty") and sys.stderr.isatty())
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit="it",
+        dynamic_ncols=True,
+        file=sys.stderr,
+        disable=disable,
+        leave=False,
+    )
+
+
+def bar_callback(bar: Any) -> Callable[[int, int], None]:
+    """A `progress(done, total)` callback that drives `bar`."""
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    return progress
+
+
+def open_dataset(root: str, split: str, rig: str | None = None) -> BopMultiViewDataset:
+    """The dataset's split; with `rig` (a rig.json), its cameras replace scene_camera.json's."""
+    from toolsight.data.bop import BopMultiViewDataset
+
+    try:
+        cameras = None
+        if rig is not None:
+            from toolsight.rig import read_rig
+
+            cameras = read_rig(rig).cameras
+        return BopMultiViewDataset(Path(root), split, rig=cameras)
+    except (FileNotFoundError, ValueError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def grouping_line(dataset: BopMultiViewDataset, args: argparse.Namespace) -> str:
+    """The dataset's multi-view grouping for --cams/--min-views as one line (CliError on a bad
+    camera or --min-views)."""
+    try:
+        return dataset.multiview_grouping(args.cams, min_views=args.min_views).summary()
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def prebuild_templates(
+    dataset: BopMultiViewDataset, renderer: Any, cache_dir: str | None, quiet: bool
+) -> None:
+    """Build (or load) every instrument's detection templates into the on-disk cache with a
+    progress bar, so that the detector then only loads them. No-op without a cache."""
+    if cache_dir is None:
+        return
+    from toolsight.detection.descriptors import create_descriptor
+    from toolsight.detection.pipeline import DetectionConfig
+    from toolsight.detection.templates import TemplateCache
+    from toolsight.predict import load_dataset_instruments
+
+    cfg = DetectionConfig()
+    descriptor = create_descriptor(cfg.descriptor, **cfg.backend_kwargs.get(cfg.descriptor, {}))
+    cache = TemplateCache(cache_dir)
+    instruments = load_dataset_instruments(dataset)
+    bar = progress_bar("templates", total=len(instruments), quiet=quiet)
+    try:
+        for ins in instruments:
+            cache.get_or_build(ins, renderer, cfg.templates, descriptor)
+            bar.update(1)
+    finally:
+        bar.close()

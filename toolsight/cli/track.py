@@ -1,0 +1,88 @@
+"""`toolsight track`: tracking mode over a sequence."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from toolsight.cli.common import CliError, grouping_line, open_dataset, prebuild_templates
+from toolsight.cli.options import (
+    add_dataset_options,
+    add_limit_option,
+    add_masks_option,
+    add_no_depth_option,
+    add_results_out_option,
+    add_template_cache_option,
+)
+
+if TYPE_CHECKING:
+    from toolsight.tracking.dataset import TrackedSample
+
+
+def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
+    p = sub.add_parser(
+        "track",
+        parents=[common],
+        help="tracking mode over a sequence: first frame in full, then refine from the last pose",
+    )
+    add_dataset_options(p, rig=True)
+    add_masks_option(
+        p, "detections of the full estimation (first frame, fallback); tracking never uses GT"
+    )
+    add_results_out_option(p)
+    add_no_depth_option(p)
+    add_limit_option(p, "at most N samples per recording")
+    add_template_cache_option(p)
+    p.set_defaults(func=run)
+
+
+def _show(ts: TrackedSample, quiet: bool) -> None:
+    """One line per tracked sample (none with --quiet): each instrument's path and confidence,
+    the time."""
+    if quiet:
+        return
+    parts = [
+        f"obj {u.obj_id} {u.path.value} conf {u.confidence:.2f}"
+        + (f" ({u.message})" if u.message and u.path.value != "tracked" else "")
+        for u in ts.updates
+    ]
+    print(
+        f"rec {ts.sample.recording} sample {ts.sample.index}: {'; '.join(parts) or '-'} "
+        f"[{ts.seconds * 1000:.0f} ms]"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from toolsight.eval.bop_results import write_bop_csv
+    from toolsight.render import create_renderer
+    from toolsight.tracking.dataset import track_dataset
+
+    dataset = open_dataset(args.dataset, args.split, args.rig)
+    print(grouping_line(dataset, args))
+    renderer = create_renderer("egl")
+    try:
+        if args.masks == "pipeline":
+            prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
+        tracked = track_dataset(
+            dataset,
+            renderer,
+            cams=args.cams,
+            min_views=args.min_views,
+            masks=args.masks,
+            use_depth=not args.no_depth,
+            cache_dir=args.template_cache,
+            limit=args.limit,
+            on_sample=lambda ts: _show(ts, args.quiet),
+        )
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        renderer.release()
+    write_bop_csv(Path(args.out), tracked.estimates)
+    counts = ", ".join(f"{k} {v}" for k, v in tracked.path_counts().items())
+    print(
+        f"{len(tracked.samples)} multi-view samples; tracking updates: {counts}; "
+        f"wrote {len(tracked.estimates)} rows to {args.out}"
+    )
+    return 0
