@@ -6,8 +6,7 @@ instance pass (GT modal masks), depth with the synthetic sensor's noise. The ref
 from the ground truth perturbed by `--deg` degrees about a random axis and `--mm` mm in a random
 direction. Reports, for 5 and 2 views, RGB only and with the optional depth term: the median
 wall / CPU time per instance, ADD-S before / after (median, p90, max), the ADD-S < 0.1 d
-recall and the iteration / render-round counts; also ablations (literal point-to-point L1, no
-occlusion filter) and masks drawn like the synthetic GT masks (a pixel is in when any of 3x3
+recall and the iteration / render-round counts; also an ablation (no occlusion filter) and masks drawn like the synthetic GT masks (a pixel is in when any of 3x3
 subsamples is), with and without `mask_supersample=3`. Writes benchmarks/results/contour.json.
 CPU time includes the renderer's (llvmpipe) threads; on a busy machine the wall time is the
 CPU time plus waiting.
@@ -96,7 +95,6 @@ def run(poses: int, seed: int, deg: float, mm: float, config: ContourRefineConfi
         "2 views RGB": ([1, 2], {}, False),
         "5 views RGB-D": ([0, 1, 2, 3, 4], {"depth_weight": 0.3}, False),
         "2 views RGB-D": ([1, 2], {"depth_weight": 0.3}, False),
-        "5 views RGB, literal point-to-point L1": ([0, 1, 2, 3, 4], {"residual": "point"}, False),
         "5 views RGB, no occlusion filter": ([0, 1, 2, 3, 4], {"occlusion_filter": False}, False),
         "5 views RGB, 3x3-supersampled masks, uncorrected": ([0, 1, 2, 3, 4], {}, True),
         "5 views RGB, 3x3-supersampled masks, mask_supersample=3": (

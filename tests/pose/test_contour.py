@@ -359,8 +359,6 @@ def test_input_validation(renderer: Renderer, instruments: dict[str, Instrument]
     with pytest.raises(ValueError, match="cam_id 1 twice"):
         refine_contour(renderer, inst.name, inst.info, [views[1], views[1]], T0)
     for kwargs, word in (
-        ({"loss": "l3"}, "loss"),
-        ({"residual": "plane"}, "residual"),
         ({"rematch_every": 0}, "rematch_every"),
         ({"iterations": -1}, "iterations"),
         ({"occlusion_min_cos": 1.5}, "occlusion_min_cos"),

@@ -27,7 +27,6 @@ What is implemented, precisely:
     cos 60 deg rather than 0: where an occluder crosses a thin instrument the normals are
     perpendicular and a dot product of ~0 has a random sign. The same test stops an edge of a
     thin instrument from being matched to the opposite edge while the pose is still off.
-    (`match_candidates > 1`: take the nearest admissible of that many nearest instead.)
   - model side (limb test): a rendered contour point is dropped when its projected 3D surface
     normal (rendered normals pass) points into the rendered silhouette, `n_mask . n_proj /
     |n_proj| <= limb_min_cos`, but only where the surface is grazing (`|N x ray| > limb_min_sin`).
@@ -45,18 +44,17 @@ What is implemented, precisely:
   gate shrinks to `gate_shrink` times its median contour distance (at least `gate_floor_px`), so
   occluder edges that happen to run parallel to a hidden part of the outline (which no normal
   test can tell from a pose error) stop pulling once the pose is close.
-* Residual (`residual="line"`, default): the distance of the observed point to the model contour,
-  linearised at the matched point, `n_model . (x_obs - Pi(T, X_m))` in pixels; this is
-  `min_m |x_obs - Pi(T, X_m)|` for a densely sampled contour and, unlike point-to-point pairs,
-  does not pin the model tangentially between re-matches. `residual="point"` uses both pixel
-  components (the literal per-component L1 of the architecture text; measured 2-4x worse).
-* Loss: `"l1"` is the smoothed L1 (pseudo-Huber) `rho(r) = 2 c^2 (sqrt(1 + (r/c)^2) - 1)` with
+* Residual: the distance of the observed point to the model contour, linearised at the matched
+  point, `n_model . (x_obs - Pi(T, X_m))` in pixels; this is `min_m |x_obs - Pi(T, X_m)|` for a
+  densely sampled contour and, unlike point-to-point pairs, does not pin the model tangentially
+  between re-matches (point-to-point pairs, the literal per-component L1 of the architecture
+  text, measured 2-4x worse).
+* Loss: the smoothed L1 (pseudo-Huber) `rho(r) = 2 c^2 (sqrt(1 + (r/c)^2) - 1)` with
   `c = l1_smoothing_px`: L1 beyond c, quadratic inside (a pure L1 has its minimum at a median of
   quantised pixel residuals, i.e. up to half a pixel off). Minimised by our own LM (numpy,
   analytic Jacobians, IRLS weights `1 / sqrt(1 + (r/c)^2)`, Marquardt damping plus a small
   isotropic ridge on lever-arm-scaled variables that keeps unobservable spins of thin or
   symmetric instruments from drifting; a step is accepted only when the robust cost drops).
-  `"l2"`: plain least squares.
 * Update: `delta = (omega, upsilon)`; `R <- Exp(omega) R`, the object centre (model bbox centre)
   moves by `upsilon`, both in the world frame.
 * Schedule: a round is one render + full match (per-view KD-trees), then up to
@@ -83,7 +81,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from toolsight.instruments.model_info import ModelInfo
-from toolsight.pose.contour_config import LOSSES, RESIDUALS, ContourRefineConfig
+from toolsight.pose.contour_config import ContourRefineConfig
 from toolsight.pose.contour_solver import (
     Problem,
     Rig,
@@ -96,6 +94,7 @@ from toolsight.pose.contour_solver import (
 )
 from toolsight.pose.contour_views import (
     ModelView,
+    bbox_corners,
     check_views,
     mask_overlap,
     model_view,
@@ -106,8 +105,6 @@ from toolsight.pose.types import PoseView
 from toolsight.render.base import Renderer, RenderOutput
 
 __all__ = [
-    "LOSSES",
-    "RESIDUALS",
     "STOP_REASONS",
     "ContourRefineConfig",
     "ContourRefineResult",
@@ -226,12 +223,215 @@ class ContourRefineResult:
         return sum(s.n_points for s in self.views.values()) / n_obs if n_obs else 0.0
 
 
-def _bbox_corners(info: ModelInfo) -> tuple[np.ndarray, np.ndarray]:
-    """(8, 3) bounding box corners and (3,) bbox centre of the model, object frame, mm."""
-    lo = np.asarray(info.min_xyz, dtype=np.float64)
-    size = np.asarray(info.size_xyz, dtype=np.float64)
-    grid = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64)
-    return lo + grid * size, lo + 0.5 * size
+_Rendered = list[tuple[RenderOutput, int, int] | None]
+
+
+@dataclass
+class _Best:
+    """The best-scored round so far: its score, pose, render round and model views, and the
+    pose and renders it was scored on (for `ContourRender`)."""
+
+    score: float
+    T: np.ndarray
+    rnd: Round
+    models: list[ModelView | None]
+    T_render: np.ndarray
+    rendered: _Rendered
+
+
+def _lm_step(
+    J: np.ndarray, w: np.ndarray, r: np.ndarray, lam: float, inv_scale: np.ndarray, ridge: float
+) -> np.ndarray:
+    """The (6,) damped Gauss-Newton update of residuals r (R,) with Jacobian J (R, 6) and IRLS
+    weights w (R,), solved on lever-arm-scaled variables (Marquardt damping plus ridge)."""
+    Js = J * inv_scale
+    H = Js.T @ (w[:, None] * Js)
+    g = Js.T @ (w * r)
+    A = H + lam * np.diag(np.diag(H)) + ridge * np.trace(H) / 6.0 * np.eye(6)
+    return -np.linalg.solve(A, g) * inv_scale
+
+
+def _reusable(
+    render: ContourRender | None,
+    cam_ids: tuple[int, ...],
+    cfg: ContourRefineConfig,
+    T0: np.ndarray,
+) -> bool:
+    """Whether `render` was made at T0 for these cameras and crop settings."""
+    return render is not None and (
+        render.cam_ids == cam_ids
+        and render.crop_margin_px == cfg.crop_margin_px
+        and render.crop_align_px == cfg.crop_align_px
+        and np.array_equal(render.T_world_from_obj, T0)
+    )
+
+
+class _Refinement:
+    """One `refine_contour` call: the fixed inputs (observed views, rig, model box) and its
+    steps (render round, LM iterations, final figures)."""
+
+    def __init__(
+        self,
+        renderer: Renderer,
+        mesh_key: str,
+        model_info: ModelInfo,
+        views: Sequence[PoseView],
+        cfg: ContourRefineConfig,
+        T0: np.ndarray,
+        initial_render: ContourRender | None,
+    ) -> None:
+        self.renderer, self.mesh_key, self.cfg = renderer, mesh_key, cfg
+        self.corners, self.center_obj = bbox_corners(model_info)
+        self.diameter = float(model_info.diameter)
+        self.observed = [prepare_observed(v, cfg) for v in views]
+        self.rig = Rig(self.observed)
+        self.n_obs = int(self.rig.uv.shape[0])
+        # LM variables scaled to mm of motion at the lever arm, so the ridge is isotropic
+        self.inv_scale = np.array([2.0 / self.diameter] * 3 + [1.0] * 3)
+        self.cam_ids = tuple(ov.cam_id for ov in self.observed)
+        reusable = _reusable(initial_render, self.cam_ids, cfg, T0)
+        self.reuse = initial_render if reusable else None
+
+    def render_round(self, T_at: np.ndarray) -> tuple[Round, list[ModelView | None], _Rendered]:
+        """Render (or take the reusable initial render) at T_at and extract the model views."""
+        if self.reuse is not None:
+            rendered, self.reuse = self.reuse.rendered, None
+        else:
+            rendered = render_all(
+                self.renderer, self.mesh_key, self.observed, T_at, self.corners, self.cfg
+            )
+        mvs = [
+            model_view(rd, ov, T_at, self.diameter, self.cfg)
+            for rd, ov in zip(rendered, self.observed, strict=True)
+        ]
+        return Round(self.rig, mvs, self.cfg), mvs, rendered
+
+    def run(
+        self, T0: np.ndarray
+    ) -> tuple[_Best, np.ndarray, int, str, list[tuple[int, float, int]]]:
+        """Rounds until a stop: (best round, last gates, iterations, stop reason, history)."""
+        cfg = self.cfg
+        T = T0.copy()
+        it = 0
+        lam = cfg.lm_lambda_init
+        history: list[tuple[int, float, int]] = []
+        best: _Best | None = None
+        stall = 0
+        stop = ""
+        gates = np.full(len(self.observed), np.inf)
+        while True:
+            rnd, models, rendered = self.render_round(T)
+            obs_idx, mod_idx, _ = rnd.match_full(T, gates)
+            problem = Problem(rnd, obs_idx, mod_idx, self.center_obj)
+            r, J = problem(T)
+            if r.size < 6:
+                stop = "no_points"
+                if best is None:
+                    best = _Best(float("inf"), T.copy(), rnd, models, T.copy(), rendered)
+                break
+            score = round_score(self.n_obs, problem.contour_distance(r), cfg)
+            history.append((it, score, int(r.size)))
+            if best is None or score < best.score * (1.0 - 1e-4):
+                best = _Best(score, T.copy(), rnd, models, T.copy(), rendered)
+                stall = 0
+            else:
+                stall += 1
+                if stall >= cfg.stall_rounds:
+                    stop = "stalled"
+                    break
+            if it >= cfg.iterations:
+                stop = "iterations"
+                break
+            T_start = T.copy()
+            n_iter = min(cfg.rematch_every, cfg.iterations - it)
+            T, problem, r, lam, used = self.lm_iterations(
+                rnd, problem, T, r, J, lam, n_iter, obs_idx, mod_idx, gates
+            )
+            it += used
+            if cfg.gate_shrink > 0 and problem.n_contour:
+                gates = shrunk_gates(
+                    problem.contour_distance(r), problem.view, len(self.observed), cfg
+                )
+            if is_small(T_start, T, self.corners, self.center_obj, cfg):
+                stop = "tolerance"
+                assert best is not None
+                if np.array_equal(best.T, T_start):
+                    # the renders of this round are within the tolerance of T
+                    best.T = T.copy()
+                break
+        assert best is not None
+        return best, gates, it, stop, history
+
+    def lm_iterations(
+        self,
+        rnd: Round,
+        problem: Problem,
+        T: np.ndarray,
+        r: np.ndarray,
+        J: np.ndarray,
+        lam: float,
+        n_iter: int,
+        obs_idx: np.ndarray,
+        mod_idx: np.ndarray,
+        gates: np.ndarray,
+    ) -> tuple[np.ndarray, Problem, np.ndarray, float, int]:
+        """Up to `n_iter` LM iterations against one render, from T with residuals r and
+        Jacobian J of `problem`: (pose, last problem, its residuals, damping, iterations)."""
+        cfg = self.cfg
+        cost, w = robust(r, cfg, problem.row_weights)
+        used = 0
+        for _ in range(n_iter):
+            delta = _lm_step(J, w, r, lam, self.inv_scale, cfg.lm_ridge)
+            T_new = apply_update(T, self.center_obj, delta)
+            r_new, J_new = problem(T_new)
+            cost_new, w_new = robust(r_new, cfg, problem.row_weights)
+            used += 1
+            if cost_new < cost:
+                small = is_small(T, T_new, self.corners, self.center_obj, cfg, cfg.step_tol_frac)
+                T, r, J, cost, w = T_new, r_new, J_new, cost_new, w_new
+                lam = max(lam / 3.0, 1e-9)
+                if small:
+                    break
+                if cfg.inner_rematch:
+                    obs_idx, mod_idx = rnd.match_local(
+                        T, obs_idx, mod_idx, gates, cfg.rematch_window
+                    )
+                    problem = Problem(rnd, obs_idx, mod_idx, self.center_obj)
+                    r, J = problem(T)
+                    if r.size < 6:
+                        break
+                    cost, w = robust(r, cfg, problem.row_weights)
+            else:
+                lam = min(lam * 4.0, 1e9)
+                if lam >= 1e9:
+                    break
+        return T, problem, r, lam, used
+
+    def view_stats(self, best: _Best, gates: np.ndarray) -> dict[int, ContourViewStats]:
+        """Per-view figures at the best pose."""
+        # diagnostics with the initial gates: the normal test classifies every observed point
+        # that has a model point near it; matches beyond the final (shrunk) gate are outliers
+        T_final, rnd, rig = best.T, best.rnd, self.rig
+        obs_idx, mod_idx, dropped = rnd.match_full(T_final, np.full(len(self.observed), np.inf))
+        final = Problem(rnd, obs_idx, mod_idx, self.center_obj, with_depth=False)
+        dist = final.contour_distance(final(T_final)[0])
+        inlier = dist <= np.minimum(gates, rnd.gate0)[final.view]
+        stats: dict[int, ContourViewStats] = {}
+        for i, (ov, mv) in enumerate(zip(self.observed, best.models, strict=True)):
+            d = dist[(final.view == i) & inlier]
+            drop_i = dropped[rig.view[dropped] == i]
+            iou, cover = mask_overlap(ov, mv) if mv is not None else (0.0, 0.0)
+            stats[ov.cam_id] = ContourViewStats(
+                residual_px=float(np.median(d)) if d.size else float("nan"),
+                n_points=int(d.size),
+                n_observed=int(ov.uv.shape[0]),
+                n_outliers=int(np.sum((final.view == i) & ~inlier)),
+                n_dropped=int(drop_i.size),
+                mask_iou=iou,
+                mask_coverage=cover,
+                dropped_uv=rig.uv[drop_i].copy(),
+            )
+        return stats
 
 
 def refine_contour(
@@ -279,138 +479,11 @@ def refine_contour(
     if not model_info.diameter > 0:
         raise ValueError(f"model_info.diameter must be > 0, got {model_info.diameter}")
     check_views(views)
-    corners, center_obj = _bbox_corners(model_info)
-    diameter = float(model_info.diameter)
-    observed = [prepare_observed(v, cfg) for v in views]
-    rig = Rig(observed)
-    n_obs = int(rig.uv.shape[0])
-    # LM variables scaled to mm of motion at the lever arm, so the ridge is isotropic
-    inv_scale = np.array([2.0 / diameter] * 3 + [1.0] * 3)
-
-    cam_ids = tuple(ov.cam_id for ov in observed)
-    reuse = initial_render
-    if reuse is not None and not (
-        reuse.cam_ids == cam_ids
-        and reuse.crop_margin_px == cfg.crop_margin_px
-        and reuse.crop_align_px == cfg.crop_align_px
-        and np.array_equal(reuse.T_world_from_obj, T0)
-    ):
-        reuse = None
-
-    def render_round(
-        T_at: np.ndarray,
-    ) -> tuple[Round, list[ModelView | None], list[tuple[RenderOutput, int, int] | None]]:
-        nonlocal reuse
-        if reuse is not None:
-            rendered, reuse = reuse.rendered, None
-        else:
-            rendered = render_all(renderer, mesh_key, observed, T_at, corners, cfg)
-        mvs = [
-            model_view(rd, ov, T_at, diameter, cfg)
-            for rd, ov in zip(rendered, observed, strict=True)
-        ]
-        return Round(rig, mvs, cfg), mvs, rendered
-
-    T = T0.copy()
-    it = 0
-    lam = cfg.lm_lambda_init
-    history: list[tuple[int, float, int]] = []
-    best: tuple[float, np.ndarray, Round, list[ModelView | None]] | None = None
-    # the pose and renders of the round `best` was scored on
-    best_render: tuple[np.ndarray, list[tuple[RenderOutput, int, int] | None]] | None = None
-    stall = 0
-    stop = ""
-    gates = np.full(len(observed), np.inf)
-    while True:
-        rnd, models, rendered = render_round(T)
-        obs_idx, mod_idx, _ = rnd.match_full(T, gates)
-        problem = Problem(rnd, obs_idx, mod_idx, center_obj, cfg.residual)
-        r, J = problem(T)
-        if r.size < 6:
-            stop = "no_points"
-            if best is None:
-                best = (float("inf"), T.copy(), rnd, models)
-                best_render = (T.copy(), rendered)
-            break
-        score = round_score(n_obs, problem.contour_distance(r), cfg)
-        history.append((it, score, int(r.size)))
-        if best is None or score < best[0] * (1.0 - 1e-4):
-            best = (score, T.copy(), rnd, models)
-            best_render = (T.copy(), rendered)
-            stall = 0
-        else:
-            stall += 1
-            if stall >= cfg.stall_rounds:
-                stop = "stalled"
-                break
-        if it >= cfg.iterations:
-            stop = "iterations"
-            break
-        cost, w = robust(r, cfg, problem.row_weights)
-        T_start = T.copy()
-        for _ in range(min(cfg.rematch_every, cfg.iterations - it)):
-            Js = J * inv_scale
-            H = Js.T @ (w[:, None] * Js)
-            g = Js.T @ (w * r)
-            A = H + lam * np.diag(np.diag(H)) + cfg.lm_ridge * np.trace(H) / 6.0 * np.eye(6)
-            delta = -np.linalg.solve(A, g) * inv_scale
-            T_new = apply_update(T, center_obj, delta)
-            r_new, J_new = problem(T_new)
-            cost_new, w_new = robust(r_new, cfg, problem.row_weights)
-            it += 1
-            if cost_new < cost:
-                small = is_small(T, T_new, corners, center_obj, cfg, cfg.step_tol_frac)
-                T, r, J, cost, w = T_new, r_new, J_new, cost_new, w_new
-                lam = max(lam / 3.0, 1e-9)
-                if small:
-                    break
-                if cfg.inner_rematch:
-                    obs_idx, mod_idx = rnd.match_local(
-                        T, obs_idx, mod_idx, gates, cfg.rematch_window
-                    )
-                    problem = Problem(rnd, obs_idx, mod_idx, center_obj, cfg.residual)
-                    r, J = problem(T)
-                    if r.size < 6:
-                        break
-                    cost, w = robust(r, cfg, problem.row_weights)
-            else:
-                lam = min(lam * 4.0, 1e9)
-                if lam >= 1e9:
-                    break
-        if cfg.gate_shrink > 0 and problem.n_contour:
-            gates = shrunk_gates(problem.contour_distance(r), problem.view, len(observed), cfg)
-        if is_small(T_start, T, corners, center_obj, cfg):
-            stop = "tolerance"
-            if np.array_equal(best[1], T_start):
-                # the renders of this round are within the tolerance of T
-                best = (best[0], T.copy(), best[2], best[3])
-            break
-
-    assert best is not None and best_render is not None
-    _, T_final, rnd, models = best
-    # diagnostics with the initial gates: the normal test classifies every observed point that
-    # has a model point near it; matches beyond the final (shrunk) gate count as outliers
-    obs_idx, mod_idx, dropped = rnd.match_full(T_final, np.full(len(observed), np.inf))
-    final = Problem(rnd, obs_idx, mod_idx, center_obj, "line", with_depth=False)
-    dist = final.contour_distance(final(T_final)[0])
-    inlier = dist <= np.minimum(gates, rnd.gate0)[final.view]
-    stats: dict[int, ContourViewStats] = {}
-    for i, (ov, mv) in enumerate(zip(observed, models, strict=True)):
-        d = dist[(final.view == i) & inlier]
-        drop_i = dropped[rig.view[dropped] == i]
-        iou, cover = mask_overlap(ov, mv) if mv is not None else (0.0, 0.0)
-        stats[ov.cam_id] = ContourViewStats(
-            residual_px=float(np.median(d)) if d.size else float("nan"),
-            n_points=int(d.size),
-            n_observed=int(ov.uv.shape[0]),
-            n_outliers=int(np.sum((final.view == i) & ~inlier)),
-            n_dropped=int(drop_i.size),
-            mask_iou=iou,
-            mask_coverage=cover,
-            dropped_uv=rig.uv[drop_i].copy(),
-        )
+    ref = _Refinement(renderer, mesh_key, model_info, views, cfg, T0, initial_render)
+    best, gates, it, stop, history = ref.run(T0)
+    stats = ref.view_stats(best, gates)
     return ContourRefineResult(
-        T_world_from_obj=T_final,
+        T_world_from_obj=best.T,
         residual_px={c: s.residual_px for c, s in stats.items()},
         n_points={c: s.n_points for c, s in stats.items()},
         iterations=it,
@@ -419,6 +492,6 @@ def refine_contour(
         views=stats,
         history=history,
         final_render=ContourRender(
-            best_render[0], cam_ids, best_render[1], cfg.crop_margin_px, cfg.crop_align_px
+            best.T_render, ref.cam_ids, best.rendered, cfg.crop_margin_px, cfg.crop_align_px
         ),
     )

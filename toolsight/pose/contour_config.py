@@ -4,9 +4,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-LOSSES = ("l1", "l2")
-RESIDUALS = ("line", "point")
-
 
 @dataclass(frozen=True)
 class ContourRefineConfig:
@@ -23,12 +20,9 @@ class ContourRefineConfig:
         occlusion_min_cos: observed-vs-model outward normal agreement needed for a match.
         limb_min_cos: model side: projected surface normal vs rendered silhouette normal.
         limb_min_sin: model side: the limb test applies where |N x ray| exceeds this.
-        loss: "l1" (smoothed L1) or "l2".
-        l1_smoothing_px: scale c of the smoothed L1, pixels.
-        residual: "line" (distance to the model contour) or "point" (2D point-to-point).
+        l1_smoothing_px: scale c of the smoothed L1 loss, pixels.
         max_contour_points: observed contour points per view, spread evenly along the contour.
         max_model_points: rendered contour points per view, spread evenly along the contour.
-        match_candidates: nearest model points examined per observed point.
         match_gate_frac: match gate as a fraction of the object's projected diameter.
         match_gate_min_px: lower bound of the match gate, pixels.
         gate_shrink: after each round a view's match gate becomes this times its median
@@ -65,12 +59,9 @@ class ContourRefineConfig:
     occlusion_min_cos: float = 0.5
     limb_min_cos: float = 0.0
     limb_min_sin: float = 0.9
-    loss: str = "l1"
     l1_smoothing_px: float = 0.5
-    residual: str = "line"
     max_contour_points: int = 300
     max_model_points: int = 1200
-    match_candidates: int = 1
     match_gate_frac: float = 0.25
     match_gate_min_px: float = 8.0
     gate_shrink: float = 4.0
@@ -95,17 +86,12 @@ class ContourRefineConfig:
             raise ValueError(f"iterations must be >= 0, got {self.iterations}")
         if self.rematch_every < 1:
             raise ValueError(f"rematch_every must be >= 1, got {self.rematch_every}")
-        if self.loss not in LOSSES:
-            raise ValueError(f"loss must be one of {LOSSES}, got {self.loss!r}")
-        if self.residual not in RESIDUALS:
-            raise ValueError(f"residual must be one of {RESIDUALS}, got {self.residual!r}")
         for name in ("l1_smoothing_px", "blur_sigma_px", "score_cap_px", "lm_lambda_init"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
         for name in (
             "max_contour_points",
             "max_model_points",
-            "match_candidates",
             "max_depth_points",
             "stall_rounds",
             "crop_align_px",

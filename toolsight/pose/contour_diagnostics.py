@@ -21,6 +21,7 @@ from toolsight.instruments.model_info import ModelInfo
 from toolsight.pose.contour_config import ContourRefineConfig
 from toolsight.pose.contour_solver import Problem, Rig, Round, shrunk_gates
 from toolsight.pose.contour_views import (
+    bbox_corners,
     check_views,
     model_view,
     prepare_observed,
@@ -68,13 +69,6 @@ class ContourViewDiagnostics:
         )
 
 
-def _bbox_corners(info: ModelInfo) -> np.ndarray:
-    lo = np.asarray(info.min_xyz, dtype=np.float64)
-    size = np.asarray(info.size_xyz, dtype=np.float64)
-    grid = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64)
-    return lo + grid * size
-
-
 def contour_diagnostics(
     renderer: Renderer,
     mesh_key: str,
@@ -108,11 +102,10 @@ def contour_diagnostics(
     if not renderer.has_mesh(mesh_key):
         raise ValueError(f"mesh_key {mesh_key!r} is not registered in the renderer")
     check_views(views)
-    lo = np.asarray(model_info.min_xyz, dtype=np.float64)
-    center_obj = lo + 0.5 * np.asarray(model_info.size_xyz, dtype=np.float64)
+    corners, center_obj = bbox_corners(model_info)
     observed = [prepare_observed(v, cfg) for v in views]
     rig = Rig(observed)
-    rendered = render_all(renderer, mesh_key, observed, T, _bbox_corners(model_info), cfg)
+    rendered = render_all(renderer, mesh_key, observed, T, corners, cfg)
     models = [
         model_view(rd, ov, T, float(model_info.diameter), cfg)
         for rd, ov in zip(rendered, observed, strict=True)
@@ -120,7 +113,7 @@ def contour_diagnostics(
     rnd = Round(rig, models, cfg)
     n_views = len(observed)
     obs_idx, mod_idx, dropped = rnd.match_full(T, np.full(n_views, np.inf))
-    problem = Problem(rnd, obs_idx, mod_idx, center_obj, "line", with_depth=False)
+    problem = Problem(rnd, obs_idx, mod_idx, center_obj, with_depth=False)
     dist = problem.contour_distance(problem(T)[0]) if obs_idx.size else np.zeros(0)
     gates = (
         shrunk_gates(dist, problem.view, n_views, cfg)

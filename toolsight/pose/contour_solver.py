@@ -128,23 +128,18 @@ class Round:
             o0, o1 = rig.start[v], rig.start[v + 1]
             if m1 - m0 == 0 or o1 - o0 == 0 or not np.all(np.isfinite(uv_m[m0:m1])):
                 continue
-            k = min(cfg.match_candidates if cfg.occlusion_filter else 1, int(m1 - m0))
-            dist, nn = cKDTree(uv_m[m0:m1]).query(rig.uv[o0:o1], k=k, distance_upper_bound=g[v])
-            dist = dist.reshape(o1 - o0, k)
-            nn = nn.reshape(o1 - o0, k)
+            dist, nn = cKDTree(uv_m[m0:m1]).query(rig.uv[o0:o1], distance_upper_bound=g[v])
             valid = np.isfinite(dist)
             if cfg.occlusion_filter:
                 nn_c = np.where(valid, nn, 0) + m0
-                cos = np.einsum("ikj,ij->ik", self.normal[nn_c], rig.normal[o0:o1])
+                cos = np.einsum("ij,ij->i", self.normal[nn_c], rig.normal[o0:o1])
                 admissible = valid & (cos > cfg.occlusion_min_cos)
             else:
                 admissible = valid
-            has = admissible.any(axis=1)
-            first = np.argmax(admissible, axis=1)
-            o_idx = np.nonzero(has)[0]
+            o_idx = np.nonzero(admissible)[0]
             obs.append(o_idx + o0)
-            mod.append(nn[o_idx, first[o_idx]].astype(np.int64) + m0)
-            drop.append(np.nonzero(valid.any(axis=1) & ~has)[0] + o0)
+            mod.append(nn[o_idx].astype(np.int64) + m0)
+            drop.append(np.nonzero(valid & ~admissible)[0] + o0)
         if not obs:
             return _I0, _I0, _I0
         return np.concatenate(obs), np.concatenate(mod), np.concatenate(drop)
@@ -181,9 +176,8 @@ class Round:
 class Problem:
     """Residuals and Jacobian of fixed correspondences (all views stacked).
 
-    Contour rows: `n_model . (x_obs - Pi(T X_m))` ("line") or both components of
-    `x_obs - Pi(T X_m)` ("point"), pixels. Depth rows: `s * n . (T X_d - P_obs)` in the camera
-    frame, pixel-equivalent (s = f / z * sqrt(depth_weight)).
+    Contour rows: `n_model . (x_obs - Pi(T X_m))`, pixels. Depth rows: `s * n . (T X_d - P_obs)`
+    in the camera frame, pixel-equivalent (s = f / z * sqrt(depth_weight)).
     """
 
     def __init__(
@@ -192,12 +186,10 @@ class Problem:
         obs_idx: np.ndarray,
         model_idx: np.ndarray,
         center_obj: np.ndarray,
-        residual: str,
         with_depth: bool = True,
     ) -> None:
         rig = rnd.rig
         self.center_obj = center_obj
-        self.residual = residual
         self.X = rnd.X[model_idx]
         self.target = rig.uv[obs_idx]
         self.normal = rnd.normal[model_idx]
@@ -214,9 +206,7 @@ class Problem:
         # per residual row, in the order of __call__'s rows (None: all 1)
         self.row_weights: np.ndarray | None = None
         if rig.weight is not None:
-            per_pair = rig.weight[v]
-            rows = [per_pair] if residual == "line" else [per_pair, per_pair]
-            self.row_weights = np.concatenate([*rows, rig.weight[rnd.d_view[:n_d]]])
+            self.row_weights = np.concatenate([rig.weight[v], rig.weight[rnd.d_view[:n_d]]])
 
     @property
     def n_contour(self) -> int:
@@ -224,8 +214,7 @@ class Problem:
 
     def contour_distance(self, r: np.ndarray) -> np.ndarray:
         """(P,) contour distance per pair, pixels, from residuals r of `__call__`."""
-        P = self.n_contour
-        return np.abs(r[:P]) if self.residual == "line" else np.hypot(r[:P], r[P : 2 * P])
+        return np.abs(r[: self.n_contour])
 
     def __call__(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stacked residuals (R,) px and their Jacobian (R, 6) w.r.t. (omega, upsilon)."""
@@ -245,17 +234,11 @@ class Problem:
             # d(u, v) / dX_cam, (P, 3) each
             du = np.stack([self.fx * iz, self.s * iz, -(self.fx * xn + self.s * yn) * iz], 1)
             dv = np.stack([zero, self.fy * iz, -self.fy * yn * iz], axis=1)
-            if self.residual == "line":
-                n = self.normal
-                rs.append(n[:, 0] * (self.target[:, 0] - u) + n[:, 1] * (self.target[:, 1] - v))
-                g = n[:, 0:1] * du + n[:, 1:2] * dv
-                b = -np.einsum("pi,pij->pj", g, self.R_cw)
-                Js.append(np.hstack([_cross(a, b), b]))
-            else:
-                for comp, dcomp, target in ((u, du, self.target[:, 0]), (v, dv, self.target[:, 1])):
-                    b = -np.einsum("pi,pij->pj", dcomp, self.R_cw)
-                    rs.append(target - comp)
-                    Js.append(np.hstack([_cross(a, b), b]))
+            n = self.normal
+            rs.append(n[:, 0] * (self.target[:, 0] - u) + n[:, 1] * (self.target[:, 1] - v))
+            g = n[:, 0:1] * du + n[:, 1:2] * dv
+            b = -np.einsum("pi,pij->pj", g, self.R_cw)
+            Js.append(np.hstack([_cross(a, b), b]))
         if self.d_X.shape[0]:
             X_w = self.d_X @ R.T + t
             a = X_w - c_w
@@ -274,10 +257,6 @@ def robust(
 ) -> tuple[float, np.ndarray]:
     """Robust cost and IRLS weights (R,) of residuals r (R,) px; `weights` (R,) scale each
     row's cost (None = 1)."""
-    if cfg.loss == "l2":
-        if weights is None:
-            return float(np.sum(r * r)), np.ones_like(r)
-        return float(np.sum(weights * r * r)), weights.copy()
     c = cfg.l1_smoothing_px
     q = np.sqrt(1.0 + (r / c) ** 2)
     if weights is None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, transform_points
+from toolsight.instruments.model_info import ModelInfo
 from toolsight.pose.contour_config import ContourRefineConfig
 from toolsight.pose.contour_points import (
     ContourSamples,
@@ -68,6 +69,14 @@ class ModelView:
     depth_X_obj: np.ndarray
     depth_P_cam: np.ndarray
     depth_N_obj: np.ndarray
+
+
+def bbox_corners(info: ModelInfo) -> tuple[np.ndarray, np.ndarray]:
+    """(8, 3) bounding box corners and (3,) bbox centre of the model, object frame, mm."""
+    lo = np.asarray(info.min_xyz, dtype=np.float64)
+    size = np.asarray(info.size_xyz, dtype=np.float64)
+    grid = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], np.float64)
+    return lo + grid * size, lo + 0.5 * size
 
 
 def check_views(views: Sequence[PoseView]) -> None:
