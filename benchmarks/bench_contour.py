@@ -6,8 +6,9 @@ instance pass (GT modal masks), depth with the synthetic sensor's noise. The ref
 from the ground truth perturbed by `--deg` degrees about a random axis and `--mm` mm in a random
 direction. Reports, for 5 and 2 views, RGB only and with the optional depth term: the median
 wall / CPU time per instance, ADD-S before / after (median, p90, max), the ADD-S < 0.1 d
-recall and the iteration / render-round counts; also an ablation (no occlusion filter) and masks drawn like the synthetic GT masks (a pixel is in when any of 3x3
-subsamples is), with and without `mask_supersample=3`. Writes benchmarks/results/contour.json.
+recall and the iteration / render-round counts; also an ablation (no occlusion filter) and
+masks drawn like the synthetic GT masks (a pixel is in when any of 3x3 subsamples is), with and
+without `mask_supersample=3`. Writes benchmarks/results/contour.json.
 CPU time includes the renderer's (llvmpipe) threads; on a busy machine the wall time is the
 CPU time plus waiting.
 
