@@ -30,10 +30,10 @@ WORKDIR /src
 COPY pyproject.toml uv.lock ./
 RUN uv sync --locked --no-dev --no-install-project --extra services --extra "${ONNX_EXTRA}"
 
-# then the project itself, as a regular (non-editable) install: the runtime image needs no sources
+# then the library itself, as a regular (non-editable) install: the runtime image needs none of
+# its sources (the wheel holds `toolsight` only; the services are copied as sources below)
 COPY README.md LICENSE ./
 COPY toolsight ./toolsight
-COPY services ./services
 RUN uv sync --locked --no-dev --no-editable --extra services --extra "${ONNX_EXTRA}"
 
 # -- runtime ------------------------------------------------------------------------------------
@@ -54,11 +54,15 @@ ENV VIRTUAL_ENV=/opt/venv \
     PIP_NO_CACHE_DIR=1 \
     TOOLSIGHT_HOST=0.0.0.0 \
     TOOLSIGHT_MODEL_STORE=/data/model_store \
-    TOOLSIGHT_MODELS_DIR=/models
+    TOOLSIGHT_MODELS_DIR=/models \
+    PYTHONPATH=/app
 
 COPY --from=build /opt/venv /opt/venv
 
+# the services run from their sources (not part of the wheel): /app/services, importable as
+# `services` from any working directory through PYTHONPATH=/app
 WORKDIR /app
+COPY services ./services
 RUN useradd --system --uid 10001 --home-dir /app toolsight \
     && mkdir -p /data/model_store /data/secrets /models \
     && chown -R toolsight /data

@@ -355,8 +355,8 @@ def test_dockerfile_installs_the_locked_set_with_uv() -> None:
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     # the dependency layer caches: only the lock and the project metadata before it
     assert copied_before(deps_at) == {"pyproject.toml", "uv.lock"}
-    # building the project needs its readme and licence files
-    needed = {"toolsight", "services", meta["readme"], *meta.get("license-files", [])}
+    # building the project needs its readme and licence files (the wheel holds no `services`)
+    needed = {"toolsight", meta["readme"], *meta.get("license-files", [])}
     assert needed <= copied_before(project_at), sorted(needed - copied_before(project_at))
 
 
@@ -383,10 +383,14 @@ def test_dockerfile_puts_the_venv_on_path() -> None:
     assert path and path[-1].split(":")[0] == f"{venv}/bin", path
 
 
-def test_pyproject_installs_the_services_package() -> None:
+def test_pyproject_has_the_services_extra() -> None:
+    """The services' dependencies; the `services` sources are not in the wheel (see
+    tests/test_packaging.py) but copied into the image, on PYTHONPATH."""
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    include = meta["tool"]["setuptools"]["packages"]["find"]["include"]
-    assert any(re.fullmatch(p.replace("*", ".*"), "services") for p in include), include
+    runtime = _stages()[-1][2]
+    assert ("COPY", "services ./services") in runtime and ("WORKDIR", "/app") in runtime
+    env = {k: v for instr, args in runtime if instr == "ENV" for k, v in _env_args(args).items()}
+    assert "/app" in env.get("PYTHONPATH", "").split(":"), "the image cannot import services"
     extras = meta["project"]["optional-dependencies"]
     assert {"services", "onnx"} <= set(extras)
     deps = " ".join(extras["services"])
