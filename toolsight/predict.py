@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from enum import Enum
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -79,18 +80,18 @@ class PredictionRun:
 
     def answer_counts(self) -> dict[str, int]:
         """How many per-instrument answers of each status the run gave (all samples)."""
-        counts = {s.value: 0 for s in AnswerStatus}
-        for s in self.samples:
-            for a in s.answers:
-                counts[a.status.value] += 1
-        return counts
+        return _counts(AnswerStatus, (a.status for s in self.samples for a in s.answers))
 
     def status_counts(self) -> dict[str, int]:
-        counts = {s.value: 0 for s in PoseStatus}
-        for s in self.samples:
-            for p in s.poses:
-                counts[p.status.value] += 1
-        return counts
+        return _counts(PoseStatus, (p.status for s in self.samples for p in s.poses))
+
+
+def _counts(statuses: Iterable[Enum], seen: Iterable[Enum]) -> dict[str, int]:
+    """status value -> how often it is in `seen` (every status of `statuses`, 0 if never)."""
+    counts = {s.value: 0 for s in statuses}
+    for status in seen:
+        counts[status.value] += 1
+    return counts
 
 
 def gt_masks_of_sample(
@@ -212,23 +213,12 @@ def predict_dataset(
     """
     if masks not in MASK_SOURCES:
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
-    from dataclasses import replace
-
-    cfg = config or PipelineConfig()
     use_depth = use_depth and dataset.has_depth()
-    cfg = replace(cfg, use_depth=use_depth)
-    est_cfg = replace(estimator_config or EstimatorConfig(), pipeline=cfg)
-    instruments = load_dataset_instruments(dataset)
-    diameters = {ins.obj_id: ins.diameter for ins in instruments}
     detect = masks == "pipeline"
-    det_cfg = None
-    if detect:
-        from toolsight.detection.pipeline import DetectionConfig
-
-        det_cfg = replace(detection_config or DetectionConfig(), use_depth=use_depth)
-    estimator = Estimator(
-        instruments, renderer, est_cfg, detection=det_cfg, cache_dir=cache_dir, detect=detect
+    cfg, instruments, estimator = _make_estimator(
+        dataset, renderer, config, use_depth, estimator_config, detection_config, cache_dir, detect
     )
+    diameters = {ins.obj_id: ins.diameter for ins in instruments}
     samples = dataset.multiview_samples(cams, tol_us=tol_us, min_views=min_views)
     if limit is not None:
         samples = samples[:limit]
@@ -260,34 +250,87 @@ def predict_dataset(
             if calibrate_only:
                 return run
         for i, sample in enumerate(samples):
-            t0 = time.perf_counter()
-            frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
-            if sample.recording in run.calibrations:
-                from toolsight.calibration.targets import corrected_frameset
-
-                frameset = corrected_frameset(frameset, run.calibrations[sample.recording])
-            given = given_of(frameset, sample)
-            checks: dict[int, CameraCheck] = {}
-            if estimate_poses:
-                est = estimator.estimate(frameset, given)
-                poses, used, answers, dets = est.poses, est.posed, est.answers, est.detections
-                poses, checks = _checked(frameset, poses, used, estimator, renderer, check_cfg)
-            else:
-                found = given if given is not None else estimator.detect(frameset)
-                poses, used, answers = [], list(found), []
-                dets = proposal_masks(found)
-            seconds = time.perf_counter() - t0
-            run.samples.append(SampleResult(sample, poses, seconds, answers, checks))
+            result, frameset, used, dets = _predict_sample(
+                dataset,
+                sample,
+                use_depth,
+                run.calibrations,
+                given_of,
+                estimator,
+                renderer,
+                estimate_poses,
+                check_cfg,
+            )
+            run.samples.append(result)
             if on_sample is not None:
                 on_sample(run.samples[-1], frameset, used)
-            run.estimates.extend(poses_to_estimates(sample, poses, seconds))
+            run.estimates.extend(poses_to_estimates(sample, result.poses, result.seconds))
             if detect:
-                run.detections.extend(masks_to_detections(sample, dets, seconds))
+                run.detections.extend(masks_to_detections(sample, dets, result.seconds))
             if progress is not None:
                 progress(i + 1, len(samples))
     finally:
         estimator.close()  # the detector's view worker processes, if any
     return run
+
+
+def _predict_sample(
+    dataset: BopMultiViewDataset,
+    sample: MultiViewSample,
+    use_depth: bool,
+    calibrations: Mapping[int, SelfCalibrationResult],
+    given_of: Callable[[FrameSet, MultiViewSample], list[Instance3D] | None],
+    estimator: Estimator,
+    renderer: Renderer,
+    estimate_poses: bool,
+    check_cfg: CalibrationCheckConfig,
+) -> tuple[SampleResult, FrameSet, list[Instance3D], list[DetectionMask]]:
+    """Poses (checked) or detections only of one sample, in its recording's corrected
+    cameras if it has a calibration: (its timed result, its frame set, the instances the
+    poses came from, its detection masks)."""
+    t0 = time.perf_counter()
+    frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
+    if sample.recording in calibrations:
+        from toolsight.calibration.targets import corrected_frameset
+
+        frameset = corrected_frameset(frameset, calibrations[sample.recording])
+    given = given_of(frameset, sample)
+    checks: dict[int, CameraCheck] = {}
+    if estimate_poses:
+        est = estimator.estimate(frameset, given)
+        poses, used, answers, dets = est.poses, est.posed, est.answers, est.detections
+        poses, checks = _checked(frameset, poses, used, estimator, renderer, check_cfg)
+    else:
+        found = given if given is not None else estimator.detect(frameset)
+        poses, used, answers = [], list(found), []
+        dets = proposal_masks(found)
+    seconds = time.perf_counter() - t0
+    return SampleResult(sample, poses, seconds, answers, checks), frameset, used, dets
+
+
+def _make_estimator(
+    dataset: BopMultiViewDataset,
+    renderer: Renderer,
+    config: PipelineConfig | None,
+    use_depth: bool,
+    estimator_config: EstimatorConfig | None,
+    detection_config: DetectionConfig | None,
+    cache_dir: str | Path | None,
+    detect: bool,
+) -> tuple[PipelineConfig, list[Instrument], Estimator]:
+    """(pipeline settings with `use_depth`, the dataset's instruments, their estimator)."""
+    cfg = replace(config or PipelineConfig(), use_depth=use_depth)
+    est_cfg = replace(estimator_config or EstimatorConfig(), pipeline=cfg)
+    instruments = load_dataset_instruments(dataset)
+    det_cfg = None
+    if detect:
+        from toolsight.detection.pipeline import DetectionConfig
+
+        det_cfg = replace(detection_config or DetectionConfig(), use_depth=use_depth)
+    estimator = Estimator(
+        instruments, renderer, est_cfg, detection=det_cfg, cache_dir=cache_dir, detect=detect
+    )
+    return cfg, instruments, estimator
 
 
 def _checked(
