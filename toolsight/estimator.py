@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_range
 from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D
 from toolsight.instruments.appearance import is_textured
@@ -74,8 +75,7 @@ class EstimatorConfig:
     coarse_gate: float = 0.05
 
     def __post_init__(self) -> None:
-        if not 0 <= self.coarse_gate < 1:
-            raise ValueError(f"coarse_gate must be in [0, 1), got {self.coarse_gate}")
+        check_range(self, "coarse_gate", lo=0, hi=1, hi_open=True)
 
 
 @dataclass

@@ -7,15 +7,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from toolsight.detection.association import (
-    ROBUST,
-    AssociationConfig,
-    associate,
-    calibration_sanity,
-)
+from toolsight.detection.association import AssociationConfig, associate, calibration_sanity
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, look_at
+from toolsight.presets import ROBUST
 
 W, H = 640, 480
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_choice, check_fraction, check_positive
 from toolsight.data.frameset import View
 from toolsight.detection.descriptors.base import Descriptor, median_masked_depth
 from toolsight.detection.scoring import ScoringConfig, TemplateBank, class_scores, describe_masklets
@@ -41,7 +42,8 @@ from toolsight.geometry.triangulation import closest_points_of_rays
 
 @dataclass(frozen=True)
 class AssociationConfig:
-    """Association settings; the defaults are the paper's algorithm.
+    """Association settings; the defaults are the paper's algorithm (`toolsight.presets.PAPER`;
+    the detection stage's default is `toolsight.presets.ROBUST`).
 
     Attributes:
         max_miss_fraction: reject a pair whose ray miss distance exceeds this fraction of the
@@ -120,51 +122,15 @@ class AssociationConfig:
     member_rescore_min_views: int = 2
 
     def __post_init__(self) -> None:
-        if self.rescore not in ("none", "support"):
-            raise ValueError(f"rescore must be 'none' or 'support', got {self.rescore!r}")
-        if self.support_views < 2:
-            raise ValueError(f"support_views must be >= 2, got {self.support_views}")
-        if self.member_factor is not None and not 0.0 <= self.member_factor <= 1.0:
-            raise ValueError(f"member_factor must be in [0, 1] or None, got {self.member_factor}")
-        if not 0.0 <= self.member_blend <= 1.0:
-            raise ValueError(f"member_blend must be in [0, 1], got {self.member_blend}")
-        if not 0.0 <= self.member_promote <= 1.0:
-            raise ValueError(f"member_promote must be in [0, 1], got {self.member_promote}")
-        if self.member_rescore_min_views < 2:
-            raise ValueError(
-                f"member_rescore_min_views must be >= 2, got {self.member_rescore_min_views}"
-            )
-        if self.member_blend_views < 2:
-            raise ValueError(f"member_blend_views must be >= 2, got {self.member_blend_views}")
-        if not 0.0 <= self.monocular_factor <= 1.0:
-            raise ValueError(f"monocular_factor must be in [0, 1], got {self.monocular_factor}")
-        for name in (
-            "max_miss_fraction",
-            "min_depth_mm",
-            "depth_tolerance_fraction",
-        ):
-            v = getattr(self, name)
-            if v is not None and not v > 0:
-                raise ValueError(f"{name} must be > 0 or None, got {v}")
-
-
-#: Settings that reject chance ray crossings and keep every confident masklet (recommended).
-#: Pooling of class evidence member_blend 0.4 / member_promote 0.5 chosen on tuning seeds 7-13
-#: (7 sets x RGB-D/RGB, 5-view classical mask AP +0.002 to +0.043 over single-view, none lower;
-#: 0.25: +0.003 to +0.033, 0.55 below 0.4 on 4 RGB sets); member_rescore_min_views 3: 2-camera
-#: detections keep their single-view scores (see the attribute).
-ROBUST = AssociationConfig(
-    max_miss_fraction=0.5,
-    min_depth_mm=100.0,
-    depth_tolerance_fraction=0.6,
-    monocular=True,
-    rescore="support",
-    own_class_only=True,
-    member_factor=0.95,
-    member_blend=0.4,
-    member_promote=0.5,
-    member_rescore_min_views=3,
-)
+        check_choice(self, "rescore", ("none", "support"))
+        check_at_least(self, 2, "support_views")
+        check_fraction(self, "member_factor", allow_none=True)
+        check_fraction(self, "member_blend", "member_promote")
+        check_at_least(self, 2, "member_rescore_min_views", "member_blend_views")
+        check_fraction(self, "monocular_factor")
+        check_positive(
+            self, "max_miss_fraction", "min_depth_mm", "depth_tolerance_fraction", allow_none=True
+        )
 
 
 @dataclass

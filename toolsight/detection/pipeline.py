@@ -14,8 +14,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least
 from toolsight.data.frameset import FrameSet, View
-from toolsight.detection.association import ROBUST, AssociationConfig, associate
+from toolsight.detection.association import AssociationConfig, associate
 from toolsight.detection.descriptors import create_descriptor
 from toolsight.detection.descriptors.base import Descriptor
 from toolsight.detection.proposals import create_proposer
@@ -27,6 +28,18 @@ from toolsight.instruments.instrument import Instrument
 from toolsight.render.base import Renderer
 
 
+def _robust_association() -> AssociationConfig:
+    from toolsight.presets import ROBUST  # not at module level: presets imports this module
+
+    return ROBUST
+
+
+def _detection_scoring() -> ScoringConfig:
+    from toolsight.presets import DETECTION_SCORING
+
+    return DETECTION_SCORING
+
+
 @dataclass(frozen=True)
 class DetectionConfig:
     """Detection-stage settings.
@@ -36,9 +49,10 @@ class DetectionConfig:
         descriptor: descriptor backend name ("classical", "dinov2").
         backend_kwargs: extra keyword arguments per backend name (e.g. models_dir).
         templates: template rendering settings.
-        scoring: CNOS scoring settings (all classes kept for the association's argmax).
-        association: association settings (default: ROBUST gates + monocular fallback +
-            support re-scoring).
+        scoring: CNOS scoring settings (default `toolsight.presets.DETECTION_SCORING`: all
+            classes kept for the association's argmax).
+        association: association settings (default `toolsight.presets.ROBUST`: gates +
+            monocular fallback + support re-scoring; `presets.PAPER`: the paper's).
         use_depth: use depth where the frame set has it.
         view_processes: processes `Detector.detect` runs the views on: this one plus
             view_processes - 1 worker processes (spawned on the first `detect`, holding copies
@@ -56,14 +70,13 @@ class DetectionConfig:
     descriptor: str = "classical"
     backend_kwargs: dict[str, dict[str, object]] = field(default_factory=dict)
     templates: TemplateConfig = field(default_factory=TemplateConfig)
-    scoring: ScoringConfig = field(default_factory=lambda: ScoringConfig(keep_all_classes=True))
-    association: AssociationConfig = ROBUST
+    scoring: ScoringConfig = field(default_factory=_detection_scoring)
+    association: AssociationConfig = field(default_factory=_robust_association)
     use_depth: bool = True
     view_processes: int = 1
 
     def __post_init__(self) -> None:
-        if self.view_processes < 1:
-            raise ValueError(f"view_processes must be >= 1, got {self.view_processes}")
+        check_at_least(self, 1, "view_processes")
 
 
 @dataclass

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_range
 from toolsight.pose.types import PoseView
 
 
@@ -76,19 +77,16 @@ class AxisCenterConfig:
     max_views: int = 2
 
     def __post_init__(self) -> None:
-        for name in (
+        non_negative = (
             "min_model_elongation",
             "min_mask_elongation",
             "min_plane_angle_deg",
             "switch_frac",
             "max_views",
-        ):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.max_pixels < 10:
-            raise ValueError(f"max_pixels must be >= 10, got {self.max_pixels}")
-        if not 0 <= self.extent_quantile < 0.5:
-            raise ValueError(f"extent_quantile must be in [0, 0.5), got {self.extent_quantile}")
+        )
+        check_at_least(self, 0, *non_negative)
+        check_at_least(self, 10, "max_pixels")
+        check_range(self, "extent_quantile", lo=0, hi=0.5, hi_open=True)
 
 
 def model_axis_extent(points: np.ndarray) -> tuple[np.ndarray, float, float, float]:

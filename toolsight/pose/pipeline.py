@@ -14,6 +14,7 @@ from itertools import combinations
 
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_fraction, check_range
 from toolsight.data.frameset import FrameSet
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.geometry.triangulation import closest_points_of_rays
@@ -88,13 +89,9 @@ class CandidateSelection:
     flip_min_elongation: float = 8.0
 
     def __post_init__(self) -> None:
-        if self.flip_max_views < 0:
-            raise ValueError(f"flip_max_views must be >= 0, got {self.flip_max_views}")
-        if self.max_candidates < 1:
-            raise ValueError(f"max_candidates must be >= 1, got {self.max_candidates}")
-        for name in ("score_gap", "tie_eps"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_at_least(self, 0, "flip_max_views")
+        check_at_least(self, 1, "max_candidates")
+        check_at_least(self, 0, "score_gap", "tie_eps")
 
     @staticmethod
     def quality(mask_coverage: float, matched_fraction: float) -> float:
@@ -161,20 +158,11 @@ class PipelineConfig:
     few_views_depth_weight: float = 1.0
 
     def __post_init__(self) -> None:
-        if self.few_views < 0:
-            raise ValueError(f"few_views must be >= 0, got {self.few_views}")
-        if self.max_classes_per_place is not None and self.max_classes_per_place < 1:
-            raise ValueError(
-                f"max_classes_per_place must be >= 1 or None, got {self.max_classes_per_place}"
-            )
-        if not 0.0 <= self.min_relative_score <= 1.0:
-            raise ValueError(f"min_relative_score must be in [0, 1], got {self.min_relative_score}")
-        if not 0.0 < self.place_overlap <= 1.0:
-            raise ValueError(f"place_overlap must be in (0, 1], got {self.place_overlap}")
-        if not self.few_views_depth_weight >= 0:
-            raise ValueError(
-                f"few_views_depth_weight must be >= 0, got {self.few_views_depth_weight}"
-            )
+        check_at_least(self, 0, "few_views")
+        check_at_least(self, 1, "max_classes_per_place", allow_none=True)
+        check_fraction(self, "min_relative_score")
+        check_range(self, "place_overlap", lo=0, hi=1, lo_open=True)
+        check_at_least(self, 0, "few_views_depth_weight")
 
 
 def triangulate_center(

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_positive, check_range
 from toolsight.data.frameset import FrameSet, View
 from toolsight.geometry.camera import Camera
 from toolsight.render.base import Renderer, RenderItem
@@ -68,11 +69,8 @@ class VerificationConfig:
     max_occluder_overlap: float = 0.5
 
     def __post_init__(self) -> None:
-        if not 0 < self.scale <= 1:
-            raise ValueError(f"scale must be in (0, 1], got {self.scale}")
-        for name in ("edge_tol_px", "depth_tol_mm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        check_range(self, "scale", lo=0, hi=1, lo_open=True)
+        check_positive(self, "edge_tol_px", "depth_tol_mm")
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toolsight.config_checks import check_positive, check_range
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import R_cam_from_obj_looking_at, icosphere_directions
 from toolsight.geometry.se3 import make_T
@@ -65,14 +66,9 @@ class SparseModelConfig:
     def __post_init__(self) -> None:
         if self.n_views not in (162, 642, 2562):
             raise ValueError(f"n_views must be 162, 642 or 2562, got {self.n_views}")
-        for name in ("n_contour", "n_surface"):
-            if not 8 <= getattr(self, name) <= 2000:
-                raise ValueError(f"{name} must be in [8, 2000], got {getattr(self, name)}")
-        if not 64 <= self.image_px <= 2048:
-            raise ValueError(f"image_px must be in [64, 2048], got {self.image_px}")
-        for name in ("distance_mm", "max_line_mm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        check_range(self, "n_contour", "n_surface", lo=8, hi=2000)
+        check_range(self, "image_px", lo=64, hi=2048)
+        check_positive(self, "distance_mm", "max_line_mm")
 
 
 @dataclass(frozen=True, eq=False)

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field, fields
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_positive, check_range
 from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.tracking.sparse_model import SparseModel
 
@@ -123,9 +124,8 @@ class SparseTrackConfig:
                 r.stride_px > 0 and r.half_samples >= 2 and r.depth_tol_mm > 0 and r.steps >= 1
             ):
                 raise ValueError(f"bad round {r}")
-        if not 0.0 <= self.p_clip < 0.5:
-            raise ValueError(f"p_clip must be in [0, 0.5), got {self.p_clip}")
-        for name in (
+        check_range(self, "p_clip", lo=0, hi=0.5, hi_open=True)
+        positive = (
             "line_sigma_px",
             "max_line_sigma_px",
             "depth_sigma_mm",
@@ -133,12 +133,9 @@ class SparseTrackConfig:
             "occlusion_mm",
             "damping_rot",
             "damping_trans",
-        ):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_lines", "max_points", "occluder_cell_px", "score_px"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        )
+        check_positive(self, *positive)
+        check_at_least(self, 1, "max_lines", "max_points", "occluder_cell_px", "score_px")
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,13 @@ from enum import Enum
 import cv2
 import numpy as np
 
+from toolsight.config_checks import (
+    check_at_least,
+    check_choice,
+    check_fraction,
+    check_positive,
+    check_range,
+)
 from toolsight.data.frameset import FrameSet, View
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, make_T, rotation_exp, rotation_log, transform_points
@@ -122,30 +129,15 @@ SEGMENT_OUTSET_PX = 0.5
 
 
 def _first_pass_contour() -> ContourRefineConfig:
-    # only has to land within the second pass's narrow band: few points, loose tolerances;
-    # an LM step under 0.25 mm / 0.25 deg ends the round (tuning seeds 5 / 6, step_tol_frac
-    # 0.1 -> 0.5: CPU per instrument -0 / -11 %, mean ADD(-S) 0.77 -> 0.73 / 0.73 -> 0.62 mm)
-    return ContourRefineConfig(
-        iterations=20,
-        max_contour_points=80,
-        max_model_points=400,
-        stall_rounds=1,
-        convergence_tol_mm=0.5,
-        convergence_tol_deg=0.5,
-        step_tol_frac=0.5,
-        mask_outset_px=SEGMENT_OUTSET_PX,
-    )
+    from toolsight.presets import TRACKING_FIRST_PASS_CONTOUR  # presets imports this module
+
+    return TRACKING_FIRST_PASS_CONTOUR
 
 
 def _tracking_contour() -> ContourRefineConfig:
-    # a close start: fewer points and iterations than the full pipeline's refinement
-    return ContourRefineConfig(
-        iterations=40,
-        max_contour_points=150,
-        max_model_points=600,
-        stall_rounds=1,
-        mask_outset_px=SEGMENT_OUTSET_PX,
-    )
+    from toolsight.presets import TRACKING_CONTOUR
+
+    return TRACKING_CONTOUR
 
 
 @dataclass(frozen=True)
@@ -169,14 +161,10 @@ class TrackAcceptance:
     max_jump_deg: float = 25.0
 
     def __post_init__(self) -> None:
-        for name in ("min_coverage", "min_matched_fraction"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise TrackingError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        for name in ("max_residual_px", "max_jump_mm", "max_jump_deg"):
-            if not getattr(self, name) > 0:
-                raise TrackingError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.min_views < 1:
-            raise TrackingError(f"min_views must be >= 1, got {self.min_views}")
+        err = TrackingError
+        check_fraction(self, "min_coverage", "min_matched_fraction", error=err)
+        check_positive(self, "max_residual_px", "max_jump_mm", "max_jump_deg", error=err)
+        check_at_least(self, 1, "min_views", error=err)
 
 
 @dataclass(frozen=True)
@@ -209,21 +197,17 @@ class SparseAcceptance:
     max_jump_deg: float = 25.0
 
     def __post_init__(self) -> None:
-        for name in (
+        err = TrackingError
+        fractions = (
             "min_region_score",
             "min_line_fraction",
             "min_depth_agree",
             "max_see_through",
             "min_view_score",
-        ):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise TrackingError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        for name in ("max_jump_mm", "max_jump_deg"):
-            if not getattr(self, name) > 0:
-                raise TrackingError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("min_lines", "min_depth_points", "max_bad_views"):
-            if getattr(self, name) < 0:
-                raise TrackingError(f"{name} must be >= 0, got {getattr(self, name)}")
+        )
+        check_fraction(self, *fractions, error=err)
+        check_positive(self, "max_jump_mm", "max_jump_deg", error=err)
+        check_at_least(self, 0, "min_lines", "min_depth_points", "max_bad_views", error=err)
 
 
 #: "sparse": sparse viewpoint models, no rendering in the loop (default); "render": the
@@ -247,8 +231,6 @@ class TrackingConfig:
         search_min_px, search_max_px: ... clipped to this range, pixels.
         second_pass: segment again around the refined pose and refine once more ...
         second_search_px: ... within this band, pixels.
-        first_pass_views: the first pass uses at most this many views (the largest segmented
-            masks; None = all), the second pass all of them.
         color_bins: histogram bins per RGB channel (a power of 2 <= 64).
         bg_ring_px: (inner, outer) ring around the accepted silhouette whose pixels teach the
             background model, pixels.
@@ -267,8 +249,10 @@ class TrackingConfig:
             render the colour models (views the first pass did not use are rendered anew).
         reuse_prediction_render: with `reuse_renders`, render the prediction with normals in
             the first refinement's crop windows and use it as that refinement's first round.
-        contour: the contour refinement's settings (the second pass's with `second_pass`).
-        first_contour: the first pass's settings when `second_pass` is on.
+        contour: the contour refinement's settings (the second pass's with `second_pass`;
+            default `toolsight.presets.TRACKING_CONTOUR`).
+        first_contour: the first pass's settings when `second_pass` is on (default
+            `toolsight.presets.TRACKING_FIRST_PASS_CONTOUR`).
         acceptance: when a tracked pose is kept.
     """
 
@@ -282,7 +266,6 @@ class TrackingConfig:
     search_max_px: int = 48
     second_pass: bool = True
     second_search_px: int = 4
-    first_pass_views: int | None = None
     color_bins: int = 16
     bg_ring_px: tuple[int, int] = (2, 24)
     model_update: float = 0.3
@@ -300,21 +283,16 @@ class TrackingConfig:
     acceptance: TrackAcceptance = field(default_factory=TrackAcceptance)
 
     def __post_init__(self) -> None:
-        if self.method not in TRACKING_METHODS:
-            raise TrackingError(f"method must be one of {TRACKING_METHODS}, got {self.method!r}")
-        if not 0.0 <= self.velocity_gain <= 1.5:
-            raise TrackingError(f"velocity_gain must be in [0, 1.5], got {self.velocity_gain}")
-        if not self.search_mm > 0:
-            raise TrackingError(f"search_mm must be > 0, got {self.search_mm}")
+        err = TrackingError
+        check_choice(self, "method", TRACKING_METHODS, error=err)
+        check_range(self, "velocity_gain", lo=0, hi=1.5, error=err)
+        check_positive(self, "search_mm", error=err)
         if not 1 <= self.search_min_px <= self.search_max_px:
             raise TrackingError(
                 "search_min_px / search_max_px must satisfy 1 <= min <= max, got "
                 f"{self.search_min_px}, {self.search_max_px}"
             )
-        if self.first_pass_views is not None and self.first_pass_views < 1:
-            raise TrackingError(f"first_pass_views must be >= 1, got {self.first_pass_views}")
-        if self.second_search_px < 1:
-            raise TrackingError(f"second_search_px must be >= 1, got {self.second_search_px}")
+        check_at_least(self, 1, "second_search_px", error=err)
         b = self.color_bins
         if b < 2 or b > 64 or b & (b - 1):
             raise TrackingError(f"color_bins must be a power of 2 in [2, 64], got {b}")
@@ -323,15 +301,9 @@ class TrackingConfig:
             raise TrackingError(
                 f"bg_ring_px must be (inner, outer) with 0 <= inner < outer, got {(lo, hi)}"
             )
-        for name in ("model_update", "fg_threshold", "min_blob_frac"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise TrackingError(f"{name} must be in [0, 1], got {getattr(self, name)}")
-        for name in ("depth_tol_mm",):
-            if not getattr(self, name) > 0:
-                raise TrackingError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("min_blob_px", "min_mask_px", "crop_align_px"):
-            if getattr(self, name) < 1:
-                raise TrackingError(f"{name} must be >= 1, got {getattr(self, name)}")
+        check_fraction(self, "model_update", "fg_threshold", "min_blob_frac", error=err)
+        check_positive(self, "depth_tol_mm", error=err)
+        check_at_least(self, 1, "min_blob_px", "min_mask_px", "crop_align_px", error=err)
 
 
 @dataclass(frozen=True)
@@ -806,9 +778,6 @@ class Tracker:
         first, first_views = cfg.contour, views
         if cfg.second_pass:
             first = cfg.first_contour
-            if cfg.first_pass_views is not None and len(views) > cfg.first_pass_views:
-                by_area = sorted(views, key=lambda pv: -int(np.count_nonzero(pv.mask)))
-                first_views = by_area[: cfg.first_pass_views]
         pred_render = None
         if cfg.reuse_renders and cfg.reuse_prediction_render:
             crops = [renders.get(pv.cam_id) for pv in first_views]
