@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
 import sys
 import time
 import uuid
@@ -28,6 +27,7 @@ import numpy as np
 
 from services.client import GatewayClient, GatewayError, pose_matrix
 from services.launch import DEFAULT_REDIS_URL, LaunchError, Stack, StackConfig, parse_replicas
+from toolsight.cli.options import add_demo_scene_options
 
 
 def print_result(result: dict[str, Any], title: str) -> None:
@@ -246,28 +246,74 @@ def write_rerun(
     return recording.frames
 
 
+def _new_stack(args: argparse.Namespace, out: Path, store: Path) -> Stack:
+    """The local stack of `toolsight serve` with its own Redis namespace (not started)."""
+    return Stack(
+        StackConfig(
+            replicas=parse_replicas(args.replicas),
+            port_base=None,
+            model_store=store,
+            data_dir=out / "serve",
+            namespace=f"demo-{uuid.uuid4().hex[:8]}",
+            redis_url=args.redis_url,
+        )
+    )
+
+
+def _start_stack(stack: Stack, out: Path, t0: float) -> None:
+    print("[demo] starting the services (toolsight serve) ...", flush=True)
+    stack.start()
+    print(
+        f"[demo] {len(stack.procs)} processes ready in {time.monotonic() - t0:.1f} s, "
+        f"gateway {stack.gateway_url}, logs {out / 'serve' / 'logs'}",
+        flush=True,
+    )
+
+
+def _answer_samples(
+    client: GatewayClient,
+    args: argparse.Namespace,
+    dataset: Any,
+    samples: Sequence[Any],
+    names: Mapping[int, str],
+) -> list[dict[str, Any]]:
+    """Register the scene's instruments, then post every frame set (each answer printed)."""
+    t0 = time.monotonic()
+    ids = client.register_dataset_instruments(dataset, names)
+    print(f"[demo] POST /v1/instruments x {len(ids)}; rendering templates ...", flush=True)
+    client.wait_instruments_ready(ids.values(), timeout_s=args.register_timeout)
+    print(f"[demo] instruments ready in {time.monotonic() - t0:.1f} s", flush=True)
+    results = []
+    for sample in samples:
+        call = client.estimate_sample(
+            dataset,
+            sample,
+            use_depth=not args.no_depth,
+            options={"instrument_ids": list(ids.values())},
+            track_id=args.track_id,
+        )
+        results.append(call.result)
+        print_result(
+            call.result,
+            f"sample {sample.recording}/{sample.index}: POST /v1/estimate "
+            f"{call.request_bytes / 1e6:.2f} MB -> {call.response_bytes / 1e3:.1f} kB "
+            f"in {call.seconds:.2f} s",
+        )
+    return results
+
+
 def run_demo(args: argparse.Namespace) -> int:
     from toolsight.data.bop import BopMultiViewDataset
-    from toolsight.data.synth import SynthConfig, generate_dataset
+    from toolsight.data.synth import generate_dataset
+    from toolsight.demo import demo_synth_config, evaluate_demo, reset_dirs
     from toolsight.eval.bop_results import write_bop_csv
     from toolsight.eval.coco_results import write_coco_json
-    from toolsight.eval.evaluate import evaluate_detections, evaluate_poses, format_report
 
     out = Path(args.out)
     data_dir, overlay_dir, store = out / "dataset", out / "overlays", out / "model_store"
     plots_dir = out / "plots"
-    for d in (data_dir, overlay_dir, store, plots_dir):
-        if d.exists():
-            shutil.rmtree(d)
-    out.mkdir(parents=True, exist_ok=True)
-    config = SynthConfig(
-        recordings=1,
-        frames=args.frames,
-        width=args.width,
-        height=args.height,
-        seed=args.seed,
-        hard=args.hard,
-    )
+    reset_dirs(out, [data_dir, overlay_dir, store, plots_dir])
+    config = demo_synth_config(args.frames, args.width, args.height, args.seed, args.hard)
     print(f"[demo] synthesising {args.frames} frame(s) x 5 cameras into {data_dir}", flush=True)
     summary = generate_dataset(data_dir, config)
     names = dict(summary.instruments)
@@ -280,46 +326,11 @@ def run_demo(args: argparse.Namespace) -> int:
     try:
         if gateway is None:
             t0 = time.monotonic()
-            stack = Stack(
-                StackConfig(
-                    replicas=parse_replicas(args.replicas),
-                    port_base=None,
-                    model_store=store,
-                    data_dir=out / "serve",
-                    namespace=f"demo-{uuid.uuid4().hex[:8]}",
-                    redis_url=args.redis_url,
-                )
-            )
-            print("[demo] starting the services (toolsight serve) ...", flush=True)
-            stack.start()
+            stack = _new_stack(args, out, store)
+            _start_stack(stack, out, t0)
             gateway = stack.gateway_url
-            print(
-                f"[demo] {len(stack.procs)} processes ready in {time.monotonic() - t0:.1f} s, "
-                f"gateway {gateway}, logs {out / 'serve' / 'logs'}",
-                flush=True,
-            )
         with GatewayClient(gateway) as client:
-            t0 = time.monotonic()
-            ids = client.register_dataset_instruments(dataset, names)
-            print(f"[demo] POST /v1/instruments x {len(ids)}; rendering templates ...", flush=True)
-            client.wait_instruments_ready(ids.values(), timeout_s=args.register_timeout)
-            print(f"[demo] instruments ready in {time.monotonic() - t0:.1f} s", flush=True)
-            results = []
-            for sample in samples:
-                call = client.estimate_sample(
-                    dataset,
-                    sample,
-                    use_depth=not args.no_depth,
-                    options={"instrument_ids": list(ids.values())},
-                    track_id=args.track_id,
-                )
-                results.append(call.result)
-                print_result(
-                    call.result,
-                    f"sample {sample.recording}/{sample.index}: POST /v1/estimate "
-                    f"{call.request_bytes / 1e6:.2f} MB -> {call.response_bytes / 1e3:.1f} kB "
-                    f"in {call.seconds:.2f} s",
-                )
+            results = _answer_samples(client, args, dataset, samples, names)
             # overlays are rendered by the gateway from the job's frames (kept in Redis for
             # TOOLSIGHT_FRAME_TTL_S), so they are fetched while the stack is up
             overlays = fetch_overlays(client, samples, results, overlay_dir)
@@ -342,23 +353,13 @@ def run_demo(args: argparse.Namespace) -> int:
     detections = results_to_detections(samples, results)
     write_coco_json(out / "detections.json", detections)
     print()
-    pose_report = evaluate_poses(dataset, estimates)
-    print(format_report(pose_report))
-    det_report = evaluate_detections(dataset, detections)
-    print(format_report(det_report))
-    try:
-        from toolsight.eval.plots import write_eval_plots
-
-        paths = write_eval_plots(
-            plots_dir, {"services": pose_report}, {"services": det_report}, names
-        )
-        plots_txt = f"; plots: {plots_dir} ({', '.join(p.name for p in paths)})"
-    except ImportError as exc:
-        plots_txt = f"; no plots ({exc})"
+    evaluation = evaluate_demo(dataset, estimates, detections, "services", names, plots_dir)
+    for text in evaluation.report_lines():
+        print(text)
     print(
         f"\n[demo] poses: {out / 'services_results.json'}, {out / 'results.csv'}; "
         f"detections: {out / 'detections.json'}; "
-        f"overlays: {overlay_dir} ({len(overlays)} images){plots_txt}"
+        f"overlays: {overlay_dir} ({len(overlays)} images){evaluation.plots_note}"
     )
     if args.rerun:
         try:
@@ -375,13 +376,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="toolsight demo --via-services",
         description="The bundled demo through the services (stack started here, or --gateway).",
     )
-    p.add_argument("--out", default="runs/demo")
-    p.add_argument("--frames", type=int, default=2)
-    p.add_argument("--width", type=int, default=640)
-    p.add_argument("--height", type=int, default=480)
-    p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--hard", action="store_true")
-    p.add_argument("--no-depth", action="store_true")
+    add_demo_scene_options(p)
     p.add_argument("--gateway", default=None, help="use a running stack at this URL")
     p.add_argument("--replicas", default="", help="replicas per stage, as for toolsight serve")
     p.add_argument(

@@ -275,3 +275,59 @@ def test_demo_writes_overlays_poses_and_plots(tmp_path: Path, capsys) -> None:  
         _png_ok(out / "plots" / name)
     assert json.loads((out / "poses.json").read_text())["samples"]
     assert "plots:" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [["serve", "--port-base", "auto"], ["demo", "--via-services"]],
+    ids=["serve", "demo-via-services"],
+)
+def test_services_absent_is_a_clear_error(
+    argv: list[str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A wheel install has no `services` package (neither importable nor in the current
+    directory): nothing is spawned, exit code 2 and where the services do run from."""
+    import importlib.util
+
+    from toolsight.cli import child
+
+    find_spec = importlib.util.find_spec
+
+    def no_services(name: str, package: str | None = None) -> object:
+        return None if name == "services" else find_spec(name, package)
+
+    spawned: list[list[str]] = []
+    monkeypatch.setattr(importlib.util, "find_spec", no_services)
+    monkeypatch.setattr(child, "run_child", lambda cmd: spawned.append(cmd) or 0)
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert spawned == []
+    err = capsys.readouterr().err
+    assert err.startswith(f"toolsight: error: toolsight {argv[0]}")
+    assert "wheel does not ship" in err
+    assert "scripts/setup.sh" in err and "docker-compose.yml" in err
+
+
+def test_services_in_the_checkout_spawn_the_launcher(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`.venv/bin/toolsight serve` in a source checkout: `services` is not importable in the
+    console script (its first path entry is bin/), but `python -m services.launch` finds it
+    in the current directory."""
+    import importlib.util
+    import sys
+
+    from toolsight.cli import child
+
+    find_spec = importlib.util.find_spec
+
+    def no_services(name: str, package: str | None = None) -> object:
+        return None if name == "services" else find_spec(name, package)
+
+    spawned: list[list[str]] = []
+    monkeypatch.setattr(importlib.util, "find_spec", no_services)
+    monkeypatch.setattr(child, "run_child", lambda cmd: spawned.append(cmd) or 0)
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    assert main(["serve", "--port-base", "auto"]) == 0
+    assert spawned == [[sys.executable, "-m", "services.launch", "--port-base", "auto"]]

@@ -3,7 +3,9 @@ as `python -m services.*`, so that the core never imports the services layer."""
 
 from __future__ import annotations
 
+import importlib.machinery
 import importlib.util
+import os
 import sys
 from collections.abc import Sequence
 
@@ -37,10 +39,20 @@ def run_child(cmd: list[str]) -> int:
             signal.signal(s, h)
 
 
+def services_importable() -> bool:
+    """Whether `python -m services.*` started from here finds the `services` package: it is
+    importable in this process, or it is in the current directory (the child's first path
+    entry; a console script's own first entry is its bin/ folder, so a source checkout's
+    `.venv/bin/toolsight serve` finds it only there)."""
+    if importlib.util.find_spec("services") is not None:
+        return True
+    return importlib.machinery.PathFinder.find_spec("services", [os.getcwd()]) is not None
+
+
 def run_services_module(command: str, module: str, argv: Sequence[str]) -> int:
     """`python -m <module> <argv>` (a module of the `services` package) as a child process;
-    CliError (exit code 2) naming `command` when `services` is not importable (a wheel
+    CliError (exit code 2) naming `command` when it would not find `services` (a wheel
     install)."""
-    if importlib.util.find_spec("services") is None:
+    if not services_importable():
         raise CliError(SERVICES_NOT_INSTALLED.format(command=command))
     return run_child([sys.executable, "-m", module, *argv])
