@@ -215,7 +215,7 @@ def predict_dataset(
         raise ValueError(f"masks must be one of {MASK_SOURCES}, got {masks!r}")
     use_depth = use_depth and dataset.has_depth()
     detect = masks == "pipeline"
-    cfg, instruments, estimator = _make_estimator(
+    cfg, instruments, estimator = dataset_estimator(
         dataset, renderer, config, use_depth, estimator_config, detection_config, cache_dir, detect
     )
     diameters = {ins.obj_id: ins.diameter for ins in instruments}
@@ -308,7 +308,7 @@ def _predict_sample(
     return SampleResult(sample, poses, seconds, answers, checks), frameset, used, dets
 
 
-def _make_estimator(
+def dataset_estimator(
     dataset: BopMultiViewDataset,
     renderer: Renderer,
     config: PipelineConfig | None,
@@ -318,7 +318,9 @@ def _make_estimator(
     cache_dir: str | Path | None,
     detect: bool,
 ) -> tuple[PipelineConfig, list[Instrument], Estimator]:
-    """(pipeline settings with `use_depth`, the dataset's instruments, their estimator)."""
+    """The full estimation of a dataset's samples: (pipeline settings with `use_depth`, the
+    dataset's instruments (`load_dataset_instruments`), their estimator; detection stage
+    settings, with `use_depth`, only when `detect`)."""
     cfg = replace(config or PipelineConfig(), use_depth=use_depth)
     est_cfg = replace(estimator_config or EstimatorConfig(), pipeline=cfg)
     instruments = load_dataset_instruments(dataset)

@@ -19,16 +19,12 @@ import numpy as np
 
 from toolsight.data.bop import BopMultiViewDataset, MultiViewSample
 from toolsight.data.frameset import FrameSet
-from toolsight.estimator import Estimator, EstimatorConfig
+from toolsight.estimator import Estimator
 from toolsight.eval.bop_results import PoseEstimate
+from toolsight.instruments.instrument import Instrument
 from toolsight.pose.pipeline import PipelineConfig, instances_from_labelled_masks
 from toolsight.pose.types import PoseStatus
-from toolsight.predict import (
-    MASK_SOURCES,
-    gt_masks_of_sample,
-    load_dataset_instruments,
-    sample_pose_rows,
-)
+from toolsight.predict import MASK_SOURCES, dataset_estimator, gt_masks_of_sample, sample_pose_rows
 from toolsight.render.base import Renderer
 from toolsight.tracking import FullEstimate, Tracker, TrackingConfig, TrackPath, TrackUpdate
 from toolsight.tracking.sparse_model import SparseModelStore
@@ -130,26 +126,59 @@ def track_dataset(
     use_depth = use_depth and dataset.has_depth()
     tcfg = config or TrackingConfig()
     tcfg = replace(tcfg, use_depth=tcfg.use_depth and use_depth)
-    pcfg = replace(pipeline_config or PipelineConfig(), use_depth=use_depth)
-    instruments = load_dataset_instruments(dataset)
+    # the full estimation is the product's: verified answers (`toolsight.estimator`)
+    pcfg, instruments, estimator = dataset_estimator(
+        dataset, renderer, pipeline_config, use_depth, None, detection_config, cache_dir,
+        masks == "pipeline",
+    )  # fmt: skip
     if models is None:
         models = SparseModelStore(cache_dir, tcfg.sparse_model)
-    diameters = {ins.obj_id: ins.diameter for ins in instruments}
-    det_cfg = None
-    if masks == "pipeline":
-        from toolsight.detection.pipeline import DetectionConfig
-
-        det_cfg = replace(detection_config or DetectionConfig(), use_depth=use_depth)
-    # the full estimation is the product's: verified answers (`toolsight.estimator`)
-    estimator = Estimator(
-        instruments,
-        renderer,
-        EstimatorConfig(pipeline=pcfg),
-        detection=det_cfg,
-        cache_dir=cache_dir,
-        detect=masks == "pipeline",
-    )
     current: list[MultiViewSample] = []
+    full = _full_estimation(dataset, estimator, masks, instruments, pcfg, current)
+    samples = dataset.multiview_samples(cams, tol_us=tol_us, min_views=min_views)
+    run = TrackingRun()
+    try:
+        tracker: Tracker | None = None
+        rec, n_in_rec = None, 0
+        for sample in samples:
+            if sample.recording != rec:
+                rec, n_in_rec = sample.recording, 0
+                tracker = None
+            if limit is not None and n_in_rec >= limit:
+                continue
+            n_in_rec += 1
+            frameset = dataset.load_frameset(sample, depth=use_depth)
+            current[:] = [sample]
+            t0, c0 = time.perf_counter(), time.process_time()
+            if tracker is None or not tracker.track_ids:  # (re)start from a full estimation
+                tracker = Tracker(instruments, renderer, tcfg, fallback=full, models=models)
+                updates = _start_tracks(tracker, frameset, full(frameset, None))
+                initial = True
+            else:
+                updates, initial = tracker.update(frameset), False
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+            ts = TrackedSample(sample, updates, seconds, cpu, initial)
+            run.samples.append(ts)
+            run.estimates.extend(updates_to_estimates(sample, updates, seconds))
+            if on_sample is not None:
+                on_sample(ts)
+    finally:
+        estimator.close()  # the detector's view worker processes, if any
+    return run
+
+
+def _full_estimation(
+    dataset: BopMultiViewDataset,
+    estimator: Estimator,
+    masks: str,
+    instruments: Sequence[Instrument],
+    pcfg: PipelineConfig,
+    current: Sequence[MultiViewSample],
+) -> Callable[[FrameSet, Sequence[int] | None], dict[int, FullEstimate]]:
+    """The tracker's fallback: the verified full estimation of a frame set (of the sample
+    `current[0]`; GT masks unless masks="pipeline"), obj_id -> pose and masks of the
+    instruments it accepted (those of `obj_ids` only, unless None)."""
+    diameters = {ins.obj_id: ins.diameter for ins in instruments}
 
     def full(frameset: FrameSet, obj_ids: Sequence[int] | None) -> dict[int, FullEstimate]:
         given = None
@@ -168,53 +197,31 @@ def track_dataset(
             out[a.obj_id] = FullEstimate(est.poses[a.pose], ms)
         return out
 
-    samples = dataset.multiview_samples(cams, tol_us=tol_us, min_views=min_views)
-    run = TrackingRun()
-    try:
-        tracker: Tracker | None = None
-        rec, n_in_rec = None, 0
-        for sample in samples:
-            if sample.recording != rec:
-                rec, n_in_rec = sample.recording, 0
-                tracker = None
-            if limit is not None and n_in_rec >= limit:
-                continue
-            n_in_rec += 1
-            frameset = dataset.load_frameset(sample, depth=use_depth)
-            current[:] = [sample]
-            t0, c0 = time.perf_counter(), time.process_time()
-            if tracker is None or not tracker.track_ids:  # (re)start from a full estimation
-                tracker = Tracker(instruments, renderer, tcfg, fallback=full, models=models)
-                updates = []
-                for obj_id, fe in sorted(full(frameset, None).items()):
-                    p = fe.pose
-                    ok = p.status != PoseStatus.REJECTED and bool(
-                        np.all(np.isfinite(p.T_world_from_obj))
-                    )
-                    if ok:
-                        tracker.start(frameset, obj_id, p.T_world_from_obj, masks=fe.masks)
-                    fs = float(p.final_score)
-                    updates.append(
-                        TrackUpdate(
-                            str(obj_id),
-                            obj_id,
-                            TrackPath.FULL if ok else TrackPath.LOST,
-                            p.T_world_from_obj.copy() if ok else np.full((4, 4), np.nan),
-                            dict(p.T_cam_from_obj) if ok else {},
-                            float(np.clip(fs, 0, 1)) if ok and np.isfinite(fs) else 0.0,
-                            p.status,
-                            p.message,
-                        )
-                    )
-                initial = True
-            else:
-                updates, initial = tracker.update(frameset), False
-            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
-            ts = TrackedSample(sample, updates, seconds, cpu, initial)
-            run.samples.append(ts)
-            run.estimates.extend(updates_to_estimates(sample, updates, seconds))
-            if on_sample is not None:
-                on_sample(ts)
-    finally:
-        estimator.close()  # the detector's view worker processes, if any
-    return run
+    return full
+
+
+def _start_tracks(
+    tracker: Tracker, frameset: FrameSet, estimates: Mapping[int, FullEstimate]
+) -> list[TrackUpdate]:
+    """Start a track per accepted full estimate (by obj_id); one update each (FULL, or LOST
+    for a rejected / non-finite pose)."""
+    updates = []
+    for obj_id, fe in sorted(estimates.items()):
+        p = fe.pose
+        ok = p.status != PoseStatus.REJECTED and bool(np.all(np.isfinite(p.T_world_from_obj)))
+        if ok:
+            tracker.start(frameset, obj_id, p.T_world_from_obj, masks=fe.masks)
+        fs = float(p.final_score)
+        updates.append(
+            TrackUpdate(
+                str(obj_id),
+                obj_id,
+                TrackPath.FULL if ok else TrackPath.LOST,
+                p.T_world_from_obj.copy() if ok else np.full((4, 4), np.nan),
+                dict(p.T_cam_from_obj) if ok else {},
+                float(np.clip(fs, 0, 1)) if ok and np.isfinite(fs) else 0.0,
+                p.status,
+                p.message,
+            )
+        )
+    return updates
