@@ -1,4 +1,4 @@
-"""Multi-view coarse pose of one 3D instance (ARCHITECTURE step 5).
+"""Multi-view coarse pose of one 3D instance (docs/architecture.md step 5).
 
 Rotation hypotheses from an icosphere (42 x 6 = 252 by default), deduplicated under the
 instrument's symmetries, placed at the instance centre (world frame; with `recenter`, at the
@@ -27,12 +27,14 @@ from dataclasses import dataclass, field, replace
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_choice, check_positive
 from toolsight.geometry.rotations import average_rotations
 from toolsight.geometry.se3 import rotation_exp, rotation_log
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.axis_center import AxisCenterConfig, axis_line_center
 from toolsight.pose.backends import (
     CoarseBackend,
+    CoarseSession,
     RefineOutput,
     available_coarse_backends,
     create_coarse_backend,
@@ -114,25 +116,14 @@ class CoarsePoseConfig:
     model_points: int = 500
 
     def __post_init__(self) -> None:
-        if self.n_inplane < 1:
-            raise ValueError(f"n_inplane must be >= 1, got {self.n_inplane}")
-        if self.iterations < 0:
-            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
-        if self.top_k < 0 or self.score_k < 0 or self.refine_k < 0:
-            raise ValueError(
-                f"top_k, refine_k and score_k must be >= 0, got {self.top_k}, {self.refine_k}, "
-                f"{self.score_k}"
-            )
-        if self.fusion not in _FUSIONS:
-            raise ValueError(f"fusion must be one of {_FUSIONS}, got {self.fusion!r}")
-        if self.dedup_deg < 0 or self.runner_up_deg < 0:
-            raise ValueError("dedup_deg and runner_up_deg must be >= 0")
-        if not self.symmetry_step > 0:
-            raise ValueError(f"symmetry_step must be > 0, got {self.symmetry_step}")
+        check_at_least(self, 1, "n_inplane")
+        check_at_least(self, 0, "iterations", "top_k", "refine_k", "score_k")
+        check_choice(self, "fusion", _FUSIONS)
+        check_at_least(self, 0, "dedup_deg", "runner_up_deg")
+        check_positive(self, "symmetry_step")
         if len(self.search_steps_deg) != len(self.search_steps_mm):
             raise ValueError("search_steps_deg and search_steps_mm must have the same length")
-        if self.model_points < 1:
-            raise ValueError(f"model_points must be >= 1, got {self.model_points}")
+        check_at_least(self, 1, "model_points")
 
 
 @dataclass
@@ -382,6 +373,11 @@ def _triangulate_mask_centroids(
     return X
 
 
+def _to_cams(T_cam_from_world: np.ndarray, T_world_from_obj: np.ndarray) -> np.ndarray:
+    """(V, 4, 4) cameras and (n, 4, 4) poses -> (n, V, 4, 4) T_cam_from_obj."""
+    return np.matmul(T_cam_from_world[None], T_world_from_obj[:, None])
+
+
 class CoarsePoseEstimator:
     """Coarse-pose estimator holding the backend and per-instrument caches (hypotheses,
     centroids); one per thread, like the renderer it uses."""
@@ -460,101 +456,27 @@ class CoarsePoseEstimator:
         if c.shape != (3,) or not np.all(np.isfinite(c)):
             raise ValueError(f"center_world must be a finite (3,) vector, got {center_world}")
         R_hyp, syms, centroid, model_pts = self._instrument_data(instrument)
-        V = len(used)
         T_cw = np.stack([v.camera.T_cam_from_world for v in used])  # (V, 4, 4)
         T_wc = np.linalg.inv(T_cw)
         T_hyp = pose_hypotheses_world(R_hyp, T_wc[0], c)
         if cfg.recenter:
-            X = _triangulate_mask_centroids(used, c, cfg.use_depth)
-            if cfg.axis_center is not None and 2 <= len(used) <= cfg.axis_center.max_views:
-                ax_cfg = cfg.axis_center
-                if ax_cfg.use_depth and not cfg.use_depth:
-                    ax_cfg = replace(ax_cfg, use_depth=False)
-                Xa = axis_line_center(used, model_pts, c if X is None else X, ax_cfg)
-                if Xa is not None and (
-                    X is None
-                    or np.linalg.norm(Xa - X) > cfg.axis_center.switch_frac * instrument.diameter
-                ):
-                    X = Xa
-            if X is not None and np.linalg.norm(X - c) <= instrument.diameter:
-                T_hyp[:, :3, 3] = X[None] - np.einsum("nij,j->ni", T_hyp[:, :3, :3], centroid)
+            self._recenter(T_hyp, used, c, instrument, centroid, model_pts)
         session = self.backend.open_session(
             self.renderer, mesh_key, instrument, used, cfg.use_depth
         )
         t1 = time.perf_counter()
         timings["prepare"] = t1 - t_start
-
-        def to_cams(Tw: np.ndarray) -> np.ndarray:
-            return np.matmul(T_cw[None], Tw[:, None])
-
-        pre = session.prescore(to_cams(T_hyp))
-        if pre is not None and 0 < cfg.top_k < len(T_hyp):
-            order = np.argsort(-pre.mean(axis=1), kind="stable")[: cfg.top_k]
-        else:
-            order = np.arange(len(T_hyp))
-        T_cur = T_hyp[order]
-        if pre is not None and cfg.search_steps_deg:
-
-            def cheap(Tw: np.ndarray) -> np.ndarray:
-                p = session.prescore(to_cams(Tw))
-                return np.zeros(len(Tw)) if p is None else p.mean(axis=1)
-
-            T_cur, s_cur = local_search(
-                cheap,
-                T_cur,
-                centroid,
-                cfg.search_steps_deg,
-                cfg.search_steps_mm,
-                pre[order].mean(axis=1),
-            )
-            # seeds that climbed to the same pose are refined once
-            order = np.argsort(-s_cur, kind="stable")
-            keep = _distinct_poses(
-                T_cur[order],
-                syms,
-                cfg.merge_deg,
-                cfg.merge_frac * instrument.diameter,
-                cfg.refine_k,
-            )
-            T_cur = T_cur[order][keep]
+        pre = session.prescore(_to_cams(T_cw, T_hyp))
+        T_cur = self._search(session, T_cw, T_hyp, pre, syms, centroid, instrument.diameter)
         t2 = time.perf_counter()
         timings["prescore"] = t2 - t1
-
         for _ in range(cfg.iterations):
-            Tc = to_cams(T_cur)
-            refine_all = getattr(session, "refine_all", None)  # optional batched form
-            if callable(refine_all):
-                outs: list[RefineOutput] = refine_all(Tc)
-            else:
-                outs = [session.refine(v, Tc[:, v]) for v in range(V)]
-            Tc_v = np.stack([o.T_cam_from_obj for o in outs], axis=1)  # (n, V, 4, 4)
-            Tw_v = np.matmul(T_wc[None], Tc_v)
-            infos = [o.information for o in outs]
-            if cfg.fusion == "information" and all(i is not None for i in infos):
-                H = np.stack([np.asarray(i) for i in infos], axis=1)
-                T_cur = fuse_view_estimates_information(T_cur, Tw_v, H, T_wc[:, :3, :3])
-            else:
-                w = np.stack(
-                    [np.ones(len(T_cur)) if o.weight is None else o.weight for o in outs], axis=1
-                )
-                T_cur = fuse_view_estimates(Tw_v, w)
+            T_cur = self._refine_and_fuse(session, T_cw, T_wc, T_cur)
         t3 = time.perf_counter()
         timings["refine"] = t3 - t2
-
-        # distinct candidates for the final score: NMS modulo symmetry on the cheap score
-        post = session.prescore(to_cams(T_cur)) if pre is not None else None
-        if post is not None:
-            order = np.argsort(-post.mean(axis=1), kind="stable")
-        else:
-            order = np.arange(len(T_cur))
-        cand = _distinct_poses(
-            T_cur[order], syms, cfg.runner_up_deg, 0.1 * instrument.diameter, cfg.score_k
+        T_cand, scores, scores_nv = self._score_candidates(
+            session, T_cw, T_cur, pre is not None, syms, instrument.diameter
         )
-        T_cand = T_cur[order][cand]
-        scores_nv = session.score(to_cams(T_cand))
-        scores = scores_nv.mean(axis=1)
-        best_order = np.argsort(-scores, kind="stable")
-        T_cand, scores, scores_nv = T_cand[best_order], scores[best_order], scores_nv[best_order]
         t4 = time.perf_counter()
         timings["score"] = t4 - t3
         different = self._different_from(T_cand[0], T_cand[1:], syms, instrument.diameter)
@@ -573,6 +495,116 @@ class CoarsePoseEstimator:
             timings_s=timings,
             cam_ids=[v.cam_id for v in used],
         )
+
+    def _recenter(
+        self,
+        T_hyp: np.ndarray,
+        used: Sequence[PoseView],
+        c: np.ndarray,
+        instrument: Instrument,
+        centroid: np.ndarray,
+        model_pts: np.ndarray,
+    ) -> None:
+        """Move the hypotheses' (N, 4, 4) model centroid, in place, to the triangulated mask
+        centroids or the axis-line centre (`CoarsePoseConfig.recenter`, `axis_center`)."""
+        cfg = self.config
+        X = _triangulate_mask_centroids(used, c, cfg.use_depth)
+        if cfg.axis_center is not None and 2 <= len(used) <= cfg.axis_center.max_views:
+            ax_cfg = cfg.axis_center
+            if ax_cfg.use_depth and not cfg.use_depth:
+                ax_cfg = replace(ax_cfg, use_depth=False)
+            Xa = axis_line_center(used, model_pts, c if X is None else X, ax_cfg)
+            if Xa is not None and (
+                X is None
+                or np.linalg.norm(Xa - X) > cfg.axis_center.switch_frac * instrument.diameter
+            ):
+                X = Xa
+        if X is not None and np.linalg.norm(X - c) <= instrument.diameter:
+            T_hyp[:, :3, 3] = X[None] - np.einsum("nij,j->ni", T_hyp[:, :3, :3], centroid)
+
+    def _search(
+        self,
+        session: CoarseSession,
+        T_cw: np.ndarray,
+        T_hyp: np.ndarray,
+        pre: np.ndarray | None,
+        syms: np.ndarray,
+        centroid: np.ndarray,
+        diameter: float,
+    ) -> np.ndarray:
+        """The hypotheses to refine: the `top_k` by prescore `pre` (N, V), then (with
+        `search_steps_deg`) climbed by local search and merged modulo symmetry."""
+        cfg = self.config
+        if pre is not None and 0 < cfg.top_k < len(T_hyp):
+            order = np.argsort(-pre.mean(axis=1), kind="stable")[: cfg.top_k]
+        else:
+            order = np.arange(len(T_hyp))
+        T_cur = T_hyp[order]
+        if pre is None or not cfg.search_steps_deg:
+            return T_cur
+
+        def cheap(Tw: np.ndarray) -> np.ndarray:
+            p = session.prescore(_to_cams(T_cw, Tw))
+            return np.zeros(len(Tw)) if p is None else p.mean(axis=1)
+
+        T_cur, s_cur = local_search(
+            cheap,
+            T_cur,
+            centroid,
+            cfg.search_steps_deg,
+            cfg.search_steps_mm,
+            pre[order].mean(axis=1),
+        )
+        # seeds that climbed to the same pose are refined once
+        order = np.argsort(-s_cur, kind="stable")
+        keep = _distinct_poses(
+            T_cur[order], syms, cfg.merge_deg, cfg.merge_frac * diameter, cfg.refine_k
+        )
+        return T_cur[order][keep]
+
+    def _refine_and_fuse(
+        self, session: CoarseSession, T_cw: np.ndarray, T_wc: np.ndarray, T_cur: np.ndarray
+    ) -> np.ndarray:
+        """One iteration: refine the poses T_cur (n, 4, 4) in every view, fuse the per-view
+        estimates (`CoarsePoseConfig.fusion`)."""
+        Tc = _to_cams(T_cw, T_cur)
+        refine_all = getattr(session, "refine_all", None)  # optional batched form
+        if callable(refine_all):
+            outs: list[RefineOutput] = refine_all(Tc)
+        else:
+            outs = [session.refine(v, Tc[:, v]) for v in range(len(T_cw))]
+        Tc_v = np.stack([o.T_cam_from_obj for o in outs], axis=1)  # (n, V, 4, 4)
+        Tw_v = np.matmul(T_wc[None], Tc_v)
+        infos = [o.information for o in outs]
+        if self.config.fusion == "information" and all(i is not None for i in infos):
+            H = np.stack([np.asarray(i) for i in infos], axis=1)
+            return fuse_view_estimates_information(T_cur, Tw_v, H, T_wc[:, :3, :3])
+        w = np.stack([np.ones(len(T_cur)) if o.weight is None else o.weight for o in outs], axis=1)
+        return fuse_view_estimates(Tw_v, w)
+
+    def _score_candidates(
+        self,
+        session: CoarseSession,
+        T_cw: np.ndarray,
+        T_cur: np.ndarray,
+        prescored: bool,
+        syms: np.ndarray,
+        diameter: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Distinct candidates (NMS modulo symmetry on the cheap score), best first: poses
+        (C, 4, 4), mean scores (C,), per-view scores (C, V)."""
+        cfg = self.config
+        post = session.prescore(_to_cams(T_cw, T_cur)) if prescored else None
+        if post is not None:
+            order = np.argsort(-post.mean(axis=1), kind="stable")
+        else:
+            order = np.arange(len(T_cur))
+        cand = _distinct_poses(T_cur[order], syms, cfg.runner_up_deg, 0.1 * diameter, cfg.score_k)
+        T_cand = T_cur[order][cand]
+        scores_nv = session.score(_to_cams(T_cw, T_cand))
+        scores = scores_nv.mean(axis=1)
+        best_order = np.argsort(-scores, kind="stable")
+        return T_cand[best_order], scores[best_order], scores_nv[best_order]
 
     def _different_from(
         self, T: np.ndarray, others: np.ndarray, syms: np.ndarray, diameter: float
