@@ -30,12 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from toolsight.data.bop_types import GtInstance
+from toolsight.data.bop_types import GtInstance, MultiViewSample
 from toolsight.eval.bop_results import PoseEstimate
 from toolsight.eval.evaluate import (
     EvalDataset,
     PoseEvalConfig,
     _cams_tuple,
+    _Model,
     _model_loader,
     _num,
     _read_estimates,
@@ -156,18 +157,7 @@ def evaluate_answers(
         cfg = replace(cfg, tol_us=int(tol_us))
     ests = _read_estimates(estimates)
     samples = list(dataset.multiview_samples(cams, tol_us=cfg.tol_us))
-    where = {ref: (k, cam) for k, s in enumerate(samples) for cam, ref in s.images.items()}
-
-    # (sample, obj_id) -> cam_id -> [(order, estimate)]
-    rows: dict[tuple[int, int], dict[int, list[tuple[int, PoseEstimate]]]] = {}
-    n_outside = 0
-    for order, e in enumerate(ests):
-        loc = where.get((e.scene_id, e.im_id))
-        if loc is None:
-            n_outside += 1
-            continue
-        k, cam = loc
-        rows.setdefault((k, int(e.obj_id)), {}).setdefault(cam, []).append((order, e))
+    rows, n_outside = _rows_by_sample(ests, samples)
     reported_in: dict[int, set[int]] = {}
     for k, obj_id in rows:
         reported_in.setdefault(k, set()).add(obj_id)
@@ -185,43 +175,10 @@ def evaluate_answers(
         }
         present = {o for groups in visible.values() for o in groups}
         for obj_id in sorted(present | reported_in.get(k, set())):
-            per_cam = {
-                cam: [e for _, e in sorted(lst, key=lambda oe: (-oe[1].score, oe[0]))]
-                for cam, lst in rows.get((k, obj_id), {}).items()
-            }
-            n_answers = max((len(v) for v in per_cam.values()), default=0)
-            found = False
-            for rank in range(n_answers):
-                mine = {cam: v[rank] for cam, v in per_cam.items() if rank < len(v)}
-                errs = []
-                for cam, e in sorted(mine.items()):
-                    gts = visible[cam].get(obj_id, [])
-                    if gts:
-                        m = model(obj_id)
-                        errs.append(
-                            min(
-                                add_or_adds(e.T_cam_from_obj, g.T_cam_from_obj, m.pts, m.symmetric)
-                                for g in gts
-                            )
-                        )
-                med = float(np.median(errs)) if errs else math.inf
-                right = bool(errs) and med < cfg.add_frac_diameter * model(obj_id).diameter
-                counted = right and not found
-                found |= right
-                answers.append(
-                    AnswerResult(
-                        s.recording,
-                        s.index,
-                        obj_id,
-                        rank,
-                        max(float(e.score) for e in mine.values()),
-                        len(errs),
-                        med,
-                        obj_id in present,
-                        right,
-                        counted,
-                    )
-                )
+            found = _judge_answers(
+                s, obj_id, rows.get((k, obj_id), {}), visible, obj_id in present, model, cfg,
+                answers,
+            )  # fmt: skip
             if obj_id in present:
                 present_pairs.append((s.recording, s.index, obj_id))
                 if not found:
@@ -249,6 +206,76 @@ def evaluate_answers(
         missed=tuple(missed),
         n_rows_outside=n_outside,
     )
+
+
+def _rows_by_sample(
+    ests: Sequence[PoseEstimate], samples: Sequence[MultiViewSample]
+) -> tuple[dict[tuple[int, int], dict[int, list[tuple[int, PoseEstimate]]]], int]:
+    """(sample index, obj_id) -> cam_id -> [(file order, estimate)], and how many rows are
+    on images outside the samples."""
+    where = {ref: (k, cam) for k, s in enumerate(samples) for cam, ref in s.images.items()}
+    rows: dict[tuple[int, int], dict[int, list[tuple[int, PoseEstimate]]]] = {}
+    n_outside = 0
+    for order, e in enumerate(ests):
+        loc = where.get((e.scene_id, e.im_id))
+        if loc is None:
+            n_outside += 1
+            continue
+        k, cam = loc
+        rows.setdefault((k, int(e.obj_id)), {}).setdefault(cam, []).append((order, e))
+    return rows, n_outside
+
+
+def _judge_answers(
+    s: MultiViewSample,
+    obj_id: int,
+    rows: Mapping[int, list[tuple[int, PoseEstimate]]],
+    visible: Mapping[int, Mapping[int, list[GtInstance]]],
+    present: bool,
+    model: Callable[[int], _Model],
+    cfg: PoseEvalConfig,
+    answers: list[AnswerResult],
+) -> bool:
+    """Append the answers for `obj_id` in sample `s` (rows: cam_id -> [(order, estimate)]),
+    ranked by score; whether one of them is right."""
+    per_cam = {
+        cam: [e for _, e in sorted(lst, key=lambda oe: (-oe[1].score, oe[0]))]
+        for cam, lst in rows.items()
+    }
+    n_answers = max((len(v) for v in per_cam.values()), default=0)
+    found = False
+    for rank in range(n_answers):
+        mine = {cam: v[rank] for cam, v in per_cam.items() if rank < len(v)}
+        errs = []
+        for cam, e in sorted(mine.items()):
+            gts = visible[cam].get(obj_id, [])
+            if gts:
+                m = model(obj_id)
+                errs.append(
+                    min(
+                        add_or_adds(e.T_cam_from_obj, g.T_cam_from_obj, m.pts, m.symmetric)
+                        for g in gts
+                    )
+                )
+        med = float(np.median(errs)) if errs else math.inf
+        right = bool(errs) and med < cfg.add_frac_diameter * model(obj_id).diameter
+        counted = right and not found
+        found |= right
+        answers.append(
+            AnswerResult(
+                s.recording,
+                s.index,
+                obj_id,
+                rank,
+                max(float(e.score) for e in mine.values()),
+                len(errs),
+                med,
+                present,
+                right,
+                counted,
+            )
+        )
+    return found
 
 
 # --- output ------------------------------------------------------------------------------------
