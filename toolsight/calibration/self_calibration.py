@@ -42,6 +42,7 @@ from toolsight.calibration.corrections import (
     translation_mm,
     zero_mean_gauge,
 )
+from toolsight.config_checks import check_at_least, check_positive
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse
 from toolsight.instruments.model_info import ModelInfo
@@ -111,14 +112,9 @@ class SelfCalibrationConfig:
             isinstance(self.gauge, bool) or not isinstance(self.gauge, int)
         ):
             raise ValueError(f"gauge must be 'mean' or a cam_id, got {self.gauge!r}")
-        for name in ("rounds", "iterations", "min_targets"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("prior_deg", "prior_mm", "bound_deg", "bound_mm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.depth_weight < 0 or self.min_points < 0:
-            raise ValueError("depth_weight and min_points must be >= 0")
+        check_at_least(self, 1, "rounds", "iterations", "min_targets")
+        check_positive(self, "prior_deg", "prior_mm", "bound_deg", "bound_mm")
+        check_at_least(self, 0, "depth_weight", "min_points")
         if self.points_per_view < 1 or not self.loose_prior_factor >= 1:
             raise ValueError(
                 f"points_per_view must be >= 1 and loose_prior_factor >= 1, got "

@@ -16,6 +16,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_choice, check_fraction, check_range
 from toolsight.data.frameset import View
 from toolsight.detection.descriptors.base import Descriptor, crop_masklet
 from toolsight.detection.templates import TemplateSet
@@ -54,14 +55,10 @@ class ScoringConfig:
     proposal_weight: float = 0.1
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.proposal_weight <= 1.0:
-            raise ValueError(f"proposal_weight must be in [0, 1], got {self.proposal_weight}")
-        if self.top_k < 1:
-            raise ValueError(f"top_k must be >= 1, got {self.top_k}")
-        if self.nms_iou is not None and not 0.0 < self.nms_iou <= 1.0:
-            raise ValueError(f"nms_iou must be in (0, 1] or None, got {self.nms_iou}")
-        if self.nms_mode not in ("mask", "bbox"):
-            raise ValueError(f"nms_mode must be 'mask' or 'bbox', got {self.nms_mode!r}")
+        check_fraction(self, "proposal_weight")
+        check_at_least(self, 1, "top_k")
+        check_range(self, "nms_iou", lo=0, hi=1, lo_open=True, allow_none=True)
+        check_choice(self, "nms_mode", ("mask", "bbox"))
 
 
 @dataclass(frozen=True, eq=False)

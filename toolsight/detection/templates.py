@@ -29,6 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_range
 from toolsight.detection.descriptors.base import (
     Descriptor,
     MaskedCrop,
@@ -93,16 +94,12 @@ class TemplateConfig:
     def __post_init__(self) -> None:
         if self.n_views not in (12, 42, 162, 642, 2562):
             raise ValueError(f"n_views must be 12, 42, 162, 642 or 2562, got {self.n_views}")
-        if not 16 <= self.crop_size <= 1024:
-            raise ValueError(f"crop_size must be in [16, 1024], got {self.crop_size}")
-        if not 0 <= self.crop_margin <= 1:
-            raise ValueError(f"crop_margin must be in [0, 1], got {self.crop_margin}")
+        check_range(self, "crop_size", lo=16, hi=1024)
+        check_range(self, "crop_margin", lo=0, hi=1)
         if not (np.isfinite(self.distance_mm) and self.distance_mm > 0):
             raise ValueError(f"distance_mm must be positive, got {self.distance_mm}")
-        if not 1 <= self.supersample <= 4:
-            raise ValueError(f"supersample must be in [1, 4], got {self.supersample}")
-        if not 0.1 <= self.fill <= 1.0:
-            raise ValueError(f"fill must be in [0.1, 1], got {self.fill}")
+        check_range(self, "supersample", lo=1, hi=4)
+        check_range(self, "fill", lo=0.1, hi=1)
 
     def to_json(self) -> dict[str, Any]:
         d = asdict(self)

@@ -44,6 +44,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_fraction, check_positive
 from toolsight.geometry.camera import Camera
 from toolsight.models.onnx_session import (
     Contract,
@@ -128,7 +129,7 @@ class FoundationPoseConfig:
     max_depth_mm: float = 100_000.0
 
     def __post_init__(self) -> None:
-        for name in (
+        positive = (
             "refine_crop_ratio",
             "score_crop_ratio",
             "xyz_bound",
@@ -136,15 +137,11 @@ class FoundationPoseConfig:
             "bilateral_sigma_px",
             "bilateral_band_mm",
             "erode_diff_mm",
-        ):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.refine_batch < 1:
-            raise ValueError(f"refine_batch must be >= 1, got {self.refine_batch}")
-        if self.erode_radius < 0 or self.bilateral_radius < 0:
-            raise ValueError("erode_radius and bilateral_radius must be >= 0")
-        if not 0.0 <= self.erode_ratio <= 1.0:
-            raise ValueError(f"erode_ratio must be in [0, 1], got {self.erode_ratio}")
+        )
+        check_positive(self, *positive)
+        check_at_least(self, 1, "refine_batch")
+        check_at_least(self, 0, "erode_radius", "bilateral_radius")
+        check_fraction(self, "erode_ratio")
         if not 0 <= self.min_depth_mm < self.max_depth_mm:
             raise ValueError("need 0 <= min_depth_mm < max_depth_mm")
 

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from toolsight.config_checks import check_at_least, check_fraction, check_positive
 from toolsight.models.onnx_session import (
     Contract,
     ModelContractError,
@@ -134,22 +135,10 @@ class Sam2Config:
     multimask_output: bool = True
 
     def __post_init__(self) -> None:
-        if self.points_per_side < 1:
-            raise ValueError(f"points_per_side must be >= 1, got {self.points_per_side}")
-        if self.points_per_batch < 1:
-            raise ValueError(f"points_per_batch must be >= 1, got {self.points_per_batch}")
-        if not 0.0 <= self.stability_score_thresh <= 1.0:
-            raise ValueError(
-                f"stability_score_thresh must be in [0, 1], got {self.stability_score_thresh}"
-            )
-        if not self.stability_score_offset > 0:
-            raise ValueError(
-                f"stability_score_offset must be > 0, got {self.stability_score_offset}"
-            )
-        if not self.box_nms_thresh > 0:
-            raise ValueError(f"box_nms_thresh must be > 0, got {self.box_nms_thresh}")
-        if self.min_mask_region_area < 0:
-            raise ValueError(f"min_mask_region_area must be >= 0, got {self.min_mask_region_area}")
+        check_at_least(self, 1, "points_per_side", "points_per_batch")
+        check_fraction(self, "stability_score_thresh")
+        check_positive(self, "stability_score_offset", "box_nms_thresh")
+        check_at_least(self, 0, "min_mask_region_area")
 
 
 @dataclass

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from toolsight.config_checks import check_fraction
 from toolsight.data.synth.rig import MVPSP_RIG, RigPerturbation
 from toolsight.data.synth.sensor import DepthNoise, HardEffects, RgbNoise
 
@@ -300,10 +301,7 @@ class SynthConfig:
             raise ValueError(
                 f"instruments_per_frame min must be >= 1, got {self.instruments_per_frame}"
             )
-        for name in ("air_prob", "hold_prob"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {v}")
+        check_fraction(self, "air_prob", "hold_prob")
         lo, hi = self.air_height_mm
         if not 0 <= lo <= hi:
             raise ValueError(

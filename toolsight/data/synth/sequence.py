@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_positive, check_range
 from toolsight.data.synth import scene as sc
 from toolsight.data.synth.config import SynthConfig
 from toolsight.data.synth.dataset import SynthSummary, generate_dataset
@@ -54,13 +55,9 @@ class SequenceMotion:
             lo, hi = getattr(self, name)
             if not 0 <= lo <= hi:
                 raise ValueError(f"{name} must be (min, max) with 0 <= min <= max, got {(lo, hi)}")
-        if not 0.0 <= self.smoothness < 1.0:
-            raise ValueError(f"smoothness must be in [0, 1), got {self.smoothness}")
-        for name in ("max_excursion_mm", "max_height_mm"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.min_clearance_mm < 0:
-            raise ValueError(f"min_clearance_mm must be >= 0, got {self.min_clearance_mm}")
+        check_range(self, "smoothness", lo=0, hi=1, hi_open=True)
+        check_positive(self, "max_excursion_mm", "max_height_mm")
+        check_at_least(self, 0, "min_clearance_mm")
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

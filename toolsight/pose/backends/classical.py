@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_fraction, check_positive
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import rotation_exp
 from toolsight.instruments.instrument import Instrument
@@ -103,7 +104,7 @@ class ClassicalBackendConfig:
     cache_size: int = 16
 
     def __post_init__(self) -> None:
-        for name in (
+        counts = (
             "n_points",
             "n_prescore_points",
             "n_mask_points",
@@ -111,19 +112,16 @@ class ClassicalBackendConfig:
             "n_prescore_depth_points",
             "max_crop_px",
             "cache_size",
-        ):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        )
+        check_at_least(self, 1, *counts)
         if self.n_prescore_points > self.n_points:
             raise ValueError(
                 f"n_prescore_points ({self.n_prescore_points}) must be <= n_points "
                 f"({self.n_points})"
             )
-        if self.max_crop_px < 16:
-            raise ValueError(f"max_crop_px must be >= 16, got {self.max_crop_px}")
-        if self.gn_steps < 1:
-            raise ValueError(f"gn_steps must be >= 1, got {self.gn_steps}")
-        for name in (
+        check_at_least(self, 16, "max_crop_px")
+        check_at_least(self, 1, "gn_steps")
+        positive = (
             "prescore_tolerance",
             "prescore_depth_tolerance_mm",
             "coverage_cell_px",
@@ -135,14 +133,10 @@ class ClassicalBackendConfig:
             "max_step_frac",
             "field_voxel_frac",
             "max_depth_offset_mm",
-        ):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("depth_weight", "damping", "crop_margin"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if not 0.0 <= self.score_depth_weight <= 1.0:
-            raise ValueError(f"score_depth_weight must be in [0, 1], got {self.score_depth_weight}")
+        )
+        check_positive(self, *positive)
+        check_at_least(self, 0, "depth_weight", "damping", "crop_margin")
+        check_fraction(self, "score_depth_weight")
 
 
 # -- model: surface samples and distance field ---------------------------------------------------
