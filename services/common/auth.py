@@ -28,21 +28,19 @@ compose and Kubernetes take it from a secret.
 
 from __future__ import annotations
 
-import hashlib
 import hmac
 import logging
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from fastapi import FastAPI, Request, Response
 from fastapi.responses import JSONResponse
 
+from services.common.api_keys import MIN_KEY_CHARS, ApiKey, key_digest, read_api_keys
+
 if TYPE_CHECKING:
     from services.common.settings import Settings
 
-SCOPES = ("estimate", "admin")
-MIN_KEY_CHARS = 16
 PUBLIC_PATHS = frozenset(
     {"/healthz", "/readyz", "/metrics", "/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"}
     # the web viewer's static files (like /docs: no data; its API calls send the key)
@@ -54,59 +52,9 @@ STATIC_PREFIXES = ("/viewer/",)
 INTERNAL_TOKEN_HEADER = "x-internal-token"
 
 
-@dataclass(frozen=True)
-class ApiKey:
-    """A configured key: its SHA-256 digest (the key itself is not kept) and scopes."""
-
-    digest: bytes
-    scopes: frozenset[str]
-    label: str  # "key #2 of TOOLSIGHT_API_KEYS_FILE", for logs
-
-
-def _digest(key: str) -> bytes:
-    return hashlib.sha256(key.encode("utf-8")).digest()
-
-
-def parse_api_keys(text: str, source: str) -> list[ApiKey]:
-    """Entries `<scopes>:<key>` separated by commas or newlines (`#` starts a comment line).
-
-    Raises:
-        ValueError: an entry without scopes, with an unknown scope or with a short key (the
-            message names the entry's number and source, never the key).
-    """
-    out = []
-    entries = [
-        e.strip()
-        for line in text.splitlines()
-        if not line.strip().startswith("#")
-        for e in line.split(",")
-    ]
-    for n, entry in enumerate((e for e in entries if e), start=1):
-        scopes_s, sep, key = entry.partition(":")
-        scopes = frozenset(s.strip() for s in scopes_s.split("+") if s.strip())
-        where = f"{source}: entry #{n}"
-        if not sep or not scopes:
-            raise ValueError(f"{where} must be <scopes>:<key>, scopes {'/'.join(SCOPES)}")
-        unknown = sorted(scopes - set(SCOPES))
-        if unknown:
-            raise ValueError(f"{where} has unknown scopes {unknown}; known: {list(SCOPES)}")
-        key = key.strip()
-        if len(key) < MIN_KEY_CHARS:
-            raise ValueError(f"{where}: the key must have at least {MIN_KEY_CHARS} characters")
-        out.append(ApiKey(_digest(key), scopes, f"key #{n} of {source}"))
-    return out
-
-
 def load_api_keys(settings: Settings) -> list[ApiKey]:
     """Every key of `settings.api_keys` and `settings.api_keys_file`."""
-    keys = parse_api_keys(settings.api_keys.get_secret_value(), "TOOLSIGHT_API_KEYS")
-    if settings.api_keys_file is not None:
-        try:
-            text = settings.api_keys_file.read_text()
-        except OSError as e:
-            raise ValueError(f"TOOLSIGHT_API_KEYS_FILE: cannot read it: {e.strerror}") from None
-        keys += parse_api_keys(text, "TOOLSIGHT_API_KEYS_FILE")
-    return keys
+    return read_api_keys(settings.api_keys.get_secret_value(), settings.api_keys_file)
 
 
 def required_scope(method: str, path: str) -> str | None:
@@ -146,7 +94,7 @@ class Authenticator:
     def identify(self, presented: str | None) -> ApiKey | None:
         if presented is None:
             return None
-        d = _digest(presented)
+        d = key_digest(presented)
         found = None
         for k in self.keys:  # no early exit: the time does not depend on which key matched
             if hmac.compare_digest(d, k.digest):
@@ -244,7 +192,7 @@ def install_internal_token(app: FastAPI, settings: Settings, service: str) -> No
     token = internal_token(settings)
     if not token:
         return
-    want = _digest(token)
+    want = key_digest(token)
     public = PUBLIC_PATHS if settings.public_health else frozenset()
 
     @app.middleware("http")
@@ -254,7 +202,7 @@ def install_internal_token(app: FastAPI, settings: Settings, service: str) -> No
         if request.url.path in public:
             return await call_next(request)
         got = request.headers.get(INTERNAL_TOKEN_HEADER, "")
-        if not hmac.compare_digest(_digest(got), want):
+        if not hmac.compare_digest(key_digest(got), want):
             return JSONResponse(
                 {"detail": "stage services need the internal token (X-Internal-Token)"},
                 status_code=401,

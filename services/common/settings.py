@@ -12,6 +12,8 @@ from pathlib import Path
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.common.api_keys import read_api_keys
+
 #: Default port of each HTTP service (services spec).
 DEFAULT_PORTS: dict[str, int] = {
     "gateway": 8000,
@@ -155,9 +157,8 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _auth(self) -> Settings:
-        from services.common.auth import load_api_keys
-
-        keys = load_api_keys(self)  # fails fast on a malformed entry or an unreadable file
+        # fails fast on a malformed entry or an unreadable file
+        keys = read_api_keys(self.api_keys.get_secret_value(), self.api_keys_file)
         if self.require_auth and not keys:
             raise ValueError(
                 "require_auth is set but no API keys are configured "
