@@ -1,4 +1,5 @@
-"""Self-calibration: per-camera extrinsic corrections from the instruments seen (ARCHITECTURE 8).
+"""Self-calibration: per-camera extrinsic corrections from the instruments seen
+(docs/architecture.md step 8).
 
 Every instrument seen in several views of a frame set is a calibration target. Over the frame
 sets of a recording, the instrument poses `T_world_from_obj` (one per target) and one small

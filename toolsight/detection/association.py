@@ -1,4 +1,4 @@
-"""Multi-view association of scored masklets into 3D instances (ARCHITECTURE step 4).
+"""Multi-view association of scored masklets into 3D instances (docs/architecture.md step 4).
 
 Paper algorithm (the default, `AssociationConfig()`): for every pair of masklets from different
 views, the rays through their bbox centres are triangulated (midpoint of the shortest segment,

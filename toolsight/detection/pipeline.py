@@ -1,4 +1,4 @@
-"""Detection stage as one call (ARCHITECTURE steps 1-4): registered instruments' templates,
+"""Detection stage as one call (docs/architecture.md steps 1-4): registered instruments' templates,
 per-view masklet proposals, CNOS scoring, multi-view association -> 3D instances."""
 
 from __future__ import annotations

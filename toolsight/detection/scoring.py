@@ -1,4 +1,4 @@
-"""CNOS scoring of masklets against templates (ARCHITECTURE step 3).
+"""CNOS scoring of masklets against templates (docs/architecture.md step 3).
 
 S_c(m, o) = mean of the top-k (k = 5) cosine similarities between the masklet's descriptor and
 the templates of instrument o. All templates of all instruments are stacked into one matrix, so

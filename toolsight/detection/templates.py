@@ -1,4 +1,4 @@
-"""Per-instrument templates (ARCHITECTURE step 1) and their on-disk cache.
+"""Per-instrument templates (docs/architecture.md step 1) and their on-disk cache.
 
 Each template is the instrument rendered from one icosphere viewing direction with its centre at
 a fixed distance on the optical axis, then cut out exactly as a query masklet is

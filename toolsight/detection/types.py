@@ -56,7 +56,7 @@ class Masklet:
 
 @dataclass
 class Instance3D:
-    """A 3D instance: a cluster of masklets of one class across views (ARCHITECTURE step 4).
+    """A 3D instance: a cluster of masklets of one class across views (docs/architecture.md step 4).
 
     Attributes:
         obj_id: instrument id.

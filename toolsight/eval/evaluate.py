@@ -324,16 +324,7 @@ def evaluate_poses(
     images = _eval_images(dataset, cams, cfg.tol_us)
     image_set = set(images)
 
-    by_key: dict[tuple[int, int, int], list[PoseEstimate]] = {}
-    n_est_obj: dict[int, int] = {}
-    n_outside = 0
-    for e in ests:
-        if (e.scene_id, e.im_id) not in image_set:
-            n_outside += 1
-            continue
-        by_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
-        n_est_obj[e.obj_id] = n_est_obj.get(e.obj_id, 0) + 1
-
+    by_key, n_est_obj, n_outside = _estimates_by_image(ests, image_set)
     infos = dataset.models_info()
     model = _model_loader(dataset, cfg, model_points)
 
@@ -349,53 +340,8 @@ def evaluate_poses(
             match: dict[int, int] = {}  # target index -> estimate index
             err = np.zeros((0, len(tgts)))
             if cands:  # models are loaded only when something is matched
-                m = model(obj_id)
-                err = np.array(
-                    [
-                        [
-                            add_or_adds(e.T_cam_from_obj, g.T_cam_from_obj, m.pts, m.symmetric)
-                            for g in tgts
-                        ]
-                        for e in cands
-                    ]
-                )
-                free = np.ones_like(err, dtype=bool)
-                for _ in range(min(len(cands), len(tgts))):  # greedy, smallest ADD(-S) first
-                    masked = np.where(free, err, np.inf)
-                    bi, bj = (int(v) for v in np.unravel_index(int(np.argmin(masked)), err.shape))
-                    match[bj] = bi
-                    free[bi, :] = False
-                    free[:, bj] = False
-            for j, g in enumerate(tgts):
-                vf = g.info.visib_fract if g.info is not None else None
-                if j not in match:
-                    inf = math.inf
-                    rows.append(
-                        TargetResult(
-                            scene_id, im_id, obj_id, g.gt_idx, vf, None, inf, inf, inf, False, False
-                        )
-                    )
-                    continue
-                m = model(obj_id)
-                e = cands[match[j]]
-                a = float(err[match[j], j])
-                rows.append(
-                    TargetResult(
-                        scene_id,
-                        im_id,
-                        obj_id,
-                        g.gt_idx,
-                        vf,
-                        float(e.score),
-                        a,
-                        translation_error(e.T_cam_from_obj, g.T_cam_from_obj),
-                        rotation_error_deg(e.T_cam_from_obj, g.T_cam_from_obj, m.syms),
-                        a < cfg.add_frac_diameter * m.diameter,
-                        within_mm_deg(
-                            e.T_cam_from_obj, g.T_cam_from_obj, m.syms, cfg.max_mm, cfg.max_deg
-                        ),
-                    )
-                )
+                err, match = _greedy_match(cands, tgts, model(obj_id))
+            rows += _target_rows(scene_id, im_id, obj_id, tgts, cands, err, match, model, cfg)
 
     if progress is not None:
         progress(len(images), len(images))
@@ -413,6 +359,89 @@ def evaluate_poses(
         targets=tuple(rows),
         n_estimates_outside=n_outside,
     )
+
+
+def _estimates_by_image(
+    ests: Sequence[PoseEstimate], image_set: set[tuple[int, int]]
+) -> tuple[dict[tuple[int, int, int], list[PoseEstimate]], dict[int, int], int]:
+    """(scene_id, im_id, obj_id) -> the estimates on the evaluated images, estimates per
+    obj_id there, and how many estimates are on other images."""
+    by_key: dict[tuple[int, int, int], list[PoseEstimate]] = {}
+    n_est_obj: dict[int, int] = {}
+    n_outside = 0
+    for e in ests:
+        if (e.scene_id, e.im_id) not in image_set:
+            n_outside += 1
+            continue
+        by_key.setdefault((e.scene_id, e.im_id, e.obj_id), []).append(e)
+        n_est_obj[e.obj_id] = n_est_obj.get(e.obj_id, 0) + 1
+    return by_key, n_est_obj, n_outside
+
+
+def _greedy_match(
+    cands: Sequence[PoseEstimate], tgts: Sequence[GtInstance], m: _Model
+) -> tuple[np.ndarray, dict[int, int]]:
+    """ADD(-S) (estimates x targets), mm, and the greedy one-to-one matching, smallest ADD(-S)
+    first: target index -> estimate index."""
+    err = np.array(
+        [
+            [add_or_adds(e.T_cam_from_obj, g.T_cam_from_obj, m.pts, m.symmetric) for g in tgts]
+            for e in cands
+        ]
+    )
+    match: dict[int, int] = {}
+    free = np.ones_like(err, dtype=bool)
+    for _ in range(min(len(cands), len(tgts))):  # greedy, smallest ADD(-S) first
+        masked = np.where(free, err, np.inf)
+        bi, bj = (int(v) for v in np.unravel_index(int(np.argmin(masked)), err.shape))
+        match[bj] = bi
+        free[bi, :] = False
+        free[:, bj] = False
+    return err, match
+
+
+def _target_rows(
+    scene_id: int,
+    im_id: int,
+    obj_id: int,
+    tgts: Sequence[GtInstance],
+    cands: Sequence[PoseEstimate],
+    err: np.ndarray,
+    match: Mapping[int, int],
+    model: Callable[[int], _Model],
+    cfg: PoseEvalConfig,
+) -> list[TargetResult]:
+    """One row per target of `obj_id` in the image: its matched estimate's errors, or missing."""
+    rows = []
+    for j, g in enumerate(tgts):
+        vf = g.info.visib_fract if g.info is not None else None
+        if j not in match:
+            inf = math.inf
+            rows.append(
+                TargetResult(
+                    scene_id, im_id, obj_id, g.gt_idx, vf, None, inf, inf, inf, False, False
+                )
+            )
+            continue
+        m = model(obj_id)
+        e = cands[match[j]]
+        a = float(err[match[j], j])
+        rows.append(
+            TargetResult(
+                scene_id,
+                im_id,
+                obj_id,
+                g.gt_idx,
+                vf,
+                float(e.score),
+                a,
+                translation_error(e.T_cam_from_obj, g.T_cam_from_obj),
+                rotation_error_deg(e.T_cam_from_obj, g.T_cam_from_obj, m.syms),
+                a < cfg.add_frac_diameter * m.diameter,
+                within_mm_deg(e.T_cam_from_obj, g.T_cam_from_obj, m.syms, cfg.max_mm, cfg.max_deg),
+            )
+        )
+    return rows
 
 
 # --- detections --------------------------------------------------------------------------------

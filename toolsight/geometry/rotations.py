@@ -11,7 +11,7 @@ from toolsight.geometry.se3 import project_to_so3, rotation_angle_deg, rotation_
 def average_rotations(Rs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """SVD projection of the (weighted) sum of rotations (..., N, 3, 3) -> (..., 3, 3).
 
-    The chordal L2 mean (ARCHITECTURE step 5: "rotations by SVD projection of the summed
+    The chordal L2 mean (docs/architecture.md step 5: "rotations by SVD projection of the summed
     matrices"). Identical inputs give exactly that rotation.
     """
     Rs = np.asarray(Rs, dtype=np.float64)

@@ -1,4 +1,4 @@
-"""Closest points of rays (multi-view association, ARCHITECTURE step 4)."""
+"""Closest points of rays (multi-view association, docs/architecture.md step 4)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""DINOv2 CLS-token embeddings on ONNX Runtime (CNOS descriptors, ARCHITECTURE step 3).
+"""DINOv2 CLS-token embeddings on ONNX Runtime (CNOS descriptors, docs/architecture.md step 3).
 
 Two export routes are accepted, told apart by tensor names at load time:
 

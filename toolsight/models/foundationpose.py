@@ -1,4 +1,4 @@
-"""FoundationPose refiner and scorer on ONNX Runtime (ARCHITECTURE step 5, FoundationPose
+"""FoundationPose refiner and scorer on ONNX Runtime (docs/architecture.md step 5, FoundationPose
 backend), for both public ONNX families:
 
 - Isaac ROS (NGC `isaac/foundationpose`): `refine_model.onnx`, `score_model.onnx`; NHWC

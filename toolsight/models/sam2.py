@@ -1,4 +1,4 @@
-"""SAM2 automatic mask generation on ONNX Runtime (ARCHITECTURE step 2, paper settings).
+"""SAM2 automatic mask generation on ONNX Runtime (docs/architecture.md step 2, paper settings).
 
 Two export formats are accepted, told apart by tensor names at load time:
 

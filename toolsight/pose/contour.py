@@ -1,4 +1,4 @@
-"""Occlusion-aware multi-view contour refinement of one instance (ARCHITECTURE step 6).
+"""Occlusion-aware multi-view contour refinement of one instance (docs/architecture.md step 6).
 
 Per view, at the current pose, the object's silhouette is rendered (mask + depth + normals) in a
 full-resolution crop around its projection (all views in one `render_many` pass). Rendered
@@ -443,7 +443,7 @@ def refine_contour(
     config: ContourRefineConfig | None = None,
     initial_render: ContourRender | None = None,
 ) -> ContourRefineResult:
-    """Refine one instance's pose against its masklets in all views (ARCHITECTURE step 6).
+    """Refine one instance's pose against its masklets in all views (docs/architecture.md step 6).
 
     Args:
         renderer: a renderer with the instance's render mesh registered under `mesh_key` (one

@@ -7,7 +7,8 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class ContourRefineConfig:
-    """Settings of `refine_contour` (defaults follow ARCHITECTURE step 6; see the module text).
+    """Settings of `refine_contour` (defaults follow docs/architecture.md step 6; see the module
+    text).
 
     Attributes:
         iterations: LM iterations in total (accepted and rejected steps).

@@ -1,4 +1,4 @@
-"""Contour samples of binary masks for contour refinement (ARCHITECTURE step 6).
+"""Contour samples of binary masks for contour refinement (docs/architecture.md step 6).
 
 Both the observed masklet and the rendered silhouette go through the same extraction, so their
 conventions match exactly: the boundary pixels of the mask (`cv2.findContours`, all outer and

@@ -1,4 +1,5 @@
-"""Coarse-pose rotation hypotheses (ARCHITECTURE step 5), deduplicated under object symmetries.
+"""Coarse-pose rotation hypotheses (docs/architecture.md step 5), deduplicated under object
+symmetries.
 
 FoundationPose samples 42 icosphere viewing directions x 6 in-plane rotations = 252 rotations;
 toolsight expresses them in the world frame (through a reference camera) and puts them at the

@@ -1,6 +1,7 @@
 """The whole method as one call: frame set (+ masklets) + instruments -> pose estimates.
 
-`PosePipeline` runs ARCHITECTURE steps 5-6 (coarse pose, contour refinement) on 3D instances;
+`PosePipeline` runs docs/architecture.md steps 5-6 (coarse pose, contour refinement) on 3D
+instances;
 `instances_from_labelled_masks` builds those instances from masks whose class is known (the GT
 modal masks of the paper's pose protocol), triangulating their centres like step 4.
 """
@@ -168,8 +169,8 @@ class PipelineConfig:
 def triangulate_center(
     masklets: Sequence[Masklet], frameset: FrameSet, diameter: float
 ) -> tuple[np.ndarray, list[float]]:
-    """Centre (3,) mm of one instance from its masklets' bbox-centre rays (ARCHITECTURE step 4):
-    the median of the pairwise ray midpoints, with the pairs' miss distances. A single view
+    """Centre (3,) mm of one instance from its masklets' bbox-centre rays (docs/architecture.md
+    step 4): the median of the pairwise ray midpoints, with the pairs' miss distances. A single view
     falls back to the median masked depth, or to the distance at which the object's diameter
     would span the mask's bbox diagonal."""
     cams = {v.cam_id: v for v in frameset.views}
@@ -342,7 +343,8 @@ class PosePipeline:
         return ins
 
     def coarse_instance(self, frameset: FrameSet, instance: Instance3D) -> CoarseEstimate:
-        """Coarse pose of one instance (ARCHITECTURE step 5), the input of `refine_instance`.
+        """Coarse pose of one instance (docs/architecture.md step 5), the input of
+        `refine_instance`.
 
         Returns a `CoarseEstimate` (frozen, arrays and floats only); without a usable view its
         `n_views` is 0, its pose nan and `message` says why.
@@ -380,7 +382,7 @@ class PosePipeline:
     def refine_instance(
         self, frameset: FrameSet, instance: Instance3D, coarse: CoarseEstimate
     ) -> PoseResult:
-        """Contour refinement (ARCHITECTURE step 6) of `coarse` = `coarse_instance(frameset,
+        """Contour refinement (docs/architecture.md step 6) of `coarse` = `coarse_instance(frameset,
         instance)`, and the reported status; with `config.refine` False, the coarse pose."""
         t1 = time.perf_counter()
         ins = self._instrument_of(instance)

@@ -64,7 +64,8 @@ class PoseResult:
 @dataclass(frozen=True)
 class CoarseEstimate:
     """Coarse pose of one 3D instance: the hand-over between `PosePipeline.coarse_instance`
-    and `PosePipeline.refine_instance` (ARCHITECTURE steps 5 -> 6), e.g. between two services.
+    and `PosePipeline.refine_instance` (docs/architecture.md steps 5 -> 6), e.g. between two
+    services.
 
     Only plain numpy arrays, floats, ints and a string, so it serialises losslessly
     (`to_dict` / `from_dict`).

@@ -1,4 +1,4 @@
-"""Descriptor backends behind one interface, chosen by name (STYLE rule 6).
+"""Descriptor backends behind one interface, chosen by name (docs/architecture.md code rule 6).
 
 - `classical` (default): silhouette + profile + HOG + weak hue + metric size, no weights.
 - `dinov2`: DINOv2 CLS token through ONNX Runtime. Its factory imports

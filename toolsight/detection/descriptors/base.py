@@ -1,4 +1,5 @@
-"""Descriptor interface: masked square crops in, L2-normalised vectors out (ARCHITECTURE step 3).
+"""Descriptor interface: masked square crops in, L2-normalised vectors out
+(docs/architecture.md step 3).
 
 A `MaskedCrop` is what both sides of CNOS scoring describe: a rendered template crop and a
 masklet cut out of a camera image. `crop_masklet` builds the query side.

@@ -1,4 +1,5 @@
-"""Masklet proposal backends behind one interface, chosen by name (STYLE rule 6).
+"""Masklet proposal backends behind one interface, chosen by name (docs/architecture.md code
+rule 6).
 
 - `classical` (default, no weights): contrast to the local drape colour and height above the
   support plane; multi-level connected components plus a region hierarchy, filtered by size

@@ -1,4 +1,5 @@
-"""Masklet proposal interface: one view in, class-agnostic masks out (ARCHITECTURE step 2)."""
+"""Masklet proposal interface: one view in, class-agnostic masks out (docs/architecture.md
+step 2)."""
 
 from __future__ import annotations
 
