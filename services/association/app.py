@@ -1,18 +1,37 @@
-"""Association service (ARCHITECTURE step 4): `Detector.associate_views` on the scored masklets
-of every view of a frame set."""
+"""Association service (docs/architecture.md step 4): `toolsight.detection.association.associate`
+on the scored masklets of every view of a frame set, as `Detector.associate_views` does.
+
+The association needs only each instrument's diameter and the median apparent length of its
+templates (`TemplateSet.median_length_mm`): no proposer and no template bank is built; the
+descriptor (named by the request, e.g. the DINOv2 ONNX model) is created on first use, only to
+find the instruments' template sets in the cache (built there on a miss, as the detector would).
+"""
 
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 
-from services.common.app import REPLICA, ServiceContext, context, create_service_app, run_stage
-from services.common.backends import StageBackends
+from services.common.app import REPLICA, ServiceContext, StageRoute, create_stage_app
+from services.common.backends import StageBackends, detection_config
 from services.common.codec import instance_to_payload, masklet_from_payload
 from services.common.frames import FrameStore
 from services.common.settings import Settings
 from services.common.stage_api import AssociateRequest, AssociateResponse
+from toolsight.data.frameset import FrameSet
+from toolsight.detection.association import AssociationConfig, associate
+from toolsight.detection.descriptors import create_descriptor
+from toolsight.detection.descriptors.base import Descriptor
+from toolsight.detection.pipeline import DetectionConfig
+from toolsight.detection.templates import TemplateCache
+from toolsight.detection.types import Instance3D, Masklet
+
+#: (diameters, median template lengths) kept for this many instrument sets
+_SIZES_KEPT = 16
 
 
 class _Backend:
@@ -20,14 +39,54 @@ class _Backend:
         s = ctx.settings
         self.stages = StageBackends(s)
         self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
+        self._descriptors: dict[str, Descriptor] = {}
+        self._sizes: OrderedDict[tuple[Any, ...], tuple[dict[int, float], dict[int, float]]]
+        self._sizes = OrderedDict()
+
+    def _descriptor(self, config: DetectionConfig) -> Descriptor:
+        """The descriptor backend of `config`, created once per name."""
+        name = config.descriptor
+        if name not in self._descriptors:
+            kwargs = config.backend_kwargs.get(name, {})
+            self._descriptors[name] = create_descriptor(name, **kwargs)
+        return self._descriptors[name]
+
+    def sizes(
+        self, instrument_ids: Sequence[str], config: DetectionConfig
+    ) -> tuple[dict[int, float], dict[int, float]]:
+        """obj_id -> diameter, mm, and obj_id -> median template length, mm (`Detector.diameters`
+        and `Detector.lengths` of these instruments with `config`'s descriptor and templates)."""
+        items = self.stages.instruments(instrument_ids)
+        key = (tuple((m["id"], m["created_at"]) for m, _ in items), config.descriptor)
+        sizes = self._sizes.get(key)
+        if sizes is not None:
+            self._sizes.move_to_end(key)
+            return sizes
+        desc = self._descriptor(config)
+        cache = TemplateCache(self.stages.store.templates_dir)
+        sets = [
+            cache.get_or_build(ins, self.stages.renderer, config.templates, desc)
+            for _, ins in items
+        ]
+        sizes = (
+            {ins.obj_id: ins.diameter for _, ins in items},
+            {s.obj_id: s.median_length_mm for s in sets},
+        )
+        self._sizes[key] = sizes
+        while len(self._sizes) > _SIZES_KEPT:
+            self._sizes.popitem(last=False)
+        return sizes
 
     def associate(self, req: AssociateRequest) -> AssociateResponse:
         t0 = time.perf_counter()
         frameset = self.frames.get(req.frameset_key)
-        # the proposer is unused by association: the cheap classical one is built
-        det = self.stages.detector(req.instrument_ids, "classical", req.descriptor, req.use_depth)
+        # the proposer is unused by association: the detector's config with the classical one
+        config = detection_config(self.stages.settings, "classical", req.descriptor, req.use_depth)
+        diameters, lengths = self.sizes(req.instrument_ids, config)
         scored = {v.cam_id: [masklet_from_payload(m) for m in v.masklets] for v in req.views}
-        instances = det.associate_views(scored, frameset)
+        instances = associate_views(
+            scored, frameset, diameters, lengths, config.association, req.use_depth
+        )
         return AssociateResponse(
             instances=[instance_to_payload(i) for i in instances],
             seconds=time.perf_counter() - t0,
@@ -35,21 +94,51 @@ class _Backend:
         )
 
 
+def associate_views(
+    scored: Mapping[int, Sequence[Masklet]],
+    frameset: FrameSet,
+    diameters: Mapping[int, float],
+    lengths: Mapping[int, float],
+    config: AssociationConfig,
+    use_depth: bool,
+) -> list[Instance3D]:
+    """`Detector.associate_views` with the detector's diameters, lengths and association
+    settings given.
+
+    Raises:
+        ValueError: `scored` has a cam_id that is not in the frame set.
+    """
+    cams = {v.cam_id: v.camera for v in frameset.views}
+    missing = [c for c in scored if c not in cams]
+    if missing:
+        raise ValueError(f"scored has cam_id {missing[0]} that is not in the frame set")
+    return associate(
+        [m for ms in scored.values() for m in ms],
+        cams,
+        diameters,
+        config,
+        depths={v.cam_id: (v.depth if use_depth else None) for v in frameset.views},
+        lengths_mm=lengths,
+    )
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
-    app = create_service_app(
+    return create_stage_app(
         "association",
         title="toolsight association",
         description="Multi-view association of scored masklets into 3D instances.",
         init=_Backend,
+        routes=[
+            StageRoute(
+                "/v1/associate",
+                "associate",
+                AssociateRequest,
+                AssociateResponse,
+                _Backend.associate,
+            )
+        ],
         settings=settings,
     )
-
-    @app.post("/v1/associate", response_model=AssociateResponse, tags=["stage"])
-    async def associate(req: AssociateRequest, request: Request) -> AssociateResponse:
-        ctx = context(request)
-        return await run_stage(ctx, ctx.backend.associate, req)
-
-    return app
 
 
 app = create_app()

@@ -1,12 +1,13 @@
-"""Coarse-pose service (ARCHITECTURE step 5): `PosePipeline.coarse_instance` of one instance."""
+"""Coarse-pose service (docs/architecture.md step 5): `PosePipeline.coarse_instance` of one
+instance."""
 
 from __future__ import annotations
 
 import time
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 
-from services.common.app import REPLICA, ServiceContext, context, create_service_app, run_stage
+from services.common.app import REPLICA, ServiceContext, StageRoute, create_stage_app
 from services.common.backends import StageBackends
 from services.common.codec import coarse_to_payload, instance_from_payload
 from services.common.frames import FrameStore
@@ -36,20 +37,14 @@ class _Backend:
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    app = create_service_app(
+    return create_stage_app(
         "coarse_pose",
         title="toolsight coarse pose",
         description="Multi-view coarse pose of one 3D instance.",
         init=_Backend,
+        routes=[StageRoute("/v1/coarse", "coarse", CoarseRequest, CoarseResponse, _Backend.coarse)],
         settings=settings,
     )
-
-    @app.post("/v1/coarse", response_model=CoarseResponse, tags=["stage"])
-    async def coarse(req: CoarseRequest, request: Request) -> CoarseResponse:
-        ctx = context(request)
-        return await run_stage(ctx, ctx.backend.coarse, req)
-
-    return app
 
 
 app = create_app()

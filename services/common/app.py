@@ -9,18 +9,21 @@ service scales by replicas.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import logging
 import os
 import socket
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import asynccontextmanager
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
 import redis
 from fastapi import FastAPI, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel
 
 from services.common.auth import install_internal_token
 from services.common.logs import configure_logging, job_id_var
@@ -216,3 +219,66 @@ async def run_stage(ctx: ServiceContext, fn: Callable[..., T], *args: Any) -> T:
     ctx.metrics.work_seconds.labels(ctx.service).observe(dt)
     ctx.log.info("stage call done", extra={"fields": {"seconds": round(dt, 6)}})
     return out
+
+
+@dataclass(frozen=True)
+class StageRoute:
+    """One `POST` endpoint of a stage service: `call(ctx.backend, body)` on the compute thread
+    (`run_stage`).
+
+    Attributes:
+        path: e.g. "/v1/associate".
+        name: the endpoint's name (its OpenAPI operationId is derived from it).
+        request, response: the body's and the answer's pydantic models.
+        call: (backend, request body) -> response, e.g. an unbound method of the backend class.
+        doc: the endpoint's description in the OpenAPI document (None: none).
+    """
+
+    path: str
+    name: str
+    request: type[BaseModel]
+    response: type[BaseModel]
+    call: Callable[[Any, Any], Any]
+    doc: str | None = None
+
+
+def add_stage_route(app: FastAPI, route: StageRoute) -> None:
+    """Add `route` to `app` (tag "stage")."""
+
+    async def endpoint(req: Any, request: Request) -> Any:
+        ctx = context(request)
+        return await run_stage(ctx, route.call, ctx.backend, req)
+
+    endpoint.__name__ = endpoint.__qualname__ = route.name
+    endpoint.__doc__ = route.doc
+    # FastAPI reads the body's model from the signature
+    endpoint.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        [
+            inspect.Parameter(
+                "req", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=route.request
+            ),
+            inspect.Parameter(
+                "request", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Request
+            ),
+        ],
+        return_annotation=route.response,
+    )
+    app.post(route.path, response_model=route.response, tags=["stage"])(endpoint)
+
+
+def create_stage_app(
+    service: str,
+    *,
+    title: str,
+    description: str,
+    init: Callable[[ServiceContext], Any],
+    routes: Sequence[StageRoute],
+    settings: Settings | None = None,
+) -> FastAPI:
+    """A stage service: `create_service_app` with the `routes`, in their order."""
+    app = create_service_app(
+        service, title=title, description=description, init=init, settings=settings
+    )
+    for route in routes:
+        add_stage_route(app, route)
+    return app

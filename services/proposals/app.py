@@ -1,13 +1,13 @@
-"""Proposals service (ARCHITECTURE steps 2-3 for one view): `Detector.detect_view` on the view
-named by (frameset_key, cam_id), scored against the requested instruments' template banks."""
+"""Proposals service (docs/architecture.md steps 2-3 for one view): `Detector.detect_view` on the
+view named by (frameset_key, cam_id), scored against the requested instruments' template banks."""
 
 from __future__ import annotations
 
 import time
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 
-from services.common.app import REPLICA, ServiceContext, context, create_service_app, run_stage
+from services.common.app import REPLICA, ServiceContext, StageRoute, create_stage_app
 from services.common.backends import StageBackends
 from services.common.codec import masklet_to_payload
 from services.common.frames import FrameStore
@@ -42,20 +42,16 @@ class _Backend:
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    app = create_service_app(
+    return create_stage_app(
         "proposals",
         title="toolsight proposals",
         description="Masklet proposals, descriptors and CNOS scoring of one view.",
         init=_Backend,
+        routes=[
+            StageRoute("/v1/propose", "propose", ProposeRequest, ProposeResponse, _Backend.propose)
+        ],
         settings=settings,
     )
-
-    @app.post("/v1/propose", response_model=ProposeResponse, tags=["stage"])
-    async def propose(req: ProposeRequest, request: Request) -> ProposeResponse:
-        ctx = context(request)
-        return await run_stage(ctx, ctx.backend.propose, req)
-
-    return app
 
 
 app = create_app()

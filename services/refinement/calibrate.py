@@ -27,6 +27,7 @@ from services.common.codec import (
 from services.common.rig_calibration import add_frame_set, calibration_info, stored_instrument_ids
 from services.common.rig_store import RigStore
 from services.common.stage_api import PoseOptions, StageRequest
+from services.refinement.backend import RefinementBackend, check_aligned
 from toolsight.calibration.check import check_cameras
 from toolsight.calibration.online import RigCalibrationConfig
 from toolsight.calibration.self_calibration import CalibrationTarget
@@ -53,16 +54,14 @@ class CalibrateResponse(Payload):
     replica: str
 
 
-def calibrate(backend: Any, req: CalibrateRequest, replica: str) -> CalibrateResponse:
-    """The refinement `_Backend`'s calibration update (see the module docstring)."""
-    from services.refinement.app import _check_aligned
-
+def calibrate(backend: RefinementBackend, req: CalibrateRequest, replica: str) -> CalibrateResponse:
+    """The refinement backend's calibration update (see the module docstring)."""
     t0 = time.perf_counter()
-    _check_aligned(req.instances, req.poses, "poses", "poses")
+    check_aligned(req.instances, req.poses, "poses", "poses")
     store = RigStore(backend.stages.store.root)
     posed = [instance_from_payload(p) for p in req.instances]
     poses = [pose_from_payload(p) for p in req.poses]
-    frameset = backend._frameset(req.frameset_key, req.options)
+    frameset = backend.frameset(req.frameset_key, req.options)
     checks = check_cameras(poses, frameset.cam_ids)
     ids_of: dict[str, int] = {}
     for meta, ins in backend.stages.instruments(req.instrument_ids):
@@ -84,7 +83,7 @@ def calibrate(backend: Any, req: CalibrateRequest, replica: str) -> CalibrateRes
         instrument_of: dict[int, str] = {}
         for meta, ins in backend.stages.instruments(all_ids):
             instrument_of[ins.obj_id] = str(meta["id"])
-        instruments = backend._instruments(
+        instruments = backend.pose_instruments(
             req.model_copy(update={"instrument_ids": all_ids}), set(instrument_of), req.options
         )
         pipe_views = {}
