@@ -1,4 +1,4 @@
-"""Speed and accuracy of the multi-view contour refinement (ARCHITECTURE step 6).
+"""Speed and accuracy of the multi-view contour refinement (docs/architecture.md step 6).
 
 Synthetic scenes: one bundled instrument at a random pose near the site of the MVPSP-like rig
 (`toolsight.data.synth.rig`, cameras 1.1-1.3 m away), 640x480 images; masklets = the renderer's

@@ -1,8 +1,9 @@
 """Versioned JSON payloads between services, and their conversion to/from core dataclasses.
 
-Never pickle (STYLE rule 11). Arrays travel as base64 of their raw little-endian bytes + dtype +
-shape, so float64 round-trips bit-exactly (and NaN survives); masks as COCO RLE (exact for
-booleans). Scalars that may be NaN are serialised as the strings "NaN"/"Infinity".
+Never pickle (docs/architecture.md code rule 11). Arrays travel as base64 of their raw
+little-endian bytes + dtype + shape, so float64 round-trips bit-exactly (and NaN survives);
+masks as COCO RLE (exact for booleans). Scalars that may be NaN are serialised as the strings
+"NaN"/"Infinity".
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Service settings from the environment (prefix `TOOLSIGHT_`), defined once (services spec).
 
-Algorithms keep their frozen dataclass configs (STYLE rule 5); these settings only pick them and
-fail fast on bad values.
+Algorithms keep their frozen dataclass configs (docs/architecture.md code rule 5); these settings
+only pick them and fail fast on bad values.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""STYLE.md rule 1: the core library never imports service frameworks or reads the environment."""
+"""docs/architecture.md code rule 1: the core library never imports service frameworks or reads
+the environment."""
 
 from __future__ import annotations
 

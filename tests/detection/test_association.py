@@ -1,4 +1,5 @@
-"""Multi-view association (ARCHITECTURE step 4): triangulation and the clustering criteria."""
+"""Multi-view association (docs/architecture.md step 4): triangulation and the clustering
+criteria."""
 
 from __future__ import annotations
 

@@ -1,7 +1,8 @@
-"""Real infrastructure for service tests (STYLE rule 12): a private redis-server and
-uvicorn/worker subprocesses on free loopback ports, each with its own log file. Tests get them
-through fixtures: `run_stack` starts the whole stack, and the classes are fixtures too, for a
-test that starts processes of its own; plain helpers (`model_zip`) are imported from here."""
+"""Real infrastructure for service tests (docs/architecture.md code rule 12): a private
+redis-server and uvicorn/worker subprocesses on free loopback ports, each with its own log
+file. Tests get them through fixtures: `run_stack` starts the whole stack, and the classes are
+fixtures too, for a test that starts processes of its own; plain helpers (`model_zip`) are
+imported from here."""
 
 from __future__ import annotations
 
