@@ -1,7 +1,7 @@
 """Strict loading of user-provided ONNX files with ONNX Runtime.
 
 Every adapter in `toolsight.models` states the tensors it needs (names, dtypes, shape patterns,
-see MODEL_CONTRACTS.md) and loads its file through `load_session`, which resolves the file,
+see docs/models.md) and loads its file through `load_session`, which resolves the file,
 creates the session and compares `session.get_inputs()/get_outputs()` with that contract. A
 missing file raises `ModelFileError`, a file with other tensors `ModelContractError`; both name
 the file, the models directory and the expected tensors, so a user can fix the setup from the

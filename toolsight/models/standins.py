@@ -2,8 +2,8 @@
 
 The real weights (SAM2, DINOv2, FoundationPose) cannot be shipped or downloaded here, so the
 tests generate small graphs (pooling, 1x1 convolutions, distance maps, reductions) that have the
-same file names, tensor names, dtypes, layouts and shapes as MODEL_CONTRACTS.md and whose outputs
-depend on their inputs in a simple, predictable way:
+same file names, tensor names, dtypes, layouts and shapes as docs/models.md lists and whose
+outputs depend on their inputs in a simple, predictable way:
 
 - SAM2 encoder: average pools of the normalised image with fixed 1x1 convolutions; channel 0 of
   `high_res_feats_0` is the mean of the three normalised channels ("brightness").
