@@ -7,54 +7,46 @@ after it. A failed update does not fail the estimate: the result then says why i
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
-from services.common.codec import InstancePayload
 from services.common.http import StageClient, StageError
 from services.common.rig_calibration import calibration_info
 from services.common.rig_store import RigStore, UnknownRigError
-from services.common.stage_api import PoseOptions, VerifyResponse
 from services.gateway.rig_schemas import RigCalibrationInfo
 from services.refinement.calibrate import CalibrateRequest, CalibrateResponse
-from toolsight.detection.types import Instance3D
+
+if TYPE_CHECKING:
+    from services.worker.context import JobRun
+    from services.worker.full_path import FullPath
 
 
 def rig_update(
-    refinement: StageClient,
-    model_store: Path,
-    job_id: str,
-    fs: str,
-    ids: list[str],
-    pose_opts: PoseOptions,
-    req: dict[str, Any],
-    selected: list[Instance3D],
-    payload_of: dict[int, InstancePayload],
-    verified: VerifyResponse | None,
-    left: Callable[[], float | None],
-    timings: dict[str, float],
+    refinement: StageClient, model_store: Path, run: JobRun, full: FullPath
 ) -> RigCalibrationInfo | None:
     """The rig's calibration after adding this frame set (see the module docstring)."""
     t0 = time.perf_counter()
-    rig_id = str(req["rig_id"])
+    job = run.job
+    assert job.rig_id is not None
+    rig_id = job.rig_id
+    verified = full.verified
     body = CalibrateRequest(
-        job_id=job_id,
-        frameset_key=fs,
-        instrument_ids=ids,
+        job_id=run.job_id,
+        frameset_key=run.frameset_key,
+        instrument_ids=run.ids,
         rig_id=rig_id,
-        instances=[payload_of[id(i)] for i in selected] if verified is not None else [],
+        instances=list(full.payloads) if verified is not None else [],
         poses=list(verified.poses) if verified is not None else [],
-        options=pose_opts,
+        options=job.options.pose,
     )
     info: RigCalibrationInfo | None
     try:
-        resp = refinement.post("/v1/calibrate", body, CalibrateResponse, job_id, left())
+        resp = refinement.post("/v1/calibrate", body, CalibrateResponse, run.job_id, run.left())
         info = RigCalibrationInfo.model_validate(resp.calibration)
-        timings["calibration_compute"] = resp.seconds
+        run.timings["calibration_compute"] = resp.seconds
     except StageError as e:
         info = _stored(model_store, rig_id, f"calibration update failed: {e}")
-    timings["calibration"] = time.perf_counter() - t0
+    run.timings["calibration"] = time.perf_counter() - t0
     return info
 
 

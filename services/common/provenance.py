@@ -12,6 +12,7 @@ from threading import Lock
 from typing import Any
 
 from services.common.backends import detection_config, pipeline_config
+from services.common.jobs import EstimateJob
 from services.common.settings import Settings
 from services.common.stage_api import PoseOptions
 from services.gateway.schemas import InstrumentProvenance, Provenance
@@ -85,19 +86,19 @@ def config_of(settings: Settings, opts: dict[str, Any], pose_opts: PoseOptions) 
     }
 
 
-def provenance(settings: Settings, req: dict[str, Any], pose_opts: PoseOptions) -> Provenance:
+def provenance(settings: Settings, job: EstimateJob) -> Provenance:
     """The provenance block of an estimate job's result."""
     import toolsight
 
-    opts = req["options"]
-    config = config_of(settings, opts, pose_opts)
+    opts = job.options.to_dict()
+    config = config_of(settings, opts, job.options.pose)
     digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()
     backends = [opts["proposer"], opts["descriptor"], opts["coarse_backend"]]
     return Provenance(
         software_version=toolsight.__version__,
         config_hash=digest,
         config=config,
-        instruments=[InstrumentProvenance.model_validate(i) for i in req.get("instruments", [])],
+        instruments=[InstrumentProvenance.model_validate(i) for i in job.instruments],
         model_files=model_file_hashes(Path(settings.models_dir), backends),
         libraries=library_versions(),
         gl_renderer=gl_renderer(),  # probed once per process (a throw-away EGL context)

@@ -15,6 +15,9 @@ from services.common.codec import (
     PosePayload,
 )
 from services.common.tracks import CamMask, TrackPayload, TrackStart, TrackUpdatePayload
+from toolsight.pose.pipeline import PipelineConfig
+
+_PIPELINE = PipelineConfig()
 
 
 class Backends(Payload):
@@ -28,14 +31,16 @@ class Backends(Payload):
 
 
 class PoseOptions(Payload):
-    """What the pose stages need of the estimate options
-    (`toolsight.pose.pipeline.PipelineConfig`)."""
+    """What the pose stages need of the estimate options (`toolsight.pose.pipeline.PipelineConfig`)."""  # noqa: E501
 
-    refine: bool = Field(True, description="run contour refinement after the coarse pose")
-    use_depth: bool = Field(True, description="use depth where views have it")
-    coarse_backend: str = "classical"
-    max_instances_per_class: int | None = Field(1, ge=1)
-    min_instance_score: float = 0.0
+    # the defaults are PipelineConfig's (the gateway's EstimateOptions takes them from here)
+    refine: bool = Field(
+        _PIPELINE.refine, description="run contour refinement after the coarse pose"
+    )
+    use_depth: bool = Field(_PIPELINE.use_depth, description="use depth where views have it")
+    coarse_backend: str = _PIPELINE.coarse.backend
+    max_instances_per_class: int | None = Field(_PIPELINE.max_instances_per_class, ge=1)
+    min_instance_score: float = _PIPELINE.min_instance_score
 
 
 class StageRequest(Payload):

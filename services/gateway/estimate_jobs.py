@@ -9,9 +9,11 @@ from typing import TYPE_CHECKING, Any
 
 from fastapi import HTTPException
 
+from services.common.jobs import EstimateJob, JobOptions
 from services.common.model_store import UnknownInstrumentError
 from services.common.queue import QueueFullError
 from services.common.settings import Settings
+from services.common.stage_api import PoseOptions
 from services.gateway.backend_files import missing_backends
 from services.gateway.frames import RequestError, frameset_from_request
 from services.gateway.idempotency import request_fingerprint
@@ -22,6 +24,7 @@ from services.gateway.validation import shorten
 
 if TYPE_CHECKING:
     from services.gateway.state import GatewayState as _Gateway
+    from toolsight.data.frameset import FrameSet
 
 log = logging.getLogger("services.gateway")
 
@@ -90,6 +93,12 @@ def _check_backends(gw: _Gateway, req: EstimateRequest) -> dict[str, str]:
 def submit_estimate(
     gw: _Gateway, req: EstimateRequest, files: dict[str, bytes], job_id: str, sync: bool = False
 ) -> str:
+    """Validate `req`, store its frames and queue its `EstimateJob`; the job id. A job id that
+    exists for the same request is that job (idempotency); `sync`: 503 without a live worker.
+
+    Raises:
+        HTTPException: the request is refused (its status and `{field, message}`).
+    """
     fingerprint = request_fingerprint(req, files)
     existing = gw.jobs.job(job_id)
     if existing is not None:
@@ -122,51 +131,14 @@ def submit_estimate(
             headers={"Retry-After": str(s.retry_after_s)},
         )
     fs_id = gw.frames.put(frameset)
-    o = req.options
-    body = {
-        "v": 1,
-        "frameset_key": fs_id,
-        "cam_ids": frameset.cam_ids,
-        "cam_sizes": [[v.camera.width, v.camera.height] for v in frameset.views],
-        "track_id": req.track_id,
-        "rig_id": req.rig_id,
-        "instrument_ids": [m["id"] for m in metas],  # by obj_id: the stages' order
-        "obj_ids": [int(m["obj_id"]) for m in metas],
-        # the result's answers follow the order the client asked for
-        "requested_ids": list(dict.fromkeys(o.instrument_ids or [m["id"] for m in metas])),
-        # with no instrument_ids every ready instrument is used: say which others are not
-        "left_out": []
-        if o.instrument_ids
-        else [
-            {
-                "instrument_id": m["id"],
-                "name": m["name"],
-                "reason": f"registration {m.get('status')}"
-                + (f": {str(m['error'])[:200]}" if m.get("error") else ""),
-            }
-            for m in gw.store.list_all()
-            if m.get("status") != "ready"
-        ],
-        "names": [m["name"] for m in metas],
-        "options": {
-            **backends,
-            "refine": o.refine,
-            "use_depth": o.use_depth,
-            "max_instances_per_class": o.max_instances_per_class,
-            "min_instance_score": o.min_instance_score,
-        },
-        "submitted_at": time.time(),
-        "instruments": instrument_provenance(metas),
-    }
-    deadline = job_deadline(s, req.deadline_s)
-    body["deadline"] = deadline
+    job = estimate_job(gw, req, job_id, metas, backends, frameset, fs_id)
     try:
         created = gw.jobs.submit(
             job_id,
             "estimate",
-            body,
+            job.to_payload(),
             capacity=s.max_queued_jobs,
-            deadline=deadline,
+            deadline=job.deadline,
             fingerprint=fingerprint,
         )
     except QueueFullError:
@@ -183,6 +155,61 @@ def submit_estimate(
             extra={"fields": {"job_id": job_id, "views": frameset.cam_ids, "frameset": fs_id}},
         )
     return job_id
+
+
+def estimate_job(
+    gw: _Gateway,
+    req: EstimateRequest,
+    job_id: str,
+    metas: list[dict[str, Any]],
+    backends: dict[str, str],
+    frameset: FrameSet,
+    fs_id: str,
+) -> EstimateJob:
+    """The job of a validated request: its instruments `metas` (by obj_id), the resolved
+    `backends` (`_check_backends`) and its frame set, stored as `fs_id`."""
+    o = req.options
+    pose = PoseOptions(
+        refine=o.refine,
+        use_depth=o.use_depth,
+        coarse_backend=backends["coarse_backend"],
+        max_instances_per_class=o.max_instances_per_class,
+        min_instance_score=o.min_instance_score,
+    )
+    submitted_at = time.time()
+    return EstimateJob(
+        job_id=job_id,
+        frameset_key=fs_id,
+        cam_ids=frameset.cam_ids,
+        cam_sizes=[[v.camera.width, v.camera.height] for v in frameset.views],
+        track_id=req.track_id,
+        rig_id=req.rig_id,
+        instrument_ids=[m["id"] for m in metas],  # by obj_id: the stages' order
+        obj_ids=[int(m["obj_id"]) for m in metas],
+        # the result's answers follow the order the client asked for
+        requested_ids=list(dict.fromkeys(o.instrument_ids or [m["id"] for m in metas])),
+        # with no instrument_ids every ready instrument is used: say which others are not
+        left_out=[] if o.instrument_ids else _not_ready(gw),
+        names=[m["name"] for m in metas],
+        options=JobOptions(backends["proposer"], backends["descriptor"], pose),
+        submitted_at=submitted_at,
+        instruments=instrument_provenance(metas),
+        deadline=job_deadline(gw.settings, req.deadline_s),
+    )
+
+
+def _not_ready(gw: _Gateway) -> list[dict[str, Any]]:
+    """The registered instruments that are not ready, and why (`LeftOutInstrument`)."""
+    return [
+        {
+            "instrument_id": m["id"],
+            "name": m["name"],
+            "reason": f"registration {m.get('status')}"
+            + (f": {str(m['error'])[:200]}" if m.get("error") else ""),
+        }
+        for m in gw.store.list_all()
+        if m.get("status") != "ready"
+    ]
 
 
 def _queue_full(s: Settings) -> HTTPException:

@@ -26,9 +26,11 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from services.common.model_store import MAX_OBJ_ID
-from services.common.stage_api import Backends
+from services.common.stage_api import Backends, PoseOptions
 from services.common.tracks import TRACK_ID_PATTERN
 from services.gateway.rig_schemas import RigCalibrationInfo, RigCreate, RigCreated, RigInfo
+
+_POSE = PoseOptions()
 
 #: largest cam_id (int32; a stage casts ids to C integers).
 MAX_CAM_ID = 2**31 - 1
@@ -170,11 +172,12 @@ class EstimateOptions(_Input):
     views: list[Annotated[int, Field(ge=0, le=MAX_CAM_ID)]] | None = Field(
         None, max_length=64, description="cam_ids to use (default: all)"
     )
-    refine: bool = Field(True, description="contour refinement on/off")
-    use_depth: bool = Field(True, description="use depth where sent")
+    # the defaults are the pose stages' (`PoseOptions`, from `PipelineConfig`)
+    refine: bool = Field(_POSE.refine, description="contour refinement on/off")
+    use_depth: bool = Field(_POSE.use_depth, description="use depth where sent")
     backends: Backends = Field(default_factory=Backends)
-    max_instances_per_class: int | None = Field(1, ge=1, le=1000)
-    min_instance_score: float = 0.0
+    max_instances_per_class: int | None = Field(_POSE.max_instances_per_class, ge=1, le=1000)
+    min_instance_score: float = _POSE.min_instance_score
 
 
 class EstimateRequest(_Input):

@@ -1,16 +1,22 @@
 """The pipeline worker's job handling (`services.worker.handle`) against a real Redis: a job
 whose consumer died is reclaimed and completed by another consumer exactly once, a stage error
-fails the job with its status, and a job past `max_attempts` is given up."""
+fails the job with its status, a job past `max_attempts` is given up, and an unreadable job
+payload fails the job; the job payload's round trip (`EstimateJob`) and the worker's instances
+(masks decoded on first use) against the codec's."""
 
 from __future__ import annotations
 
 import time
 from typing import TYPE_CHECKING, Any
 
+import pytest
+
 from services.common.http import StageError
+from services.common.jobs import EstimateJob, JobOptions, JobPayloadError
 from services.common.metrics import ServiceMetrics
 from services.common.queue import JobQueue
 from services.common.settings import Settings
+from services.common.stage_api import PoseOptions
 from services.gateway.schemas import EstimateResult
 from services.worker import handle
 
@@ -25,11 +31,30 @@ class _Runner:
         self.ran: list[str] = []
         self.error = error
 
-    def run(self, job_id: str, req: dict[str, Any], live: Any = None) -> EstimateResult:
-        self.ran.append(job_id)
+    def run(self, job: EstimateJob, live: Any = None) -> EstimateResult:
+        self.ran.append(job.job_id)
         if self.error is not None:
             raise self.error
-        return EstimateResult(job_id=job_id, instances=[], timings_s={"total": 0.0})
+        return EstimateResult(job_id=job.job_id, instances=[], timings_s={"total": 0.0})
+
+
+def _job(job_id: str = "job", **kw: Any) -> EstimateJob:
+    fields: dict[str, Any] = {
+        "job_id": job_id,
+        "frameset_key": "x",
+        "cam_ids": [0, 1],
+        "cam_sizes": [[64, 48], [64, 48]],
+        "instrument_ids": ["ins_a"],
+        "obj_ids": [1],
+        "names": ["a"],
+        "options": JobOptions("classical", "classical", PoseOptions()),
+        **kw,
+    }
+    return EstimateJob(**fields)
+
+
+def _payload() -> dict[str, Any]:
+    return _job().to_payload()
 
 
 def _setup(redis_server: RedisServer, ns: str, idle_ms: int) -> tuple[JobQueue, Settings]:
@@ -43,7 +68,7 @@ def test_dead_consumers_job_is_reclaimed_and_done_once(
     redis_server: RedisServer, namespace: str
 ) -> None:
     q, s = _setup(redis_server, namespace, idle_ms=100)
-    q.submit("job-a", "estimate", {"frameset_key": "x"})
+    q.submit("job-a", "estimate", _payload())
     (d,) = q.read("dead", block_ms=100)
     q.start(d, "dead")  # started, then the process died: no result, no ack
     runner = _Runner()
@@ -65,7 +90,7 @@ def test_stage_error_fails_the_job_with_its_status(
     redis_server: RedisServer, namespace: str
 ) -> None:
     q, s = _setup(redis_server, namespace, idle_ms=60000)
-    q.submit("job-b", "estimate", {})
+    q.submit("job-b", "estimate", _payload())
     (d,) = q.read("w", block_ms=100)
     runner = _Runner(StageError("proposals", 409, "instrument ins_x is rendering"))
     assert handle(q, runner, d, "w", s, ServiceMetrics("w")) == "failed"  # type: ignore[arg-type]
@@ -76,7 +101,7 @@ def test_stage_error_fails_the_job_with_its_status(
 
 def test_job_past_max_attempts_is_given_up(redis_server: RedisServer, namespace: str) -> None:
     q, s = _setup(redis_server, namespace, idle_ms=50)
-    q.submit("job-c", "estimate", {})
+    q.submit("job-c", "estimate", _payload())
     for consumer in ("a", "b"):  # two consumers die on it
         time.sleep(0.08)
         (d,) = q.read(consumer, block_ms=100)
@@ -111,3 +136,82 @@ def test_select_instances_keeps_the_best_per_class_above_the_threshold() -> None
     # the default floor: half the best instance's score
     got = select_instances(items, PipelineConfig(max_instances_per_class=None))
     assert [i.score for i in got] == [0.9, 0.7, 0.5]
+
+
+def test_unreadable_job_payload_fails_the_job(redis_server: RedisServer, namespace: str) -> None:
+    q, s = _setup(redis_server, namespace, idle_ms=60000)
+    q.submit("job-d", "estimate", {"v": 1, "frameset_key": "x"})
+    (d,) = q.read("w", block_ms=100)
+    runner = _Runner()
+    assert handle(q, runner, d, "w", s, ServiceMetrics("w")) == "failed"  # type: ignore[arg-type]
+    rec = q.job("job-d")
+    assert rec is not None and rec["status"] == "failed" and rec["error_code"] == "500"
+    assert "JobPayloadError" in rec["error"] and "instrument_ids" in rec["error"]
+    assert runner.ran == []
+
+
+def test_job_payload_round_trip() -> None:
+    job = _job(
+        "job-e",
+        track_id="t1",
+        rig_id="rig_1",
+        requested_ids=["ins_a"],
+        left_out=[{"instrument_id": "ins_b", "name": "b", "reason": "registration failed"}],
+        submitted_at=12.5,
+        deadline=99.0,
+    )
+    payload = job.to_payload()
+    assert payload["options"] == {
+        "proposer": "classical",
+        "descriptor": "classical",
+        "coarse_backend": "classical",
+        "refine": True,
+        "use_depth": True,
+        "max_instances_per_class": 1,
+        "min_instance_score": 0.0,
+    }
+    assert EstimateJob.from_payload("job-e", payload) == job
+    assert job.by_obj == {1: ("ins_a", "a")}
+    with pytest.raises(JobPayloadError, match="version 2"):
+        EstimateJob.from_payload("job-e", {**payload, "v": 2})
+
+
+def test_pose_option_defaults_are_the_pipeline_config_defaults() -> None:
+    """One place for the defaults: `PipelineConfig`, read by `PoseOptions` and the public
+    `EstimateOptions`."""
+    from services.common.backends import pipeline_config
+    from services.gateway.schemas import EstimateOptions
+    from toolsight.pose.pipeline import PipelineConfig
+
+    assert pipeline_config(PoseOptions()) == PipelineConfig()
+    public, pose = EstimateOptions(), PoseOptions()
+    for name in ("refine", "use_depth", "max_instances_per_class", "min_instance_score"):
+        assert getattr(public, name) == getattr(pose, name)
+
+
+def test_worker_instances_decode_masks_on_first_use() -> None:
+    """`instance_of` = the codec's `instance_from_payload`, the masks decoded when read."""
+    import numpy as np
+
+    from services.common.codec import instance_from_payload, instance_to_payload
+    from services.worker.full_path import instance_of
+    from toolsight.detection.types import Instance3D, Masklet
+
+    mask = np.zeros((6, 8), bool)
+    mask[1:4, 2:7] = True
+    m = Masklet(3, mask, (2, 1, 5, 3), 0.8, {1: 0.6, 2: 0.1}, {1: 0.7, 2: 0.2})
+    p = instance_to_payload(Instance3D(1, np.array([1.0, 2.0, 3.0]), 0.6, {3: m}, [0.5], {3: 0.4}))
+    lazy, eager = instance_of(p), instance_from_payload(p)
+    got = lazy.masklets[3]
+    assert got._mask is None  # type: ignore[attr-defined]
+    assert (got.cam_id, got.bbox_xywh, got.score) == (3, (2, 1, 5, 3), 0.8)
+    assert got.class_scores == eager.masklets[3].class_scores
+    assert got.class_evidence == eager.masklets[3].class_evidence
+    np.testing.assert_array_equal(got.mask, eager.masklets[3].mask)
+    np.testing.assert_array_equal(lazy.center_world, eager.center_world)
+    assert (lazy.obj_id, lazy.score, lazy.miss_distances, lazy.masklet_scores) == (
+        eager.obj_id,
+        eager.score,
+        eager.miss_distances,
+        eager.masklet_scores,
+    )
