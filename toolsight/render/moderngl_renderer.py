@@ -857,26 +857,29 @@ class ModernGLRenderer:
         """Draw w x h tiles stacked vertically (tile i is the i-th band of h rows after the
         flip) into the bottom-left corner of the cached framebuffer of size `target` and read
         each requested pass back once. Context must be current."""
-        n = len(tiles)
-        height = n * h
         tile_ids = [{int(item.instance_id) for item in tile.items} for tile in tiles]
         variant = _Variant(rgb=rgb, ids=any(len(ids) > 1 for ids in tile_ids), normals=normals)
         tgt = self._targets_for(*target)
         fbo = tgt.framebuffer(variant)
         fbo.use()
-        used = (0, 0, w, height)  # the bottom n tiles of the framebuffer
-        n_att = len(variant.outputs)
-        if rgb and any(bg):  # colour clears to the background, the other passes to 0
-            fbo.color_mask = [(True,) * 4] + [(False,) * 4] * (n_att - 1)
-            fbo.depth_mask = False
-            fbo.clear(bg[0], bg[1], bg[2], 1.0, viewport=used)
-            fbo.color_mask = [(False,) * 4] + [(True,) * 4] * (n_att - 1)
-            fbo.depth_mask = True
-            fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=used)
-            fbo.color_mask = [(True,) * 4] * n_att
-        else:
-            fbo.clear(0.0, 0.0, 0.0, 1.0 if rgb else 0.0, depth=1.0, viewport=used)
+        # the bottom n tiles of the framebuffer
+        _clear(fbo, len(variant.outputs), (0, 0, w, len(tiles) * h), rgb, bg)
+        self._draw_tiles(fbo, tiles, variant, w, h, light, light_to)
+        return _read_tiles(tgt, fbo, variant, tile_ids, w, h)
 
+    def _draw_tiles(
+        self,
+        fbo: Any,
+        tiles: Sequence[_Tile],
+        variant: _Variant,
+        w: int,
+        h: int,
+        light: Light,
+        light_to: np.ndarray,
+    ) -> None:
+        """Draw every tile's items into its band of `fbo`; leaves the winding and culling
+        state as it found it (ccw, no culling)."""
+        rgb, normals, n = variant.rgb, variant.normals, len(tiles)
         # per-program uniforms; the light is set on a program when the call first uses it
         programs: dict[_Variant, dict[str, Any]] = {}
 
@@ -904,6 +907,7 @@ class ModernGLRenderer:
                 np.matmul(tile.clip_from_cv, Ts).transpose(0, 2, 1), dtype=np.float32
             )
             cam_b = np.ascontiguousarray(Ts.transpose(0, 2, 1), dtype=np.float32)
+            nrm_b = None
             if rgb or normals:
                 # normal matrix inv(R)^T, column-major = inv(R) row-major
                 nrm_b = np.ascontiguousarray(np.linalg.inv(Ts[:, :3, :3]), dtype=np.float32)
@@ -922,49 +926,90 @@ class ModernGLRenderer:
                 _set_uniform(u, "u_cam_from_obj", cam_b[j].tobytes())
                 if variant.ids:
                     _set_uniform(u, "u_instance", float(item.instance_id))
-                if rgb or normals:
+                if nrm_b is not None:
                     _set_uniform(u, "u_normal_cam_from_obj", nrm_b[j].tobytes())
                 if rgb:
-                    m = gm.material
-                    spec = light.specular if m.specular is None else m.specular
-                    shin = light.shininess if m.shininess is None else m.shininess
-                    _set_uniform(u, "u_specular", float(spec))
-                    _set_uniform(u, "u_shininess", float(shin))
-                    _set_uniform(u, "u_base_color", gm.base_color)
-                    if gm.texture is not None:
-                        gm.texture.use(0)
+                    _set_material(u, gm, light)
                 self._vao(gm, v).render(moderngl.TRIANGLES)
         if not front_ccw:
             self._ctx.front_face = "ccw"
         if culling:
             self._ctx.disable(moderngl.CULL_FACE)
 
-        depth = flip_gl_image(tgt.read(fbo, variant, "z", w, height)).reshape(n, h, w)
-        mask = depth > 0
-        if variant.ids:
-            instance = tgt.read(fbo, variant, "instance", w, height).astype(np.int32)
-            instance = flip_gl_image(instance).reshape(n, h, w)
-        else:
-            single = np.array([next(iter(ids), 0) for ids in tile_ids], dtype=np.int32)
-            instance = mask * single[:, None, None]
-        rgb_img = None
-        if rgb:
-            rgb_img = flip_gl_image(tgt.read_rgb(fbo, variant, "color", w, height))
-            rgb_img = rgb_img.reshape(n, h, w, 3)
-        nrm_img = None
-        if normals:
-            nrm_img = flip_gl_image(tgt.read_rgb(fbo, variant, "normal", w, height))
-            nrm_img = nrm_img.reshape(n, h, w, 3)
-        return [
-            RenderOutput(
-                depth=depth[t],
-                mask=mask[t],
-                instance=instance[t],
-                rgb=None if rgb_img is None else rgb_img[t],
-                normals=None if nrm_img is None else nrm_img[t],
-            )
-            for t in range(n)
-        ]
+
+def _clear(
+    fbo: Any,
+    n_att: int,
+    used: tuple[int, int, int, int],
+    rgb: bool,
+    bg: tuple[float, float, float],
+) -> None:
+    """Clear the `used` viewport of `fbo` (n_att colour attachments): colour to the
+    background, the other passes to 0, depth to 1."""
+    if rgb and any(bg):
+        fbo.color_mask = [(True,) * 4] + [(False,) * 4] * (n_att - 1)
+        fbo.depth_mask = False
+        fbo.clear(bg[0], bg[1], bg[2], 1.0, viewport=used)
+        fbo.color_mask = [(False,) * 4] + [(True,) * 4] * (n_att - 1)
+        fbo.depth_mask = True
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=used)
+        fbo.color_mask = [(True,) * 4] * n_att
+    else:
+        fbo.clear(0.0, 0.0, 0.0, 1.0 if rgb else 0.0, depth=1.0, viewport=used)
+
+
+def _set_material(u: dict[str, Any], gm: _GpuMesh, light: Light) -> None:
+    """Shading uniforms of one mesh (its material overrides the light's specular terms) and
+    its texture on unit 0."""
+    m = gm.material
+    spec = light.specular if m.specular is None else m.specular
+    shin = light.shininess if m.shininess is None else m.shininess
+    _set_uniform(u, "u_specular", float(spec))
+    _set_uniform(u, "u_shininess", float(shin))
+    _set_uniform(u, "u_base_color", gm.base_color)
+    if gm.texture is not None:
+        gm.texture.use(0)
+
+
+def _read_tiles(
+    tgt: _Targets,
+    fbo: Any,
+    variant: _Variant,
+    tile_ids: Sequence[set[int]],
+    w: int,
+    h: int,
+) -> list[RenderOutput]:
+    """Read the passes of `variant` for the n = len(tile_ids) stacked w x h tiles back once
+    and split them into one `RenderOutput` per tile (instance ids of single-id tiles come
+    from the mask)."""
+    n = len(tile_ids)
+    height = n * h
+    depth = flip_gl_image(tgt.read(fbo, variant, "z", w, height)).reshape(n, h, w)
+    mask = depth > 0
+    if variant.ids:
+        instance = tgt.read(fbo, variant, "instance", w, height).astype(np.int32)
+        instance = flip_gl_image(instance).reshape(n, h, w)
+    else:
+        single = np.array([next(iter(ids), 0) for ids in tile_ids], dtype=np.int32)
+        instance = mask * single[:, None, None]
+    rgb_img = None
+    if variant.rgb:
+        rgb_img = flip_gl_image(tgt.read_rgb(fbo, variant, "color", w, height))
+        rgb_img = rgb_img.reshape(n, h, w, 3)
+    nrm_img = None
+    if variant.normals:
+        nrm_img = flip_gl_image(tgt.read_rgb(fbo, variant, "normal", w, height))
+        nrm_img = nrm_img.reshape(n, h, w, 3)
+    return [
+        RenderOutput(
+            depth=depth[t],
+            mask=mask[t],
+            instance=instance[t],
+            rgb=None if rgb_img is None else rgb_img[t],
+            normals=None if nrm_img is None else nrm_img[t],
+        )
+        for t in range(n)
+    ]
 
 
 def _box_corners(points: np.ndarray) -> np.ndarray:
