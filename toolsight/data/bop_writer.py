@@ -112,6 +112,58 @@ def _as_mask(m: np.ndarray, shape: tuple[int, int], what: str) -> np.ndarray:
     return a.astype(bool, copy=False)
 
 
+def _checked_image(
+    scene_id: int, im_id: int, camera: Camera, rgb: np.ndarray, depth: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """`rgb` and `depth` as arrays, refused (named) unless they fit the camera; a bad scene_id,
+    im_id or camera is refused too."""
+    split_scene_id(scene_id)
+    if im_id < 0:
+        raise ValueError(f"im_id must be >= 0, got {im_id}")
+    if not isinstance(camera, Camera):
+        raise ValueError(f"camera must be a toolsight Camera, got {type(camera).__name__}")
+    h, w = camera.height, camera.width
+    rgb = np.asarray(rgb)
+    if rgb.shape != (h, w, 3) or rgb.dtype != np.uint8:
+        raise ValueError(
+            f"rgb must be uint8 of shape {(h, w, 3)} (camera size), got {rgb.dtype} {rgb.shape}"
+        )
+    if depth is not None:
+        depth = np.asarray(depth)
+        if depth.shape != (h, w):
+            raise ValueError(f"depth must have shape {(h, w)}, got {depth.shape}")
+    return rgb, depth
+
+
+def _gt_rows(gt: Sequence[tuple[int, np.ndarray]]) -> list[dict[str, object]]:
+    """scene_gt entries of (obj_id, T_cam_from_obj (4, 4) mm) instances."""
+    gt_rows: list[dict[str, object]] = []
+    for k, (obj_id, T) in enumerate(gt):
+        T = np.asarray(T, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise ValueError(f"gt[{k}]: T_cam_from_obj must have shape (4, 4), got {T.shape}")
+        R, t = T_to_bop(T)
+        gt_rows.append({"obj_id": int(obj_id), "cam_R_m2c": R, "cam_t_m2c": t})
+    return gt_rows
+
+
+def _camera_entry(camera: Camera, depth_scale: float, time_us: int) -> dict[str, object]:
+    """scene_camera entry of one image."""
+    R_w, t_w = T_to_bop(camera.T_cam_from_world)
+    entry: dict[str, object] = {
+        "cam_K": [float(v) for v in camera.K.reshape(-1)],
+        "cam_R_w2c": R_w,
+        "cam_t_w2c": t_w,
+        "depth_scale": depth_scale,
+        "time_us": int(time_us),
+        "width": camera.width,
+        "height": camera.height,
+    }
+    if camera.has_distortion:
+        entry["cam_dist"] = [float(v) for v in camera.dist]
+    return entry
+
+
 class BopMultiViewWriter:
     """Write an MVPSP-style BOP dataset: `add_image` per image, `write_models`, then `finish`.
 
@@ -279,29 +331,10 @@ class BopMultiViewWriter:
                 given (with the stored, quantised depth), else no scene_gt_info entry.
         """
         scene_id, im_id = int(scene_id), int(im_id)
-        split_scene_id(scene_id)
-        if im_id < 0:
-            raise ValueError(f"im_id must be >= 0, got {im_id}")
-        if not isinstance(camera, Camera):
-            raise ValueError(f"camera must be a toolsight Camera, got {type(camera).__name__}")
+        rgb, depth = _checked_image(scene_id, im_id, camera, rgb, depth)
         h, w = camera.height, camera.width
-        rgb = np.asarray(rgb)
-        if rgb.shape != (h, w, 3) or rgb.dtype != np.uint8:
-            raise ValueError(
-                f"rgb must be uint8 of shape {(h, w, 3)} (camera size), got {rgb.dtype} {rgb.shape}"
-            )
-        if depth is not None:
-            depth = np.asarray(depth)
-            if depth.shape != (h, w):
-                raise ValueError(f"depth must have shape {(h, w)}, got {depth.shape}")
         n = len(gt)
-        gt_rows = []
-        for k, (obj_id, T) in enumerate(gt):
-            T = np.asarray(T, dtype=np.float64)
-            if T.shape != (4, 4):
-                raise ValueError(f"gt[{k}]: T_cam_from_obj must have shape (4, 4), got {T.shape}")
-            R, t = T_to_bop(T)
-            gt_rows.append({"obj_id": int(obj_id), "cam_R_m2c": R, "cam_t_m2c": t})
+        gt_rows = _gt_rows(gt)
         for name, lst in (("masks", masks), ("masks_visib", masks_visib)):
             if len(lst) not in (0, n):
                 raise ValueError(f"{name}: need one mask per gt instance ({n}), got {len(lst)}")
@@ -311,6 +344,26 @@ class BopMultiViewWriter:
         m_visib = [_as_mask(m, (h, w), f"masks_visib[{k}]") for k, m in enumerate(masks_visib)]
 
         scene_dir = self._split_dir / f"{scene_id:06d}"
+        cams = self._new_image(scene_id, im_id, scene_dir)
+        jobs, depth_stored = self._image_jobs(scene_dir, im_id, rgb, depth, m_amodal, m_visib)
+        self._submit(jobs)
+
+        cams[im_id] = _camera_entry(camera, self.depth_scale, time_us)
+        self._scene_gt.setdefault(scene_id, {})[im_id] = gt_rows
+        if gt_infos is None and n and m_amodal and m_visib:
+            gt_infos = [compute_gt_info(m_amodal[k], m_visib[k], depth_stored) for k in range(n)]
+        if gt_infos is not None:
+            self._scene_gt_info.setdefault(scene_id, {})[im_id] = [
+                g.to_bop_dict() for g in gt_infos
+            ]
+        if self._first_camera is None or (scene_id, im_id) < self._first_camera[1:]:
+            self._first_camera = (camera, scene_id, im_id)
+
+    def _new_image(
+        self, scene_id: int, im_id: int, scene_dir: Path
+    ) -> dict[int, dict[str, object]]:
+        """The scene's scene_camera entries (a new scene is refused where its file exists,
+        unless `overwrite`); refuses an image id already added."""
         cams = self._scene_camera.get(scene_id)
         if cams is None:
             if not self.overwrite and (scene_dir / "scene_camera.json").exists():
@@ -320,7 +373,19 @@ class BopMultiViewWriter:
             cams = self._scene_camera[scene_id] = {}
         if im_id in cams:
             raise ValueError(f"scene {scene_id}: image {im_id} was already added")
+        return cams
 
+    def _image_jobs(
+        self,
+        scene_dir: Path,
+        im_id: int,
+        rgb: np.ndarray,
+        depth: np.ndarray | None,
+        m_amodal: Sequence[np.ndarray],
+        m_visib: Sequence[np.ndarray],
+    ) -> tuple[list[tuple[Path, np.ndarray, list[int]]], np.ndarray | None]:
+        """The image's files for the background writer (rgb, depth, masks) and the stored
+        (quantised) depth."""
         # every array handed to the background writer is a fresh copy owned by it
         name = f"{im_id:06d}"
         jobs: list[tuple[Path, np.ndarray, list[int]]] = []
@@ -341,30 +406,7 @@ class BopMultiViewWriter:
                 d = self._dir(scene_dir / sub)
                 for k, m in enumerate(lst):
                     jobs.append((d / f"{name}_{k:06d}.png", m.astype(np.uint8) * 255, _PNG_PARAMS))
-        self._submit(jobs)
-
-        R_w, t_w = T_to_bop(camera.T_cam_from_world)
-        entry: dict[str, object] = {
-            "cam_K": [float(v) for v in camera.K.reshape(-1)],
-            "cam_R_w2c": R_w,
-            "cam_t_w2c": t_w,
-            "depth_scale": self.depth_scale,
-            "time_us": int(time_us),
-            "width": w,
-            "height": h,
-        }
-        if camera.has_distortion:
-            entry["cam_dist"] = [float(v) for v in camera.dist]
-        cams[im_id] = entry
-        self._scene_gt.setdefault(scene_id, {})[im_id] = gt_rows
-        if gt_infos is None and n and m_amodal and m_visib:
-            gt_infos = [compute_gt_info(m_amodal[k], m_visib[k], depth_stored) for k in range(n)]
-        if gt_infos is not None:
-            self._scene_gt_info.setdefault(scene_id, {})[im_id] = [
-                g.to_bop_dict() for g in gt_infos
-            ]
-        if self._first_camera is None or (scene_id, im_id) < self._first_camera[1:]:
-            self._first_camera = (camera, scene_id, im_id)
+        return jobs, depth_stored
 
     # --- finish ----------------------------------------------------------------------------
 
