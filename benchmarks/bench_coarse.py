@@ -14,7 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -103,8 +103,7 @@ def run(poses: int, seed: int, config: CoarsePoseConfig) -> dict[str, object]:
     }
     backend = ClassicalBackend()
     est_by_depth = {
-        d: CoarsePoseEstimator(renderer, replace(config, use_depth=d), backend)
-        for d in (True, False)
+        d: CoarsePoseEstimator(renderer, config, backend, use_depth=d) for d in (True, False)
     }
     pts = {ins.obj_id: ins.points(1000, np.random.default_rng(0)) for ins in instruments}
     t0 = time.perf_counter()

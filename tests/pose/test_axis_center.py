@@ -110,8 +110,7 @@ def test_depth_line_when_the_axis_lies_in_the_epipolar_plane() -> None:
     assert centroid_c is not None
     model = _rod_points(2000, np.random.default_rng(9))
     assert axis_line(views, centroid_c) is None  # degenerate planes
-    masks_only = AxisCenterConfig(use_depth=False)
-    assert axis_line_center(views, model, centroid_c, masks_only) is None  # declined
+    assert axis_line_center(views, model, centroid_c, use_depth=False) is None  # declined
     got = axis_line_center(views, model, centroid_c)  # default: the masked depth
     assert got is not None
     err_axis = np.linalg.norm(got)
@@ -121,7 +120,7 @@ def test_depth_line_when_the_axis_lies_in_the_epipolar_plane() -> None:
     assert err_centroid > 3 * err_axis, (err_axis, err_centroid)
     # without depth in the views the depth line is not available
     bare = [PoseView(v.cam_id, v.camera, v.mask) for v in views]
-    assert axis_line_center(bare, model, centroid_c, AxisCenterConfig(use_depth=True)) is None
+    assert axis_line_center(bare, model, centroid_c, use_depth=True) is None
 
 
 def test_axis_center_declines_compact_objects_and_parallel_planes() -> None:

@@ -122,8 +122,9 @@ def _errors(
     scenes: list[Scene],
     config: CoarsePoseConfig,
     cams: list[int] | None = None,
+    use_depth: bool = True,
 ) -> np.ndarray:
-    est = CoarsePoseEstimator(renderer, config, backend)
+    est = CoarsePoseEstimator(renderer, config, backend, use_depth=use_depth)
     errs = []
     for s in scenes:
         views = [v for v in s.views if cams is None or v.cam_id in cams]
@@ -166,7 +167,7 @@ def test_five_views_rgb_only(
     instruments: dict[str, Instrument],
     scenes_rgbd: list[Scene],
 ) -> None:
-    errs = _errors(renderer, backend, instruments, scenes_rgbd, CoarsePoseConfig(use_depth=False))
+    errs = _errors(renderer, backend, instruments, scenes_rgbd, CoarsePoseConfig(), use_depth=False)
     # silhouettes alone leave the spin of thin instruments about their axis weakly observed
     assert _ok(errs).mean() >= 0.8, errs
     assert np.median(errs[:, 0]) <= 6.0 and np.median(errs[:, 1]) <= 5.0
@@ -225,7 +226,7 @@ def test_rotationally_symmetric_instrument(
     ins = instruments["screwdriver"]
     assert ins.info.symmetries_continuous
     rng = np.random.default_rng(2)
-    est = CoarsePoseEstimator(renderer, CoarsePoseConfig(use_depth=False), backend)
+    est = CoarsePoseEstimator(renderer, CoarsePoseConfig(), backend, use_depth=False)
     for _ in range(3):
         s = make_scene(renderer, "screwdriver", rng, depth_noise_mm=None)
         res = est.estimate("screwdriver", ins, s.views, s.center)

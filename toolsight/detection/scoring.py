@@ -35,13 +35,14 @@ class ScoringConfig:
         nms_mode: overlap measure, "mask" IoU or "bbox" IoU.
         keep_all_classes: False (CNOS): `class_scores` holds only the best class. True: it holds
             every instrument's S_c (multi-view association then takes the argmax of products).
-        use_depth: describe with the metric scale from the view's depth when present.
         proposal_weight: `score_view` multiplies every class score by the masklet's proposal
             quality (`Masklet.score`, in [0, 1]) to this power before threshold and NMS: a
             mild tie-breaker between equally similar masklets (classes never change). 0.1 was
             chosen on tuning seeds 7 and 8 (0.1-0.25 raised single-view mask AP on all three
             tuning sets, 0.5 lowered the hard-mode one); 0 = plain CNOS.
 
+    A view's depth, where present, gives the masklets' metric scale; whether depth is used is
+    the detection stage's decision (`DetectionConfig.use_depth` drops it from the views).
     (A metric-size pre-filter before describing was measured and removed: it kept 1 192 of
     1 201 proposals on a tuning set, benchmarks/RESULTS.md.)
     """
@@ -51,7 +52,6 @@ class ScoringConfig:
     nms_iou: float | None = 0.5
     nms_mode: Literal["mask", "bbox"] = "mask"
     keep_all_classes: bool = False
-    use_depth: bool = True
     proposal_weight: float = 0.1
 
     def __post_init__(self) -> None:
@@ -314,12 +314,11 @@ def describe_masklets(
     config = config or ScoringConfig()
     if distances_mm is not None and len(distances_mm) != len(masklets):
         raise ValueError(f"distances_mm must have {len(masklets)} entries, got {len(distances_mm)}")
-    depth = view.depth if config.use_depth else None
     crops = [
         crop_masklet(
             view.rgb,
             m.mask,
-            depth,
+            view.depth,
             view.camera,
             crop_size=bank.crop_size,
             margin=bank.crop_margin,

@@ -54,12 +54,8 @@ class AxisCenterConfig:
             axis-line point only when the two differ by more than this fraction of the
             diameter (the centroids are then images of different points; when they agree,
             the centroid point is kept).
-        use_depth: where views have depth and the mask-axis planes decline (nearly parallel:
-            the instrument's axis lies close to an epipolar plane), take the line and the
-            visible extents from the masked depth back-projected to 3D (every view's visible
-            surface, pooled) instead; less accurate than the planes where they work (the
-            points lie on the visible surface, not the axis).
-        min_depth_points: fewest valid depth points (all views together) for that.
+        min_depth_points: fewest valid depth points (all views together) for the masked-depth
+            line (`axis_line_center`'s `use_depth`).
         max_views: the coarse stage uses the axis-line point only for instances seen in
             at most this many views (0 = never): with more, the centroid triangulation is
             better conditioned, and on tuning seed 11 (5 views) a partly hidden awl got
@@ -72,7 +68,6 @@ class AxisCenterConfig:
     max_pixels: int = 3000
     extent_quantile: float = 0.005
     switch_frac: float = 0.1
-    use_depth: bool = True
     min_depth_points: int = 50
     max_views: int = 2
 
@@ -244,6 +239,7 @@ def axis_line_center(
     model_points: np.ndarray,
     x0: np.ndarray,
     config: AxisCenterConfig | None = None,
+    use_depth: bool = True,
 ) -> np.ndarray | None:
     """Model-centroid position (3,) mm in the world from the masks' long axes (module doc).
 
@@ -254,6 +250,12 @@ def axis_line_center(
             along the axis is kept when the visible extents allow it, else moved to the
             nearest position they allow.
         config: thresholds (default `AxisCenterConfig()`).
+        use_depth: where views have depth and the mask-axis planes decline (nearly parallel:
+            the instrument's axis lies close to an epipolar plane), take the line and the
+            visible extents from the masked depth back-projected to 3D (every view's visible
+            surface, pooled) instead; less accurate than the planes where they work (the
+            points lie on the visible surface, not the axis). The coarse stage passes its
+            own (`CoarsePoseEstimator`, from `PipelineConfig.use_depth`).
     Returns:
         (3,) mm, or None when the instrument or a mask is not elongated enough, or the axis
         planes are nearly parallel.
@@ -263,7 +265,7 @@ def axis_line_center(
     if model_elong < cfg.min_model_elongation:
         return None
     line = axis_line(views, x0, cfg)
-    if line is None and cfg.use_depth and any(v.depth is not None for v in views):
+    if line is None and use_depth and any(v.depth is not None for v in views):
         line = depth_axis_line(views, x0, cfg)
     if line is None:
         return None

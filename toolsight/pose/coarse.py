@@ -22,7 +22,7 @@ from __future__ import annotations
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -69,7 +69,6 @@ class CoarsePoseConfig:
         search_steps_deg, search_steps_mm: rounds of the pattern search on the pre-score
             (`local_search`): rotation and translation steps per round.
         score_k: distinct refined hypotheses passed to the final multi-view score (0 = all).
-        use_depth: use depth where views have it (False: RGB / masks only).
         recenter: move each hypothesis so that the model's centroid sits at the point
             triangulated from the masks' centroids (and masked depth), instead of the
             association's centre (bbox-centre rays miss the object centre by 10-20 mm).
@@ -104,7 +103,6 @@ class CoarsePoseConfig:
     merge_deg: float = 5.0
     merge_frac: float = 0.05
     score_k: int = 3
-    use_depth: bool = True
     recenter: bool = True
     axis_center: AxisCenterConfig | None = field(default_factory=AxisCenterConfig)
     backend_kwargs: dict[str, dict[str, object]] = field(default_factory=dict)
@@ -380,16 +378,20 @@ def _to_cams(T_cam_from_world: np.ndarray, T_world_from_obj: np.ndarray) -> np.n
 
 class CoarsePoseEstimator:
     """Coarse-pose estimator holding the backend and per-instrument caches (hypotheses,
-    centroids); one per thread, like the renderer it uses."""
+    centroids); one per thread, like the renderer it uses. `use_depth`: use depth where views
+    have it (False: RGB / masks only; `PosePipeline` passes `PipelineConfig.use_depth`)."""
 
     def __init__(
         self,
         renderer: Renderer,
         config: CoarsePoseConfig | None = None,
         backend: CoarseBackend | None = None,
+        *,
+        use_depth: bool = True,
     ) -> None:
         self.renderer = renderer
         self.config = config or CoarsePoseConfig()
+        self.use_depth = use_depth
         if backend is None and self.config.backend not in available_coarse_backends():
             raise ValueError(
                 f"unknown coarse pose backend {self.config.backend!r}; known backends: "
@@ -462,7 +464,7 @@ class CoarsePoseEstimator:
         if cfg.recenter:
             self._recenter(T_hyp, used, c, instrument, centroid, model_pts)
         session = self.backend.open_session(
-            self.renderer, mesh_key, instrument, used, cfg.use_depth
+            self.renderer, mesh_key, instrument, used, self.use_depth
         )
         t1 = time.perf_counter()
         timings["prepare"] = t1 - t_start
@@ -508,12 +510,10 @@ class CoarsePoseEstimator:
         """Move the hypotheses' (N, 4, 4) model centroid, in place, to the triangulated mask
         centroids or the axis-line centre (`CoarsePoseConfig.recenter`, `axis_center`)."""
         cfg = self.config
-        X = _triangulate_mask_centroids(used, c, cfg.use_depth)
+        X = _triangulate_mask_centroids(used, c, self.use_depth)
         if cfg.axis_center is not None and 2 <= len(used) <= cfg.axis_center.max_views:
-            ax_cfg = cfg.axis_center
-            if ax_cfg.use_depth and not cfg.use_depth:
-                ax_cfg = replace(ax_cfg, use_depth=False)
-            Xa = axis_line_center(used, model_pts, c if X is None else X, ax_cfg)
+            x0 = c if X is None else X
+            Xa = axis_line_center(used, model_pts, x0, cfg.axis_center, use_depth=self.use_depth)
             if Xa is not None and (
                 X is None
                 or np.linalg.norm(Xa - X) > cfg.axis_center.switch_frac * instrument.diameter
@@ -647,6 +647,7 @@ def estimate_coarse_pose(
     config: CoarsePoseConfig | None = None,
     *,
     backend: CoarseBackend | None = None,
+    use_depth: bool = True,
 ) -> CoarsePoseResult:
     """Coarse pose of one 3D instance from its masklets in several views.
 
@@ -661,12 +662,13 @@ def estimate_coarse_pose(
         backend: a ready backend instance (e.g. one holding loaded ONNX sessions); default:
             created from `config.backend`. For many instances use one `CoarsePoseEstimator`,
             which caches per-instrument hypotheses.
+        use_depth: use depth where views have it (False: RGB / masks only).
     Returns:
         `CoarsePoseResult` (best `T_world_from_obj`, score, runner-up margin, timings).
     Raises:
         ValueError: no view with a usable mask, inconsistent shapes, unknown backend.
     """
-    return CoarsePoseEstimator(renderer, config, backend).estimate(
+    return CoarsePoseEstimator(renderer, config, backend, use_depth=use_depth).estimate(
         mesh_key, instrument, views, center_world
     )
 

@@ -309,12 +309,9 @@ class PosePipeline:
             key = ins.render_key
             if not renderer.has_mesh(key):
                 renderer.add_mesh(key, ins.render_mesh)
-        coarse_cfg = self.config.coarse
-        if not self.config.use_depth and coarse_cfg.use_depth:
-            from dataclasses import replace
-
-            coarse_cfg = replace(coarse_cfg, use_depth=False)
-        self._coarse = CoarsePoseEstimator(renderer, coarse_cfg)
+        self._coarse = CoarsePoseEstimator(
+            renderer, self.config.coarse, use_depth=self.config.use_depth
+        )
         self._flips: dict[str, list[np.ndarray]] = {}
 
     def prepare(self) -> None:
