@@ -162,6 +162,46 @@ def draw_view_overlay(
     out = cam.undistort_image(view.rgb)
     ideal = cam.undistorted()
     labels: list[tuple[str, tuple[int, int], tuple[int, int, int]]] = []
+    out = _draw_masklets(out, cam, instances, masks, boxes, labels)
+    finals = _render_poses(out, renderer, ideal, instances, coarse, labels)
+    if contour_points:
+        for ins in instances:
+            if ins.contour is None:
+                continue
+            _points(out, ins.contour.used_uv, USED_COLOUR, cross=False)
+            _points(out, ins.contour.outlier_uv, OUTLIER_COLOUR, cross=False)
+            _points(out, ins.contour.dropped_uv, DROPPED_COLOUR, cross=True)
+    for ins, cs in finals:
+        assert ins.T_cam_from_obj is not None
+        cv2.drawContours(out, cs, -1, ins.colour, 1)
+        _axes(out, ideal, ins.T_cam_from_obj, axis_mm)
+    for text, org, colour in labels:
+        _text(out, text, org, colour, _font_scale(out))
+    if legend:
+        entries: list[tuple[str, tuple[int, int, int]]] = []
+        if any(ins.contour is not None for ins in instances) and contour_points:
+            entries += [
+                ("contour used", USED_COLOUR),
+                ("dropped (occlusion)", DROPPED_COLOUR),
+                ("beyond gate", OUTLIER_COLOUR),
+            ]
+        if coarse and any(_drawable(ins.T_cam_from_obj_coarse) for ins in instances):
+            entries.append(("coarse pose", COARSE_COLOUR))
+        if entries:
+            _legend(out, entries)
+    return out
+
+
+def _draw_masklets(
+    out: np.ndarray,
+    cam: Camera,
+    instances: Sequence[OverlayInstance],
+    masks: bool,
+    boxes: bool,
+    labels: list[tuple[str, tuple[int, int], tuple[int, int, int]]],
+) -> np.ndarray:
+    """Tint (`masks`) and box (`boxes`) every masklet, undistorted, on `out`; queue its label
+    above its box. Returns the image drawn on (a new array when tinted)."""
     for ins in instances:
         if ins.mask is None:
             continue
@@ -184,6 +224,20 @@ def draw_view_overlay(
         if boxes:
             cv2.rectangle(out, (x0, y0), (x1, y1), ins.colour, 1)
         labels.append((ins.label, (x0, max(y0 - 4, 10)), ins.colour))
+    return out
+
+
+def _render_poses(
+    out: np.ndarray,
+    renderer: Renderer,
+    ideal: Camera,
+    instances: Sequence[OverlayInstance],
+    coarse: bool,
+    labels: list[tuple[str, tuple[int, int], tuple[int, int, int]]],
+) -> list[tuple[OverlayInstance, list]]:
+    """Draw the coarse poses' outlines (`coarse`); render the final poses: (instance, its
+    outline) to draw later, above the contour points. An instance without a masklet has its
+    label queued at its rendered pose."""
     finals: list[tuple[OverlayInstance, list]] = []
     for ins in instances:
         if ins.mesh_key is None:
@@ -199,41 +253,20 @@ def draw_view_overlay(
             if ins.mask is None and rmask.any():  # no masklet: label at the rendered pose
                 ys, xs = np.nonzero(rmask)
                 labels.append((ins.label, (int(xs.min()), max(int(ys.min()) - 4, 10)), ins.colour))
-    if contour_points:
-        for ins in instances:
-            if ins.contour is None:
-                continue
-            _points(out, ins.contour.used_uv, USED_COLOUR, cross=False)
-            _points(out, ins.contour.outlier_uv, OUTLIER_COLOUR, cross=False)
-            _points(out, ins.contour.dropped_uv, DROPPED_COLOUR, cross=True)
-    for ins, cs in finals:
-        assert ins.T_cam_from_obj is not None
-        cv2.drawContours(out, cs, -1, ins.colour, 1)
-        T = ins.T_cam_from_obj
-        axes = np.array([[0, 0, 0], [axis_mm, 0, 0], [0, axis_mm, 0], [0, 0, axis_mm]], float)
-        X = axes @ T[:3, :3].T + T[:3, 3]
-        if axis_mm > 0 and np.all(X[:, 2] > 1.0):
-            uv = ideal.project_cam(X)
-            if np.all(np.abs(uv) < 1e5):
-                o = (int(round(uv[0, 0])), int(round(uv[0, 1])))
-                for k, c in enumerate(AXIS_COLOURS):
-                    tip = (int(round(uv[k + 1, 0])), int(round(uv[k + 1, 1])))
-                    cv2.line(out, o, tip, c, 2, cv2.LINE_AA)
-    for text, org, colour in labels:
-        _text(out, text, org, colour, _font_scale(out))
-    if legend:
-        entries: list[tuple[str, tuple[int, int, int]]] = []
-        if any(ins.contour is not None for ins in instances) and contour_points:
-            entries += [
-                ("contour used", USED_COLOUR),
-                ("dropped (occlusion)", DROPPED_COLOUR),
-                ("beyond gate", OUTLIER_COLOUR),
-            ]
-        if coarse and any(_drawable(ins.T_cam_from_obj_coarse) for ins in instances):
-            entries.append(("coarse pose", COARSE_COLOUR))
-        if entries:
-            _legend(out, entries)
-    return out
+    return finals
+
+
+def _axes(out: np.ndarray, ideal: Camera, T: np.ndarray, axis_mm: float) -> None:
+    """The object axes of pose T (x, y, z in `AXIS_COLOURS`), `axis_mm` long, when in front."""
+    axes = np.array([[0, 0, 0], [axis_mm, 0, 0], [0, axis_mm, 0], [0, 0, axis_mm]], float)
+    X = axes @ T[:3, :3].T + T[:3, 3]
+    if axis_mm > 0 and np.all(X[:, 2] > 1.0):
+        uv = ideal.project_cam(X)
+        if np.all(np.abs(uv) < 1e5):
+            o = (int(round(uv[0, 0])), int(round(uv[0, 1])))
+            for k, c in enumerate(AXIS_COLOURS):
+                tip = (int(round(uv[k + 1, 0])), int(round(uv[k + 1, 1])))
+                cv2.line(out, o, tip, c, 2, cv2.LINE_AA)
 
 
 def draw_pose_overlay(
@@ -290,8 +323,7 @@ def sample_overlays(
     Returns:
         cam_id -> (H, W, 3) uint8 RGB overlay.
     """
-    from toolsight.pose.contour_diagnostics import contour_diagnostics
-    from toolsight.pose.types import PoseStatus, PoseView
+    from toolsight.pose.types import PoseStatus
 
     names = names or {}
     per_view: dict[int, list[OverlayInstance]] = {v.cam_id: [] for v in frameset.views}
@@ -307,22 +339,9 @@ def sample_overlays(
         )
         diag: dict[int, ContourViewDiagnostics] = {}
         if pose is not None and has_pose and model_infos is not None:
-            info = model_infos.get(inst.obj_id)
-            views = [
-                PoseView(c, cams[c], m.mask)
-                for c, m in sorted(inst.masklets.items())
-                if c in cams and int(np.count_nonzero(m.mask)) >= min_mask_px
-            ]
-            key = mesh_keys.get(inst.obj_id)
-            if info is not None and views and key is not None:
-                diag = contour_diagnostics(
-                    renderer,
-                    key,
-                    info,
-                    views,
-                    pose.T_world_from_obj,
-                    contour_config,
-                )
+            diag = _contour_points_of(
+                renderer, inst, pose, cams, mesh_keys, model_infos, min_mask_px, contour_config
+            )
         for cam_id, cam in cams.items():
             m = inst.masklets.get(cam_id)
             score = inst.score if m is None else m.class_scores.get(inst.obj_id, inst.score)
@@ -349,6 +368,36 @@ def sample_overlays(
         v.cam_id: draw_view_overlay(v, renderer, per_view[v.cam_id], axis_mm=axis_mm, coarse=coarse)
         for v in frameset.views
     }
+
+
+def _contour_points_of(
+    renderer: Renderer,
+    inst: Instance3D,
+    pose: PoseResult,
+    cams: Mapping[int, Camera],
+    mesh_keys: Mapping[int, str],
+    model_infos: Mapping[int, ModelInfo],
+    min_mask_px: int,
+    contour_config: ContourRefineConfig | None,
+) -> dict[int, ContourViewDiagnostics]:
+    """cam_id -> the refinement's contour points at the final pose, recomputed from the
+    instance's masklets of at least `min_mask_px` pixels (none without its model info, mesh
+    key or such masklets)."""
+    from toolsight.pose.contour_diagnostics import contour_diagnostics
+    from toolsight.pose.types import PoseView
+
+    info = model_infos.get(inst.obj_id)
+    views = [
+        PoseView(c, cams[c], m.mask)
+        for c, m in sorted(inst.masklets.items())
+        if c in cams and int(np.count_nonzero(m.mask)) >= min_mask_px
+    ]
+    key = mesh_keys.get(inst.obj_id)
+    if info is not None and views and key is not None:
+        return contour_diagnostics(
+            renderer, key, info, views, pose.T_world_from_obj, contour_config
+        )
+    return {}
 
 
 def draw_calibration_warning(overlay: np.ndarray, residual_px: float, others_px: float) -> None:
