@@ -29,7 +29,7 @@ import numpy as np
 from toolsight.config_checks import check_positive, check_range
 from toolsight.data.frameset import FrameSet, View
 from toolsight.geometry.camera import Camera
-from toolsight.render.base import Renderer, RenderItem
+from toolsight.render.base import Renderer, RenderItem, RenderOutput
 
 
 @dataclass(frozen=True)
@@ -310,6 +310,35 @@ def verify_poses(
     """
     cfg = config or VerificationConfig()
     n = len(poses)
+    observed, renders, overlap = _render_all(renderer, frameset, poses, cfg)
+    # poses at one place are alternatives, not objects in front of each other: only the
+    # others occlude
+    occluders = [
+        [j for j in range(n) if j != i and overlap[i, j] <= cfg.max_occluder_overlap]
+        for i in range(n)
+    ]
+    out: list[dict[int, ViewEvidence]] = [{} for _ in poses]
+    for view, ov, rs in zip(frameset.views, observed, renders, strict=True):
+        depths = [np.where(r.mask, r.depth, np.inf) for r in rs]
+        for i, (p, r) in enumerate(zip(poses, rs, strict=True)):
+            if not r.mask.any():
+                continue
+            front = np.full(r.mask.shape, np.inf, np.float32)
+            for j in occluders[i]:
+                np.minimum(front, depths[j], out=front)
+            out[i][view.cam_id] = _view_evidence(view, ov, p, r, front, cfg)
+    return Verification([_pose_evidence(views, cfg) for views in out], overlap)
+
+
+def _render_all(
+    renderer: Renderer,
+    frameset: FrameSet,
+    poses: Sequence[PosedInstance],
+    cfg: VerificationConfig,
+) -> tuple[list[_ObservedView], list[list[RenderOutput]], np.ndarray]:
+    """Each view's observation at `cfg.scale`, each pose's render in each view, and the
+    (P, P) median render overlap of every pair of poses (see `Verification.overlap`)."""
+    n = len(poses)
     observed, renders = [], []
     pair_overlaps: dict[tuple[int, int], list[float]] = {}
     for view in frameset.views:
@@ -335,69 +364,66 @@ def verify_poses(
     overlap = np.zeros((n, n))
     for (i, j), vals in pair_overlaps.items():
         overlap[i, j] = overlap[j, i] = float(np.median(vals))
-    # poses at one place are alternatives, not objects in front of each other: only the
-    # others occlude
-    occluders = [
-        [j for j in range(n) if j != i and overlap[i, j] <= cfg.max_occluder_overlap]
-        for i in range(n)
-    ]
-    out: list[dict[int, ViewEvidence]] = [{} for _ in poses]
-    for view, ov, rs in zip(frameset.views, observed, renders, strict=True):
-        depths = [np.where(r.mask, r.depth, np.inf) for r in rs]
-        for i, (p, r) in enumerate(zip(poses, rs, strict=True)):
-            if not r.mask.any():
-                continue
-            front = np.full(r.mask.shape, np.inf, np.float32)
-            for j in occluders[i]:
-                np.minimum(front, depths[j], out=front)
-            visible = r.mask & (r.depth <= front + 1.0)
-            if ov.depth is not None:
-                # something the poses do not model is in front (a hand, a drape fold): those
-                # pixels show the occluder, not the model
-                tol = np.maximum(cfg.depth_tol_mm, cfg.depth_tol_rel * r.depth)
-                visible &= ~((ov.depth > 0) & (ov.depth < r.depth - tol))
-            n_vis = int(visible.sum())
-            pts = _boundary(visible)
-            support, peak = _edge_figures(visible, pts, ov, cfg)
-            # depth away from the silhouette: a resampled boundary pixel mixes both sides
-            interior = cv2.erode(visible.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-            agree, valid, through = _depth_figures(
-                interior if interior.any() else visible, r.depth, ov, cfg
-            )
-            iou = float("nan")
-            m = p.masks.get(view.cam_id)
-            if m is not None:
-                ms = _resize_mask(m, view, ov.camera)
-                union = int(np.count_nonzero(ms | visible))
-                iou = int(np.count_nonzero(ms & visible)) / union if union else 0.0
-            out[i][view.cam_id] = ViewEvidence(
-                view.cam_id,
-                n_vis,
-                support,
-                peak,
-                agree,
-                valid,
-                through,
-                iou,
-                _appearance(r.rgb, interior if interior.any() else visible, ov),
-            )
-    result = []
-    for views in out:
-        seeing = [v for v in views.values() if v.visible_px >= cfg.min_visible_px]
-        result.append(
-            PoseEvidence(
-                n_seeing=len(seeing),
-                edge_peak=_median([v.edge_peak for v in seeing]),
-                edge_support=_median([v.edge_support for v in seeing]),
-                depth_agree=_median([v.depth_agree for v in seeing]),
-                depth_valid=_median([v.depth_valid for v in seeing]),
-                see_through=_median([v.see_through for v in seeing]),
-                mask_iou=_median([v.mask_iou for v in seeing]),
-                appearance=_median([v.appearance for v in seeing]),
-                views=views,
-            )
-        )
-    return Verification(result, overlap)
+    return observed, renders, overlap
+
+
+def _view_evidence(
+    view: View,
+    ov: _ObservedView,
+    p: PosedInstance,
+    r: RenderOutput,
+    front: np.ndarray,
+    cfg: VerificationConfig,
+) -> ViewEvidence:
+    """The figures of pose `p` in one view from its render `r` and the nearest depth `front`
+    (H, W) float32 mm of its occluders' renders (inf where none)."""
+    visible = r.mask & (r.depth <= front + 1.0)
+    if ov.depth is not None:
+        # something the poses do not model is in front (a hand, a drape fold): those
+        # pixels show the occluder, not the model
+        tol = np.maximum(cfg.depth_tol_mm, cfg.depth_tol_rel * r.depth)
+        visible &= ~((ov.depth > 0) & (ov.depth < r.depth - tol))
+    n_vis = int(visible.sum())
+    pts = _boundary(visible)
+    support, peak = _edge_figures(visible, pts, ov, cfg)
+    # depth away from the silhouette: a resampled boundary pixel mixes both sides
+    interior = cv2.erode(visible.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    agree, valid, through = _depth_figures(
+        interior if interior.any() else visible, r.depth, ov, cfg
+    )
+    iou = float("nan")
+    m = p.masks.get(view.cam_id)
+    if m is not None:
+        ms = _resize_mask(m, view, ov.camera)
+        union = int(np.count_nonzero(ms | visible))
+        iou = int(np.count_nonzero(ms & visible)) / union if union else 0.0
+    return ViewEvidence(
+        view.cam_id,
+        n_vis,
+        support,
+        peak,
+        agree,
+        valid,
+        through,
+        iou,
+        _appearance(r.rgb, interior if interior.any() else visible, ov),
+    )
+
+
+def _pose_evidence(views: dict[int, ViewEvidence], cfg: VerificationConfig) -> PoseEvidence:
+    """Medians over the views that should see the pose (`min_visible_px`)."""
+    seeing = [v for v in views.values() if v.visible_px >= cfg.min_visible_px]
+    return PoseEvidence(
+        n_seeing=len(seeing),
+        edge_peak=_median([v.edge_peak for v in seeing]),
+        edge_support=_median([v.edge_support for v in seeing]),
+        depth_agree=_median([v.depth_agree for v in seeing]),
+        depth_valid=_median([v.depth_valid for v in seeing]),
+        see_through=_median([v.see_through for v in seeing]),
+        mask_iou=_median([v.mask_iou for v in seeing]),
+        appearance=_median([v.appearance for v in seeing]),
+        views=views,
+    )
 
 
 __all__ = [
