@@ -159,19 +159,7 @@ def sweep(
     """
     path = np.asarray(path, dtype=np.float64)
     n_ring = len(path)
-    r_in = np.asarray(radii, dtype=np.float64)
-    if r_in.ndim == 0:
-        r = np.full((n_ring, 2), float(r_in))
-    elif r_in.shape == (2,):
-        r = np.tile(r_in, (n_ring, 1))
-    elif r_in.shape == (n_ring,):
-        r = np.stack([r_in, r_in], axis=1)
-    elif r_in.shape == (n_ring, 2):
-        r = r_in.copy()
-    else:
-        raise ValueError(
-            f"radii must be a scalar, (2,), ({n_ring},) or ({n_ring}, 2), got {r_in.shape}"
-        )
+    r = _radii(radii, n_ring)
     S = int(segments)
     nrm, bin_ = _frames(path, np.asarray(up, dtype=np.float64), closed)
     theta = np.linspace(0.0, 2.0 * np.pi, S, endpoint=False)
@@ -201,18 +189,9 @@ def sweep(
         seg = np.linalg.norm(np.diff(verts, axis=1), axis=2)
         u_mm = np.concatenate([np.zeros((R, 1)), np.cumsum(seg, axis=1)], axis=1)
     uv = np.stack([u_mm, np.broadcast_to(v_mm[:, None], (R, cols))], axis=2)
-    idx = np.arange(R * cols).reshape(R, cols)
-    i0 = idx[:-1, :S]
-    i1 = idx[1:, :S]
-    j = (np.arange(S) + 1) % cols
-    i0n = idx[:-1, j]
-    i1n = idx[1:, j]
-    faces = np.concatenate(
-        [np.stack([i0, i0n, i1n], -1).reshape(-1, 3), np.stack([i0, i1n, i1], -1).reshape(-1, 3)]
-    )
     V = [verts.reshape(-1, 3)]
     U = [uv.reshape(-1, 2)]
-    F = [faces]
+    F = [_tube_faces(R, cols, S)]
     n_v = R * cols
     if not closed:
         for end, sign in ((0, -1.0), (R - 1, 1.0)):
@@ -224,16 +203,50 @@ def sweep(
             else:
                 local = np.stack([off_a[end, :S], off_b[end, :S]], axis=1)
                 cap_uv = np.concatenate([[[0.0, 0.0]], local]) + rr[end].max()
-            k = np.arange(S)
-            fan = np.stack([np.zeros(S, np.int64), 1 + k, 1 + (k + 1) % S], axis=1)
-            if sign < 0:
-                fan = fan[:, ::-1]
             V.append(np.concatenate([centre[None], ring]))
             U.append(cap_uv)
-            F.append(fan + n_v)
+            F.append(_cap_fan(S, sign) + n_v)
             n_v += S + 1
     part = Part(np.concatenate(V), np.concatenate(F).astype(np.int64), np.concatenate(U), material)
     return _orient_outward(part)
+
+
+def _radii(radii: np.ndarray | tuple[float, float] | float, n_ring: int) -> np.ndarray:
+    """`sweep`'s radii as (n_ring, 2) semi-axes, mm."""
+    r_in = np.asarray(radii, dtype=np.float64)
+    if r_in.ndim == 0:
+        return np.full((n_ring, 2), float(r_in))
+    if r_in.shape == (2,):
+        return np.tile(r_in, (n_ring, 1))
+    if r_in.shape == (n_ring,):
+        return np.stack([r_in, r_in], axis=1)
+    if r_in.shape == (n_ring, 2):
+        return r_in.copy()
+    raise ValueError(
+        f"radii must be a scalar, (2,), ({n_ring},) or ({n_ring}, 2), got {r_in.shape}"
+    )
+
+
+def _tube_faces(R: int, cols: int, S: int) -> np.ndarray:
+    """Triangles (2 (R - 1) S, 3) between consecutive rings of a (R, cols) vertex grid."""
+    idx = np.arange(R * cols).reshape(R, cols)
+    i0 = idx[:-1, :S]
+    i1 = idx[1:, :S]
+    j = (np.arange(S) + 1) % cols
+    i0n = idx[:-1, j]
+    i1n = idx[1:, j]
+    return np.concatenate(
+        [np.stack([i0, i0n, i1n], -1).reshape(-1, 3), np.stack([i0, i1n, i1], -1).reshape(-1, 3)]
+    )
+
+
+def _cap_fan(S: int, sign: float) -> np.ndarray:
+    """(S, 3) fan from a centre vertex (0) to a ring of S (1..S); reversed for sign < 0."""
+    k = np.arange(S)
+    fan = np.stack([np.zeros(S, np.int64), 1 + k, 1 + (k + 1) % S], axis=1)
+    if sign < 0:
+        fan = fan[:, ::-1]
+    return fan
 
 
 def _orient_outward(part: Part) -> Part:
