@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_range
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.contour import refine_contour
 from toolsight.pose.contour_config import ContourRefineConfig
@@ -46,10 +47,9 @@ class CalibrationCheckConfig:
     weight: float = 0.1
 
     def __post_init__(self) -> None:
-        if not self.min_px >= 0 or not self.ratio >= 1:
-            raise ValueError(f"min_px must be >= 0 and ratio >= 1, got {self.min_px}, {self.ratio}")
-        if not 0 < self.weight <= 1:
-            raise ValueError(f"weight must be in (0, 1], got {self.weight}")
+        check_at_least(self, 0, "min_px")
+        check_at_least(self, 1, "ratio")
+        check_range(self, "weight", lo=0, hi=1, lo_open=True)
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from toolsight.config_checks import check_at_least, check_positive, check_range
+
 
 @dataclass(frozen=True)
 class ContourRefineConfig:
@@ -83,14 +85,10 @@ class ContourRefineConfig:
     lm_ridge: float = 1e-2
 
     def __post_init__(self) -> None:
-        if self.iterations < 0:
-            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
-        if self.rematch_every < 1:
-            raise ValueError(f"rematch_every must be >= 1, got {self.rematch_every}")
-        for name in ("l1_smoothing_px", "blur_sigma_px", "score_cap_px", "lm_lambda_init"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in (
+        check_at_least(self, 0, "iterations")
+        check_at_least(self, 1, "rematch_every")
+        check_positive(self, "l1_smoothing_px", "blur_sigma_px", "score_cap_px", "lm_lambda_init")
+        counts = (
             "max_contour_points",
             "max_model_points",
             "max_depth_points",
@@ -98,24 +96,17 @@ class ContourRefineConfig:
             "crop_align_px",
             "rematch_window",
             "mask_supersample",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("occlusion_min_cos", "limb_min_cos"):
-            if not -1.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"{name} must be in [-1, 1), got {getattr(self, name)}")
-        if not 0.0 <= self.limb_min_sin < 1.0:
-            raise ValueError(f"limb_min_sin must be in [0, 1), got {self.limb_min_sin}")
-        for name in ("match_gate_frac", "match_gate_min_px", "gate_floor_px"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in (
+        )
+        check_at_least(self, 1, *counts)
+        check_range(self, "occlusion_min_cos", "limb_min_cos", lo=-1, hi=1, hi_open=True)
+        check_range(self, "limb_min_sin", lo=0, hi=1, hi_open=True)
+        check_positive(self, "match_gate_frac", "match_gate_min_px", "gate_floor_px")
+        non_negative = (
             "convergence_tol_mm",
             "convergence_tol_deg",
             "crop_margin_px",
             "depth_weight",
             "lm_ridge",
             "gate_shrink",
-        ):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        )
+        check_at_least(self, 0, *non_negative)

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from toolsight.config_checks import check_at_least, check_choice, check_positive, check_range
 from toolsight.data.frameset import View
 from toolsight.detection.descriptors.base import median_1d
 from toolsight.detection.types import Masklet
@@ -121,43 +122,29 @@ class ClassicalProposerConfig:
         def bad(name: str, why: str) -> ValueError:
             return ValueError(f"{name} must be {why}, got {getattr(self, name)!r}")
 
-        if self.bg_downsample < 1:
-            raise bad("bg_downsample", ">= 1")
+        check_at_least(self, 1, "bg_downsample")
         if not self.bg_kernels_px or min(self.bg_kernels_px) < 3:
             raise bad("bg_kernels_px", "window sizes >= 3")
         if not self.levels or min(self.levels) <= 0:
             raise bad("levels", "positive thresholds")
-        if self.hysteresis < 1.0:
-            raise bad("hysteresis", ">= 1")
-        if self.bg_combine not in ("min", "max"):
-            raise bad("bg_combine", "'min' or 'max'")
-        if not 0.0 <= self.tight_ratio < 1.0:
-            raise bad("tight_ratio", "in [0, 1)")
+        check_at_least(self, 1, "hysteresis")
+        check_choice(self, "bg_combine", ("min", "max"))
+        check_range(self, "tight_ratio", lo=0, hi=1, hi_open=True)
         if not self.link_radii_px or min(self.link_radii_px) < 0:
             raise bad("link_radii_px", "radii >= 0")
-        if self.base_edge_thresh <= 0:
-            raise bad("base_edge_thresh", "> 0")
+        check_positive(self, "base_edge_thresh")
         if len(self.hierarchy_weights) != 4 or min(self.hierarchy_weights) < 0:
             raise bad("hierarchy_weights", "4 non-negative weights")
         if sum(self.hierarchy_weights) <= 0:
             raise bad("hierarchy_weights", "not all zero")
-        for name in ("edge_sigma", "colour_sigma", "depth_step_mm", "lightness_weight"):
-            if not getattr(self, name) > 0:
-                raise bad(name, "> 0")
-        if self.min_area_px < 1:
-            raise bad("min_area_px", ">= 1")
-        if not 0.0 < self.max_area_frac <= 1.0:
-            raise bad("max_area_frac", "in (0, 1]")
+        check_positive(self, "edge_sigma", "colour_sigma", "depth_step_mm", "lightness_weight")
+        check_at_least(self, 1, "min_area_px")
+        check_range(self, "max_area_frac", lo=0, hi=1, lo_open=True)
         if not 0.0 <= self.min_extent_mm < self.max_extent_mm:
             raise bad("max_extent_mm", "> min_extent_mm >= 0")
-        if not 0.0 <= self.min_score < 1.0:
-            raise bad("min_score", "in [0, 1)")
-        if not 0.0 < self.dedup_iou <= 1.0:
-            raise bad("dedup_iou", "in (0, 1]")
-        if self.max_masklets < 1:
-            raise bad("max_masklets", ">= 1")
-        if self.plane_iters < 1:
-            raise bad("plane_iters", ">= 1")
+        check_range(self, "min_score", lo=0, hi=1, hi_open=True)
+        check_range(self, "dedup_iou", lo=0, hi=1, lo_open=True)
+        check_at_least(self, 1, "max_masklets", "plane_iters")
 
 
 @dataclass
