@@ -389,6 +389,25 @@ def _cauchy(r: np.ndarray, c: float) -> np.ndarray:
     return 1.0 / (1.0 + (r * (1.0 / c)) ** 2)
 
 
+# (Jacobian (n, Vs, R, 7), residuals (n, Vs, R), weights (n, Vs, R)) of one block of rows
+_Terms = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+@dataclass
+class _Projection:
+    """The model points of (n, Vs) poses in the views' crop cameras: a = R X (n, Vs, P, 3),
+    pixels u, v, 1 / z and x / z, y / z (n, Vs, P); fx, fy (Vs, 1)."""
+
+    a: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    iz: np.ndarray
+    xz: np.ndarray
+    yz: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+
+
 # -- backend ---------------------------------------------------------------------------------------
 
 
@@ -676,10 +695,7 @@ class ClassicalSession:
         costs for (n, Vs, 4, 4) poses and (n, Vs) depth offsets (mm, along the viewing rays);
         pose perturbation X' = exp(w) (X - t) + t + v (camera axes, rotation about the object
         origin), then the offset (zero rows unless `free_depth_offset` and depth)."""
-        cfg = self.config
-        pk = self._packed
-        c = cfg.refine_tolerance_px
-        K = pk.K[views][:, :, None]  # (Vs, 4, 1)
+        K = self._packed.K[views][:, :, None]  # (Vs, 4, 1)
         fx, fy, cx, cy = K[:, 0], K[:, 1], K[:, 2], K[:, 3]
         R = T[..., :3, :3]
         t = T[..., :3, 3]
@@ -689,10 +705,25 @@ class ClassicalSession:
         xz, yz = X[..., 0] * iz, X[..., 1] * iz
         u = fx * xz + cx
         v = fy * yz + cy
-        # (A) projected points outside the mask move towards it (bilinear distance lookup)
+        proj = _Projection(a, u, v, iz, xz, yz, fx, fy)
+        blocks = [self._outside_terms(views, proj), *self._mask_terms(views, proj)]
+        depth = self._depth_terms(views, R, t, bias, fx)
+        if depth is not None:
+            blocks.append(depth)
+        J = np.concatenate([b[0] for b in blocks], axis=2)
+        r = np.concatenate([b[1] for b in blocks], axis=2)
+        w = np.concatenate([b[2] for b in blocks], axis=2)
+        Jw = J * w[..., None]
+        H = np.matmul(np.swapaxes(Jw, -1, -2), J)
+        g = np.matmul(r[..., None, :], Jw)[..., 0, :]
+        return H, g
+
+    def _outside_terms(self, views: np.ndarray, p: _Projection) -> _Terms:
+        """(A) projected points outside the mask move towards it (bilinear distance lookup)."""
+        pk = self._packed
         pw, ph, pp = pk.dtg_w[views][:, None], pk.dtg_h[views][:, None], pk.dtg_pad[views][:, None]
-        uu = np.clip(u + pp, 0.0, pw - 1.001)
-        vv = np.clip(v + pp, 0.0, ph - 1.001)
+        uu = np.clip(p.u + pp, 0.0, pw - 1.001)
+        vv = np.clip(p.v + pp, 0.0, ph - 1.001)
         u0 = uu.astype(np.intp)
         v0 = vv.astype(np.intp)
         fu = (uu - u0)[..., None]
@@ -704,63 +735,64 @@ class ClassicalSession:
         dg = top * (1 - fv) + bot * fv  # (n, Vs, P, 3)
         d = dg[..., 0]
         gu, gv = dg[..., 1], dg[..., 2]
-        gA = np.stack([gu * fx * iz, gv * fy * iz, -(gu * fx * xz + gv * fy * yz) * iz], -1)
-        J_blocks = [np.concatenate([_cross(a, gA), gA, np.zeros_like(d)[..., None]], axis=-1)]
-        r_blocks = [d]
-        w_blocks = [_cauchy(d, c) * (1.0 / d.shape[-1])]
-        # (B) every sampled mask pixel pulls its nearest projected point
+        fx, fy, iz = p.fx, p.fy, p.iz
+        gA = np.stack([gu * fx * iz, gv * fy * iz, -(gu * fx * p.xz + gv * fy * p.yz) * iz], -1)
+        J = np.concatenate([_cross(p.a, gA), gA, np.zeros_like(d)[..., None]], axis=-1)
+        return J, d, _cauchy(d, self.config.refine_tolerance_px) * (1.0 / d.shape[-1])
+
+    def _mask_terms(self, views: np.ndarray, p: _Projection) -> list[_Terms]:
+        """(B) every sampled mask pixel pulls its nearest projected point: u and v rows."""
+        pk = self._packed
         q = pk.mask_points[views]  # (Vs, M, 2)
-        uv = np.stack([u, v], axis=-1)  # (n, Vs, P, 2)
+        uv = np.stack([p.u, p.v], axis=-1)  # (n, Vs, P, 2)
         d2 = (uv * uv).sum(axis=-1)[..., None, :] - 2.0 * np.matmul(q, np.swapaxes(uv, -1, -2))
         nn = np.argmin(d2, axis=-1)  # (n, Vs, M)
 
         def pick(x: np.ndarray) -> np.ndarray:
             return np.take_along_axis(x, nn, axis=2)
 
-        ru = pick(u) - q[..., 0]
-        rv = pick(v) - q[..., 1]
-        izn, xzn, yzn = pick(iz), pick(xz), pick(yz)
-        an = np.take_along_axis(a, nn[..., None], axis=2)
+        ru = pick(p.u) - q[..., 0]
+        rv = pick(p.v) - q[..., 1]
+        izn, xzn, yzn = pick(p.iz), pick(p.xz), pick(p.yz)
+        an = np.take_along_axis(p.a, nn[..., None], axis=2)
         zero = np.zeros_like(izn)
-        fxb, fyb = fx[:, :1], fy[:, :1]
+        fxb, fyb = p.fx[:, :1], p.fy[:, :1]
         gU = np.stack([fxb * izn, zero, -fxb * xzn * izn], -1)
         gV = np.stack([zero, fyb * izn, -fyb * yzn * izn], -1)
-        wB = _cauchy(np.hypot(ru, rv), c) * pk.mask_valid[views]
+        wB = _cauchy(np.hypot(ru, rv), self.config.refine_tolerance_px) * pk.mask_valid[views]
         zcol = zero[..., None]
-        J_blocks += [
-            np.concatenate([_cross(an, gU), gU, zcol], -1),
-            np.concatenate([_cross(an, gV), gV, zcol], -1),
+        return [
+            (np.concatenate([_cross(an, gU), gU, zcol], -1), ru, wB),
+            (np.concatenate([_cross(an, gV), gV, zcol], -1), rv, wB),
         ]
-        r_blocks += [ru, rv]
-        w_blocks += [wB, wB]
-        # (C) observed depth points onto the model surface (distance field), mm -> px
-        if pk.depth_points is not None and pk.depth_valid is not None and cfg.depth_weight > 0:
-            Q = pk.depth_points[views]  # (Vs, L, 3) camera frame
-            valid = pk.depth_valid[views]
-            if valid.any():
-                ray = Q / np.linalg.norm(Q, axis=-1, keepdims=True)  # (Vs, L, 3)
-                Qb = Q[None] + bias[..., None, None] * ray  # observed points, offset applied
-                aq = Qb - t[..., None, :]  # (n, Vs, L, 3)
-                dC, gobj = self.model.field.lookup(np.matmul(aq, R))  # at R^T (Q - t)
-                gcam = np.matmul(gobj, np.swapaxes(R, -1, -2))
-                s = fx[:, :1] / np.maximum(Q[..., 2], 1.0)  # (Vs, L)
-                # r(q'), q' = R^T exp(-w) (Q + b ray - t - v): dr/dw = g x (Q - t), dr/dv = -g,
-                # dr/db = g . ray
-                gb = (gcam * ray).sum(axis=-1, keepdims=True)
-                if not cfg.free_depth_offset:
-                    gb = np.zeros_like(gb)
-                J_blocks.append(
-                    np.concatenate([_cross(gcam, aq), -gcam, gb], axis=-1) * s[..., None]
-                )
-                r_blocks.append(dC * s)
-                w_blocks.append(cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) * valid)
-        J = np.concatenate(J_blocks, axis=2)
-        r = np.concatenate(r_blocks, axis=2)
-        w = np.concatenate(w_blocks, axis=2)
-        Jw = J * w[..., None]
-        H = np.matmul(np.swapaxes(Jw, -1, -2), J)
-        g = np.matmul(r[..., None, :], Jw)[..., 0, :]
-        return H, g
+
+    def _depth_terms(
+        self, views: np.ndarray, R: np.ndarray, t: np.ndarray, bias: np.ndarray, fx: np.ndarray
+    ) -> _Terms | None:
+        """(C) observed depth points onto the model surface (distance field), mm -> px; None
+        without depth (or `depth_weight` 0)."""
+        cfg = self.config
+        pk = self._packed
+        if pk.depth_points is None or pk.depth_valid is None or not cfg.depth_weight > 0:
+            return None
+        Q = pk.depth_points[views]  # (Vs, L, 3) camera frame
+        valid = pk.depth_valid[views]
+        if not valid.any():
+            return None
+        ray = Q / np.linalg.norm(Q, axis=-1, keepdims=True)  # (Vs, L, 3)
+        Qb = Q[None] + bias[..., None, None] * ray  # observed points, offset applied
+        aq = Qb - t[..., None, :]  # (n, Vs, L, 3)
+        dC, gobj = self.model.field.lookup(np.matmul(aq, R))  # at R^T (Q - t)
+        gcam = np.matmul(gobj, np.swapaxes(R, -1, -2))
+        s = fx[:, :1] / np.maximum(Q[..., 2], 1.0)  # (Vs, L)
+        # r(q'), q' = R^T exp(-w) (Q + b ray - t - v): dr/dw = g x (Q - t), dr/dv = -g,
+        # dr/db = g . ray
+        gb = (gcam * ray).sum(axis=-1, keepdims=True)
+        if not cfg.free_depth_offset:
+            gb = np.zeros_like(gb)
+        J = np.concatenate([_cross(gcam, aq), -gcam, gb], axis=-1) * s[..., None]
+        w = cfg.depth_weight * _cauchy(dC, cfg.depth_tolerance_mm) * valid
+        return J, dC * s, w
 
     # -- render-and-compare -----------------------------------------------------------------------
 
