@@ -1,7 +1,9 @@
-"""Fixtures shared by the test modules (a module may define its own to override one)."""
+"""Fixtures shared by the test modules (a module may define its own to override one), the one
+OpenGL check (`require_gl`, the `gl` marker) and the `services` marker of tests/services/."""
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -18,11 +20,39 @@ from toolsight.geometry.se3 import inverse, look_at
 from toolsight.instruments.instrument import Instrument
 from toolsight.render import RenderItem, create_renderer
 from toolsight.render.base import Renderer
+from toolsight.versions import UNAVAILABLE, gl_renderer
+
+SERVICES = Path(__file__).resolve().parent / "services"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Every test under tests/services/ is marked `services` (they start real processes)."""
+    for item in items:
+        if SERVICES in item.path.parents:
+            item.add_marker(pytest.mark.services)
+
+
+def require_gl() -> None:
+    """Skip the calling test when no OpenGL (EGL) context can be created on this machine (fail
+    it under CI, where scripts/setup.sh installs Mesa). Every test that renders checks this
+    one condition: through a renderer fixture that calls it, or the `gl` marker."""
+    found = gl_renderer()  # probed once per process
+    if found.startswith(UNAVAILABLE):
+        why = f"needs an OpenGL (EGL) context: {found}"
+        if os.environ.get("CI"):
+            pytest.fail(why)
+        pytest.skip(why)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("gl") is not None:
+        require_gl()
 
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
     """One offscreen EGL renderer per test module."""
+    require_gl()
     r = create_renderer("egl")
     yield r
     r.release()
@@ -94,6 +124,7 @@ def two_tool_sequence() -> TwoToolSequence:
     (`clutter=False`: no distractors or poles either), written to `out`."""
 
     def make(out: Path, frames: int, seed: int, clutter: bool = True) -> BopMultiViewDataset:
+        require_gl()  # the generator renders
         bare: dict[str, Any] = {} if clutter else {"distractors": (0, 0), "poles": (0, 0)}
         cfg = SynthConfig(
             recordings=1,

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.conftest import require_gl
 from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.geometry.camera import Camera
@@ -41,6 +42,7 @@ BG = (60, 60, 60)
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
+    require_gl()
     r = create_renderer("egl")
     r.add_mesh("box", BOX)
     yield r

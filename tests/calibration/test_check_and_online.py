@@ -9,6 +9,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from tests.conftest import require_gl
 from toolsight.calibration.check import (
     CalibrationCheckConfig,
     check_cameras,
@@ -34,6 +35,7 @@ KEYS = {k: n for k, n in zip(INSTRUMENTS, NAMES, strict=True)}
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
+    require_gl()
     r = create_renderer("egl")
     for obj_id, ins in INSTRUMENTS.items():
         r.add_mesh(KEYS[obj_id], ins.render_mesh)

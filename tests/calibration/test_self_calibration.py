@@ -8,6 +8,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
+from tests.conftest import require_gl
 from toolsight.calibration.corrections import angle_deg, correction_errors, exp_about
 from toolsight.calibration.self_calibration import (
     CalibrationTarget,
@@ -27,6 +28,7 @@ NAMES = ("drill", "screwdriver", "forceps", "retractor")
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
+    require_gl()
     r = create_renderer("egl")
     for name in NAMES:
         ins = bundled_instrument(name)

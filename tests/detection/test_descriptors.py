@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from tests.conftest import require_gl
 from toolsight.detection.descriptors import (
     DescriptorUnavailableError,
     MaskedCrop,
@@ -129,6 +130,7 @@ def test_crop_masklet_scale_from_depth_and_known_distance() -> None:
 
 @pytest.fixture(scope="module")
 def rendered_setup() -> tuple:
+    require_gl()
     r = create_renderer("egl")
     insts = bundled_instruments()
     d = ClassicalDescriptor()

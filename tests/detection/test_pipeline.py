@@ -15,7 +15,6 @@ from toolsight.detection.pipeline import DetectionConfig, Detector
 from toolsight.detection.templates import TemplateConfig
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.predict import load_dataset_instruments
-from toolsight.render import create_renderer
 
 
 @pytest.fixture(scope="module")
@@ -35,13 +34,6 @@ def scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[BopMultiViewDataset
     ds = BopMultiViewDataset(out)
     (sample,) = ds.multiview_samples([0, 1, 2, 3, 4])
     return ds, ds.load_frameset(sample)
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    r = create_renderer("egl")
-    yield r
-    r.release()
 
 
 def _masklet_key(m: Masklet) -> tuple[object, ...]:

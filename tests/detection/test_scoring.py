@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tests.conftest import require_gl
 from toolsight.data.frameset import View
 from toolsight.detection.descriptors.classical import ClassicalDescriptor
 from toolsight.detection.scoring import (
@@ -130,6 +131,7 @@ def test_mask_iou_matrix_matches_brute_force() -> None:
 
 
 def test_score_view_classifies_a_rendered_instrument() -> None:
+    require_gl()
     r = create_renderer("egl")
     try:
         insts = bundled_instruments()[:3]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.conftest import require_gl
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import rotation_angle_deg, rotation_exp
 from toolsight.instruments import Instrument, instrument_from_mesh
@@ -50,6 +51,7 @@ def scene() -> Iterator[dict[str, Any]]:
     box = trimesh.creation.box((60.0, 24.0, 12.0))
     box.visual.vertex_colors = np.tile([200, 120, 60, 255], (len(box.vertices), 1))
     inst = instrument_from_mesh(box, obj_id=1, name="box")
+    require_gl()
     r = create_renderer("egl")
     r.add_mesh("box", inst.render_mesh)
     cams = [Camera(K, 320, 240), Camera(K, 320, 240, _T((0.0, 0.3, 0.0), (-100.0, 0, 20)))]

@@ -40,20 +40,10 @@ from toolsight.pose.coarse import (
     fuse_view_estimates_information,
 )
 from toolsight.pose.types import PoseView
-from toolsight.render import RendererUnavailableError, RenderItem, create_renderer
+from toolsight.render import RenderItem
 from toolsight.render.base import Renderer
 
 NAMES = ("scalpel", "forceps", "needle_holder", "towel_clamp", "retractor")
-
-
-@pytest.fixture(scope="module")
-def renderer() -> Renderer:
-    try:
-        r = create_renderer("egl")
-    except RendererUnavailableError as err:  # pragma: no cover - depends on the machine
-        pytest.skip(f"no OpenGL renderer: {err}")
-    yield r
-    r.release()
 
 
 @pytest.fixture(scope="module")

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.conftest import require_gl
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp
 from toolsight.instruments import ModelInfo
@@ -39,6 +40,7 @@ def _cams() -> list[Camera]:
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
+    require_gl()
     r = create_renderer("egl")
     r.add_mesh("bar", BAR)
     r.add_mesh("plate", PLATE)

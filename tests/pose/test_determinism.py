@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +26,7 @@ from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.backends.classical import exact_distance_transform
 from toolsight.pose.pipeline import PipelineConfig, PosePipeline
-from toolsight.render import RendererUnavailableError, RenderItem, create_renderer
+from toolsight.render import RenderItem, create_renderer
 from toolsight.render.base import Renderer
 
 
@@ -117,16 +116,6 @@ def _estimate_all(renderer: Renderer, jitter_seed: int | None) -> np.ndarray:
         scores[1, :3] = (pose.coarse_score, pose.final_score, pose.score_margin)
         rows.append(np.concatenate([pose.T_world_from_obj[None], cand, scores[None]]))
     return np.stack(rows)
-
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    try:
-        r = create_renderer("egl")
-    except RendererUnavailableError as err:  # pragma: no cover - depends on the machine
-        pytest.skip(f"no OpenGL renderer: {err}")
-    yield r
-    r.release()
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,6 @@ coarse-pose and refinement services) on a rendered 5-camera scene with one instr
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -18,18 +17,8 @@ from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.pipeline import CandidateSelection, PipelineConfig, PosePipeline
 from toolsight.pose.types import CoarseEstimate, PoseStatus
-from toolsight.render import RendererUnavailableError, RenderItem, create_renderer
+from toolsight.render import RenderItem
 from toolsight.render.base import Renderer
-
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    try:
-        r = create_renderer("egl")
-    except RendererUnavailableError as err:  # pragma: no cover - depends on the machine
-        pytest.skip(f"no OpenGL renderer: {err}")
-    yield r
-    r.release()
 
 
 @pytest.fixture(scope="module")

@@ -12,6 +12,7 @@ import pytest
 import trimesh
 from PIL import Image
 
+from tests.conftest import require_gl
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import make_T
 from toolsight.render import (
@@ -69,6 +70,7 @@ def textured_plane() -> trimesh.Trimesh:
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[ModernGLRenderer]:
+    require_gl()
     r = create_renderer("egl", near=10.0, far=10000.0)
     assert isinstance(r, ModernGLRenderer)
     r.add_mesh("box", trimesh.creation.box((80.0, 60.0, 40.0)))

@@ -30,6 +30,7 @@ from tests.calibration.test_check_and_online import (
     _frame_set,
     _targets,
 )
+from tests.conftest import require_gl
 from toolsight.calibration.check import check_cameras
 from toolsight.calibration.corrections import correction_errors
 from toolsight.calibration.online import RigCalibration
@@ -43,6 +44,7 @@ from toolsight.render.base import Renderer
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
+    require_gl()
     r = create_renderer("egl")
     for obj_id, ins in INSTRUMENTS.items():
         r.add_mesh(KEYS[obj_id], ins.render_mesh)

@@ -215,6 +215,7 @@ def _chrome() -> Any:
     return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
 
 
+@pytest.mark.browser
 def test_viewer_runs_the_demo_in_headless_chromium(
     stack: Stack, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -297,6 +298,7 @@ def test_viewer_page_is_public_and_its_api_calls_need_keys(tmp_path: Path) -> No
         assert r.status_code == 404 and r.json()["detail"]["field"] == "instrument_id"
 
 
+@pytest.mark.browser
 def test_viewer_upload_form_runs_a_frame_set(
     stack: Stack, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
