@@ -1,5 +1,6 @@
 """Helpers shared by the benchmarks (run as `python benchmarks/<script>.py`): free ports, process
-CPU times and the `machine` block every benchmark JSON records."""
+CPU times, the local service stack's config and PIDs, percentiles and the `machine` block every
+benchmark JSON records."""
 
 from __future__ import annotations
 
@@ -8,9 +9,12 @@ import platform
 import socket
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from toolsight.versions import gl_renderer, library_versions
+
+if TYPE_CHECKING:
+    from services.launch import Stack, StackConfig
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -20,6 +24,37 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def local_stack_config(tmp: Path, namespace: str, **kw: Any) -> StackConfig:
+    """`services.launch.StackConfig` of a stack on free ports with its own redis-server on a
+    free port, the model store `tmp/model_store` and the data dir `tmp/serve`; `kw`: the rest."""
+    from services.launch import StackConfig
+
+    return StackConfig(
+        port_base=None,
+        redis_url=f"redis://127.0.0.1:{free_port()}/0",
+        model_store=tmp / "model_store",
+        data_dir=tmp / "serve",
+        namespace=namespace,
+        **kw,
+    )
+
+
+def stack_pids(stack: Stack) -> list[int]:
+    """PIDs of a started `services.launch.Stack`: its processes and its redis-server."""
+    pids = [p.popen.pid for p in stack.procs]
+    if stack.redis_proc is not None:
+        pids.append(stack.redis_proc.popen.pid)
+    return pids
+
+
+def percentile(values: list[float], q: float) -> float | None:
+    """The nearest-rank `q` quantile of `values` (None when empty)."""
+    if not values:
+        return None
+    v = sorted(values)
+    return v[min(len(v) - 1, round(q * (len(v) - 1)))]
 
 
 def proc_cpu_s(pids: Iterable[int], children: bool = True) -> float:

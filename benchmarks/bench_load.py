@@ -28,21 +28,14 @@ from typing import Any
 
 import httpx
 import redis
-from _procs import free_port, machine_info, proc_cpu_s
+from _procs import local_stack_config, machine_info, percentile, proc_cpu_s, stack_pids
 
 from services.client import GatewayClient, estimate_parts
-from services.launch import Stack, StackConfig, parse_replicas
+from services.launch import Stack, parse_replicas
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 
 RESULTS = Path(__file__).parent / "results" / "load.json"
-
-
-def _pct(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    v = sorted(values)
-    return v[min(len(v) - 1, round(q * (len(v) - 1)))]
 
 
 def main() -> int:
@@ -83,13 +76,10 @@ def main() -> int:
     (sample,) = dataset.multiview_samples()
     ns = f"load-{uuid.uuid4().hex[:6]}"
     stack = Stack(
-        StackConfig(
+        local_stack_config(
+            tmp,
+            ns,
             replicas=parse_replicas(args.replicas),
-            port_base=None,
-            redis_url=f"redis://127.0.0.1:{free_port()}/0",
-            model_store=tmp / "model_store",
-            data_dir=tmp / "serve",
-            namespace=ns,
             log_level="WARNING",
             extra_env={
                 "TOOLSIGHT_MAX_QUEUED_JOBS": str(args.max_queued),
@@ -109,9 +99,7 @@ def main() -> int:
                 dataset, sample, options={"instrument_ids": list(ids.values())}
             )
             client.estimate(request, files)  # warm-up: template banks, GL programs
-        pids = [p.popen.pid for p in stack.procs]
-        if stack.redis_proc is not None:
-            pids.append(stack.redis_proc.popen.pid)
+        pids = stack_pids(stack)
         http = httpx.Client(base_url=stack.gateway_url, timeout=args.timeout_s + 30)
         body = [("request", (None, json.dumps(request).encode(), "application/json"))]
 
@@ -174,12 +162,12 @@ def main() -> int:
             "unanswered": sum(1 for c in calls if c["status"] is None),
             "lost": len(lost),
             "latency_200_s": {
-                "p50": _pct(ok, 0.5),
-                "p95": _pct(ok, 0.95),
+                "p50": percentile(ok, 0.5),
+                "p95": percentile(ok, 0.95),
                 "max": max(ok, default=None),
                 "mean": statistics.fmean(ok) if ok else None,
             },
-            "latency_429_s": {"p50": _pct(busy, 0.5), "p95": _pct(busy, 0.95)},
+            "latency_429_s": {"p50": percentile(busy, 0.5), "p95": percentile(busy, 0.95)},
             "wall_s": wall,
             "throughput_done_per_s": len(ok) / wall,
             "attempts_total": sum(c.get("tries", 1) for c in calls),

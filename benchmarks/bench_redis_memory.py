@@ -25,10 +25,10 @@ from typing import Any
 
 import httpx
 import redis
-from _procs import free_port, machine_info
+from _procs import local_stack_config, machine_info
 
 from services.client import GatewayClient, estimate_parts
-from services.launch import Stack, StackConfig
+from services.launch import Stack
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 
@@ -74,12 +74,9 @@ def main() -> int:
     (sample,) = dataset.multiview_samples()
     ns = f"mem-{uuid.uuid4().hex[:6]}"
     stack = Stack(
-        StackConfig(
-            port_base=None,
-            redis_url=f"redis://127.0.0.1:{free_port()}/0",
-            model_store=tmp / "model_store",
-            data_dir=tmp / "serve",
-            namespace=ns,
+        local_stack_config(
+            tmp,
+            ns,
             log_level="WARNING",
             extra_env={
                 "TOOLSIGHT_TEMPLATE_VIEWS": "12",

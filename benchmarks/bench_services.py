@@ -34,10 +34,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import free_port, machine_info, proc_cpu_s
+from _procs import local_stack_config, machine_info, proc_cpu_s, stack_pids
 
 from services.client import GatewayClient, estimate_parts, pose_matrix
-from services.launch import Stack, StackConfig, parse_replicas
+from services.launch import Stack, parse_replicas
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 from toolsight.detection.pipeline import DetectionConfig, Detector
@@ -46,13 +46,6 @@ from toolsight.predict import load_dataset_instruments
 from toolsight.render import create_renderer
 
 RESULTS = Path(__file__).parent / "results" / "services.json"
-
-
-def _stack_pids(stack: Stack) -> list[int]:
-    pids = [p.popen.pid for p in stack.procs]
-    if stack.redis_proc is not None:
-        pids.append(stack.redis_proc.popen.pid)
-    return pids
 
 
 def _max_pose_diff(result: dict[str, Any], poses: list[Any]) -> tuple[bool, float]:
@@ -111,13 +104,10 @@ def main() -> None:
 
     # -- services side --------------------------------------------------------------------
     stack = Stack(
-        StackConfig(
+        local_stack_config(
+            tmp,
+            "bench",
             replicas=parse_replicas(args.replicas),
-            port_base=None,
-            redis_url=f"redis://127.0.0.1:{free_port()}/0",
-            model_store=tmp / "model_store",
-            data_dir=tmp / "serve",
-            namespace="bench",
         )
     )
     t0 = time.perf_counter()
@@ -144,7 +134,7 @@ def main() -> None:
             inproc_first_s, _, first_poses = in_process()
             print(f"first call: services {svc_first_s:.2f} s, in-process {inproc_first_s:.2f} s")
             # CPU the idle stack burns (uvicorn loops, blocking stream reads, Redis)
-            pids = _stack_pids(stack)
+            pids = stack_pids(stack)
             idle0, t0 = proc_cpu_s(pids), time.perf_counter()
             time.sleep(5.0)
             idle_cpu_per_s = (proc_cpu_s(pids) - idle0) / (time.perf_counter() - t0)
@@ -153,7 +143,7 @@ def main() -> None:
             for i in range(args.runs):
                 wall, cpu, last_poses = in_process()
                 inproc_runs.append((wall, cpu))
-                pids = _stack_pids(stack)
+                pids = stack_pids(stack)
                 cpu0 = proc_cpu_s(pids) + time.process_time()
                 t0 = time.perf_counter()
                 call = client.estimate(request, files)

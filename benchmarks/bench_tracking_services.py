@@ -28,10 +28,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import free_port, machine_info, proc_cpu_s
+from _procs import local_stack_config, machine_info, proc_cpu_s, stack_pids
 
 from services.client import GatewayClient, pose_matrix
-from services.launch import Stack, StackConfig
+from services.launch import Stack
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig
 from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
@@ -73,12 +73,9 @@ def main() -> None:
         return {g.obj_id: W @ g.T_cam_from_obj for g in dataset.gt(sid, im)}
 
     stack = Stack(
-        StackConfig(
-            port_base=None,
-            redis_url=f"redis://127.0.0.1:{free_port()}/0",
-            model_store=tmp / "model_store",
-            data_dir=tmp / "serve",
-            namespace="bench-track",
+        local_stack_config(
+            tmp,
+            "bench-track",
             log_level="WARNING",
         )
     )
@@ -86,9 +83,7 @@ def main() -> None:
     rows: dict[str, list[dict[str, Any]]] = {"full": [], "tracked": []}
     tid = f"bench-{uuid.uuid4().hex[:6]}"
     try:
-        pids = [p.popen.pid for p in stack.procs]
-        if stack.redis_proc is not None:
-            pids.append(stack.redis_proc.popen.pid)
+        pids = stack_pids(stack)
         refine_pid = next(p.popen.pid for p in stack.procs if p.name.startswith("refinement"))
         with GatewayClient(stack.gateway_url) as client:
             ids = client.register_dataset_instruments(dataset)

@@ -39,7 +39,7 @@ from typing import Any
 
 import httpx
 import redis
-from _procs import free_port, machine_info
+from _procs import free_port, machine_info, percentile
 
 from services.client import GatewayClient, estimate_parts
 from toolsight.data.bop import BopMultiViewDataset
@@ -48,13 +48,6 @@ from toolsight.data.synth import SynthConfig, generate_dataset
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results" / "chaos_soak.json"
 VICTIMS = ("worker-0", "proposals-0", "association-0", "coarse_pose-0", "refinement-0")
-
-
-def _pct(values: list[float], q: float) -> float | None:
-    if not values:
-        return None
-    v = sorted(values)
-    return v[min(len(v) - 1, round(q * (len(v) - 1)))]
 
 
 def main() -> int:
@@ -236,8 +229,8 @@ def main() -> int:
             "unexplained_5xx": unexplained[:20],
             "n_unexplained_5xx": len(unexplained),
             "latency_ok_s": {
-                "p50": _pct(ok_s, 0.5),
-                "p95": _pct(ok_s, 0.95),
+                "p50": percentile(ok_s, 0.5),
+                "p95": percentile(ok_s, 0.95),
                 "max": max(ok_s, default=None),
             },
             "lost_keys": lost_keys[:20],
