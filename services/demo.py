@@ -302,38 +302,69 @@ def _answer_samples(
     return results
 
 
-def run_demo(args: argparse.Namespace) -> int:
+def _synthesise(args: argparse.Namespace, out: Path) -> tuple[Any, dict[int, str]]:
+    """The demo's scene in OUT/dataset (what an earlier run wrote deleted): the dataset and
+    its instruments' names by id."""
     from toolsight.data.bop import BopMultiViewDataset
     from toolsight.data.synth import generate_dataset
-    from toolsight.demo import demo_synth_config, evaluate_demo, reset_dirs
-    from toolsight.eval.bop_results import write_bop_csv
-    from toolsight.eval.coco_results import write_coco_json
+    from toolsight.demo import demo_synth_config, reset_dirs
 
-    out = Path(args.out)
-    data_dir, overlay_dir, store = out / "dataset", out / "overlays", out / "model_store"
-    plots_dir = out / "plots"
-    reset_dirs(out, [data_dir, overlay_dir, store, plots_dir])
+    data_dir = out / "dataset"
+    reset_dirs(out, [data_dir, out / "overlays", out / "model_store", out / "plots"])
     config = demo_synth_config(args.frames, args.width, args.height, args.seed, args.hard)
     print(f"[demo] synthesising {args.frames} frame(s) x 5 cameras into {data_dir}", flush=True)
     summary = generate_dataset(data_dir, config)
     names = dict(summary.instruments)
     print(f"[demo] {summary.n_images} images, instruments: " + ", ".join(names.values()))
-    dataset = BopMultiViewDataset(data_dir, "test")
-    samples = dataset.multiview_samples()
+    return BopMultiViewDataset(data_dir, "test"), names
 
+
+def _write_and_evaluate(
+    out: Path,
+    dataset: Any,
+    samples: Sequence[Any],
+    results: Sequence[dict[str, Any]],
+    names: Mapping[int, str],
+    n_overlays: int,
+) -> None:
+    """The answers as JSON, BOP19 CSV and COCO detections, evaluated and plotted."""
+    from toolsight.demo import evaluate_demo
+    from toolsight.eval.bop_results import write_bop_csv
+    from toolsight.eval.coco_results import write_coco_json
+
+    (out / "services_results.json").write_text(json.dumps(results, indent=1))
+    estimates = results_to_estimates(samples, results)
+    write_bop_csv(out / "results.csv", estimates)
+    detections = results_to_detections(samples, results)
+    write_coco_json(out / "detections.json", detections)
+    print()
+    evaluation = evaluate_demo(dataset, estimates, detections, "services", names, out / "plots")
+    for text in evaluation.report_lines():
+        print(text)
+    print(
+        f"\n[demo] poses: {out / 'services_results.json'}, {out / 'results.csv'}; "
+        f"detections: {out / 'detections.json'}; "
+        f"overlays: {out / 'overlays'} ({n_overlays} images){evaluation.plots_note}"
+    )
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    dataset, names = _synthesise(args, out)
+    samples = dataset.multiview_samples()
     stack: Stack | None = None
     gateway = args.gateway
     try:
         if gateway is None:
             t0 = time.monotonic()
-            stack = _new_stack(args, out, store)
+            stack = _new_stack(args, out, out / "model_store")
             _start_stack(stack, out, t0)
             gateway = stack.gateway_url
         with GatewayClient(gateway) as client:
             results = _answer_samples(client, args, dataset, samples, names)
             # overlays are rendered by the gateway from the job's frames (kept in Redis for
             # TOOLSIGHT_FRAME_TTL_S), so they are fetched while the stack is up
-            overlays = fetch_overlays(client, samples, results, overlay_dir)
+            overlays = fetch_overlays(client, samples, results, out / "overlays")
     except (LaunchError, GatewayError, TimeoutError) as exc:
         print(f"toolsight demo: error: {exc}", file=sys.stderr)
         return 1
@@ -347,20 +378,7 @@ def run_demo(args: argparse.Namespace) -> int:
         if stack is not None:
             stack.stop()
             _drop_namespace(stack)
-    (out / "services_results.json").write_text(json.dumps(results, indent=1))
-    estimates = results_to_estimates(samples, results)
-    write_bop_csv(out / "results.csv", estimates)
-    detections = results_to_detections(samples, results)
-    write_coco_json(out / "detections.json", detections)
-    print()
-    evaluation = evaluate_demo(dataset, estimates, detections, "services", names, plots_dir)
-    for text in evaluation.report_lines():
-        print(text)
-    print(
-        f"\n[demo] poses: {out / 'services_results.json'}, {out / 'results.csv'}; "
-        f"detections: {out / 'detections.json'}; "
-        f"overlays: {overlay_dir} ({len(overlays)} images){evaluation.plots_note}"
-    )
+    _write_and_evaluate(out, dataset, samples, results, names, len(overlays))
     if args.rerun:
         try:
             n = write_rerun(Path(args.rerun), dataset, samples, results)

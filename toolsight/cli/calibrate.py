@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolsight.cli.common import CliError, open_dataset
+from toolsight.cli.common import CliError, open_dataset, sample_options
 from toolsight.cli.options import (
     add_dataset_options,
     add_limit_option,
@@ -44,12 +44,7 @@ def run(args: argparse.Namespace) -> int:
         result = predict_dataset(
             dataset,
             renderer,
-            cams=args.cams,
-            min_views=args.min_views,
-            masks=args.masks,
-            use_depth=not args.no_depth,
-            limit=args.limit,
-            cache_dir=args.template_cache,
+            **sample_options(args),
             estimator_config=EstimatorConfig(),
             self_calibrate=True,
             calibrate_only=True,

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from toolsight.data.bop import BopMultiViewDataset
+    from toolsight.predict import PredictionRun
 
 
 class CliError(Exception):
@@ -89,5 +90,31 @@ def prebuild_templates(
         for ins in instruments:
             cache.get_or_build(ins, renderer, cfg.templates, descriptor)
             bar.update(1)
+    finally:
+        bar.close()
+
+
+def sample_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The `predict_dataset` / `track_dataset` keyword arguments that `add_dataset_options`,
+    --masks, --no-depth, --limit and --template-cache give."""
+    return {
+        "cams": args.cams,
+        "min_views": args.min_views,
+        "masks": args.masks,
+        "use_depth": not args.no_depth,
+        "limit": args.limit,
+        "cache_dir": args.template_cache,
+    }
+
+
+def predict_with_bar(
+    dataset: BopMultiViewDataset, renderer: Any, quiet: bool, **kwargs: Any
+) -> PredictionRun:
+    """`predict_dataset(dataset, renderer, **kwargs)` with a "predict samples" progress bar."""
+    from toolsight.predict import predict_dataset
+
+    bar = progress_bar("predict samples", quiet=quiet)
+    try:
+        return predict_dataset(dataset, renderer, progress=bar_callback(bar), **kwargs)
     finally:
         bar.close()

@@ -5,10 +5,16 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from toolsight.cli import child
-from toolsight.cli.common import bar_callback, open_dataset, prebuild_templates, progress_bar
+from toolsight.cli.common import (
+    bar_callback,
+    open_dataset,
+    prebuild_templates,
+    predict_with_bar,
+    progress_bar,
+)
 from toolsight.cli.options import (
     add_demo_scene_options,
     add_masks_option,
@@ -133,7 +139,16 @@ def _estimate(
             coarse=True,
             min_mask_px=pipe_cfg.min_mask_px,
         )
-        result = _predict(args, dataset, renderer, pipe_cfg, each(writer, recorder))
+        result = predict_with_bar(
+            dataset,
+            renderer,
+            args.quiet,
+            masks=args.masks,
+            use_depth=not args.no_depth,
+            cache_dir=args.template_cache,
+            config=pipe_cfg,
+            on_sample=each(writer, recorder),
+        )
     finally:
         renderer.release()
         if recorder is not None:
@@ -141,31 +156,6 @@ def _estimate(
     if recorder is not None:
         print(f"[demo] 3D view of {recorder.recording.frames} frame sets: {args.rerun}")
     return result, writer
-
-
-def _predict(
-    args: argparse.Namespace,
-    dataset: BopMultiViewDataset,
-    renderer: Any,
-    pipe_cfg: Any,
-    on_sample: Any,
-) -> PredictionRun:
-    from toolsight.predict import predict_dataset
-
-    bar = progress_bar("predict samples", quiet=args.quiet)
-    try:
-        return predict_dataset(
-            dataset,
-            renderer,
-            masks=args.masks,
-            use_depth=not args.no_depth,
-            cache_dir=args.template_cache,
-            config=pipe_cfg,
-            progress=bar_callback(bar),
-            on_sample=on_sample,
-        )
-    finally:
-        bar.close()
 
 
 def _via_services(args: argparse.Namespace) -> int:

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from toolsight.cli.common import (
     CliError,
-    bar_callback,
     grouping_line,
     open_dataset,
     prebuild_templates,
-    progress_bar,
+    predict_with_bar,
+    sample_options,
 )
 from toolsight.cli.options import (
     add_dataset_options,
@@ -25,8 +25,6 @@ from toolsight.cli.options import (
 from toolsight.cli.outputs import OverlayWriter, each, rerun_recorder
 
 if TYPE_CHECKING:
-    from toolsight.data.bop import BopMultiViewDataset
-    from toolsight.pose.pipeline import PipelineConfig
     from toolsight.predict import PredictionRun
 
 #: `--view-processes` default. It changes only the wall time, never the results (the same code
@@ -101,6 +99,8 @@ def _add_output_options(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from toolsight.detection.pipeline import DetectionConfig
+    from toolsight.estimator import EstimatorConfig
     from toolsight.pose.pipeline import PipelineConfig
     from toolsight.render import create_renderer
 
@@ -128,7 +128,17 @@ def run(args: argparse.Namespace) -> int:
             )
         if args.rerun:
             recorder = rerun_recorder(dataset, Path(args.rerun))
-        result = _predict(args, dataset, renderer, config, each(writer, recorder))
+        result = predict_with_bar(
+            dataset,
+            renderer,
+            args.quiet,
+            **sample_options(args),
+            config=config,
+            on_sample=each(writer, recorder),
+            detection_config=DetectionConfig(view_processes=args.view_processes),
+            estimator_config=EstimatorConfig(verify=not args.no_verify),
+            self_calibrate=args.self_calibrate,
+        )
     except ValueError as exc:
         raise CliError(str(exc)) from None
     finally:
@@ -142,40 +152,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {len(writer.written)} overlay images to {args.viz}")
     _print_summary(args, result)
     return 0
-
-
-def _predict(
-    args: argparse.Namespace,
-    dataset: BopMultiViewDataset,
-    renderer: Any,
-    config: PipelineConfig,
-    on_sample: Any,
-) -> PredictionRun:
-    """`predict_dataset` as the options say, with a progress bar."""
-    from toolsight.detection.pipeline import DetectionConfig
-    from toolsight.estimator import EstimatorConfig
-    from toolsight.predict import predict_dataset
-
-    bar = progress_bar("predict samples", quiet=args.quiet)
-    try:
-        return predict_dataset(
-            dataset,
-            renderer,
-            cams=args.cams,
-            min_views=args.min_views,
-            masks=args.masks,
-            use_depth=not args.no_depth,
-            progress=bar_callback(bar),
-            limit=args.limit,
-            cache_dir=args.template_cache,
-            config=config,
-            on_sample=on_sample,
-            detection_config=DetectionConfig(view_processes=args.view_processes),
-            estimator_config=EstimatorConfig(verify=not args.no_verify),
-            self_calibrate=args.self_calibrate,
-        )
-    finally:
-        bar.close()
 
 
 def _write_outputs(args: argparse.Namespace, result: PredictionRun) -> None:

@@ -6,7 +6,13 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from toolsight.cli.common import CliError, grouping_line, open_dataset, prebuild_templates
+from toolsight.cli.common import (
+    CliError,
+    grouping_line,
+    open_dataset,
+    prebuild_templates,
+    sample_options,
+)
 from toolsight.cli.options import (
     add_dataset_options,
     add_limit_option,
@@ -67,12 +73,7 @@ def run(args: argparse.Namespace) -> int:
         tracked = track_dataset(
             dataset,
             renderer,
-            cams=args.cams,
-            min_views=args.min_views,
-            masks=args.masks,
-            use_depth=not args.no_depth,
-            cache_dir=args.template_cache,
-            limit=args.limit,
+            **sample_options(args),
             on_sample=lambda ts: _show(ts, args.quiet),
         )
     except ValueError as exc:
