@@ -373,3 +373,75 @@ def test_a_rig_file_of_toolsight_rig_import_gives_its_cameras(tmp_path: Path) ->
     np.testing.assert_array_equal(cams[2].dist, dist)
     np.testing.assert_array_equal(cams[5].K, rig.cameras[5].K)
     assert (cams[5].width, cams[5].height) == (320, 240) and cams[5].dist is None
+
+
+# -- the sans-I/O pieces both clients share (toolsight.client.calls, retry.Attempts) ----------
+
+
+def test_attempts_retry_only_what_is_safe_to_repeat() -> None:
+    from toolsight.client.retry import Attempts
+
+    policy = RetryPolicy(max_retries=2, backoff_s=0.5)
+    lost = httpx.ReadError("reset")
+    never_sent = httpx.ConnectError("refused")
+    busy = httpx.Response(503, headers={"Retry-After": "4"})
+    # a registration (not idempotent): retried only when the request never left
+    once = Attempts(policy, idempotent=False)
+    assert once.after_error(lost) is None and once.after_answer(busy) is None
+    assert once.after_error(never_sent) == 0.5
+    # an estimate call (idempotency key): Retry-After honoured, then bounded by max_retries
+    twice = Attempts(policy, idempotent=True)
+    assert twice.after_answer(busy) == 4.0 and twice.after_error(lost) == 1.0
+    assert twice.after_answer(busy) is None and twice.attempt == 2
+    assert Attempts(policy, idempotent=True).after_answer(httpx.Response(500)) is None
+
+
+def test_job_wait_ends_on_done_failed_or_its_deadline() -> None:
+    from toolsight.client.calls import JobWait
+
+    wait = JobWait("j1", timeout_s=60.0)
+    assert wait.outcome({"status": "running"}) is None
+    done = wait.outcome({"status": "done", "result": _result_json("j1")})
+    assert isinstance(done, EstimateResult) and done.job_id == "j1"
+    with pytest.raises(ApiError, match="job j1 cancelled: HTTP 409") as e:
+        wait.outcome({"status": "cancelled", "error_code": 409, "error": "by the client"})
+    assert e.value.status == 409
+    with pytest.raises(TimeoutError, match="job j2 still queued after -1 s"):
+        JobWait("j2", timeout_s=-1.0).outcome({"status": "queued"})
+
+
+def test_ready_wait_keeps_the_order_and_names_a_failure() -> None:
+    from toolsight.client import Instrument, InstrumentFailedError
+    from toolsight.client.calls import ReadyWait
+
+    def info(iid: str, status: str) -> Instrument:
+        d = {"id": iid, "name": f"n-{iid}", "obj_id": 1, "status": status, "error": "bad mesh"}
+        return Instrument.from_json(d)
+
+    wait = ReadyWait(["b", "a"], timeout_s=60.0)
+    wait.record("a", info("a", "ready"))
+    wait.record("b", info("b", "rendering"))
+    assert wait.pending() == ["b"] and wait.finished() is None
+    wait.record("b", info("b", "ready"))
+    assert [i.id for i in wait.finished() or []] == ["b", "a"]
+    with pytest.raises(InstrumentFailedError, match=r"instrument c \(n-c\) failed"):
+        ReadyWait("c", 60.0).record("c", info("c", "failed"))
+    with pytest.raises(TimeoutError, match=r"\['d'\]"):
+        ReadyWait("d", -1.0).finished()
+
+
+def test_register_call_sends_only_the_options_given(tmp_path: Path) -> None:
+    from toolsight.client.calls import register_call
+
+    mesh = tmp_path / "tool.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    plain = register_call(mesh, "tool", "mm")
+    assert plain.data is not None and json.loads(plain.data["metadata"]) == {
+        "name": "tool",
+        "units": "mm",
+    }
+    call = register_call(mesh, "tool", "cm", obj_id=7, center=False, symmetries_discrete=[_T(0)])
+    meta = json.loads(call.data["metadata"]) if call.data else {}
+    assert meta["obj_id"] == 7 and meta["center"] is False and "check_extents" not in meta
+    assert meta["symmetries_discrete"] == [np.eye(4).reshape(16).tolist()]
+    assert not call.idempotent and call.files is not None and call.files[0][1][0] == "tool.obj"
