@@ -46,9 +46,11 @@ from toolsight.data.synth.recording import (
     Track,
     _Builder,
     _crop_texture,
+    carry_glove,
+    move_free_gloves,
     rng_stream,
 )
-from toolsight.geometry.se3 import make_T, rotation_exp, transform_points
+from toolsight.geometry.se3 import rotation_exp, transform_points
 from toolsight.instruments._shapes import sweep
 from toolsight.instruments.instrument import PART_NAMES, Instrument, sample_surface
 from toolsight.instruments.or_set import OR_FIRST_OBJ_ID, OR_NAMES, or_instrument
@@ -787,12 +789,8 @@ def advance(scene: Recording, rng: np.random.Generator, cfg: SynthConfig) -> Non
         z_min = sc.settle_height(tr.asset.shape, R, xy, scene.drape, 20.0)
         z = max(float(T[2, 3]) + rng.normal(0.0, cfg.motion_mm), z_min)
         tr.body.T_world_from_obj = _T(R, xy[0], xy[1], z)
-        if tr.glove is not None and tr.T_obj_from_glove is not None:
-            tr.glove.T_world_from_obj = tr.body.T_world_from_obj @ tr.T_obj_from_glove
-    for g in scene.free_gloves:
-        Tg = g.T_world_from_obj
-        R = rotation_exp(rng.normal(0.0, np.radians(2.0 * cfg.motion_deg), 3)) @ Tg[:3, :3]
-        g.T_world_from_obj = make_T(R, Tg[:3, 3] + rng.normal(0.0, 2.0 * cfg.motion_mm, 3))
+        carry_glove(tr)
+    move_free_gloves(scene, rng, cfg)
 
 
 #: Written to the root of every domain-"or" dataset (`domain.json`).

@@ -606,8 +606,19 @@ def advance(scene: Recording, rng: np.random.Generator, cfg: SynthConfig) -> Non
             z_min = sc.settle_height(shape, R, xy, scene.drape, 20.0)
             z = max(float(T[2, 3]) + rng.normal(0.0, cfg.motion_mm), z_min)
         tr.body.T_world_from_obj = _T(R, xy[0], xy[1], z)
-        if tr.glove is not None and tr.T_obj_from_glove is not None:
-            tr.glove.T_world_from_obj = tr.body.T_world_from_obj @ tr.T_obj_from_glove
+        carry_glove(tr)
+    move_free_gloves(scene, rng, cfg)
+
+
+def carry_glove(tr: Track) -> None:
+    """Move the hand holding `tr` (if any) with the instrument."""
+    if tr.glove is not None and tr.T_obj_from_glove is not None:
+        tr.glove.T_world_from_obj = tr.body.T_world_from_obj @ tr.T_obj_from_glove
+
+
+def move_free_gloves(scene: Recording, rng: np.random.Generator, cfg: SynthConfig) -> None:
+    """One frame of motion of the free hands: rotation and shift at twice the instruments'
+    motion scale (`motion_deg`, `motion_mm`)."""
     for g in scene.free_gloves:
         T = g.T_world_from_obj
         R = rotation_exp(rng.normal(0.0, np.radians(2.0 * cfg.motion_deg), 3)) @ T[:3, :3]

@@ -24,7 +24,7 @@ from toolsight.config_checks import check_at_least, check_positive, check_range
 from toolsight.data.synth import scene as sc
 from toolsight.data.synth.config import SynthConfig
 from toolsight.data.synth.dataset import SynthSummary, generate_dataset
-from toolsight.data.synth.recording import Recording, Track
+from toolsight.data.synth.recording import Recording, Track, carry_glove, move_free_gloves
 from toolsight.geometry.se3 import make_T, rotation_exp
 
 
@@ -134,12 +134,8 @@ class SequenceMover:
                 if z > p[2]:  # bounced off the drape: head up next
                     st.direction[2] = abs(st.direction[2])
             tr.body.T_world_from_obj = make_T(R, np.array([xy[0], xy[1], z]))
-            if tr.glove is not None and tr.T_obj_from_glove is not None:
-                tr.glove.T_world_from_obj = tr.body.T_world_from_obj @ tr.T_obj_from_glove
-        for g in scene.free_gloves:
-            Tg = g.T_world_from_obj
-            R = rotation_exp(rng.normal(0.0, np.radians(2.0 * cfg.motion_deg), 3)) @ Tg[:3, :3]
-            g.T_world_from_obj = make_T(R, Tg[:3, 3] + rng.normal(0.0, 2.0 * cfg.motion_mm, 3))
+            carry_glove(tr)
+        move_free_gloves(scene, rng, cfg)
 
 
 def generate_sequence(
