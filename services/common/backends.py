@@ -8,10 +8,10 @@ replaced), so a frame set gives the same numbers through the services.
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from services.common.model_store import ModelStore, UnknownInstrumentError
 from services.common.settings import Settings
@@ -23,6 +23,8 @@ from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.render import Renderer, create_renderer
 
 _WEIGHTED = {"sam2", "dinov2", "foundationpose"}
+
+T = TypeVar("T")
 
 
 class NotReadyError(RuntimeError):
@@ -100,20 +102,17 @@ class StageBackends:
             descriptor,
             use_depth,
         )
-        det = self._detectors.get(key)
-        if det is None:
-            det = Detector(
+        return _cached(
+            self._detectors,
+            key,
+            lambda: Detector(
                 [ins for _, ins in items],
                 self.renderer,
                 detection_config(self.settings, proposer, descriptor, use_depth),
                 cache_dir=self.store.templates_dir,
-            )
-            self._detectors[key] = det
-            while len(self._detectors) > 4:
-                self._detectors.popitem(last=False)
-        else:
-            self._detectors.move_to_end(key)
-        return det
+            ),
+            4,
+        )
 
     def pose_pipeline(
         self, instrument_ids: Sequence[str], obj_id: int, options: PoseOptions
@@ -126,12 +125,19 @@ class StageBackends:
         meta, ins = items[0]
         config = pipeline_config(options, self.settings.models_dir)
         key = (meta["id"], meta["created_at"], repr(config))
-        pipe = self._poses.get(key)
-        if pipe is None:
-            pipe = PosePipeline([ins], self.renderer, config)
-            self._poses[key] = pipe
-            while len(self._poses) > 16:
-                self._poses.popitem(last=False)
-        else:
-            self._poses.move_to_end(key)
-        return pipe
+        return _cached(self._poses, key, lambda: PosePipeline([ins], self.renderer, config), 16)
+
+
+def _cached(
+    cache: OrderedDict[tuple[Any, ...], T], key: tuple[Any, ...], make: Callable[[], T], size: int
+) -> T:
+    """`cache[key]`, made by `make()` on a miss; least recently used entries beyond `size`
+    are dropped."""
+    hit = cache.get(key)
+    if hit is not None:
+        cache.move_to_end(key)
+        return hit
+    value = cache[key] = make()
+    while len(cache) > size:
+        cache.popitem(last=False)
+    return value

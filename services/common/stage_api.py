@@ -3,7 +3,7 @@ dataclasses; converted at the edge by `services.common.codec`). Every payload ca
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field
 
@@ -41,6 +41,14 @@ class PoseOptions(Payload):
     coarse_backend: str = _PIPELINE.coarse.backend
     max_instances_per_class: int | None = Field(_PIPELINE.max_instances_per_class, ge=1)
     min_instance_score: float = _PIPELINE.min_instance_score
+
+
+def _estimate_pose_options() -> Any:
+    """The `options` field of the requests that judge every instance of a frame set."""
+    return Field(
+        default_factory=PoseOptions,
+        description="the estimate's pose options (use_depth false: the views' depth is not used)",
+    )
 
 
 class StageRequest(Payload):
@@ -116,10 +124,7 @@ class VerifyRequest(StageRequest):
         description="the posed instances (with their masklets), aligned with `poses`"
     )
     poses: list[PosePayload] = Field(description="their final poses (`/v1/refine`), aligned")
-    options: PoseOptions = Field(
-        default_factory=PoseOptions,
-        description="the estimate's pose options (use_depth false: the views' depth is not used)",
-    )
+    options: PoseOptions = _estimate_pose_options()
 
 
 class VerifyResponse(Payload):
@@ -143,10 +148,7 @@ class GateRequest(StageRequest):
         description="the selected instances (with their masklets), aligned with `coarse`"
     )
     coarse: list[CoarsePayload] = Field(description="their coarse poses (`/v1/coarse`), aligned")
-    options: PoseOptions = Field(
-        default_factory=PoseOptions,
-        description="the estimate's pose options (use_depth false: the views' depth is not used)",
-    )
+    options: PoseOptions = _estimate_pose_options()
 
 
 class GateResponse(Payload):

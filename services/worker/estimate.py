@@ -12,7 +12,6 @@ from collections.abc import Callable
 import httpx
 
 from services.common.app import redis_client
-from services.common.codec import pose_from_payload
 from services.common.jobs import EstimateJob
 from services.common.provenance import provenance
 from services.common.settings import Settings
@@ -79,9 +78,7 @@ class EstimateRunner:
         obj_of = dict(zip(job.instrument_ids, job.obj_ids, strict=True))
         answered = answers(
             [obj_of[i] for i in job.requested_ids or job.instrument_ids],
-            [pose_from_payload(p) for p in full.verified.poses]
-            if full.verified is not None
-            else [],
+            full.poses,
             job.by_obj,
             tracked,
         )
@@ -116,11 +113,11 @@ class EstimateRunner:
         """The full path's instances' results (why the tracker let go, in tracking mode)."""
         lost_updates = step.lost_updates if step is not None else {}
         results = []
-        for k, (inst, p, (c, r)) in enumerate(
-            zip(full.selected, full.payloads, full.posed, strict=True)
+        for k, (inst, p, (c, r), pose) in enumerate(
+            zip(full.selected, full.payloads, full.posed, full.poses, strict=True)
         ):
             assert full.verified is not None
-            res = full_result(k, inst, p, c, r, full.verified, job.by_obj, job.cam_ids)
+            res = full_result(k, inst, p, c, r, full.verified, pose, job.by_obj, job.cam_ids)
             if inst.obj_id in lost_updates:  # why the tracker let go of it
                 res.diagnostics["tracker_lost"] = lost_updates[inst.obj_id].message
             results.append(res)

@@ -21,12 +21,14 @@ from services.common.codec import (
     RLEPayload,
     decode_array,
     decode_mask,
+    pose_from_payload,
 )
 from services.common.stage_api import AssociateResponse, ProposeResponse, VerifyResponse
 from services.worker.context import JobRun
 from services.worker.stages import Posed, StageCalls
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.pose.pipeline import select_instances
+from toolsight.pose.types import PoseResult
 
 
 class _RLEMasklet(Masklet):
@@ -77,6 +79,7 @@ class FullPath:
         payloads: their stage payloads, aligned with `selected`.
         posed: their coarse and refined poses, aligned.
         verified: the verification of the refined poses (None without a selected instance).
+        poses: the verified poses, aligned with `selected`.
     """
 
     proposed: list[ProposeResponse] = field(default_factory=list)
@@ -86,6 +89,7 @@ class FullPath:
     payloads: list[InstancePayload] = field(default_factory=list)
     posed: list[Posed] = field(default_factory=list)
     verified: VerifyResponse | None = None
+    poses: list[PoseResult] = field(default_factory=list)
 
 
 def run_full_path(stages: StageCalls, run: JobRun, only: set[int] | None) -> FullPath:
@@ -104,4 +108,5 @@ def run_full_path(stages: StageCalls, run: JobRun, only: set[int] | None) -> Ful
     verified = stages.verify(run, payloads, posed) if selected else None
     if run.job.track_id is not None:
         run.timings["full_path"] = time.perf_counter() - t_full
-    return FullPath(proposed, assoc, len(instances), selected, payloads, posed, verified)
+    poses = [pose_from_payload(q) for q in verified.poses] if verified is not None else []
+    return FullPath(proposed, assoc, len(instances), selected, payloads, posed, verified, poses)

@@ -12,7 +12,6 @@ from services.common.codec import (
     RLEPayload,
     decode_array,
     decode_mask,
-    pose_from_payload,
 )
 from services.common.stage_api import CoarseResponse, RefineResponse, VerifyResponse
 from services.common.tracks import TrackUpdatePayload
@@ -46,13 +45,14 @@ def full_result(
     c: CoarseResponse,
     r: RefineResponse,
     verified: VerifyResponse,
+    pose: PoseResult,
     by_obj: dict[int, tuple[str, str]],
     cam_ids: list[int],
 ) -> InstanceResult:
     """The public result of the full path's instance `k`: the refined pose with its verified
-    status and confidence (`verified.poses[k]`); the detection of an `ok` pose in each view is
-    its rendered visible mask (`verified.masks[k]`), else the proposals' masklet."""
-    pose = pose_from_payload(verified.poses[k])
+    status and confidence (`pose`, of `verified.poses[k]`); the detection of an `ok` pose in
+    each view is its rendered visible mask (`verified.masks[k]`), else the proposals'
+    masklet."""
     rendered = {m.cam_id: m.mask for m in verified.masks[k]}
     iid, name = by_obj[inst.obj_id]
     return InstanceResult(

@@ -15,7 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from services.common.codec import InstancePayload, encode_array
+from services.common.codec import encode_array
 from services.common.stage_api import TrackResponse
 from services.common.tracks import (
     CamMask,
@@ -31,7 +31,7 @@ from services.worker.context import JobRun
 from services.worker.full_path import FullPath
 from services.worker.results import lost_instruments
 from services.worker.stages import StageCalls
-from toolsight.detection.types import Instance3D
+from toolsight.tracking import restarts_track
 
 
 @dataclass
@@ -98,19 +98,18 @@ def begin_tracking(stages: StageCalls, store: TrackStore, run: JobRun) -> Tracki
     return step
 
 
-def track_starts(
-    selected: list[Instance3D], payloads: list[InstancePayload], results: list[InstanceResult]
-) -> list[TrackStart]:
-    """A track start per accepted full-path pose (`results[k]` of `selected[k]`), taught the
-    colours by its instance's masklets."""
+def track_starts(full: FullPath) -> list[TrackStart]:
+    """A track start per full-path pose that restarts a track (`toolsight.tracking.
+    restarts_track`, the rule of `Tracker.update`'s fallback), taught the colours by its
+    instance's masklets."""
     starts: list[TrackStart] = []
-    for inst, p, res in zip(selected, payloads, results, strict=False):
-        if res.status == "rejected" or res.T_world_from_obj is None:
+    for inst, p, pose in zip(full.selected, full.payloads, full.poses, strict=True):
+        if not restarts_track(pose):
             continue
         starts.append(
             TrackStart(
                 obj_id=inst.obj_id,
-                T_world_from_obj=encode_array(np.asarray(res.T_world_from_obj.matrix)),
+                T_world_from_obj=encode_array(np.asarray(pose.T_world_from_obj, np.float64)),
                 masks=[CamMask(cam_id=m.cam_id, mask=m.mask) for m in p.masklets],
             )
         )
@@ -128,7 +127,7 @@ def finish_tracking(
     """(Re)start tracks from the accepted full-path poses, store the state, summarise."""
     job = run.job
     tracks = step.tracks_before_starts()
-    starts = track_starts(full.selected, full.payloads, results)
+    starts = track_starts(full)
     if starts:
         t0 = time.perf_counter()
         started = stages.track(run, tracks, update=False, start=starts)

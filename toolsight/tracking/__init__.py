@@ -12,6 +12,15 @@ from toolsight.tracking.tracker import (
     TrackingError,
     TrackPath,
     TrackUpdate,
+    restarts_track,
 )
 
-__all__ = ["FullEstimate", "TrackPath", "TrackUpdate", "Tracker", "TrackingConfig", "TrackingError"]
+__all__ = [
+    "FullEstimate",
+    "TrackPath",
+    "TrackUpdate",
+    "Tracker",
+    "TrackingConfig",
+    "TrackingError",
+    "restarts_track",
+]

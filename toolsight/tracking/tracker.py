@@ -325,6 +325,13 @@ class FullEstimate:
 Fallback = Callable[[FrameSet, Sequence[int]], Mapping[int, FullEstimate]]
 
 
+def restarts_track(pose: PoseResult) -> bool:
+    """Whether a full estimation's pose (re)starts a track: not rejected, with a finite
+    `T_world_from_obj`. The hand-off rule of `Tracker.update`'s fallback and of the services'
+    tracking mode (services/worker/tracking.py, whose full path runs through the stages)."""
+    return pose.status != PoseStatus.REJECTED and bool(np.all(np.isfinite(pose.T_world_from_obj)))
+
+
 @dataclass
 class TrackUpdate:
     """One track in one frame set.
@@ -729,7 +736,7 @@ class Tracker:
                 u.message += "; fallback: not found"
                 continue
             p = fe.pose
-            if p.status == PoseStatus.REJECTED or not np.all(np.isfinite(p.T_world_from_obj)):
+            if not restarts_track(p):
                 u.message += f"; fallback: {p.status.value} ({p.message})"
                 continue
             T = np.asarray(p.T_world_from_obj, dtype=np.float64)
