@@ -338,7 +338,7 @@ def test_backend_registry_names_known_backends() -> None:
     assert create_coarse_backend("classical", config=cfg).config is cfg
     with pytest.raises(ValueError, match=r"unknown coarse pose backend 'nope'.*classical.*found"):
         create_coarse_backend("nope")
-    with pytest.raises(ValueError, match="known backends"):
+    with pytest.raises(ValueError, match=r"unknown coarse pose backend 'nope'; available"):
         CoarsePoseEstimator(None, CoarsePoseConfig(backend="nope"))  # type: ignore[arg-type]
 
 

@@ -36,7 +36,7 @@ from toolsight.pose.backends import (
     CoarseBackend,
     CoarseSession,
     RefineOutput,
-    available_coarse_backends,
+    check_coarse_backend,
     create_coarse_backend,
 )
 from toolsight.pose.hypotheses import (
@@ -392,11 +392,8 @@ class CoarsePoseEstimator:
         self.renderer = renderer
         self.config = config or CoarsePoseConfig()
         self.use_depth = use_depth
-        if backend is None and self.config.backend not in available_coarse_backends():
-            raise ValueError(
-                f"unknown coarse pose backend {self.config.backend!r}; known backends: "
-                f"{available_coarse_backends()}"
-            )
+        if backend is None:
+            check_coarse_backend(self.config.backend)
         self._backend = backend
         self._cache: OrderedDict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = (
             OrderedDict()

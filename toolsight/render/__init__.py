@@ -5,9 +5,9 @@ The moderngl/EGL backend is imported lazily, so importing this package needs no 
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
+from toolsight.registry import Registry
 from toolsight.render.base import Light, Renderer, RenderItem, RenderOutput
 from toolsight.render.errors import RendererUnavailableError
 from toolsight.render.material import MATTE, STEEL, Material
@@ -39,12 +39,12 @@ def _create_egl(**kwargs: Any) -> Renderer:
     return ModernGLRenderer(**kwargs)
 
 
-_BACKENDS: dict[str, Callable[..., Renderer]] = {"egl": _create_egl}
+_REGISTRY: Registry[Renderer] = Registry("renderer backend", {"egl": _create_egl})
 
 
 def available_backends() -> list[str]:
     """Names accepted by `create_renderer`."""
-    return sorted(_BACKENDS)
+    return _REGISTRY.names()
 
 
 def create_renderer(backend: str = "egl", **kwargs: Any) -> Renderer:
@@ -60,10 +60,4 @@ def create_renderer(backend: str = "egl", **kwargs: Any) -> Renderer:
         RendererUnavailableError (a RuntimeError): the backend's libraries or EGL are missing;
             the message names the packages to install.
     """
-    try:
-        factory = _BACKENDS[backend]
-    except KeyError:
-        raise ValueError(
-            f"unknown renderer backend {backend!r}; known backends: {available_backends()}"
-        ) from None
-    return factory(**kwargs)
+    return _REGISTRY.create(backend, **kwargs)

@@ -11,72 +11,42 @@ rule 6).
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable
 from typing import Any
 
 from toolsight.detection.proposals.base import Proposer
+from toolsight.registry import BackendUnavailableError, Registry, config_from_kwargs, lazy_factory
 
 
-class ProposerUnavailableError(RuntimeError):
+class ProposerUnavailableError(BackendUnavailableError):
     """A registered backend cannot be created (missing module, extra or model file)."""
 
 
 def _classical(**kwargs: Any) -> Proposer:
     from toolsight.detection.proposals.classical import ClassicalProposer, ClassicalProposerConfig
 
-    config = kwargs.pop("config", None)
-    if config is not None and kwargs:
-        raise ValueError(
-            f"pass config= or ClassicalProposerConfig fields, not both (got {sorted(kwargs)})"
-        )
-    if config is None:
-        try:
-            config = ClassicalProposerConfig(**kwargs)
-        except TypeError as e:
-            raise ValueError(f"classical proposer: {e}") from None
-    if not isinstance(config, ClassicalProposerConfig):
-        raise ValueError(f"config must be a ClassicalProposerConfig, got {type(config).__name__}")
-    return ClassicalProposer(config)
+    return ClassicalProposer(
+        config_from_kwargs(kwargs, ClassicalProposerConfig, "classical proposer")
+    )
 
 
-def _lazy(modules: tuple[str, ...], attr: str, hint: str) -> Callable[..., Proposer]:
-    def factory(**kwargs: Any) -> Proposer:
-        errors: list[str] = []
-        for module in modules:
-            try:
-                mod = importlib.import_module(module)
-            except ImportError as e:
-                errors.append(f"{module!r}: {e}")
-                continue
-            cls = getattr(mod, attr, None)
-            if cls is None:
-                errors.append(f"{module!r} does not define {attr!r}")
-                continue
-            return cls(**kwargs)
-        raise ProposerUnavailableError(
-            f"proposal backend needs {attr!r} from one of {list(modules)}, none usable "
-            f"({'; '.join(errors)}). {hint}"
-        )
-
-    return factory
-
-
-#: name -> factory(**kwargs) -> Proposer. Constant: backends are added here, not at runtime.
-_FACTORIES: dict[str, Callable[..., Proposer]] = {
-    "classical": _classical,
-    "sam2": _lazy(
-        ("toolsight.detection.proposals.sam2",),
-        "Sam2Proposer",
-        "Install the 'onnx' extra (pip install toolsight[onnx]) and pass the paths of a local "
-        "SAM2 ONNX export (see MODEL_CONTRACTS.md), or use the 'classical' backend.",
-    ),
-}
+_REGISTRY: Registry[Proposer] = Registry(
+    "proposer",
+    {
+        "classical": _classical,
+        "sam2": lazy_factory(
+            "toolsight.detection.proposals.sam2",
+            "Sam2Proposer",
+            "Install the 'onnx' extra (pip install toolsight[onnx]) and pass the paths of a "
+            "local SAM2 ONNX export (see MODEL_CONTRACTS.md), or use the 'classical' backend.",
+            ProposerUnavailableError,
+        ),
+    },
+)
 
 
 def available_proposers() -> list[str]:
     """Registered backend names (whether or not their dependencies are installed)."""
-    return sorted(_FACTORIES)
+    return _REGISTRY.names()
 
 
 def create_proposer(name: str = "classical", **kwargs: Any) -> Proposer:
@@ -87,9 +57,7 @@ def create_proposer(name: str = "classical", **kwargs: Any) -> Proposer:
         ValueError: unknown name or bad options. ProposerUnavailableError: the backend cannot be
         created (e.g. `sam2` without its module or model files).
     """
-    if name not in _FACTORIES:
-        raise ValueError(f"unknown proposer {name!r}; available: {available_proposers()}")
-    return _FACTORIES[name](**kwargs)
+    return _REGISTRY.create(name, **kwargs)
 
 
 __all__ = [

@@ -18,13 +18,14 @@ Factories import their heavy dependencies lazily, so importing this package is c
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from toolsight.pose.types import PoseView
+from toolsight.registry import BackendUnavailableError, Registry, lazy_factory
 from toolsight.render.base import Renderer
 
 if TYPE_CHECKING:
@@ -86,32 +87,40 @@ class CoarseBackend(Protocol):
         ...
 
 
+class CoarseBackendUnavailableError(BackendUnavailableError, ValueError):
+    """A registered coarse backend cannot be created (missing extra or model files); also a
+    ValueError, the type these errors had before the shared registry."""
+
+
 def _create_classical(**kwargs: Any) -> CoarseBackend:
     from toolsight.pose.backends.classical import ClassicalBackend
 
     return ClassicalBackend(**kwargs)
 
 
-def _create_foundationpose(**kwargs: Any) -> CoarseBackend:
-    try:
-        from toolsight.pose.backends.foundationpose import FoundationPoseBackend
-    except ImportError as err:
-        raise ValueError(
-            "the 'foundationpose' coarse backend needs onnxruntime (`pip install "
-            f"toolsight[onnx]`) and the refiner / scorer ONNX files; import failed: {err}"
-        ) from err
-    return FoundationPoseBackend(**kwargs)
-
-
-_BACKENDS: dict[str, Callable[..., CoarseBackend]] = {
-    "classical": _create_classical,
-    "foundationpose": _create_foundationpose,
-}
+_REGISTRY: Registry[CoarseBackend] = Registry(
+    "coarse pose backend",
+    {
+        "classical": _create_classical,
+        "foundationpose": lazy_factory(
+            "toolsight.pose.backends.foundationpose",
+            "FoundationPoseBackend",
+            "The 'foundationpose' coarse backend needs onnxruntime (`pip install "
+            "toolsight[onnx]`) and the refiner / scorer ONNX files.",
+            CoarseBackendUnavailableError,
+        ),
+    },
+)
 
 
 def available_coarse_backends() -> list[str]:
     """Names accepted by `create_coarse_backend`."""
-    return sorted(_BACKENDS)
+    return _REGISTRY.names()
+
+
+def check_coarse_backend(name: str) -> None:
+    """Raise ValueError (listing the available backends) unless `name` is a coarse backend."""
+    _REGISTRY.check(name)
 
 
 def create_coarse_backend(name: str = "classical", **kwargs: Any) -> CoarseBackend:
@@ -125,22 +134,19 @@ def create_coarse_backend(name: str = "classical", **kwargs: Any) -> CoarseBacke
             "foundationpose".
 
     Raises:
-        ValueError: unknown name (the message lists the known backends) or a backend whose
-            optional dependency is missing.
+        ValueError: unknown name (the message lists the available ones).
+        CoarseBackendUnavailableError (a ValueError): a backend whose optional dependency is
+            missing.
     """
-    try:
-        factory = _BACKENDS[name]
-    except KeyError:
-        raise ValueError(
-            f"unknown coarse pose backend {name!r}; known backends: {available_coarse_backends()}"
-        ) from None
-    return factory(**kwargs)
+    return _REGISTRY.create(name, **kwargs)
 
 
 __all__ = [
     "CoarseBackend",
+    "CoarseBackendUnavailableError",
     "CoarseSession",
     "RefineOutput",
     "available_coarse_backends",
+    "check_coarse_backend",
     "create_coarse_backend",
 ]
