@@ -24,6 +24,7 @@ import numpy as np
 from toolsight.eval.evaluate import DetectionReport, PoseReport
 
 if TYPE_CHECKING:
+    from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = [
@@ -122,14 +123,19 @@ def plot_add_cdf(
             lw=1.8,
             label=f"{label} (n={r.overall.n_targets}, median {med_txt})",
         )
-    ax.set_xlim(0.0, max_mm)
-    ax.set_ylim(0.0, 101.0)
-    ax.set_xlabel("ADD(-S) error [mm]")
-    ax.set_ylabel("targets with error below x [%]")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
+    _finish(ax, (0.0, max_mm), "ADD(-S) error [mm]", "targets with error below x [%]", title)
     ax.legend(loc="lower right", fontsize=8)
     return _save(fig, path)
+
+
+def _finish(ax: Axes, xlim: tuple[float, float], xlabel: str, ylabel: str, title: str) -> None:
+    """Limits (y: 0..101 %), labels, title and grid of a percentage curve plot."""
+    ax.set_xlim(*xlim)
+    ax.set_ylim(0.0, 101.0)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
 
 
 def plot_ap_vs_iou(
@@ -162,12 +168,7 @@ def plot_ap_vs_iou(
             drawn += 1
     if drawn == 0:
         raise ValueError("reports: no per-IoU AP to plot (no ground truth evaluated)")
-    ax.set_xlim(0.48, 0.97)
-    ax.set_ylim(0.0, 101.0)
-    ax.set_xlabel("IoU threshold")
-    ax.set_ylabel("AP [%]")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
+    _finish(ax, (0.48, 0.97), "IoU threshold", "AP [%]", title)
     ax.legend(loc="lower left", fontsize=8)
     return _save(fig, path)
 
