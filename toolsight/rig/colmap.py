@@ -22,7 +22,7 @@ import numpy as np
 
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.conventions import units_to_mm
-from toolsight.rig.rig_file import Rig, RigError
+from toolsight.rig.rig_file import Rig, RigError, read_text
 
 #: COLMAP camera model -> (parameter names, OpenCV distortion built from the parameters).
 _MODELS: dict[str, tuple[str, ...]] = {
@@ -40,12 +40,7 @@ COLMAP_PIXEL_OFFSET = 0.5
 def _data_lines(path: Path) -> list[tuple[int, str]]:
     """(line number, text) of the non-comment lines; blank lines are kept (images.txt uses an
     empty 2D-points line)."""
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise RigError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RigError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path)
     return [(i + 1, ln.strip()) for i, ln in enumerate(text.splitlines()) if not ln.startswith("#")]
 
 

@@ -193,6 +193,16 @@ def rig_from_dict(data: Any, where: str = "rig") -> Rig:
     return Rig(cameras, names)
 
 
+def read_text(path: Path) -> str:
+    """The text of a rig input file; `RigError` when it is absent or unreadable."""
+    try:
+        return path.read_text()
+    except FileNotFoundError:
+        raise RigError(f"{path}: file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RigError(f"{path}: cannot read ({exc})") from None
+
+
 def read_rig(path: str | Path) -> Rig:
     """Read a rig file written by `write_rig` (or by hand in its format)."""
     path = Path(path)

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from toolsight.rig.rig_file import RigError
+from toolsight.rig.rig_file import RigError, read_text
 
 
 def load_yaml(path: Path) -> Any:
@@ -15,12 +15,7 @@ def load_yaml(path: Path) -> Any:
     leading OpenCV `%YAML:1.0` directive (not valid YAML 1.1) is skipped."""
     import yaml
 
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise RigError(f"{path}: file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise RigError(f"{path}: cannot read ({exc})") from None
+    text = read_text(path)
     if text.startswith("%YAML:"):
         text = text.split("\n", 1)[1] if "\n" in text else ""
     try:
