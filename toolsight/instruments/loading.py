@@ -281,6 +281,17 @@ def _read_meshes(path: Path) -> list[trimesh.Trimesh]:
     return with_faces
 
 
+def _check_finite(mesh: trimesh.Trimesh, label: object) -> None:
+    """`InstrumentError` naming `label` when a vertex of `mesh` is NaN or inf."""
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    bad = ~np.isfinite(verts).all(axis=1)
+    if bad.any():
+        raise InstrumentError(
+            f"instrument mesh {label} has {int(bad.sum())} non-finite (NaN/inf) vertices, "
+            f"first at index {int(np.flatnonzero(bad)[0])}"
+        )
+
+
 def instrument_from_mesh(
     mesh: trimesh.Trimesh,
     *,
@@ -316,13 +327,7 @@ def instrument_from_mesh(
         raise InstrumentError(f"instrument mesh {label} is empty (no vertices)")
     if len(mesh.faces) == 0:
         raise InstrumentError(f"instrument mesh {label} has no faces (it is a point cloud)")
-    verts = np.asarray(mesh.vertices, dtype=np.float64)
-    bad = ~np.isfinite(verts).all(axis=1)
-    if bad.any():
-        raise InstrumentError(
-            f"instrument mesh {label} has {int(bad.sum())} non-finite (NaN/inf) vertices, "
-            f"first at index {int(np.flatnonzero(bad)[0])}"
-        )
+    _check_finite(mesh, label)
     m = _normalise_visual(copy_mesh(mesh))
     m.apply_scale(float(scale_to_mm))
     offset = np.zeros(3)
@@ -396,13 +401,7 @@ def load_instrument(
         raise InstrumentError(f"instrument mesh file not found: {p}")
     meshes = [_normalise_visual(m) for m in _read_meshes(p)]
     for m in meshes:
-        v = np.asarray(m.vertices, dtype=np.float64)
-        bad = ~np.isfinite(v).all(axis=1)
-        if bad.any():
-            raise InstrumentError(
-                f"instrument mesh {p} has {int(bad.sum())} non-finite (NaN/inf) vertices, "
-                f"first at index {int(np.flatnonzero(bad)[0])}"
-            )
+        _check_finite(m, p)
     mesh = _concatenate([_weld(m) for m in meshes])
     extents_mm = np.asarray(mesh.extents, dtype=np.float64) * scale
     lo, hi = PLAUSIBLE_EXTENT_MM
