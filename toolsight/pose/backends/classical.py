@@ -35,7 +35,7 @@ from toolsight.config_checks import check_at_least, check_fraction, check_positi
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import rotation_exp
 from toolsight.instruments.instrument import Instrument
-from toolsight.pose.backends import RefineOutput
+from toolsight.pose.backends.base import RefineOutput
 from toolsight.pose.types import PoseView
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
 

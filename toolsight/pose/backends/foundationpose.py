@@ -27,7 +27,7 @@ from toolsight.models.foundationpose import (
     FPObservation,
     prepare_observation,
 )
-from toolsight.pose.backends import RefineOutput
+from toolsight.pose.backends.base import RefineOutput
 from toolsight.pose.types import PoseView
 from toolsight.render.base import Renderer
 
