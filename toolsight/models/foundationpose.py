@@ -40,6 +40,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import cv2
 import numpy as np
@@ -587,17 +588,11 @@ class FoundationPoseNetwork:
         return self.onnx.run(feeds, self.output_names)
 
 
-class FoundationPoseRefiner:
-    """FoundationPose pose refiner (see the module docstring).
+class _FoundationPoseModel:
+    """One FoundationPose network (`role`) with its pre/post-processing constants; the
+    arguments are those of `FoundationPoseRefiner`."""
 
-    Args:
-        models_dir: directory with `refine_model.onnx` (Isaac ROS) or `refiner_net.onnx` (TAO).
-        model_path: explicit file instead.
-        family: "auto" (by file name / tensors), "isaac" or "tao".
-        providers: ONNX Runtime providers (None/"cpu", "cuda", "auto" or a list).
-        threads: ONNX Runtime intra-op threads.
-        config: pre/post-processing constants.
-    """
+    role: ClassVar[str]
 
     def __init__(
         self,
@@ -611,13 +606,28 @@ class FoundationPoseRefiner:
     ) -> None:
         self.config = config or FoundationPoseConfig()
         self.network = FoundationPoseNetwork(
-            "refiner",
+            self.role,
             models_dir,
             model_path=model_path,
             family=family,
             providers=providers,
             threads=threads,
         )
+
+
+class FoundationPoseRefiner(_FoundationPoseModel):
+    """FoundationPose pose refiner (see the module docstring).
+
+    Args:
+        models_dir: directory with `refine_model.onnx` (Isaac ROS) or `refiner_net.onnx` (TAO).
+        model_path: explicit file instead.
+        family: "auto" (by file name / tensors), "isaac" or "tao".
+        providers: ONNX Runtime providers (None/"cpu", "cuda", "auto" or a list).
+        threads: ONNX Runtime intra-op threads.
+        config: pre/post-processing constants.
+    """
+
+    role = "refiner"
 
     def predict(self, rendered: np.ndarray, observed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Raw (trans (N, 3), rot (N, 3)) float64 for (N, 6, 160, 160) inputs, in chunks."""
@@ -704,29 +714,11 @@ class FoundationPoseRefiner:
         )
 
 
-class FoundationPoseScorer:
+class FoundationPoseScorer(_FoundationPoseModel):
     """FoundationPose pose scorer (see the module docstring); same arguments as
     `FoundationPoseRefiner` with `score_model.onnx` / `score_net.onnx`."""
 
-    def __init__(
-        self,
-        models_dir: str | Path | None = None,
-        *,
-        model_path: str | Path | None = None,
-        family: str = "auto",
-        providers: str | Sequence[str] | None = None,
-        threads: int | None = None,
-        config: FoundationPoseConfig | None = None,
-    ) -> None:
-        self.config = config or FoundationPoseConfig()
-        self.network = FoundationPoseNetwork(
-            "scorer",
-            models_dir,
-            model_path=model_path,
-            family=family,
-            providers=providers,
-            threads=threads,
-        )
+    role = "scorer"
 
     def predict(self, rendered: np.ndarray, observed: np.ndarray) -> np.ndarray:
         """(L,) float64 logits of L (L, 6, 160, 160) pairs in ONE forward pass (the scorer
