@@ -34,9 +34,8 @@ from toolsight.instruments._shapes import (
     polyline,
     profile,
     sweep,
+    x_turned_pair,
 )
-
-_R_X_PI = np.diag([1.0, -1.0, -1.0, 1.0])  # 180 degrees about x
 
 
 def _about_pivot(deg: float, x: float, y: float, z: float = 0.0) -> np.ndarray:
@@ -221,8 +220,7 @@ def _reduction_clamp(at: Placer) -> Build:
     lock = sweep(
         along_x(109.0, 127.0, 5), (7.0, 4.4), material=SATIN, segments=20, power=5.0, turned=True
     )
-    parts = half + [p.transformed(_R_X_PI) for p in half] + [at.place(lock)]
-    return parts, [_R_X_PI.copy()], []
+    return x_turned_pair(half, [at.place(lock)])
 
 
 def _wrench_head(cx: float, opening: float, gap_deg: float, ring_w: float, half_t: float) -> Part:
@@ -341,8 +339,7 @@ def _bone_mallet(at: Placer) -> Build:
         - 0.6 * ribs
     )
     grip = sweep(gpth, r, material=GRIP, segments=24, turned=True)
-    parts = half + [p.transformed(_R_X_PI) for p in half] + [at.place(neck), at.place(grip)]
-    return parts, [_R_X_PI.copy()], []
+    return x_turned_pair(half, [at.place(neck), at.place(grip)])
 
 
 #: Domain-"or" builders in obj_id order.

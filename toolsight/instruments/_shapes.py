@@ -52,6 +52,17 @@ class Placer(Protocol):
 Build = tuple[list[Part], list[np.ndarray], list[ContinuousSymmetry]]
 
 
+#: (4, 4) rotation by 180 degrees about x.
+R_X_PI = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def x_turned_pair(half: list[Part], shared: list[Part]) -> Build:
+    """A build of one half, its copy rotated by 180 degrees about x (sharing the UVs) and the
+    `shared` parts, with that rotation declared as its discrete symmetry."""
+    parts = half + [p.transformed(R_X_PI) for p in half] + shared
+    return parts, [R_X_PI.copy()], []
+
+
 def bezier(ctrl: np.ndarray | list[list[float]], n: int) -> np.ndarray:
     """(n, 3) points on the Bezier curve with control points ctrl (K, 3) (de Casteljau)."""
     c = np.asarray(ctrl, dtype=np.float64)

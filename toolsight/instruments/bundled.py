@@ -51,6 +51,7 @@ from toolsight.instruments._shapes import (
     polyline,
     profile,
     sweep,
+    x_turned_pair,
 )
 from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.loading import instrument_from_mesh
@@ -101,7 +102,6 @@ STYLES: tuple[str, ...] = ("normal", "steel")
 _TILE = 512  # atlas tile size, px
 _PX_PER_MM = 2.0  # texel density of the procedural textures
 _PAD = 4  # px kept free at tile borders against bilinear bleeding
-_R_X_PI = np.diag([1.0, -1.0, -1.0, 1.0])  # 180 degrees about x
 
 
 class _Atlas:
@@ -300,8 +300,7 @@ def _forceps(at: Placer) -> Build:
         along_x(-1.0, 13.0, 4), (4.4, 3.0), material=STEEL, segments=20, power=4.0, turned=True
     )
     half = [at.place(p) for p in (tine, sleeve)]
-    parts = half + [p.transformed(_R_X_PI) for p in half] + [at.place(block)]
-    return parts, [_R_X_PI.copy()], []
+    return x_turned_pair(half, [at.place(block)])
 
 
 def _ring_clamp(
@@ -351,8 +350,7 @@ def _ring_clamp(
     half = [ring, shank, tab_part] + ([jaw_half] if jaw_half is not None else [])
     half = [at.place(p) for p in half]
     shared = [lock] + ([jaw_shared] if jaw_shared is not None else [])
-    parts = half + [p.transformed(_R_X_PI) for p in half] + [at.place(p) for p in shared]
-    return parts, [_R_X_PI.copy()], []
+    return x_turned_pair(half, [at.place(p) for p in shared])
 
 
 def _needle_holder(at: Placer) -> Build:
