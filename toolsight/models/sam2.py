@@ -295,38 +295,30 @@ class Sam2Model:
         providers: str | Sequence[str] | None = None,
         threads: int | None = None,
     ) -> None:
-        enc_file = find_model_file(
-            models_dir,
-            ENCODER_PATTERNS,
-            what="SAM2 image encoder",
-            expected=_expected(ENCODER_CONTRACTS),
-            subdir="sam2",
-            explicit=encoder_path,
+        # both files are located before either is loaded (a missing file is reported first)
+        parts = (
+            ("SAM2 image encoder", ENCODER_PATTERNS, ENCODER_CONTRACTS, encoder_path),
+            ("SAM2 mask decoder", DECODER_PATTERNS, DECODER_CONTRACTS, decoder_path),
         )
-        dec_file = find_model_file(
-            models_dir,
-            DECODER_PATTERNS,
-            what="SAM2 mask decoder",
-            expected=_expected(DECODER_CONTRACTS),
-            subdir="sam2",
-            explicit=decoder_path,
-        )
-        self.encoder: OnnxModel = load_session_any(
-            enc_file,
-            ENCODER_CONTRACTS,
-            what="SAM2 image encoder",
-            models_dir=models_dir,
-            providers=providers,
-            threads=threads,
-        )
-        self.decoder: OnnxModel = load_session_any(
-            dec_file,
-            DECODER_CONTRACTS,
-            what="SAM2 mask decoder",
-            models_dir=models_dir,
-            providers=providers,
-            threads=threads,
-        )
+        enc_file, dec_file = [
+            find_model_file(
+                models_dir,
+                patterns,
+                what=what,
+                expected=_expected(cons),
+                subdir="sam2",
+                explicit=explicit,
+            )
+            for what, patterns, cons, explicit in parts
+        ]
+        encoder, decoder = [
+            load_session_any(
+                file, cons, what=what, models_dir=models_dir, providers=providers, threads=threads
+            )
+            for file, (what, _, cons, _) in zip((enc_file, dec_file), parts, strict=True)
+        ]
+        self.encoder: OnnxModel = encoder
+        self.decoder: OnnxModel = decoder
         if self.encoder.contract != self.decoder.contract:
             raise ModelContractError(
                 f"SAM2 encoder {enc_file} is a {self.encoder.contract} export but decoder "
