@@ -272,9 +272,7 @@ class _Target:
         """(problem, residuals (R,), Jacobian (R, 6) w.r.t. the pose, view index per row)."""
         assert self.rnd is not None
         self.rnd.rig = Rig(self.corrected(E))
-        p = Problem(
-            self.rnd, self.obs_idx, self.mod_idx, self.center, "line", with_depth=with_depth
-        )
+        p = Problem(self.rnd, self.obs_idx, self.mod_idx, self.center, with_depth=with_depth)
         r, J = p(T)
         rows_view = np.concatenate([p.view, self.rnd.d_view[: p.d_X.shape[0]]]).astype(np.int64)
         return p, r, J, rows_view
