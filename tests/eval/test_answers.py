@@ -13,11 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import cast
 
-import cv2
 import numpy as np
 import pytest
 import trimesh
 
+from tests.eval._tiny import FilelessDataset, H, W, hull_mask, model_info, tiny_cameras
 from toolsight.cli import main
 from toolsight.data.bop import BopMultiViewDataset, BopMultiViewWriter, GtInstance, scene_id_of
 from toolsight.data.bop_types import MultiViewSample
@@ -25,11 +25,8 @@ from toolsight.eval.answers import AnswerReport, evaluate_answers, format_answer
 from toolsight.eval.bop_results import PoseEstimate, write_bop_csv
 from toolsight.eval.evaluate import PoseEvalConfig, format_report, report_to_dict, report_to_json
 from toolsight.geometry.camera import Camera
-from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp, transform_points
-from toolsight.instruments.model_info import ContinuousSymmetry, ModelInfo
+from toolsight.geometry.se3 import make_T, rotation_exp
 
-W, H = 320, 240
-K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
 BOX, CYL, PIN = 1, 2, 3
 REC = 4
 CAMS = (0, 1, 2)
@@ -46,23 +43,7 @@ def _meshes() -> dict[int, trimesh.Trimesh]:
     }
 
 
-def _info(mesh: trimesh.Trimesh, symmetric: bool) -> ModelInfo:
-    v = np.asarray(mesh.vertices)
-    d = float(np.max(np.linalg.norm(v[:, None] - v[None], axis=2)))
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    sym = (ContinuousSymmetry((0.0, 0.0, 1.0)),) if symmetric else ()
-    return ModelInfo(d, tuple(lo), tuple(hi - lo), symmetries_continuous=sym)
-
-
-DIAMETER = {o: _info(m, o == CYL).diameter for o, m in _meshes().items()}
-
-
-def _mask(cam: Camera, T_world_from_obj: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
-    uv, _ = cam.project(transform_points(T_world_from_obj, np.asarray(mesh.vertices)))
-    hull = cv2.convexHull(np.round(uv).astype(np.int32))
-    m = np.zeros((H, W), np.uint8)
-    cv2.fillConvexPoly(m, hull, 1)
-    return m.astype(bool)
+DIAMETER = {o: model_info(m, o == CYL).diameter for o, m in _meshes().items()}
 
 
 @dataclass
@@ -76,17 +57,13 @@ class Tiny:
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
     root = tmp_path_factory.mktemp("answers_bop")
     meshes = _meshes()
-    cams = {
-        c: Camera(K, W, H, inverse(look_at(np.array(eye), np.zeros(3), np.array([0, -1.0, 0]))))
-        for c, eye in zip(
-            CAMS, [(0.0, 0.0, -350.0), (120.0, 0.0, -330.0), (-100.0, 60.0, -320.0)], strict=True
-        )
-    }
+    cams = tiny_cameras()
+    assert tuple(cams) == CAMS
     gt: dict[tuple[int, int], dict[int, np.ndarray]] = {}
     with BopMultiViewWriter(root) as w:
         w.write_models(
             [
-                (o, _info(m, o == CYL), cast(bytes, m.export(file_type="ply")))
+                (o, model_info(m, o == CYL), cast(bytes, m.export(file_type="ply")))
                 for o, m in meshes.items()
             ]
         )
@@ -100,7 +77,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
                 ),
             }
             for c, cam in cams.items():
-                amodal = [_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
+                amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
                 visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
                 if (c, t) in HIDDEN:  # keep ~5% of the cylinder visible
                     ys, xs = np.nonzero(visib[1])
@@ -285,7 +262,7 @@ def test_cams_select_the_frame_sets_and_report_formats(tiny: Tiny) -> None:
         format_report("x")  # type: ignore[arg-type]
 
 
-class _TwoBoxes:
+class _TwoBoxes(FilelessDataset):
     """Two instances of the box in each of two cameras of one frame set; no gt_info, no files."""
 
     T = (
@@ -293,20 +270,13 @@ class _TwoBoxes:
         make_T(np.eye(3), np.array([50.0, 0.0, 400.0])),
     )
 
-    def gt(self, scene_id: int, im_id: int) -> list[GtInstance]:
-        return [GtInstance(k, BOX, T, None) for k, T in enumerate(self.T)] if im_id == 0 else []
-
-    def load_mask(self, scene_id: int, im_id: int, gt_idx: int, visible: bool = True) -> None:
-        return None
-
-    def multiview_samples(self, cams: object = None, tol_us: int = 8000) -> list[MultiViewSample]:
-        return [MultiViewSample(1, 0, {0: (1000, 0), 1: (1001, 0)})]
-
-    def models_info(self) -> dict[int, ModelInfo]:
-        return {BOX: _info(_meshes()[BOX], False)}
-
-    def model_path(self, obj_id: int) -> Path:
-        raise AssertionError("model_points are given")
+    def __init__(self) -> None:
+        boxes = [GtInstance(k, BOX, T, None) for k, T in enumerate(self.T)]
+        super().__init__(
+            {(1000, 0): boxes, (1001, 0): boxes},
+            [MultiViewSample(1, 0, {0: (1000, 0), 1: (1001, 0)})],
+            {BOX: model_info(_meshes()[BOX], False)},
+        )
 
 
 def test_several_answers_for_one_present_pair_count_one_tp() -> None:

@@ -11,11 +11,11 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import trimesh
 
+from tests.eval._tiny import FilelessDataset, H, W, hull_mask, model_info, tiny_cameras
 from toolsight.data.bop import BopMultiViewDataset, BopMultiViewWriter, scene_id_of
 from toolsight.eval.bop_results import PoseEstimate, write_bop_csv
 from toolsight.eval.coco_results import Detection, bbox_from_mask, write_coco_json
@@ -31,12 +31,8 @@ from toolsight.eval.evaluate import (
     report_to_dict,
     report_to_json,
 )
-from toolsight.geometry.camera import Camera
-from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp, transform_points
-from toolsight.instruments.model_info import ContinuousSymmetry, ModelInfo
+from toolsight.geometry.se3 import make_T, rotation_exp
 
-W, H = 320, 240
-K = np.array([[400.0, 0.0, 160.0], [0.0, 400.0, 120.0], [0.0, 0.0, 1.0]])
 BOX, CYL = 1, 2  # obj ids: a 40x20x10 mm box (no symmetry), a cylinder symmetric about z
 REC = 3
 N_INSTANTS = 2
@@ -50,22 +46,6 @@ def _meshes() -> dict[int, trimesh.Trimesh]:
     }
 
 
-def _info(mesh: trimesh.Trimesh, symmetric: bool) -> ModelInfo:
-    v = np.asarray(mesh.vertices)
-    d = float(np.max(np.linalg.norm(v[:, None] - v[None], axis=2)))
-    lo, hi = v.min(axis=0), v.max(axis=0)
-    sym = (ContinuousSymmetry((0.0, 0.0, 1.0)),) if symmetric else ()
-    return ModelInfo(d, tuple(lo), tuple(hi - lo), symmetries_continuous=sym)
-
-
-def _mask(cam: Camera, T_world_from_obj: np.ndarray, mesh: trimesh.Trimesh) -> np.ndarray:
-    uv, _ = cam.project(transform_points(T_world_from_obj, np.asarray(mesh.vertices)))
-    hull = cv2.convexHull(np.round(uv).astype(np.int32))
-    m = np.zeros((H, W), np.uint8)
-    cv2.fillConvexPoly(m, hull, 1)
-    return m.astype(bool)
-
-
 @dataclass
 class Tiny:
     root: Path
@@ -77,21 +57,14 @@ class Tiny:
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
     root = tmp_path_factory.mktemp("tiny_bop")
     meshes = _meshes()
-    cams = {
-        c: Camera(K, W, H, inverse(look_at(np.array(eye), np.zeros(3), np.array([0, -1.0, 0]))))
-        for c, eye in {
-            0: (0.0, 0.0, -350.0),
-            1: (120.0, 0.0, -330.0),
-            2: (-100.0, 60.0, -320.0),
-        }.items()
-    }
+    cams = tiny_cameras()
     gt: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
     vis: dict[tuple[int, int], list[np.ndarray]] = {}
     with BopMultiViewWriter(root) as w:
         w.write_models(
             [
-                (BOX, _info(meshes[BOX], False), meshes[BOX].export(file_type="ply")),
-                (CYL, _info(meshes[CYL], True), meshes[CYL].export(file_type="ply")),
+                (BOX, model_info(meshes[BOX], False), meshes[BOX].export(file_type="ply")),
+                (CYL, model_info(meshes[CYL], True), meshes[CYL].export(file_type="ply")),
             ]
         )
         for t in range(N_INSTANTS):
@@ -101,7 +74,7 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
             }
             for c, cam in cams.items():
                 sid = scene_id_of(REC, c)
-                amodal = [_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
+                amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
                 visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
                 if t == 0:  # an occluder hides the right half of the box
                     xs = np.nonzero(visib[0].any(axis=0))[0]
@@ -374,36 +347,21 @@ def test_dataset_without_gt_info(tiny: Tiny, tmp_path: Path) -> None:
         evaluate_detections(ds, dets)
 
 
-class _FakeDataset:
+def _fake_dataset(poses: list[np.ndarray]) -> FilelessDataset:
     """Two instances of one object in one image, no gt_info, no model files."""
+    from toolsight.data.bop import GtInstance, MultiViewSample
 
-    def __init__(self, poses: list[np.ndarray]) -> None:
-        from toolsight.data.bop import GtInstance
-
-        self._gt = [GtInstance(k, BOX, T, None) for k, T in enumerate(poses)]
-
-    def gt(self, scene_id: int, im_id: int) -> list:  # type: ignore[type-arg]
-        return self._gt if (scene_id, im_id) == (1000, 0) else []
-
-    def load_mask(self, scene_id: int, im_id: int, gt_idx: int, visible: bool = True) -> None:
-        return None
-
-    def multiview_samples(self, cams: object = None, tol_us: int = 8000) -> list:  # type: ignore[type-arg]
-        from toolsight.data.bop import MultiViewSample
-
-        return [MultiViewSample(1, 0, {0: (1000, 0)})]
-
-    def models_info(self) -> dict[int, ModelInfo]:
-        return {BOX: _info(_meshes()[BOX], False)}
-
-    def model_path(self, obj_id: int) -> Path:
-        raise AssertionError("model_points are given")
+    return FilelessDataset(
+        {(1000, 0): [GtInstance(k, BOX, T, None) for k, T in enumerate(poses)]},
+        [MultiViewSample(1, 0, {0: (1000, 0)})],
+        {BOX: model_info(_meshes()[BOX], False)},
+    )
 
 
 def test_several_instances_of_one_object_are_matched_greedily_by_error() -> None:
     T_a = make_T(np.eye(3), [-50.0, 0.0, 400.0])
     T_b = make_T(np.eye(3), [50.0, 0.0, 400.0])
-    ds = _FakeDataset([T_a, T_b])
+    ds = _fake_dataset([T_a, T_b])
     pts = {BOX: np.asarray(_meshes()[BOX].vertices)}
     ests = [
         PoseEstimate(1000, 0, BOX, 0.9, T_b),  # best score, matches the second instance
