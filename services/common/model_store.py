@@ -64,7 +64,8 @@ def check_instrument_id(instrument_id: str) -> str:
     return instrument_id
 
 
-def _atomic_write_json(path: Path, data: dict[str, Any]) -> None:
+def atomic_write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write `data` to `path` as JSON atomically (a temporary file, fsync, rename)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "w") as f:
@@ -76,6 +77,20 @@ def _atomic_write_json(path: Path, data: dict[str, Any]) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def read_json_records(
+    directory: Path, names: re.Pattern[str], filename: str
+) -> list[dict[str, Any]]:
+    """The JSON file `filename` of every subdirectory of `directory` whose name matches `names`,
+    by directory name; unreadable or partial files are skipped."""
+    out = []
+    for d in sorted(directory.iterdir()):
+        if not names.match(d.name) or not (d / filename).is_file():
+            continue
+        with contextlib.suppress(OSError, json.JSONDecodeError):
+            out.append(json.loads((d / filename).read_text()))
+    return out
 
 
 def _safe_member(name: str) -> PurePosixPath | None:
@@ -114,13 +129,8 @@ class ModelStore:
 
     def list_all(self) -> list[dict[str, Any]]:
         """Every instrument's metadata, by obj_id."""
-        out = []
-        for d in sorted(self.instruments_dir.iterdir()):
-            if not INSTRUMENT_ID.match(d.name) or not (d / "meta.json").is_file():
-                continue
-            with contextlib.suppress(OSError, json.JSONDecodeError):
-                out.append(json.loads((d / "meta.json").read_text()))
-        return sorted(out, key=lambda m: int(m["obj_id"]))
+        metas = read_json_records(self.instruments_dir, INSTRUMENT_ID, "meta.json")
+        return sorted(metas, key=lambda m: int(m["obj_id"]))
 
     def get(self, instrument_id: str) -> dict[str, Any]:
         path = self.instrument_dir(instrument_id) / "meta.json"
@@ -135,7 +145,7 @@ class ModelStore:
             meta = self.get(instrument_id)
             meta.update(fields)
             meta["updated_at"] = time.time()
-            _atomic_write_json(self.instrument_dir(instrument_id) / "meta.json", meta)
+            atomic_write_json(self.instrument_dir(instrument_id) / "meta.json", meta)
             return meta
 
     def ready(self) -> list[dict[str, Any]]:
@@ -225,7 +235,7 @@ class ModelStore:
                     "created_at": now,
                     "updated_at": now,
                 }
-                _atomic_write_json(tmp / "meta.json", meta)
+                atomic_write_json(tmp / "meta.json", meta)
                 os.replace(tmp, final)
             return meta
         except BaseException:

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from services.common.model_store import _atomic_write_json
+from services.common.model_store import atomic_write_json, read_json_records
 
 RIG_ID = re.compile(r"^rig_[0-9a-f]{16}$")
 RIG_VERSION = 1
@@ -102,7 +102,7 @@ class RigStore:
         }
         d = self.dir / rig_id
         d.mkdir()
-        _atomic_write_json(d / "rig.json", rec)
+        atomic_write_json(d / "rig.json", rec)
         return rec
 
     def get(self, rig_id: str) -> dict[str, Any]:
@@ -113,13 +113,7 @@ class RigStore:
 
     def list_all(self) -> list[dict[str, Any]]:
         """Every rig, by id."""
-        out = []
-        for d in sorted(self.dir.iterdir()):
-            if not RIG_ID.match(d.name) or not (d / "rig.json").is_file():
-                continue
-            with contextlib.suppress(OSError, json.JSONDecodeError):
-                out.append(json.loads((d / "rig.json").read_text()))
-        return out
+        return read_json_records(self.dir, RIG_ID, "rig.json")
 
     def update(
         self, rig_id: str, change: Callable[[dict[str, Any]], dict[str, Any] | None]
@@ -133,7 +127,7 @@ class RigStore:
                 return rec
             new["revision"] = int(rec.get("revision", 0)) + 1
             new["updated_at"] = time.time()
-            _atomic_write_json(self.path(rig_id), new)
+            atomic_write_json(self.path(rig_id), new)
             return new
 
     def reset(self, rig_id: str) -> dict[str, Any]:

@@ -22,7 +22,7 @@ from pydantic import ValidationError
 
 from services.common.model_store import ModelStoreError, UnknownInstrumentError
 from services.common.redact import redact_paths
-from services.gateway.pagination import instruments_page
+from services.gateway.pagination import PageLimit, instruments_page
 from services.gateway.schemas import InstrumentAccepted, InstrumentInfo, InstrumentMetadata
 from services.gateway.state import GatewayState, gateway_state
 from services.gateway.uploads import mesh_validator
@@ -124,7 +124,7 @@ def create_router() -> APIRouter:
     def list_instruments(
         request: Request,
         response: Response,
-        limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 100,
+        limit: PageLimit = 100,
         cursor: Annotated[
             str | None, Query(max_length=16, description="the next page's cursor (Link header)")
         ] = None,

@@ -6,12 +6,14 @@ the Redis stream id of the last job entry examined."""
 from __future__ import annotations
 
 import re
-from typing import Any
+from typing import Annotated, Any
 from urllib.parse import urlencode
 
-from fastapi import HTTPException
+from fastapi import HTTPException, Query
 
 _STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
+#: the `limit` query parameter of the instrument and rig lists
+PageLimit = Annotated[int, Query(ge=1, le=1000, description="at most this many")]
 
 
 def next_link(path: str, limit: int, cursor: str) -> str:
@@ -37,6 +39,18 @@ def instruments_page(
     rest = sorted((m for m in metas if int(m["obj_id"]) > after), key=lambda m: int(m["obj_id"]))
     page = rest[:limit]
     link = next_link(path, limit, str(page[-1]["obj_id"])) if len(rest) > limit else None
+    return page, link
+
+
+def rigs_page(
+    recs: list[dict[str, Any]], limit: int, cursor: str | None, path: str
+) -> tuple[list[dict[str, Any]], str | None]:
+    """(the rigs after `cursor` (a checked rig id), sorted by id, at most `limit`; the next
+    page's `Link` or None)."""
+    ordered = sorted(recs, key=lambda r: str(r["id"]))
+    rest = [r for r in ordered if cursor is None or str(r["id"]) > cursor]
+    page = rest[:limit]
+    link = next_link(path, limit, str(page[-1]["id"])) if len(rest) > limit else None
     return page, link
 
 

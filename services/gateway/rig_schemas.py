@@ -9,24 +9,15 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import Field, field_validator
 
-#: largest cam_id (as `schemas.MAX_CAM_ID`).
-MAX_CAM_ID = 2**31 - 1
-MAX_DIST_COEFF = 1e4
+from services.gateway.schema_base import MAX_CAM_ID, MAX_DIST_COEFF, InputModel, OutputModel
+
 #: most cameras of one rig (as the default TOOLSIGHT_MAX_VIEWS order of magnitude).
 MAX_RIG_CAMERAS = 64
 
 
-class _Out(BaseModel):
-    model_config = ConfigDict(ser_json_inf_nan="strings", extra="forbid")
-
-
-class _In(BaseModel):
-    model_config = ConfigDict(ser_json_inf_nan="strings", extra="forbid", allow_inf_nan=False)
-
-
-class RigCamera(_In):
+class RigCamera(InputModel):
     """One calibrated camera of a rig (the camera fields of an estimate view)."""
 
     cam_id: int = Field(ge=0, le=MAX_CAM_ID)
@@ -41,7 +32,7 @@ class RigCamera(_In):
     )
 
 
-class RigCreate(_In):
+class RigCreate(InputModel):
     """The body of `POST /v1/rigs`: `cameras`, or `rig_file` (a rig.json as written by
     `toolsight rig import`), not both."""
 
@@ -62,7 +53,7 @@ class RigCreate(_In):
         return v
 
 
-class CameraCalibrationInfo(_Out):
+class CameraCalibrationInfo(OutputModel):
     """One camera's calibration state."""
 
     cam_id: int
@@ -88,7 +79,7 @@ class CameraCalibrationInfo(_Out):
     )
 
 
-class RigCalibrationInfo(_Out):
+class RigCalibrationInfo(OutputModel):
     """A rig's per-camera corrections and the calibration check (in results: after this frame
     set was added)."""
 
@@ -104,7 +95,7 @@ class RigCalibrationInfo(_Out):
     message: str = Field("", description="why the frame set did not update them, if it did not")
 
 
-class RigInfo(_Out):
+class RigInfo(OutputModel):
     id: str
     name: str
     cameras: list[dict[str, Any]] = Field(
@@ -115,7 +106,7 @@ class RigInfo(_Out):
     updated_at: float
 
 
-class RigCreated(_Out):
+class RigCreated(OutputModel):
     id: str
     status_url: str
     cameras: int

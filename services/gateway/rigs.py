@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, Request, Response
+from fastapi import APIRouter, Query, Request, Response
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
 from pydantic import ValidationError
@@ -19,7 +19,7 @@ from services.common.app import context
 from services.common.rig_calibration import calibration_info, corrected_cameras
 from services.common.rig_store import RIG_ID, RigStore, UnknownRigError
 from services.gateway.frames import RequestError, _extrinsics, _intrinsics
-from services.gateway.pagination import next_link
+from services.gateway.pagination import PageLimit, rigs_page
 from services.gateway.rig_schemas import (
     RigCalibrationInfo,
     RigCamera,
@@ -28,13 +28,10 @@ from services.gateway.rig_schemas import (
     RigInfo,
 )
 from services.gateway.schemas import EstimateRequest, ViewInput
+from services.gateway.validation import field_error
 
 #: the camera fields of a view that a rig supplies
 CAMERA_FIELDS = ("K", "dist", "width", "height", "T_cam_from_world", "cam_R_w2c", "cam_t_w2c")
-
-
-def _err(status: int, field: str, message: str) -> HTTPException:
-    return HTTPException(status, detail={"field": field, "message": message})
 
 
 def _store(request: Request) -> RigStore:
@@ -44,10 +41,10 @@ def _store(request: Request) -> RigStore:
 def _checked_cameras(cameras: list[RigCamera], where: str) -> list[dict[str, Any]]:
     """Validated cameras as stored: K 3x3, dist, size, T 4x4 (a rotation, last row 0 0 0 1)."""
     if not cameras:
-        raise _err(422, where, "a rig needs at least one camera")
+        raise field_error(422, where, "a rig needs at least one camera")
     ids = [c.cam_id for c in cameras]
     if len(set(ids)) != len(ids):
-        raise _err(422, where, f"cam_id values must be unique, got {ids}")
+        raise field_error(422, where, f"cam_id values must be unique, got {ids}")
     out = []
     for i, c in enumerate(cameras):
         at = f"{where}[{i}]"
@@ -56,10 +53,12 @@ def _checked_cameras(cameras: list[RigCamera], where: str) -> list[dict[str, Any
             K = _intrinsics(v, at)
             T = _extrinsics(v, at)
         except RequestError as e:
-            raise _err(422, e.field, str(e).split(": ", 1)[-1]) from None
+            raise field_error(422, e.field, str(e).split(": ", 1)[-1]) from None
         dist = np.asarray(c.dist or [], np.float64)
         if dist.size not in (0, 4, 5, 8, 12, 14):
-            raise _err(422, f"{at}.dist", f"needs 0, 4, 5, 8, 12 or 14 numbers, got {dist.size}")
+            raise field_error(
+                422, f"{at}.dist", f"needs 0, 4, 5, 8, 12 or 14 numbers, got {dist.size}"
+            )
         out.append(
             {
                 "cam_id": c.cam_id,
@@ -75,7 +74,9 @@ def _checked_cameras(cameras: list[RigCamera], where: str) -> list[dict[str, Any
 
 def _cameras_of(body: RigCreate) -> list[dict[str, Any]]:
     if (body.cameras is None) == (body.rig_file is None):
-        raise _err(422, "cameras", "give cameras or rig_file (a rig.json), exactly one of them")
+        raise field_error(
+            422, "cameras", "give cameras or rig_file (a rig.json), exactly one of them"
+        )
     if body.cameras is not None:
         return _checked_cameras(body.cameras, "cameras")
     from toolsight.rig.rig_file import RigError, camera_to_dict, rig_from_dict
@@ -83,7 +84,7 @@ def _cameras_of(body: RigCreate) -> list[dict[str, Any]]:
     try:
         rig = rig_from_dict(body.rig_file, "rig_file")
     except (RigError, ValueError, TypeError, KeyError) as e:
-        raise _err(422, "rig_file", str(e)[:300]) from None
+        raise field_error(422, "rig_file", str(e)[:300]) from None
     try:
         cams = [
             RigCamera.model_validate({k: v for k, v in camera_to_dict(c, cam).items()})
@@ -92,7 +93,7 @@ def _cameras_of(body: RigCreate) -> list[dict[str, Any]]:
     except ValidationError as e:
         err = e.errors(include_url=False)[0]
         loc = ".".join(str(x) for x in err["loc"])
-        raise _err(422, f"rig_file.cameras.{loc}", str(err["msg"])) from None
+        raise field_error(422, f"rig_file.cameras.{loc}", str(err["msg"])) from None
     return _checked_cameras(cams, "rig_file.cameras")
 
 
@@ -111,7 +112,7 @@ def _get(store: RigStore, rig_id: str, field: str = "rig_id") -> dict[str, Any]:
     try:
         return store.get(rig_id)
     except UnknownRigError as e:
-        raise _err(404, field, str(e)[:200]) from None
+        raise field_error(404, field, str(e)[:200]) from None
 
 
 def rig_request(store: RigStore, req: EstimateRequest) -> EstimateRequest:
@@ -128,7 +129,7 @@ def rig_request(store: RigStore, req: EstimateRequest) -> EstimateRequest:
     for i, v in enumerate(req.views):
         given = [f for f in CAMERA_FIELDS if getattr(v, f) is not None]
         if given:
-            raise _err(
+            raise field_error(
                 422,
                 f"views[{i}].{given[0]}",
                 "give rig_id or the views' cameras, not both (the rig supplies K, dist, size "
@@ -140,7 +141,7 @@ def rig_request(store: RigStore, req: EstimateRequest) -> EstimateRequest:
     for i, v in enumerate(req.views):
         cam = cams.get(v.cam_id)
         if cam is None:
-            raise _err(
+            raise field_error(
                 422,
                 f"views[{i}].cam_id",
                 f"rig {req.rig_id} has no camera {v.cam_id} (it has {sorted(cams)})",
@@ -220,18 +221,16 @@ def create_router() -> APIRouter:
     def list_rigs(
         request: Request,
         response: Response,
-        limit: Annotated[int, Query(ge=1, le=1000, description="at most this many")] = 100,
+        limit: PageLimit = 100,
         cursor: Annotated[
             str | None, Query(max_length=20, description="the next page's cursor (Link header)")
         ] = None,
     ) -> list[RigInfo]:
         if cursor is not None and not RIG_ID.match(cursor):
-            raise _err(422, "cursor", "not a cursor of this list (use the Link header's)")
-        recs = sorted(_store(request).list_all(), key=lambda r: str(r["id"]))
-        rest = [r for r in recs if cursor is None or str(r["id"]) > cursor]
-        page = rest[:limit]
-        if len(rest) > limit:
-            response.headers["Link"] = next_link(request.url.path, limit, str(page[-1]["id"]))
+            raise field_error(422, "cursor", "not a cursor of this list (use the Link header's)")
+        page, link = rigs_page(_store(request).list_all(), limit, cursor, request.url.path)
+        if link is not None:
+            response.headers["Link"] = link
         return [_info(r) for r in page]
 
     @router.get("/v1/rigs/{rig_id}", response_model=RigInfo)
@@ -243,7 +242,7 @@ def create_router() -> APIRouter:
         try:
             _store(request).delete(rig_id)
         except UnknownRigError as e:
-            raise _err(404, "rig_id", str(e)[:200]) from None
+            raise field_error(404, "rig_id", str(e)[:200]) from None
         return Response(status_code=204)
 
     @router.post(
@@ -255,6 +254,6 @@ def create_router() -> APIRouter:
         try:
             return _info(_store(request).reset(rig_id))
         except UnknownRigError as e:
-            raise _err(404, "rig_id", str(e)[:200]) from None
+            raise field_error(404, "rig_id", str(e)[:200]) from None
 
     return router

@@ -29,25 +29,14 @@ from services.common.model_store import MAX_OBJ_ID
 from services.common.stage_api import Backends, PoseOptions
 from services.common.tracks import TRACK_ID_PATTERN
 from services.gateway.rig_schemas import RigCalibrationInfo, RigCreate, RigCreated, RigInfo
+from services.gateway.schema_base import MAX_CAM_ID, MAX_DIST_COEFF
+from services.gateway.schema_base import InputModel as _Input
+from services.gateway.schema_base import OutputModel as _Model
 
 _POSE = PoseOptions()
 
-#: largest cam_id (int32; a stage casts ids to C integers).
-MAX_CAM_ID = 2**31 - 1
-#: largest |distortion coefficient| (OpenCV's rational-model coefficients stay far below).
-MAX_DIST_COEFF = 1e4
 #: largest depth_scale, mm per depth unit (1000: depth stored in metres).
 MAX_DEPTH_SCALE = 1000.0
-
-
-class _Model(BaseModel):
-    model_config = ConfigDict(ser_json_inf_nan="strings", extra="forbid")
-
-
-class _Input(_Model):
-    """Request models: NaN / Infinity anywhere is a validation error naming the field."""
-
-    model_config = ConfigDict(ser_json_inf_nan="strings", extra="forbid", allow_inf_nan=False)
 
 
 # --- instruments -------------------------------------------------------------------------------

@@ -98,14 +98,20 @@ class RefinementBackend:
     def _config(self, opts: PoseOptions) -> EstimatorConfig:
         return EstimatorConfig(pipeline=pipeline_config(opts, self.stages.settings.models_dir))
 
+    def _verification(
+        self, req: GateRequest | VerifyRequest, obj_ids: set[int]
+    ) -> tuple[dict[int, Instrument], FrameSet, EstimatorConfig]:
+        """What the verification of `req`'s poses (of instruments `obj_ids`) needs."""
+        instruments = self.pose_instruments(req, obj_ids, req.options)
+        frameset = self.frameset(req.frameset_key, req.options)
+        return instruments, frameset, self._config(req.options)
+
     def gate(self, req: GateRequest) -> GateResponse:
         t0 = time.perf_counter()
         check_aligned(req.instances, req.coarse, "coarse", "coarse poses")
         posed = [instance_from_payload(p) for p in req.instances]
         coarse = [coarse_from_payload(c) for c in req.coarse]
-        instruments = self.pose_instruments(req, {c.obj_id for c in coarse}, req.options)
-        frameset = self.frameset(req.frameset_key, req.options)
-        config = self._config(req.options)
+        instruments, frameset, config = self._verification(req, {c.obj_id for c in coarse})
         conf = coarse_confidence(self.stages.renderer, frameset, instruments, posed, coarse, config)
         return GateResponse(
             confidences=conf,
@@ -119,9 +125,7 @@ class RefinementBackend:
         check_aligned(req.instances, req.poses, "poses", "poses")
         posed = [instance_from_payload(p) for p in req.instances]
         poses = [pose_from_payload(p) for p in req.poses]
-        instruments = self.pose_instruments(req, {p.obj_id for p in poses}, req.options)
-        frameset = self.frameset(req.frameset_key, req.options)
-        config = self._config(req.options)
+        instruments, frameset, config = self._verification(req, {p.obj_id for p in poses})
         out = verify_answers(self.stages.renderer, frameset, instruments, posed, poses, config)
         return VerifyResponse(
             poses=[pose_to_payload(p) for p in out.poses],
