@@ -39,6 +39,10 @@ def test_messages_name_the_field_and_the_value() -> None:
             "b must be in (0, 1] or None, got 0.0",
         ),
         (lambda: check_positive(_Cfg(), "b"), "b must be > 0, got None"),
+        (
+            lambda: check_at_least(_Cfg(a=math.inf), 0, "a", finite=True),
+            "a must be finite and >= 0, got inf",
+        ),
         (lambda: check_choice(_Cfg(mode="z"), "mode", ("x", "y")), "mode must be one of"),
     ]
     for call, message in cases:

@@ -3,13 +3,15 @@
 Every check raises `error` (default `ValueError`; the tracker passes `TrackingError`) with one
 message format that names the field and the value, e.g. ``top_k must be >= 1, got 0``,
 ``member_blend must be in [0, 1], got 1.5``, ``min_depth_mm must be > 0 or None, got -1``,
-``fusion must be one of ('information', 'svd'), got 'x'``. The services answer a config
-`ValueError` with 422 and this text, so the field stays named there too. A NaN never passes a
-range check (the comparisons are written so that it fails them).
+``fusion must be one of ('information', 'svd'), got 'x'``, ``max_mm must be finite and >= 0,
+got inf``. The services answer a config `ValueError` with 422 and this text, so the field stays
+named there too. A NaN never passes a range check (the comparisons are written so that it
+fails them).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 
@@ -37,22 +39,30 @@ def check_range(
     lo_open: bool = False,
     hi_open: bool = False,
     allow_none: bool = False,
+    finite: bool = False,
     error: type[ValueError] = ValueError,
 ) -> None:
     """Each field `names` of `obj` lies in the range [lo, hi] (an open end with `lo_open` /
-    `hi_open`; lo or hi None: unbounded that side; `allow_none`: None passes too).
+    `hi_open`; lo or hi None: unbounded that side; `allow_none`: None passes too; `finite`:
+    infinities fail too).
 
     Raises:
-        error: ``<name> must be <range>[ or None], got <value>`` for the first field outside.
+        error: ``<name> must be [finite and ]<range>[ or None], got <value>`` for the first
+            field outside.
     """
     op, bound = _condition(lo, hi, lo_open, hi_open)
     for name in names:
         v = getattr(obj, name)
         if v is None and allow_none:
             continue
-        if v is None or not _in_range(v, lo, hi, lo_open, hi_open):
+        if (
+            v is None
+            or not _in_range(v, lo, hi, lo_open, hi_open)
+            or (finite and not math.isfinite(v))
+        ):
+            fin = "finite and " if finite else ""
             none = " or None" if allow_none else ""
-            raise error(f"{name} must be {op} {bound}{none}, got {v}")
+            raise error(f"{name} must be {fin}{op} {bound}{none}, got {v}")
 
 
 def check_positive(
@@ -67,10 +77,11 @@ def check_at_least(
     lo: float,
     *names: str,
     allow_none: bool = False,
+    finite: bool = False,
     error: type[ValueError] = ValueError,
 ) -> None:
-    """Each field `names` of `obj` is >= `lo` (`allow_none`: or None)."""
-    check_range(obj, *names, lo=lo, allow_none=allow_none, error=error)
+    """Each field `names` of `obj` is >= `lo` (`allow_none`: or None; `finite`: and finite)."""
+    check_range(obj, *names, lo=lo, allow_none=allow_none, finite=finite, error=error)
 
 
 def check_fraction(

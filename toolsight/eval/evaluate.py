@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 import trimesh
 
+from toolsight.config_checks import check_at_least, check_positive
 from toolsight.data.bop_reader import DEFAULT_TOL_US
 from toolsight.data.bop_types import GtInstance, MultiViewSample
 from toolsight.eval.bop_results import PoseEstimate, read_bop_csv
@@ -105,16 +106,11 @@ class PoseEvalConfig:
     max_sym_disc_step: float = 0.01
 
     def __post_init__(self) -> None:
-        for name in ("visib_fract_min", "add_frac_diameter", "max_mm", "max_deg"):
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {v}")
-        if self.max_model_points < 1:
-            raise ValueError(f"max_model_points must be >= 1, got {self.max_model_points}")
-        if self.tol_us < 0:
-            raise ValueError(f"tol_us must be >= 0, got {self.tol_us}")
-        if not self.max_sym_disc_step > 0:
-            raise ValueError(f"max_sym_disc_step must be > 0, got {self.max_sym_disc_step}")
+        finite = ("visib_fract_min", "add_frac_diameter", "max_mm", "max_deg")
+        check_at_least(self, 0, *finite, finite=True)
+        check_at_least(self, 1, "max_model_points")
+        check_at_least(self, 0, "tol_us")
+        check_positive(self, "max_sym_disc_step")
 
 
 @dataclass(frozen=True)

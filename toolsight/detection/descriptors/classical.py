@@ -28,6 +28,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_range
 from toolsight.detection.descriptors.base import MaskedCrop
 
 #: Canonical-axis reversals of the template variants (major, minor).
@@ -72,13 +73,10 @@ class ClassicalConfig:
     w_size: float = 0.75
 
     def __post_init__(self) -> None:
-        for k, v in asdict(self).items():
-            if k.startswith("w_") and not (np.isfinite(v) and v >= 0):
-                raise ValueError(f"{k} must be finite and >= 0, got {v}")
-        if self.canon_len < 16:
-            raise ValueError(f"canon_len must be >= 16, got {self.canon_len}")
-        if not 0.1 <= self.canon_aspect <= 1.0:
-            raise ValueError(f"canon_aspect must be in [0.1, 1], got {self.canon_aspect}")
+        weights = [k for k in asdict(self) if k.startswith("w_")]
+        check_at_least(self, 0, *weights, finite=True)
+        check_at_least(self, 16, "canon_len")
+        check_range(self, "canon_aspect", lo=0.1, hi=1)
         lo, hi = self.size_range_mm
         if not 0 < lo < hi:
             raise ValueError(f"size_range_mm must satisfy 0 < lo < hi, got {self.size_range_mm}")
