@@ -16,7 +16,7 @@ import socket
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import asynccontextmanager
+from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -109,6 +109,23 @@ def create_service_app(
     settings = settings or get_settings()
     configure_logging(service, settings.log_level)
     ctx = ServiceContext(service, settings)
+    app = FastAPI(
+        title=title, description=description, version=version, lifespan=_lifespan(ctx, init)
+    )
+    app.state.ctx = ctx
+    install_metrics(app, ctx.metrics)
+    if service != "gateway":
+        install_internal_token(app, settings, service)
+    _install_redis_errors_and_job_ids(app, ctx)
+    _add_health_routes(app, ctx)
+    keep_metrics_outermost(app)  # the gateway calls it again after its own middlewares
+    return app
+
+
+def _lifespan(
+    ctx: ServiceContext, init: Callable[[ServiceContext], Any] | None
+) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """Startup: `init(ctx)` on the compute thread -> `ctx.backend` (or `ctx.load_error`)."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -123,11 +140,12 @@ def create_service_app(
         ctx.executor.shutdown(wait=False, cancel_futures=True)
         ctx.redis.close()
 
-    app = FastAPI(title=title, description=description, version=version, lifespan=lifespan)
-    app.state.ctx = ctx
-    install_metrics(app, ctx.metrics)
-    if service != "gateway":
-        install_internal_token(app, settings, service)
+    return lifespan
+
+
+def _install_redis_errors_and_job_ids(app: FastAPI, ctx: ServiceContext) -> None:
+    """503 + Retry-After while Redis is away; the `X-Job-Id` header in the logs."""
+    settings = ctx.settings
 
     @app.exception_handler(redis.RedisError)
     async def _redis_down(request: Request, exc: redis.RedisError) -> JSONResponse:
@@ -149,6 +167,11 @@ def create_service_app(
         finally:
             job_id_var.reset(token)
 
+
+def _add_health_routes(app: FastAPI, ctx: ServiceContext) -> None:
+    """`/healthz` (alive) and `/readyz` (backends loaded, Redis and the other checks fine)."""
+    service, settings = ctx.service, ctx.settings
+
     @app.get("/healthz", tags=["health"], summary="the process is alive")
     def healthz() -> dict[str, str]:
         return {"status": "alive", "service": service}  # no host or pid: it is public
@@ -168,9 +191,6 @@ def create_service_app(
                 headers={"Retry-After": str(settings.retry_after_s)},
             )
         return JSONResponse({"status": "ready", "service": service})
-
-    keep_metrics_outermost(app)  # the gateway calls it again after its own middlewares
-    return app
 
 
 def context(request: Request) -> ServiceContext:

@@ -22,7 +22,7 @@ from pydantic import ValidationError
 
 from services.common.model_store import ModelStoreError, UnknownInstrumentError
 from services.common.redact import redact_paths
-from services.gateway.pagination import PageLimit, instruments_page
+from services.gateway.pagination import PageLimit, instruments_page, with_link
 from services.gateway.schemas import InstrumentAccepted, InstrumentInfo, InstrumentMetadata
 from services.gateway.state import GatewayState, gateway_state
 from services.gateway.uploads import mesh_validator
@@ -95,7 +95,12 @@ def _register(
 
 def create_router() -> APIRouter:
     router = APIRouter(tags=["instruments"])
+    _add_registration(router)
+    _add_lookups(router)
+    return router
 
+
+def _add_registration(router: APIRouter) -> None:
     @router.post(
         "/v1/instruments",
         status_code=202,
@@ -116,6 +121,8 @@ def create_router() -> APIRouter:
         response.headers["Location"] = accepted.status_url
         return accepted
 
+
+def _add_lookups(router: APIRouter) -> None:
     @router.get(
         "/v1/instruments",
         response_model=list[InstrumentInfo],
@@ -130,10 +137,8 @@ def create_router() -> APIRouter:
         ] = None,
     ) -> list[InstrumentInfo]:
         gw = gateway_state(request)
-        page, link = instruments_page(gw.store.list_all(), limit, cursor, request.url.path)
-        if link is not None:
-            response.headers["Link"] = link
-        return [InstrumentInfo.model_validate(m) for m in page]
+        page = instruments_page(gw.store.list_all(), limit, cursor, request.url.path)
+        return [InstrumentInfo.model_validate(m) for m in with_link(response, page)]
 
     @router.get("/v1/instruments/{instrument_id}", response_model=InstrumentInfo)
     def get_instrument(instrument_id: str, request: Request) -> InstrumentInfo:
@@ -152,5 +157,3 @@ def create_router() -> APIRouter:
             raise field_error(404, "instrument_id", str(e)) from None
         gw.registrations.forget(f"register-{instrument_id}")  # its record goes with it
         return Response(status_code=204)
-
-    return router

@@ -9,11 +9,19 @@ import re
 from typing import Annotated, Any
 from urllib.parse import urlencode
 
-from fastapi import HTTPException, Query
+from fastapi import HTTPException, Query, Response
 
 _STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
 #: the `limit` query parameter of the instrument and rig lists
 PageLimit = Annotated[int, Query(ge=1, le=1000, description="at most this many")]
+
+
+def with_link(response: Response, page: tuple[list[dict[str, Any]], str | None]) -> list[Any]:
+    """The items of `page` (`instruments_page`, `rigs_page`), its `Link` set on `response`."""
+    items, link = page
+    if link is not None:
+        response.headers["Link"] = link
+    return items
 
 
 def next_link(path: str, limit: int, cursor: str) -> str:

@@ -19,7 +19,7 @@ from services.common.app import context
 from services.common.rig_calibration import calibration_info, corrected_cameras
 from services.common.rig_store import RIG_ID, RigStore, UnknownRigError
 from services.gateway.frames import RequestError, _extrinsics, _intrinsics
-from services.gateway.pagination import PageLimit, rigs_page
+from services.gateway.pagination import PageLimit, rigs_page, with_link
 from services.gateway.rig_schemas import (
     RigCalibrationInfo,
     RigCamera,
@@ -228,10 +228,8 @@ def create_router() -> APIRouter:
     ) -> list[RigInfo]:
         if cursor is not None and not RIG_ID.match(cursor):
             raise field_error(422, "cursor", "not a cursor of this list (use the Link header's)")
-        page, link = rigs_page(_store(request).list_all(), limit, cursor, request.url.path)
-        if link is not None:
-            response.headers["Link"] = link
-        return [_info(r) for r in page]
+        page = rigs_page(_store(request).list_all(), limit, cursor, request.url.path)
+        return [_info(r) for r in with_link(response, page)]
 
     @router.get("/v1/rigs/{rig_id}", response_model=RigInfo)
     def get_rig(rig_id: str, request: Request) -> RigInfo:

@@ -83,14 +83,15 @@ def create_router() -> APIRouter:
     """The viewer's routes, in this order: overlays and previews, recent jobs, the demo, the
     web viewer's files."""
     router = APIRouter()
-    router.include_router(_image_router())
+    router.include_router(_overlay_router())
+    router.include_router(_preview_router())
     router.include_router(_recent_jobs_router())
     router.include_router(_demo_router())
     router.include_router(_static_router())
     return router
 
 
-def _image_router() -> APIRouter:
+def _overlay_router() -> APIRouter:
     router = APIRouter()
     state: dict[str, OverlayRenderer] = {}
 
@@ -131,6 +132,12 @@ def _image_router() -> APIRouter:
             except OverlayUnavailableError as e:
                 raise field_error(e.status, e.field, str(e)) from None
         return _png(hit)
+
+    return router
+
+
+def _preview_router() -> APIRouter:
+    router = APIRouter()
 
     @router.get(
         "/v1/instruments/{instrument_id}/preview.png",
