@@ -445,6 +445,28 @@ def _rig(cfg: SynthConfig, rec: int) -> list[_View]:
     return views
 
 
+def _write_models(
+    out: Path, writer: BopMultiViewWriter, cfg: SynthConfig, reg_inst: Sequence[Instrument]
+) -> None:
+    """The registered instruments' PLYs (with textures) under `out/models` and models_info
+    (the real rig's registered models when `cfg.real_rig`); a copy as models_eval when
+    `cfg.models_eval`."""
+    models_dir = out / "models"
+    models_dir.mkdir(parents=True, exist_ok=True)
+    # the PLY (and its texture PNG, named after it) is written at its final name first:
+    # a callable PlySource would be called with a temporary path
+    written = reg_inst
+    if cfg.real_rig is not None:
+        written = [real_rig.registered_model(i, cfg.seed, cfg.real_rig) for i in reg_inst]
+    models = [
+        (i.obj_id, i.info, save_instrument_ply(i, models_dir / f"obj_{i.obj_id:06d}.ply"))
+        for i in written
+    ]
+    writer.write_models(models)
+    if cfg.models_eval:
+        shutil.copytree(models_dir, out / "models_eval", dirs_exist_ok=True)
+
+
 def generate_dataset(
     out_dir: Path | str,
     config: SynthConfig | None = None,
@@ -487,20 +509,7 @@ def generate_dataset(
     n_images = n_instances = 0
     total = cfg.recordings * cfg.frames * len(cfg.cameras)
     try:
-        models_dir = out / "models"
-        models_dir.mkdir(parents=True, exist_ok=True)
-        # the PLY (and its texture PNG, named after it) is written at its final name first:
-        # a callable PlySource would be called with a temporary path
-        written = reg_inst
-        if cfg.real_rig is not None:
-            written = [real_rig.registered_model(i, cfg.seed, cfg.real_rig) for i in reg_inst]
-        models = [
-            (i.obj_id, i.info, save_instrument_ply(i, models_dir / f"obj_{i.obj_id:06d}.ply"))
-            for i in written
-        ]
-        writer.write_models(models)
-        if cfg.models_eval:
-            shutil.copytree(models_dir, out / "models_eval", dirs_exist_ok=True)
+        _write_models(out, writer, cfg, reg_inst)
         build, default_motion = build_recording, advance
         registered: list[InstrumentAsset]
         others: list[InstrumentAsset]
@@ -512,6 +521,7 @@ def generate_dataset(
             registered = [upload_instrument(renderer, i, "reg", cfg.hard) for i in reg_inst]
             others = [upload_instrument(renderer, i, "oth", cfg.hard) for i in other_inst]
         injected: dict[int, dict[int, tuple[np.ndarray, int]]] = {}
+        step = motion or default_motion
         for rec in range(cfg.recordings):
             views = _rig(cfg, rec)
             scene = build(rec, cfg, renderer, registered, others)
@@ -523,14 +533,12 @@ def generate_dataset(
                     if progress is not None:
                         progress(n_images, total)
 
-                step = motion or default_motion
                 n_rec, injected[rec] = _real_rig_recording(
                     renderer, writer, cfg, scene, views, rec, step, done
                 )
                 n_instances += n_rec
             for f in range(cfg.frames if cfg.real_rig is None else 0):
                 if f > 0:
-                    step = motion or default_motion
                     step(scene, rng_stream(cfg.seed, STREAM_MOTION, rec, f), cfg)
                 bodies = scene.bodies()
                 for view in views:
