@@ -58,14 +58,18 @@ def renderer() -> Iterator[Renderer]:
     r.release()
 
 
-def _ring_cameras(n: int = 5) -> list[Camera]:
-    """n cameras on a ring 700 mm from the origin, 50-65 degrees up, looking at it."""
+def ring_cameras(
+    n: int = 5, distance: float = 1000.0, el_deg: tuple[float, float] = (35.0, 60.0)
+) -> list[Camera]:
+    """n 640x480 cameras on a ring `distance` mm from the origin, looking at it, 15 degrees
+    plus 360/n apart in azimuth, alternately `el_deg[0]` and `el_deg[1]` degrees up."""
     K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+    el0, el_step = el_deg[0], el_deg[1] - el_deg[0]
     cams = []
     for i in range(n):
         az = np.radians(360.0 * i / n + 15.0)
-        el = np.radians(50.0 + 15.0 * (i % 2))
-        eye = 700.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        el = np.radians(el0 + el_step * (i % 2))
+        eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
         cams.append(Camera(K, 640, 480, inverse(look_at(eye, np.zeros(3), np.array([0, 0, 1.0])))))
     return cams
 
@@ -96,7 +100,7 @@ def plane_scene() -> PlaneScene:
     ) -> tuple[FrameSet, dict[int, np.ndarray]]:
         rng = np.random.default_rng(seed)
         views, masks = [], {}
-        for cam_id, cam in enumerate(_ring_cameras()):
+        for cam_id, cam in enumerate(ring_cameras(5, 700.0, (50.0, 65.0))):
             rgb = rng.integers(90, 120, size=(cam.height, cam.width, 3), dtype=np.uint8)
             depth = _plane_depth(cam)
             if ins is not None:

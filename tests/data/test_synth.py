@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.data._synth_stats import instrument_stats
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 from toolsight.data.synth.config import HELD_OUT_SEEDS, TUNING_SEEDS
@@ -214,31 +215,9 @@ def test_visibility_and_depth(normal_ds: tuple[Path, object]) -> None:
     assert visib and np.mean(visib) > 0.5  # instruments are mostly visible, some occluded
 
 
-def _instrument_stats(root: Path) -> tuple[float, float]:
-    """(median HSV saturation, missing-depth fraction) over visible instrument pixels."""
-    ds = BopMultiViewDataset(root)
-    sats, missing, total = [], 0, 0
-    for sid in ds.scene_ids():
-        for im in ds.image_ids(sid):
-            rgb = ds.load_rgb(sid, im).astype(np.float32)
-            depth = ds.load_depth(sid, im)
-            assert depth is not None
-            mx, mn = rgb.max(axis=2), rgb.min(axis=2)
-            sat = (mx - mn) / np.maximum(mx, 1.0)
-            for g in ds.gt(sid, im):
-                m = ds.load_mask(sid, im, g.gt_idx, visible=True)
-                assert m is not None
-                m = cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-                sats.append(sat[m])
-                missing += int((depth[m] == 0).sum())
-                total += int(m.sum())
-    assert total > 200
-    return float(np.median(np.concatenate(sats))), missing / total
-
-
 def test_hard_mode(normal_ds: tuple[Path, object], hard_ds: Path) -> None:
-    sat_n, miss_n = _instrument_stats(normal_ds[0])
-    sat_h, miss_h = _instrument_stats(hard_ds)
+    sat_n, miss_n = instrument_stats(normal_ds[0])
+    sat_h, miss_h = instrument_stats(hard_ds)
     assert sat_h < 0.2, "hard-mode instruments are grey steel"
     assert sat_h < sat_n
     assert miss_h > miss_n + 0.05, "hard mode loses more depth on metal"

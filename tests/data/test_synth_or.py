@@ -10,12 +10,12 @@ import json
 import os
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+from tests.data._synth_stats import instrument_stats
 from toolsight.cli import main
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
@@ -247,35 +247,14 @@ def test_or_gt_masks_match_renders_of_the_gt_poses(or_ds: Path, renderer: Render
             np.testing.assert_allclose(T, Ts[0], atol=1e-6)
 
 
-def _instrument_stats(root: Path) -> tuple[float, float]:
-    """(median HSV saturation, missing-depth fraction) over visible instrument pixels."""
-    ds = BopMultiViewDataset(root)
-    sats, missing, total = [], 0, 0
-    for sid in ds.scene_ids():
-        for im in ds.image_ids(sid):
-            rgb = ds.load_rgb(sid, im).astype(np.float32)
-            depth = ds.load_depth(sid, im)
-            assert depth is not None
-            sat = (rgb.max(axis=2) - rgb.min(axis=2)) / np.maximum(rgb.max(axis=2), 1.0)
-            for g in ds.gt(sid, im):
-                m = ds.load_mask(sid, im, g.gt_idx, visible=True)
-                assert m is not None
-                m = cv2.erode(m.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-                sats.append(sat[m])
-                missing += int((depth[m] == 0).sum())
-                total += int(m.sum())
-    assert total > 200
-    return float(np.median(np.concatenate(sats))), missing / total
-
-
 def test_or_look_grey_steel_and_more_missing_depth(or_ds: Path, tmp_path: Path) -> None:
     same_size = {k: v for k, v in OR_SMALL.items() if k not in ("domain", "or_domain")}
     std = SynthConfig(  # type: ignore[arg-type]
         **{**same_size, "recordings": 1, "seed": 3, "instruments_per_frame": (3, 3)}
     )
     generate_dataset(tmp_path / "std", std)
-    sat_s, miss_s = _instrument_stats(tmp_path / "std")
-    sat_o, miss_o = _instrument_stats(or_ds)
+    sat_s, miss_s = instrument_stats(tmp_path / "std")
+    sat_o, miss_o = instrument_stats(or_ds)
     assert sat_o < 0.15 and sat_o < sat_s, "domain 'or' instruments are grey steel"
     assert miss_o > miss_s + 0.1, "domain 'or' loses more depth on metal"
 

@@ -14,11 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from tests.conftest import ring_cameras
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import symmetric_pose_error
 from toolsight.geometry.se3 import (
-    inverse,
-    look_at,
     make_T,
     random_rotation,
     rotation_angle_deg,
@@ -59,17 +58,6 @@ def instruments(renderer: Renderer) -> dict[str, Instrument]:
 @pytest.fixture(scope="module")
 def backend() -> ClassicalBackend:
     return ClassicalBackend()  # shared: per-instrument distance fields are built once
-
-
-def ring_cameras(n: int = 5, distance: float = 1000.0) -> list[Camera]:
-    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
-    cams = []
-    for i in range(n):
-        az = np.radians(360.0 * i / n + 15.0)
-        el = np.radians(35.0 + 25.0 * (i % 2))
-        eye = distance * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        cams.append(Camera(K, 640, 480, inverse(look_at(eye, np.zeros(3), np.array([0, 0, 1.0])))))
-    return cams
 
 
 @dataclass

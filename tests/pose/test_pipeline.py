@@ -8,11 +8,11 @@ import json
 import numpy as np
 import pytest
 
+from tests.conftest import ring_cameras
 from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D, Masklet
-from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import symmetric_pose_error
-from toolsight.geometry.se3 import inverse, look_at, make_T, random_rotation, rotation_exp
+from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.pipeline import CandidateSelection, PipelineConfig, PosePipeline
@@ -26,17 +26,6 @@ def forceps() -> Instrument:
     return bundled_instrument("forceps")
 
 
-def _cameras(n: int = 5) -> list[Camera]:
-    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
-    cams = []
-    for i in range(n):
-        az = np.radians(360.0 * i / n + 15.0)
-        el = np.radians(35.0 + 25.0 * (i % 2))
-        eye = 1000.0 * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        cams.append(Camera(K, 640, 480, inverse(look_at(eye, np.zeros(3), np.array([0, 0, 1.0])))))
-    return cams
-
-
 def _scene(
     renderer: Renderer, ins: Instrument, seed: int
 ) -> tuple[np.ndarray, FrameSet, Instance3D]:
@@ -46,7 +35,7 @@ def _scene(
     if not renderer.has_mesh(key):
         renderer.add_mesh(key, ins.render_mesh)
     views, masklets = [], {}
-    for cam_id, cam in enumerate(_cameras()):
+    for cam_id, cam in enumerate(ring_cameras()):
         out = renderer.render([RenderItem(key, cam.T_cam_from_world @ T)], cam, rgb=False)
         depth = np.where(out.mask, out.depth, 0.0).astype(np.float32)
         rgb = np.zeros((cam.height, cam.width, 3), np.uint8)
