@@ -782,21 +782,19 @@ class Tracker:
             return lost, seg, None
         t1 = time.perf_counter()
         key = ins.render_key
-        first, first_views = cfg.contour, views
-        if cfg.second_pass:
-            first = cfg.first_contour
+        first = cfg.first_contour if cfg.second_pass else cfg.contour
         pred_render = None
         if cfg.reuse_renders and cfg.reuse_prediction_render:
-            crops = [renders.get(pv.cam_id) for pv in first_views]
+            crops = [renders.get(pv.cam_id) for pv in views]
             pred_render = ContourRender(
                 T_pred,
-                tuple(pv.cam_id for pv in first_views),
+                tuple(pv.cam_id for pv in views),
                 [None if c is None else c.crop for c in crops],
                 first.crop_margin_px,
                 first.crop_align_px,
             )
         ref = refine_contour(
-            self.renderer, key, ins.info, first_views, T_pred, first, initial_render=pred_render
+            self.renderer, key, ins.info, views, T_pred, first, initial_render=pred_render
         )
         t_ref = time.perf_counter() - t1
         r2: dict[int, _Render] | None = None
