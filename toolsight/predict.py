@@ -112,6 +112,19 @@ def gt_masks_of_sample(
     return masks
 
 
+def gt_instances(
+    dataset: BopMultiViewDataset,
+    sample: MultiViewSample,
+    frameset: FrameSet,
+    diameters: Mapping[int, float],
+    min_mask_px: int,
+) -> list[Instance3D]:
+    """3D instances of the sample's GT modal masks (`gt_masks_of_sample`), the detections of
+    the paper's pose protocol; diameters: obj_id -> mm."""
+    labelled = gt_masks_of_sample(dataset, sample)
+    return instances_from_labelled_masks(frameset, labelled, diameters, min_mask_px=min_mask_px)
+
+
 def sample_pose_rows(
     sample: MultiViewSample,
     obj_id: int,
@@ -230,10 +243,7 @@ def predict_dataset(
     def given_of(frameset: FrameSet, sample: MultiViewSample) -> list[Instance3D] | None:
         if detect:
             return None
-        labelled = gt_masks_of_sample(dataset, sample)
-        return instances_from_labelled_masks(
-            frameset, labelled, diameters, min_mask_px=cfg.min_mask_px
-        )
+        return gt_instances(dataset, sample, frameset, diameters, cfg.min_mask_px)
 
     try:
         if self_calibrate and estimate_poses:

@@ -22,9 +22,9 @@ from toolsight.data.frameset import FrameSet
 from toolsight.estimator import Estimator
 from toolsight.eval.bop_results import PoseEstimate
 from toolsight.instruments.instrument import Instrument
-from toolsight.pose.pipeline import PipelineConfig, instances_from_labelled_masks
+from toolsight.pose.pipeline import PipelineConfig
 from toolsight.pose.types import PoseStatus
-from toolsight.predict import MASK_SOURCES, dataset_estimator, gt_masks_of_sample, sample_pose_rows
+from toolsight.predict import MASK_SOURCES, dataset_estimator, gt_instances, sample_pose_rows
 from toolsight.render.base import Renderer
 from toolsight.tracking import FullEstimate, Tracker, TrackingConfig, TrackPath, TrackUpdate
 from toolsight.tracking.sparse_model import SparseModelStore
@@ -183,10 +183,7 @@ def _full_estimation(
     def full(frameset: FrameSet, obj_ids: Sequence[int] | None) -> dict[int, FullEstimate]:
         given = None
         if masks != "pipeline":
-            labelled = gt_masks_of_sample(dataset, current[0])
-            given = instances_from_labelled_masks(
-                frameset, labelled, diameters, min_mask_px=pcfg.min_mask_px
-            )
+            given = gt_instances(dataset, current[0], frameset, diameters, pcfg.min_mask_px)
         est = estimator.estimate(frameset, given)
         out: dict[int, FullEstimate] = {}
         for a in est.answers:
