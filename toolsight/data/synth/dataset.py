@@ -64,6 +64,7 @@ from toolsight.data.synth.recording import (
     Track,
     advance,
     build_recording,
+    resolve_names,
     rng_stream,
     upload_instrument,
 )
@@ -116,32 +117,20 @@ def _select_instruments(
     """(registered instruments, factories of the other bundled ones) in obj_id order; in hard
     mode style="steel" (neutral grey grips), re-tinted per recording in the scene."""
     style = "steel" if hard else "normal"
-    obj_id_of = {n: k + 1 for k, n in enumerate(ALL_NAMES)}
-    names: list[str] = []
     expanded: list[str | int] = []
     for s in spec if spec is not None else BUNDLED_NAMES:
         if isinstance(s, str) and s in SPLITS:  # "tuning", "held_out", "all"
             expanded.extend(split_names(s))
         else:
             expanded.append(s)
-    for s in expanded:
-        if isinstance(s, bool) or not isinstance(s, str | int | np.integer):
-            raise ValueError(f"instruments: expected bundled names or obj_ids, got {s!r}")
-        if isinstance(s, str):
-            name = s if s in obj_id_of else None
-        else:
-            name = ALL_NAMES[int(s) - 1] if 1 <= int(s) <= len(ALL_NAMES) else None
-        if name is None:
-            raise ValueError(
-                f"instruments: unknown instrument {s!r}; bundled names {list(ALL_NAMES)}, "
-                f"obj_ids 1..{len(ALL_NAMES)}, or a split name {list(SPLITS)}"
-            )
-        if name in names:
-            raise ValueError(f"instruments: {s!r} is listed twice")
-        names.append(name)
-    if not names:
-        raise ValueError("instruments: need at least one instrument (or None for all)")
-    names.sort(key=obj_id_of.__getitem__)
+    names = resolve_names(
+        expanded,
+        ALL_NAMES,
+        1,
+        "bundled names or obj_ids",
+        f"; bundled names {list(ALL_NAMES)}, obj_ids 1..{len(ALL_NAMES)}, "
+        f"or a split name {list(SPLITS)}",
+    )
     registered = [bundled_instrument(n, style=style) for n in names]
     # Held-out designs never appear in tuning data, not even as unregistered distractors.
     pool = ALL_NAMES if any(n in HELD_OUT_NAMES for n in names) else BUNDLED_NAMES

@@ -48,6 +48,7 @@ from toolsight.data.synth.recording import (
     _crop_texture,
     carry_glove,
     move_free_gloves,
+    resolve_names,
     rng_stream,
 )
 from toolsight.geometry.se3 import rotation_exp, transform_points
@@ -115,28 +116,14 @@ def select_instruments(
         else:
             expanded.append(s)
     last_id = OR_FIRST_OBJ_ID + len(OR_NAMES) - 1
-    names: list[str] = []
-    for s in expanded:
-        if isinstance(s, bool) or not isinstance(s, str | int | np.integer):
-            raise ValueError(
-                f"instruments: expected domain 'or' design names or obj_ids, got {s!r}"
-            )
-        if isinstance(s, str):
-            name = s if s in OR_NAMES else None
-        else:
-            k = int(s) - OR_FIRST_OBJ_ID
-            name = OR_NAMES[k] if 0 <= k < len(OR_NAMES) else None
-        if name is None:
-            raise ValueError(
-                f"instruments: unknown instrument {s!r} for domain 'or'; its designs are "
-                f"{list(OR_NAMES)} (obj_ids {OR_FIRST_OBJ_ID}..{last_id}) or 'all'"
-            )
-        if name in names:
-            raise ValueError(f"instruments: {s!r} is listed twice")
-        names.append(name)
-    if not names:
-        raise ValueError("instruments: need at least one instrument (or None for all)")
-    names.sort(key=OR_NAMES.index)
+    names = resolve_names(
+        expanded,
+        OR_NAMES,
+        OR_FIRST_OBJ_ID,
+        "domain 'or' design names or obj_ids",
+        f" for domain 'or'; its designs are {list(OR_NAMES)} "
+        f"(obj_ids {OR_FIRST_OBJ_ID}..{last_id}) or 'all'",
+    )
     models = [or_instrument(n, look="model") for n in names]
     scene = [or_instrument(n, look="scene") for n in names]
     others: list[Callable[[], Instrument]] = [_scene_factory(n) for n in OR_NAMES if n not in names]

@@ -7,7 +7,7 @@ gloved hands, light), uploads its meshes to the renderer and returns a `Recordin
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -51,6 +51,33 @@ M_GLOVE = Material(specular=0.22, shininess=18.0)
 M_PLASTIC = Material(specular=0.35, shininess=40.0)
 M_DARK_POLE = Material(specular=0.3, shininess=30.0)
 _PART_MATERIAL = {"grip": M_GRIP, "dark": M_PLASTIC}
+
+
+def resolve_names(
+    items: Sequence[object], designs: Sequence[str], first_obj_id: int, kinds: str, known: str
+) -> list[str]:
+    """The instrument names that `SynthConfig.instruments` items denote, in `designs` order:
+    each item a name of `designs` or its obj_id (`first_obj_id` + position). ValueError naming
+    the item when it is of another type (`kinds`: what is expected), unknown (`known`: what
+    is known, appended to the message) or listed twice, or when there are none."""
+    names: list[str] = []
+    for s in items:
+        if isinstance(s, bool) or not isinstance(s, str | int | np.integer):
+            raise ValueError(f"instruments: expected {kinds}, got {s!r}")
+        if isinstance(s, str):
+            name = s if s in designs else None
+        else:
+            k = int(s) - first_obj_id
+            name = designs[k] if 0 <= k < len(designs) else None
+        if name is None:
+            raise ValueError(f"instruments: unknown instrument {s!r}{known}")
+        if name in names:
+            raise ValueError(f"instruments: {s!r} is listed twice")
+        names.append(name)
+    if not names:
+        raise ValueError("instruments: need at least one instrument (or None for all)")
+    names.sort(key=list(designs).index)
+    return names
 
 
 def rng_stream(seed: int, *key: int) -> np.random.Generator:
