@@ -339,24 +339,13 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
     cell = float(cfg.coverage_cell_px)
     rows, cols = int(np.ceil(h / cell)), int(np.ceil(w / cell))
     mask_cells = np.unique((mv // cell).astype(np.int64) * cols + (mu // cell).astype(np.int64))
-    depth_c = None
-    depth_points = None
+    depth_c = depth_points = None
     if depth is not None:
         if depth.shape != mask.shape:
             raise ValueError(f"view {view.cam_id}: depth shape {depth.shape} != {mask.shape}")
-        box = (slice(y, y + bh), slice(x, x + bw))
-        ys, xs = np.nonzero(mask[box] & (depth[box] > 0))
-        if len(xs) >= 10:
-            stepd = max(1, len(xs) // cfg.n_depth_points)
-            xs, ys = xs[::stepd] + x, ys[::stepd] + y
-            z = depth[ys, xs].astype(np.float64)
-            K = cam.K
-            depth_points = np.stack(
-                [(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1
-            )
-            dfull = np.where(_crop(mask, left, top, W, H), _crop(depth, left, top, W, H), 0.0)
-            depth_c = dfull[k // 2 :: k, k // 2 :: k][:h, :w].astype(np.float32)
-            depth_c[~mask_c] = 0.0
+        depth_c, depth_points = _view_depth(
+            mask, depth, cam.K, (x, y, bw, bh), (left, top, W, H), k, mask_c, cfg.n_depth_points
+        )
     return _ViewData(
         camera=crop_cam,
         mask=mask_c,
@@ -374,6 +363,39 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
         depth_points=depth_points,
         area_px=float(np.count_nonzero(mask)),
     )
+
+
+def _view_depth(
+    mask: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    box_xywh: tuple[int, int, int, int],
+    crop_xywh: tuple[int, int, int, int],
+    k: int,
+    mask_c: np.ndarray,
+    n_points: int,
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The masked depth of a view in its crop (every k-th pixel, (h, w) float32 mm, 0 outside
+    `mask_c`) and up to about `n_points` of its masked depth pixels back-projected with K
+    ((L, 3) float64 camera frame, mm); (None, None) with fewer than 10 such pixels.
+
+    `mask` / `depth` are (H, W) image-size arrays, `box_xywh` the mask's bounding box and
+    `crop_xywh` (left, top, W, H) the crop window in image pixels."""
+    x, y, bw, bh = box_xywh
+    left, top, W, H = crop_xywh
+    h, w = mask_c.shape
+    box = (slice(y, y + bh), slice(x, x + bw))
+    ys, xs = np.nonzero(mask[box] & (depth[box] > 0))
+    if len(xs) < 10:
+        return None, None
+    stepd = max(1, len(xs) // n_points)
+    xs, ys = xs[::stepd] + x, ys[::stepd] + y
+    z = depth[ys, xs].astype(np.float64)
+    depth_points = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
+    dfull = np.where(_crop(mask, left, top, W, H), _crop(depth, left, top, W, H), 0.0)
+    depth_c = dfull[k // 2 :: k, k // 2 :: k][:h, :w].astype(np.float32)
+    depth_c[~mask_c] = 0.0
+    return depth_c, depth_points
 
 
 # -- small numerical helpers ---------------------------------------------------------------------
