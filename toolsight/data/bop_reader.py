@@ -652,16 +652,7 @@ class BopMultiViewDataset:
         """
         if tol_us < 0:
             raise ValueError(f"tol_us must be >= 0, got {tol_us}")
-        all_cams = self.cameras()
-        if cams is None:
-            wanted = set(all_cams)
-        else:
-            wanted = {int(c) for c in cams}
-            if not wanted:
-                raise ValueError("cams must name at least one camera (or be None for all)")
-            missing = sorted(wanted - set(all_cams))
-            if missing:
-                raise ValueError(f"cams: {missing} not in the dataset (cameras: {all_cams})")
+        wanted = self._wanted_cameras(cams)
         if min_views is not None and not 1 <= min_views <= len(wanted):
             raise ValueError(
                 f"min_views must be between 1 and the number of cameras ({len(wanted)}), "
@@ -677,22 +668,8 @@ class BopMultiViewDataset:
         n_images = 0
         incomplete: dict[int, list[int]] = {}
         for rec in sorted(by_rec):
-            timed: list[tuple[int, int, int, int]] = []
-            untimed: list[tuple[int, int, int]] = []
-            for sid in by_rec[rec]:
-                cam = split_scene_id(sid)[1]
-                for im_id, e in self._scene_cams(sid).items():
-                    if e.time_us is None:
-                        untimed.append((cam, sid, im_id))
-                    else:
-                        timed.append((cam, sid, im_id, e.time_us))
+            timed, untimed = self._recording_images(rec, by_rec[rec])
             n_images += len(timed) + len(untimed)
-            if timed and untimed:
-                cam, sid, im_id = untimed[0]
-                raise DatasetError(
-                    f"{self.scene_dir(sid) / 'scene_camera.json'} image '{im_id}': no 'time_us', "
-                    f"but other images of recording {rec} have one; cannot group views"
-                )
             present = {split_scene_id(sid)[1] for sid in by_rec[rec]}
             if wanted - present:
                 incomplete[rec] = sorted(wanted - present)
@@ -712,6 +689,41 @@ class BopMultiViewDataset:
         return MultiViewGrouping(
             out, n_images, n_images - n_used, tuple(sorted(wanted)), complete, incomplete
         )
+
+    def _wanted_cameras(self, cams: Sequence[int] | None) -> set[int]:
+        """`cams` as a set (None: every camera of the split); ValueError unless each exists."""
+        all_cams = self.cameras()
+        if cams is None:
+            return set(all_cams)
+        wanted = {int(c) for c in cams}
+        if not wanted:
+            raise ValueError("cams must name at least one camera (or be None for all)")
+        missing = sorted(wanted - set(all_cams))
+        if missing:
+            raise ValueError(f"cams: {missing} not in the dataset (cameras: {all_cams})")
+        return wanted
+
+    def _recording_images(
+        self, rec: int, scene_ids: Sequence[int]
+    ) -> tuple[list[tuple[int, int, int, int]], list[tuple[int, int, int]]]:
+        """The images of one recording's scenes: (cam, scene_id, im_id, time_us) of the timed,
+        (cam, scene_id, im_id) of the untimed; `DatasetError` when both kinds occur."""
+        timed: list[tuple[int, int, int, int]] = []
+        untimed: list[tuple[int, int, int]] = []
+        for sid in scene_ids:
+            cam = split_scene_id(sid)[1]
+            for im_id, e in self._scene_cams(sid).items():
+                if e.time_us is None:
+                    untimed.append((cam, sid, im_id))
+                else:
+                    timed.append((cam, sid, im_id, e.time_us))
+        if timed and untimed:
+            cam, sid, im_id = untimed[0]
+            raise DatasetError(
+                f"{self.scene_dir(sid) / 'scene_camera.json'} image '{im_id}': no 'time_us', "
+                f"but other images of recording {rec} have one; cannot group views"
+            )
+        return timed, untimed
 
     def load_frameset(self, sample: MultiViewSample, depth: bool = True) -> FrameSet:
         """The views of `sample` in increasing cam_id order; `View.depth` is None when `depth`
