@@ -443,6 +443,22 @@ def _target_rows(
 # --- detections --------------------------------------------------------------------------------
 
 
+def _gt_box(
+    dataset: EvalDataset, scene_id: int, im_id: int, g: GtInstance
+) -> tuple[float, float, float, float]:
+    """The GT's amodal box [x, y, w, h]: gt_info's `bbox_obj`, else the amodal mask's."""
+    if g.info is not None:
+        x, y, w, h = (float(v) for v in g.info.bbox_obj)
+        return (x, y, max(w, 0.0), max(h, 0.0))
+    amodal = dataset.load_mask(scene_id, im_id, g.gt_idx, visible=False)
+    if amodal is None:
+        raise ValueError(
+            f"image ({scene_id}, {im_id}) gt {g.gt_idx}: no scene_gt_info entry and "
+            "no amodal mask (mask/) to take the GT box from"
+        )
+    return bbox_from_mask(amodal)
+
+
 def evaluate_detections(
     dataset: EvalDataset,
     detections: Sequence[Detection] | str | Path,
@@ -473,17 +489,7 @@ def evaluate_detections(
         objs: list[GtObject] = []
         for g in dataset.gt(scene_id, im_id):
             visib = dataset.load_mask(scene_id, im_id, g.gt_idx, visible=True)
-            if g.info is not None:
-                x, y, w, h = (float(v) for v in g.info.bbox_obj)
-                bbox = (x, y, max(w, 0.0), max(h, 0.0))
-            else:
-                amodal = dataset.load_mask(scene_id, im_id, g.gt_idx, visible=False)
-                if amodal is None:
-                    raise ValueError(
-                        f"image ({scene_id}, {im_id}) gt {g.gt_idx}: no scene_gt_info entry and "
-                        "no amodal mask (mask/) to take the GT box from"
-                    )
-                bbox = bbox_from_mask(amodal)
+            bbox = _gt_box(dataset, scene_id, im_id, g)
             if visib is None and masks_complete:
                 masks_complete = False
                 notes.append(
