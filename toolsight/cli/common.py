@@ -1,4 +1,5 @@
-"""What the commands share: the user-facing error, progress bars, opening a dataset."""
+"""What the commands share: the user-facing error, progress bars, opening a dataset, the
+template prebuild, the keyword arguments of the shared options, `predict_dataset` with a bar."""
 
 from __future__ import annotations
 
