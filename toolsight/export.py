@@ -37,7 +37,8 @@ from toolsight.geometry.conventions import quaternion_xyzw_from_R
 from toolsight.versions import library_versions
 
 if TYPE_CHECKING:
-    from toolsight.predict import PredictionRun
+    from toolsight.pose.types import PoseResult
+    from toolsight.predict import PredictionRun, SampleResult
 
 POSES_FORMAT = "toolsight-poses/1"
 QUATERNION_ORDER = "x,y,z,w (ROS geometry_msgs/Quaternion: Hamilton, scalar last, w >= 0)"
@@ -106,6 +107,47 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if math.isfinite(float(v)) else None
 
 
+def _instance_record(p: PoseResult, names: Mapping[int, str]) -> dict[str, Any]:
+    """One pose of `poses_document` (poses null when not finite)."""
+    finite = bool(np.all(np.isfinite(p.T_world_from_obj)))
+    return {
+        "obj_id": int(p.obj_id),
+        "name": names.get(p.obj_id, f"obj_{p.obj_id:06d}"),
+        "status": p.status.value,
+        "message": p.message,
+        "score": _finite_or_none(p.final_score),
+        "confidence": _finite_or_none(p.confidence),
+        "n_views": int(p.n_views),
+        "T_world_from_obj": pose_record(p.T_world_from_obj) if finite else None,
+        "T_cam_from_obj": {
+            str(c): pose_record(T) if finite else None for c, T in sorted(p.T_cam_from_obj.items())
+        },
+    }
+
+
+def _sample_record(s: SampleResult, names: Mapping[int, str]) -> dict[str, Any]:
+    """One sample of `poses_document`: its images, poses, calibration check and answers."""
+    return {
+        "recording": int(s.sample.recording),
+        "index": int(s.sample.index),
+        "images": {str(c): [int(a), int(b)] for c, (a, b) in s.sample.images.items()},
+        "seconds": float(s.seconds),
+        "instances": [_instance_record(p, names) for p in s.poses],
+        "calibration_check": [k.as_dict() for _, k in sorted(s.calibration_check.items())],
+        "answers": [
+            {
+                "obj_id": int(a.obj_id),
+                "name": names.get(a.obj_id, f"obj_{a.obj_id:06d}"),
+                "status": a.status.value,
+                "instance": a.pose,
+                "confidence": float(a.confidence),
+                "reason": a.reason,
+            }
+            for a in s.answers
+        ],
+    }
+
+
 def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -> dict[str, Any]:
     """All poses of a prediction run as one JSON-ready document.
 
@@ -121,48 +163,7 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
     `T_true_from_written`) and residuals before/after (px).
     """
     names = names or {}
-    samples = []
-    for s in run.samples:
-        instances = []
-        for p in s.poses:
-            finite = bool(np.all(np.isfinite(p.T_world_from_obj)))
-            instances.append(
-                {
-                    "obj_id": int(p.obj_id),
-                    "name": names.get(p.obj_id, f"obj_{p.obj_id:06d}"),
-                    "status": p.status.value,
-                    "message": p.message,
-                    "score": _finite_or_none(p.final_score),
-                    "confidence": _finite_or_none(p.confidence),
-                    "n_views": int(p.n_views),
-                    "T_world_from_obj": pose_record(p.T_world_from_obj) if finite else None,
-                    "T_cam_from_obj": {
-                        str(c): pose_record(T) if finite else None
-                        for c, T in sorted(p.T_cam_from_obj.items())
-                    },
-                }
-            )
-        samples.append(
-            {
-                "recording": int(s.sample.recording),
-                "index": int(s.sample.index),
-                "images": {str(c): [int(a), int(b)] for c, (a, b) in s.sample.images.items()},
-                "seconds": float(s.seconds),
-                "instances": instances,
-                "calibration_check": [k.as_dict() for _, k in sorted(s.calibration_check.items())],
-                "answers": [
-                    {
-                        "obj_id": int(a.obj_id),
-                        "name": names.get(a.obj_id, f"obj_{a.obj_id:06d}"),
-                        "status": a.status.value,
-                        "instance": a.pose,
-                        "confidence": float(a.confidence),
-                        "reason": a.reason,
-                    }
-                    for a in s.answers
-                ],
-            }
-        )
+    samples = [_sample_record(s, names) for s in run.samples]
     doc: dict[str, Any] = {
         "format": POSES_FORMAT,
         "units": {"matrix_4x4_mm": "mm", "t_mm": "mm", "t_m": "m", "ros_pose.position": "m"},
