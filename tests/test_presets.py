@@ -1,4 +1,4 @@
-"""Every named configuration in `toolsight.presets`; the settings' defaults resolve to them."""
+"""Every named configuration in `toolsight.presets`; the settings' defaults refer to them."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ from toolsight import presets
 from toolsight.detection.association import AssociationConfig
 from toolsight.detection.pipeline import DetectionConfig
 from toolsight.detection.scoring import ScoringConfig
-from toolsight.estimator import EstimatorConfig
 from toolsight.pose.pipeline import PipelineConfig
 from toolsight.tracking import TrackingConfig
 
@@ -18,23 +17,18 @@ def test_presets_are_the_defaults() -> None:
     assert presets.PAPER == AssociationConfig()
     assert presets.ROBUST != presets.PAPER
     assert DetectionConfig().association is presets.ROBUST
-    assert DetectionConfig().scoring == ScoringConfig(keep_all_classes=True)
-    assert DetectionConfig() == presets.DETECTION
-    assert PipelineConfig() == presets.PIPELINE
-    assert EstimatorConfig() == presets.ESTIMATOR
-    assert TrackingConfig() == presets.TRACKING
+    assert DetectionConfig().scoring is presets.DETECTION_SCORING
+    assert presets.DETECTION_SCORING == ScoringConfig(keep_all_classes=True)
     assert TrackingConfig().contour is presets.TRACKING_CONTOUR
     assert TrackingConfig().first_contour is presets.TRACKING_FIRST_PASS_CONTOUR
-    # the tracker's refinements are lighter than the pose pipeline's
-    assert presets.TRACKING_CONTOUR.iterations < PipelineConfig().contour.iterations
+    for cfg in (presets.TRACKING_CONTOUR, presets.TRACKING_FIRST_PASS_CONTOUR):
+        assert cfg.mask_outset_px == presets.SEGMENT_OUTSET_PX
+        # the tracker's refinements are lighter than the pose pipeline's
+        assert cfg.iterations < PipelineConfig().contour.iterations
 
 
-def test_no_import_cycle_whichever_module_comes_first() -> None:
-    # the settings modules import the presets only when a default is made
-    for first in (
-        "import toolsight.presets",
-        "from toolsight.detection.pipeline import DetectionConfig as C; C()",
-        "from toolsight.tracking import TrackingConfig as C; C()",
-        "from toolsight.estimator import EstimatorConfig as C; C()",
-    ):
-        subprocess.run([sys.executable, "-c", first], check=True, timeout=120)
+def test_presets_import_first() -> None:
+    # presets imports only the settings modules it builds from
+    code = "import toolsight.presets, sys; print(int('toolsight.tracking.tracker' in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "0"

@@ -1,7 +1,7 @@
 """Every named configuration in one module (hloc's `confs`: named presets of the settings
-dataclasses).
+dataclasses); the settings' defaults that are not a dataclass's own defaults refer to it.
 
-Association (docs/architecture.md step 4):
+Association (ARCHITECTURE step 4):
 
 * `PAPER`: the paper's association as published (`AssociationConfig()`): greedy clustering of
   the triangulated masklet pairs by descending S_p, no gates, no monocular instances, an
@@ -10,41 +10,31 @@ Association (docs/architecture.md step 4):
   paper's clustering plus geometric pair gates, the monocular fallback, re-scoring by
   multi-view support and pooling of the members' class evidence.
 
-Stage defaults (what the dataclasses' defaults resolve to; a default that is a preset refers to
-this module):
+Detection: `DETECTION_SCORING` (`DetectionConfig().scoring`), CNOS scoring that keeps every
+class for the association's argmax.
 
-* `DETECTION_SCORING`: the detection stage's CNOS scoring (every class kept for the
-  association's argmax); `DETECTION`: `DetectionConfig()` (ROBUST association).
-* `PIPELINE`: `PipelineConfig()`, the pose pipeline (coarse pose + contour refinement);
-  `ESTIMATOR`: `EstimatorConfig()`, the end-to-end estimator (pipeline + verification + `ok`
-  rule).
-* `TRACKING_CONTOUR`, `TRACKING_FIRST_PASS_CONTOUR`: the tracker's contour refinements (a
-  close start: fewer points and iterations than the pose pipeline's `ContourRefineConfig()`);
-  `TRACKING`: `TrackingConfig()` (sparse method; the "render" method's passes use the two).
+Tracking (`TrackingConfig().contour` / `.first_contour`): `TRACKING_CONTOUR` and
+`TRACKING_FIRST_PASS_CONTOUR`, the tracker's contour refinements: a close start, so fewer points
+and iterations than the pose pipeline's `ContourRefineConfig()`, on colour-segmented masks that
+lie `SEGMENT_OUTSET_PX` outside the outline.
 
-The settings modules do not import this one at module level (it imports them): a default that
-is a preset is a `field(default_factory=...)` whose function imports it when an instance is
-made.
+The pose pipeline (`PipelineConfig()`) and the estimator (`EstimatorConfig()`) use their
+dataclasses' own defaults. This module imports only the settings modules it builds from
+(association, scoring, contour settings), so that the detection stage and the tracker can take
+their defaults from it without an import cycle.
 """
 
 from __future__ import annotations
 
 from toolsight.detection.association import AssociationConfig
-from toolsight.detection.pipeline import DetectionConfig
 from toolsight.detection.scoring import ScoringConfig
-from toolsight.estimator import EstimatorConfig
 from toolsight.pose.contour_config import ContourRefineConfig
-from toolsight.pose.pipeline import PipelineConfig
-from toolsight.tracking.tracker import SEGMENT_OUTSET_PX, TrackingConfig
 
 __all__ = [
-    "DETECTION",
     "DETECTION_SCORING",
-    "ESTIMATOR",
     "PAPER",
-    "PIPELINE",
     "ROBUST",
-    "TRACKING",
+    "SEGMENT_OUTSET_PX",
     "TRACKING_CONTOUR",
     "TRACKING_FIRST_PASS_CONTOUR",
 ]
@@ -74,6 +64,11 @@ ROBUST = AssociationConfig(
 #: The detection stage's CNOS scoring: every instrument's S_c kept for the association's argmax.
 DETECTION_SCORING = ScoringConfig(keep_all_classes=True)
 
+#: The tracker's colour-segmented masks lie this far outside the object's outline, px (tuned on
+#: tuning sequences, seeds 5 and 6: 0 / 0.3 / 0.6 gave a median ADD(-S) 0.73 / 0.84 / 0.64 mm
+#: and 0.69 / 0.46 / 0.39 mm; `ContourRefineConfig.mask_outset_px`).
+SEGMENT_OUTSET_PX = 0.5
+
 #: The tracker's first pass (with `TrackingConfig.second_pass`): it only has to land within the
 #: second pass's narrow band: few points, loose tolerances; an LM step under 0.25 mm / 0.25 deg
 #: ends the round (tuning seeds 5 / 6, step_tol_frac 0.1 -> 0.5: CPU per instrument -0 / -11 %,
@@ -98,15 +93,3 @@ TRACKING_CONTOUR = ContourRefineConfig(
     stall_rounds=1,
     mask_outset_px=SEGMENT_OUTSET_PX,
 )
-
-#: The detection stage's defaults (ROBUST association, DETECTION_SCORING).
-DETECTION = DetectionConfig()
-
-#: The pose pipeline's defaults.
-PIPELINE = PipelineConfig()
-
-#: The end-to-end estimator's defaults (PIPELINE + verification + the calibrated `ok` rule).
-ESTIMATOR = EstimatorConfig()
-
-#: Tracking mode's defaults (TRACKING_CONTOUR, TRACKING_FIRST_PASS_CONTOUR).
-TRACKING = TrackingConfig()

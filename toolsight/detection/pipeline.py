@@ -25,19 +25,8 @@ from toolsight.detection.scoring import ScoringConfig, TemplateBank, score_view
 from toolsight.detection.templates import TemplateCache, TemplateConfig, build_templates
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.instruments.instrument import Instrument
+from toolsight.presets import DETECTION_SCORING, ROBUST
 from toolsight.render.base import Renderer
-
-
-def _robust_association() -> AssociationConfig:
-    from toolsight.presets import ROBUST  # not at module level: presets imports this module
-
-    return ROBUST
-
-
-def _detection_scoring() -> ScoringConfig:
-    from toolsight.presets import DETECTION_SCORING
-
-    return DETECTION_SCORING
 
 
 @dataclass(frozen=True)
@@ -70,8 +59,8 @@ class DetectionConfig:
     descriptor: str = "classical"
     backend_kwargs: dict[str, dict[str, object]] = field(default_factory=dict)
     templates: TemplateConfig = field(default_factory=TemplateConfig)
-    scoring: ScoringConfig = field(default_factory=_detection_scoring)
-    association: AssociationConfig = field(default_factory=_robust_association)
+    scoring: ScoringConfig = DETECTION_SCORING
+    association: AssociationConfig = ROBUST
     use_depth: bool = True
     view_processes: int = 1
 

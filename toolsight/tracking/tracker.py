@@ -80,6 +80,7 @@ from toolsight.pose.contour import (
     refine_contour,
 )
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
+from toolsight.presets import TRACKING_CONTOUR, TRACKING_FIRST_PASS_CONTOUR
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
 from toolsight.tracking.sparse_model import SparseModel, SparseModelConfig, SparseModelStore
 from toolsight.tracking.sparse_tracking import (
@@ -120,24 +121,6 @@ class TrackPath(str, Enum):
     TRACKED = "tracked"  # refined from the previous pose against image-segmented masks
     FULL = "full"  # the tracker lost it; the fallback (full estimation) found it again
     LOST = "lost"  # neither: no pose this frame
-
-
-#: The colour-segmented masks lie this far outside the object's outline, px (tuned on tuning
-#: sequences, seeds 5 and 6: 0 / 0.3 / 0.6 gave a median ADD(-S) 0.73 / 0.84 / 0.64 mm and
-#: 0.69 / 0.46 / 0.39 mm; `ContourRefineConfig.mask_outset_px`).
-SEGMENT_OUTSET_PX = 0.5
-
-
-def _first_pass_contour() -> ContourRefineConfig:
-    from toolsight.presets import TRACKING_FIRST_PASS_CONTOUR  # presets imports this module
-
-    return TRACKING_FIRST_PASS_CONTOUR
-
-
-def _tracking_contour() -> ContourRefineConfig:
-    from toolsight.presets import TRACKING_CONTOUR
-
-    return TRACKING_CONTOUR
 
 
 @dataclass(frozen=True)
@@ -278,8 +261,8 @@ class TrackingConfig:
     crop_align_px: int = 16
     reuse_renders: bool = True
     reuse_prediction_render: bool = True
-    contour: ContourRefineConfig = field(default_factory=_tracking_contour)
-    first_contour: ContourRefineConfig = field(default_factory=_first_pass_contour)
+    contour: ContourRefineConfig = TRACKING_CONTOUR
+    first_contour: ContourRefineConfig = TRACKING_FIRST_PASS_CONTOUR
     acceptance: TrackAcceptance = field(default_factory=TrackAcceptance)
 
     def __post_init__(self) -> None:
