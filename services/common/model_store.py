@@ -100,6 +100,38 @@ def _safe_member(name: str) -> PurePosixPath | None:
     return p
 
 
+def _checked_upload(filename: str, data: bytes, max_bytes: int) -> tuple[str, str]:
+    """(the upload's base name, its lower-case extension), or `ModelStoreError`: an unsupported
+    extension, an empty or an oversized (413) upload."""
+    base = PurePosixPath(filename.replace("\\", "/")).name if filename else ""
+    ext = Path(base).suffix.lower()
+    if ext not in UPLOAD_EXTENSIONS:
+        raise ModelStoreError(
+            "mesh", f"unsupported file {base!r}; supported: {', '.join(UPLOAD_EXTENSIONS)}"
+        )
+    if not data:
+        raise ModelStoreError("mesh", "the uploaded file is empty")
+    if len(data) > max_bytes:
+        raise ModelStoreError("mesh", f"file is over {max_bytes} bytes (the limit)", status=413)
+    return base, ext
+
+
+def _free_obj_id(taken: set[int], obj_id: int | None) -> int:
+    """`obj_id` if it is free and in range, else `ModelStoreError`; None: the next one after the
+    highest taken (the lowest free one past MAX_OBJ_ID)."""
+    if obj_id is None:
+        obj_id = max(taken, default=0) + 1
+        if obj_id > MAX_OBJ_ID:  # BOP file names hold 6 digits
+            obj_id = next((k for k in range(1, MAX_OBJ_ID + 1) if k not in taken), None)
+            if obj_id is None:
+                raise ModelStoreError("obj_id", f"no free obj_id <= {MAX_OBJ_ID}")
+    elif obj_id in taken:
+        raise ModelStoreError("obj_id", f"obj_id {obj_id} is already registered")
+    elif not 1 <= obj_id <= MAX_OBJ_ID:
+        raise ModelStoreError("obj_id", f"obj_id must be 1..{MAX_OBJ_ID}")
+    return obj_id
+
+
 class ModelStore:
     """Instruments and templates under `root`."""
 
@@ -178,16 +210,7 @@ class ModelStore:
             ModelStoreError: bad file name/extension, empty or oversized upload (413), unsafe,
                 bomb-like or mesh-less zip, refused by `validate`, obj_id taken (409).
         """
-        base = PurePosixPath(filename.replace("\\", "/")).name if filename else ""
-        ext = Path(base).suffix.lower()
-        if ext not in UPLOAD_EXTENSIONS:
-            raise ModelStoreError(
-                "mesh", f"unsupported file {base!r}; supported: {', '.join(UPLOAD_EXTENSIONS)}"
-            )
-        if not data:
-            raise ModelStoreError("mesh", "the uploaded file is empty")
-        if len(data) > max_bytes:
-            raise ModelStoreError("mesh", f"file is over {max_bytes} bytes (the limit)", status=413)
+        base, ext = _checked_upload(filename, data, max_bytes)
         instrument_id = "ins_" + uuid.uuid4().hex[:16]
         final = self.instruments_dir / instrument_id
         tmp = Path(tempfile.mkdtemp(dir=self.instruments_dir, prefix=".new-"))
@@ -203,17 +226,7 @@ class ModelStore:
             if validate is not None:
                 validate(mesh_dir / rel)
             with self.locked():
-                taken = {int(m["obj_id"]) for m in self.list_all()}
-                if obj_id is None:
-                    obj_id = max(taken, default=0) + 1
-                    if obj_id > MAX_OBJ_ID:  # BOP file names hold 6 digits
-                        obj_id = next((k for k in range(1, MAX_OBJ_ID + 1) if k not in taken), None)
-                        if obj_id is None:
-                            raise ModelStoreError("obj_id", f"no free obj_id <= {MAX_OBJ_ID}")
-                elif obj_id in taken:
-                    raise ModelStoreError("obj_id", f"obj_id {obj_id} is already registered")
-                elif not 1 <= obj_id <= MAX_OBJ_ID:
-                    raise ModelStoreError("obj_id", f"obj_id must be 1..{MAX_OBJ_ID}")
+                obj_id = _free_obj_id({int(m["obj_id"]) for m in self.list_all()}, obj_id)
                 now = time.time()
                 meta = {
                     "version": META_VERSION,

@@ -167,49 +167,19 @@ def frameset_from_request(
             part, bad K, non-rotation R, undecodable, corrupt or oversized image, size
             different from the declared width/height or from the RGB, duplicate cam_id).
     """
-    ids = [v.cam_id for v in req.views]
-    if len(set(ids)) != len(ids):
-        raise RequestError("views", f"cam_id values must be unique, got {ids}")
-    wanted = req.options.views
-    if wanted is not None:
-        unknown = sorted(set(wanted) - set(ids))
-        if unknown:
-            raise RequestError("options.views", f"cam_ids {unknown} are not among views {ids}")
-        if not wanted:
-            raise RequestError("options.views", "must not be empty")
+    wanted = _wanted_views(req)
     used: set[str] = set()
     views = []
     for i, v in sorted(enumerate(req.views), key=lambda p: p[1].cam_id):
         where = f"views[{i}]"
-        rgb_part = v.rgb or f"rgb_{v.cam_id}"
-        if rgb_part not in files:
-            raise RequestError(
-                f"{where}.rgb",
-                f"no file part named {rgb_part!r} was sent ({len(files)} image parts for "
-                f"{len(req.views)} views)",
-            )
-        used.add(rgb_part)
-        depth_part = v.depth or (f"depth_{v.cam_id}" if f"depth_{v.cam_id}" in files else None)
-        if depth_part is not None:
-            if depth_part not in files:
-                raise RequestError(f"{where}.depth", f"no file part named {depth_part!r} was sent")
-            used.add(depth_part)
+        rgb_part, depth_part = _view_parts(v, where, files, len(req.views))
+        used.update(p for p in (rgb_part, depth_part) if p is not None)
         K = _intrinsics(v, where)
         T = _extrinsics(v, where)
         dist = np.asarray(v.dist if v.dist is not None else [], dtype=np.float64)
         if dist.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
             raise RequestError(f"{where}.dist", f"needs 4, 5, 8, 12 or 14 numbers, got {dist.size}")
-        w, h = check_image(files[rgb_part], rgb_part, max_pixels)
-        for name, declared, got in (("width", v.width, w), ("height", v.height, h)):
-            if declared is not None and declared != got:
-                raise RequestError(
-                    f"{where}.{name}", f"declared {declared} px but {rgb_part} is {w}x{h}"
-                )
-        if depth_part is not None:
-            dw, dh = check_image(files[depth_part], depth_part, max_pixels, formats=("PNG",))
-            if (dw, dh) != (w, h):
-                raise RequestError(depth_part, f"depth is {dw}x{dh} but {rgb_part} is {w}x{h}")
-            check_depth_format(files[depth_part], depth_part)  # also when use_depth is off
+        _check_image_sizes(v, where, files, rgb_part, depth_part, max_pixels)
         if wanted is not None and v.cam_id not in wanted:
             continue
         rgb = decode_rgb(files[rgb_part], rgb_part)
@@ -230,3 +200,58 @@ def frameset_from_request(
             f"referenced by any view (expected {sorted(used)})",
         )
     return FrameSet(views)
+
+
+def _wanted_views(req: EstimateRequest) -> list[int] | None:
+    """`options.views` checked against the views' cam_ids (unique, known, not empty)."""
+    ids = [v.cam_id for v in req.views]
+    if len(set(ids)) != len(ids):
+        raise RequestError("views", f"cam_id values must be unique, got {ids}")
+    wanted = req.options.views
+    if wanted is not None:
+        unknown = sorted(set(wanted) - set(ids))
+        if unknown:
+            raise RequestError("options.views", f"cam_ids {unknown} are not among views {ids}")
+        if not wanted:
+            raise RequestError("options.views", "must not be empty")
+    return wanted
+
+
+def _view_parts(
+    v: ViewInput, where: str, files: Mapping[str, bytes], n_views: int
+) -> tuple[str, str | None]:
+    """(the view's RGB part, its depth part or None), both sent."""
+    rgb_part = v.rgb or f"rgb_{v.cam_id}"
+    if rgb_part not in files:
+        raise RequestError(
+            f"{where}.rgb",
+            f"no file part named {rgb_part!r} was sent ({len(files)} image parts for "
+            f"{n_views} views)",
+        )
+    depth_part = v.depth or (f"depth_{v.cam_id}" if f"depth_{v.cam_id}" in files else None)
+    if depth_part is not None and depth_part not in files:
+        raise RequestError(f"{where}.depth", f"no file part named {depth_part!r} was sent")
+    return rgb_part, depth_part
+
+
+def _check_image_sizes(
+    v: ViewInput,
+    where: str,
+    files: Mapping[str, bytes],
+    rgb_part: str,
+    depth_part: str | None,
+    max_pixels: int | None,
+) -> None:
+    """The images' sizes from their headers: the declared width/height, depth = RGB, within
+    `max_pixels`; the depth's format (also when use_depth is off)."""
+    w, h = check_image(files[rgb_part], rgb_part, max_pixels)
+    for name, declared, got in (("width", v.width, w), ("height", v.height, h)):
+        if declared is not None and declared != got:
+            raise RequestError(
+                f"{where}.{name}", f"declared {declared} px but {rgb_part} is {w}x{h}"
+            )
+    if depth_part is not None:
+        dw, dh = check_image(files[depth_part], depth_part, max_pixels, formats=("PNG",))
+        if (dw, dh) != (w, h):
+            raise RequestError(depth_part, f"depth is {dw}x{dh} but {rgb_part} is {w}x{h}")
+        check_depth_format(files[depth_part], depth_part)  # also when use_depth is off
