@@ -245,31 +245,15 @@ def predict_dataset(
             return None
         return gt_instances(dataset, sample, frameset, diameters, cfg.min_mask_px)
 
+    ctx = _Samples(dataset, renderer, estimator, use_depth, given_of)
     try:
         if self_calibrate and estimate_poses:
-            run.calibrations = _calibrate_recordings(
-                dataset,
-                samples,
-                estimator,
-                renderer,
-                instruments,
-                given_of,
-                use_depth,
-                self_calibration,
-            )
+            run.calibrations = _calibrate_recordings(ctx, samples, instruments, self_calibration)
             if calibrate_only:
                 return run
         for i, sample in enumerate(samples):
             result, frameset, used, dets = _predict_sample(
-                dataset,
-                sample,
-                use_depth,
-                run.calibrations,
-                given_of,
-                estimator,
-                renderer,
-                estimate_poses,
-                check_cfg,
+                ctx, sample, run.calibrations, estimate_poses, check_cfg
             )
             run.samples.append(result)
             if on_sample is not None:
@@ -284,27 +268,36 @@ def predict_dataset(
     return run
 
 
+@dataclass(frozen=True)
+class _Samples:
+    """What estimating a dataset's samples needs: the dataset, its estimator and renderer,
+    whether depth is loaded, and the given instances of a sample (None: detect them)."""
+
+    dataset: BopMultiViewDataset
+    renderer: Renderer
+    estimator: Estimator
+    use_depth: bool
+    given_of: Callable[[FrameSet, MultiViewSample], list[Instance3D] | None]
+
+
 def _predict_sample(
-    dataset: BopMultiViewDataset,
+    ctx: _Samples,
     sample: MultiViewSample,
-    use_depth: bool,
     calibrations: Mapping[int, SelfCalibrationResult],
-    given_of: Callable[[FrameSet, MultiViewSample], list[Instance3D] | None],
-    estimator: Estimator,
-    renderer: Renderer,
     estimate_poses: bool,
     check_cfg: CalibrationCheckConfig,
 ) -> tuple[SampleResult, FrameSet, list[Instance3D], list[DetectionMask]]:
     """Poses (checked) or detections only of one sample, in its recording's corrected
     cameras if it has a calibration: (its timed result, its frame set, the instances the
     poses came from, its detection masks)."""
+    estimator, renderer = ctx.estimator, ctx.renderer
     t0 = time.perf_counter()
-    frameset: FrameSet = dataset.load_frameset(sample, depth=use_depth)
+    frameset: FrameSet = ctx.dataset.load_frameset(sample, depth=ctx.use_depth)
     if sample.recording in calibrations:
         from toolsight.calibration.targets import corrected_frameset
 
         frameset = corrected_frameset(frameset, calibrations[sample.recording])
-    given = given_of(frameset, sample)
+    given = ctx.given_of(frameset, sample)
     checks: dict[int, CameraCheck] = {}
     if estimate_poses:
         est = estimator.estimate(frameset, given)
@@ -370,13 +363,9 @@ def _checked(
 
 
 def _calibrate_recordings(
-    dataset: BopMultiViewDataset,
+    ctx: _Samples,
     samples: Sequence[MultiViewSample],
-    estimator: Estimator,
-    renderer: Renderer,
     instruments: Sequence[Instrument],
-    given_of: Callable[[FrameSet, MultiViewSample], list[Instance3D] | None],
-    use_depth: bool,
     config: SelfCalibrationConfig | None,
 ) -> dict[int, SelfCalibrationResult]:
     """Per recording: estimate its samples in the written cameras, then self-calibrate the
@@ -384,6 +373,7 @@ def _calibrate_recordings(
     from toolsight.calibration.self_calibration import self_calibrate
     from toolsight.calibration.targets import calibration_targets
 
+    dataset, estimator, renderer = ctx.dataset, ctx.estimator, ctx.renderer
     by_id = {ins.obj_id: ins for ins in instruments}
     keys = {ins.obj_id: ins.render_key for ins in instruments}
     out = {}
@@ -391,9 +381,9 @@ def _calibrate_recordings(
         targets = []
         cams: set[int] = set()
         for k, sample in enumerate(s for s in samples if s.recording == rec):
-            frameset = dataset.load_frameset(sample, depth=use_depth)
+            frameset = dataset.load_frameset(sample, depth=ctx.use_depth)
             cams.update(frameset.cam_ids)
-            est = estimator.estimate(frameset, given_of(frameset, sample))
+            est = estimator.estimate(frameset, ctx.given_of(frameset, sample))
             views = [estimator.pipeline.pose_views(frameset, inst) for inst in est.posed]
             targets += calibration_targets(k, est.poses, views, by_id, keys)
         out[rec] = self_calibrate(renderer, targets, sorted(cams), config)
