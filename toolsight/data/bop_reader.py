@@ -92,6 +92,16 @@ def _number(entry: dict[str, object], key: str, where: str) -> float:
     return v
 
 
+def _integer(entry: dict[str, object], key: str, where: str) -> int:
+    """`entry[key]`, an integral number; `DatasetError` naming `where` and `key` otherwise."""
+    if key not in entry:
+        raise DatasetError(f"{where}: field '{key}' is missing")
+    v = _number(entry, key, where)
+    if v != int(v):
+        raise DatasetError(f"{where}: field '{key}' must be an integer")
+    return int(v)
+
+
 def _int_keyed(data: object, path: Path) -> dict[int, object]:
     if not isinstance(data, dict):
         raise DatasetError(f"{path}: expected a JSON object keyed by image id")
@@ -558,15 +568,11 @@ class BopMultiViewDataset:
                         where = f"{path} image '{im_id}' gt {k}"
                         if not isinstance(g, dict):
                             raise DatasetError(f"{where}: expected an object")
-                        if "obj_id" not in g:
-                            raise DatasetError(f"{where}: field 'obj_id' is missing")
-                        obj_id = _number(g, "obj_id", where)
-                        if obj_id != int(obj_id):
-                            raise DatasetError(f"{where}: field 'obj_id' must be an integer")
+                        obj_id = _integer(g, "obj_id", where)
                         T = T_from_bop(
                             _numbers(g, "cam_R_m2c", 9, where), _numbers(g, "cam_t_m2c", 3, where)
                         )
-                        items.append((int(obj_id), T))
+                        items.append((obj_id, T))
                     out[im_id] = items
             self._gt[scene_id] = out
         return self._gt[scene_id]
@@ -824,11 +830,6 @@ class BopMultiViewDataset:
                 raise DatasetError(f"{where}: expected an object")
             row = {}
             for key in ("scene_id", "im_id", "obj_id", "inst_count"):
-                if key not in e:
-                    raise DatasetError(f"{where}: field '{key}' is missing")
-                v = _number(e, key, where)
-                if v != int(v):
-                    raise DatasetError(f"{where}: field '{key}' must be an integer")
-                row[key] = int(v)
+                row[key] = _integer(e, key, where)
             out.append(row)
         return out
