@@ -901,16 +901,7 @@ class ModernGLRenderer:
             if not tile.items:
                 continue
             fbo.viewport = (0, (n - 1 - t) * h, w, h)
-            Ts = tile.T_cam_from_obj
-            # GL matrices are column-major: upload transposes
-            clip_b = np.ascontiguousarray(
-                np.matmul(tile.clip_from_cv, Ts).transpose(0, 2, 1), dtype=np.float32
-            )
-            cam_b = np.ascontiguousarray(Ts.transpose(0, 2, 1), dtype=np.float32)
-            nrm_b = None
-            if rgb or normals:
-                # normal matrix inv(R)^T, column-major = inv(R) row-major
-                nrm_b = np.ascontiguousarray(np.linalg.inv(Ts[:, :3, :3]), dtype=np.float32)
+            clip_b, cam_b, nrm_b = _tile_matrices(tile, rgb or normals)
             for j, item in enumerate(tile.items):
                 gm = self._meshes[item.mesh_key]
                 v = textured_variant if rgb and gm.texture is not None else variant
@@ -935,6 +926,24 @@ class ModernGLRenderer:
             self._ctx.front_face = "ccw"
         if culling:
             self._ctx.disable(moderngl.CULL_FACE)
+
+
+def _tile_matrices(
+    tile: _Tile, with_normals: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Per item of `tile`, (n, 4, 4) float32 clip-from-object and camera-from-object matrices
+    and (n, 3, 3) normal matrices (None unless `with_normals`), laid out for upload."""
+    Ts = tile.T_cam_from_obj
+    # GL matrices are column-major: upload transposes
+    clip_b = np.ascontiguousarray(
+        np.matmul(tile.clip_from_cv, Ts).transpose(0, 2, 1), dtype=np.float32
+    )
+    cam_b = np.ascontiguousarray(Ts.transpose(0, 2, 1), dtype=np.float32)
+    nrm_b = None
+    if with_normals:
+        # normal matrix inv(R)^T, column-major = inv(R) row-major
+        nrm_b = np.ascontiguousarray(np.linalg.inv(Ts[:, :3, :3]), dtype=np.float32)
+    return clip_b, cam_b, nrm_b
 
 
 def _clear(
