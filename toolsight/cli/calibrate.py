@@ -5,20 +5,23 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolsight.cli.common import CliError, open_dataset, sample_options
+from toolsight.cli.common import egl_renderer, open_dataset, sample_options, user_errors
 from toolsight.cli.options import (
     add_dataset_options,
     add_limit_option,
     add_masks_option,
     add_no_depth_option,
     add_template_cache_option,
+    command_parser,
 )
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = command_parser(
+        sub,
+        common,
         "calibrate",
-        parents=[common],
+        run,
         help="per recording: extrinsic corrections of every camera from the instruments seen",
     )
     add_dataset_options(p)
@@ -27,7 +30,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     add_limit_option(p, "use at most N samples")
     add_template_cache_option(p)
     p.add_argument("--json", default=None, help="write the corrections as JSON")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -36,11 +38,9 @@ def run(args: argparse.Namespace) -> int:
     from toolsight.calibration.report import calibrations_to_dict, format_calibrations
     from toolsight.estimator import EstimatorConfig
     from toolsight.predict import predict_dataset
-    from toolsight.render import create_renderer
 
     dataset = open_dataset(args.dataset, args.split)
-    renderer = create_renderer("egl")
-    try:
+    with egl_renderer() as renderer, user_errors(ValueError):
         result = predict_dataset(
             dataset,
             renderer,
@@ -49,10 +49,6 @@ def run(args: argparse.Namespace) -> int:
             self_calibrate=True,
             calibrate_only=True,
         )
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    finally:
-        renderer.release()
     print(format_calibrations(result.calibrations, dataset_dir=Path(args.dataset)))
     if args.json:
         data = calibrations_to_dict(result.calibrations, dataset_dir=Path(args.dataset))

@@ -1,11 +1,13 @@
-"""What the commands share: the user-facing error, progress bars, opening a dataset, the
-template prebuild, the keyword arguments of the shared options, `predict_dataset` with a bar."""
+"""What the commands share: the user-facing error (and `user_errors`, which turns library
+errors into it), progress bars, the EGL renderer, opening a dataset, the template prebuild, the
+keyword arguments of the shared options, `predict_dataset` with a bar."""
 
 from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,6 +18,27 @@ if TYPE_CHECKING:
 
 class CliError(Exception):
     """A user-facing error: printed as `toolsight: error: ...`, exit code 2."""
+
+
+@contextmanager
+def user_errors(*kinds: type[Exception]) -> Iterator[None]:
+    """An exception of `kinds` raised inside becomes a CliError with the same text."""
+    try:
+        yield
+    except kinds as exc:
+        raise CliError(str(exc)) from None
+
+
+@contextmanager
+def egl_renderer() -> Iterator[Any]:
+    """An EGL renderer (`create_renderer("egl")`), released on exit."""
+    from toolsight.render import create_renderer
+
+    renderer = create_renderer("egl")
+    try:
+        yield renderer
+    finally:
+        renderer.release()
 
 
 def progress_bar(desc: str, total: int | None = None, quiet: bool = False) -> Any:
@@ -50,24 +73,20 @@ def open_dataset(root: str, split: str, rig: str | None = None) -> BopMultiViewD
     """The dataset's split; with `rig` (a rig.json), its cameras replace scene_camera.json's."""
     from toolsight.data.bop import BopMultiViewDataset
 
-    try:
+    with user_errors(FileNotFoundError, ValueError):
         cameras = None
         if rig is not None:
             from toolsight.rig import read_rig
 
             cameras = read_rig(rig).cameras
         return BopMultiViewDataset(Path(root), split, rig=cameras)
-    except (FileNotFoundError, ValueError) as exc:
-        raise CliError(str(exc)) from None
 
 
 def grouping_line(dataset: BopMultiViewDataset, args: argparse.Namespace) -> str:
     """The dataset's multi-view grouping for --cams/--min-views as one line (CliError on a bad
     camera or --min-views)."""
-    try:
+    with user_errors(ValueError):
         return dataset.multiview_grouping(args.cams, min_views=args.min_views).summary()
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
 
 
 def prebuild_templates(

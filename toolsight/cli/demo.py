@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 from toolsight.cli import child
 from toolsight.cli.common import (
     bar_callback,
+    egl_renderer,
     open_dataset,
     prebuild_templates,
     predict_with_bar,
@@ -19,9 +20,10 @@ from toolsight.cli.options import (
     add_demo_scene_options,
     add_masks_option,
     add_template_cache_option,
+    command_parser,
     demo_scene_argv,
 )
-from toolsight.cli.outputs import OverlayWriter, each, rerun_recorder
+from toolsight.cli.outputs import OverlayWriter, each, rerun_recording
 
 if TYPE_CHECKING:
     from toolsight.data.bop import BopMultiViewDataset
@@ -29,9 +31,11 @@ if TYPE_CHECKING:
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = command_parser(
+        sub,
+        common,
         "demo",
-        parents=[common],
+        run,
         help="synthetic scene -> poses printed + overlays + evaluation + plots",
     )
     add_demo_scene_options(p)
@@ -54,7 +58,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="FILE.rrd",
         help="also write a 3D view for the rerun viewer (see predict --rerun)",
     )
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -120,12 +123,10 @@ def _estimate(
     """Poses of every sample (GT masks or the detection pipeline), their overlays written
     into `overlay_dir` and, with --rerun, the 3D view."""
     from toolsight.pose.pipeline import PipelineConfig
-    from toolsight.render import create_renderer
 
-    renderer = create_renderer("egl")
     pipe_cfg = PipelineConfig()
-    recorder = rerun_recorder(dataset, Path(args.rerun), names) if args.rerun else None
-    try:
+    wrote = "[demo] 3D view of {frames} frame sets: {path}"
+    with egl_renderer() as renderer, rerun_recording(dataset, args.rerun, wrote, names) as recorder:
         what = "GT modal masks as detections" if args.masks == "gt" else "detection pipeline"
         print(f"[demo] estimating poses ({what})")
         if args.masks == "pipeline":
@@ -149,12 +150,6 @@ def _estimate(
             config=pipe_cfg,
             on_sample=each(writer, recorder),
         )
-    finally:
-        renderer.release()
-        if recorder is not None:
-            recorder.close()
-    if recorder is not None:
-        print(f"[demo] 3D view of {recorder.recording.frames} frame sets: {args.rerun}")
     return result, writer
 
 

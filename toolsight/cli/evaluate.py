@@ -7,17 +7,26 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from toolsight.cli.common import CliError, bar_callback, grouping_line, open_dataset, progress_bar
-from toolsight.cli.options import add_dataset_options, int_list, str_list
+from toolsight.cli.common import (
+    CliError,
+    bar_callback,
+    grouping_line,
+    open_dataset,
+    progress_bar,
+    user_errors,
+)
+from toolsight.cli.options import add_dataset_options, command_parser, int_list, str_list
 
 if TYPE_CHECKING:
     from toolsight.eval.targets import EvalSelection
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = command_parser(
+        sub,
+        common,
         "eval",
-        parents=[common],
+        run,
         help="evaluate poses (BOP19 CSV), the answers per frame set, and detections (COCO JSON)",
     )
     add_dataset_options(p)
@@ -62,7 +71,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         metavar="DIR",
         help="write add_cdf.png, per_instrument.png, ap_vs_iou.png (needs matplotlib)",
     )
-    p.set_defaults(func=run)
 
 
 def _config_labels(args: argparse.Namespace) -> list[str]:
@@ -103,13 +111,11 @@ def _selection(args: argparse.Namespace) -> EvalSelection:
     from toolsight.eval.targets import EvalSelection
 
     ds = open_dataset(args.dataset, args.split)
-    try:
+    with user_errors(ValueError):
         targets_path = Path(args.targets) if args.targets else ds.targets_path()
         if args.no_targets:
             targets_path = None
         targets = ds.targets(targets_path) if targets_path is not None else None
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
     dataset = EvalSelection(ds, targets, args.obj_ids, args.min_views)
     print(grouping_line(ds, args))
     print(dataset.describe(targets_path))
@@ -124,13 +130,11 @@ def run(args: argparse.Namespace) -> int:
     labels = _config_labels(args)
     dataset = _selection(args)
     reports: dict[str, dict[str, Any]] = {}
-    try:
+    with user_errors(FileNotFoundError, ValueError):
         for i, label in enumerate(labels):
             if len(labels) > 1:
                 print(f"== {label} ==")
             reports[label] = _evaluate_config(args, dataset, label, i)
-    except (FileNotFoundError, ValueError) as exc:
-        raise CliError(str(exc)) from None
     if args.json:
         _write_json(args.json, reports)
     if args.plots:
@@ -188,8 +192,6 @@ def _write_plots(path: str, reports: dict[str, dict[str, Any]]) -> None:
 
     poses = {label: r["poses"] for label, r in reports.items() if "poses" in r}
     dets = {label: r["detections"] for label, r in reports.items() if "detections" in r}
-    try:
+    with user_errors(ImportError):
         paths = write_eval_plots(Path(path), poses, dets)
-    except ImportError as exc:
-        raise CliError(str(exc)) from None
     print(f"wrote {len(paths)} plots to {path}: " + ", ".join(p.name for p in paths))

@@ -5,16 +5,17 @@ from __future__ import annotations
 import argparse
 import sys
 
-from toolsight.cli.common import CliError
-from toolsight.cli.options import str_list
+from toolsight.cli.common import user_errors
+from toolsight.cli.options import command_group, command_parser, str_list
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser("models", help="foundation-model ONNX files: toolsight models check")
-    msub = p.add_subparsers(dest="models_command", required=True)
-    p = msub.add_parser(
+    msub = command_group(sub, "models", help="foundation-model ONNX files: toolsight models check")
+    p = command_parser(
+        msub,
+        common,
         "check",
-        parents=[common],
+        run,
         help="load every SAM2 / DINOv2 / FoundationPose file in a models directory",
     )
     p.add_argument("--models-dir", required=True, help="directory of the ONNX files")
@@ -26,7 +27,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     )
     p.add_argument("--providers", default=None, help="ONNX Runtime providers: cpu, cuda, auto")
     p.add_argument("--family", choices=["auto", "isaac", "tao"], default="auto")
-    p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -37,10 +37,8 @@ def run(args: argparse.Namespace) -> int:
     from toolsight.models.check import BACKENDS, check_models, format_checks
 
     backends = args.backends or list(BACKENDS)
-    try:
+    with user_errors(ValueError, OnnxRuntimeUnavailableError):
         checks = check_models(args.models_dir, backends, args.providers, args.family)
-    except (ValueError, OnnxRuntimeUnavailableError) as exc:
-        raise CliError(str(exc)) from None
     print(format_checks(checks))
     bad = [c.backend for c in checks if c.status == "error"]
     if args.backends:

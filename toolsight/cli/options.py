@@ -1,9 +1,10 @@
-"""Argument types and the option blocks several commands share, each written once (the same
-flags, defaults and help texts wherever they appear)."""
+"""Argument types, the parsers of the commands and the option blocks several commands share,
+each written once (the same flags, defaults and help texts wherever they appear)."""
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Callable
 
 DEFAULT_TEMPLATE_CACHE = ".cache/templates"
 
@@ -43,6 +44,29 @@ def quiet_parent() -> argparse.ArgumentParser:
         help="no progress bars (they are also off when stderr is not a terminal)",
     )
     return common
+
+
+def command_parser(
+    sub: argparse._SubParsersAction,
+    common: argparse.ArgumentParser,
+    name: str,
+    run: Callable[[argparse.Namespace], int],
+    help: str,
+) -> argparse.ArgumentParser:
+    """The parser of command `name` on the subparsers `sub`: with the options of `common`
+    (--quiet), running `run(args)`."""
+    p: argparse.ArgumentParser = sub.add_parser(name, parents=[common], help=help)
+    p.set_defaults(func=run)
+    return p
+
+
+def command_group(
+    sub: argparse._SubParsersAction, name: str, help: str
+) -> argparse._SubParsersAction:
+    """The subparsers of command group `name` (`toolsight NAME COMMAND`; the command in
+    `args.NAME_command`)."""
+    p = sub.add_parser(name, help=help)
+    return p.add_subparsers(dest=f"{name}_command", required=True)
 
 
 def add_dataset_options(p: argparse.ArgumentParser, rig: bool = False) -> None:

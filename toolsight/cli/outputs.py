@@ -3,6 +3,8 @@ images, the rerun 3D view."""
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -73,6 +75,25 @@ def rerun_recorder(
         return PredictRecorder(path, load_dataset_instruments(dataset), names)
     except ImportError as exc:
         raise CliError(f"--rerun: {exc}") from None
+
+
+@contextmanager
+def rerun_recording(
+    dataset: BopMultiViewDataset,
+    path: str | None,
+    wrote: str,
+    names: dict[int, str] | None = None,
+) -> Iterator[Any]:
+    """The `--rerun` recorder of `path` (None without one), closed on exit; once the block has
+    run, `wrote` printed with the frame sets recorded (`{frames}`) and the file (`{path}`)."""
+    recorder = rerun_recorder(dataset, Path(path), names) if path else None
+    try:
+        yield recorder
+    finally:
+        if recorder is not None:
+            recorder.close()
+    if recorder is not None:
+        print(wrote.format(frames=recorder.recording.frames, path=path))
 
 
 def each(*callbacks: Any) -> Any:

@@ -8,11 +8,13 @@ from typing import TYPE_CHECKING
 
 from toolsight.cli.common import (
     CliError,
+    egl_renderer,
     grouping_line,
     open_dataset,
     prebuild_templates,
     predict_with_bar,
     sample_options,
+    user_errors,
 )
 from toolsight.cli.options import (
     add_dataset_options,
@@ -21,8 +23,9 @@ from toolsight.cli.options import (
     add_no_depth_option,
     add_results_out_option,
     add_template_cache_option,
+    command_parser,
 )
-from toolsight.cli.outputs import OverlayWriter, each, rerun_recorder
+from toolsight.cli.outputs import OverlayWriter, each, rerun_recording
 
 if TYPE_CHECKING:
     from toolsight.predict import PredictionRun
@@ -36,10 +39,8 @@ VIEW_PROCESSES = 2
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
-        "predict",
-        parents=[common],
-        help="estimate poses for every multi-view sample of a dataset",
+    p = command_parser(
+        sub, common, "predict", run, help="estimate poses for every multi-view sample of a dataset"
     )
     add_dataset_options(p, rig=True)
     add_masks_option(p)
@@ -70,7 +71,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="per recording: correct the cameras' extrinsics from the instruments seen, then "
         "estimate again in the corrected cameras (prints the corrections)",
     )
-    p.set_defaults(func=run)
 
 
 def _add_output_options(p: argparse.ArgumentParser) -> None:
@@ -102,7 +102,6 @@ def run(args: argparse.Namespace) -> int:
     from toolsight.detection.pipeline import DetectionConfig
     from toolsight.estimator import EstimatorConfig
     from toolsight.pose.pipeline import PipelineConfig
-    from toolsight.render import create_renderer
 
     if args.detections_out and args.masks != "pipeline":
         raise CliError("--detections-out needs --masks pipeline")
@@ -110,11 +109,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"--view-processes must be >= 1, got {args.view_processes}")
     dataset = open_dataset(args.dataset, args.split, args.rig)
     print(grouping_line(dataset, args))
-    renderer = create_renderer("egl")
     config = PipelineConfig(refine=not args.no_refine)
     writer = None
-    recorder = None
-    try:
+    with egl_renderer() as renderer, user_errors(ValueError):
         if args.masks == "pipeline":
             prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
         if args.viz:
@@ -126,27 +123,19 @@ def run(args: argparse.Namespace) -> int:
                 coarse=args.viz_coarse,
                 min_mask_px=config.min_mask_px,
             )
-        if args.rerun:
-            recorder = rerun_recorder(dataset, Path(args.rerun))
-        result = predict_with_bar(
-            dataset,
-            renderer,
-            args.quiet,
-            **sample_options(args),
-            config=config,
-            on_sample=each(writer, recorder),
-            detection_config=DetectionConfig(view_processes=args.view_processes),
-            estimator_config=EstimatorConfig(verify=not args.no_verify),
-            self_calibrate=args.self_calibrate,
-        )
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    finally:
-        renderer.release()
-        if recorder is not None:
-            recorder.close()
-    if recorder is not None:
-        print(f"wrote the 3D view of {recorder.recording.frames} frame sets to {args.rerun}")
+        wrote = "wrote the 3D view of {frames} frame sets to {path}"
+        with rerun_recording(dataset, args.rerun, wrote) as recorder:
+            result = predict_with_bar(
+                dataset,
+                renderer,
+                args.quiet,
+                **sample_options(args),
+                config=config,
+                on_sample=each(writer, recorder),
+                detection_config=DetectionConfig(view_processes=args.view_processes),
+                estimator_config=EstimatorConfig(verify=not args.no_verify),
+                self_calibrate=args.self_calibrate,
+            )
     _write_outputs(args, result)
     if writer is not None:
         print(f"wrote {len(writer.written)} overlay images to {args.viz}")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from toolsight.cli.common import CliError
-from toolsight.cli.options import int_list
+from toolsight.cli.common import user_errors
+from toolsight.cli.options import command_group, command_parser, int_list
 
 #: `toolsight.rig.FORMATS`, spelled out so that building the parser imports no cv2.
 RIG_FORMATS = ("colmap", "kalibr", "opencv", "ros")
@@ -15,14 +15,12 @@ RIG_FORMATS = ("colmap", "kalibr", "opencv", "ros")
 def run_import(args: argparse.Namespace) -> int:
     from toolsight.rig import RigError, import_rig, write_rig
 
-    try:
+    with user_errors(RigError):
         rig = import_rig(args.format, args.paths, args.units)
         if args.cam_ids is not None:
             rig = rig.relabelled(args.cam_ids)
         if args.world_cam is not None:
             rig = rig.relative_to(args.world_cam)
-    except RigError as exc:
-        raise CliError(str(exc)) from None
     out = write_rig(Path(args.out), rig)
     print(f"wrote {len(rig)} cameras ({', '.join(str(c) for c in rig.cameras)}) to {out}")
     return 0
@@ -66,10 +64,8 @@ def run_show(args: argparse.Namespace) -> int:
     from toolsight.rig import RigError, read_rig, rig_to_dict
     from toolsight.rig.rig_file import dumps_rig_json
 
-    try:
+    with user_errors(RigError):
         rig = read_rig(args.rig)
-    except RigError as exc:
-        raise CliError(str(exc)) from None
     if args.json:
         doc = rig_to_dict(rig)
         print(dumps_rig_json({"cameras": doc["cameras"]}))
@@ -80,11 +76,12 @@ def run_show(args: argparse.Namespace) -> int:
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
     """`toolsight rig import|show` on the top-level subparsers `sub`."""
-    p = sub.add_parser("rig", help="camera rigs: import a calibration, show a rig file")
-    rsub = p.add_subparsers(dest="rig_command", required=True)
-    p = rsub.add_parser(
+    rsub = command_group(sub, "rig", help="camera rigs: import a calibration, show a rig file")
+    p = command_parser(
+        rsub,
+        common,
         "import",
-        parents=[common],
+        run_import,
         help="read a COLMAP / Kalibr / OpenCV / ROS calibration into rig.json (docs/rigs.md)",
     )
     p.add_argument("--format", required=True, choices=RIG_FORMATS)
@@ -118,12 +115,10 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         help="move the world frame to this camera (default: the files' world frame)",
     )
     p.add_argument("--out", required=True, help="rig file to write (JSON)")
-    p.set_defaults(func=run_import)
-    p = rsub.add_parser("show", parents=[common], help="print the cameras of a rig file")
+    p = command_parser(rsub, common, "show", run_show, help="print the cameras of a rig file")
     p.add_argument("rig", help="rig.json")
     p.add_argument(
         "--json",
         action="store_true",
         help='print {"cameras": [{cam_id, K, dist, width, height, T_cam_from_world (mm)}]}',
     )
-    p.set_defaults(func=run_show)

@@ -6,13 +6,13 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from toolsight.cli.common import CliError, bar_callback, progress_bar
-from toolsight.cli.options import add_image_size_options, float_range, str_list
+from toolsight.cli.common import bar_callback, progress_bar, user_errors
+from toolsight.cli.options import add_image_size_options, command_parser, float_range, str_list
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
-        "synth", parents=[common], help="generate a synthetic multi-view BOP dataset"
+    p = command_parser(
+        sub, common, "synth", run, help="generate a synthetic multi-view BOP dataset"
     )
     p.add_argument("--out", required=True, help="output dataset directory")
     p.add_argument("--recordings", type=int, default=4)
@@ -53,7 +53,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     p.add_argument("--motion-mm", type=float_range, default=(5.0, 20.0), metavar="MIN,MAX")
     p.add_argument("--motion-deg", type=float_range, default=(2.0, 10.0), metavar="MIN,MAX")
     _add_real_rig_options(p)
-    p.set_defaults(func=run)
 
 
 def _add_real_rig_options(p: argparse.ArgumentParser) -> None:
@@ -115,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
     instruments: tuple[str | int, ...] | None = None
     if args.instruments:
         instruments = tuple(int(v) if v.isdigit() else v for v in args.instruments)
-    try:
+    with user_errors(ValueError):
         config = SynthConfig(
             recordings=args.recordings,
             frames=args.frames,
@@ -131,16 +130,13 @@ def run(args: argparse.Namespace) -> int:
             real_rig=_real_rig_of(args),
         )
         motion = SequenceMotion(args.motion_mm, args.motion_deg) if args.sequence else None
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
     bar = progress_bar("synth images", quiet=args.quiet)
     try:
-        if motion is not None:
-            summary = generate_sequence(Path(args.out), config, motion, bar_callback(bar))
-        else:
-            summary = generate_dataset(Path(args.out), config, progress=bar_callback(bar))
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+        with user_errors(ValueError):
+            if motion is not None:
+                summary = generate_sequence(Path(args.out), config, motion, bar_callback(bar))
+            else:
+                summary = generate_dataset(Path(args.out), config, progress=bar_callback(bar))
     finally:
         bar.close()
     print(

@@ -7,11 +7,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from toolsight.cli.common import (
-    CliError,
+    egl_renderer,
     grouping_line,
     open_dataset,
     prebuild_templates,
     sample_options,
+    user_errors,
 )
 from toolsight.cli.options import (
     add_dataset_options,
@@ -20,6 +21,7 @@ from toolsight.cli.options import (
     add_no_depth_option,
     add_results_out_option,
     add_template_cache_option,
+    command_parser,
 )
 
 if TYPE_CHECKING:
@@ -27,9 +29,11 @@ if TYPE_CHECKING:
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
-    p = sub.add_parser(
+    p = command_parser(
+        sub,
+        common,
         "track",
-        parents=[common],
+        run,
         help="tracking mode over a sequence: first frame in full, then refine from the last pose",
     )
     add_dataset_options(p, rig=True)
@@ -40,7 +44,6 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
     add_no_depth_option(p)
     add_limit_option(p, "at most N samples per recording")
     add_template_cache_option(p)
-    p.set_defaults(func=run)
 
 
 def _show(ts: TrackedSample, quiet: bool) -> None:
@@ -61,13 +64,11 @@ def _show(ts: TrackedSample, quiet: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from toolsight.eval.bop_results import write_bop_csv
-    from toolsight.render import create_renderer
     from toolsight.tracking.dataset import track_dataset
 
     dataset = open_dataset(args.dataset, args.split, args.rig)
     print(grouping_line(dataset, args))
-    renderer = create_renderer("egl")
-    try:
+    with egl_renderer() as renderer, user_errors(ValueError):
         if args.masks == "pipeline":
             prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
         tracked = track_dataset(
@@ -76,10 +77,6 @@ def run(args: argparse.Namespace) -> int:
             **sample_options(args),
             on_sample=lambda ts: _show(ts, args.quiet),
         )
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    finally:
-        renderer.release()
     write_bop_csv(Path(args.out), tracked.estimates)
     counts = ", ".join(f"{k} {v}" for k, v in tracked.path_counts().items())
     print(
