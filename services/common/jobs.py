@@ -41,10 +41,6 @@ class JobOptions:
     def use_depth(self) -> bool:
         return self.pose.use_depth
 
-    @property
-    def coarse_backend(self) -> str:
-        return self.pose.coarse_backend
-
     def to_dict(self) -> dict[str, Any]:
         """The flat options (the payload's `options`; `config_of` hashes them)."""
         return {
