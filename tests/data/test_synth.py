@@ -85,6 +85,7 @@ TINY = dict(
 )
 
 
+@pytest.mark.slow
 def test_deterministic_and_seeded(tmp_path: Path) -> None:
     # hard mode draws the most random numbers (exposure, motion blur, depth blobs, grip colours)
     cfg = SynthConfig(

@@ -166,6 +166,7 @@ def _post(
     )
 
 
+@pytest.mark.slow
 def test_estimate_through_services_equals_in_process(stack: Stack, renderer: Renderer) -> None:
     ids = _register_all(stack)
     order = [ids[o] for o in sorted(ids, reverse=True)]  # not the registry's order
@@ -431,6 +432,7 @@ def test_gate_rejects_bad_payloads_with_422(stack: Stack) -> None:
     assert r.status_code == 410, r.text
 
 
+@pytest.mark.slow
 def test_jobs_are_processed_exactly_once(stack: Stack) -> None:
     _register_all(stack)
     job_ids = [f"once-{uuid.uuid4().hex[:8]}-{i}" for i in range(3)]

@@ -187,6 +187,7 @@ def _stream_len(st: Stack) -> int:
     return int(st.redis.client().xlen(f"{st.ns}:stream:estimate"))
 
 
+@pytest.mark.slow
 def test_kill_9_worker_mid_job_is_reclaimed_and_done_once(stack: Stack) -> None:
     jid = f"kill-{uuid.uuid4().hex[:8]}"
     assert _post(stack, "/v1/jobs/estimate", job_id=jid).status_code == 202
@@ -251,6 +252,7 @@ def test_redis_restart_keeps_instruments_and_the_stack_recovers(stack: Stack) ->
     assert r.status_code == 200, f"{r.text}\n{stack.procs.logs()}"
 
 
+@pytest.mark.slow
 def test_redis_data_loss_requeues_registrations_from_the_store(stack: Stack) -> None:
     tw = stack.proc("services.templates.worker")
     tw.terminate()
@@ -284,6 +286,7 @@ def test_concurrent_load_gets_200_or_429_never_5xx(stack: Stack) -> None:
     assert all(ra for c, _, ra in out if c == 429)
 
 
+@pytest.mark.slow
 def test_stage_killed_is_a_quick_503_and_a_retry_after_its_restart_succeeds(
     stack: Stack,
 ) -> None:

@@ -78,6 +78,7 @@ def _poses(result: dict[str, Any]) -> list[dict[str, Any]]:
     return [p for p in out if p is not None]
 
 
+@pytest.mark.slow
 def test_estimate_round_trips_and_matches_the_dataset_helper(stack: Stack) -> None:
     ds = stack.dataset
     (obj_id,) = ds.models_info()

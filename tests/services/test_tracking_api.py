@@ -125,6 +125,7 @@ def _state_key(stack: Stack, track_id: str) -> str:
     return f"{stack.namespace}:track:{track_id}"
 
 
+@pytest.mark.slow
 def test_first_frame_full_then_tracked_close_to_gt_and_to_full(stack: Stack) -> None:
     tid = f"rig-{uuid.uuid4().hex[:6]}"
     pts = _points(stack)
@@ -202,6 +203,7 @@ def test_state_moves_between_refinement_replicas(stack: Stack) -> None:
     assert resp.status_code == 422 and "obj_id 999" in resp.text, resp.text
 
 
+@pytest.mark.slow
 def test_lost_instrument_falls_back_to_full_and_says_so(stack: Stack) -> None:
     tid = f"jump-{uuid.uuid4().hex[:6]}"
     _estimate(stack, 0, tid)
