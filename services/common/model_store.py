@@ -56,12 +56,20 @@ class UnknownInstrumentError(LookupError):
 MAX_OBJ_ID = 999_999
 
 
-def check_instrument_id(instrument_id: str) -> str:
-    if not isinstance(instrument_id, str) or not INSTRUMENT_ID.match(instrument_id):
-        text = str(instrument_id)
+def check_store_id(
+    value: str, pattern: re.Pattern[str], error: type[LookupError], what: str
+) -> str:
+    """`value` if it is a string matching `pattern`, else `error` ("<what> id ... is
+    malformed", the value cut to 40 characters)."""
+    if not isinstance(value, str) or not pattern.match(value):
+        text = str(value)
         shown = text[:40] + "..." if len(text) > 40 else text
-        raise UnknownInstrumentError(f"instrument id {shown!r} is malformed")
-    return instrument_id
+        raise error(f"{what} id {shown!r} is malformed")
+    return value
+
+
+def check_instrument_id(instrument_id: str) -> str:
+    return check_store_id(instrument_id, INSTRUMENT_ID, UnknownInstrumentError, "instrument")
 
 
 def atomic_write_json(path: Path, data: dict[str, Any]) -> None:

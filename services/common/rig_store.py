@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from services.common.model_store import atomic_write_json, read_json_records
+from services.common.model_store import atomic_write_json, check_store_id, read_json_records
 
 RIG_ID = re.compile(r"^rig_[0-9a-f]{16}$")
 RIG_VERSION = 1
@@ -40,11 +40,7 @@ class UnknownRigError(LookupError):
 
 
 def check_rig_id(rig_id: str) -> str:
-    if not isinstance(rig_id, str) or not RIG_ID.match(rig_id):
-        text = str(rig_id)
-        shown = text[:40] + "..." if len(text) > 40 else text
-        raise UnknownRigError(f"rig id {shown!r} is malformed")
-    return rig_id
+    return check_store_id(rig_id, RIG_ID, UnknownRigError, "rig")
 
 
 def empty_calibration(cam_ids: list[int]) -> dict[str, Any]:

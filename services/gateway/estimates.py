@@ -9,9 +9,8 @@ from __future__ import annotations
 import uuid
 from typing import Any
 
-from fastapi import APIRouter, FastAPI, HTTPException, Request, Response
+from fastapi import APIRouter, FastAPI, Request, Response
 from fastapi.responses import JSONResponse
-from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile as StarletteUpload
 
@@ -21,12 +20,7 @@ from services.gateway.estimate_jobs import submit_estimate
 from services.gateway.limits import read_body_limited, terminal_response
 from services.gateway.schemas import EstimateRequest, EstimateResult, JobAccepted, JobStatus
 from services.gateway.state import GatewayState, gateway_state
-from services.gateway.validation import (
-    InputError,
-    field_error,
-    parse_json_part,
-    validation_detail,
-)
+from services.gateway.validation import field_error, parse_model_part
 
 _MULTIPART_DOC: dict[str, Any] = {
     "requestBody": {
@@ -75,19 +69,6 @@ def with_request_schemas(app: FastAPI) -> None:
     app.openapi = openapi  # type: ignore[method-assign]
 
 
-def _parse_request_part(raw: Any) -> EstimateRequest:
-    try:
-        data = parse_json_part(raw, "request")
-        return EstimateRequest.model_validate(data)
-    except InputError as e:
-        raise e.http() from None
-    except ValidationError as e:
-        # no echoed input: it may hold NaN/Inf (which JSON cannot carry) or be huge
-        raise HTTPException(
-            422, detail=validation_detail(e.errors(include_url=False), "request")
-        ) from None
-
-
 async def _parse_estimate(request: Request) -> tuple[EstimateRequest, dict[str, bytes]]:
     ctype = request.headers.get("content-type", "")
     if not ctype.startswith("multipart/form-data"):
@@ -103,7 +84,8 @@ async def _parse_estimate(request: Request) -> tuple[EstimateRequest, dict[str, 
     if len(parts) > 1:
         raise field_error(422, "request", "part sent more than once")
     part = parts[0]
-    req = _parse_request_part(await part.read() if isinstance(part, StarletteUpload) else part)
+    raw = await part.read() if isinstance(part, StarletteUpload) else part
+    req = parse_model_part(EstimateRequest, raw, "request")
     max_views = context(request).settings.max_views
     if len(req.views) > max_views:
         raise field_error(413, "request.views", f"{len(req.views)} views, the limit is {max_views}")

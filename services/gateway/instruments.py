@@ -12,17 +12,14 @@ from fastapi import (
     Depends,
     File,
     Form,
-    HTTPException,
-    Query,
     Request,
     Response,
     UploadFile,
 )
-from pydantic import ValidationError
 
 from services.common.model_store import ModelStoreError, UnknownInstrumentError
 from services.common.redact import redact_paths
-from services.gateway.pagination import PageLimit, instruments_page, with_link
+from services.gateway.pagination import InstrumentCursor, PageLimit, instruments_page, with_link
 from services.gateway.schemas import InstrumentAccepted, InstrumentInfo, InstrumentMetadata
 from services.gateway.state import GatewayState, gateway_state
 from services.gateway.uploads import mesh_validator
@@ -31,9 +28,8 @@ from services.gateway.validation import (
     check_printable,
     check_symmetries,
     field_error,
-    parse_json_part,
+    parse_model_part,
     refuse_duplicate_parts,
-    validation_detail,
 )
 
 
@@ -43,16 +39,12 @@ async def _single_registration_parts(request: Request) -> None:
 
 def _metadata(metadata: str, mesh: UploadFile) -> InstrumentMetadata:
     """The registration's validated `metadata` part (and a printable mesh file name)."""
+    meta_in = parse_model_part(InstrumentMetadata, metadata, "metadata")
     try:
-        meta_in = InstrumentMetadata.model_validate(parse_json_part(metadata, "metadata"))
         check_symmetries(meta_in.symmetries_discrete, meta_in.symmetries_continuous, "metadata")
         check_printable(mesh.filename or "", "mesh")
     except InputError as e:
         raise e.http() from None
-    except ValidationError as e:
-        raise HTTPException(
-            422, detail=validation_detail(e.errors(include_url=False), "metadata")
-        ) from None
     return meta_in
 
 
@@ -132,9 +124,7 @@ def _add_lookups(router: APIRouter) -> None:
         request: Request,
         response: Response,
         limit: PageLimit = 100,
-        cursor: Annotated[
-            str | None, Query(max_length=16, description="the next page's cursor (Link header)")
-        ] = None,
+        cursor: InstrumentCursor = None,
     ) -> list[InstrumentInfo]:
         gw = gateway_state(request)
         page = instruments_page(gw.store.list_all(), limit, cursor, request.url.path)

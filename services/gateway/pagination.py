@@ -14,6 +14,10 @@ from fastapi import HTTPException, Query, Response
 _STREAM_ID = re.compile(r"^\d{1,20}-\d{1,20}$")
 #: the `limit` query parameter of the instrument and rig lists
 PageLimit = Annotated[int, Query(ge=1, le=1000, description="at most this many")]
+_CURSOR_DOC = "the next page's cursor (Link header)"
+#: the `cursor` query parameters of the instrument and rig lists (an obj_id, a rig id)
+InstrumentCursor = Annotated[str | None, Query(max_length=16, description=_CURSOR_DOC)]
+RigCursor = Annotated[str | None, Query(max_length=20, description=_CURSOR_DOC)]
 
 
 def with_link(response: Response, page: tuple[list[dict[str, Any]], str | None]) -> list[Any]:

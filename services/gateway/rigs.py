@@ -7,10 +7,10 @@ gateway replica reports the same)."""
 from __future__ import annotations
 
 from collections.abc import Iterator
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Query, Request, Response
+from fastapi import APIRouter, Request, Response
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
 from pydantic import ValidationError
@@ -19,7 +19,7 @@ from services.common.app import context
 from services.common.rig_calibration import calibration_info, corrected_cameras
 from services.common.rig_store import RIG_ID, RigStore, UnknownRigError
 from services.gateway.frames import RequestError, _extrinsics, _intrinsics
-from services.gateway.pagination import PageLimit, rigs_page, with_link
+from services.gateway.pagination import PageLimit, RigCursor, rigs_page, with_link
 from services.gateway.rig_schemas import (
     RigCalibrationInfo,
     RigCamera,
@@ -222,9 +222,7 @@ def create_router() -> APIRouter:
         request: Request,
         response: Response,
         limit: PageLimit = 100,
-        cursor: Annotated[
-            str | None, Query(max_length=20, description="the next page's cursor (Link header)")
-        ] = None,
+        cursor: RigCursor = None,
     ) -> list[RigInfo]:
         if cursor is not None and not RIG_ID.match(cursor):
             raise field_error(422, "cursor", "not a cursor of this list (use the Link header's)")

@@ -14,12 +14,13 @@ from __future__ import annotations
 import json
 import re
 import unicodedata
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from fastapi import FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import BaseModel, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 #: deepest nesting of a JSON part (the deepest valid request, a view's 4x4 matrix, has 5).
@@ -30,6 +31,8 @@ MAX_JSON_BYTES = 1 << 20
 MAX_ECHO_CHARS = 80
 _MAX_FIELD_CHARS = 200
 _MAX_MESSAGE_CHARS = 1000
+
+M = TypeVar("M", bound=BaseModel)
 
 _STRINGS = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 _BRACKETS = re.compile(rb"[\[\]{}]")
@@ -93,6 +96,23 @@ def parse_json_part(
         raise InputError(field, f"not valid JSON: {shorten(str(e), 200)}") from None
     except RecursionError:  # unreachable below MAX_JSON_DEPTH; kept as a 422, never a 500
         raise InputError(field, "JSON nested too deep") from None
+
+
+def parse_model_part(model: type[M], raw: str | bytes, field: str) -> M:
+    """`model` validated from the JSON form part `field` (`parse_json_part`).
+
+    Raises:
+        HTTPException: 413/422 naming `field` (`InputError`), 422 with the validation errors
+            under `field`, without the input echoed (it may hold NaN/Inf or be huge).
+    """
+    try:
+        return model.model_validate(parse_json_part(raw, field))
+    except InputError as e:
+        raise e.http() from None
+    except ValidationError as e:
+        raise HTTPException(
+            422, detail=validation_detail(e.errors(include_url=False), field)
+        ) from None
 
 
 def control_characters(text: str) -> list[str]:
