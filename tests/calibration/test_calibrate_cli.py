@@ -25,6 +25,7 @@ def real_rig(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
+@pytest.mark.slow
 def test_calibrate_prints_corrections_and_errors(real_rig: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     js = tmp_path / "cal.json"
     rc = main(["calibrate", "--dataset", str(real_rig), "--json", str(js), "--quiet"])
@@ -38,6 +39,7 @@ def test_calibrate_prints_corrections_and_errors(real_rig: Path, tmp_path: Path,
         assert {"angle_deg", "translation_mm", "residual_px_before", "error_deg"} <= set(c)
 
 
+@pytest.mark.slow
 def test_predict_self_calibrate_writes_poses(real_rig: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     csv = tmp_path / "r.csv"
     poses = tmp_path / "poses.json"

@@ -105,6 +105,7 @@ def _targets(
     return out
 
 
+@pytest.mark.slow
 def test_a_bumped_camera_is_flagged_then_corrected(renderer: Renderer) -> None:
     rng = np.random.default_rng(11)
     written = {c: make_rig_camera(c, 640, 480, None) for c in range(5)}

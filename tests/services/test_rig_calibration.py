@@ -64,6 +64,7 @@ def _camera_dict(c: int, cam: Camera) -> dict[str, Any]:
     }
 
 
+@pytest.mark.slow
 def test_persisted_state_matches_in_memory_and_recovers_the_error(
     renderer: Renderer, tmp_path: Path
 ) -> None:
@@ -147,6 +148,7 @@ def _bump(root: str, rig_id: str, n: int) -> None:
         store.update(rig_id, change)
 
 
+@pytest.mark.slow
 def test_concurrent_updates_of_one_rig_are_not_lost(tmp_path: Path) -> None:
     store = RigStore(tmp_path)
     cam = make_rig_camera(0, 64, 48, None)
