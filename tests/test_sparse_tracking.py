@@ -21,10 +21,9 @@ from toolsight.render.base import Renderer, RenderItem
 from toolsight.tracking import Tracker, TrackingConfig, TrackingError, TrackPath
 from toolsight.tracking.sparse_model import SparseModelConfig, SparseModelStore
 from toolsight.tracking.sparse_tracking import (
-    FrameStack,
     SparseTrackConfig,
     TrackInputs,
-    frame_stack,
+    frameset_stack,
     learn_histograms,
     track_sparse,
     track_sparse_many,
@@ -240,17 +239,7 @@ def test_many_tracks_in_one_pass_equal_separate_steps(
     model = Tracker([forceps], renderer, models=store).model_of(forceps.obj_id)
     cfg, bins = SparseTrackConfig(), TrackingConfig().color_bins
 
-    def stack(fset: FrameSet) -> FrameStack:
-        vs = fset.views
-        return frame_stack(
-            [v.cam_id for v in vs],
-            [v.camera.K for v in vs],
-            [v.camera.T_cam_from_world for v in vs],
-            [v.rgb for v in vs],
-            [v.depth for v in vs],
-        )
-
-    s0, s1 = stack(fs0), stack(fs1)
+    s0, s1 = frameset_stack(fs0), frameset_stack(fs1)
     C = len(s0.cam_ids)
     flat = TrackInputs(np.full((C, bins**3), 0.5), np.ones(C, bool))
     ms = [masks0.get(c) for c in s0.cam_ids]

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -28,6 +29,9 @@ import numpy as np
 from toolsight.config_checks import check_at_least, check_positive, check_range
 from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.tracking.sparse_model import SparseModel
+
+if TYPE_CHECKING:
+    from toolsight.data.frameset import FrameSet
 
 __all__ = [
     "FrameStack",
@@ -40,6 +44,7 @@ __all__ = [
     "coarse_translation",
     "histograms",
     "frame_stack",
+    "frameset_stack",
     "learn_histograms",
     "occluder_maps",
     "track_sparse",
@@ -183,6 +188,18 @@ def frame_stack(
         size,
         tuple(rgb),
         dep,
+    )
+
+
+def frameset_stack(frameset: FrameSet, use_depth: bool = True) -> FrameStack:
+    """`frame_stack` of a frame set's views (`use_depth` False: without their depth)."""
+    vs = frameset.views
+    return frame_stack(
+        [v.cam_id for v in vs],
+        [v.camera.K for v in vs],
+        [v.camera.T_cam_from_world for v in vs],
+        [v.rgb for v in vs],
+        [v.depth for v in vs] if use_depth else None,
     )
 
 

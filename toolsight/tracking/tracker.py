@@ -90,7 +90,7 @@ from toolsight.tracking.sparse_tracking import (
     SparseTrackResult,
     TrackInputs,
     coarse_translation,
-    frame_stack,
+    frameset_stack,
     histograms,
     learn_histograms,
     occluder_maps,
@@ -544,14 +544,7 @@ class Tracker:
         return self.models.get(self.renderer, ins.render_key, ins)
 
     def _stack(self, frameset: FrameSet) -> FrameStack:
-        vs = frameset.views
-        return frame_stack(
-            [v.cam_id for v in vs],
-            [v.camera.K for v in vs],
-            [v.camera.T_cam_from_world for v in vs],
-            [v.rgb for v in vs],
-            [v.depth for v in vs] if self.config.use_depth else None,
-        )
+        return frameset_stack(frameset, self.config.use_depth)
 
     def _inputs(self, tr: _Track, fs: FrameStack, occluder_z: np.ndarray | None) -> TrackInputs:
         """The track's colour posteriors per camera of `fs` (0.5 without a model)."""
