@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -125,9 +126,10 @@ def estimate_parts(
     return request, files
 
 
-class GatewayClient:
+class GatewayClient(AbstractContextManager["GatewayClient"]):
     """Calls of the public API with BOP-dataset inputs and JSON answers; every error status
-    raises `GatewayError` (`toolsight.client.ApiError`) with the answer."""
+    raises `GatewayError` (`toolsight.client.ApiError`) with the answer. A context manager
+    (`with GatewayClient(...) as client:`) that closes it on exit."""
 
     def __init__(
         self,
@@ -145,9 +147,6 @@ class GatewayClient:
 
     def close(self) -> None:
         self.api.close()
-
-    def __enter__(self) -> GatewayClient:
-        return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
