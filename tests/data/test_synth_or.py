@@ -259,6 +259,7 @@ def test_or_look_grey_steel_and_more_missing_depth(or_ds: Path, tmp_path: Path) 
     assert miss_o > miss_s + 0.1, "domain 'or' loses more depth on metal"
 
 
+@pytest.mark.slow
 def test_or_is_deterministic(tmp_path: Path) -> None:
     cfg = SynthConfig(
         recordings=1,
@@ -317,6 +318,7 @@ def test_objects_put_down_rest_on_each_other() -> None:
     assert end_lo < 8.0 and end_hi - end_lo > 3.0  # tilted, the far end near the table
 
 
+@pytest.mark.slow
 def test_lying_instruments_often_touch_each_other(renderer: Renderer) -> None:
     touching, lying = 0, 0
     for seed in range(6):
