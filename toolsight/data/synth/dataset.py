@@ -254,6 +254,54 @@ class _View:
     maps: tuple[np.ndarray, np.ndarray] | None
 
 
+def _sensor_images(
+    cfg: SynthConfig,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    metal: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rendered image and depth as the sensors give them (the domain's noise and
+    effects; glare dropout on metal in domain "or")."""
+    if cfg.domain == "or":
+        od = cfg.or_domain
+        rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, od.rgb_effects)
+        depth_s = apply_depth_sensor(depth, metal, rng, od.depth_noise, od.depth_effects)
+        depth_s = or_domain.drop_glare(depth_s, rgb, metal, rng, od)
+    else:
+        hard = cfg.hard_effects if cfg.hard else None
+        rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, hard)
+        depth_s = apply_depth_sensor(depth, metal, rng, cfg.depth_noise, hard)
+    return rgb_s, depth_s
+
+
+def _instance_gt(
+    scene: Recording,
+    amodal: Sequence[tuple[np.ndarray, np.ndarray] | None],
+    view: _View,
+    depth: np.ndarray,
+    instance: np.ndarray,
+    T_cw: np.ndarray,
+) -> tuple[list[tuple[int, np.ndarray]], list[np.ndarray], list[np.ndarray]]:
+    """Ground truth of the tracks in view: (obj_id, T_cam_from_obj) and the full and visible
+    masks on the (distorted) image grid, per instance."""
+    gt: list[tuple[int, np.ndarray]] = []
+    masks: list[np.ndarray] = []
+    masks_visib: list[np.ndarray] = []
+    for tr, am in zip(scene.tracks, amodal, strict=True):
+        if am is None:
+            continue
+        m = _warp(am[0], view.maps, nearest=True)
+        if not m.any():
+            continue
+        own_depth = _warp(am[1], view.maps, nearest=True)
+        full, visib = _gt_masks(m, own_depth, depth, np.isin(instance, tr.instance_ids))
+        gt.append((tr.asset.inst.obj_id, T_cw @ tr.body.T_world_from_obj))
+        masks.append(full)
+        masks_visib.append(visib)
+    return gt, masks, masks_visib
+
+
 def _render_view(
     renderer: Renderer,
     writer: BopMultiViewWriter,
@@ -288,30 +336,8 @@ def _render_view(
 
     rng = rng_stream(cfg.seed, STREAM_SENSOR, rec, frame, view.cam_id)
     metal = np.isin(instance, metal_ids)
-    if cfg.domain == "or":
-        od = cfg.or_domain
-        rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, od.rgb_effects)
-        depth_s = apply_depth_sensor(depth, metal, rng, od.depth_noise, od.depth_effects)
-        depth_s = or_domain.drop_glare(depth_s, rgb, metal, rng, od)
-    else:
-        hard = cfg.hard_effects if cfg.hard else None
-        rgb_s = apply_rgb_sensor(rgb, rng, cfg.rgb_noise, hard)
-        depth_s = apply_depth_sensor(depth, metal, rng, cfg.depth_noise, hard)
-
-    gt: list[tuple[int, np.ndarray]] = []
-    masks: list[np.ndarray] = []
-    masks_visib: list[np.ndarray] = []
-    for tr, am in zip(scene.tracks, amodal, strict=True):
-        if am is None:
-            continue
-        m = _warp(am[0], view.maps, nearest=True)
-        if not m.any():
-            continue
-        own_depth = _warp(am[1], view.maps, nearest=True)
-        full, visib = _gt_masks(m, own_depth, depth, np.isin(instance, tr.instance_ids))
-        gt.append((tr.asset.inst.obj_id, T_cw @ tr.body.T_world_from_obj))
-        masks.append(full)
-        masks_visib.append(visib)
+    rgb_s, depth_s = _sensor_images(cfg, rgb, depth, metal, rng)
+    gt, masks, masks_visib = _instance_gt(scene, amodal, view, depth, instance, T_cw)
     offset = _jitter_us(cfg, rec, frame, view.cam_id) + (real.sync_us if real else 0)
     writer.add_image(
         scene_id_of(rec, view.cam_id),
