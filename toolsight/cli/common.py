@@ -69,6 +69,16 @@ def bar_callback(bar: Any) -> Callable[[int, int], None]:
     return progress
 
 
+@contextmanager
+def bar_progress(desc: str, quiet: bool) -> Iterator[Callable[[int, int], None]]:
+    """A `progress(done, total)` callback driving a `progress_bar(desc)`, closed on exit."""
+    bar = progress_bar(desc, quiet=quiet)
+    try:
+        yield bar_callback(bar)
+    finally:
+        bar.close()
+
+
 def open_dataset(root: str, split: str, rig: str | None = None) -> BopMultiViewDataset:
     """The dataset's split; with `rig` (a rig.json), its cameras replace scene_camera.json's."""
     from toolsight.data.bop import BopMultiViewDataset
@@ -133,8 +143,5 @@ def predict_with_bar(
     """`predict_dataset(dataset, renderer, **kwargs)` with a "predict samples" progress bar."""
     from toolsight.predict import predict_dataset
 
-    bar = progress_bar("predict samples", quiet=quiet)
-    try:
-        return predict_dataset(dataset, renderer, progress=bar_callback(bar), **kwargs)
-    finally:
-        bar.close()
+    with bar_progress("predict samples", quiet) as progress:
+        return predict_dataset(dataset, renderer, progress=progress, **kwargs)

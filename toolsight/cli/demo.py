@@ -9,12 +9,11 @@ from typing import TYPE_CHECKING
 
 from toolsight.cli import child
 from toolsight.cli.common import (
-    bar_callback,
+    bar_progress,
     egl_renderer,
     open_dataset,
     prebuild_templates,
     predict_with_bar,
-    progress_bar,
 )
 from toolsight.cli.options import (
     add_demo_scene_options,
@@ -105,11 +104,8 @@ def _synthesise(args: argparse.Namespace, out: Path) -> dict[int, str]:
     reset_dirs(out, [data_dir, out / "overlays"])
     config = demo_synth_config(args.frames, args.width, args.height, args.seed, args.hard)
     print(f"[demo] synthesising {args.frames} frame(s) x 5 cameras into {data_dir}")
-    bar = progress_bar("synth images", quiet=args.quiet)
-    try:
-        summary = generate_dataset(data_dir, config, progress=bar_callback(bar))
-    finally:
-        bar.close()
+    with bar_progress("synth images", args.quiet) as progress:
+        summary = generate_dataset(data_dir, config, progress=progress)
     print(
         f"[demo] {summary.n_images} images, instruments: "
         + ", ".join(f"{i}={n}" for i, n in summary.instruments)

@@ -3,18 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from toolsight.cli.common import (
-    CliError,
-    bar_callback,
-    grouping_line,
-    open_dataset,
-    progress_bar,
-    user_errors,
-)
+from toolsight.cli.common import CliError, bar_progress, grouping_line, open_dataset, user_errors
 from toolsight.cli.options import add_dataset_options, command_parser, int_list, str_list
 
 if TYPE_CHECKING:
@@ -95,17 +87,6 @@ def _config_labels(args: argparse.Namespace) -> list[str]:
     return labels
 
 
-def _evaluate_with_bar(
-    desc: str, quiet: bool, evaluate: Callable[..., Any], dataset: Any, items: Any, cams: Any
-) -> Any:
-    """`evaluate(dataset, items, cams=..., progress=...)` with a progress bar on stderr."""
-    bar = progress_bar(desc, quiet=quiet)
-    try:
-        return evaluate(dataset, items, cams=cams, progress=bar_callback(bar))
-    finally:
-        bar.close()
-
-
 def _selection(args: argparse.Namespace) -> EvalSelection:
     """The evaluated targets and objects of the dataset (both printed)."""
     from toolsight.eval.targets import EvalSelection
@@ -156,17 +137,17 @@ def _evaluate_config(
 
         results = dataset.keep_obj_ids(read_bop_csv(Path(args.results[i])))
         for key, evaluate in (("poses", evaluate_poses), ("answers", evaluate_answers)):
-            reports[key] = _evaluate_with_bar(
-                f"eval {key} {label}", args.quiet, evaluate, dataset, results, args.cams
-            )
+            with bar_progress(f"eval {key} {label}", args.quiet) as progress:
+                reports[key] = evaluate(dataset, results, cams=args.cams, progress=progress)
             print(format_report(reports[key]))
     if args.detections:
         from toolsight.eval.coco_results import read_coco_json
 
         dets = dataset.keep_obj_ids(read_coco_json(Path(args.detections[i])))
-        reports["detections"] = _evaluate_with_bar(
-            f"eval detections {label}", args.quiet, evaluate_detections, dataset, dets, args.cams
-        )
+        with bar_progress(f"eval detections {label}", args.quiet) as progress:
+            reports["detections"] = evaluate_detections(
+                dataset, dets, cams=args.cams, progress=progress
+            )
         print(format_report(reports["detections"]))
     return reports
 

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from toolsight.cli.common import bar_callback, progress_bar, user_errors
+from toolsight.cli.common import bar_progress, user_errors
 from toolsight.cli.options import add_image_size_options, command_parser, float_range, str_list
 
 
@@ -130,15 +130,11 @@ def run(args: argparse.Namespace) -> int:
             real_rig=_real_rig_of(args),
         )
         motion = SequenceMotion(args.motion_mm, args.motion_deg) if args.sequence else None
-    bar = progress_bar("synth images", quiet=args.quiet)
-    try:
-        with user_errors(ValueError):
-            if motion is not None:
-                summary = generate_sequence(Path(args.out), config, motion, bar_callback(bar))
-            else:
-                summary = generate_dataset(Path(args.out), config, progress=bar_callback(bar))
-    finally:
-        bar.close()
+    with bar_progress("synth images", args.quiet) as progress, user_errors(ValueError):
+        if motion is not None:
+            summary = generate_sequence(Path(args.out), config, motion, progress)
+        else:
+            summary = generate_dataset(Path(args.out), config, progress=progress)
     print(
         f"wrote {summary.n_images} images with {summary.n_instances} instrument instances to "
         f"{summary.out_dir} in {summary.seconds:.1f} s"
