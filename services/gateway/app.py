@@ -1,4 +1,6 @@
-"""Gateway: the public `/v1` API, one router per resource.
+"""Gateway: the public `/v1` API, one module per resource. The instrument, estimate and job
+routes are the app's own (FastAPI lists included routers' routes lazily, not in `app.routes`);
+the viewer's and the rigs' come as routers, after them.
 
 - instruments (`services.gateway.instruments`): `POST /v1/instruments` (multipart: `mesh` file +
   `metadata` JSON) -> 202; the templates worker renders and caches the templates via the
@@ -43,8 +45,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_api_key_auth(app, app.state.ctx.settings, app.state.ctx.log)
     estimates.with_request_schemas(app)
     install_openapi(app)  # security, Idempotency-Key, Location, each route's errors
-    app.include_router(instruments.create_router())
-    app.include_router(estimates.create_router())
+    instruments.add_routes(app)
+    estimates.add_routes(app)
     app.include_router(viewer.create_router())
     app.include_router(rigs.create_router())
     keep_metrics_outermost(app)  # 401/403/413 of the middlewares above are counted by route

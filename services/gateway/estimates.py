@@ -9,7 +9,7 @@ from __future__ import annotations
 import uuid
 from typing import Any
 
-from fastapi import APIRouter, FastAPI, Request, Response
+from fastapi import FastAPI, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile as StarletteUpload
@@ -157,10 +157,10 @@ async def _estimate(gw: GatewayState, req: EstimateRequest, job_id: str) -> Any:
     )
 
 
-def create_router() -> APIRouter:
-    router = APIRouter()
+def add_routes(app: FastAPI) -> None:
+    """The estimate and job routes, on the app itself (after the instrument routes)."""
 
-    @router.post(
+    @app.post(
         "/v1/estimate",
         response_model=EstimateResult,
         tags=["estimate"],
@@ -175,7 +175,7 @@ def create_router() -> APIRouter:
         await run_in_threadpool(submit_estimate, gw, req, files, job_id, True)
         return await _estimate(gw, req, job_id)
 
-    @router.post(
+    @app.post(
         "/v1/jobs/estimate",
         status_code=202,
         response_model=JobAccepted,
@@ -196,11 +196,11 @@ def create_router() -> APIRouter:
             status_url=f"/v1/jobs/{job_id}",
         )
 
-    @router.get("/v1/jobs/{job_id}", response_model=JobStatus, tags=["jobs"])
+    @app.get("/v1/jobs/{job_id}", response_model=JobStatus, tags=["jobs"])
     def get_job(job_id: str, request: Request) -> JobStatus:
         return _job_status(estimate_job(gateway_state(request), job_id))
 
-    @router.delete("/v1/jobs/{job_id}", response_model=JobStatus, tags=["jobs"])
+    @app.delete("/v1/jobs/{job_id}", response_model=JobStatus, tags=["jobs"])
     def cancel_job(job_id: str, request: Request) -> JobStatus:
         """Cancel a queued or running job (a worker drops it at its next stage boundary); a
         finished job is returned unchanged."""
@@ -210,5 +210,3 @@ def create_router() -> APIRouter:
         rec = gw.jobs.job(job_id)
         assert rec is not None
         return _job_status(rec)
-
-    return router

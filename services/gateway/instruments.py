@@ -8,8 +8,8 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import (
-    APIRouter,
     Depends,
+    FastAPI,
     File,
     Form,
     Request,
@@ -85,18 +85,18 @@ def _register(
     )
 
 
-def create_router() -> APIRouter:
-    router = APIRouter(tags=["instruments"])
-    _add_registration(router)
-    _add_lookups(router)
-    return router
+def add_routes(app: FastAPI) -> None:
+    """The instrument routes, on the app itself (as its first routes)."""
+    _add_registration(app)
+    _add_lookups(app)
 
 
-def _add_registration(router: APIRouter) -> None:
-    @router.post(
+def _add_registration(app: FastAPI) -> None:
+    @app.post(
         "/v1/instruments",
         status_code=202,
         response_model=InstrumentAccepted,
+        tags=["instruments"],
         summary="register a mesh (OBJ/PLY/STL/GLB/GLTF or zip) + metadata JSON",
     )
     def register(
@@ -114,10 +114,11 @@ def _add_registration(router: APIRouter) -> None:
         return accepted
 
 
-def _add_lookups(router: APIRouter) -> None:
-    @router.get(
+def _add_lookups(app: FastAPI) -> None:
+    @app.get(
         "/v1/instruments",
         response_model=list[InstrumentInfo],
+        tags=["instruments"],
         summary="registered instruments by obj_id, a page at a time (Link: rel=next)",
     )
     def list_instruments(
@@ -130,7 +131,7 @@ def _add_lookups(router: APIRouter) -> None:
         page = instruments_page(gw.store.list_all(), limit, cursor, request.url.path)
         return [InstrumentInfo.model_validate(m) for m in with_link(response, page)]
 
-    @router.get("/v1/instruments/{instrument_id}", response_model=InstrumentInfo)
+    @app.get("/v1/instruments/{instrument_id}", response_model=InstrumentInfo, tags=["instruments"])
     def get_instrument(instrument_id: str, request: Request) -> InstrumentInfo:
         gw = gateway_state(request)
         try:
@@ -138,7 +139,7 @@ def _add_lookups(router: APIRouter) -> None:
         except UnknownInstrumentError as e:
             raise field_error(404, "instrument_id", str(e)) from None
 
-    @router.delete("/v1/instruments/{instrument_id}", status_code=204)
+    @app.delete("/v1/instruments/{instrument_id}", status_code=204, tags=["instruments"])
     def delete_instrument(instrument_id: str, request: Request) -> Response:
         gw = gateway_state(request)
         try:

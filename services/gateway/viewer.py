@@ -83,16 +83,15 @@ def create_router() -> APIRouter:
     """The viewer's routes, in this order: overlays and previews, recent jobs, the demo, the
     web viewer's files."""
     router = APIRouter()
-    router.include_router(_overlay_router())
-    router.include_router(_preview_router())
-    router.include_router(_recent_jobs_router())
-    router.include_router(_demo_router())
-    router.include_router(_static_router())
+    _add_overlay(router)
+    _add_preview(router)
+    _add_recent_jobs(router)
+    _add_demo(router)
+    _add_static(router)
     return router
 
 
-def _overlay_router() -> APIRouter:
-    router = APIRouter()
+def _add_overlay(router: APIRouter) -> None:
     state: dict[str, OverlayRenderer] = {}
 
     def overlays(ctx: ServiceContext) -> OverlayRenderer:
@@ -133,11 +132,8 @@ def _overlay_router() -> APIRouter:
                 raise field_error(e.status, e.field, str(e)) from None
         return _png(hit)
 
-    return router
 
-
-def _preview_router() -> APIRouter:
-    router = APIRouter()
+def _add_preview(router: APIRouter) -> None:
 
     @router.get(
         "/v1/instruments/{instrument_id}/preview.png",
@@ -156,11 +152,8 @@ def _preview_router() -> APIRouter:
         except OverlayUnavailableError as e:
             raise field_error(e.status, e.field, str(e)) from None
 
-    return router
 
-
-def _recent_jobs_router() -> APIRouter:
-    router = APIRouter()
+def _add_recent_jobs(router: APIRouter) -> None:
 
     @router.get(
         "/v1/jobs",
@@ -181,8 +174,6 @@ def _recent_jobs_router() -> APIRouter:
         if last_id is not None:
             response.headers["Link"] = next_link(request.url.path, limit, last_id)
         return _job_summaries(gw, jids)
-
-    return router
 
 
 def _recent_job_ids(
@@ -234,8 +225,7 @@ def _job_summaries(gw: GatewayState, job_ids: list[str]) -> list[JobSummary]:
     return out
 
 
-def _demo_router() -> APIRouter:
-    router = APIRouter()
+def _add_demo(router: APIRouter) -> None:
 
     @router.post(
         "/v1/demo",
@@ -254,29 +244,24 @@ def _demo_router() -> APIRouter:
         response.headers["Location"] = out.status_url or "/v1/instruments"
         return out
 
-    return router
 
+def _add_static(router: APIRouter) -> None:
 
-def _static_router() -> APIRouter:
-    router = APIRouter(include_in_schema=False)
-
-    @router.get("/")
+    @router.get("/", include_in_schema=False)
     def root() -> RedirectResponse:
         return RedirectResponse("viewer/")  # relative: works behind a prefix
 
-    @router.get("/viewer")
+    @router.get("/viewer", include_in_schema=False)
     def viewer_slash() -> RedirectResponse:
         return RedirectResponse("viewer/")  # relative: works behind a prefix
 
-    @router.get("/viewer/")
+    @router.get("/viewer/", include_in_schema=False)
     def viewer_index() -> FileResponse:
         return _static("index.html")
 
-    @router.get("/viewer/{name}")
+    @router.get("/viewer/{name}", include_in_schema=False)
     def viewer_file(name: str) -> FileResponse:
         return _static(name)
-
-    return router
 
 
 def _static(name: str) -> FileResponse:
