@@ -277,6 +277,25 @@ def test_demo_writes_overlays_poses_and_plots(tmp_path: Path, capsys) -> None:  
     assert "plots:" in capsys.readouterr().out
 
 
+@pytest.fixture
+def spawned(monkeypatch: pytest.MonkeyPatch) -> list[list[str]]:
+    """The child processes the CLI would start (none is started), with `services` not
+    importable (as in a console script's own path)."""
+    import importlib.util
+
+    from toolsight.cli import child
+
+    find_spec = importlib.util.find_spec
+
+    def no_services(name: str, package: str | None = None) -> object:
+        return None if name == "services" else find_spec(name, package)
+
+    commands: list[list[str]] = []
+    monkeypatch.setattr(importlib.util, "find_spec", no_services)
+    monkeypatch.setattr(child, "run_child", lambda cmd: commands.append(cmd) or 0)
+    return commands
+
+
 @pytest.mark.parametrize(
     "argv",
     [["serve", "--port-base", "auto"], ["demo", "--via-services"]],
@@ -287,21 +306,10 @@ def test_services_absent_is_a_clear_error(
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
+    spawned: list[list[str]],
 ) -> None:
     """A wheel install has no `services` package (neither importable nor in the current
     directory): nothing is spawned, exit code 2 and where the services do run from."""
-    import importlib.util
-
-    from toolsight.cli import child
-
-    find_spec = importlib.util.find_spec
-
-    def no_services(name: str, package: str | None = None) -> object:
-        return None if name == "services" else find_spec(name, package)
-
-    spawned: list[list[str]] = []
-    monkeypatch.setattr(importlib.util, "find_spec", no_services)
-    monkeypatch.setattr(child, "run_child", lambda cmd: spawned.append(cmd) or 0)
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2
     assert spawned == []
@@ -311,23 +319,14 @@ def test_services_absent_is_a_clear_error(
     assert "scripts/setup.sh" in err and "docker-compose.yml" in err
 
 
-def test_services_in_the_checkout_spawn_the_launcher(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_services_in_the_checkout_spawn_the_launcher(
+    monkeypatch: pytest.MonkeyPatch, spawned: list[list[str]]
+) -> None:
     """`.venv/bin/toolsight serve` in a source checkout: `services` is not importable in the
     console script (its first path entry is bin/), but `python -m services.launch` finds it
     in the current directory."""
-    import importlib.util
     import sys
 
-    from toolsight.cli import child
-
-    find_spec = importlib.util.find_spec
-
-    def no_services(name: str, package: str | None = None) -> object:
-        return None if name == "services" else find_spec(name, package)
-
-    spawned: list[list[str]] = []
-    monkeypatch.setattr(importlib.util, "find_spec", no_services)
-    monkeypatch.setattr(child, "run_child", lambda cmd: spawned.append(cmd) or 0)
     monkeypatch.chdir(Path(__file__).resolve().parents[1])
     assert main(["serve", "--port-base", "auto"]) == 0
     assert spawned == [[sys.executable, "-m", "services.launch", "--port-base", "auto"]]
