@@ -32,7 +32,7 @@ import numpy as np
 
 from toolsight.data.bop_types import GtInstance, MultiViewSample
 from toolsight.eval.bop_results import PoseEstimate
-from toolsight.eval.evaluate import (
+from toolsight.eval.common import (
     EvalDataset,
     PoseEvalConfig,
     _cams_tuple,
