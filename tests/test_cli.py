@@ -44,6 +44,7 @@ def test_synth_writes_a_readable_dataset(dataset: Path) -> None:
     assert len(list((dataset / "test").iterdir())) == 5
 
 
+@pytest.mark.slow
 def test_predict_and_eval_with_gt_masks(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     csv = tmp_path / "res.csv"
     rc = main(
@@ -80,6 +81,7 @@ def test_missing_dataset_is_a_clear_error(tmp_path: Path, capsys) -> None:  # ty
     assert "toolsight: error:" in err and "nope" in err
 
 
+@pytest.mark.slow
 def test_predict_pipeline_writes_detections(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     dets = tmp_path / "dets.json"
     rc = main(

@@ -212,6 +212,7 @@ def test_rotationally_symmetric_instrument_has_no_spurious_error(
         assert res.median_residual_px < 0.1 and res.mean_mask_iou > 0.95
 
 
+@pytest.mark.slow
 def test_hopeless_start_is_reported(renderer: Renderer, instruments: dict[str, Instrument]) -> None:
     inst = instruments["needle_holder"]
     T_gt, T0_good, views = random_case(renderer, inst, 400)
