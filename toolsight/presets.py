@@ -1,7 +1,7 @@
 """Every named configuration in one module (hloc's `confs`: named presets of the settings
 dataclasses); the settings' defaults that are not a dataclass's own defaults refer to it.
 
-Association (ARCHITECTURE step 4):
+Association (docs/architecture.md step 4):
 
 * `PAPER`: the paper's association as published (`AssociationConfig()`): greedy clustering of
   the triangulated masklet pairs by descending S_p, no gates, no monocular instances, an

@@ -305,7 +305,7 @@ def load_session_any(
     if not p.is_file():
         raise ModelFileError(
             f"{what}: file not found: {_location(p, mdir)}. Put the ONNX export there (see "
-            f"MODEL_CONTRACTS.md / the README's model files section); expected tensors: "
+            f"docs/models.md); expected tensors: "
             f"{expected}"
         )
     try:

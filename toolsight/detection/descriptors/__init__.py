@@ -37,7 +37,7 @@ _REGISTRY: Registry[Descriptor] = Registry(
             "toolsight.detection.descriptors.dinov2",
             "DinoV2Descriptor",
             "Install the 'onnx' extra (pip install toolsight[onnx]) and pass model_path= to a "
-            "local DINOv2 ONNX export (see MODEL_CONTRACTS.md).",
+            "local DINOv2 ONNX export (see docs/models.md).",
             DescriptorUnavailableError,
         ),
     },

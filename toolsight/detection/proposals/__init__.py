@@ -37,7 +37,7 @@ _REGISTRY: Registry[Proposer] = Registry(
             "toolsight.detection.proposals.sam2",
             "Sam2Proposer",
             "Install the 'onnx' extra (pip install toolsight[onnx]) and pass the paths of a "
-            "local SAM2 ONNX export (see MODEL_CONTRACTS.md), or use the 'classical' backend.",
+            "local SAM2 ONNX export (see docs/models.md), or use the 'classical' backend.",
             ProposerUnavailableError,
         ),
     },
