@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI
@@ -22,13 +22,10 @@ from services.common.codec import instance_to_payload, masklet_from_payload
 from services.common.frames import FrameStore
 from services.common.settings import Settings
 from services.common.stage_api import AssociateRequest, AssociateResponse
-from toolsight.data.frameset import FrameSet
-from toolsight.detection.association import AssociationConfig, associate
 from toolsight.detection.descriptors import create_descriptor
 from toolsight.detection.descriptors.base import Descriptor
-from toolsight.detection.pipeline import DetectionConfig
+from toolsight.detection.pipeline import DetectionConfig, associate_views
 from toolsight.detection.templates import TemplateCache
-from toolsight.detection.types import Instance3D, Masklet
 
 #: (diameters, median template lengths) kept for this many instrument sets
 _SIZES_KEPT = 16
@@ -92,34 +89,6 @@ class _Backend:
             seconds=time.perf_counter() - t0,
             replica=REPLICA,
         )
-
-
-def associate_views(
-    scored: Mapping[int, Sequence[Masklet]],
-    frameset: FrameSet,
-    diameters: Mapping[int, float],
-    lengths: Mapping[int, float],
-    config: AssociationConfig,
-    use_depth: bool,
-) -> list[Instance3D]:
-    """`Detector.associate_views` with the detector's diameters, lengths and association
-    settings given.
-
-    Raises:
-        ValueError: `scored` has a cam_id that is not in the frame set.
-    """
-    cams = {v.cam_id: v.camera for v in frameset.views}
-    missing = [c for c in scored if c not in cams]
-    if missing:
-        raise ValueError(f"scored has cam_id {missing[0]} that is not in the frame set")
-    return associate(
-        [m for ms in scored.values() for m in ms],
-        cams,
-        diameters,
-        config,
-        depths={v.cam_id: (v.depth if use_depth else None) for v in frameset.views},
-        lengths_mm=lengths,
-    )
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -149,6 +149,36 @@ def _check_picklable(backends: Mapping[str, object]) -> None:
             ) from None
 
 
+def associate_views(
+    scored: Mapping[int, Sequence[Masklet]],
+    frameset: FrameSet,
+    diameters: Mapping[int, float],
+    lengths: Mapping[int, float],
+    config: AssociationConfig,
+    use_depth: bool,
+) -> list[Instance3D]:
+    """Step 4 on a frame set: `associate` the scored masklets of its views (cam_id -> that
+    view's `Detector.detect_view` output) with the cameras and, when `use_depth`, the depth
+    of `frameset`. `diameters` / `lengths`: per obj_id, mm (`Detector.diameters` /
+    `Detector.lengths`; the association service reads them from the template cache).
+
+    Raises:
+        ValueError: `scored` has a cam_id that is not in the frame set.
+    """
+    cams = {v.cam_id: v.camera for v in frameset.views}
+    missing = [c for c in scored if c not in cams]
+    if missing:
+        raise ValueError(f"scored has cam_id {missing[0]} that is not in the frame set")
+    return associate(
+        [m for ms in scored.values() for m in ms],
+        cams,
+        diameters,
+        config,
+        depths={v.cam_id: (v.depth if use_depth else None) for v in frameset.views},
+        lengths_mm=lengths,
+    )
+
+
 class Detector:
     """Holds the backends and every registered instrument's templates (built or loaded from the
     on-disk cache once); `detect` runs proposals, scoring and association on a frame set."""
@@ -258,18 +288,13 @@ class Detector:
         Returns:
             3D instances, best score first.
         """
-        cams = {v.cam_id: v.camera for v in frameset.views}
-        missing = [c for c in scored if c not in cams]
-        if missing:
-            raise ValueError(f"scored has cam_id {missing[0]} that is not in the frame set")
-        use_depth = self.config.use_depth
-        return associate(
-            [m for ms in scored.values() for m in ms],
-            cams,
+        return associate_views(
+            scored,
+            frameset,
             self.diameters,
+            self.lengths,
             self.config.association,
-            depths={v.cam_id: (v.depth if use_depth else None) for v in frameset.views},
-            lengths_mm=self.lengths,
+            self.config.use_depth,
         )
 
     def detect(self, frameset: FrameSet) -> DetectionOutput:
