@@ -226,13 +226,9 @@ def _render_all(
     renderer: Renderer, key: str, Ts: list[np.ndarray], cam: Camera, config: TemplateConfig
 ) -> list[RenderOutput]:
     items = [[RenderItem(key, T, 1)] for T in Ts]
-    many = getattr(renderer, "render_many", None)
-    if callable(many):
-        return list(many(items, cam, rgb=True, light=config.light, background=config.background))
-    return [
-        renderer.render(it, cam, rgb=True, light=config.light, background=config.background)
-        for it in items
-    ]
+    return renderer.render_many(
+        items, cam, rgb=True, light=config.light, background=config.background
+    )
 
 
 def build_templates(
