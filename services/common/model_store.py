@@ -30,6 +30,7 @@ from pathlib import Path, PurePosixPath
 from threading import Lock
 from typing import Any
 
+from toolsight.detection.templates import atomic_write_bytes
 from toolsight.instruments import SUPPORTED_EXTENSIONS, Instrument, load_instrument
 
 INSTRUMENT_ID = re.compile(r"^ins_[0-9a-f]{16}$")
@@ -74,17 +75,7 @@ def check_instrument_id(instrument_id: str) -> str:
 
 def atomic_write_json(path: Path, data: dict[str, Any]) -> None:
     """Write `data` to `path` as JSON atomically (a temporary file, fsync, rename)."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, sort_keys=True)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, json.dumps(data, indent=1, sort_keys=True).encode())
 
 
 def read_json_records(

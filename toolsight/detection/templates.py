@@ -343,7 +343,9 @@ def _key_fields(
     }
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` atomically (a temporary file beside it, fsync, rename); the
+    temporary file is removed on any failure."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
@@ -438,7 +440,7 @@ class TemplateCache:
         buf = io.BytesIO()
         np.savez(buf, **{k: getattr(templates, k) for k in _ARRAYS})
         data = buf.getvalue()
-        _atomic_write(npz_path, data)
+        atomic_write_bytes(npz_path, data)
         manifest = {
             "key": key,
             "fields": _key_fields(
@@ -451,7 +453,7 @@ class TemplateCache:
             "diameter_mm": templates.diameter_mm,
             "npz_sha256": hashlib.sha256(data).hexdigest(),
         }
-        _atomic_write(man_path, json.dumps(manifest, indent=1, sort_keys=True).encode())
+        atomic_write_bytes(man_path, json.dumps(manifest, indent=1, sort_keys=True).encode())
         return npz_path
 
     def get_or_build(
