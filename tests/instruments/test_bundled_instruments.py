@@ -11,6 +11,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from tests.instruments.conftest import assert_atlas_mesh
 from toolsight.instruments import (
     BUNDLED_GRIP_RGB,
     BUNDLED_NAMES,
@@ -66,12 +67,7 @@ def test_set_names_ids_and_textures(instruments: list[Instrument]) -> None:
     assert [i.name for i in instruments] == list(BUNDLED_NAMES)
     assert [i.obj_id for i in instruments] == list(range(1, len(BUNDLED_NAMES) + 1))
     for inst in instruments:
-        vis = inst.mesh.visual
-        assert isinstance(vis, trimesh.visual.TextureVisuals), inst.name
-        assert vis.material.image.size == (1024, 1024) and vis.material.image.mode == "RGB"
-        assert vis.uv.shape == (len(inst.mesh.vertices), 2)
-        assert np.all((vis.uv > 0.0) & (vis.uv < 1.0))
-        assert 1000 <= len(inst.mesh.faces) <= 5000, inst.name
+        assert_atlas_mesh(inst)
         assert inst.source == f"bundled:{inst.name}"
         assert inst.face_parts is not None and set(np.unique(inst.face_parts)) >= {
             PART_NAMES.index("steel") if inst.name != "drill" else PART_NAMES.index("satin"),

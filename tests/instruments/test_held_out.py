@@ -11,6 +11,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from tests.instruments.conftest import assert_atlas_mesh
 from toolsight.instruments import (
     ALL_NAMES,
     BUNDLED_GRIP_RGB,
@@ -116,13 +117,8 @@ def test_held_out_ids_hashes_and_texture(held_out: list[Instrument]) -> None:
     assert len({i.mesh_hash for i in every}) == 12
     steel, satin, grip = (PART_NAMES.index(n) for n in ("steel", "satin", "grip"))
     for inst in held_out:
-        vis = inst.mesh.visual
-        assert isinstance(vis, trimesh.visual.TextureVisuals), inst.name
-        assert vis.material.image.size == (1024, 1024) and vis.material.image.mode == "RGB"
-        assert vis.uv.shape == (len(inst.mesh.vertices), 2)
-        assert np.all((vis.uv > 0.0) & (vis.uv < 1.0))
+        assert_atlas_mesh(inst)
         # under the 5000-face budget: render_mesh is an exact copy (no decimation dependence)
-        assert 1000 <= len(inst.mesh.faces) <= 5000, inst.name
         assert len(inst.render_mesh.faces) == len(inst.mesh.faces)
         assert inst.source == f"bundled:{inst.name}"
         assert inst.face_parts is not None
