@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.models.conftest import standin_dirs
 from toolsight.detection.descriptors import MaskedCrop, create_descriptor
 from toolsight.detection.descriptors.dinov2 import Dinov2Descriptor
 from toolsight.models.dinov2 import (
@@ -30,12 +31,7 @@ def _crop(seed: int, size: int = 96, radius: int = 30) -> MaskedCrop:
 
 @pytest.fixture(scope="module")
 def dino_dirs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    root = tmp_path_factory.mktemp("dinov2")
-    out = {}
-    for route in ("torchhub", "hf"):
-        write_dinov2_standin(root / route, route)
-        out[route] = root / route
-    return out
+    return standin_dirs(tmp_path_factory.mktemp("dinov2"), write_dinov2_standin, ("torchhub", "hf"))
 
 
 def test_preprocess_shape_and_normalisation() -> None:

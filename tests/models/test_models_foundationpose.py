@@ -11,6 +11,7 @@ import pytest
 import trimesh
 
 from tests.conftest import require_gl
+from tests.models.conftest import standin_dirs
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import rotation_angle_deg, rotation_exp
 from toolsight.instruments import Instrument, instrument_from_mesh
@@ -65,17 +66,10 @@ def scene() -> Iterator[dict[str, Any]]:
     r.release()
 
 
-def _dirs(root: Path, **kwargs: Any) -> dict[str, Path]:
-    out = {}
-    for fam in ("isaac", "tao"):
-        write_foundationpose_standins(root / fam, fam, **kwargs)
-        out[fam] = root / fam
-    return out
-
-
 @pytest.fixture(scope="module")
 def fp_dirs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    return _dirs(tmp_path_factory.mktemp("fp"))
+    root = tmp_path_factory.mktemp("fp")
+    return standin_dirs(root, write_foundationpose_standins, ("isaac", "tao"))
 
 
 # -- crop rule, update rule, XYZ -----------------------------------------------------------------

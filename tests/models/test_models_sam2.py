@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.models.conftest import standin_dirs
 from toolsight.data.frameset import View
 from toolsight.detection.proposals import create_proposer
 from toolsight.detection.proposals.sam2 import Sam2Proposer
@@ -64,11 +65,7 @@ def _view(img: np.ndarray) -> View:
 @pytest.fixture(scope="module")
 def sam2_dirs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("sam2")
-    out = {}
-    for fmt in ("samexporter", "onnxruntime"):
-        write_sam2_standins(root / fmt, fmt)
-        out[fmt] = root / fmt
-    return out
+    return standin_dirs(root, write_sam2_standins, ("samexporter", "onnxruntime"))
 
 
 # -- pure helpers -----------------------------------------------------------------------------
