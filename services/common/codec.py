@@ -9,6 +9,7 @@ masks as COCO RLE (exact for booleans). Scalars that may be NaN are serialised a
 from __future__ import annotations
 
 import base64
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -173,8 +174,13 @@ def instance_to_payload(inst: Instance3D) -> InstancePayload:
     )
 
 
-def instance_from_payload(p: InstancePayload) -> Instance3D:
-    masklets = [masklet_from_payload(m) for m in p.masklets]
+def instance_from_payload(
+    p: InstancePayload, masklet: Callable[[MaskletPayload], Masklet] | None = None
+) -> Instance3D:
+    """The instance of `p`; `masklet` turns each masklet payload into a `Masklet`
+    (default `masklet_from_payload`; the worker passes one that decodes the mask lazily)."""
+    to_masklet = masklet_from_payload if masklet is None else masklet
+    masklets = [to_masklet(m) for m in p.masklets]
     return Instance3D(
         int(p.obj_id),
         decode_array(p.center_world, "center_world"),

@@ -19,8 +19,8 @@ from services.common.codec import (
     InstancePayload,
     MaskletPayload,
     RLEPayload,
-    decode_array,
     decode_mask,
+    instance_from_payload,
     pose_from_payload,
 )
 from services.common.stage_api import AssociateResponse, ProposeResponse, VerifyResponse
@@ -55,15 +55,7 @@ class _RLEMasklet(Masklet):
 
 def instance_of(p: InstancePayload) -> Instance3D:
     """`codec.instance_from_payload` with each masklet's mask decoded on first use."""
-    masklets = [_RLEMasklet(m) for m in p.masklets]
-    return Instance3D(
-        int(p.obj_id),
-        decode_array(p.center_world, "center_world"),
-        float(p.score),
-        {m.cam_id: m for m in masklets},
-        [float(d) for d in p.miss_distances],
-        {int(k): float(v) for k, v in p.masklet_scores},
-    )
+    return instance_from_payload(p, _RLEMasklet)
 
 
 @dataclass
