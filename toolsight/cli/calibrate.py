@@ -6,14 +6,7 @@ import argparse
 from pathlib import Path
 
 from toolsight.cli.common import egl_renderer, open_dataset, sample_options, user_errors
-from toolsight.cli.options import (
-    add_dataset_options,
-    add_limit_option,
-    add_masks_option,
-    add_no_depth_option,
-    add_template_cache_option,
-    command_parser,
-)
+from toolsight.cli.options import add_sample_options, command_parser
 
 
 def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser) -> None:
@@ -24,11 +17,7 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         run,
         help="per recording: extrinsic corrections of every camera from the instruments seen",
     )
-    add_dataset_options(p)
-    add_masks_option(p)
-    add_no_depth_option(p)
-    add_limit_option(p, "use at most N samples")
-    add_template_cache_option(p)
+    add_sample_options(p, limit_help="use at most N samples")
     p.add_argument("--json", default=None, help="write the corrections as JSON")
 
 

@@ -1,6 +1,7 @@
 """What the commands share: the user-facing error (and `user_errors`, which turns library
 errors into it), progress bars, the EGL renderer, opening a dataset, the template prebuild, the
-keyword arguments of the shared options, `predict_dataset` with a bar."""
+keyword arguments of the shared options, the prologue of the dataset commands, `predict_dataset`
+with a bar."""
 
 from __future__ import annotations
 
@@ -124,9 +125,22 @@ def prebuild_templates(
         bar.close()
 
 
+@contextmanager
+def sample_session(args: argparse.Namespace) -> Iterator[tuple[BopMultiViewDataset, Any]]:
+    """The prologue of `predict` and `track`: the dataset of --dataset/--split/--rig (its
+    multi-view grouping printed) and an EGL renderer, with the detection templates prebuilt for
+    `--masks pipeline`; a library ValueError inside becomes a CliError."""
+    dataset = open_dataset(args.dataset, args.split, args.rig)
+    print(grouping_line(dataset, args))
+    with egl_renderer() as renderer, user_errors(ValueError):
+        if args.masks == "pipeline":
+            prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
+        yield dataset, renderer
+
+
 def sample_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The `predict_dataset` / `track_dataset` keyword arguments that `add_dataset_options`,
-    --masks, --no-depth, --limit and --template-cache give."""
+    """The `predict_dataset` / `track_dataset` keyword arguments that the options of
+    `options.add_sample_options` give."""
     return {
         "cams": args.cams,
         "min_views": args.min_views,

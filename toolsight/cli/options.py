@@ -121,6 +121,25 @@ def add_template_cache_option(p: argparse.ArgumentParser, help: str | None = Non
     p.add_argument("--template-cache", default=DEFAULT_TEMPLATE_CACHE, help=help)
 
 
+def add_sample_options(
+    p: argparse.ArgumentParser,
+    *,
+    limit_help: str,
+    rig: bool = False,
+    masks_help: str | None = None,
+    results_out: bool = False,
+) -> None:
+    """The options `common.sample_options` reads, in this order: `add_dataset_options` (with
+    `rig`), --masks, (with `results_out`) --out, --no-depth, --limit, --template-cache."""
+    add_dataset_options(p, rig=rig)
+    add_masks_option(p, masks_help)
+    if results_out:
+        add_results_out_option(p)
+    add_no_depth_option(p)
+    add_limit_option(p, limit_help)
+    add_template_cache_option(p)
+
+
 def add_image_size_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)

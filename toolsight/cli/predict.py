@@ -6,16 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from toolsight.cli.common import (
-    CliError,
-    egl_renderer,
-    grouping_line,
-    open_dataset,
-    prebuild_templates,
-    predict_with_bar,
-    sample_options,
-    user_errors,
-)
+from toolsight.cli.common import CliError, predict_with_bar, sample_options, sample_session
 from toolsight.cli.options import (
     add_dataset_options,
     add_limit_option,
@@ -107,13 +98,9 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--detections-out needs --masks pipeline")
     if args.view_processes < 1:
         raise CliError(f"--view-processes must be >= 1, got {args.view_processes}")
-    dataset = open_dataset(args.dataset, args.split, args.rig)
-    print(grouping_line(dataset, args))
     config = PipelineConfig(refine=not args.no_refine)
     writer = None
-    with egl_renderer() as renderer, user_errors(ValueError):
-        if args.masks == "pipeline":
-            prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
+    with sample_session(args) as (dataset, renderer):
         if args.viz:
             writer = OverlayWriter(
                 dataset,

@@ -6,23 +6,8 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from toolsight.cli.common import (
-    egl_renderer,
-    grouping_line,
-    open_dataset,
-    prebuild_templates,
-    sample_options,
-    user_errors,
-)
-from toolsight.cli.options import (
-    add_dataset_options,
-    add_limit_option,
-    add_masks_option,
-    add_no_depth_option,
-    add_results_out_option,
-    add_template_cache_option,
-    command_parser,
-)
+from toolsight.cli.common import sample_options, sample_session
+from toolsight.cli.options import add_sample_options, command_parser
 
 if TYPE_CHECKING:
     from toolsight.tracking.dataset import TrackedSample
@@ -36,14 +21,14 @@ def add_parser(sub: argparse._SubParsersAction, common: argparse.ArgumentParser)
         run,
         help="tracking mode over a sequence: first frame in full, then refine from the last pose",
     )
-    add_dataset_options(p, rig=True)
-    add_masks_option(
-        p, "detections of the full estimation (first frame, fallback); tracking never uses GT"
+    add_sample_options(
+        p,
+        limit_help="at most N samples per recording",
+        rig=True,
+        masks_help="detections of the full estimation (first frame, fallback); tracking never "
+        "uses GT",
+        results_out=True,
     )
-    add_results_out_option(p)
-    add_no_depth_option(p)
-    add_limit_option(p, "at most N samples per recording")
-    add_template_cache_option(p)
 
 
 def _show(ts: TrackedSample, quiet: bool) -> None:
@@ -66,11 +51,7 @@ def run(args: argparse.Namespace) -> int:
     from toolsight.eval.bop_results import write_bop_csv
     from toolsight.tracking.dataset import track_dataset
 
-    dataset = open_dataset(args.dataset, args.split, args.rig)
-    print(grouping_line(dataset, args))
-    with egl_renderer() as renderer, user_errors(ValueError):
-        if args.masks == "pipeline":
-            prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
+    with sample_session(args) as (dataset, renderer):
         tracked = track_dataset(
             dataset,
             renderer,
