@@ -31,7 +31,7 @@ from services.worker.context import JobRun
 from services.worker.full_path import FullPath
 from services.worker.results import lost_instruments
 from services.worker.stages import StageCalls
-from toolsight.tracking import restarts_track
+from toolsight.tracking import full_path_objs, path_counts, restarts_track
 
 
 @dataclass
@@ -55,20 +55,24 @@ class TrackingStep:
     response: TrackResponse | None = None
 
     @property
+    def updates(self) -> list[TrackUpdatePayload]:
+        """The tracked update of every stored track (none when no track was stored)."""
+        return self.response.updates if self.response is not None else []
+
+    @property
     def tracked(self) -> list[TrackUpdatePayload]:
         """The updates the tracker kept."""
-        updates = self.response.updates if self.response is not None else []
-        return [u for u in updates if u.path == "tracked"]
+        return [u for u in self.updates if u.path == "tracked"]
 
     @property
     def lost_updates(self) -> dict[int, TrackUpdatePayload]:
         """obj_id -> the update of a track the tracker let go of."""
-        updates = self.response.updates if self.response is not None else []
-        return {u.obj_id: u for u in updates if u.path != "tracked"}
+        return {u.obj_id: u for u in self.updates if u.path != "tracked"}
 
     def full_objs(self, obj_ids: list[int]) -> set[int]:
-        """The instruments of `obj_ids` the full path must pose (not tracked)."""
-        return set(obj_ids) - {u.obj_id for u in self.tracked}
+        """The instruments of `obj_ids` the full path must pose: lost or not tracked
+        (`toolsight.tracking.full_path_objs` with the registered ids)."""
+        return set(full_path_objs(self.updates, registered=obj_ids))
 
     def tracks_before_starts(self) -> list[TrackPayload]:
         """The tracks after the update (the stored ones when no update ran)."""
@@ -100,8 +104,8 @@ def begin_tracking(stages: StageCalls, store: TrackStore, run: JobRun) -> Tracki
 
 def track_starts(full: FullPath) -> list[TrackStart]:
     """A track start per full-path pose that restarts a track (`toolsight.tracking.
-    restarts_track`, the rule of `Tracker.update`'s fallback), taught the colours by its
-    instance's masklets."""
+    restarts_track`, the rule of `Tracker.update`'s fallback and `Tracker.start_from`),
+    taught the colours by its instance's masklets."""
     starts: list[TrackStart] = []
     for inst, p, pose in zip(full.selected, full.payloads, full.poses, strict=True):
         if not restarts_track(pose):
@@ -152,11 +156,7 @@ def finish_tracking(
         track_id=step.track_id,
         state=step.kind,
         message=step.message,
-        paths={
-            "tracked": sum(r.path == "tracked" for r in results),
-            "full": sum(r.path == "full" for r in results),
-            "lost": len(lost),
-        },
+        paths=path_counts([r.path for r in results] + ["lost"] * len(lost)),
         lost=lost,
         tracks=len(tracks),
         frames=frames,

@@ -2,9 +2,11 @@
 the prediction instead of detected again. `Tracker` (tracker.py) keeps the tracks; the default
 update is the sparse one (sparse_model.py: contour and surface points precomputed per viewpoint
 at registration; sparse_tracking.py: correspondence lines and depth points, Gauss-Newton over
-all cameras, no rendering in the loop); dataset.py runs it over a BOP sequence.
+all cameras, no rendering in the loop); step.py holds the decisions of one tracking step that
+the tracker, dataset.py (which runs it over a BOP sequence) and the services' worker share.
 docs/architecture.md."""
 
+from toolsight.tracking.step import full_path_objs, path_counts, restarts_track
 from toolsight.tracking.tracker import (
     FullEstimate,
     Tracker,
@@ -12,7 +14,6 @@ from toolsight.tracking.tracker import (
     TrackingError,
     TrackPath,
     TrackUpdate,
-    restarts_track,
 )
 
 __all__ = [
@@ -22,5 +23,7 @@ __all__ = [
     "Tracker",
     "TrackingConfig",
     "TrackingError",
+    "full_path_objs",
+    "path_counts",
     "restarts_track",
 ]

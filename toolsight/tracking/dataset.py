@@ -23,11 +23,11 @@ from toolsight.estimator import Estimator
 from toolsight.eval.bop_results import PoseEstimate
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.pipeline import PipelineConfig
-from toolsight.pose.types import PoseStatus
 from toolsight.predict import MASK_SOURCES, dataset_estimator, gt_instances, sample_pose_rows
 from toolsight.render.base import Renderer
 from toolsight.tracking import FullEstimate, Tracker, TrackingConfig, TrackPath, TrackUpdate
 from toolsight.tracking.sparse_model import SparseModelStore
+from toolsight.tracking.step import path_counts
 
 if TYPE_CHECKING:
     from toolsight.detection.pipeline import DetectionConfig
@@ -64,12 +64,7 @@ class TrackingRun:
 
     def path_counts(self) -> dict[str, int]:
         """Updates per path (`TrackPath` values) over the non-initial samples."""
-        counts = {p.value: 0 for p in TrackPath}
-        for s in self.samples:
-            if not s.initial:
-                for u in s.updates:
-                    counts[u.path.value] += 1
-        return counts
+        return path_counts(u.path for s in self.samples if not s.initial for u in s.updates)
 
 
 def updates_to_estimates(
@@ -152,7 +147,7 @@ def track_dataset(
             t0, c0 = time.perf_counter(), time.process_time()
             if tracker is None or not tracker.track_ids:  # (re)start from a full estimation
                 tracker = Tracker(instruments, renderer, tcfg, fallback=full, models=models)
-                updates = _start_tracks(tracker, frameset, full(frameset, None))
+                updates = tracker.start_from(frameset, full(frameset, None))
                 initial = True
             else:
                 updates, initial = tracker.update(frameset), False
@@ -195,30 +190,3 @@ def _full_estimation(
         return out
 
     return full
-
-
-def _start_tracks(
-    tracker: Tracker, frameset: FrameSet, estimates: Mapping[int, FullEstimate]
-) -> list[TrackUpdate]:
-    """Start a track per accepted full estimate (by obj_id); one update each (FULL, or LOST
-    for a rejected / non-finite pose)."""
-    updates = []
-    for obj_id, fe in sorted(estimates.items()):
-        p = fe.pose
-        ok = p.status != PoseStatus.REJECTED and bool(np.all(np.isfinite(p.T_world_from_obj)))
-        if ok:
-            tracker.start(frameset, obj_id, p.T_world_from_obj, masks=fe.masks)
-        fs = float(p.final_score)
-        updates.append(
-            TrackUpdate(
-                str(obj_id),
-                obj_id,
-                TrackPath.FULL if ok else TrackPath.LOST,
-                p.T_world_from_obj.copy() if ok else np.full((4, 4), np.nan),
-                dict(p.T_cam_from_obj) if ok else {},
-                float(np.clip(fs, 0, 1)) if ok and np.isfinite(fs) else 0.0,
-                p.status,
-                p.message,
-            )
-        )
-    return updates

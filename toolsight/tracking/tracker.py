@@ -55,9 +55,8 @@ against it (the contour refinement's occlusion filter and the acceptance test li
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from enum import Enum
 
 import cv2
 import numpy as np
@@ -79,7 +78,7 @@ from toolsight.pose.contour import (
     ContourRender,
     refine_contour,
 )
-from toolsight.pose.types import PoseResult, PoseStatus, PoseView
+from toolsight.pose.types import PoseStatus, PoseView
 from toolsight.presets import TRACKING_CONTOUR, TRACKING_FIRST_PASS_CONTOUR
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
 from toolsight.tracking.sparse_model import SparseModel, SparseModelConfig, SparseModelStore
@@ -97,6 +96,17 @@ from toolsight.tracking.sparse_tracking import (
     track_sparse,
     track_sparse_many,
 )
+from toolsight.tracking.step import (
+    Fallback,
+    FullEstimate,
+    TrackPath,
+    TrackUpdate,
+    full_path_objs,
+    refusal,
+    restarts_track,
+    serve_from_full,
+    start_update,
+)
 
 __all__ = [
     "TRACKING_METHODS",
@@ -108,19 +118,12 @@ __all__ = [
     "Tracker",
     "TrackingConfig",
     "TrackingError",
+    "restarts_track",
 ]
 
 
 class TrackingError(ValueError):
     """Bad input to the tracker (the message names the argument)."""
-
-
-class TrackPath(str, Enum):
-    """Which path produced a track's pose in a frame."""
-
-    TRACKED = "tracked"  # refined from the previous pose against image-segmented masks
-    FULL = "full"  # the tracker lost it; the fallback (full estimation) found it again
-    LOST = "lost"  # neither: no pose this frame
 
 
 @dataclass(frozen=True)
@@ -289,68 +292,6 @@ class TrackingConfig:
         check_at_least(self, 1, "min_blob_px", "min_mask_px", "crop_align_px", error=err)
 
 
-@dataclass(frozen=True)
-class FullEstimate:
-    """What a fallback (full estimation) returns for one instrument.
-
-    Attributes:
-        pose: the pipeline's result (only `ok` / `not_converged` poses with a finite
-            `T_world_from_obj` restart the track).
-        masks: cam_id -> (H, W) bool masks the pose came from (teach the colour models), or
-            None (the rendered silhouette is used instead).
-    """
-
-    pose: PoseResult
-    masks: Mapping[int, np.ndarray] | None = None
-
-
-#: fallback(frameset, obj_ids) -> obj_id -> FullEstimate for the instruments it found.
-Fallback = Callable[[FrameSet, Sequence[int]], Mapping[int, FullEstimate]]
-
-
-def restarts_track(pose: PoseResult) -> bool:
-    """Whether a full estimation's pose (re)starts a track: not rejected, with a finite
-    `T_world_from_obj`. The hand-off rule of `Tracker.update`'s fallback and of the services'
-    tracking mode (services/worker/tracking.py, whose full path runs through the stages)."""
-    return pose.status != PoseStatus.REJECTED and bool(np.all(np.isfinite(pose.T_world_from_obj)))
-
-
-@dataclass
-class TrackUpdate:
-    """One track in one frame set.
-
-    Attributes:
-        track_id, obj_id: the track and its instrument.
-        path: which path produced the pose (`TrackPath`).
-        T_world_from_obj: (4, 4) float64 mm (all nan when `path` is LOST).
-        T_cam_from_obj: cam_id -> (4, 4) mm for every view of the frame set (empty when LOST).
-        confidence: in [0, 1]; "sparse": the region score mapped from [0.5, 0.9] to [0, 1]
-            x the depth agreement; "render": mean mask coverage x matched contour fraction
-            (the fallback's pose's score when `path` is FULL; 0 when LOST).
-        status: `PoseStatus` (OK for accepted tracked poses; the fallback's own status).
-        message: why the tracker let go (empty when tracked).
-        coverage, matched_fraction, residual_px, n_views: the tracked refinement's figures
-            (nan / 0 when it did not run); "sparse": region score, usable contour lines over
-            projected ones, median line offset (px), cameras with usable lines.
-        timings_s: stage -> seconds ("predict_render" / "predict", "segment", "refine",
-            "update", "fallback", "total": this track's share of the frame).
-    """
-
-    track_id: str
-    obj_id: int
-    path: TrackPath
-    T_world_from_obj: np.ndarray
-    T_cam_from_obj: dict[int, np.ndarray]
-    confidence: float
-    status: PoseStatus
-    message: str = ""
-    coverage: float = float("nan")
-    matched_fraction: float = float("nan")
-    residual_px: float = float("nan")
-    n_views: int = 0
-    timings_s: dict[str, float] = field(default_factory=dict)
-
-
 @dataclass
 class _ColourModel:
     """(B,) normalised RGB histograms of the object and its surroundings in one camera."""
@@ -487,6 +428,20 @@ class Tracker:
             self._learn(tr, frameset, renders, own, first=True)
         self._tracks[tid] = tr
         return tid
+
+    def start_from(
+        self, frameset: FrameSet, estimates: Mapping[int, FullEstimate]
+    ) -> list[TrackUpdate]:
+        """Start a track (id `str(obj_id)`) from each full estimate of `frameset` (obj_id ->
+        estimate) whose pose `restarts_track`; one update per estimate, by obj_id
+        (`toolsight.tracking.step.start_update`: FULL, or LOST for a rejected / non-finite
+        pose)."""
+        updates = []
+        for obj_id, fe in sorted(estimates.items()):
+            if restarts_track(fe.pose):
+                self.start(frameset, obj_id, fe.pose.T_world_from_obj, masks=fe.masks)
+            updates.append(start_update(obj_id, fe.pose))
+        return updates
 
     def stop(self, track_id: str) -> None:
         """Forget a track."""
@@ -697,32 +652,27 @@ class Tracker:
     def _run_fallback(
         self, frameset: FrameSet, updates: Sequence[TrackUpdate], tracks: Sequence[_Track]
     ) -> None:
+        """The fallback for the lost tracks' instruments (one call); each accepted pose
+        restarts its track and serves the update (`toolsight.tracking.step`)."""
         if self.fallback is None:
             for u in updates:
                 u.message += "; no fallback"
             return
         t0 = time.perf_counter()
-        found = self.fallback(frameset, sorted({t.obj_id for t in tracks}))
+        found = self.fallback(frameset, full_path_objs(updates))
         dt = time.perf_counter() - t0
         for u, tr in zip(updates, tracks, strict=True):
             u.timings_s["fallback"] = dt / len(updates)
             u.timings_s["total"] = u.timings_s.get("total", 0.0) + dt / len(updates)
             fe = found.get(tr.obj_id)
-            if fe is None:
-                u.message += "; fallback: not found"
+            why = refusal(fe)
+            if fe is None or why:
+                u.message += f"; fallback: {why}"
                 continue
-            p = fe.pose
-            if not restarts_track(p):
-                u.message += f"; fallback: {p.status.value} ({p.message})"
-                continue
-            T = np.asarray(p.T_world_from_obj, dtype=np.float64)
+            T = np.asarray(fe.pose.T_world_from_obj, dtype=np.float64)
             self.start(frameset, tr.obj_id, T, tr.track_id, fe.masks)
-            u.path = TrackPath.FULL
-            u.T_world_from_obj = T.copy()
-            u.T_cam_from_obj = {v.cam_id: v.camera.T_cam_from_world @ T for v in frameset.views}
-            u.status = p.status
-            fs = float(p.final_score)
-            u.confidence = float(np.clip(fs, 0.0, 1.0)) if np.isfinite(fs) else 0.0
+            T_cam = {v.cam_id: v.camera.T_cam_from_world @ T for v in frameset.views}
+            serve_from_full(u, fe.pose, T_cam)
 
     def _predict(self, tr: _Track) -> np.ndarray:
         """Constant-velocity prediction (object-frame motion of the last frame, scaled)."""
