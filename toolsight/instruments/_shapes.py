@@ -13,8 +13,11 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import trimesh
+from PIL import Image
 
-from toolsight.instruments.instrument import PART_NAMES
+from toolsight.instruments.instrument import PART_NAMES, Instrument
+from toolsight.instruments.loading import instrument_from_mesh
 from toolsight.instruments.model_info import ContinuousSymmetry
 
 #: Material indices into `PART_NAMES` (and atlas tiles).
@@ -61,6 +64,42 @@ def x_turned_pair(half: list[Part], shared: list[Part]) -> Build:
     `shared` parts, with that rotation declared as its discrete symmetry."""
     parts = half + [p.transformed(R_X_PI) for p in half] + shared
     return parts, [R_X_PI.copy()], []
+
+
+def instrument_from_build(
+    build: Build,
+    image: Image.Image,
+    *,
+    obj_id: int,
+    name: str,
+    source: str,
+    decimate_faces: int | None,
+) -> Instrument:
+    """The instrument of a builder's placed parts: one mesh textured with the atlas `image`
+    and per-face material labels (`Instrument.face_parts`), with the build's symmetries."""
+    parts, disc, cont = build
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
+    vertices = np.concatenate([p.vertices for p in parts])
+    faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)])
+    uv = np.concatenate([p.uv for p in parts if p.uv is not None])
+    face_parts = np.concatenate([np.full(len(p.faces), p.material, np.uint8) for p in parts])
+    material = trimesh.visual.material.SimpleMaterial(image=image)
+    mesh = trimesh.Trimesh(
+        vertices,
+        faces,
+        visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
+        process=False,
+    )
+    return instrument_from_mesh(
+        mesh,
+        obj_id=obj_id,
+        name=name,
+        source=source,
+        symmetries_discrete=disc,
+        symmetries_continuous=cont,
+        decimate_faces=decimate_faces,
+        face_parts=face_parts,
+    )
 
 
 def bezier(ctrl: np.ndarray | list[list[float]], n: int) -> np.ndarray:

@@ -29,7 +29,6 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 
 import numpy as np
-import trimesh
 from PIL import Image
 
 from toolsight.instruments._held_out import HELD_OUT_BUILDERS
@@ -48,13 +47,13 @@ from toolsight.instruments._shapes import (
     bezier,
     circle_xy,
     dome,
+    instrument_from_build,
     polyline,
     profile,
     sweep,
     x_turned_pair,
 )
 from toolsight.instruments.instrument import Instrument
-from toolsight.instruments.loading import instrument_from_mesh
 from toolsight.instruments.model_info import ContinuousSymmetry
 
 #: The tuning set (the default): bundled instrument names; obj_id = position + 1.
@@ -501,33 +500,19 @@ def _build(
     name: str, style: str, grip_rgb: tuple[int, int, int] | None, decimate_faces: int | None
 ) -> Instrument:
     index = ALL_NAMES.index(name)
-    parts, disc, cont = _BUILDERS[name](_Atlas(np.random.default_rng(2000 + index)))
+    build = _BUILDERS[name](_Atlas(np.random.default_rng(2000 + index)))
     if grip_rgb is None:
         grip_rgb = BUNDLED_GRIP_RGB[name] if style == "normal" else STEEL_GRIP_RGB
-    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
-    vertices = np.concatenate([p.vertices for p in parts])
-    faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)])
-    uv = np.concatenate([p.uv for p in parts if p.uv is not None])
-    face_parts = np.concatenate([np.full(len(p.faces), p.material, np.uint8) for p in parts])
-    material = trimesh.visual.material.SimpleMaterial(image=_texture(grip_rgb))
-    mesh = trimesh.Trimesh(
-        vertices,
-        faces,
-        visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
-        process=False,
-    )
     source = f"bundled:{name}"
     if style != "normal" or grip_rgb != BUNDLED_GRIP_RGB[name]:
         source += f"?style={style}&grip={grip_rgb[0]},{grip_rgb[1]},{grip_rgb[2]}"
-    return instrument_from_mesh(
-        mesh,
+    return instrument_from_build(
+        build,
+        _texture(grip_rgb),
         obj_id=index + 1,
         name=name,
         source=source,
-        symmetries_discrete=disc,
-        symmetries_continuous=cont,
         decimate_faces=decimate_faces,
-        face_parts=face_parts,
     )
 
 

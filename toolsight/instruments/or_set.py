@@ -24,10 +24,9 @@ from PIL import Image
 
 from toolsight.instruments._meshops import copy_mesh
 from toolsight.instruments._or_builders import OR_BUILDERS
-from toolsight.instruments._shapes import DARK, GRIP, SATIN, STEEL
+from toolsight.instruments._shapes import DARK, GRIP, SATIN, STEEL, instrument_from_build
 from toolsight.instruments.bundled import _TILE, _Atlas, _smooth_noise
 from toolsight.instruments.instrument import Instrument, compute_mesh_hash
-from toolsight.instruments.loading import instrument_from_mesh
 
 #: Domain-"or" designs in obj_id order (obj_id = `OR_FIRST_OBJ_ID` + position).
 OR_NAMES: tuple[str, ...] = tuple(OR_BUILDERS)
@@ -106,28 +105,13 @@ def _texture(look: str) -> Image.Image:
 @functools.lru_cache(maxsize=16)
 def _build(name: str, decimate_faces: int | None) -> Instrument:
     index = OR_NAMES.index(name)
-    parts, disc, cont = OR_BUILDERS[name](_Atlas(np.random.default_rng(3000 + index)))
-    offsets = np.cumsum([0] + [len(p.vertices) for p in parts[:-1]])
-    vertices = np.concatenate([p.vertices for p in parts])
-    faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=True)])
-    uv = np.concatenate([p.uv for p in parts if p.uv is not None])
-    face_parts = np.concatenate([np.full(len(p.faces), p.material, np.uint8) for p in parts])
-    material = trimesh.visual.material.SimpleMaterial(image=_texture("model"))
-    mesh = trimesh.Trimesh(
-        vertices,
-        faces,
-        visual=trimesh.visual.TextureVisuals(uv=uv, material=material),
-        process=False,
-    )
-    return instrument_from_mesh(
-        mesh,
+    return instrument_from_build(
+        OR_BUILDERS[name](_Atlas(np.random.default_rng(3000 + index))),
+        _texture("model"),
         obj_id=OR_FIRST_OBJ_ID + index,
         name=name,
         source=f"or:{name}",
-        symmetries_discrete=disc,
-        symmetries_continuous=cont,
         decimate_faces=decimate_faces,
-        face_parts=face_parts,
     )
 
 
