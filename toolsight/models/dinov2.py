@@ -28,7 +28,7 @@ from toolsight.models.onnx_session import (
     Contract,
     OnnxModel,
     TensorSpec,
-    describe_contract,
+    describe_contracts,
     find_model_file,
     load_session_any,
 )
@@ -152,12 +152,11 @@ class Dinov2Model:
         if int(batch_size) < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         cons = contracts(int(image_size))
-        expected = " | or | ".join(f"[{k}] {describe_contract(*c)}" for k, c in cons.items())
         path = find_model_file(
             models_dir,
             PATTERNS,
             what="DINOv2",
-            expected=expected,
+            expected=describe_contracts(cons),
             subdir="dinov2",
             explicit=model_path,
         )

@@ -40,7 +40,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar
 
 import cv2
 import numpy as np
@@ -52,11 +52,16 @@ from toolsight.models.onnx_session import (
     ModelFileError,
     OnnxModel,
     TensorSpec,
-    describe_contract,
+    describe_contracts,
     find_model_file,
     load_session_any,
 )
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
+
+if TYPE_CHECKING:
+    from typing import Unpack  # annotations only (Python 3.11+)
+
+    from toolsight.models.onnx_session import RuntimeOptions
 
 CROP_SIZE = 160
 ROT_NORMALIZER = 0.349066  # rad, 20 degrees: FoundationPose's `rot_normalizer`
@@ -501,7 +506,7 @@ def find_foundationpose_file(
     if family not in ("auto", "isaac", "tao"):
         raise ValueError(f"family must be 'auto', 'isaac' or 'tao', got {family!r}")
     names = _FILES[kind]
-    expected = " | or | ".join(f"[{k}] {describe_contract(*c)}" for k, c in contracts(kind).items())
+    expected = describe_contracts(contracts(kind))
     what = f"FoundationPose {kind}"
     if explicit is not None or family != "auto":
         cands = [names[family]] if family != "auto" else list(names.values())
@@ -600,18 +605,12 @@ class _FoundationPoseModel:
         *,
         model_path: str | Path | None = None,
         family: str = "auto",
-        providers: str | Sequence[str] | None = None,
-        threads: int | None = None,
         config: FoundationPoseConfig | None = None,
+        **runtime: Unpack[RuntimeOptions],
     ) -> None:
         self.config = config or FoundationPoseConfig()
         self.network = FoundationPoseNetwork(
-            self.role,
-            models_dir,
-            model_path=model_path,
-            family=family,
-            providers=providers,
-            threads=threads,
+            self.role, models_dir, model_path=model_path, family=family, **runtime
         )
 
 
@@ -622,9 +621,9 @@ class FoundationPoseRefiner(_FoundationPoseModel):
         models_dir: directory with `refine_model.onnx` (Isaac ROS) or `refiner_net.onnx` (TAO).
         model_path: explicit file instead.
         family: "auto" (by file name / tensors), "isaac" or "tao".
-        providers: ONNX Runtime providers (None/"cpu", "cuda", "auto" or a list).
-        threads: ONNX Runtime intra-op threads.
         config: pre/post-processing constants.
+        **runtime: ONNX Runtime `providers` (None/"cpu", "cuda", "auto" or a list) and
+            `threads` (intra-op), passed to `FoundationPoseNetwork`.
     """
 
     role = "refiner"

@@ -16,7 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
@@ -93,11 +93,25 @@ class TensorInfo:
 Contract = tuple[Mapping[str, TensorSpec], Mapping[str, TensorSpec]]
 
 
+class RuntimeOptions(TypedDict, total=False):
+    """ONNX Runtime options that the model wrappers pass on unchanged to their adapter (and
+    it to `load_session_any`): `providers` (see `resolve_providers`; default CPU) and
+    `threads` (intra-op threads; default ONNX Runtime's)."""
+
+    providers: str | Sequence[str] | None
+    threads: int | None
+
+
 def describe_contract(inputs: Mapping[str, TensorSpec], outputs: Mapping[str, TensorSpec]) -> str:
     """One line: 'inputs a: float32 [1, 3], ...; outputs b: ...'."""
     ins = ", ".join(s.describe(n) for n, s in inputs.items())
     outs = ", ".join(s.describe(n) for n, s in outputs.items())
     return f"inputs {ins}; outputs {outs}"
+
+
+def describe_contracts(contracts: Mapping[str, Contract]) -> str:
+    """Named alternative contracts in one line: '[name] inputs ...; outputs ... | or | ...'."""
+    return " | or | ".join(f"[{k}] {describe_contract(*c)}" for k, c in contracts.items())
 
 
 def describe_found(inputs: Sequence[TensorInfo], outputs: Sequence[TensorInfo]) -> str:
@@ -301,7 +315,7 @@ def load_session_any(
     """
     p = Path(path)
     mdir = Path(models_dir) if models_dir is not None else None
-    expected = " | or | ".join(f"[{k}] {describe_contract(*c)}" for k, c in contracts.items())
+    expected = describe_contracts(contracts)
     if not p.is_file():
         raise ModelFileError(
             f"{what}: file not found: {_location(p, mdir)}. Put the ONNX export there (see "
@@ -438,10 +452,12 @@ __all__ = [
     "ModelFileError",
     "OnnxModel",
     "OnnxRuntimeUnavailableError",
+    "RuntimeOptions",
     "TensorInfo",
     "TensorSpec",
     "contract_mismatches",
     "describe_contract",
+    "describe_contracts",
     "describe_found",
     "file_fingerprint",
     "file_sha256",

@@ -42,7 +42,7 @@ from toolsight.models.onnx_session import (
     ModelContractError,
     OnnxModel,
     TensorSpec,
-    describe_contract,
+    describe_contracts,
     find_model_file,
     load_session_any,
 )
@@ -101,10 +101,6 @@ DECODER_CONTRACTS: dict[str, Contract] = {
 
 ENCODER_PATTERNS = ("*encoder*.onnx",)
 DECODER_PATTERNS = ("*decoder_multi*.onnx", "*decoder*.onnx")
-
-
-def _expected(contracts: dict[str, Contract]) -> str:
-    return " | or | ".join(f"[{k}] {describe_contract(*c)}" for k, c in contracts.items())
 
 
 @dataclass(frozen=True)
@@ -305,7 +301,7 @@ class Sam2Model:
                 models_dir,
                 patterns,
                 what=what,
-                expected=_expected(cons),
+                expected=describe_contracts(cons),
                 subdir="sam2",
                 explicit=explicit,
             )

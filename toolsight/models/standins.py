@@ -48,6 +48,14 @@ FOUNDATIONPOSE_FILES = {
     "tao": ("refiner_net.onnx", "score_net.onnx"),
 }
 
+#: SAM2 image features (high-res 0, high-res 1, embedding) of each export format, and their
+#: shapes (encoder outputs = decoder inputs)
+_SAM2_FEATURES = {
+    "samexporter": ("high_res_feats_0", "high_res_feats_1", "image_embed"),
+    "onnxruntime": ("image_features_0", "image_features_1", "image_embeddings"),
+}
+_SAM2_FEATURE_SHAPES = ([1, 32, 256, 256], [1, 64, 128, 128], [1, 256, 64, 64])
+
 # SAM2 decoder stand-in parameters (low-res 256x256 pixel units)
 SAM2_STANDIN_RADII = (10.0, 40.0, 25.0)
 SAM2_STANDIN_SLOPES = (8.0, 8.0, 0.05)
@@ -137,26 +145,22 @@ def _f32() -> int:
 # -- SAM2 -----------------------------------------------------------------------------------
 
 
-def _sam2_encoder(path: Path, names: tuple[str, str, str], seed: int) -> Path:
+def _sam2_feature_specs(format: str) -> list[tuple[str, int, Sequence[int | str]]]:
+    """(name, float32, shape) of the three image features of `format`, high-res 0 first."""
+    names = _SAM2_FEATURES[format]
+    return [(n, _f32(), s) for n, s in zip(names, _SAM2_FEATURE_SHAPES, strict=True)]
+
+
+def _sam2_encoder(path: Path, format: str, seed: int) -> Path:
     rng = np.random.default_rng(seed)
     g = _Graph()
-    outs = []
-    for (ch, k), out in zip(((32, 4), (64, 8), (256, 16)), names, strict=True):
+    feats = _sam2_feature_specs(format)
+    for (name, _, shape), k in zip(feats, (4, 8, 16), strict=True):
         pooled = g.op("AveragePool", ["image"], kernel_shape=[k, k], strides=[k, k])
-        w = rng.normal(0.0, 0.3, size=(ch, 3, 1, 1)).astype(np.float32)
+        w = rng.normal(0.0, 0.3, size=(int(shape[1]), 3, 1, 1)).astype(np.float32)
         w[0, :, 0, 0] = 1.0 / 3.0  # channel 0 = brightness of the normalised image
-        outs.append(g.op("Conv", [pooled, g.const(w)], out=out))
-    f = _f32()
-    return g.save(
-        path,
-        [("image", f, [1, 3, 1024, 1024])],
-        [
-            (names[0], f, [1, 32, 256, 256]),
-            (names[1], f, [1, 64, 128, 128]),
-            (names[2], f, [1, 256, 64, 64]),
-        ],
-        "sam2_encoder_standin",
-    )
+        g.op("Conv", [pooled, g.const(w)], out=name)
+    return g.save(path, [("image", _f32(), [1, 3, 1024, 1024])], feats, "sam2_encoder_standin")
 
 
 def _sam2_blob_logits(g: _Graph, hr0: str, point_coords: str) -> tuple[str, str]:
@@ -195,12 +199,13 @@ def _sam2_decoder_samexporter(path: Path) -> Path:
     g.op("Identity", [mask], out="masks")
     g.op("Identity", [iou], out="iou_predictions")
     f = _f32()
+    hr0, hr1, embed = _sam2_feature_specs("samexporter")
     return g.save(
         path,
         [
-            ("image_embed", f, [1, 256, 64, 64]),
-            ("high_res_feats_0", f, [1, 32, 256, 256]),
-            ("high_res_feats_1", f, [1, 64, 128, 128]),
+            embed,
+            hr0,
+            hr1,
             ("point_coords", f, ["num_labels", "num_points", 2]),
             ("point_labels", f, ["num_labels", "num_points"]),
             ("mask_input", f, ["num_labels", 1, 256, 256]),
@@ -228,9 +233,7 @@ def _sam2_decoder_onnxruntime(path: Path) -> Path:
     return g.save(
         path,
         [
-            ("image_features_0", f, [1, 32, 256, 256]),
-            ("image_features_1", f, [1, 64, 128, 128]),
-            ("image_embeddings", f, [1, 256, 64, 64]),
+            *_sam2_feature_specs("onnxruntime"),
             ("point_coords", f, ["num_labels", "num_points", 2]),
             ("point_labels", i32, ["num_labels", "num_points"]),
             ("input_masks", f, ["num_labels", 1, 256, 256]),
@@ -264,22 +267,15 @@ def write_sam2_standins(
     Returns:
         (encoder path, decoder path).
     """
+    writers = {
+        "samexporter": (SAM2_SAMEXPORTER_FILES, _sam2_decoder_samexporter),
+        "onnxruntime": (SAM2_ONNXRUNTIME_FILES, _sam2_decoder_onnxruntime),
+    }
+    if format not in writers:
+        raise ValueError(f"format must be 'samexporter' or 'onnxruntime', got {format!r}")
+    (enc_file, dec_file), write_decoder = writers[format]
     d = Path(directory)
-    if format == "samexporter":
-        enc = _sam2_encoder(
-            d / SAM2_SAMEXPORTER_FILES[0],
-            ("high_res_feats_0", "high_res_feats_1", "image_embed"),
-            seed,
-        )
-        return enc, _sam2_decoder_samexporter(d / SAM2_SAMEXPORTER_FILES[1])
-    if format == "onnxruntime":
-        enc = _sam2_encoder(
-            d / SAM2_ONNXRUNTIME_FILES[0],
-            ("image_features_0", "image_features_1", "image_embeddings"),
-            seed,
-        )
-        return enc, _sam2_decoder_onnxruntime(d / SAM2_ONNXRUNTIME_FILES[1])
-    raise ValueError(f"format must be 'samexporter' or 'onnxruntime', got {format!r}")
+    return _sam2_encoder(d / enc_file, format, seed), write_decoder(d / dec_file)
 
 
 # -- DINOv2 ---------------------------------------------------------------------------------

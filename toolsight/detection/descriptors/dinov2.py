@@ -9,11 +9,17 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from toolsight.detection.descriptors.base import MaskedCrop
 from toolsight.models.dinov2 import Dinov2Model, Dinov2Preprocess, preprocess
+
+if TYPE_CHECKING:
+    from typing import Unpack  # annotations only (Python 3.11+)
+
+    from toolsight.models.onnx_session import RuntimeOptions
 
 #: Bump when the preprocessing changes for the same settings and weights.
 _ALGORITHM_VERSION = "1"
@@ -29,10 +35,10 @@ class Dinov2Descriptor:
     Args:
         models_dir: directory with the DINOv2 ONNX file (`dinov2*.onnx` or `dinov2/model.onnx`).
         model_path: explicit file instead of the directory search.
-        providers: ONNX Runtime providers (None/"cpu", "cuda", "auto" or a list).
-        threads: ONNX Runtime intra-op threads.
         batch_size: crops per forward pass.
         settings: preprocessing settings.
+        **runtime: ONNX Runtime `providers` (None/"cpu", "cuda", "auto" or a list) and
+            `threads` (intra-op), passed to `Dinov2Model`.
     Attributes:
         name: "dinov2".
         version: changes with the model file's content and the preprocessing settings (part of
@@ -47,19 +53,17 @@ class Dinov2Descriptor:
         models_dir: str | Path | None = None,
         *,
         model_path: str | Path | None = None,
-        providers: str | Sequence[str] | None = None,
-        threads: int | None = None,
         batch_size: int = 16,
         settings: Dinov2Preprocess | None = None,
+        **runtime: Unpack[RuntimeOptions],
     ) -> None:
         self.settings = settings or Dinov2Preprocess()
         self.model = Dinov2Model(
             models_dir,
             model_path=model_path,
-            providers=providers,
-            threads=threads,
             batch_size=batch_size,
             image_size=self.settings.crop,
+            **runtime,
         )
         s = self.settings
         self.version = (

@@ -7,14 +7,19 @@ directory (see `toolsight.models.sam2` for accepted names and formats).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from toolsight.data.frameset import View
 from toolsight.detection.types import Masklet
 from toolsight.models.sam2 import Sam2AutomaticMaskGenerator, Sam2Config, Sam2Model
+
+if TYPE_CHECKING:
+    from typing import Unpack  # annotations only (Python 3.11+)
+
+    from toolsight.models.onnx_session import RuntimeOptions
 
 
 class Sam2Proposer:
@@ -25,9 +30,9 @@ class Sam2Proposer:
         models_dir: directory with the encoder / decoder ONNX files (or a `sam2/` subfolder).
         config: AMG settings (default: SAM2's defaults, as in the paper).
         encoder_path, decoder_path: explicit files instead of the directory search.
-        providers: ONNX Runtime providers: None/"cpu", "cuda", "auto" or a list.
-        threads: ONNX Runtime intra-op threads.
         min_area_px: drop masks with fewer pixels (after AMG; 0 keeps all).
+        **runtime: ONNX Runtime `providers` (None/"cpu", "cuda", "auto" or a list) and
+            `threads` (intra-op), passed to `Sam2Model`.
     Raises:
         ModelFileError / ModelContractError (from `toolsight.models.onnx_session`) when the
         files are missing or have other tensors; OnnxRuntimeUnavailableError without
@@ -43,9 +48,8 @@ class Sam2Proposer:
         *,
         encoder_path: str | Path | None = None,
         decoder_path: str | Path | None = None,
-        providers: str | Sequence[str] | None = None,
-        threads: int | None = None,
         min_area_px: int = 0,
+        **runtime: Unpack[RuntimeOptions],
     ) -> None:
         if config is not None and not isinstance(config, Sam2Config):
             raise ValueError(f"config must be a Sam2Config, got {type(config).__name__}")
@@ -54,11 +58,7 @@ class Sam2Proposer:
         self.config = config or Sam2Config()
         self.min_area_px = int(min_area_px)
         self.model = Sam2Model(
-            models_dir,
-            encoder_path=encoder_path,
-            decoder_path=decoder_path,
-            providers=providers,
-            threads=threads,
+            models_dir, encoder_path=encoder_path, decoder_path=decoder_path, **runtime
         )
         self._amg = Sam2AutomaticMaskGenerator(self.model, self.config)
 

@@ -15,7 +15,9 @@ driver's default `score_k` only scores the first few when there is no pre-score)
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
@@ -31,6 +33,13 @@ from toolsight.pose.backends.base import RefineOutput
 from toolsight.pose.types import PoseView
 from toolsight.render.base import Renderer
 
+if TYPE_CHECKING:
+    from typing import Unpack  # annotations only (Python 3.11+)
+
+    from toolsight.models.onnx_session import RuntimeOptions
+
+_Network = TypeVar("_Network", FoundationPoseRefiner, FoundationPoseScorer)
+
 
 class FoundationPoseBackend:
     """FoundationPose refiner + scorer loaded once from a models directory.
@@ -41,10 +50,10 @@ class FoundationPoseBackend:
             in its `foundationpose/` subfolder).
         refiner_path, scorer_path: explicit files instead of the directory search.
         family: "auto", "isaac" or "tao" (needed when both families are in the directory).
-        providers: ONNX Runtime providers (None/"cpu", "cuda", "auto" or a list).
-        threads: ONNX Runtime intra-op threads.
         config: FoundationPose pre/post-processing constants.
         steps_per_call: refiner passes per `refine` call.
+        **runtime: ONNX Runtime `providers` (None/"cpu", "cuda", "auto" or a list) and
+            `threads` (intra-op), the same for both networks.
     Raises:
         ModelFileError / ModelContractError (toolsight.models.onnx_session) for missing or
         mismatching files; OnnxRuntimeUnavailableError without onnxruntime.
@@ -59,31 +68,20 @@ class FoundationPoseBackend:
         refiner_path: str | Path | None = None,
         scorer_path: str | Path | None = None,
         family: str = "auto",
-        providers: str | Sequence[str] | None = None,
-        threads: int | None = None,
         config: FoundationPoseConfig | None = None,
         steps_per_call: int = 1,
+        **runtime: Unpack[RuntimeOptions],
     ) -> None:
         if int(steps_per_call) < 1:
             raise ValueError(f"steps_per_call must be >= 1, got {steps_per_call}")
         self.config = config or FoundationPoseConfig()
         self.steps_per_call = int(steps_per_call)
-        self.refiner = FoundationPoseRefiner(
-            models_dir,
-            model_path=refiner_path,
-            family=family,
-            providers=providers,
-            threads=threads,
-            config=self.config,
-        )
-        self.scorer = FoundationPoseScorer(
-            models_dir,
-            model_path=scorer_path,
-            family=family,
-            providers=providers,
-            threads=threads,
-            config=self.config,
-        )
+
+        def load(model: type[_Network], path: str | Path | None) -> _Network:
+            return model(models_dir, model_path=path, family=family, config=self.config, **runtime)
+
+        self.refiner = load(FoundationPoseRefiner, refiner_path)
+        self.scorer = load(FoundationPoseScorer, scorer_path)
 
     def open_session(
         self,
@@ -121,24 +119,22 @@ class FoundationPoseBackend:
         )
 
 
+@dataclass(eq=False)
 class FoundationPoseSession:
-    """Prepared views of one instance; see `toolsight.pose.backends.CoarseSession`."""
+    """Prepared views of one instance; see `toolsight.pose.backends.CoarseSession`.
 
-    def __init__(
-        self,
-        backend: FoundationPoseBackend,
-        renderer: Renderer,
-        mesh_key: str,
-        diameter: float,
-        model_center: np.ndarray,
-        observations: list[FPObservation],
-    ) -> None:
-        self.backend = backend
-        self.renderer = renderer
-        self.mesh_key = mesh_key
-        self.diameter = diameter
-        self.model_center = model_center
-        self.observations = observations
+    Attributes:
+        backend: the networks; renderer: with `mesh_key` uploaded.
+        diameter: mesh diameter, mm; model_center: (3,) mesh bbox centre, object frame, mm.
+        observations: the prepared views (`prepare_observation`).
+    """
+
+    backend: FoundationPoseBackend
+    renderer: Renderer
+    mesh_key: str
+    diameter: float
+    model_center: np.ndarray
+    observations: list[FPObservation]
 
     @property
     def n_views(self) -> int:
