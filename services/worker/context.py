@@ -5,8 +5,17 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypedDict
 
 from services.common.jobs import EstimateJob
+
+
+class StageFields(TypedDict):
+    """The fields of every stage request (`services.common.stage_api.StageRequest`)."""
+
+    job_id: str
+    frameset_key: str
+    instrument_ids: list[str]
 
 
 class JobAborted(RuntimeError):
@@ -53,3 +62,9 @@ class JobRun:
     def ids(self) -> list[str]:
         """The instruments to look for (the stages' order)."""
         return self.job.instrument_ids
+
+    def stage_fields(self) -> StageFields:
+        """The job's fields of a stage request: `XRequest(**run.stage_fields(), ...)`."""
+        return StageFields(
+            job_id=self.job_id, frameset_key=self.frameset_key, instrument_ids=self.ids
+        )

@@ -14,6 +14,7 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, TypeVar
 
 import httpx
+from pydantic import BaseModel
 
 from services.common.auth import internal_headers
 from services.common.codec import InstancePayload, coarse_from_payload, pose_to_payload
@@ -40,6 +41,7 @@ from services.common.tracks import TrackPayload, TrackStart
 from services.worker.context import JobRun
 
 T = TypeVar("T")
+R = TypeVar("R", bound=BaseModel)
 
 #: the coarse and refined pose of one instance (a gated one: its `gated_pose`, not refined).
 Posed = tuple[CoarseResponse, RefineResponse]
@@ -73,9 +75,7 @@ class StageCalls:
                 self.proposals.post,
                 "/v1/propose",
                 ProposeRequest(
-                    job_id=run.job_id,
-                    frameset_key=run.frameset_key,
-                    instrument_ids=run.ids,
+                    **run.stage_fields(),
                     cam_id=c,
                     proposer=opts.proposer,
                     descriptor=opts.descriptor,
@@ -91,21 +91,13 @@ class StageCalls:
         run.timings["proposals"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        budget = run.left()
-        assoc = self.association.post(
-            "/v1/associate",
-            AssociateRequest(
-                job_id=run.job_id,
-                frameset_key=run.frameset_key,
-                instrument_ids=run.ids,
-                descriptor=opts.descriptor,
-                use_depth=opts.use_depth,
-                views=[ViewMasklets(cam_id=p.cam_id, masklets=p.masklets) for p in proposed],
-            ),
-            AssociateResponse,
-            run.job_id,
-            budget,
+        associate = AssociateRequest(
+            **run.stage_fields(),
+            descriptor=opts.descriptor,
+            use_depth=opts.use_depth,
+            views=[ViewMasklets(cam_id=p.cam_id, masklets=p.masklets) for p in proposed],
         )
+        assoc = _post(self.association, "/v1/associate", associate, AssociateResponse, run)
         run.timings["association"] = time.perf_counter() - t0
         run.timings["proposals_compute"] = sum(p.seconds for p in proposed)
         run.timings["association_compute"] = assoc.seconds
@@ -143,65 +135,30 @@ class StageCalls:
         return posed
 
     def _coarse(self, run: JobRun, p: InstancePayload) -> CoarseResponse:
-        return self.coarse.post(
-            "/v1/coarse",
-            CoarseRequest(
-                job_id=run.job_id,
-                frameset_key=run.frameset_key,
-                instrument_ids=run.ids,
-                instance=p,
-                options=run.job.options.pose,
-            ),
-            CoarseResponse,
-            run.job_id,
-            run.left(),
-        )
+        req = CoarseRequest(**run.stage_fields(), instance=p, options=run.job.options.pose)
+        return _post(self.coarse, "/v1/coarse", req, CoarseResponse, run)
 
     def _gate(
         self, run: JobRun, payloads: Sequence[InstancePayload], coarse: list[CoarseResponse]
     ) -> tuple[list[float], float]:
         """(confidence per instance, the gate) of the coarse poses."""
         t1 = time.perf_counter()
-        gate = self.refinement.post(
-            "/v1/gate",
-            GateRequest(
-                job_id=run.job_id,
-                frameset_key=run.frameset_key,
-                instrument_ids=run.ids,
-                instances=list(payloads),
-                coarse=[c.coarse for c in coarse],
-                options=run.job.options.pose,
-            ),
-            GateResponse,
-            run.job_id,
-            run.left(),
+        req = GateRequest(
+            **run.stage_fields(),
+            instances=list(payloads),
+            coarse=[c.coarse for c in coarse],
+            options=run.job.options.pose,
         )
+        gate = _post(self.refinement, "/v1/gate", req, GateResponse, run)
         if len(gate.confidences) != len(coarse):
-            raise StageError(
-                "refinement",
-                502,
-                f"/v1/gate answered {len(gate.confidences)} confidences for "
-                f"{len(coarse)} instances",
-            )
-        run.timings["gate"] = time.perf_counter() - t1
-        run.timings["gate_compute"] = gate.seconds
+            raise _misaligned("/v1/gate", f"{len(gate.confidences)} confidences", len(coarse))
+        _timed(run, "gate", t1, gate.seconds)
         return gate.confidences, gate.gate
 
     def _refine(self, run: JobRun, p: InstancePayload, c: CoarseResponse) -> RefineResponse:
-        return self.refinement.post(
-            "/v1/refine",
-            RefineRequest(
-                job_id=run.job_id,
-                frameset_key=run.frameset_key,
-                instrument_ids=run.ids,
-                instance=p,
-                coarse=c.coarse,
-                options=run.job.options.pose,
-            ),
-            RefineResponse,
-            run.job_id,
-            run.left(),
-        )
+        opts = run.job.options.pose
+        req = RefineRequest(**run.stage_fields(), instance=p, coarse=c.coarse, options=opts)
+        return _post(self.refinement, "/v1/refine", req, RefineResponse, run)
 
     def verify(
         self, run: JobRun, payloads: Sequence[InstancePayload], posed: Sequence[Posed]
@@ -209,29 +166,17 @@ class StageCalls:
         """One `/v1/verify` of every posed instance of the full path (each is an occluder of
         the others, as in `Estimator.estimate`)."""
         t0 = time.perf_counter()
-        resp = self.refinement.post(
-            "/v1/verify",
-            VerifyRequest(
-                job_id=run.job_id,
-                frameset_key=run.frameset_key,
-                instrument_ids=run.ids,
-                instances=list(payloads),
-                poses=[r.pose for _, r in posed],
-                options=run.job.options.pose,
-            ),
-            VerifyResponse,
-            run.job_id,
-            run.left(),
+        req = VerifyRequest(
+            **run.stage_fields(),
+            instances=list(payloads),
+            poses=[r.pose for _, r in posed],
+            options=run.job.options.pose,
         )
+        resp = _post(self.refinement, "/v1/verify", req, VerifyResponse, run)
         if len(resp.poses) != len(payloads) or len(resp.masks) != len(payloads):
-            raise StageError(
-                "refinement",
-                502,
-                f"/v1/verify answered {len(resp.poses)} poses and {len(resp.masks)} mask sets "
-                f"for {len(payloads)} instances",
-            )
-        run.timings["verification"] = time.perf_counter() - t0
-        run.timings["verification_compute"] = resp.seconds
+            answered = f"{len(resp.poses)} poses and {len(resp.masks)} mask sets"
+            raise _misaligned("/v1/verify", answered, len(payloads))
+        _timed(run, "verification", t0, resp.seconds)
         return resp
 
     def track(
@@ -244,15 +189,30 @@ class StageCalls:
         """`POST /v1/track` on the refinement stage: restore `tracks`, one tracked update
         (`update`), then (re)start a track per `start` entry."""
         req = TrackRequest(
-            job_id=run.job_id,
-            frameset_key=run.frameset_key,
-            instrument_ids=run.ids,
+            **run.stage_fields(),
             tracks=tracks,
             update=update,
             start=start or [],
             use_depth=run.job.options.use_depth,
         )
-        return self.refinement.post("/v1/track", req, TrackResponse, run.job_id, run.left())
+        return _post(self.refinement, "/v1/track", req, TrackResponse, run)
 
     def close(self) -> None:
         self.pool.shutdown(wait=False)
+
+
+def _post(stage: StageClient, path: str, body: BaseModel, response: type[R], run: JobRun) -> R:
+    """`stage.post` of one stage request of `run`, capped by the job's deadline (`run.left()`,
+    which raises `JobAborted` first when the job is cancelled or past it)."""
+    return stage.post(path, body, response, run.job_id, run.left())
+
+
+def _misaligned(path: str, answered: str, instances: int) -> StageError:
+    """The refinement stage's answer to `path` does not align with the request's instances."""
+    return StageError("refinement", 502, f"{path} answered {answered} for {instances} instances")
+
+
+def _timed(run: JobRun, stage: str, t0: float, compute_s: float) -> None:
+    """`run.timings`: the stage's wall seconds since `t0`, then its compute seconds."""
+    run.timings[stage] = time.perf_counter() - t0
+    run.timings[f"{stage}_compute"] = compute_s
