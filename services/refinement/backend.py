@@ -5,14 +5,16 @@ and tracking mode's `track`; `services.refinement.calibrate` uses its pipelines 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from services.common.app import REPLICA, ServiceContext
 from services.common.backends import StageBackends, pipeline_config
 from services.common.codec import (
     CamPose,
+    CoarsePayload,
     InstancePayload,
+    PosePayload,
     coarse_from_payload,
     decode_array,
     decode_mask,
@@ -42,12 +44,19 @@ from services.common.tracks import (
     track_to_payload,
 )
 from toolsight.data.frameset import FrameSet
+from toolsight.detection.types import Instance3D
 from toolsight.estimator import EstimatorConfig, coarse_confidence, verify_answers
 from toolsight.instruments.instrument import Instrument
+from toolsight.pose.types import CoarseEstimate, PoseResult
+from toolsight.render import Renderer
 from toolsight.tracking.sparse_model import SparseModelStore
 
 if TYPE_CHECKING:
     from toolsight.tracking import TrackUpdate
+
+P = TypeVar("P", CoarsePayload, PosePayload)
+X = TypeVar("X", CoarseEstimate, PoseResult)
+V = TypeVar("V")
 
 
 def check_aligned(
@@ -98,21 +107,34 @@ class RefinementBackend:
     def _config(self, opts: PoseOptions) -> EstimatorConfig:
         return EstimatorConfig(pipeline=pipeline_config(opts, self.stages.settings.models_dir))
 
-    def _verification(
-        self, req: GateRequest | VerifyRequest, obj_ids: set[int]
-    ) -> tuple[dict[int, Instrument], FrameSet, EstimatorConfig]:
-        """What the verification of `req`'s poses (of instruments `obj_ids`) needs."""
-        instruments = self.pose_instruments(req, obj_ids, req.options)
+    def _verified(
+        self,
+        req: GateRequest | VerifyRequest,
+        payloads: Sequence[P],
+        decode: Callable[[P], X],
+        field: str,
+        what: str,
+        verify: Callable[
+            [Renderer, FrameSet, dict[int, Instrument], list[Instance3D], list[X], EstimatorConfig],
+            V,
+        ],
+    ) -> tuple[V, EstimatorConfig]:
+        """`verify` (`coarse_confidence`, `verify_answers`) of `req`'s poses (`payloads`, its
+        `field`, checked aligned with its instances, decoded by `decode`) against its frame
+        set -> (its answer, the config it ran with)."""
+        check_aligned(req.instances, payloads, field, what)
+        posed = [instance_from_payload(p) for p in req.instances]
+        poses = [decode(p) for p in payloads]
+        instruments = self.pose_instruments(req, {p.obj_id for p in poses}, req.options)
         frameset = self.frameset(req.frameset_key, req.options)
-        return instruments, frameset, self._config(req.options)
+        config = self._config(req.options)
+        return verify(self.stages.renderer, frameset, instruments, posed, poses, config), config
 
     def gate(self, req: GateRequest) -> GateResponse:
         t0 = time.perf_counter()
-        check_aligned(req.instances, req.coarse, "coarse", "coarse poses")
-        posed = [instance_from_payload(p) for p in req.instances]
-        coarse = [coarse_from_payload(c) for c in req.coarse]
-        instruments, frameset, config = self._verification(req, {c.obj_id for c in coarse})
-        conf = coarse_confidence(self.stages.renderer, frameset, instruments, posed, coarse, config)
+        conf, config = self._verified(
+            req, req.coarse, coarse_from_payload, "coarse", "coarse poses", coarse_confidence
+        )
         return GateResponse(
             confidences=conf,
             gate=config.coarse_gate,
@@ -122,11 +144,7 @@ class RefinementBackend:
 
     def verify(self, req: VerifyRequest) -> VerifyResponse:
         t0 = time.perf_counter()
-        check_aligned(req.instances, req.poses, "poses", "poses")
-        posed = [instance_from_payload(p) for p in req.instances]
-        poses = [pose_from_payload(p) for p in req.poses]
-        instruments, frameset, config = self._verification(req, {p.obj_id for p in poses})
-        out = verify_answers(self.stages.renderer, frameset, instruments, posed, poses, config)
+        out, _ = self._verified(req, req.poses, pose_from_payload, "poses", "poses", verify_answers)
         return VerifyResponse(
             poses=[pose_to_payload(p) for p in out.poses],
             masks=[
