@@ -382,6 +382,21 @@ class JobQueue:
     def already_done(rec: dict[str, Any]) -> bool:
         return rec.get("status") in TERMINAL
 
+    def begin(self, d: Delivery, consumer: str, max_attempts: int) -> dict[str, Any] | str:
+        """`start` a delivery of a worker: the job's record to run, or the outcome when there
+        is nothing to run: "skipped" (its record is gone, or its result was stored before this
+        redelivery: acked only), "failed" (past `max_attempts`: failed with 500)."""
+        rec = self.start(d, consumer)
+        if rec is None:
+            return "skipped"
+        if self.already_done(rec):  # redelivered after its result was stored: ack only
+            self.ack(d)
+            return "skipped"
+        if rec["attempts"] > max_attempts:
+            self.fail(d, consumer, f"gave up after {rec['attempts'] - 1} attempts", 500)
+            return "failed"
+        return rec
+
     @contextmanager
     def heartbeat(self, d: Delivery, consumer: str, period_s: float) -> Iterator[None]:
         """Keep re-claiming the entry for `consumer` while the body runs (resets its idle

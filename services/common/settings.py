@@ -170,6 +170,11 @@ class Settings(BaseSettings):
         """Replica URLs of a stage ("proposals", ...)."""
         return str(getattr(self, f"{stage}_url")).split(",")
 
+    def heartbeat_s(self) -> float:
+        """The period of a queue worker's heartbeat (`JobQueue.heartbeat`): a third of
+        `claim_idle_ms`, so a running job is re-claimed before it counts as idle, s."""
+        return max(self.claim_idle_ms / 3000, 0.05)
+
     def key(self, *parts: str) -> str:
         """A Redis key in this namespace: `<namespace>:<part>:<part>...`."""
         return ":".join((self.namespace, *parts))

@@ -22,17 +22,11 @@ def handle(
     q: JobQueue, d: Delivery, me: str, store: ModelStore, renderer: Renderer, settings: Settings
 ) -> str:
     """Process one registration delivery; returns the instrument's final status."""
-    rec = q.start(d, me)
-    if rec is None:
-        return "skipped"
-    if q.already_done(rec):  # redelivered after its result was stored: ack only
-        q.ack(d)
-        return "skipped"
-    if rec["attempts"] > settings.max_attempts:
-        q.fail(d, me, f"gave up after {rec['attempts'] - 1} attempts")
-        return "failed"
+    rec = q.begin(d, me, settings.max_attempts)
+    if isinstance(rec, str):
+        return rec
     iid = rec["request"]["instrument_id"]
-    with q.heartbeat(d, me, max(settings.claim_idle_ms / 3000, 0.05)):
+    with q.heartbeat(d, me, settings.heartbeat_s()):
         try:
             meta = register_instrument(store, renderer, settings, iid)
         except UnknownInstrumentError:  # deleted meanwhile

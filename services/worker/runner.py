@@ -44,17 +44,11 @@ def handle(
 ) -> str:
     """Process one delivery; returns the outcome ("done", "failed", "skipped", "cancelled",
     "expired")."""
-    rec = q.start(d, me)
-    if rec is None:
-        return "skipped"
-    if q.already_done(rec):  # redelivered after its result was stored: ack only
-        q.ack(d)
-        return "skipped"
-    if rec["attempts"] > settings.max_attempts:
-        q.fail(d, me, f"gave up after {rec['attempts'] - 1} attempts", 500)
-        return "failed"
+    rec = q.begin(d, me, settings.max_attempts)
+    if isinstance(rec, str):
+        return rec
     t0 = time.perf_counter()
-    with q.heartbeat(d, me, max(settings.claim_idle_ms / 3000, 0.05)):
+    with q.heartbeat(d, me, settings.heartbeat_s()):
         try:
             job = EstimateJob.from_payload(d.job_id, rec["request"])
             result = runner.run(job, lambda: q.live_error(d.job_id))
