@@ -16,6 +16,8 @@ from prometheus_client import (
 from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from services.common.asgi import HttpMiddleware
+
 
 class ServiceMetrics:
     """Request counters/latencies of one service + a counter of stage work items."""
@@ -71,19 +73,16 @@ def route_template(routes: Iterable[BaseRoute], scope: Scope) -> str:
     return "unmatched"
 
 
-class RequestMetrics:
+class RequestMetrics(HttpMiddleware):
     """ASGI middleware counting / timing every request by route template and status. It is
     kept outermost (`keep_metrics_outermost`), so the answers of the auth and body-limit
     middlewares (401, 403, 413) and of backpressure (429) are counted too."""
 
     def __init__(self, app: ASGIApp, metrics: ServiceMetrics) -> None:
-        self.app = app
+        super().__init__(app)
         self.metrics = metrics
 
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         t0 = time.perf_counter()
         status = 500  # an exception that escapes every handler
 

@@ -17,6 +17,7 @@ from fastapi import FastAPI, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from services.common.asgi import HttpMiddleware
 from services.common.settings import Settings
 
 _ESTIMATE_PATHS = ("/v1/estimate", "/v1/jobs/estimate")
@@ -51,18 +52,15 @@ class BodyTooLarge(HTTPException):
         )
 
 
-class BodyLimit:
+class BodyLimit(HttpMiddleware):
     """ASGI middleware: count the bytes a route receives; past its `body_limit`, the read
     raises `BodyTooLarge` (413) instead of handing on more."""
 
     def __init__(self, app: ASGIApp, settings_of: Callable[[Scope], Settings]) -> None:
-        self.app = app
+        super().__init__(app)
         self.settings_of = settings_of
 
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         limit = body_limit(self.settings_of(scope), scope["method"], scope["path"])
         if limit is None:
             await self.app(scope, receive, send)
