@@ -21,7 +21,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import httpx
 import numpy as np
@@ -32,6 +32,9 @@ from toolsight.client.sync import new_idempotency_key
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.bop_types import MultiViewSample
 from toolsight.instruments.model_info import ModelInfo
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 #: The gateway answered with an error status (`status`, `detail`): the light client's error.
 GatewayError = ApiError
@@ -75,6 +78,15 @@ def instrument_metadata(obj_id: int, name: str, info: ModelInfo) -> dict[str, An
             for s in info.symmetries_continuous
         ],
     }
+
+
+class SampleRequestOptions(TypedDict, total=False):
+    """The keyword options of `estimate_parts` (and `GatewayClient.estimate_sample`)."""
+
+    use_depth: bool
+    options: Mapping[str, Any] | None
+    job_id: str | None
+    track_id: str | None
 
 
 def estimate_parts(
@@ -252,17 +264,11 @@ class GatewayClient(AbstractContextManager["GatewayClient"]):
         self,
         dataset: BopMultiViewDataset,
         sample: MultiViewSample,
-        *,
-        use_depth: bool = True,
-        options: Mapping[str, Any] | None = None,
-        job_id: str | None = None,
-        track_id: str | None = None,
+        **request_options: Unpack[SampleRequestOptions],
     ) -> EstimateCall:
-        """POST /v1/estimate of one sample (`track_id`: tracking mode, see `estimate_parts`)."""
-        request, files = estimate_parts(
-            dataset, sample, use_depth=use_depth, options=options, job_id=job_id, track_id=track_id
-        )
-        return self.estimate(request, files)
+        """POST /v1/estimate of one sample (`request_options`: those of `estimate_parts`;
+        `track_id`: tracking mode)."""
+        return self.estimate(*estimate_parts(dataset, sample, **request_options))
 
 
 def pose_matrix(pose: Mapping[str, Any] | None) -> np.ndarray:
