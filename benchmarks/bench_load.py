@@ -28,12 +28,18 @@ from typing import Any
 
 import httpx
 import redis
-from _procs import local_stack_config, machine_info, percentile, proc_cpu_s, stack_pids
+from _procs import (
+    count_by_status,
+    machine_info,
+    one_frame_set_scene,
+    percentile,
+    proc_cpu_s,
+    register_and_warm_up,
+    stack_pids,
+    start_local_stack,
+)
 
-from services.client import GatewayClient, estimate_parts
-from services.launch import Stack, parse_replicas
-from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import SynthConfig, generate_dataset
+from services.launch import parse_replicas
 
 RESULTS = Path(__file__).parent / "results" / "load.json"
 
@@ -61,47 +67,27 @@ def main() -> int:
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="ts-load-"))
-    cfg = SynthConfig(
-        recordings=1,
-        frames=1,
-        seed=args.seed,
-        width=args.width,
-        height=args.height,
-        cameras=tuple(int(c) for c in args.cams.split(",")),
-        instruments=("scalpel", "forceps"),
-        instruments_per_frame=(2, 2),
+    cams = tuple(int(c) for c in args.cams.split(","))
+    scene = one_frame_set_scene(
+        tmp / "scene", args.seed, args.width, args.height, cams, ("scalpel", "forceps")
     )
-    generate_dataset(tmp / "scene", cfg)
-    dataset = BopMultiViewDataset(tmp / "scene")
-    (sample,) = dataset.multiview_samples()
     ns = f"load-{uuid.uuid4().hex[:6]}"
-    stack = Stack(
-        local_stack_config(
-            tmp,
-            ns,
-            replicas=parse_replicas(args.replicas),
-            log_level="WARNING",
-            extra_env={
-                "TOOLSIGHT_MAX_QUEUED_JOBS": str(args.max_queued),
-                "TOOLSIGHT_TEMPLATE_VIEWS": str(args.template_views),
-                "TOOLSIGHT_ESTIMATE_TIMEOUT_S": str(args.timeout_s),
-            },
-        )
+    stack, start_s = start_local_stack(
+        tmp,
+        ns,
+        replicas=parse_replicas(args.replicas),
+        log_level="WARNING",
+        extra_env={
+            "TOOLSIGHT_MAX_QUEUED_JOBS": str(args.max_queued),
+            "TOOLSIGHT_TEMPLATE_VIEWS": str(args.template_views),
+            "TOOLSIGHT_ESTIMATE_TIMEOUT_S": str(args.timeout_s),
+        },
     )
-    t0 = time.perf_counter()
-    stack.start()
-    print(f"stack ready in {time.perf_counter() - t0:.1f} s ({len(stack.procs)} processes)")
+    print(f"stack ready in {start_s:.1f} s ({len(stack.procs)} processes)")
     try:
-        with GatewayClient(stack.gateway_url) as client:
-            ids = client.register_dataset_instruments(dataset)
-            client.wait_instruments_ready(ids.values(), timeout_s=1200)
-            request, files = estimate_parts(
-                dataset, sample, options={"instrument_ids": list(ids.values())}
-            )
-            client.estimate(request, files)  # warm-up: template banks, GL programs
+        parts = register_and_warm_up(stack.gateway_url, *scene, ready_s=1200)
         pids = stack_pids(stack)
         http = httpx.Client(base_url=stack.gateway_url, timeout=args.timeout_s + 30)
-        body = [("request", (None, json.dumps(request).encode(), "application/json"))]
 
         def one(i: int) -> dict[str, Any]:
             key = f"load-{i}-{uuid.uuid4().hex[:8]}"
@@ -110,9 +96,7 @@ def main() -> int:
             while True:
                 attempts += 1
                 try:
-                    r = http.post(
-                        "/v1/estimate", files=[*body, *files], headers={"Idempotency-Key": key}
-                    )
+                    r = http.post("/v1/estimate", files=parts, headers={"Idempotency-Key": key})
                 except httpx.HTTPError as e:
                     dt = time.perf_counter() - t
                     return {"key": key, "status": None, "error": repr(e), "s": dt}
@@ -145,9 +129,7 @@ def main() -> int:
                     lost.append(c)
             elif c["status"] == 429 and (rec or not c.get("retry_after")):
                 lost.append(c)
-        by_status: dict[str, int] = {}
-        for c in calls:
-            by_status[str(c["status"])] = by_status.get(str(c["status"]), 0) + 1
+        by_status = count_by_status(c["status"] for c in calls)
         ok = [c["s"] for c in calls if c["status"] == 200]
         busy = [c["s"] for c in calls if c["status"] == 429]
         bad = [c for c in calls if c["status"] not in (200, 429)]

@@ -39,8 +39,6 @@ import json
 import os
 import pstats
 import resource
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -52,7 +50,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import free_port, machine_info, proc_cpu_s
+from _procs import free_port, launcher_process, machine_info, proc_cpu_s, summary_stats
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet
@@ -64,7 +62,6 @@ from toolsight.predict import load_dataset_instruments
 from toolsight.render import create_renderer
 from toolsight.render.base import Renderer
 
-ROOT = Path(__file__).resolve().parent.parent
 RESULTS = Path(__file__).parent / "results" / "pipeline.json"
 PROFILE_TXT = Path(__file__).parent / "results" / "pipeline_profile.txt"
 PROFILE_JSON = Path(__file__).parent / "results" / "pipeline_profile.json"
@@ -84,15 +81,7 @@ def _load() -> list[float]:
 
 
 def _stats(xs: Sequence[float]) -> dict[str, float]:
-    a = np.asarray(xs, dtype=np.float64)
-    return {
-        "median": float(np.median(a)),
-        "p95": float(np.percentile(a, 95)),
-        "mean": float(a.mean()),
-        "min": float(a.min()),
-        "max": float(a.max()),
-        "n": int(a.size),
-    }
+    return summary_stats(xs, "median", "p95", "mean", "min", "max", "n")
 
 
 class _Clock:
@@ -288,62 +277,17 @@ def launched_stack(
     tmp: Path, replicas: str = "", extra_env: dict[str, str] | None = None
 ) -> Iterator[dict[str, Any]]:
     """`python -m services.launch --port-base auto` with a private redis-server and model store
-    under `tmp`; yields its ready-file JSON (gateway URL, pids) and stops it (SIGTERM to the
-    launcher, which stops every child; SIGKILL of the launcher's group after 60 s)."""
-    tmp.mkdir(parents=True, exist_ok=True)
-    ready = tmp / "ready.json"
-    ready.unlink(missing_ok=True)
-    argv = [
-        sys.executable,
-        "-m",
-        "services.launch",
-        "--port-base",
-        "auto",
-        "--redis-url",
-        f"redis://127.0.0.1:{free_port()}/0",
-        "--model-store",
-        str(tmp / "model_store"),
-        "--data-dir",
-        str(tmp / "serve"),
-        "--namespace",
-        "bench",
-        "--log-level",
-        "WARNING",
-        "--ready-timeout",
-        "600",
-        "--ready-file",
-        str(ready),
-    ]
+    under `tmp` (`_procs.launcher_process`); yields its ready-file JSON (gateway URL, pids) and
+    the launcher's pid under "launcher_pid"."""
+    argv = [sys.executable, "-m", "services.launch", "--port-base", "auto",
+            "--redis-url", f"redis://127.0.0.1:{free_port()}/0",
+            "--model-store", str(tmp / "model_store"), "--data-dir", str(tmp / "serve"),
+            "--namespace", "bench", "--log-level", "WARNING", "--ready-timeout", "600"]  # fmt: skip
     if replicas:
         argv += ["--replicas", replicas]
-    env = dict(os.environ, **(extra_env or {}))
-    log = (tmp / "launcher.log").open("wb")
-    proc = subprocess.Popen(
-        argv, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
-    )
-    try:
-        deadline = time.monotonic() + 620
-        while not ready.exists():
-            if proc.poll() is not None:
-                raise RuntimeError(
-                    f"services.launch exited with {proc.returncode}: "
-                    + (tmp / "launcher.log").read_text()[-3000:]
-                )
-            if time.monotonic() > deadline:
-                raise RuntimeError("services.launch not ready after 620 s")
-            time.sleep(0.25)
-        info = json.loads(ready.read_text())
+    with launcher_process(argv, tmp, extra_env) as (proc, info):
         info["launcher_pid"] = proc.pid
         yield info
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-        log.close()
 
 
 def _child_pids(pid: int) -> list[int]:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _procs import machine_info
+from _procs import machine_info, summary_stats
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
@@ -30,16 +30,6 @@ from toolsight.predict import gt_masks_of_sample, load_dataset_instruments
 from toolsight.render import create_renderer
 
 RESULTS = Path(__file__).parent / "results" / "pose_instance.json"
-
-
-def _stats(x: list[float]) -> dict[str, float]:
-    a = np.asarray(x, dtype=np.float64)
-    return {
-        "median": float(np.median(a)),
-        "p90": float(np.percentile(a, 90)),
-        "mean": float(a.mean()),
-        "max": float(a.max()),
-    }
 
 
 def run(dataset: Path, cams: list[int], use_depth: bool, limit: int | None) -> dict[str, object]:
@@ -89,7 +79,7 @@ def run(dataset: Path, cams: list[int], use_depth: bool, limit: int | None) -> d
         "mean_refinements_per_instance": float(np.mean([r["n_refined"] for r in rows])),
     }
     for k in ("wall_coarse", "wall_refine", "wall_total", "cpu_coarse", "cpu_refine", "cpu_total"):
-        report[k + "_s"] = _stats([r[k] for r in rows])
+        report[k + "_s"] = summary_stats([r[k] for r in rows], "median", "p90", "mean", "max")
     return report
 
 

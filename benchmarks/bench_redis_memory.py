@@ -25,12 +25,13 @@ from typing import Any
 
 import httpx
 import redis
-from _procs import local_stack_config, machine_info
-
-from services.client import GatewayClient, estimate_parts
-from services.launch import Stack
-from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import SynthConfig, generate_dataset
+from _procs import (
+    count_by_status,
+    machine_info,
+    one_frame_set_scene,
+    register_and_warm_up,
+    start_local_stack,
+)
 
 RESULTS = Path(__file__).parent / "results" / "redis_memory.json"
 
@@ -59,52 +60,30 @@ def main() -> int:
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="ts-redis-mem-"))
-    cfg = SynthConfig(
-        recordings=1,
-        frames=1,
-        seed=3,
-        width=args.width,
-        height=args.height,
-        cameras=(0,),
-        instruments=("scalpel",),
-        instruments_per_frame=(1, 1),
-    )
-    generate_dataset(tmp / "scene", cfg)
-    dataset = BopMultiViewDataset(tmp / "scene")
-    (sample,) = dataset.multiview_samples()
+    scene = one_frame_set_scene(tmp / "scene", 3, args.width, args.height, (0,), ("scalpel",))
     ns = f"mem-{uuid.uuid4().hex[:6]}"
-    stack = Stack(
-        local_stack_config(
-            tmp,
-            ns,
-            log_level="WARNING",
-            extra_env={
-                "TOOLSIGHT_TEMPLATE_VIEWS": "12",
-                "TOOLSIGHT_JOB_TTL_S": str(args.job_ttl_s),
-                "TOOLSIGHT_FRAME_TTL_S": str(args.frame_ttl_s),
-                "TOOLSIGHT_MAX_QUEUED_JOBS": str(max(32, 2 * args.concurrency)),
-            },
-        )
+    stack, start_s = start_local_stack(
+        tmp,
+        ns,
+        log_level="WARNING",
+        extra_env={
+            "TOOLSIGHT_TEMPLATE_VIEWS": "12",
+            "TOOLSIGHT_JOB_TTL_S": str(args.job_ttl_s),
+            "TOOLSIGHT_FRAME_TTL_S": str(args.frame_ttl_s),
+            "TOOLSIGHT_MAX_QUEUED_JOBS": str(max(32, 2 * args.concurrency)),
+        },
     )
-    t0 = time.perf_counter()
-    stack.start()
-    print(f"stack ready in {time.perf_counter() - t0:.1f} s", flush=True)
+    print(f"stack ready in {start_s:.1f} s", flush=True)
     try:
         r = redis.Redis.from_url(stack.config.redis_url)
-        with GatewayClient(stack.gateway_url) as client:
-            ids = client.register_dataset_instruments(dataset)
-            client.wait_instruments_ready(ids.values(), timeout_s=600)
-            options = {"instrument_ids": list(ids.values()), "refine": False}
-            request, files = estimate_parts(dataset, sample, options=options)
-            client.estimate(request, files)  # warm-up: template banks, GL programs
+        parts = register_and_warm_up(stack.gateway_url, *scene, ready_s=600, refine=False)
         before = _snapshot(r, ns)
         http = httpx.Client(base_url=stack.gateway_url, timeout=120)
-        body = [("request", (None, json.dumps(request).encode(), "application/json"))]
 
         def one(i: int) -> int:
             key = f"mem-{i}-{uuid.uuid4().hex[:8]}"
             return http.post(
-                "/v1/estimate", files=[*body, *files], headers={"Idempotency-Key": key}
+                "/v1/estimate", files=parts, headers={"Idempotency-Key": key}
             ).status_code
 
         t0 = time.perf_counter()
@@ -115,9 +94,7 @@ def main() -> int:
         print(f"{args.jobs} jobs in {wall:.1f} s: {json.dumps(after)}", flush=True)
         time.sleep(max(args.job_ttl_s, args.frame_ttl_s) + 5)
         after_ttl = _snapshot(r, ns)
-        by_status: dict[str, int] = {}
-        for c in codes:
-            by_status[str(c)] = by_status.get(str(c), 0) + 1
+        by_status = count_by_status(codes)
         result = {
             "machine": machine_info(),
             "config": {k: v for k, v in vars(args).items() if k != "out"},

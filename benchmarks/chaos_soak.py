@@ -27,7 +27,6 @@ import json
 import os
 import random
 import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -39,13 +38,16 @@ from typing import Any
 
 import httpx
 import redis
-from _procs import free_port, machine_info, percentile
+from _procs import (
+    count_by_status,
+    free_port,
+    launcher_process,
+    machine_info,
+    one_frame_set_scene,
+    percentile,
+    register_and_warm_up,
+)
 
-from services.client import GatewayClient, estimate_parts
-from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import SynthConfig, generate_dataset
-
-ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results" / "chaos_soak.json"
 VICTIMS = ("worker-0", "proposals-0", "association-0", "coarse_pose-0", "refinement-0")
 
@@ -62,53 +64,23 @@ def main() -> int:
     rng = random.Random(args.seed)
 
     tmp = Path(tempfile.mkdtemp(prefix="ts-chaos-"))
-    cfg = SynthConfig(
-        recordings=1,
-        frames=1,
-        seed=5,
-        width=160,
-        height=120,
-        cameras=(0, 1),
-        instruments=("scalpel",),
-        instruments_per_frame=(1, 1),
-    )
-    generate_dataset(tmp / "scene", cfg)
-    dataset = BopMultiViewDataset(tmp / "scene")
-    (sample,) = dataset.multiview_samples()
+    scene = one_frame_set_scene(tmp / "scene", 5, 160, 120, (0, 1), ("scalpel",))
     ns = f"chaos-{uuid.uuid4().hex[:6]}"
     redis_url = f"redis://127.0.0.1:{free_port()}/0"
-    ready = tmp / "ready.json"
     env = {
-        **os.environ,
         "TOOLSIGHT_REDIS_URL": redis_url,
         "TOOLSIGHT_TEMPLATE_VIEWS": "12",
         "TOOLSIGHT_CLAIM_IDLE_MS": "5000",  # a killed worker's job is reclaimed after 5 s
         "TOOLSIGHT_ESTIMATE_TIMEOUT_S": "30",
         "TOOLSIGHT_LOG_LEVEL": "WARNING",
     }
-    serve_log = (tmp / "serve.err").open("w")
-    serve = subprocess.Popen(
-        [sys.executable, "-m", "toolsight.cli", "serve", "--port-base", "auto", "--data-dir",
-         str(tmp / "serve"), "--model-store", str(tmp / "store"), "--namespace", ns,
-         "--ready-file", str(ready)],
-        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=serve_log,
-    )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 600
-        while not ready.exists():
-            if serve.poll() is not None or time.monotonic() > deadline:
-                raise SystemExit(f"serve did not start: {(tmp / 'serve.err').read_text()[-2000:]}")
-            time.sleep(0.5)
-        info = json.loads(ready.read_text())
+    serve = [sys.executable, "-m", "toolsight.cli", "serve", "--port-base", "auto",
+             "--data-dir", str(tmp / "serve"), "--model-store", str(tmp / "store"),
+             "--namespace", ns]  # fmt: skip
+    with launcher_process(serve, tmp, env, ready_s=600) as (_, info):
         gateway = info["gateway"]
         r = redis.Redis.from_url(redis_url, socket_timeout=5)
-        with GatewayClient(gateway) as client:
-            ids = client.register_dataset_instruments(dataset)
-            client.wait_instruments_ready(ids.values(), timeout_s=600)
-            options = {"instrument_ids": list(ids.values()), "refine": False}
-            request, files = estimate_parts(dataset, sample, options=options)
-            client.estimate(request, files)  # warm-up
-        body = [("request", (None, json.dumps(request).encode(), "application/json"))]
+        parts = register_and_warm_up(gateway, *scene, ready_s=600, refine=False)
         http = httpx.Client(base_url=gateway, timeout=60)
         stop_at = time.monotonic() + args.duration
         answers: list[dict[str, Any]] = []
@@ -119,9 +91,7 @@ def main() -> int:
             t0 = time.monotonic()
             while True:
                 try:
-                    resp = http.post(
-                        "/v1/estimate", files=[*body, *files], headers={"Idempotency-Key": key}
-                    )
+                    resp = http.post("/v1/estimate", files=parts, headers={"Idempotency-Key": key})
                     code: int | None = resp.status_code
                     retry_after = resp.headers.get("retry-after")
                     text = resp.text[:300] if code != 200 else ""
@@ -206,9 +176,7 @@ def main() -> int:
                 lost += 1
                 lost_keys.append((key, rec.get(b"status", b"?").decode()))
         states = {k.decode(): json.loads(v) for k, v in r.hgetall(f"{ns}:supervisor").items()}
-        by_status: dict[str, int] = {}
-        for a in answers:
-            by_status[str(a["status"])] = by_status.get(str(a["status"]), 0) + 1
+        by_status = count_by_status(a["status"] for a in answers)
         unexplained = [
             a for a in answers
             if a["status"] is not None and a["status"] >= 500
@@ -244,14 +212,6 @@ def main() -> int:
         passed = lost == 0 and dup == 0 and not unexplained
         print("PASS" if passed else "FAIL", f"-> {args.out}")
         return 0 if passed else 1
-    finally:
-        if serve.poll() is None:
-            serve.send_signal(signal.SIGTERM)
-            try:
-                serve.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                serve.kill()
-        serve_log.close()
 
 
 if __name__ == "__main__":
