@@ -84,7 +84,8 @@ class CameraCheck:
         }
 
 
-def _accepted(p: PoseResult) -> bool:
+def is_accepted(p: PoseResult) -> bool:
+    """An `ok` pose with a finite `T_world_from_obj` (what the check and the targets use)."""
     return p.status == PoseStatus.OK and bool(np.all(np.isfinite(p.T_world_from_obj)))
 
 
@@ -95,7 +96,7 @@ def check_cameras(
 ) -> dict[int, CameraCheck]:
     """The calibration check of one frame set: cam_id -> `CameraCheck` for every camera."""
     cfg = config or CalibrationCheckConfig()
-    ok = [p for p in poses if _accepted(p)]
+    ok = [p for p in poses if is_accepted(p)]
     per: dict[int, list[float]] = {int(c): [] for c in cam_ids}
     for p in ok:
         for c, r in p.contour_residual_px.items():
@@ -144,7 +145,7 @@ def refuse_with_weights(
     """
     out = []
     for p, vs in zip(poses, views, strict=True):
-        if not _accepted(p) or len(vs) < 2:
+        if not is_accepted(p) or len(vs) < 2:
             out.append(p)
             continue
         wv = [replace(v, weight=float(weights.get(v.cam_id, 1.0))) for v in vs]

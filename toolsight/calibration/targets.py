@@ -6,11 +6,12 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
+from toolsight.calibration.check import is_accepted
 from toolsight.calibration.self_calibration import CalibrationTarget, SelfCalibrationResult
 from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D
 from toolsight.instruments.instrument import Instrument
-from toolsight.pose.types import PoseResult, PoseStatus, PoseView
+from toolsight.pose.types import PoseResult, PoseView
 
 
 def calibration_targets(
@@ -30,9 +31,7 @@ def calibration_targets(
     """
     out = []
     for p, vs in zip(poses, views, strict=True):
-        if p.status != PoseStatus.OK or len(vs) < min_views:
-            continue
-        if not np.all(np.isfinite(p.T_world_from_obj)):
+        if not is_accepted(p) or len(vs) < min_views:
             continue
         ins = instruments[p.obj_id]
         out.append(
