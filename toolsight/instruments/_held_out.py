@@ -24,11 +24,15 @@ from toolsight.instruments._shapes import (
     along_x,
     arc_length,
     arc_xz,
+    asymmetric,
     bezier,
     dome,
     polyline,
     profile,
+    semi_axes,
     sweep,
+    taper_mm,
+    z_pin,
 )
 
 _MIRROR_Y = np.diag([1.0, -1.0, 1.0, 1.0])  # reflection y -> -y (the rongeur's other half)
@@ -54,13 +58,8 @@ def _curette(at: Placer) -> Build:
             ],
         ]
     )
-    ss = arc_length(sp)
     shank = sweep(
-        sp,
-        np.interp(ss, [0, 42, ss[-1]], [1.6, 1.1, 0.8]),
-        material=STEEL,
-        segments=12,
-        up=(0.0, 1.0, 0.0),
+        sp, taper_mm(sp, [0, 42], [1.6, 1.1, 0.8]), material=STEEL, segments=12, up=(0.0, 1.0, 0.0)
     )
     # the spoon continues the shank's end direction, curling further up
     d = (sp[-1] - sp[-2]) / np.linalg.norm(sp[-1] - sp[-2])
@@ -73,15 +72,14 @@ def _curette(at: Placer) -> Build:
     half_w = 0.45 + 1.65 * outline
     spoon = sweep(
         cp,
-        np.stack([np.full(len(t), 0.3), half_w], 1),
+        semi_axes(cp, 0.3, half_w),
         material=STEEL,
         segments=16,
         up=(0.0, 1.0, 0.0),
         power=2.5,
         camber=-1.1 * outline,
     )
-    parts = [at.place(p) for p in (handle, ferrule, shank, spoon)]
-    return parts, [], []
+    return asymmetric(at, (handle, ferrule, shank, spoon))
 
 
 def _osteotome(at: Placer) -> Build:
@@ -121,8 +119,7 @@ def _osteotome(at: Placer) -> Build:
         )
         for xm in (140.0, 150.0, 160.0, 170.0)
     ]
-    parts = [at.place(p) for p in (cap, handle, bolster, shaft, blade, *marks)]
-    return parts, [], []
+    return asymmetric(at, (cap, handle, bolster, shaft, blade, *marks))
 
 
 def _inner_edge(path: np.ndarray, half_width: np.ndarray, x: float) -> np.ndarray:
@@ -165,14 +162,7 @@ def _bone_rongeur(at: Placer) -> Build:
         power=3.0,
     )
     box = sweep(along_x(112.0, 136.0, 6), (7.0, 4.0), material=SATIN, segments=20, power=5.0)
-    screw = sweep(
-        polyline([[124.0, 0.0, 3.6], [124.0, 0.0, 4.7]], 3),
-        2.8,
-        material=STEEL,
-        segments=20,
-        up=(1.0, 0.0, 0.0),
-        turned=True,
-    )
+    screw = z_pin(124.0, 3.6, 4.7, 2.8, material=STEEL, segments=20)
     half = [at.place(p) for p in (handle, sleeve, spring, jaw)]
     parts = half + [p.transformed(_MIRROR_Y) for p in half] + [at.place(box), at.place(screw)]
     return parts, [], []
@@ -202,10 +192,9 @@ def _suction_tube(at: Placer) -> Build:
         power=2.2,
     )
     vp = along_x(36.0, 56.0, 12, z=4.3)
-    sv = arc_length(vp)
     valve = sweep(
         vp,
-        np.stack([profile(sv, [0, 0.3, 1], [0.4, 2.6, 0.7]), np.full(len(sv), 1.4)], 1),
+        semi_axes(vp, profile(arc_length(vp), [0, 0.3, 1], [0.4, 2.6, 0.7]), 1.4),
         material=DARK,
         segments=16,
         power=2.0,
@@ -221,13 +210,8 @@ def _suction_tube(at: Placer) -> Build:
             polyline([bend[-1], bend[-1] + 30.0 * d], 8)[1:],
         ]
     )
-    st = arc_length(tp)
     tube = sweep(
-        tp,
-        np.interp(st, [0, 8, st[-1]], [2.0, 1.5, 1.5]),
-        material=STEEL,
-        segments=14,
-        up=(0.0, 1.0, 0.0),
+        tp, taper_mm(tp, [0, 8], [2.0, 1.5, 1.5]), material=STEEL, segments=14, up=(0.0, 1.0, 0.0)
     )
     lumen = sweep(
         polyline([tp[-1] - 0.1 * d, tp[-1] + 0.04 * d], 2),
@@ -236,8 +220,7 @@ def _suction_tube(at: Placer) -> Build:
         segments=14,
         up=(0.0, 1.0, 0.0),
     )
-    parts = [at.place(p) for p in (barb, body, valve, collar, tube, lumen)]
-    return parts, [], []
+    return asymmetric(at, (barb, body, valve, collar, tube, lumen))
 
 
 #: Held-out builders in obj_id order (after the tuning set).

@@ -28,13 +28,16 @@ from toolsight.instruments._shapes import (
     Placer,
     along_x,
     arc_length,
+    asymmetric,
     bezier,
     circle_xy,
     dome,
     polyline,
     profile,
+    semi_axes,
     sweep,
     x_turned_pair,
+    z_pin,
 )
 
 
@@ -60,10 +63,9 @@ def _power_driver(at: Placer) -> Build:
     housing = sweep(hp, np.stack([a, b], 1), material=SATIN, segments=40, power=4.0)
     cap = sweep(along_x(-5.0, 4.0, 5), (19.0, 24.0), material=DARK, segments=32, power=4.0)
     gp = polyline([[60.0, 0.0, -18.0], [53.0, 0.0, -152.0]], 18)
-    sg = arc_length(gp)
     grip = sweep(
         gp,
-        np.stack([profile(sg, [0, 1], [20.0, 18.5]), profile(sg, [0, 0.5, 1], [27, 25, 24])], 1),
+        semi_axes(gp, (20.0, 18.5), profile(arc_length(gp), [0, 0.5, 1], [27, 25, 24])),
         material=GRIP,
         segments=32,
         up=(1.0, 0.0, 0.0),
@@ -99,10 +101,7 @@ def _power_driver(at: Placer) -> Build:
         segments=12,
         turned=True,
     )
-    parts = [
-        at.place(p) for p in (housing, cap, grip, *triggers, battery, latch, coupling, chuck, bit)
-    ]
-    return parts, [], []
+    return asymmetric(at, (housing, cap, grip, *triggers, battery, latch, coupling, chuck, bit))
 
 
 def _scissors_half(sign: float) -> list[Part]:
@@ -120,14 +119,7 @@ def _scissors_half(sign: float) -> list[Part]:
         ],
         20,
     )
-    ss = arc_length(sp)
-    shank = sweep(
-        sp,
-        np.stack([profile(ss, [0, 1], [2.2, 3.4]), np.full(len(ss), 1.6)], 1),
-        material=STEEL,
-        segments=12,
-        power=3.0,
-    )
+    shank = sweep(sp, semi_axes(sp, (2.2, 3.4), 1.6), material=STEEL, segments=12, power=3.0)
     t = np.linspace(0.0, 1.0, 22)
     blade_p = np.stack([97.0 + 71.0 * t, 7.0 * t**2, np.zeros_like(t)], 1)
     blade = sweep(
@@ -150,22 +142,8 @@ def _mayo_scissors(at: Placer) -> Build:
     for sign in (1.0, -1.0):
         T = _about_pivot(-sign * open_deg / 2.0, 100.0, 0.0, sign * 1.7)
         parts += [at.place(p).transformed(T) for p in _scissors_half(sign)]
-    head = sweep(
-        polyline([[100.0, 0.0, 3.0], [100.0, 0.0, 4.4]], 3),
-        4.2,
-        material=SATIN,
-        segments=24,
-        up=(1.0, 0.0, 0.0),
-        turned=True,
-    )
-    nut = sweep(
-        polyline([[100.0, 0.0, -3.9], [100.0, 0.0, -3.0]], 3),
-        2.6,
-        material=STEEL,
-        segments=16,
-        up=(1.0, 0.0, 0.0),
-        turned=True,
-    )
+    head = z_pin(100.0, 3.0, 4.4, 4.2, material=SATIN, segments=24)
+    nut = z_pin(100.0, -3.9, -3.0, 2.6, material=STEEL, segments=16)
     return parts + [at.place(head), at.place(nut)], [], []
 
 
@@ -177,14 +155,7 @@ def _reduction_clamp(at: Placer) -> Build:
         circle_xy(14.0, 17.0, 10.0, 32), (2.6, 2.2), material=SATIN, segments=10, closed=True
     )
     sp = bezier([[23.0, 13.0, 0.0], [55.0, 10.0, 0.0], [92.0, 4.0, 0.0], [117.0, 0.0, 0.0]], 22)
-    ss = arc_length(sp)
-    shank = sweep(
-        sp,
-        np.stack([profile(ss, [0, 1], [2.4, 3.6]), profile(ss, [0, 1], [2.2, 2.6])], 1),
-        material=STEEL,
-        segments=12,
-        power=3.0,
-    )
+    shank = sweep(sp, semi_axes(sp, (2.4, 3.6), (2.2, 2.6)), material=STEEL, segments=12, power=3.0)
     tab = sweep(
         polyline([[32.0, 11.5, 0.9], [38.0, -2.0, 0.9]], 4),
         (1.5, 1.0),
@@ -208,14 +179,7 @@ def _reduction_clamp(at: Placer) -> Build:
     )
     T_half = _about_pivot(-8.0, 118.0, 0.0, 2.0)
     half = [at.place(p).transformed(T_half) for p in (ring, shank, tab, jaw)]
-    head = sweep(
-        polyline([[118.0, 0.0, 4.4], [118.0, 0.0, 5.6]], 3),
-        3.8,
-        material=SATIN,
-        segments=24,
-        up=(1.0, 0.0, 0.0),
-        turned=True,
-    )
+    head = z_pin(118.0, 4.4, 5.6, 3.8, material=SATIN, segments=24)
     half.append(at.place(head))
     lock = sweep(
         along_x(109.0, 127.0, 5), (7.0, 4.4), material=SATIN, segments=20, power=5.0, turned=True
@@ -238,16 +202,14 @@ def _open_wrench(at: Placer) -> Build:
     head13 = _wrench_head(0.0, 13.0, 195.0, 5.0, 2.8)
     head17 = _wrench_head(140.0, 17.0, 15.0, 6.0, 2.8)
     hp = along_x(9.0, 128.0, 24)
-    sh = arc_length(hp)
     handle = sweep(
         hp,
-        np.stack([profile(sh, [0, 0.2, 0.8, 1], [7.5, 6.2, 6.8, 9.0]), np.full(len(sh), 2.5)], 1),
+        semi_axes(hp, profile(arc_length(hp), [0, 0.2, 0.8, 1], [7.5, 6.2, 6.8, 9.0]), 2.5),
         material=SATIN,
         segments=16,
         power=6.0,
     )
-    parts = [at.place(p) for p in (head13, handle, head17)]
-    return parts, [], []
+    return asymmetric(at, (head13, handle, head17))
 
 
 def _stadium(x0: float, x1: float, r: float, n: int) -> np.ndarray:
@@ -274,14 +236,7 @@ def _hohmann_retractor(at: Placer) -> Build:
         power=3.0,
     )
     npth = along_x(94.0, 142.0, 10)
-    sn = arc_length(npth)
-    neck = sweep(
-        npth,
-        np.stack([profile(sn, [0, 1], [6.0, 8.0]), np.full(len(sn), 2.0)], 1),
-        material=STEEL,
-        segments=16,
-        power=4.0,
-    )
+    neck = sweep(npth, semi_axes(npth, (6.0, 8.0), 2.0), material=STEEL, segments=16, power=4.0)
     body = bezier(
         [[138.0, 0.0, 0.0], [172.0, 0.0, -1.0], [204.0, 0.0, -10.0], [226.0, 0.0, -26.0]], 26
     )
@@ -293,15 +248,14 @@ def _hohmann_retractor(at: Placer) -> Build:
     half_w = profile(sb, [0, 0.15, 0.55, 0.78, 0.9, 1.0], [8.0, 16.0, 19.0, 12.0, 4.0, 3.0])
     blade = sweep(
         bpth,
-        np.stack([np.full(len(sb), 1.1), half_w], 1),
+        semi_axes(bpth, 1.1, half_w),
         material=STEEL,
         segments=24,
         up=(0.0, 1.0, 0.0),
         power=4.0,
         camber=-3.5 * half_w / 19.0,
     )
-    parts = [at.place(p) for p in (loop, neck, blade)]
-    return parts, [], []
+    return asymmetric(at, (loop, neck, blade))
 
 
 def _bone_mallet(at: Placer) -> Build:

@@ -102,6 +102,11 @@ def instrument_from_build(
     )
 
 
+def asymmetric(at: Placer, parts: Sequence[Part]) -> Build:
+    """A build of `parts` placed in this order, with no symmetry declared."""
+    return [at.place(p) for p in parts], [], []
+
+
 def bezier(ctrl: np.ndarray | list[list[float]], n: int) -> np.ndarray:
     """(n, 3) points on the Bezier curve with control points ctrl (K, 3) (de Casteljau)."""
     c = np.asarray(ctrl, dtype=np.float64)
@@ -147,6 +152,33 @@ def arc_xz(cx: float, cz: float, radius: float, a0: float, a1: float, n: int) ->
 def profile(s: np.ndarray, knots: Sequence[float], values: Sequence[float]) -> np.ndarray:
     """(N,) piecewise-linear profile over normalised arc length s / s[-1] (s: (N,) mm)."""
     return np.interp(s / s[-1], knots, values)
+
+
+#: One semi-axis of a swept section: a constant (mm), a linear taper (start, end) mm over the
+#: arc length, or (N,) mm per path point.
+SemiAxis = float | tuple[float, float] | np.ndarray
+
+
+def _semi_axis(value: SemiAxis, s: np.ndarray) -> np.ndarray:
+    """(N,) one `SemiAxis` over arc-length samples s (N,) mm."""
+    if isinstance(value, np.ndarray):
+        return value
+    if isinstance(value, tuple):
+        return profile(s, [0, 1], value)
+    return np.full(len(s), float(value))
+
+
+def semi_axes(path: np.ndarray, a: SemiAxis, b: SemiAxis) -> np.ndarray:
+    """(N, 2) `sweep` radii (a, b) along an (N, 3) path, mm, each a `SemiAxis`."""
+    s = arc_length(path)
+    return np.stack([_semi_axis(a, s), _semi_axis(b, s)], 1)
+
+
+def taper_mm(path: np.ndarray, knots_mm: Sequence[float], values: Sequence[float]) -> np.ndarray:
+    """(N,) piecewise-linear values along an (N, 3) path at arc lengths `knots_mm` from its
+    start and then at its end (len(values) = len(knots_mm) + 1), mm."""
+    s = arc_length(path)
+    return np.interp(s, [*knots_mm, s[-1]], values)
 
 
 def dome(s: np.ndarray, length: float, r_end: float, r_full: float, where: str) -> np.ndarray:
@@ -259,6 +291,13 @@ def sweep(
             n_v += S + 1
     part = Part(np.concatenate(V), np.concatenate(F).astype(np.int64), np.concatenate(U), material)
     return _orient_outward(part)
+
+
+def z_pin(x: float, z0: float, z1: float, radius: float, *, material: int, segments: int) -> Part:
+    """A turned cylinder of `radius` along z at (x, 0) from z0 to z1 (a screw head, a nut), mm."""
+    path = polyline([[x, 0.0, z0], [x, 0.0, z1]], 3)
+    up = (1.0, 0.0, 0.0)
+    return sweep(path, radius, material=material, segments=segments, up=up, turned=True)
 
 
 def _radii(radii: np.ndarray | tuple[float, float] | float, n_ring: int) -> np.ndarray:

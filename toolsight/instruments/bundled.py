@@ -44,13 +44,16 @@ from toolsight.instruments._shapes import (
     along_x,
     arc_length,
     arc_xz,
+    asymmetric,
     bezier,
     circle_xy,
     dome,
     instrument_from_build,
     polyline,
     profile,
+    semi_axes,
     sweep,
+    taper_mm,
     x_turned_pair,
 )
 from toolsight.instruments.instrument import Instrument
@@ -198,10 +201,9 @@ def _drill(at: Placer) -> Build:
     b = np.minimum(dome(s, 18.0, 9.0, 30.0, "start"), profile(s, [0, 0.79, 1], [30, 30, 20]))
     body = sweep(body_p, np.stack([a, b], 1), material=SATIN, segments=32, power=2.6)
     grip_p = polyline([[52.0, 0.0, -15.0], [32.0, 0.0, -112.0]], 16)
-    sg = arc_length(grip_p)
     grip = sweep(
         grip_p,
-        np.stack([profile(sg, [0, 1], [21, 18.5]), np.full(len(sg), 16.0)], 1),
+        semi_axes(grip_p, (21, 18.5), 16.0),
         material=GRIP,
         segments=28,
         up=(0.0, 1.0, 0.0),
@@ -227,8 +229,7 @@ def _drill(at: Placer) -> Build:
     bit = sweep(
         bit_p, profile(sb, [0, 0.925, 1.0], [1.75, 1.75, 0.15]), material=STEEL, segments=12
     )
-    parts = [at.place(p) for p in (body, grip, battery, trigger, chuck, bit)]
-    return parts, [], []
+    return asymmetric(at, (body, grip, battery, trigger, chuck, bit))
 
 
 def _screwdriver(at: Placer) -> Build:
@@ -270,8 +271,7 @@ def _scalpel(at: Placer) -> Build:
     blade = sweep(
         bp, np.stack([width / 2, np.full_like(t, 0.35)], 1), material=STEEL, segments=16, power=8.0
     )
-    parts = [at.place(p) for p in (handle, neck, blade)]
-    return parts, [], []
+    return asymmetric(at, (handle, neck, blade))
 
 
 def _forceps(at: Placer) -> Build:
@@ -279,17 +279,12 @@ def _forceps(at: Placer) -> Build:
     s = arc_length(tp)
     half_w = profile(s, [0, 0.3, 0.6, 1.0], [4.3, 4.8, 3.0, 0.9])
     tine = sweep(
-        tp,
-        np.stack([np.full(len(s), 1.2), half_w], 1),
-        material=STEEL,
-        segments=16,
-        up=(0.0, 1.0, 0.0),
-        power=4.0,
+        tp, semi_axes(tp, 1.2, half_w), material=STEEL, segments=16, up=(0.0, 1.0, 0.0), power=4.0
     )
     sl = slice(9, 19)
     sleeve = sweep(
         tp[sl],
-        np.stack([np.full(10, 1.75), half_w[sl] + 0.5], 1),
+        semi_axes(tp[sl], 1.75, half_w[sl] + 0.5),
         material=GRIP,
         segments=16,
         up=(0.0, 1.0, 0.0),
@@ -327,14 +322,7 @@ def _ring_clamp(
         closed=True,
     )
     sp = bezier(shank_ctrl, 22)
-    s = arc_length(sp)
-    shank = sweep(
-        sp,
-        np.stack([profile(s, [0, 1], shank_a), profile(s, [0, 1], shank_b)], 1),
-        material=STEEL,
-        segments=12,
-        power=3.0,
-    )
+    shank = sweep(sp, semi_axes(sp, shank_a, shank_b), material=STEEL, segments=12, power=3.0)
     tab_part = sweep(
         polyline([tab[0], tab[1]], 4), (1.4, 0.9), material=SATIN, segments=10, power=3.0
     )
@@ -354,10 +342,9 @@ def _ring_clamp(
 
 def _needle_holder(at: Placer) -> Build:
     jp = along_x(122.0, 160.0, 10)
-    sj = arc_length(jp)
     jaws = sweep(
         jp,
-        np.stack([profile(sj, [0, 1], [3.0, 1.4]), profile(sj, [0, 1], [2.5, 1.3])], 1),
+        semi_axes(jp, (3.0, 1.4), (2.5, 1.3)),
         material=STEEL,
         segments=16,
         power=3.0,
@@ -381,14 +368,7 @@ def _needle_holder(at: Placer) -> Build:
 
 def _towel_clamp(at: Placer) -> Build:
     jp = bezier([[86.0, 1.2, 0.0], [99.0, 16.0, 0.0], [121.0, 14.0, 0.0], [128.5, 0.6, 0.0]], 26)
-    sj = arc_length(jp)
-    jaw = sweep(
-        jp,
-        np.stack([profile(sj, [0, 1], [2.0, 0.25]), profile(sj, [0, 1], [1.7, 0.3])], 1),
-        material=STEEL,
-        segments=12,
-        power=2.5,
-    )
+    jaw = sweep(jp, semi_axes(jp, (2.0, 0.25), (1.7, 0.3)), material=STEEL, segments=12, power=2.5)
     return _ring_clamp(
         at,
         ring_c=(9.0, 13.5),
@@ -418,12 +398,7 @@ def _retractor(at: Placer) -> Build:
     L = s[-1]
     half_w = np.interp(s, [0, 14, 30, L - 34, L - 16, L], [10.0, 10.0, 6.5, 6.5, 12.5, 12.5])
     bar = sweep(
-        bp,
-        np.stack([np.full(len(s), 1.25), half_w], 1),
-        material=STEEL,
-        segments=16,
-        up=(0.0, 1.0, 0.0),
-        power=6.0,
+        bp, semi_axes(bp, 1.25, half_w), material=STEEL, segments=16, up=(0.0, 1.0, 0.0), power=6.0
     )
     sp = along_x(55.0, 145.0, 12)
     ss = arc_length(sp)
@@ -440,8 +415,7 @@ def _retractor(at: Placer) -> Build:
         segments=24,
         power=3.0,
     )
-    parts = [at.place(p) for p in (bar, sleeve)]
-    return parts, [], []
+    return asymmetric(at, (bar, sleeve))
 
 
 def _awl(at: Placer) -> Build:
@@ -463,16 +437,10 @@ def _awl(at: Placer) -> Build:
             )[1:],
         ]
     )
-    ssh = arc_length(sp)
     shaft = sweep(
-        sp,
-        np.interp(ssh, [0, 56, ssh[-1]], [1.2, 0.9, 0.25]),
-        material=STEEL,
-        segments=12,
-        up=(0.0, 1.0, 0.0),
+        sp, taper_mm(sp, [0, 56], [1.2, 0.9, 0.25]), material=STEEL, segments=12, up=(0.0, 1.0, 0.0)
     )
-    parts = [at.place(p) for p in (handle, ferrule, shaft)]
-    return parts, [], []
+    return asymmetric(at, (handle, ferrule, shaft))
 
 
 _BUILDERS: dict[str, Callable[[Placer], Build]] = {
