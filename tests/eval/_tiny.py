@@ -1,19 +1,22 @@
 """Pieces of the tiny hand-made multi-view datasets of tests/eval/ (test_evaluate.py,
 test_answers.py): three 320x240 cameras looking at the origin, model infos and convex-hull masks
-of trimesh meshes, and a file-less dataset of given ground-truth poses."""
+of trimesh meshes, the box and cylinder both datasets show (and how an instant of them is
+written), and a file-less dataset of given ground-truth poses."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+from typing import cast
 
 import cv2
 import numpy as np
 import trimesh
 
-from toolsight.data.bop import GtInstance
+from toolsight.data.bop import BopMultiViewWriter, GtInstance, scene_id_of
 from toolsight.data.bop_types import MultiViewSample
 from toolsight.geometry.camera import Camera
-from toolsight.geometry.se3 import inverse, look_at, transform_points
+from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp, transform_points
 from toolsight.instruments.model_info import ContinuousSymmetry, ModelInfo
 
 W, H = 320, 240
@@ -47,6 +50,77 @@ def hull_mask(cam: Camera, T_world_from_obj: np.ndarray, mesh: trimesh.Trimesh) 
     m = np.zeros((H, W), np.uint8)
     cv2.fillConvexPoly(m, hull, 1)
     return m.astype(bool)
+
+
+#: obj ids: a 40x20x10 mm box (no symmetry), a cylinder symmetric about z.
+BOX, CYL = 1, 2
+
+
+def box_and_cylinder() -> dict[int, trimesh.Trimesh]:
+    """The meshes of `BOX` and `CYL`."""
+    return {
+        BOX: trimesh.creation.box((40.0, 20.0, 10.0)),
+        CYL: trimesh.creation.cylinder(radius=5.0, height=60.0, sections=48),
+    }
+
+
+def write_models(w: BopMultiViewWriter, meshes: dict[int, trimesh.Trimesh]) -> None:
+    """The meshes as the dataset's models (PLY), `CYL` with its symmetry about z."""
+    w.write_models(
+        [
+            (o, model_info(m, o == CYL), cast(bytes, m.export(file_type="ply")))
+            for o, m in meshes.items()
+        ]
+    )
+
+
+def keep_a_few(mask: np.ndarray, fraction: float = 0.05) -> np.ndarray:
+    """`mask` with only its first `fraction` of pixels (row-major order) kept, at least one."""
+    ys, xs = np.nonzero(mask)
+    keep = np.zeros_like(mask)
+    n_keep = max(1, int(fraction * len(xs)))
+    keep[ys[:n_keep], xs[:n_keep]] = True
+    return keep
+
+
+#: (the GT poses (obj_id, T_cam_from_obj), the visible masks) per scene id of one instant.
+InstantGt = dict[int, tuple[list[tuple[int, np.ndarray]], list[np.ndarray]]]
+
+
+def write_box_and_cylinder(
+    w: BopMultiViewWriter,
+    rec: int,
+    t: int,
+    meshes: dict[int, trimesh.Trimesh],
+    hide: Callable[[int, list[np.ndarray]], None],
+) -> InstantGt:
+    """Write instant `t` of recording `rec` in every `tiny_cameras` view: the box and the
+    cylinder (in front of it) at their poses of instant t, black images, convex-hull masks;
+    `hide(cam_id, visib)` may edit a view's visible masks (box, cylinder) before it is written."""
+    T_w = {
+        BOX: make_T(rotation_exp(np.array([0.2, 0.1 * t, 0.3])), np.array([-30.0 + 5 * t, 0, 0])),
+        CYL: make_T(rotation_exp(np.array([1.2, 0.3, 0.1 * t])), np.array([35.0, -10.0 * t, 10])),
+    }
+    out: InstantGt = {}
+    for c, cam in tiny_cameras().items():
+        amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
+        visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
+        hide(c, visib)
+        poses = [(o, cam.T_cam_from_world @ T_w[o]) for o in (BOX, CYL)]
+        sid = scene_id_of(rec, c)
+        w.add_image(
+            sid,
+            t,
+            cam,
+            np.zeros((H, W, 3), np.uint8),
+            None,
+            time_us=100_000 * t + 1000 * c,
+            gt=poses,
+            masks=amodal,
+            masks_visib=visib,
+        )
+        out[sid] = (poses, visib)
+    return out
 
 
 class FilelessDataset:

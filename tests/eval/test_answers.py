@@ -7,17 +7,27 @@ camera at instant 2 (so not present there); a third registered object (a pin) is
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import cast
 
 import numpy as np
 import pytest
 import trimesh
 
-from tests.eval._tiny import FilelessDataset, H, W, hull_mask, model_info, tiny_cameras
+from tests.eval._tiny import (
+    BOX,
+    CYL,
+    FilelessDataset,
+    box_and_cylinder,
+    keep_a_few,
+    model_info,
+    tiny_cameras,
+    write_box_and_cylinder,
+    write_models,
+)
 from toolsight.cli import main
 from toolsight.data.bop import BopMultiViewDataset, BopMultiViewWriter, GtInstance, scene_id_of
 from toolsight.data.bop_types import MultiViewSample
@@ -27,7 +37,7 @@ from toolsight.eval.evaluate import PoseEvalConfig, format_report, report_to_dic
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import make_T, rotation_exp
 
-BOX, CYL, PIN = 1, 2, 3
+PIN = 3
 REC = 4
 CAMS = (0, 1, 2)
 N_INSTANTS = 3
@@ -36,11 +46,12 @@ N_PRESENT = N_INSTANTS + 2  # the box in every frame set, the cylinder in the fi
 
 
 def _meshes() -> dict[int, trimesh.Trimesh]:
-    return {
-        BOX: trimesh.creation.box((40.0, 20.0, 10.0)),
-        CYL: trimesh.creation.cylinder(radius=5.0, height=60.0, sections=48),
-        PIN: trimesh.creation.box((4.0, 4.0, 30.0)),
-    }
+    return {**box_and_cylinder(), PIN: trimesh.creation.box((4.0, 4.0, 30.0))}
+
+
+def _hide(t: int, c: int, visib: list[np.ndarray]) -> None:
+    if (c, t) in HIDDEN:
+        visib[1] = keep_a_few(visib[1])
 
 
 DIAMETER = {o: model_info(m, o == CYL).diameter for o, m in _meshes().items()}
@@ -61,43 +72,11 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
     assert tuple(cams) == CAMS
     gt: dict[tuple[int, int], dict[int, np.ndarray]] = {}
     with BopMultiViewWriter(root) as w:
-        w.write_models(
-            [
-                (o, model_info(m, o == CYL), cast(bytes, m.export(file_type="ply")))
-                for o, m in meshes.items()
-            ]
-        )
+        write_models(w, meshes)
         for t in range(N_INSTANTS):
-            T_w = {
-                BOX: make_T(
-                    rotation_exp(np.array([0.2, 0.1 * t, 0.3])), np.array([-30.0 + 5 * t, 0.0, 0.0])
-                ),
-                CYL: make_T(
-                    rotation_exp(np.array([1.2, 0.3, 0.1 * t])), np.array([35.0, -10.0 * t, 10.0])
-                ),
-            }
-            for c, cam in cams.items():
-                amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
-                visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
-                if (c, t) in HIDDEN:  # keep ~5% of the cylinder visible
-                    ys, xs = np.nonzero(visib[1])
-                    keep = np.zeros_like(visib[1])
-                    n_keep = max(1, int(0.05 * len(xs)))
-                    keep[ys[:n_keep], xs[:n_keep]] = True
-                    visib[1] = keep
-                poses = [(o, cam.T_cam_from_world @ T_w[o]) for o in (BOX, CYL)]
-                w.add_image(
-                    scene_id_of(REC, c),
-                    t,
-                    cam,
-                    np.zeros((H, W, 3), np.uint8),
-                    None,
-                    time_us=100_000 * t + 1000 * c,
-                    gt=poses,
-                    masks=amodal,
-                    masks_visib=visib,
-                )
-                gt[(scene_id_of(REC, c), t)] = dict(poses)
+            views = write_box_and_cylinder(w, REC, t, meshes, functools.partial(_hide, t))
+            for sid, (poses, _) in views.items():
+                gt[(sid, t)] = dict(poses)
     return Tiny(root, gt, cams)
 
 

@@ -6,6 +6,7 @@ gives Δt = 3 mm and ΔR = 2°; GT masks submitted as detections give AP = 1.0.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -15,7 +16,16 @@ import numpy as np
 import pytest
 import trimesh
 
-from tests.eval._tiny import FilelessDataset, H, W, hull_mask, model_info, tiny_cameras
+from tests.eval._tiny import (
+    BOX,
+    CYL,
+    FilelessDataset,
+    box_and_cylinder,
+    keep_a_few,
+    model_info,
+    write_box_and_cylinder,
+    write_models,
+)
 from toolsight.data.bop import BopMultiViewDataset, BopMultiViewWriter, scene_id_of
 from toolsight.eval.bop_results import PoseEstimate, write_bop_csv
 from toolsight.eval.coco_results import Detection, bbox_from_mask, write_coco_json
@@ -33,17 +43,17 @@ from toolsight.eval.evaluate import (
 )
 from toolsight.geometry.se3 import make_T, rotation_exp
 
-BOX, CYL = 1, 2  # obj ids: a 40x20x10 mm box (no symmetry), a cylinder symmetric about z
 REC = 3
 N_INSTANTS = 2
 LOW_VIS = (2, 1)  # (camera, instant) where the cylinder is almost fully occluded
 
 
-def _meshes() -> dict[int, trimesh.Trimesh]:
-    return {
-        BOX: trimesh.creation.box((40.0, 20.0, 10.0)),
-        CYL: trimesh.creation.cylinder(radius=5.0, height=60.0, sections=48),
-    }
+def _hide(t: int, c: int, visib: list[np.ndarray]) -> None:
+    if t == 0:  # an occluder hides the right half of the box
+        xs = np.nonzero(visib[0].any(axis=0))[0]
+        visib[0][:, (xs[0] + xs[-1]) // 2 :] = False
+    if (c, t) == LOW_VIS:  # keep ~5% of the cylinder visible
+        visib[1] = keep_a_few(visib[1])
 
 
 @dataclass
@@ -56,47 +66,14 @@ class Tiny:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
     root = tmp_path_factory.mktemp("tiny_bop")
-    meshes = _meshes()
-    cams = tiny_cameras()
+    meshes = box_and_cylinder()
     gt: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
     vis: dict[tuple[int, int], list[np.ndarray]] = {}
     with BopMultiViewWriter(root) as w:
-        w.write_models(
-            [
-                (BOX, model_info(meshes[BOX], False), meshes[BOX].export(file_type="ply")),
-                (CYL, model_info(meshes[CYL], True), meshes[CYL].export(file_type="ply")),
-            ]
-        )
+        write_models(w, meshes)
         for t in range(N_INSTANTS):
-            T_w = {
-                BOX: make_T(rotation_exp(np.array([0.2, 0.1 * t, 0.3])), [-30.0 + 5 * t, 0.0, 0.0]),
-                CYL: make_T(rotation_exp(np.array([1.2, 0.3, 0.1 * t])), [35.0, -10.0 * t, 10.0]),
-            }
-            for c, cam in cams.items():
-                sid = scene_id_of(REC, c)
-                amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
-                visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
-                if t == 0:  # an occluder hides the right half of the box
-                    xs = np.nonzero(visib[0].any(axis=0))[0]
-                    visib[0][:, (xs[0] + xs[-1]) // 2 :] = False
-                if (c, t) == LOW_VIS:  # keep ~5% of the cylinder visible
-                    ys, xs = np.nonzero(visib[1])
-                    keep = np.zeros_like(visib[1])
-                    n_keep = max(1, int(0.05 * len(xs)))
-                    keep[ys[:n_keep], xs[:n_keep]] = True
-                    visib[1] = keep
-                poses = [(o, cam.T_cam_from_world @ T_w[o]) for o in (BOX, CYL)]
-                w.add_image(
-                    sid,
-                    t,
-                    cam,
-                    np.zeros((H, W, 3), np.uint8),
-                    None,
-                    time_us=100_000 * t + 1000 * c,
-                    gt=poses,
-                    masks=amodal,
-                    masks_visib=visib,
-                )
+            views = write_box_and_cylinder(w, REC, t, meshes, functools.partial(_hide, t))
+            for sid, (poses, visib) in views.items():
                 gt[(sid, t)] = poses
                 vis[(sid, t)] = visib
     return Tiny(root, gt, vis)
@@ -354,7 +331,7 @@ def _fake_dataset(poses: list[np.ndarray]) -> FilelessDataset:
     return FilelessDataset(
         {(1000, 0): [GtInstance(k, BOX, T, None) for k, T in enumerate(poses)]},
         [MultiViewSample(1, 0, {0: (1000, 0)})],
-        {BOX: model_info(_meshes()[BOX], False)},
+        {BOX: model_info(box_and_cylinder()[BOX], False)},
     )
 
 
@@ -362,7 +339,7 @@ def test_several_instances_of_one_object_are_matched_greedily_by_error() -> None
     T_a = make_T(np.eye(3), [-50.0, 0.0, 400.0])
     T_b = make_T(np.eye(3), [50.0, 0.0, 400.0])
     ds = _fake_dataset([T_a, T_b])
-    pts = {BOX: np.asarray(_meshes()[BOX].vertices)}
+    pts = {BOX: np.asarray(box_and_cylinder()[BOX].vertices)}
     ests = [
         PoseEstimate(1000, 0, BOX, 0.9, T_b),  # best score, matches the second instance
         PoseEstimate(1000, 0, BOX, 0.8, make_T(np.eye(3), [-49.0, 0.0, 400.0])),
