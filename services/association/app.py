@@ -14,13 +14,9 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
-from fastapi import FastAPI
-
-from services.common.app import REPLICA, ServiceContext, StageRoute, create_stage_app
-from services.common.backends import StageBackends, detection_config
+from services.common.app import REPLICA, ServiceContext, StageRoute, stage_app_factory
+from services.common.backends import StageBackend, detection_config
 from services.common.codec import instance_to_payload, masklet_from_payload
-from services.common.frames import FrameStore
-from services.common.settings import Settings
 from services.common.stage_api import AssociateRequest, AssociateResponse
 from toolsight.detection.descriptors import create_descriptor
 from toolsight.detection.descriptors.base import Descriptor
@@ -31,11 +27,9 @@ from toolsight.detection.templates import TemplateCache
 _SIZES_KEPT = 16
 
 
-class _Backend:
+class _Backend(StageBackend):
     def __init__(self, ctx: ServiceContext) -> None:
-        s = ctx.settings
-        self.stages = StageBackends(s)
-        self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
+        super().__init__(ctx)
         self._descriptors: dict[str, Descriptor] = {}
         self._sizes: OrderedDict[tuple[Any, ...], tuple[dict[int, float], dict[int, float]]]
         self._sizes = OrderedDict()
@@ -91,23 +85,14 @@ class _Backend:
         )
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    return create_stage_app(
-        "association",
-        title="toolsight association",
-        description="Multi-view association of scored masklets into 3D instances.",
-        init=_Backend,
-        routes=[
-            StageRoute(
-                "/v1/associate",
-                "associate",
-                AssociateRequest,
-                AssociateResponse,
-                _Backend.associate,
-            )
-        ],
-        settings=settings,
+ROUTES = [
+    StageRoute(
+        "/v1/associate", "associate", AssociateRequest, AssociateResponse, _Backend.associate
     )
+]
+create_app = stage_app_factory(
+    "association", "Multi-view association of scored masklets into 3D instances.", _Backend, ROUTES
+)
 
 
 app = create_app()

@@ -5,21 +5,16 @@ from __future__ import annotations
 
 import time
 
-from fastapi import FastAPI
-
-from services.common.app import REPLICA, ServiceContext, StageRoute, create_stage_app
-from services.common.backends import StageBackends
+from services.common.app import REPLICA, ServiceContext, StageRoute, stage_app_factory
+from services.common.backends import StageBackend
 from services.common.codec import coarse_to_payload, instance_from_payload
-from services.common.frames import FrameStore
-from services.common.settings import Settings
 from services.common.stage_api import CoarseRequest, CoarseResponse
 
 
-class _Backend:
+class _Backend(StageBackend):
     def __init__(self, ctx: ServiceContext) -> None:
+        super().__init__(ctx)
         s = ctx.settings
-        self.stages = StageBackends(s)
-        self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
         from toolsight.pose.backends import create_coarse_backend
 
         if s.coarse_backend == "classical":
@@ -36,15 +31,10 @@ class _Backend:
         )
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    return create_stage_app(
-        "coarse_pose",
-        title="toolsight coarse pose",
-        description="Multi-view coarse pose of one 3D instance.",
-        init=_Backend,
-        routes=[StageRoute("/v1/coarse", "coarse", CoarseRequest, CoarseResponse, _Backend.coarse)],
-        settings=settings,
-    )
+ROUTES = [StageRoute("/v1/coarse", "coarse", CoarseRequest, CoarseResponse, _Backend.coarse)]
+create_app = stage_app_factory(
+    "coarse_pose", "Multi-view coarse pose of one 3D instance.", _Backend, ROUTES
+)
 
 
 app = create_app()

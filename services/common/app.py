@@ -18,7 +18,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from dataclasses import dataclass
-from typing import Any, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import redis
 from fastapi import FastAPI, HTTPException, Request, Response
@@ -286,19 +286,32 @@ def add_stage_route(app: FastAPI, route: StageRoute) -> None:
     app.post(route.path, response_model=route.response, tags=["stage"])(endpoint)
 
 
-def create_stage_app(
+class AppFactory(Protocol):
+    """A service module's `create_app`: the app with `settings` (None: from the environment)."""
+
+    def __call__(self, settings: Settings | None = None) -> FastAPI: ...
+
+
+def stage_app_factory(
     service: str,
-    *,
-    title: str,
     description: str,
     init: Callable[[ServiceContext], Any],
     routes: Sequence[StageRoute],
-    settings: Settings | None = None,
-) -> FastAPI:
-    """A stage service: `create_service_app` with the `routes`, in their order."""
-    app = create_service_app(
-        service, title=title, description=description, init=init, settings=settings
-    )
-    for route in routes:
-        add_stage_route(app, route)
-    return app
+) -> AppFactory:
+    """The `create_app` of a stage service (`service`, e.g. "coarse_pose", titled "toolsight
+    coarse pose"): `create_service_app` with the `routes`, in their order (`settings`: None,
+    from the environment)."""
+
+    def create_app(settings: Settings | None = None) -> FastAPI:
+        app = create_service_app(
+            service,
+            title=f"toolsight {service.replace('_', ' ')}",
+            description=description,
+            init=init,
+            settings=settings,
+        )
+        for route in routes:
+            add_stage_route(app, route)
+        return app
+
+    return create_app

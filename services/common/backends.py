@@ -11,8 +11,9 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
+from services.common.frames import FrameStore
 from services.common.model_store import ModelStore, UnknownInstrumentError
 from services.common.settings import Settings
 from services.common.stage_api import PoseOptions
@@ -21,6 +22,9 @@ from toolsight.detection.templates import TemplateConfig
 from toolsight.instruments import Instrument
 from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.render import Renderer, create_renderer
+
+if TYPE_CHECKING:
+    from services.common.app import ServiceContext
 
 _WEIGHTED = {"sam2", "dinov2", "foundationpose"}
 
@@ -141,3 +145,13 @@ def _cached(
     while len(cache) > size:
         cache.popitem(last=False)
     return value
+
+
+class StageBackend:
+    """The base of a stage service's backend (`ctx.backend`, its `init`): the core objects
+    (`stages`) and the frame store (`frames`) every stage computes with."""
+
+    def __init__(self, ctx: ServiceContext) -> None:
+        s = ctx.settings
+        self.stages = StageBackends(s)
+        self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)

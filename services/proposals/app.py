@@ -5,21 +5,16 @@ from __future__ import annotations
 
 import time
 
-from fastapi import FastAPI
-
-from services.common.app import REPLICA, ServiceContext, StageRoute, create_stage_app
-from services.common.backends import StageBackends
+from services.common.app import REPLICA, ServiceContext, StageRoute, stage_app_factory
+from services.common.backends import StageBackend
 from services.common.codec import masklet_to_payload
-from services.common.frames import FrameStore
-from services.common.settings import Settings
 from services.common.stage_api import ProposeRequest, ProposeResponse
 
 
-class _Backend:
+class _Backend(StageBackend):
     def __init__(self, ctx: ServiceContext) -> None:
+        super().__init__(ctx)
         s = ctx.settings
-        self.stages = StageBackends(s)
-        self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
         # load the default backends now, so readiness means "can serve"
         from toolsight.detection.descriptors import create_descriptor
         from toolsight.detection.proposals import create_proposer
@@ -41,17 +36,10 @@ class _Backend:
         )
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    return create_stage_app(
-        "proposals",
-        title="toolsight proposals",
-        description="Masklet proposals, descriptors and CNOS scoring of one view.",
-        init=_Backend,
-        routes=[
-            StageRoute("/v1/propose", "propose", ProposeRequest, ProposeResponse, _Backend.propose)
-        ],
-        settings=settings,
-    )
+ROUTES = [StageRoute("/v1/propose", "propose", ProposeRequest, ProposeResponse, _Backend.propose)]
+create_app = stage_app_factory(
+    "proposals", "Masklet proposals, descriptors and CNOS scoring of one view.", _Backend, ROUTES
+)
 
 
 app = create_app()

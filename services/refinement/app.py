@@ -13,10 +13,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import FastAPI
-
-from services.common.app import REPLICA, StageRoute, create_stage_app
-from services.common.settings import Settings
+from services.common.app import REPLICA, StageRoute, stage_app_factory
 from services.common.stage_api import (
     GateRequest,
     GateResponse,
@@ -74,17 +71,13 @@ ROUTES = [
 ]
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    return create_stage_app(
-        "refinement",
-        title="toolsight refinement",
-        description="Occlusion-aware multi-view contour refinement of one coarse pose; "
-        "image verification of a frame set's final poses; tracking-mode updates from previous "
-        "poses.",
-        init=RefinementBackend,
-        routes=ROUTES,
-        settings=settings,
-    )
+create_app = stage_app_factory(
+    "refinement",
+    "Occlusion-aware multi-view contour refinement of one coarse pose; image verification of a "
+    "frame set's final poses; tracking-mode updates from previous poses.",
+    RefinementBackend,
+    ROUTES,
+)
 
 
 app = create_app()

@@ -9,7 +9,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, TypeVar
 
 from services.common.app import REPLICA, ServiceContext
-from services.common.backends import StageBackends, pipeline_config
+from services.common.backends import StageBackend, pipeline_config
 from services.common.codec import (
     CamPose,
     CoarsePayload,
@@ -24,7 +24,6 @@ from services.common.codec import (
     pose_from_payload,
     pose_to_payload,
 )
-from services.common.frames import FrameStore
 from services.common.stage_api import (
     GateRequest,
     GateResponse,
@@ -70,14 +69,12 @@ def check_aligned(
             raise ValueError(f"instances[{k}].obj_id {i.obj_id} != {field}[{k}].obj_id {o.obj_id}")
 
 
-class RefinementBackend:
+class RefinementBackend(StageBackend):
     """The refinement service's backend (`ctx.backend`): pose pipelines, the renderer, the
     frame store and the sparse viewpoint models of tracking."""
 
     def __init__(self, ctx: ServiceContext) -> None:
-        s = ctx.settings
-        self.stages = StageBackends(s)
-        self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
+        super().__init__(ctx)
         self.sparse_models = SparseModelStore(self.stages.store.templates_dir)
 
     def refine(self, req: RefineRequest) -> RefineResponse:
