@@ -104,41 +104,35 @@ function instrumentCard(m) {
   return card;
 }
 
-async function refreshInstruments() {
+// Fill the list `sel` with one `render(item)` per item of the JSON list at `path`; an `empty`
+// line when there is none, the error when the call fails (lines of tag `tag`).
+async function showList(sel, path, tag, empty, render) {
   try {
-    const list = await api("/v1/instruments");
-    const box = $("#instruments");
-    if (!list.length) {
-      box.replaceChildren(el("p", { class: "empty", text: "no instrument registered" }));
-      return;
-    }
-    box.replaceChildren(...list.map(instrumentCard));
+    const items = await api(path);
+    const lines = items.length ? items.map(render) : [el(tag, { class: "empty", text: empty })];
+    $(sel).replaceChildren(...lines);
   } catch (e) {
-    $("#instruments").replaceChildren(el("p", { class: "status error", text: e.message }));
+    $(sel).replaceChildren(el(tag, { class: "status error", text: e.message }));
   }
 }
 
+function refreshInstruments() {
+  return showList("#instruments", "/v1/instruments", "p", "no instrument registered", instrumentCard);
+}
+
 // --- jobs ----------------------------------------------------------------------------------
-async function refreshJobs() {
-  try {
-    const jobs = await api("/v1/jobs?limit=20");
-    const ul = $("#jobs");
-    if (!jobs.length) {
-      ul.replaceChildren(el("li", { class: "empty", text: "no job yet" }));
-      return;
-    }
-    ul.replaceChildren(...jobs.map((j) => {
-      const li = el("li", { class: "job" + (j.job_id === state.jobId ? " selected" : ""), "data-job": j.job_id },
-        chip(j.status),
-        el("span", { class: "mono", text: j.job_id }),
-        el("span", { class: "meta", text: `${j.cam_ids.length} views · ${j.instruments.join(", ")}` }),
-        el("span", { class: "when", text: ago(j.created_at) }));
-      li.addEventListener("click", () => selectJob(j.job_id));
-      return li;
-    }));
-  } catch (e) {
-    $("#jobs").replaceChildren(el("li", { class: "status error", text: e.message }));
-  }
+function jobLine(j) {
+  const li = el("li", { class: "job" + (j.job_id === state.jobId ? " selected" : ""), "data-job": j.job_id },
+    chip(j.status),
+    el("span", { class: "mono", text: j.job_id }),
+    el("span", { class: "meta", text: `${j.cam_ids.length} views · ${j.instruments.join(", ")}` }),
+    el("span", { class: "when", text: ago(j.created_at) }));
+  li.addEventListener("click", () => selectJob(j.job_id));
+  return li;
+}
+
+function refreshJobs() {
+  return showList("#jobs", "/v1/jobs?limit=20", "li", "no job yet", jobLine);
 }
 
 function selectJob(jobId) {
