@@ -170,6 +170,19 @@ def count_by_status(statuses: Iterable[int | None]) -> dict[str, int]:
     return counts
 
 
+def write_result(out: Path, result: dict[str, Any], shown: Iterable[str]) -> None:
+    """`result` as JSON into `out` (its folder made), its `shown` entries printed on one line."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1) + "\n")
+    print(json.dumps({k: result[k] for k in shown}))
+
+
+def verdict(passed: bool, out: Path) -> int:
+    """ "PASS -> out" or "FAIL -> out" printed; the exit status (0 when passed, else 1)."""
+    print("PASS" if passed else "FAIL", f"-> {out}")
+    return 0 if passed else 1
+
+
 def stack_pids(stack: Stack) -> list[int]:
     """PIDs of a started `services.launch.Stack`: its processes and its redis-server."""
     pids = [p.popen.pid for p in stack.procs]

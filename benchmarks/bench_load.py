@@ -37,6 +37,8 @@ from _procs import (
     register_and_warm_up,
     stack_pids,
     start_local_stack,
+    verdict,
+    write_result,
 )
 
 from services.launch import parse_replicas
@@ -156,13 +158,9 @@ def main() -> int:
             "cpu_s": {"stack": stack_cpu, "client": client_cpu},
             "failures": (bad + lost)[:10],
         }
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1) + "\n")
-        print(json.dumps({k: result[k] for k in ("by_status", "lost", "latency_200_s")}))
+        write_result(args.out, result, ("by_status", "lost", "latency_200_s"))
         print(f"wall {wall:.1f} s, CPU stack {stack_cpu:.1f} s + client {client_cpu:.1f} s")
-        passed = not bad and not lost and ok
-        print("PASS" if passed else "FAIL", f"-> {args.out}")
-        return 0 if passed else 1
+        return verdict(bool(not bad and not lost and ok), args.out)
     finally:
         stack.stop()
 

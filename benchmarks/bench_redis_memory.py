@@ -31,6 +31,8 @@ from _procs import (
     one_frame_set_scene,
     register_and_warm_up,
     start_local_stack,
+    verdict,
+    write_result,
 )
 
 RESULTS = Path(__file__).parent / "results" / "redis_memory.json"
@@ -106,12 +108,9 @@ def main() -> int:
             "growth_bytes_after_jobs": after["used_memory_bytes"] - before["used_memory_bytes"],
             "growth_bytes_after_ttls": after_ttl["used_memory_bytes"] - before["used_memory_bytes"],
         }
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1) + "\n")
-        print(json.dumps({k: result[k] for k in ("by_status", "before", "after_ttls")}))
+        write_result(args.out, result, ("by_status", "before", "after_ttls"))
         ok = by_status == {"200": args.jobs} and after["estimate_stream_len"] <= 400 + 1
-        print("PASS" if ok else "FAIL", f"-> {args.out}")
-        return 0 if ok else 1
+        return verdict(ok, args.out)
     finally:
         stack.stop()
 

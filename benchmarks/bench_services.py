@@ -34,10 +34,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import local_stack_config, machine_info, proc_cpu_s, stack_pids
+from _procs import machine_info, proc_cpu_s, stack_pids, start_local_stack
 
 from services.client import GatewayClient, estimate_parts, pose_matrix
-from services.launch import Stack, parse_replicas
+from services.launch import parse_replicas
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 from toolsight.detection.pipeline import DetectionConfig, Detector
@@ -103,16 +103,7 @@ def main() -> None:
         return time.perf_counter() - t0, time.process_time() - c0, poses
 
     # -- services side --------------------------------------------------------------------
-    stack = Stack(
-        local_stack_config(
-            tmp,
-            "bench",
-            replicas=parse_replicas(args.replicas),
-        )
-    )
-    t0 = time.perf_counter()
-    stack.start()
-    stack_start_s = time.perf_counter() - t0
+    stack, stack_start_s = start_local_stack(tmp, "bench", replicas=parse_replicas(args.replicas))
     print(f"stack ready in {stack_start_s:.1f} s ({len(stack.procs)} processes)")
     inproc_runs: list[tuple[float, float]] = []
     svc_runs: list[tuple[float, float]] = []

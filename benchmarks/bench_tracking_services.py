@@ -28,10 +28,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _procs import local_stack_config, machine_info, proc_cpu_s, stack_pids
+from _procs import machine_info, proc_cpu_s, stack_pids, start_local_stack
 
 from services.client import GatewayClient, pose_matrix
-from services.launch import Stack
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig
 from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
@@ -72,14 +71,7 @@ def main() -> None:
         W = np.linalg.inv(dataset.camera(sid, im).T_cam_from_world)
         return {g.obj_id: W @ g.T_cam_from_obj for g in dataset.gt(sid, im)}
 
-    stack = Stack(
-        local_stack_config(
-            tmp,
-            "bench-track",
-            log_level="WARNING",
-        )
-    )
-    stack.start()
+    stack, _ = start_local_stack(tmp, "bench-track", log_level="WARNING")
     rows: dict[str, list[dict[str, Any]]] = {"full": [], "tracked": []}
     tid = f"bench-{uuid.uuid4().hex[:6]}"
     try:

@@ -46,6 +46,8 @@ from _procs import (
     one_frame_set_scene,
     percentile,
     register_and_warm_up,
+    verdict,
+    write_result,
 )
 
 RESULTS = Path(__file__).parent / "results" / "chaos_soak.json"
@@ -205,13 +207,9 @@ def main() -> int:
             "duplicated_keys": dup_keys[:20],
             "non_200_samples": [a for a in answers if a["status"] != 200][:20],
         }
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps(result, indent=1) + "\n")
         shown = ("jobs", "restarts", "answers_by_status", "n_unexplained_5xx", "latency_ok_s")
-        print(json.dumps({k: result[k] for k in shown}))
-        passed = lost == 0 and dup == 0 and not unexplained
-        print("PASS" if passed else "FAIL", f"-> {args.out}")
-        return 0 if passed else 1
+        write_result(args.out, result, shown)
+        return verdict(lost == 0 and dup == 0 and not unexplained, args.out)
 
 
 if __name__ == "__main__":
