@@ -5,6 +5,7 @@ refused naming the entry and leaves the tracker unchanged."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +50,8 @@ def test_restored_tracker_gives_the_same_update(data, renderer) -> None:  # type
     a = _tracker(data, renderer)
     assert all(u.path == TrackPath.TRACKED for u in a.update(framesets[1]))
     state = a.export_tracks()
-    assert [d["track_id"] for d in state] == a.track_ids and len(state) == 2
-    assert all(d["T_before"] is not None and len(d["models"]) == 5 for d in state)  # type: ignore[arg-type]
+    assert [st.track_id for st in state] == a.track_ids and len(state) == 2
+    assert all(st.T_before is not None and len(st.models) == 5 for st in state)
     # through the services' JSON payloads (sparse histograms), as Redis stores them
     wire = [json.loads(track_to_payload(d).model_dump_json()) for d in state]
     b = Tracker(instruments, renderer, TrackingConfig())
@@ -61,14 +62,14 @@ def test_restored_tracker_gives_the_same_update(data, renderer) -> None:  # type
         assert x.track_id == y.track_id and x.path == y.path == TrackPath.TRACKED
         np.testing.assert_array_equal(x.T_world_from_obj, y.T_world_from_obj)
         assert x.confidence == y.confidence
-    for x, y in zip(a.export_tracks(), b.export_tracks(), strict=True):
-        np.testing.assert_array_equal(x["T_world_from_obj"], y["T_world_from_obj"])  # type: ignore[arg-type]
-        for cam, m in x["models"].items():  # type: ignore[attr-defined]
-            np.testing.assert_array_equal(m["fg"], y["models"][cam]["fg"])  # type: ignore[index]
-            np.testing.assert_array_equal(m["bg"], y["models"][cam]["bg"])  # type: ignore[index]
+    for sa, sb in zip(a.export_tracks(), b.export_tracks(), strict=True):
+        np.testing.assert_array_equal(sa.T_world_from_obj, sb.T_world_from_obj)
+        for cam, (fg, bg) in sa.models.items():
+            np.testing.assert_array_equal(fg, sb.models[cam][0])
+            np.testing.assert_array_equal(bg, sb.models[cam][1])
     # the export is a copy: changing it does not change the tracker
-    state[0]["T_world_from_obj"][0, 3] += 100.0  # type: ignore[index]
-    assert not np.array_equal(a.pose_of(str(state[0]["track_id"])), state[0]["T_world_from_obj"])
+    state[0].T_world_from_obj[0, 3] += 100.0
+    assert not np.array_equal(a.pose_of(state[0].track_id), state[0].T_world_from_obj)
 
 
 def test_bad_state_is_refused_and_leaves_the_tracker_unchanged(data, renderer) -> None:  # type: ignore[no-untyped-def]
@@ -76,14 +77,15 @@ def test_bad_state_is_refused_and_leaves_the_tracker_unchanged(data, renderer) -
     good = a.export_tracks()
     before = a.track_ids
     cases = [
-        ({**good[0], "obj_id": 999}, "obj_id 999"),
-        ({**good[0], "T_world_from_obj": np.full((4, 4), np.nan)}, "T_world_from_obj"),
-        ({**good[0], "models": {0: {"fg": np.zeros(7), "bg": np.zeros(7)}}}, "models[0]"),
+        (replace(good[0], obj_id=999), "obj_id 999"),
+        (replace(good[0], T_world_from_obj=np.full((4, 4), np.nan)), "T_world_from_obj"),
+        (replace(good[0], T_before=np.eye(3)), "T_before"),
+        (replace(good[0], models={0: (np.zeros(7), np.zeros(7))}), "models[0]"),
         ({"track_id": "x"}, "malformed"),
     ]
     for bad, needle in cases:
         with pytest.raises(TrackingError, match=needle.replace("[", r"\[")):
-            a.restore_tracks([good[1], bad])
+            a.restore_tracks([good[1], bad])  # type: ignore[list-item]
         assert a.track_ids == before
     with pytest.raises(TrackingError, match="twice"):
         a.restore_tracks([good[0], good[0]])

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import re
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import redis
@@ -31,6 +31,7 @@ from services.common.codec import (
     decode_array,
     encode_array,
 )
+from toolsight.tracking import TrackState
 
 #: Allowed track ids (letters, digits, `_ . : -`, 1-64 characters).
 TRACK_ID_PATTERN = r"^[A-Za-z0-9_.:\-]{1,64}$"
@@ -72,7 +73,7 @@ class ColourModelPayload(Payload):
 
 
 class TrackPayload(Payload):
-    """One track of `Tracker.export_tracks`."""
+    """One track of `Tracker.export_tracks` (`toolsight.tracking.TrackState`)."""
 
     track_id: str
     obj_id: int
@@ -83,39 +84,36 @@ class TrackPayload(Payload):
     models: list[ColourModelPayload]
 
 
-def track_to_payload(d: Mapping[str, object]) -> TrackPayload:
+def track_to_payload(st: TrackState) -> TrackPayload:
     """A `Tracker.export_tracks` entry as a payload."""
-    models = d["models"]
-    assert isinstance(models, Mapping)
-    Tb = d["T_before"]
     return TrackPayload(
-        track_id=str(d["track_id"]),
-        obj_id=int(str(d["obj_id"])),
-        T_world_from_obj=encode_array(np.asarray(d["T_world_from_obj"], dtype=np.float64)),
-        T_before=None if Tb is None else encode_array(np.asarray(Tb, dtype=np.float64)),
+        track_id=st.track_id,
+        obj_id=st.obj_id,
+        T_world_from_obj=encode_array(np.asarray(st.T_world_from_obj, dtype=np.float64)),
+        T_before=None if st.T_before is None else encode_array(np.asarray(st.T_before, np.float64)),
         models=[
-            ColourModelPayload(cam_id=int(c), fg=encode_sparse(m["fg"]), bg=encode_sparse(m["bg"]))
-            for c, m in models.items()
+            ColourModelPayload(cam_id=int(c), fg=encode_sparse(fg), bg=encode_sparse(bg))
+            for c, (fg, bg) in st.models.items()
         ],
     )
 
 
-def track_from_payload(p: TrackPayload) -> dict[str, object]:
-    """The `Tracker.restore_tracks` entry of a payload."""
+def track_from_payload(p: TrackPayload) -> TrackState:
+    """The `Tracker.restore_tracks` entry of a payload (the tracker checks its shapes)."""
     w = f"track {p.track_id}"
-    return {
-        "track_id": p.track_id,
-        "obj_id": p.obj_id,
-        "T_world_from_obj": decode_array(p.T_world_from_obj, f"{w}.T_world_from_obj"),
-        "T_before": None if p.T_before is None else decode_array(p.T_before, f"{w}.T_before"),
-        "models": {
-            m.cam_id: {
-                "fg": decode_sparse(m.fg, f"{w}.models[{m.cam_id}].fg"),
-                "bg": decode_sparse(m.bg, f"{w}.models[{m.cam_id}].bg"),
-            }
+    return TrackState(
+        track_id=p.track_id,
+        obj_id=p.obj_id,
+        T_world_from_obj=decode_array(p.T_world_from_obj, f"{w}.T_world_from_obj"),
+        T_before=None if p.T_before is None else decode_array(p.T_before, f"{w}.T_before"),
+        models={
+            m.cam_id: (
+                decode_sparse(m.fg, f"{w}.models[{m.cam_id}].fg"),
+                decode_sparse(m.bg, f"{w}.models[{m.cam_id}].bg"),
+            )
             for m in p.models
         },
-    }
+    )
 
 
 class CamMask(Payload):

@@ -13,12 +13,14 @@ from toolsight.tracking.tracker import (
     TrackingConfig,
     TrackingError,
     TrackPath,
+    TrackState,
     TrackUpdate,
 )
 
 __all__ = [
     "FullEstimate",
     "TrackPath",
+    "TrackState",
     "TrackUpdate",
     "Tracker",
     "TrackingConfig",

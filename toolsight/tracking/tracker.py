@@ -114,6 +114,7 @@ __all__ = [
     "SparseAcceptance",
     "TrackAcceptance",
     "TrackPath",
+    "TrackState",
     "TrackUpdate",
     "Tracker",
     "TrackingConfig",
@@ -298,6 +299,27 @@ class _ColourModel:
 
     fg: np.ndarray
     bg: np.ndarray
+
+
+@dataclass(frozen=True)
+class TrackState:
+    """One track's state as `Tracker.export_tracks` gives it and `restore_tracks` takes it
+    (e.g. to keep tracks between stateless service calls).
+
+    Attributes:
+        track_id, obj_id: the track and its instrument.
+        T_world_from_obj: (4, 4) float64 mm, the last accepted pose.
+        T_before: (4, 4) float64 mm, the accepted pose before it (for the velocity); None
+            after a start.
+        models: cam_id -> (fg, bg): (color_bins**3,) float64 normalised RGB histograms of
+            the object and of its surroundings.
+    """
+
+    track_id: str
+    obj_id: int
+    T_world_from_obj: np.ndarray
+    T_before: np.ndarray | None
+    models: dict[int, tuple[np.ndarray, np.ndarray]]
 
 
 @dataclass
@@ -1038,73 +1060,56 @@ class Tracker:
 
     # --- state export / restore (e.g. to keep tracks between stateless service calls) ---
 
-    def export_tracks(self) -> list[dict[str, object]]:
-        """The state of every track, in start order, as plain data (copies): per track a dict
-        with `track_id` (str), `obj_id` (int), `T_world_from_obj` ((4, 4) float64 mm, the last
-        accepted pose), `T_before` ((4, 4) float64 mm, the accepted pose before it, for the
-        velocity; None after a start) and `models` (cam_id -> {"fg", "bg"}: (color_bins**3,)
-        float64 normalised RGB histograms). `restore_tracks` of it on a tracker with the same
-        instruments and config continues exactly where this one is."""
-        out: list[dict[str, object]] = []
-        for tr in self._tracks.values():
-            out.append(
-                {
-                    "track_id": tr.track_id,
-                    "obj_id": int(tr.obj_id),
-                    "T_world_from_obj": tr.T.copy(),
-                    "T_before": None if tr.T_before is None else tr.T_before.copy(),
-                    "models": {
-                        int(c): {"fg": m.fg.copy(), "bg": m.bg.copy()} for c, m in tr.models.items()
-                    },
-                }
+    def export_tracks(self) -> list[TrackState]:
+        """The state of every track, in start order (copies): `restore_tracks` of it on a
+        tracker with the same instruments and config continues exactly where this one is."""
+        return [
+            TrackState(
+                tr.track_id,
+                int(tr.obj_id),
+                tr.T.copy(),
+                None if tr.T_before is None else tr.T_before.copy(),
+                {int(c): (m.fg.copy(), m.bg.copy()) for c, m in tr.models.items()},
             )
-        return out
+            for tr in self._tracks.values()
+        ]
 
-    def restore_tracks(self, tracks: Sequence[Mapping[str, object]]) -> None:
+    def restore_tracks(self, tracks: Sequence[TrackState]) -> None:
         """Replace every track by those of `export_tracks` output (validated first: a bad
         entry raises `TrackingError` naming it and leaves the tracker unchanged)."""
-        nb = self.config.color_bins**3
         new: dict[str, _Track] = {}
-        for i, d in enumerate(tracks):
-            where = f"tracks[{i}]"
-            try:
-                tid, obj_id = str(d["track_id"]), int(d["obj_id"])  # type: ignore[call-overload]
-                models_in = d["models"]
-                T_in, Tb_in = d["T_world_from_obj"], d["T_before"]
-            except (KeyError, TypeError, ValueError) as e:
-                raise TrackingError(f"{where}: malformed track state ({e})") from None
-            if obj_id not in self.instruments:
-                raise TrackingError(f"{where}.obj_id {obj_id} is not a registered instrument")
-            if tid in new:
-                raise TrackingError(f"{where}.track_id {tid!r} appears twice")
-            poses: list[np.ndarray | None] = []
-            for name, v in (("T_world_from_obj", T_in), ("T_before", Tb_in)):
-                if v is None and name == "T_before":
-                    poses.append(None)
-                    continue
-                T = np.array(v, dtype=np.float64)
-                if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-                    raise TrackingError(f"{where}.{name} must be a finite (4, 4) array")
-                poses.append(T)
-            if not isinstance(models_in, Mapping):
-                raise TrackingError(f"{where}.models must map cam_id -> {{'fg', 'bg'}}")
-            models: dict[int, _ColourModel] = {}
-            for cam_id, m in models_in.items():
-                try:
-                    fg = np.array(m["fg"], dtype=np.float64)
-                    bg = np.array(m["bg"], dtype=np.float64)
-                except (KeyError, TypeError, ValueError) as e:
-                    raise TrackingError(f"{where}.models[{cam_id}]: malformed ({e})") from None
-                if fg.shape != (nb,) or bg.shape != (nb,):
-                    raise TrackingError(
-                        f"{where}.models[{cam_id}]: fg/bg must have shape ({nb},) "
-                        f"(color_bins {self.config.color_bins}), got {fg.shape} / {bg.shape}"
-                    )
-                models[int(cam_id)] = _ColourModel(fg, bg)
-            T_last, T_prev = poses
-            assert T_last is not None
-            new[tid] = _Track(track_id=tid, obj_id=obj_id, T=T_last, T_before=T_prev, models=models)
+        for i, st in enumerate(tracks):
+            tr = self._checked_track(st, f"tracks[{i}]")
+            if tr.track_id in new:
+                raise TrackingError(f"tracks[{i}].track_id {tr.track_id!r} appears twice")
+            new[tr.track_id] = tr
         self._tracks = new
+
+    def _checked_track(self, st: TrackState, where: str) -> _Track:
+        """The track of a `TrackState` (copies), or `TrackingError` naming what is wrong."""
+        if not isinstance(st, TrackState):
+            raise TrackingError(f"{where}: malformed track state (a {type(st).__name__})")
+        if st.obj_id not in self.instruments:
+            raise TrackingError(f"{where}.obj_id {st.obj_id} is not a registered instrument")
+        poses: list[np.ndarray | None] = []
+        for name, v in (("T_world_from_obj", st.T_world_from_obj), ("T_before", st.T_before)):
+            T = None if v is None and name == "T_before" else np.array(v, dtype=np.float64)
+            if T is not None and (T.shape != (4, 4) or not np.all(np.isfinite(T))):
+                raise TrackingError(f"{where}.{name} must be a finite (4, 4) array")
+            poses.append(T)
+        nb = self.config.color_bins**3
+        models: dict[int, _ColourModel] = {}
+        for cam_id, (fg_in, bg_in) in st.models.items():
+            fg, bg = np.array(fg_in, dtype=np.float64), np.array(bg_in, dtype=np.float64)
+            if fg.shape != (nb,) or bg.shape != (nb,):
+                raise TrackingError(
+                    f"{where}.models[{cam_id}]: fg/bg must have shape ({nb},) "
+                    f"(color_bins {self.config.color_bins}), got {fg.shape} / {bg.shape}"
+                )
+            models[int(cam_id)] = _ColourModel(fg, bg)
+        T_last, T_prev = poses
+        assert T_last is not None
+        return _Track(str(st.track_id), int(st.obj_id), T_last, T_prev, models)
 
 
 def _distance_outside(mask: np.ndarray) -> np.ndarray:
