@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import PlaneScene
+from toolsight.data.frameset import FrameSet
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.estimator import Estimator, EstimatorConfig
 from toolsight.geometry.se3 import make_T, rotation_exp
@@ -26,16 +27,20 @@ def instruments() -> list[Instrument]:
 T_SCALPEL = make_T(rotation_exp(np.array([0.0, 0.0, 0.4])), np.array([10.0, -5.0, 0.0]))
 
 
+def _labelled(fs: FrameSet, masks: dict[int, np.ndarray], *labels: Instrument) -> list[Instance3D]:
+    """The instances of the scene's masks, labelled as each of `labels`."""
+    return instances_from_labelled_masks(
+        fs, {ins.obj_id: masks for ins in labels}, {ins.obj_id: ins.diameter for ins in labels}
+    )
+
+
 def test_the_instrument_in_view_is_ok_the_others_absent(
     renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     drill, scalpel, forceps = instruments
     fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     est = Estimator(instruments, renderer, detect=False)
-    given = instances_from_labelled_masks(
-        fs, {scalpel.obj_id: masks}, {scalpel.obj_id: scalpel.diameter}
-    )
-    out = est.estimate(fs, given)
+    out = est.estimate(fs, _labelled(fs, masks, scalpel))
     assert [a.obj_id for a in out.answers] == sorted(i.obj_id for i in instruments)
     by_obj = {a.obj_id: a for a in out.answers}
     ok = by_obj[scalpel.obj_id]
@@ -62,8 +67,7 @@ def test_a_wrong_instrument_on_the_masks_is_rejected(
     fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     est = Estimator(instruments, renderer, detect=False)
     # the scalpel's masks labelled as the drill: no drill pose explains the images
-    given = instances_from_labelled_masks(fs, {drill.obj_id: masks}, {drill.obj_id: drill.diameter})
-    out = est.estimate(fs, given)
+    out = est.estimate(fs, _labelled(fs, masks, drill))
     by_obj = {a.obj_id: a for a in out.answers}
     assert by_obj[drill.obj_id].status == AnswerStatus.REJECTED
     assert by_obj[drill.obj_id].reason.startswith("verification")
@@ -77,12 +81,7 @@ def test_two_classes_on_one_object_give_one_answer(
     _, scalpel, forceps = instruments
     fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
     est = Estimator(instruments, renderer, detect=False)
-    given = instances_from_labelled_masks(
-        fs,
-        {scalpel.obj_id: masks, forceps.obj_id: masks},
-        {scalpel.obj_id: scalpel.diameter, forceps.obj_id: forceps.diameter},
-    )
-    out = est.estimate(fs, given)
+    out = est.estimate(fs, _labelled(fs, masks, scalpel, forceps))
     by_obj = {a.obj_id: a for a in out.answers}
     assert by_obj[scalpel.obj_id].status == AnswerStatus.OK
     rejected = by_obj[forceps.obj_id]
@@ -130,11 +129,7 @@ def test_the_coarse_gate_only_skips_hopeless_instances(
 ) -> None:
     drill, scalpel, _ = instruments
     fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
-    given = instances_from_labelled_masks(
-        fs,
-        {scalpel.obj_id: masks, drill.obj_id: masks},
-        {scalpel.obj_id: scalpel.diameter, drill.obj_id: drill.diameter},
-    )
+    given = _labelled(fs, masks, scalpel, drill)
     gated = Estimator(instruments, renderer, detect=False).estimate(fs, given)
     full = Estimator(
         instruments, renderer, EstimatorConfig(coarse_gate=0.0), detect=False
