@@ -22,7 +22,7 @@ Only `scene_camera.json` and the rgb images are required; everything else is rea
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -112,6 +112,25 @@ def _int_keyed(data: object, path: Path) -> dict[int, object]:
         except ValueError:
             raise DatasetError(f"{path}: key {k!r} is not an integer id") from None
     return out
+
+
+def _image_lists(path: Path) -> Iterator[tuple[int, list[object]]]:
+    """(image id, its list of per-instance entries) of a scene_gt(_info).json file, in file
+    order; `DatasetError` at the first image whose value is not a list."""
+    for im_id, lst in _int_keyed(read_json(path), path).items():
+        if not isinstance(lst, list):
+            raise DatasetError(f"{path} image '{im_id}': expected a list")
+        yield im_id, lst
+
+
+def _objects(entries: list[object], where: str) -> Iterator[tuple[str, dict[str, object]]]:
+    """(f"{where} {k}", entry k) of a JSON list of objects; `DatasetError` at the first entry
+    that is not an object."""
+    for k, entry in enumerate(entries):
+        where_k = f"{where} {k}"
+        if not isinstance(entry, dict):
+            raise DatasetError(f"{where_k}: expected an object")
+        yield where_k, entry
 
 
 @dataclass(frozen=True, eq=False)
@@ -560,14 +579,9 @@ class BopMultiViewDataset:
             path = self.scene_dir(scene_id) / "scene_gt.json"
             out: dict[int, list[tuple[int, np.ndarray]]] = {}
             if path.is_file():
-                for im_id, lst in _int_keyed(read_json(path), path).items():
-                    if not isinstance(lst, list):
-                        raise DatasetError(f"{path} image '{im_id}': expected a list")
+                for im_id, lst in _image_lists(path):
                     items = []
-                    for k, g in enumerate(lst):
-                        where = f"{path} image '{im_id}' gt {k}"
-                        if not isinstance(g, dict):
-                            raise DatasetError(f"{where}: expected an object")
+                    for where, g in _objects(lst, f"{path} image '{im_id}' gt"):
                         obj_id = _integer(g, "obj_id", where)
                         T = T_from_bop(
                             _numbers(g, "cam_R_m2c", 9, where), _numbers(g, "cam_t_m2c", 3, where)
@@ -584,9 +598,7 @@ class BopMultiViewDataset:
             out: dict[int, list[GtInfo]] | None = None
             if path.is_file():
                 out = {}
-                for im_id, lst in _int_keyed(read_json(path), path).items():
-                    if not isinstance(lst, list):
-                        raise DatasetError(f"{path} image '{im_id}': expected a list")
+                for im_id, lst in _image_lists(path):
                     out[im_id] = [
                         GtInfo.from_bop_dict(e, f"{path} image '{im_id}' gt {k}")
                         for k, e in enumerate(lst)
@@ -824,10 +836,7 @@ class BopMultiViewDataset:
         if not isinstance(data, list):
             raise DatasetError(f"{path}: expected a JSON list")
         out = []
-        for k, e in enumerate(data):
-            where = f"{path} entry {k}"
-            if not isinstance(e, dict):
-                raise DatasetError(f"{where}: expected an object")
+        for where, e in _objects(data, f"{path} entry"):
             row = {}
             for key in ("scene_id", "im_id", "obj_id", "inst_count"):
                 row[key] = _integer(e, key, where)

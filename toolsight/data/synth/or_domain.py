@@ -47,6 +47,7 @@ from toolsight.data.synth.recording import (
     _Builder,
     _crop_texture,
     carry_glove,
+    drift_held,
     move_free_gloves,
     resolve_names,
     rng_stream,
@@ -770,12 +771,7 @@ def advance(scene: Recording, rng: np.random.Generator, cfg: SynthConfig) -> Non
     for tr in scene.tracks:
         if tr.lying:
             continue
-        T = tr.body.T_world_from_obj
-        xy = T[:2, 3] + rng.normal(0.0, cfg.motion_mm, 2)
-        R = rotation_exp(rng.normal(0.0, np.radians(cfg.motion_deg), 3)) @ T[:3, :3]
-        z_min = sc.settle_height(tr.asset.shape, R, xy, scene.drape, 20.0)
-        z = max(float(T[2, 3]) + rng.normal(0.0, cfg.motion_mm), z_min)
-        tr.body.T_world_from_obj = _T(R, xy[0], xy[1], z)
+        drift_held(tr, scene.drape, rng, cfg)
         carry_glove(tr)
     move_free_gloves(scene, rng, cfg)
 

@@ -622,19 +622,37 @@ def advance(scene: Recording, rng: np.random.Generator, cfg: SynthConfig) -> Non
     lying instruments slide and turn on the drape, held ones drift and rotate, staying at
     least 20 mm above it."""
     for tr in scene.tracks:
-        T = tr.body.T_world_from_obj
-        shape = tr.asset.shape
-        xy = T[:2, 3] + rng.normal(0.0, cfg.motion_mm, 2)
         if tr.lying:
-            R = sc.rotation_z(np.radians(rng.normal(0.0, cfg.motion_deg))) @ T[:3, :3]
-            z = sc.settle_height(shape, R, xy, scene.drape)
+            slide_lying(tr, scene.drape, rng, cfg)
         else:
-            R = rotation_exp(rng.normal(0.0, np.radians(cfg.motion_deg), 3)) @ T[:3, :3]
-            z_min = sc.settle_height(shape, R, xy, scene.drape, 20.0)
-            z = max(float(T[2, 3]) + rng.normal(0.0, cfg.motion_mm), z_min)
-        tr.body.T_world_from_obj = _T(R, xy[0], xy[1], z)
+            drift_held(tr, scene.drape, rng, cfg)
         carry_glove(tr)
     move_free_gloves(scene, rng, cfg)
+
+
+def slide_lying(
+    tr: Track, drape: sc.DrapeSurface, rng: np.random.Generator, cfg: SynthConfig
+) -> None:
+    """One frame of motion of a lying instrument: it slides by `motion_mm` and turns about z
+    by `motion_deg`, resting on `drape`."""
+    T = tr.body.T_world_from_obj
+    xy = T[:2, 3] + rng.normal(0.0, cfg.motion_mm, 2)
+    R = sc.rotation_z(np.radians(rng.normal(0.0, cfg.motion_deg))) @ T[:3, :3]
+    z = sc.settle_height(tr.asset.shape, R, xy, drape)
+    tr.body.T_world_from_obj = _T(R, xy[0], xy[1], z)
+
+
+def drift_held(
+    tr: Track, drape: sc.DrapeSurface, rng: np.random.Generator, cfg: SynthConfig
+) -> None:
+    """One frame of motion of a held instrument: it drifts by `motion_mm` and rotates by
+    `motion_deg`, staying at least 20 mm above `drape`."""
+    T = tr.body.T_world_from_obj
+    xy = T[:2, 3] + rng.normal(0.0, cfg.motion_mm, 2)
+    R = rotation_exp(rng.normal(0.0, np.radians(cfg.motion_deg), 3)) @ T[:3, :3]
+    z_min = sc.settle_height(tr.asset.shape, R, xy, drape, 20.0)
+    z = max(float(T[2, 3]) + rng.normal(0.0, cfg.motion_mm), z_min)
+    tr.body.T_world_from_obj = _T(R, xy[0], xy[1], z)
 
 
 def carry_glove(tr: Track) -> None:
