@@ -36,6 +36,7 @@ from toolsight.instruments._shapes import (
     profile,
     semi_axes,
     sweep,
+    turned,
     x_turned_pair,
     z_pin,
 )
@@ -82,25 +83,13 @@ def _power_driver(at: Placer) -> Build:
         along_x(104.0, 118.0, 4, z=-160.0), (16.0, 4.0), material=SATIN, segments=16, power=4.0
     )
     cp = along_x(146.0, 164.0, 6)
-    coupling = sweep(
-        cp, profile(arc_length(cp), [0, 1], [21.0, 19.0]), material=SATIN, segments=32, turned=True
-    )
+    coupling = turned(cp, [0, 1], [21.0, 19.0], material=SATIN, segments=32)
     kp = along_x(162.0, 200.0, 14)
-    chuck = sweep(
-        kp,
-        profile(arc_length(kp), [0, 0.15, 0.22, 0.75, 1.0], [15.5, 15.5, 13.0, 12.0, 8.0]),
-        material=STEEL,
-        segments=32,
-        turned=True,
+    chuck = turned(
+        kp, [0, 0.15, 0.22, 0.75, 1.0], [15.5, 15.5, 13.0, 12.0, 8.0], material=STEEL, segments=32
     )
     bp = along_x(198.0, 246.0, 10)
-    bit = sweep(
-        bp,
-        profile(arc_length(bp), [0, 0.92, 1.0], [1.6, 1.6, 0.2]),
-        material=STEEL,
-        segments=12,
-        turned=True,
-    )
+    bit = turned(bp, [0, 0.92, 1.0], [1.6, 1.6, 0.2], material=STEEL, segments=12)
     return asymmetric(at, (housing, cap, grip, *triggers, battery, latch, coupling, chuck, bit))
 
 
@@ -263,26 +252,12 @@ def _bone_mallet(at: Placer) -> Build:
     faces on both ends and a handle along x (steel neck, ribbed dark grip). The head is one half
     plus its rotation by 180 degrees about x; the handle is turned about x."""
     hp = polyline([[0.0, -1.0, 0.0], [0.0, 56.0, 0.0]], 16)
-    head = sweep(
-        hp,
-        profile(arc_length(hp), [0, 0.9, 1.0], [20.0, 20.0, 17.5]),
-        material=STEEL,
-        segments=32,
-        turned=True,
-    )
+    head = turned(hp, [0, 0.9, 1.0], [20.0, 20.0, 17.5], material=STEEL, segments=32)
     fp = polyline([[0.0, 54.0, 0.0], [0.0, 61.0, 0.0]], 4)
-    face = sweep(
-        fp, profile(arc_length(fp), [0, 1], [16.5, 15.0]), material=DARK, segments=32, turned=True
-    )
+    face = turned(fp, [0, 1], [16.5, 15.0], material=DARK, segments=32)
     half = [at.place(p) for p in (head, face)]
     npth = along_x(0.0, 80.0, 12)
-    neck = sweep(
-        npth,
-        profile(arc_length(npth), [0, 1], [9.0, 10.5]),
-        material=STEEL,
-        segments=24,
-        turned=True,
-    )
+    neck = turned(npth, [0, 1], [9.0, 10.5], material=STEEL, segments=24)
     gpth = along_x(74.0, 230.0, 40)
     sg = arc_length(gpth)
     ribs = np.where(

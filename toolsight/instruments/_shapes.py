@@ -293,6 +293,20 @@ def sweep(
     return _orient_outward(part)
 
 
+def turned(
+    path: np.ndarray,
+    knots: Sequence[float],
+    radii: Sequence[float],
+    *,
+    material: int,
+    segments: int,
+) -> Part:
+    """A surface of revolution about an (N, 3) path with turned texture: radius `radii` (mm) at
+    `knots` of the normalised arc length (see `profile`)."""
+    r = profile(arc_length(path), knots, radii)
+    return sweep(path, r, material=material, segments=segments, turned=True)
+
+
 def z_pin(x: float, z0: float, z1: float, radius: float, *, material: int, segments: int) -> Part:
     """A turned cylinder of `radius` along z at (x, 0) from z0 to z1 (a screw head, a nut), mm."""
     path = polyline([[x, 0.0, z0], [x, 0.0, z1]], 3)

@@ -54,6 +54,7 @@ from toolsight.instruments._shapes import (
     semi_axes,
     sweep,
     taper_mm,
+    turned,
     x_turned_pair,
 )
 from toolsight.instruments.instrument import Instrument
@@ -241,14 +242,10 @@ def _screwdriver(at: Placer) -> Build:
     r = np.minimum(r, profile(s, [0, 0.85, 1.0], [14, 14, 9]))
     handle = sweep(hp, r, material=GRIP, segments=32, turned=True)
     fp = along_x(97.0, 110.0, 6)
-    ferrule = sweep(
-        fp, profile(arc_length(fp), [0, 1], [9.0, 5.5]), material=SATIN, segments=32, turned=True
-    )
+    ferrule = turned(fp, [0, 1], [9.0, 5.5], material=SATIN, segments=32)
     shaft = sweep(along_x(108.0, 188.0, 8), 3.0, material=STEEL, segments=24, turned=True)
     tp = along_x(188.0, 200.0, 5)
-    tip = sweep(
-        tp, profile(arc_length(tp), [0, 1], [3.0, 0.6]), material=STEEL, segments=24, turned=True
-    )
+    tip = turned(tp, [0, 1], [3.0, 0.6], material=STEEL, segments=24)
     parts = [at.place(p) for p in (handle, ferrule, shaft, tip)]
     return parts, [], [ContinuousSymmetry((1.0, 0.0, 0.0), (0.0, 0.0, 0.0))]
 
