@@ -4,6 +4,7 @@ service layer runs the two halves in different processes)."""
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from toolsight.detection.pipeline import DetectionConfig, Detector
 from toolsight.detection.templates import TemplateConfig
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.predict import load_dataset_instruments
+from toolsight.render.base import Renderer
 
 
 @pytest.fixture(scope="module")
@@ -59,14 +61,23 @@ def _instance_key(inst: Instance3D) -> tuple[object, ...]:
     )
 
 
+def _config(n_views: int, **fields: Any) -> DetectionConfig:
+    """The detection settings with `n_views` templates per instrument."""
+    return DetectionConfig(templates=replace(TemplateConfig(), n_views=n_views), **fields)
+
+
+def _detector(ds: BopMultiViewDataset, renderer: Renderer, cfg: DetectionConfig) -> Detector:
+    """A detector of the dataset's instruments."""
+    return Detector(load_dataset_instruments(ds), renderer, cfg)
+
+
 @pytest.mark.parametrize("use_depth", [True, False])
 def test_detect_equals_detect_view_then_associate_views(
     scene: tuple[BopMultiViewDataset, FrameSet], renderer, use_depth: bool
 ) -> None:
     ds, fs = scene
     assert all(v.depth is not None for v in fs.views)
-    cfg = DetectionConfig(templates=replace(TemplateConfig(), n_views=42), use_depth=use_depth)
-    det = Detector(load_dataset_instruments(ds), renderer, cfg)
+    det = _detector(ds, renderer, _config(42, use_depth=use_depth))
     out = det.detect(fs)
     scored = {v.cam_id: det.detect_view(v) for v in fs.views}
     instances = det.associate_views(scored, fs)
@@ -85,8 +96,7 @@ def test_detect_view_without_depth_equals_an_rgb_only_view(
     scene: tuple[BopMultiViewDataset, FrameSet], renderer
 ) -> None:
     ds, fs = scene
-    cfg = DetectionConfig(templates=replace(TemplateConfig(), n_views=42), use_depth=False)
-    det = Detector(load_dataset_instruments(ds), renderer, cfg)
+    det = _detector(ds, renderer, _config(42, use_depth=False))
     view = fs.views[0]
     rgb_only = fs.without_depth().views[0]
     assert [_masklet_key(m) for m in det.detect_view(view)] == [
@@ -99,8 +109,7 @@ def test_associate_views_rejects_unknown_cameras(
     scene: tuple[BopMultiViewDataset, FrameSet], renderer
 ) -> None:
     ds, fs = scene
-    cfg = DetectionConfig(templates=replace(TemplateConfig(), n_views=12))
-    det = Detector(load_dataset_instruments(ds), renderer, cfg)
+    det = _detector(ds, renderer, _config(12))
     with pytest.raises(ValueError, match="cam_id 99"):
         det.associate_views({99: []}, fs)
 
@@ -162,9 +171,9 @@ def test_detect_in_worker_processes_equals_sequential_detect(
     scene: tuple[BopMultiViewDataset, FrameSet], renderer
 ) -> None:
     ds, fs = scene
-    cfg = DetectionConfig(templates=replace(TemplateConfig(), n_views=42))
-    seq = Detector(load_dataset_instruments(ds), renderer, cfg)
-    par = Detector(load_dataset_instruments(ds), renderer, replace(cfg, view_processes=2))
+    cfg = _config(42)
+    seq = _detector(ds, renderer, cfg)
+    par = _detector(ds, renderer, replace(cfg, view_processes=2))
     try:
         a = seq.detect(fs)
         assert sum(len(v) for v in a.masklets.values()) > 0
