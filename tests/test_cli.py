@@ -13,6 +13,11 @@ import pytest
 from toolsight.cli import main
 
 
+def predict(dataset: Path, out: Path, *options: str) -> int:
+    """The exit status of `toolsight predict --dataset DATASET --out OUT OPTIONS...`."""
+    return main(["predict", "--dataset", str(dataset), "--out", str(out), *options])
+
+
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("cli") / "ds"
@@ -47,19 +52,7 @@ def test_synth_writes_a_readable_dataset(dataset: Path) -> None:
 @pytest.mark.slow
 def test_predict_and_eval_with_gt_masks(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     csv = tmp_path / "res.csv"
-    rc = main(
-        [
-            "predict",
-            "--dataset",
-            str(dataset),
-            "--cams",
-            "0,1,2,3,4",
-            "--masks",
-            "gt",
-            "--out",
-            str(csv),
-        ]
-    )
+    rc = predict(dataset, csv, "--cams", "0,1,2,3,4", "--masks", "gt")
     assert rc == 0
     lines = csv.read_text().strip().splitlines()
     assert lines[0] == "scene_id,im_id,obj_id,score,R,t,time"
@@ -84,21 +77,9 @@ def test_missing_dataset_is_a_clear_error(tmp_path: Path, capsys) -> None:  # ty
 @pytest.mark.slow
 def test_predict_pipeline_writes_detections(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
     dets = tmp_path / "dets.json"
-    rc = main(
-        [
-            "predict",
-            "--dataset",
-            str(dataset),
-            "--masks",
-            "pipeline",
-            "--out",
-            str(tmp_path / "r.csv"),
-            "--detections-out",
-            str(dets),
-            "--template-cache",
-            str(tmp_path / "cache"),
-        ]
-    )
+    cache = str(tmp_path / "cache")
+    options = ("--masks", "pipeline", "--detections-out", str(dets), "--template-cache", cache)
+    rc = predict(dataset, tmp_path / "r.csv", *options)
     assert rc == 0
     assert json.loads(dets.read_text()), "the pipeline found nothing on a clean scene"
     report = tmp_path / "eval.json"
@@ -110,21 +91,8 @@ def test_predict_pipeline_writes_detections(dataset: Path, tmp_path: Path, capsy
 
 
 def test_detections_out_needs_pipeline_masks(dataset: Path, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
-    rc = main(
-        [
-            "predict",
-            "--dataset",
-            str(dataset),
-            "--masks",
-            "gt",
-            "--limit",
-            "1",
-            "--out",
-            str(tmp_path / "r.csv"),
-            "--detections-out",
-            str(tmp_path / "d.json"),
-        ]
-    )
+    options = ("--masks", "gt", "--limit", "1", "--detections-out", str(tmp_path / "d.json"))
+    rc = predict(dataset, tmp_path / "r.csv", *options)
     assert rc == 2
     assert "--masks pipeline" in capsys.readouterr().err
 
@@ -160,21 +128,9 @@ def predicted(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     tty, saved = _Tty(), sys.stderr
     sys.stderr = tty  # a terminal: only --quiet keeps the progress bars away
     try:
-        rc = main(
-            [
-                "predict",
-                "--dataset",
-                str(dataset),
-                "--out",
-                str(out / "r.csv"),
-                "--viz",
-                str(out / "viz"),
-                "--viz-coarse",
-                "--poses-json",
-                str(out / "poses.json"),
-                "--quiet",
-            ]
-        )
+        viz, poses = str(out / "viz"), str(out / "poses.json")
+        options = ("--viz", viz, "--viz-coarse", "--poses-json", poses, "--quiet")
+        rc = predict(dataset, out / "r.csv", *options)
     finally:
         sys.stderr = saved
     assert rc == 0
@@ -255,7 +211,7 @@ def test_progress_bars_only_on_a_terminal(
 
     tty = _Tty()
     monkeypatch.setattr(sys, "stderr", tty)
-    rc = main(["predict", "--dataset", str(dataset), "--out", str(tmp_path / "r.csv")])
+    rc = predict(dataset, tmp_path / "r.csv")
     assert rc == 0
     assert "predict samples" in tty.getvalue()
     rc = main(["eval", "--dataset", str(dataset), "--results", str(tmp_path / "r.csv")])

@@ -121,34 +121,13 @@ def test_dataset_rig_override(tmp_path: Path) -> None:
         BopMultiViewDataset(tmp_path / "ds", rig=small).camera(1, 0)
 
 
-def test_cli_rig_option_reaches_the_dataset(tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
-    """`track --rig` with a rig that lacks a camera of the split fails with the reader's
-    message before any work (the same `_open_dataset` path as predict)."""
+@pytest.mark.parametrize("command", ["track", "predict"])
+def test_cli_rig_option_reaches_the_dataset(command: str, tmp_path: Path, capsys) -> None:  # type: ignore[no-untyped-def]
+    """`COMMAND --rig` fails with the reader's message before any work: with a rig that lacks
+    a camera of the split and with a rig file that does not exist."""
     written = _dataset(tmp_path / "ds")
     rig = write_rig(tmp_path / "rig.json", Rig({0: written[0]}))
-    rc = main(
-        [
-            "track",
-            "--dataset",
-            str(tmp_path / "ds"),
-            "--rig",
-            str(rig),
-            "--out",
-            str(tmp_path / "r.csv"),
-        ]
-    )
-    assert rc == 2
-    assert "cameras [1]" in capsys.readouterr().err
-    rc = main(
-        [
-            "predict",
-            "--dataset",
-            str(tmp_path / "ds"),
-            "--rig",
-            str(tmp_path / "x.json"),
-            "--out",
-            str(tmp_path / "r.csv"),
-        ]
-    )
-    assert rc == 2
-    assert "rig file not found" in capsys.readouterr().err
+    ds, out = str(tmp_path / "ds"), str(tmp_path / "r.csv")
+    for rig_file, message in ((rig, "cameras [1]"), (tmp_path / "x.json", "rig file not found")):
+        assert main([command, "--dataset", ds, "--rig", str(rig_file), "--out", out]) == 2
+        assert message in capsys.readouterr().err
