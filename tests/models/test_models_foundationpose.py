@@ -202,25 +202,41 @@ def test_both_families_in_one_directory_need_a_choice(tmp_path: Path) -> None:
 # -- refiner and scorer through the renderer -----------------------------------------------------
 
 
-@pytest.mark.parametrize("family", ["isaac", "tao"])
-def test_refiner_moves_the_translation_to_the_observation(
-    scene: dict[str, Any], fp_dirs: dict[str, Path], family: str
-) -> None:
+def _T_cam0(scene: dict[str, Any]) -> np.ndarray:
+    """The box's true pose in the scene's first view, T_cam_from_obj."""
+    return np.asarray(scene["views"][0].camera.T_cam_from_world @ scene["T_world"])
+
+
+def _refine_in_view_0(
+    scene: dict[str, Any],
+    ref: FoundationPoseRefiner,
+    T0: np.ndarray,
+    iterations: int,
+    **kw: Any,
+) -> np.ndarray:
+    """`ref.refine` of the box's (N, 4, 4) poses `T0` in the scene's first view."""
     v = scene["views"][0]
-    T_gt = v.camera.T_cam_from_world @ scene["T_world"]
-    T0 = T_gt.copy()
-    T0[:3, 3] += [6.0, -4.0, 10.0]
-    ref = FoundationPoseRefiner(fp_dirs[family])
-    T = ref.refine(
+    return ref.refine(
         scene["renderer"],
         "box",
         scene["inst"].diameter,
         v.camera,
         v.rgb,
         v.depth,
-        np.stack([T0, T_gt]),
-        iterations=5,
+        T0,
+        iterations=iterations,
+        **kw,
     )
+
+
+@pytest.mark.parametrize("family", ["isaac", "tao"])
+def test_refiner_moves_the_translation_to_the_observation(
+    scene: dict[str, Any], fp_dirs: dict[str, Path], family: str
+) -> None:
+    T_gt = _T_cam0(scene)
+    T0 = T_gt.copy()
+    T0[:3, 3] += [6.0, -4.0, 10.0]
+    T = _refine_in_view_0(scene, FoundationPoseRefiner(fp_dirs[family]), np.stack([T0, T_gt]), 5)
     assert T.shape == (2, 4, 4)
     assert np.linalg.norm(T[0, :3, 3] - T_gt[:3, 3]) < 1.5  # from 12.8 mm
     assert np.linalg.norm(T[1, :3, 3] - T_gt[:3, 3]) < 1.5
@@ -231,21 +247,10 @@ def test_known_rotation_output_rotates_by_the_update_rule(
     scene: dict[str, Any], tmp_path: Path
 ) -> None:
     write_foundationpose_standins(tmp_path, "isaac", trans_gain=0.0, rot_output=(0.0, 0.5, 0.0))
-    v = scene["views"][0]
-    T0 = v.camera.T_cam_from_world @ scene["T_world"]
+    T0 = _T_cam0(scene)
     ref = FoundationPoseRefiner(tmp_path)
     center = np.array([3.0, 0.0, 0.0])  # the update acts on the bbox-centred frame
-    T = ref.refine(
-        scene["renderer"],
-        "box",
-        scene["inst"].diameter,
-        v.camera,
-        v.rgb,
-        v.depth,
-        T0[None],
-        iterations=2,
-        model_center=center,
-    )[0]
+    T = _refine_in_view_0(scene, ref, T0[None], 2, model_center=center)[0]
     dR = rotation_exp(np.array([0.0, np.tanh(0.5) * ROT_NORMALIZER, 0.0])).T
     np.testing.assert_allclose(T[:3, :3], dR @ dR @ T0[:3, :3], atol=1e-9)
     # the mesh centre stays put: t + R c is unchanged
