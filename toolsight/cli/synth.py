@@ -62,19 +62,13 @@ def _add_real_rig_options(p: argparse.ArgumentParser) -> None:
         help="a real rig's errors: wrong written extrinsics, a registered model unlike the "
         "imaged one, per-camera capture offsets (GT in the true camera frames; real_rig.json)",
     )
-    p.add_argument(
-        "--rig-error",
-        type=float_range,
-        default=(0.15, 1.5),
-        metavar="DEG,MM",
-        help="--real-rig: extrinsic error per camera (default 0.15,1.5)",
-    )
-    p.add_argument(
+    _add_real_rig_pair(p, "--rig-error", (0.15, 1.5), "DEG,MM", "extrinsic error per camera")
+    _add_real_rig_pair(
+        p,
         "--model-error",
-        type=float_range,
-        default=(0.5, 0.4),
-        metavar="SCALE_PCT,SURFACE_MM",
-        help="--real-rig: registered model scale error (%%), surface deviation (default 0.5,0.4)",
+        (0.5, 0.4),
+        "SCALE_PCT,SURFACE_MM",
+        "registered model scale error (%%), surface deviation",
     )
     p.add_argument("--missing-tip-mm", type=float, default=0.0, help="--real-rig: shorter tip")
     p.add_argument(
@@ -85,6 +79,19 @@ def _add_real_rig_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--exposure-us", type=int, default=0, help="--real-rig: motion-blur exposure (0 = none)"
+    )
+
+
+def _add_real_rig_pair(
+    p: argparse.ArgumentParser, flag: str, default: tuple[float, float], metavar: str, what: str
+) -> None:
+    """A `--real-rig` option of two numbers (`float_range`), its default named in its help."""
+    p.add_argument(
+        flag,
+        type=float_range,
+        default=default,
+        metavar=metavar,
+        help=f"--real-rig: {what} (default {default[0]},{default[1]})",
     )
 
 
