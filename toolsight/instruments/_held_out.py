@@ -32,6 +32,7 @@ from toolsight.instruments._shapes import (
     semi_axes,
     sweep,
     taper_mm,
+    y_strip,
     z_pin,
 )
 
@@ -70,15 +71,7 @@ def _curette(at: Placer) -> Build:
     t = np.linspace(0.0, 1.0, len(cp))
     outline = np.sqrt(np.clip(1.0 - (2.0 * t - 1.0) ** 2, 0.0, 1.0))
     half_w = 0.45 + 1.65 * outline
-    spoon = sweep(
-        cp,
-        semi_axes(cp, 0.3, half_w),
-        material=STEEL,
-        segments=16,
-        up=(0.0, 1.0, 0.0),
-        power=2.5,
-        camber=-1.1 * outline,
-    )
+    spoon = y_strip(cp, 0.3, half_w, material=STEEL, segments=16, power=2.5, camber=-1.1 * outline)
     return asymmetric(at, (handle, ferrule, shank, spoon))
 
 

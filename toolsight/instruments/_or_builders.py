@@ -38,6 +38,7 @@ from toolsight.instruments._shapes import (
     sweep,
     turned,
     x_turned_pair,
+    y_strip,
     z_pin,
 )
 
@@ -235,14 +236,8 @@ def _hohmann_retractor(at: Placer) -> Build:
     bpth = np.concatenate([body, hook[1:]])
     sb = arc_length(bpth)
     half_w = profile(sb, [0, 0.15, 0.55, 0.78, 0.9, 1.0], [8.0, 16.0, 19.0, 12.0, 4.0, 3.0])
-    blade = sweep(
-        bpth,
-        semi_axes(bpth, 1.1, half_w),
-        material=STEEL,
-        segments=24,
-        up=(0.0, 1.0, 0.0),
-        power=4.0,
-        camber=-3.5 * half_w / 19.0,
+    blade = y_strip(
+        bpth, 1.1, half_w, material=STEEL, segments=24, power=4.0, camber=-3.5 * half_w / 19.0
     )
     return asymmetric(at, (loop, neck, blade))
 

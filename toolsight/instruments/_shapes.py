@@ -293,6 +293,30 @@ def sweep(
     return _orient_outward(part)
 
 
+def y_strip(
+    path: np.ndarray,
+    half_thickness: float,
+    half_width: np.ndarray,
+    *,
+    material: int,
+    segments: int,
+    power: float,
+    camber: np.ndarray | float = 0.0,
+) -> Part:
+    """A flat strip (a tine, a bar, a blade) along an (N, 3) path in the xz-plane:
+    `half_thickness` mm in that plane across the path, `half_width` (N,) mm along y; `camber`
+    bows it into a shell (see `sweep`)."""
+    return sweep(
+        path,
+        semi_axes(path, half_thickness, half_width),
+        material=material,
+        segments=segments,
+        up=(0.0, 1.0, 0.0),
+        power=power,
+        camber=camber,
+    )
+
+
 def turned(
     path: np.ndarray,
     knots: Sequence[float],

@@ -56,6 +56,7 @@ from toolsight.instruments._shapes import (
     taper_mm,
     turned,
     x_turned_pair,
+    y_strip,
 )
 from toolsight.instruments.instrument import Instrument
 from toolsight.instruments.model_info import ContinuousSymmetry
@@ -275,18 +276,9 @@ def _forceps(at: Placer) -> Build:
     tp = bezier([[0.0, 0.0, 1.6], [50.0, 0.0, 3.4], [110.0, 0.0, 5.6], [150.0, 0.0, 4.2]], 30)
     s = arc_length(tp)
     half_w = profile(s, [0, 0.3, 0.6, 1.0], [4.3, 4.8, 3.0, 0.9])
-    tine = sweep(
-        tp, semi_axes(tp, 1.2, half_w), material=STEEL, segments=16, up=(0.0, 1.0, 0.0), power=4.0
-    )
+    tine = y_strip(tp, 1.2, half_w, material=STEEL, segments=16, power=4.0)
     sl = slice(9, 19)
-    sleeve = sweep(
-        tp[sl],
-        semi_axes(tp[sl], 1.75, half_w[sl] + 0.5),
-        material=GRIP,
-        segments=16,
-        up=(0.0, 1.0, 0.0),
-        power=3.0,
-    )
+    sleeve = y_strip(tp[sl], 1.75, half_w[sl] + 0.5, material=GRIP, segments=16, power=3.0)
     block = sweep(
         along_x(-1.0, 13.0, 4), (4.4, 3.0), material=STEEL, segments=20, power=4.0, turned=True
     )
@@ -394,9 +386,7 @@ def _retractor(at: Placer) -> Build:
     s = arc_length(bp)
     L = s[-1]
     half_w = np.interp(s, [0, 14, 30, L - 34, L - 16, L], [10.0, 10.0, 6.5, 6.5, 12.5, 12.5])
-    bar = sweep(
-        bp, semi_axes(bp, 1.25, half_w), material=STEEL, segments=16, up=(0.0, 1.0, 0.0), power=6.0
-    )
+    bar = y_strip(bp, 1.25, half_w, material=STEEL, segments=16, power=6.0)
     sp = along_x(55.0, 145.0, 12)
     ss = arc_length(sp)
     sleeve = sweep(
