@@ -128,37 +128,32 @@ def scenes_rgbd(renderer: Renderer, instruments: dict[str, Instrument]) -> list[
     return [make_scene(renderer, NAMES[i % len(NAMES)], rng) for i in range(10)]
 
 
-def test_five_views_rgbd_lands_in_the_basin(
+@pytest.mark.parametrize(
+    ("cams", "use_depth", "min_ok", "max_median"),
+    [
+        pytest.param(None, True, 0.9, (3.0, 3.0), id="five_views_rgbd"),
+        # silhouettes alone leave the spin of thin instruments about their axis weakly observed
+        pytest.param(None, False, 0.8, (6.0, 5.0), id="five_views_rgb_only"),
+        pytest.param([1, 3], True, 0.8, None, id="two_views_rgbd"),
+    ],
+)
+def test_lands_in_the_basin(
     renderer: Renderer,
     backend: ClassicalBackend,
     instruments: dict[str, Instrument],
     scenes_rgbd: list[Scene],
+    cams: list[int] | None,
+    use_depth: bool,
+    min_ok: float,
+    max_median: tuple[float, float] | None,
 ) -> None:
-    errs = _errors(renderer, backend, instruments, scenes_rgbd, CoarsePoseConfig())
-    assert _ok(errs).mean() >= 0.9, errs
-    assert np.median(errs[:, 0]) <= 3.0 and np.median(errs[:, 1]) <= 3.0
-
-
-def test_five_views_rgb_only(
-    renderer: Renderer,
-    backend: ClassicalBackend,
-    instruments: dict[str, Instrument],
-    scenes_rgbd: list[Scene],
-) -> None:
-    errs = _errors(renderer, backend, instruments, scenes_rgbd, CoarsePoseConfig(), use_depth=False)
-    # silhouettes alone leave the spin of thin instruments about their axis weakly observed
-    assert _ok(errs).mean() >= 0.8, errs
-    assert np.median(errs[:, 0]) <= 6.0 and np.median(errs[:, 1]) <= 5.0
-
-
-def test_two_views_rgbd(
-    renderer: Renderer,
-    backend: ClassicalBackend,
-    instruments: dict[str, Instrument],
-    scenes_rgbd: list[Scene],
-) -> None:
-    errs = _errors(renderer, backend, instruments, scenes_rgbd, CoarsePoseConfig(), cams=[1, 3])
-    assert _ok(errs).mean() >= 0.8, errs
+    """At least `min_ok` of the scenes within 10 deg / 10 mm of the truth, and the median
+    errors (deg, mm) at most `max_median`."""
+    config = CoarsePoseConfig()
+    errs = _errors(renderer, backend, instruments, scenes_rgbd, config, cams, use_depth)
+    assert _ok(errs).mean() >= min_ok, errs
+    if max_median is not None:
+        assert np.median(errs[:, 0]) <= max_median[0] and np.median(errs[:, 1]) <= max_median[1]
 
 
 def test_exact_depth_and_large_centre_error(
