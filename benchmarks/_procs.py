@@ -108,28 +108,17 @@ def launcher_process(
 
 
 def one_frame_set_scene(
-    root: Path,
-    seed: int,
-    width: int,
-    height: int,
-    cameras: tuple[int, ...],
-    instruments: tuple[str, ...],
+    root: Path, instruments: tuple[str, ...], **config: Any
 ) -> tuple[BopMultiViewDataset, MultiViewSample]:
-    """A synthetic scene in `root` of one frame set of `cameras` showing every one of
-    `instruments` (`toolsight.data.synth.generate_dataset`), its dataset and that sample."""
+    """A synthetic scene in `root` of one frame set showing every one of `instruments`
+    (`toolsight.data.synth.generate_dataset`; `config`: the other `SynthConfig` fields), its
+    dataset and that sample."""
     from toolsight.data.bop import BopMultiViewDataset
     from toolsight.data.synth import SynthConfig, generate_dataset
 
     n = len(instruments)
     cfg = SynthConfig(
-        recordings=1,
-        frames=1,
-        seed=seed,
-        width=width,
-        height=height,
-        cameras=cameras,
-        instruments=instruments,
-        instruments_per_frame=(n, n),
+        recordings=1, frames=1, instruments=instruments, instruments_per_frame=(n, n), **config
     )
     generate_dataset(root, cfg)
     dataset = BopMultiViewDataset(root)

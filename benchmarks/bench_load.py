@@ -71,7 +71,12 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="ts-load-"))
     cams = tuple(int(c) for c in args.cams.split(","))
     scene = one_frame_set_scene(
-        tmp / "scene", args.seed, args.width, args.height, cams, ("scalpel", "forceps")
+        tmp / "scene",
+        ("scalpel", "forceps"),
+        seed=args.seed,
+        width=args.width,
+        height=args.height,
+        cameras=cams,
     )
     ns = f"load-{uuid.uuid4().hex[:6]}"
     stack, start_s = start_local_stack(

@@ -62,7 +62,9 @@ def main() -> int:
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="ts-redis-mem-"))
-    scene = one_frame_set_scene(tmp / "scene", 3, args.width, args.height, (0,), ("scalpel",))
+    scene = one_frame_set_scene(
+        tmp / "scene", ("scalpel",), seed=3, width=args.width, height=args.height, cameras=(0,)
+    )
     ns = f"mem-{uuid.uuid4().hex[:6]}"
     stack, start_s = start_local_stack(
         tmp,

@@ -66,7 +66,9 @@ def main() -> int:
     rng = random.Random(args.seed)
 
     tmp = Path(tempfile.mkdtemp(prefix="ts-chaos-"))
-    scene = one_frame_set_scene(tmp / "scene", 5, 160, 120, (0, 1), ("scalpel",))
+    scene = one_frame_set_scene(
+        tmp / "scene", ("scalpel",), seed=5, width=160, height=120, cameras=(0, 1)
+    )
     ns = f"chaos-{uuid.uuid4().hex[:6]}"
     redis_url = f"redis://127.0.0.1:{free_port()}/0"
     env = {
