@@ -303,16 +303,28 @@ def test_group_by_time_tolerance() -> None:
     ]
 
 
-@settings(max_examples=60, deadline=None)
-@given(
-    st.lists(
-        st.tuples(st.integers(0, 3), st.integers(0, 200_000)), min_size=0, max_size=25, unique=True
-    ),
-    st.integers(0, 20_000),
-)
-def test_group_by_time_partition(items: list[tuple[int, int]], tol: int) -> None:
+def _camera_times(
+    n_cams: int, max_time_us: int, max_size: int
+) -> st.SearchStrategy[list[tuple[int, int]]]:
+    """Lists of distinct (camera, time us) pairs: cameras 0..n_cams - 1."""
+    pairs = st.tuples(st.integers(0, n_cams - 1), st.integers(0, max_time_us))
+    return st.lists(pairs, min_size=0, max_size=max_size, unique=True)
+
+
+def _timed_images(
+    items: list[tuple[int, int]],
+) -> tuple[list[tuple[int, int, int, int]], dict[tuple[int, int], int]]:
+    """(cam_id, scene_id, im_id, time_us) rows of (camera, time) items, camera c in scene
+    100 + c and item k as image k, and the time of each (scene_id, im_id)."""
     images = [(cam, 100 + cam, k, t) for k, (cam, t) in enumerate(items)]
     t_of = {(100 + cam, k): t for k, (cam, t) in enumerate(items)}
+    return images, t_of
+
+
+@settings(max_examples=60, deadline=None)
+@given(_camera_times(4, 200_000, 25), st.integers(0, 20_000))
+def test_group_by_time_partition(items: list[tuple[int, int]], tol: int) -> None:
+    images, t_of = _timed_images(items)
     samples = group_by_time(images, tol)
     seen = [v for s in samples for v in s.values()]
     assert sorted(seen) == sorted(t_of)  # every image exactly once
@@ -339,19 +351,13 @@ def test_group_complete_reference_rule() -> None:
 
 
 @settings(max_examples=80, deadline=None)
-@given(
-    st.lists(
-        st.tuples(st.integers(0, 2), st.integers(0, 150_000)), min_size=0, max_size=30, unique=True
-    ),
-    st.integers(0, 20_000),
-)
+@given(_camera_times(3, 150_000, 30), st.integers(0, 20_000))
 def test_group_complete_properties(items: list[tuple[int, int]], tol: int) -> None:
     """Every sample has one image of every camera within tol; no image is used twice; each
     camera's images are used in time order."""
     from toolsight.data.bop_reader import group_complete
 
-    images = [(cam, 100 + cam, k, t) for k, (cam, t) in enumerate(items)]
-    t_of = {(100 + cam, k): t for k, (cam, t) in enumerate(items)}
+    images, t_of = _timed_images(items)
     samples = group_complete(images, [0, 1, 2], tol)
     used = [v for s in samples for v in s.values()]
     assert len(used) == len(set(used))

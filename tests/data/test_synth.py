@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from tests.data._configs import small_config
 from tests.data._synth_stats import instrument_stats
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
@@ -18,11 +19,9 @@ from toolsight.data.synth.config import HELD_OUT_SEEDS, TUNING_SEEDS
 from toolsight.geometry.se3 import inverse, transform_points
 
 # three registered instruments (the other bundled ones become distractors): fewer PLYs to write
-SMALL = dict(
-    recordings=1,
+SMALL = small_config(
+    (320, 240),
     frames=2,
-    width=320,
-    height=240,
     seed=3,
     instruments=("drill", "screwdriver", "forceps"),
     instruments_per_frame=(3, 3),
@@ -240,11 +239,7 @@ def test_camera_subset_renders_the_same_images(tmp_path: Path) -> None:
 def test_distortion_ground_truth(tmp_path: Path) -> None:
     root = tmp_path / "dist"
     cfg = SynthConfig(
-        recordings=1,
-        frames=1,
-        width=320,
-        height=240,
-        seed=7,
+        **small_config((320, 240), frames=1, seed=7),
         distortion=1.0,
         instruments=("forceps",),
         instruments_per_frame=(1, 1),

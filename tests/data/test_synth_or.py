@@ -15,6 +15,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+from tests.data._configs import small_config
 from tests.data._synth_stats import instrument_stats
 from toolsight.cli import main
 from toolsight.data.bop import BopMultiViewDataset
@@ -35,21 +36,17 @@ from toolsight.versions import gl_renderer
 # --- the standard domain is unchanged ------------------------------------------------------------
 
 STANDARD = {
-    "normal": dict(
-        recordings=1,
+    "normal": small_config(
+        (160, 120),
         frames=2,
-        width=160,
-        height=120,
         seed=3,
         instruments=("drill", "screwdriver", "forceps"),
         instruments_per_frame=(2, 3),
         drape_texture_px=256,
     ),
-    "hard": dict(
-        recordings=1,
+    "hard": small_config(
+        (160, 120),
         frames=1,
-        width=160,
-        height=120,
         seed=4,
         hard=True,
         instruments=("scalpel", "towel_clamp"),
@@ -154,12 +151,11 @@ def test_standard_domain_is_bit_identical(standard_ds: dict[str, Path], name: st
 
 # --- domain "or": a consistent dataset -----------------------------------------------------------
 
-OR_SMALL = dict(
-    recordings=2,
+OR_SMALL = small_config(
+    (320, 240),
     frames=2,
-    width=320,
-    height=240,
     seed=2003,
+    recordings=2,
     domain="or",
     or_domain=OrDomain(instruments_per_frame=(3, 3)),
     drape_texture_px=256,
@@ -262,11 +258,7 @@ def test_or_look_grey_steel_and_more_missing_depth(or_ds: Path, tmp_path: Path) 
 @pytest.mark.slow
 def test_or_is_deterministic(tmp_path: Path) -> None:
     cfg = SynthConfig(
-        recordings=1,
-        frames=2,
-        width=128,
-        height=96,
-        seed=2010,
+        **small_config((128, 96), frames=2, seed=2010),
         domain="or",
         cameras=(4,),
         drape_texture_px=128,

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.data._configs import small_config
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig, generate_dataset
 from toolsight.data.synth.real_rig import (
@@ -21,11 +22,9 @@ from toolsight.data.synth.real_rig import (
 from toolsight.geometry.se3 import inverse, make_T, rotation_exp, rotation_log
 from toolsight.instruments.bundled import bundled_instrument
 
-SMALL = dict(
-    recordings=1,
+SMALL = small_config(
+    (320, 240),
     frames=2,
-    width=320,
-    height=240,
     seed=5,
     cameras=(0, 2, 4),
     instruments=("drill", "forceps"),

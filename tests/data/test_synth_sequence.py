@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.data._configs import small_config
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.synth import SynthConfig
 from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
@@ -16,11 +17,7 @@ from toolsight.data.synth.sequence import SequenceMotion, generate_sequence
 def sequence(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("seq") / "ds"
     cfg = SynthConfig(
-        recordings=1,
-        frames=5,
-        width=160,
-        height=120,
-        seed=11,
+        **small_config((160, 120), frames=5, seed=11),
         cameras=(1, 4),
         instruments_per_frame=(2, 2),
         distractors=(0, 0),
