@@ -377,12 +377,7 @@ def lap_sponge_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
     """Laparotomy sponge: a crumpled cloth pad resting on z = 0, white with a blue radiopaque
     stripe (textured)."""
     ext = [rng.uniform(100.0, 170.0), rng.uniform(90.0, 160.0), rng.uniform(4.0, 9.0)]
-    box = trimesh.creation.box(extents=ext)
-    for _ in range(4):
-        box = box.subdivide()
-    v = np.array(box.vertices)
-    top = v[:, 2] > 0
-    v[top, 2] += rng.uniform(-1.5, 2.5, size=int(top.sum()))
+    v, faces = sc.bumpy_pad(rng, ext, 4, (-1.5, 2.5))
     v[:, 2] -= v[:, 2].min()
     w, h = 256, 256
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
@@ -394,7 +389,7 @@ def lap_sponge_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
     img[stripe] = np.array([64.0, 104.0, 196.0]) * (1.0 + 0.05 * fibre[stripe])[:, None]
     tex = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     uv = (v[:, :2] - v[:, :2].min(axis=0)) / np.ptp(v[:, :2], axis=0)
-    return sc._textured(v, np.asarray(box.faces), uv, tex)
+    return sc._textured(v, faces, uv, tex)
 
 
 def tubing_mesh(rng: np.random.Generator) -> trimesh.Trimesh:

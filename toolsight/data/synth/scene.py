@@ -328,16 +328,26 @@ def glove_mesh(rgb: tuple[int, int, int], rng: np.random.Generator) -> trimesh.T
     return _paint(out, rgb, rng, jitter=6.0)
 
 
-def gauze_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
-    """Folded gauze pad: a thin box with a bumpy top, off-white with fibre noise."""
-    ext = [rng.uniform(60.0, 105.0), rng.uniform(55.0, 100.0), rng.uniform(3.0, 8.0)]
-    box = trimesh.creation.box(extents=ext)
-    for _ in range(3):
+def bumpy_pad(
+    rng: np.random.Generator, extents: list[float], subdivisions: int, bump_mm: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """A pad (gauze, a sponge): a box of `extents` (3,) mm centred at the origin, subdivided
+    `subdivisions` times, its top vertices raised by uniform(*bump_mm) mm each.
+    Returns (V, 3) vertices, mm, and (F, 3) faces."""
+    box = trimesh.creation.box(extents=extents)
+    for _ in range(subdivisions):
         box = box.subdivide()
     v = np.array(box.vertices)
     top = v[:, 2] > 0
-    v[top, 2] += rng.uniform(-0.8, 1.2, size=int(top.sum()))
-    box = trimesh.Trimesh(vertices=v, faces=box.faces, process=False)
+    v[top, 2] += rng.uniform(*bump_mm, size=int(top.sum()))
+    return v, np.asarray(box.faces)
+
+
+def gauze_mesh(rng: np.random.Generator) -> trimesh.Trimesh:
+    """Folded gauze pad: a thin box with a bumpy top, off-white with fibre noise."""
+    ext = [rng.uniform(60.0, 105.0), rng.uniform(55.0, 100.0), rng.uniform(3.0, 8.0)]
+    v, faces = bumpy_pad(rng, ext, 3, (-0.8, 1.2))
+    box = trimesh.Trimesh(vertices=v, faces=faces, process=False)
     box.apply_translation([0.0, 0.0, -float(v[:, 2].min())])
     base = np.array([236.0, 235.0, 228.0]) + rng.uniform(-8.0, 4.0)
     return _paint(box, tuple(base.astype(int)), rng, jitter=10.0)
