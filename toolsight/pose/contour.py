@@ -383,24 +383,30 @@ class _Refinement:
         for _ in range(n_iter):
             delta = _lm_step(J, w, r, lam, self.inv_scale, cfg.lm_ridge)
             T_new = apply_update(T, self.center_obj, delta)
-            r_new, J_new = problem(T_new)
+            # with `inner_rematch` an accepted step is re-matched and its Jacobian taken with
+            # the new pairs: the trial step's cost needs the residuals alone
+            J_new: np.ndarray | None = None
+            if cfg.inner_rematch:
+                r_new = problem.residuals(T_new)
+            else:
+                r_new, J_new = problem(T_new)
             cost_new, w_new = robust(r_new, cfg, problem.row_weights)
             used += 1
             if cost_new < cost:
                 small = is_small(T, T_new, self.corners, self.center_obj, cfg, cfg.step_tol_frac)
-                T, r, J, cost, w = T_new, r_new, J_new, cost_new, w_new
+                T, r, cost, w = T_new, r_new, cost_new, w_new
                 lam = max(lam / 3.0, 1e-9)
                 if small:
                     break
-                if cfg.inner_rematch:
-                    obs_idx, mod_idx = rnd.match_local(
-                        T, obs_idx, mod_idx, gates, cfg.rematch_window
-                    )
-                    problem = Problem(rnd, obs_idx, mod_idx, self.center_obj)
-                    r, J = problem(T)
-                    if r.size < 6:
-                        break
-                    cost, w = robust(r, cfg, problem.row_weights)
+                if J_new is not None:
+                    J = J_new
+                    continue
+                obs_idx, mod_idx = rnd.match_local(T, obs_idx, mod_idx, gates, cfg.rematch_window)
+                problem = Problem(rnd, obs_idx, mod_idx, self.center_obj)
+                r, J = problem(T)
+                if r.size < 6:
+                    break
+                cost, w = robust(r, cfg, problem.row_weights)
             else:
                 lam = min(lam * 4.0, 1e9)
                 if lam >= 1e9:
@@ -414,7 +420,7 @@ class _Refinement:
         T_final, rnd, rig = best.T, best.rnd, self.rig
         obs_idx, mod_idx, dropped = rnd.match_full(T_final, np.full(len(self.observed), np.inf))
         final = Problem(rnd, obs_idx, mod_idx, self.center_obj, with_depth=False)
-        dist = final.contour_distance(final(T_final)[0])
+        dist = final.contour_distance(final.residuals(T_final))
         inlier = dist <= np.minimum(gates, rnd.gate0)[final.view]
         stats: dict[int, ContourViewStats] = {}
         for i, (ov, mv) in enumerate(zip(self.observed, best.models, strict=True)):

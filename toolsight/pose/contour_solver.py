@@ -218,38 +218,63 @@ class Problem:
 
     def __call__(self, T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Stacked residuals (R,) px and their Jacobian (R, 6) w.r.t. (omega, upsilon)."""
+        r, J = self._evaluate(T, jacobian=True)
+        assert J is not None
+        return r, J
+
+    def residuals(self, T: np.ndarray) -> np.ndarray:
+        """The residuals (R,) of `__call__` alone (the same values; no Jacobian): what a
+        trial step's cost needs."""
+        return self._evaluate(T, jacobian=False)[0]
+
+    def _evaluate(self, T: np.ndarray, jacobian: bool) -> tuple[np.ndarray, np.ndarray | None]:
         R, t = T[:3, :3], T[:3, 3]
         c_w = R @ self.center_obj + t
         rs: list[np.ndarray] = []
         Js: list[np.ndarray] = []
         if self.X.shape[0]:
             X_w = self.X @ R.T + t
-            a = X_w - c_w
             X_c = np.einsum("pij,pj->pi", self.R_cw, X_w) + self.t_cw
             iz = 1.0 / X_c[:, 2]
             xn, yn = X_c[:, 0] * iz, X_c[:, 1] * iz
             u = self.fx * xn + self.s * yn + self.cx
             v = self.fy * yn + self.cy
-            zero = np.zeros_like(iz)
-            # d(u, v) / dX_cam, (P, 3) each
-            du = np.stack([self.fx * iz, self.s * iz, -(self.fx * xn + self.s * yn) * iz], 1)
-            dv = np.stack([zero, self.fy * iz, -self.fy * yn * iz], axis=1)
             n = self.normal
             rs.append(n[:, 0] * (self.target[:, 0] - u) + n[:, 1] * (self.target[:, 1] - v))
-            g = n[:, 0:1] * du + n[:, 1:2] * dv
-            b = -np.einsum("pi,pij->pj", g, self.R_cw)
-            Js.append(np.hstack([_cross(a, b), b]))
+            if jacobian:
+                Js.append(self._contour_jacobian(X_w - c_w, iz, xn, yn))
         if self.d_X.shape[0]:
             X_w = self.d_X @ R.T + t
-            a = X_w - c_w
             X_c = np.einsum("pij,pj->pi", self.d_R_cw, X_w) + self.d_t_cw
             N_c = np.einsum("pij,pj->pi", self.d_R_cw, self.d_N @ R.T)
             rs.append(self.d_scale * np.einsum("ij,ij->i", N_c, X_c - self.d_P))
-            b = self.d_scale[:, None] * np.einsum("pi,pij->pj", N_c, self.d_R_cw)
-            Js.append(np.hstack([_cross(a, b), b]))
+            if jacobian:
+                b = self.d_scale[:, None] * np.einsum("pi,pij->pj", N_c, self.d_R_cw)
+                Js.append(np.hstack([_cross(X_w - c_w, b), b]))
         if not rs:
             return np.zeros(0), np.zeros((0, 6))
-        return np.concatenate(rs), np.vstack(Js)
+        return np.concatenate(rs), np.vstack(Js) if jacobian else None
+
+    def _contour_jacobian(
+        self, a: np.ndarray, iz: np.ndarray, xn: np.ndarray, yn: np.ndarray
+    ) -> np.ndarray:
+        """(P, 6) Jacobian of the contour rows from the lever arms a (P, 3) (world points
+        minus the world centre) and the projection's 1 / z, x / z, y / z (P,) each."""
+        n0, n1 = self.normal[:, 0], self.normal[:, 1]
+        # g = n . d(u, v) / dX_cam (du = (fx, s, -(fx x + s y)) / z, dv = (0, fy, -fy y) / z),
+        # written column by column (the same products and sums as the stacked form, fewer
+        # temporaries)
+        g = np.empty((iz.shape[0], 3))
+        g[:, 0] = n0 * (self.fx * iz) + n1 * 0.0
+        g[:, 1] = n0 * (self.s * iz) + n1 * (self.fy * iz)
+        g[:, 2] = n0 * (-(self.fx * xn + self.s * yn) * iz) + n1 * (-self.fy * yn * iz)
+        b = -np.einsum("pi,pij->pj", g, self.R_cw)
+        J = np.empty((iz.shape[0], 6))
+        J[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+        J[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+        J[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+        J[:, 3:] = b
+        return J
 
 
 def robust(
