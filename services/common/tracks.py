@@ -73,7 +73,7 @@ class ColourModelPayload(Payload):
 
 
 class TrackPayload(Payload):
-    """One track of `Tracker.export_tracks` (`toolsight.tracking.TrackState`)."""
+    """One track of `Tracker.export_tracks`."""
 
     track_id: str
     obj_id: int
