@@ -64,16 +64,6 @@ def box_and_cylinder() -> dict[int, trimesh.Trimesh]:
     }
 
 
-def write_models(w: BopMultiViewWriter, meshes: dict[int, trimesh.Trimesh]) -> None:
-    """The meshes as the dataset's models (PLY), `CYL` with its symmetry about z."""
-    w.write_models(
-        [
-            (o, model_info(m, o == CYL), cast(bytes, m.export(file_type="ply")))
-            for o, m in meshes.items()
-        ]
-    )
-
-
 def keep_a_few(mask: np.ndarray, fraction: float = 0.05) -> np.ndarray:
     """`mask` with only its first `fraction` of pixels (row-major order) kept, at least one."""
     ys, xs = np.nonzero(mask)
@@ -83,33 +73,56 @@ def keep_a_few(mask: np.ndarray, fraction: float = 0.05) -> np.ndarray:
     return keep
 
 
-#: (the GT poses (obj_id, T_cam_from_obj), the visible masks) per scene id of one instant.
-InstantGt = dict[int, tuple[list[tuple[int, np.ndarray]], list[np.ndarray]]]
+#: (the GT poses (obj_id, T_cam_from_obj), the visible masks) per (scene_id, im_id).
+TinyGt = dict[tuple[int, int], tuple[list[tuple[int, np.ndarray]], list[np.ndarray]]]
 
 
 def write_box_and_cylinder(
+    root: Path,
+    rec: int,
+    n_instants: int,
+    meshes: dict[int, trimesh.Trimesh],
+    hide: Callable[[int, int, list[np.ndarray]], None],
+) -> TinyGt:
+    """A BOP dataset at `root` of the `meshes` (PLY models, `CYL` symmetric about z) and
+    `n_instants` frame sets of recording `rec` in every `tiny_cameras` view: the box and the
+    cylinder (in front of it) at their poses of each instant, black images, convex-hull masks;
+    `hide(t, cam_id, visib)` may edit a view's visible masks (box, cylinder) before it is
+    written."""
+    out: TinyGt = {}
+    with BopMultiViewWriter(root) as w:
+        w.write_models(
+            [
+                (o, model_info(m, o == CYL), cast(bytes, m.export(file_type="ply")))
+                for o, m in meshes.items()
+            ]
+        )
+        for t in range(n_instants):
+            for c, (poses, visib) in _write_instant(w, rec, t, meshes, hide).items():
+                out[(scene_id_of(rec, c), t)] = (poses, visib)
+    return out
+
+
+def _write_instant(
     w: BopMultiViewWriter,
     rec: int,
     t: int,
     meshes: dict[int, trimesh.Trimesh],
-    hide: Callable[[int, list[np.ndarray]], None],
-) -> InstantGt:
-    """Write instant `t` of recording `rec` in every `tiny_cameras` view: the box and the
-    cylinder (in front of it) at their poses of instant t, black images, convex-hull masks;
-    `hide(cam_id, visib)` may edit a view's visible masks (box, cylinder) before it is written."""
+    hide: Callable[[int, int, list[np.ndarray]], None],
+) -> dict[int, tuple[list[tuple[int, np.ndarray]], list[np.ndarray]]]:
+    """Instant `t` in every view; (GT poses, visible masks) per cam_id."""
     T_w = {
         BOX: make_T(rotation_exp(np.array([0.2, 0.1 * t, 0.3])), np.array([-30.0 + 5 * t, 0, 0])),
         CYL: make_T(rotation_exp(np.array([1.2, 0.3, 0.1 * t])), np.array([35.0, -10.0 * t, 10])),
     }
-    out: InstantGt = {}
+    out = {}
     for c, cam in tiny_cameras().items():
         amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
         visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
-        hide(c, visib)
+        hide(t, c, visib)
         poses = [(o, cam.T_cam_from_world @ T_w[o]) for o in (BOX, CYL)]
-        sid = scene_id_of(rec, c)
         w.add_image(
-            sid,
+            scene_id_of(rec, c),
             t,
             cam,
             np.zeros((H, W, 3), np.uint8),
@@ -119,7 +132,7 @@ def write_box_and_cylinder(
             masks=amodal,
             masks_visib=visib,
         )
-        out[sid] = (poses, visib)
+        out[c] = (poses, visib)
     return out
 
 
@@ -150,3 +163,21 @@ class FilelessDataset:
 
     def model_path(self, obj_id: int) -> Path:
         raise AssertionError("model_points are given")
+
+
+#: Two poses of the box side by side, 100 mm apart and 400 mm in front of a camera.
+TWO_BOXES = (
+    make_T(np.eye(3), np.array([-50.0, 0.0, 400.0])),
+    make_T(np.eye(3), np.array([50.0, 0.0, 400.0])),
+)
+
+
+def two_boxes(scene_ids: tuple[int, ...]) -> FilelessDataset:
+    """One frame set: the box at both `TWO_BOXES` poses in image 0 of each of `scene_ids`
+    (camera k: `scene_ids[k]`); no gt_info, no files."""
+    boxes = [GtInstance(k, BOX, T, None) for k, T in enumerate(TWO_BOXES)]
+    return FilelessDataset(
+        {(sid, 0): boxes for sid in scene_ids},
+        [MultiViewSample(1, 0, {c: (sid, 0) for c, sid in enumerate(scene_ids)})],
+        {BOX: model_info(box_and_cylinder()[BOX], False)},
+    )

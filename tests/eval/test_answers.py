@@ -7,7 +7,6 @@ camera at instant 2 (so not present there); a third registered object (a pin) is
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 from dataclasses import dataclass
@@ -20,17 +19,16 @@ import trimesh
 from tests.eval._tiny import (
     BOX,
     CYL,
-    FilelessDataset,
+    TWO_BOXES,
     box_and_cylinder,
     keep_a_few,
     model_info,
     tiny_cameras,
+    two_boxes,
     write_box_and_cylinder,
-    write_models,
 )
 from toolsight.cli import main
-from toolsight.data.bop import BopMultiViewDataset, BopMultiViewWriter, GtInstance, scene_id_of
-from toolsight.data.bop_types import MultiViewSample
+from toolsight.data.bop import BopMultiViewDataset, scene_id_of
 from toolsight.eval.answers import AnswerReport, evaluate_answers, format_answers_line
 from toolsight.eval.bop_results import PoseEstimate, write_bop_csv
 from toolsight.eval.evaluate import PoseEvalConfig, format_report, report_to_dict, report_to_json
@@ -70,14 +68,8 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
     meshes = _meshes()
     cams = tiny_cameras()
     assert tuple(cams) == CAMS
-    gt: dict[tuple[int, int], dict[int, np.ndarray]] = {}
-    with BopMultiViewWriter(root) as w:
-        write_models(w, meshes)
-        for t in range(N_INSTANTS):
-            views = write_box_and_cylinder(w, REC, t, meshes, functools.partial(_hide, t))
-            for sid, (poses, _) in views.items():
-                gt[(sid, t)] = dict(poses)
-    return Tiny(root, gt, cams)
+    written = write_box_and_cylinder(root, REC, N_INSTANTS, meshes, _hide)
+    return Tiny(root, {k: dict(poses) for k, (poses, _) in written.items()}, cams)
 
 
 def _rows(
@@ -241,32 +233,15 @@ def test_cams_select_the_frame_sets_and_report_formats(tiny: Tiny) -> None:
         format_report("x")  # type: ignore[arg-type]
 
 
-class _TwoBoxes(FilelessDataset):
-    """Two instances of the box in each of two cameras of one frame set; no gt_info, no files."""
-
-    T = (
-        make_T(np.eye(3), np.array([-50.0, 0.0, 400.0])),
-        make_T(np.eye(3), np.array([50.0, 0.0, 400.0])),
-    )
-
-    def __init__(self) -> None:
-        boxes = [GtInstance(k, BOX, T, None) for k, T in enumerate(self.T)]
-        super().__init__(
-            {(1000, 0): boxes, (1001, 0): boxes},
-            [MultiViewSample(1, 0, {0: (1000, 0), 1: (1001, 0)})],
-            {BOX: model_info(_meshes()[BOX], False)},
-        )
-
-
 def test_several_answers_for_one_present_pair_count_one_tp() -> None:
-    ds = _TwoBoxes()
+    ds = two_boxes((1000, 1001))
     pts = {BOX: np.asarray(_meshes()[BOX].vertices)}
     far = make_T(np.eye(3), np.array([0.0, 0.0, 900.0]))
     ests = []
     for sid in (1000, 1001):  # pose rows of one answer share the score; file order interleaved
         ests += [
-            PoseEstimate(sid, 0, BOX, 0.5, ds.T[0]),
-            PoseEstimate(sid, 0, BOX, 0.9, ds.T[1]),
+            PoseEstimate(sid, 0, BOX, 0.5, TWO_BOXES[0]),
+            PoseEstimate(sid, 0, BOX, 0.9, TWO_BOXES[1]),
             PoseEstimate(sid, 0, BOX, 0.2, far),
         ]
     r = evaluate_answers(ds, ests, model_points=pts)

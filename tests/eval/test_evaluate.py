@@ -6,7 +6,6 @@ gives Δt = 3 mm and ΔR = 2°; GT masks submitted as detections give AP = 1.0.
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 from dataclasses import dataclass
@@ -19,14 +18,13 @@ import trimesh
 from tests.eval._tiny import (
     BOX,
     CYL,
-    FilelessDataset,
+    TWO_BOXES,
     box_and_cylinder,
     keep_a_few,
-    model_info,
+    two_boxes,
     write_box_and_cylinder,
-    write_models,
 )
-from toolsight.data.bop import BopMultiViewDataset, BopMultiViewWriter, scene_id_of
+from toolsight.data.bop import BopMultiViewDataset, scene_id_of
 from toolsight.eval.bop_results import PoseEstimate, write_bop_csv
 from toolsight.eval.coco_results import Detection, bbox_from_mask, write_coco_json
 from toolsight.eval.evaluate import (
@@ -66,17 +64,9 @@ class Tiny:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> Tiny:
     root = tmp_path_factory.mktemp("tiny_bop")
-    meshes = box_and_cylinder()
-    gt: dict[tuple[int, int], list[tuple[int, np.ndarray]]] = {}
-    vis: dict[tuple[int, int], list[np.ndarray]] = {}
-    with BopMultiViewWriter(root) as w:
-        write_models(w, meshes)
-        for t in range(N_INSTANTS):
-            views = write_box_and_cylinder(w, REC, t, meshes, functools.partial(_hide, t))
-            for sid, (poses, visib) in views.items():
-                gt[(sid, t)] = poses
-                vis[(sid, t)] = visib
-    return Tiny(root, gt, vis)
+    written = write_box_and_cylinder(root, REC, N_INSTANTS, box_and_cylinder(), _hide)
+    gt = {k: poses for k, (poses, _) in written.items()}
+    return Tiny(root, gt, {k: visib for k, (_, visib) in written.items()})
 
 
 def _gt_estimates(tiny: Tiny, score: float = 1.0) -> list[PoseEstimate]:
@@ -324,21 +314,9 @@ def test_dataset_without_gt_info(tiny: Tiny, tmp_path: Path) -> None:
         evaluate_detections(ds, dets)
 
 
-def _fake_dataset(poses: list[np.ndarray]) -> FilelessDataset:
-    """Two instances of one object in one image, no gt_info, no model files."""
-    from toolsight.data.bop import GtInstance, MultiViewSample
-
-    return FilelessDataset(
-        {(1000, 0): [GtInstance(k, BOX, T, None) for k, T in enumerate(poses)]},
-        [MultiViewSample(1, 0, {0: (1000, 0)})],
-        {BOX: model_info(box_and_cylinder()[BOX], False)},
-    )
-
-
 def test_several_instances_of_one_object_are_matched_greedily_by_error() -> None:
-    T_a = make_T(np.eye(3), [-50.0, 0.0, 400.0])
-    T_b = make_T(np.eye(3), [50.0, 0.0, 400.0])
-    ds = _fake_dataset([T_a, T_b])
+    T_a, T_b = TWO_BOXES
+    ds = two_boxes((1000,))
     pts = {BOX: np.asarray(box_and_cylinder()[BOX].vertices)}
     ests = [
         PoseEstimate(1000, 0, BOX, 0.9, T_b),  # best score, matches the second instance
