@@ -9,23 +9,23 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from tests.conftest import require_gl
+from tests.calibration._placed import nudged, random_placement, seen_views
+from tests.conftest import renderer_with
 from toolsight.calibration.check import (
     CalibrationCheckConfig,
     check_cameras,
     flagged_cameras,
     refuse_with_weights,
 )
-from toolsight.calibration.corrections import correction_errors, exp_about
+from toolsight.calibration.corrections import correction_errors
 from toolsight.calibration.online import RigCalibration
 from toolsight.calibration.self_calibration import CalibrationTarget
 from toolsight.data.synth.rig import make_rig_camera
 from toolsight.geometry.camera import Camera
-from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
+from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.pose.contour import refine_contour
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
-from toolsight.render import RenderItem, create_renderer
 from toolsight.render.base import Renderer
 
 NAMES = ("drill", "forceps", "retractor")
@@ -35,12 +35,8 @@ KEYS = {k: n for k, n in zip(INSTRUMENTS, NAMES, strict=True)}
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
-    require_gl()
-    r = create_renderer("egl")
-    for obj_id, ins in INSTRUMENTS.items():
-        r.add_mesh(KEYS[obj_id], ins.render_mesh)
-    yield r
-    r.release()
+    with renderer_with({KEYS[o]: ins.render_mesh for o, ins in INSTRUMENTS.items()}) as r:
+        yield r
 
 
 def _bumped(cam: Camera, deg: float) -> Camera:
@@ -60,19 +56,11 @@ def _frame_set(
     refinement over all views) in the cameras as the rig currently believes them."""
     poses, views = [], []
     for obj_id, ins in INSTRUMENTS.items():
-        xy = rng.uniform(-150, 150, 2)
-        T_wo = make_T(random_rotation(rng), np.array([xy[0], xy[1], rng.uniform(30, 150)]))
-        vs = []
-        for c, cam in true.items():
-            r = renderer.render(
-                [RenderItem(KEYS[obj_id], cam.T_cam_from_world @ T_wo)], cam, rgb=False
-            )
-            if r.mask.sum() > 200:
-                vs.append(PoseView(c, used[c], r.mask))
+        T_wo = random_placement(rng)
+        vs = seen_views(renderer, KEYS[obj_id], T_wo, true, used)
         if not vs:
             continue
-        T0 = exp_about(np.r_[rng.normal(0, 0.005, 3), rng.normal(0, 1.0, 3)], T_wo[:3, 3]) @ T_wo
-        ref = refine_contour(renderer, KEYS[obj_id], ins.info, vs, T0)
+        ref = refine_contour(renderer, KEYS[obj_id], ins.info, vs, nudged(rng, T_wo))
         T_cam = {c: used[c].T_cam_from_world @ ref.T_world_from_obj for c in used}
         poses.append(
             PoseResult(

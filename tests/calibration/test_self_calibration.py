@@ -8,8 +8,9 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from tests.conftest import require_gl
-from toolsight.calibration.corrections import angle_deg, correction_errors, exp_about
+from tests.calibration._placed import nudged, random_placement, seen_views
+from tests.conftest import renderer_with
+from toolsight.calibration.corrections import angle_deg, correction_errors
 from toolsight.calibration.self_calibration import (
     CalibrationTarget,
     SelfCalibrationConfig,
@@ -17,10 +18,8 @@ from toolsight.calibration.self_calibration import (
 )
 from toolsight.data.synth.rig import make_rig_camera
 from toolsight.geometry.camera import Camera
-from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
+from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
-from toolsight.pose.types import PoseView
-from toolsight.render import RenderItem, create_renderer
 from toolsight.render.base import Renderer
 
 NAMES = ("drill", "screwdriver", "forceps", "retractor")
@@ -28,13 +27,8 @@ NAMES = ("drill", "screwdriver", "forceps", "retractor")
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
-    require_gl()
-    r = create_renderer("egl")
-    for name in NAMES:
-        ins = bundled_instrument(name)
-        r.add_mesh(name, ins.render_mesh)
-    yield r
-    r.release()
+    with renderer_with({name: bundled_instrument(name).render_mesh for name in NAMES}) as r:
+        yield r
 
 
 def _true_cameras() -> dict[int, Camera]:
@@ -67,19 +61,9 @@ def _scene(
     for k in range(n_sets):
         for j, name in enumerate(NAMES):
             ins = bundled_instrument(name)
-            xy = rng.uniform(-150, 150, 2)
-            T_wo = make_T(random_rotation(rng), np.array([xy[0], xy[1], rng.uniform(30, 150)]))
-            views = []
-            for c, cam in true.items():
-                r = renderer.render([RenderItem(name, cam.T_cam_from_world @ T_wo)], cam, rgb=False)
-                if r.mask.sum() > 200:
-                    views.append(PoseView(c, written[c], r.mask))
-            T0 = T_wo
-            if pose_noise:
-                T0 = (
-                    exp_about(np.r_[rng.normal(0, 0.005, 3), rng.normal(0, 1.0, 3)], T_wo[:3, 3])
-                    @ T_wo
-                )
+            T_wo = random_placement(rng)
+            views = seen_views(renderer, name, T_wo, true, written)
+            T0 = nudged(rng, T_wo) if pose_noise else T_wo
             targets.append(CalibrationTarget(k, j + 1, name, ins.info, T0, views))
     return targets
 
