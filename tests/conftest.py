@@ -4,12 +4,14 @@ OpenGL check (`require_gl`, the `gl` marker) and the `services` marker of tests/
 from __future__ import annotations
 
 import os
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import trimesh
 
 from toolsight.data.bop import BopMultiViewDataset
 from toolsight.data.frameset import FrameSet, View
@@ -49,13 +51,25 @@ def pytest_runtest_setup(item: pytest.Item) -> None:
         require_gl()
 
 
+@contextmanager
+def renderer_with(meshes: Mapping[str, trimesh.Trimesh]) -> Iterator[Renderer]:
+    """An offscreen EGL renderer with `meshes` added under their keys (after `require_gl`),
+    released on leaving."""
+    require_gl()
+    r = create_renderer("egl")
+    try:
+        for key, mesh in meshes.items():
+            r.add_mesh(key, mesh)
+        yield r
+    finally:
+        r.release()
+
+
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
     """One offscreen EGL renderer per test module."""
-    require_gl()
-    r = create_renderer("egl")
-    yield r
-    r.release()
+    with renderer_with({}) as r:
+        yield r
 
 
 def ring_cameras(
@@ -116,6 +130,19 @@ def plane_scene() -> PlaneScene:
         return FrameSet(views), masks
 
     return make
+
+
+def uncluttered(instruments: tuple[str, ...], **settings: Any) -> SynthConfig:
+    """A synthetic dataset's settings: one recording of one frame set (unless `settings` say
+    otherwise, with seed, image size, cameras, ...), every one of `instruments` in every frame,
+    and nothing else on the drape: no distractors, poles or occluders."""
+    n = len(instruments)
+    empty = {"distractors": (0, 0), "poles": (0, 0), "occluders": (0, 0)}
+    return SynthConfig(
+        instruments=instruments,
+        instruments_per_frame=(n, n),
+        **{"recordings": 1, "frames": 1, **empty, **settings},
+    )
 
 
 TwoToolSequence = Callable[..., BopMultiViewDataset]

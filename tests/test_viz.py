@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tests.conftest import require_gl
+from tests.conftest import renderer_with
 from toolsight.data.frameset import FrameSet, View
 from toolsight.detection.types import Instance3D, Masklet
 from toolsight.geometry.camera import Camera
@@ -18,7 +18,7 @@ from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments import ModelInfo
 from toolsight.pose.contour_diagnostics import ContourViewDiagnostics
 from toolsight.pose.types import PoseResult, PoseStatus
-from toolsight.render import Renderer, RenderItem, create_renderer
+from toolsight.render import Renderer, RenderItem
 from toolsight.viz import (
     COARSE_COLOUR,
     DROPPED_COLOUR,
@@ -42,11 +42,8 @@ BG = (60, 60, 60)
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
-    require_gl()
-    r = create_renderer("egl")
-    r.add_mesh("box", BOX)
-    yield r
-    r.release()
+    with renderer_with({"box": BOX}) as r:
+        yield r
 
 
 def _view(cam: Camera = CAM) -> View:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from tests.conftest import require_gl
+from tests.conftest import renderer_with
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import inverse, look_at, make_T, rotation_exp
 from toolsight.instruments import ModelInfo
@@ -21,7 +21,7 @@ from toolsight.pose.contour import ContourRefineConfig, refine_contour
 from toolsight.pose.contour_diagnostics import contour_diagnostics
 from toolsight.pose.contour_views import prepare_observed
 from toolsight.pose.types import PoseView
-from toolsight.render import Renderer, RenderItem, create_renderer
+from toolsight.render import Renderer, RenderItem
 
 W, H, F = 320, 240, 300.0
 K = np.array([[F, 0.0, W / 2 - 0.5], [0.0, F, H / 2 - 0.5], [0.0, 0.0, 1.0]])
@@ -40,12 +40,8 @@ def _cams() -> list[Camera]:
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
-    require_gl()
-    r = create_renderer("egl")
-    r.add_mesh("bar", BAR)
-    r.add_mesh("plate", PLATE)
-    yield r
-    r.release()
+    with renderer_with({"bar": BAR, "plate": PLATE}) as r:
+        yield r
 
 
 def _info() -> ModelInfo:
