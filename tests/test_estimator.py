@@ -9,11 +9,11 @@ import pytest
 from tests.conftest import PlaneScene
 from toolsight.data.frameset import FrameSet
 from toolsight.detection.types import Instance3D, Masklet
-from toolsight.estimator import Estimator, EstimatorConfig
+from toolsight.estimator import Estimator, EstimatorConfig, FrameSetEstimate
 from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
-from toolsight.pose.acceptance import AnswerStatus
+from toolsight.pose.acceptance import AnswerStatus, InstrumentAnswer
 from toolsight.pose.pipeline import instances_from_labelled_masks
 from toolsight.pose.types import PoseStatus
 from toolsight.render.base import Renderer
@@ -34,15 +34,24 @@ def _labelled(fs: FrameSet, masks: dict[int, np.ndarray], *labels: Instrument) -
     )
 
 
+def _on_the_scalpels_masks(
+    renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene, *labels: Instrument
+) -> tuple[FrameSetEstimate, dict[int, InstrumentAnswer], dict[int, np.ndarray]]:
+    """The estimate of the scalpel at `T_SCALPEL` (scene seed 1) given its masks labelled as
+    each of `labels`, its answers by obj_id, and the scene's GT masks."""
+    _, scalpel, _ = instruments
+    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
+    est = Estimator(instruments, renderer, detect=False)
+    out = est.estimate(fs, _labelled(fs, masks, *labels))
+    return out, {a.obj_id: a for a in out.answers}, masks
+
+
 def test_the_instrument_in_view_is_ok_the_others_absent(
     renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     drill, scalpel, forceps = instruments
-    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
-    est = Estimator(instruments, renderer, detect=False)
-    out = est.estimate(fs, _labelled(fs, masks, scalpel))
+    out, by_obj, masks = _on_the_scalpels_masks(renderer, instruments, plane_scene, scalpel)
     assert [a.obj_id for a in out.answers] == sorted(i.obj_id for i in instruments)
-    by_obj = {a.obj_id: a for a in out.answers}
     ok = by_obj[scalpel.obj_id]
     assert ok.status == AnswerStatus.OK and ok.pose == 0 and ok.confidence >= 0.9
     p = out.poses[0]
@@ -64,11 +73,8 @@ def test_a_wrong_instrument_on_the_masks_is_rejected(
     renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     drill, scalpel, _ = instruments
-    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
-    est = Estimator(instruments, renderer, detect=False)
     # the scalpel's masks labelled as the drill: no drill pose explains the images
-    out = est.estimate(fs, _labelled(fs, masks, drill))
-    by_obj = {a.obj_id: a for a in out.answers}
+    out, by_obj, _ = _on_the_scalpels_masks(renderer, instruments, plane_scene, drill)
     assert by_obj[drill.obj_id].status == AnswerStatus.REJECTED
     assert by_obj[drill.obj_id].reason.startswith("verification")
     assert by_obj[scalpel.obj_id].status == AnswerStatus.ABSENT
@@ -79,10 +85,7 @@ def test_two_classes_on_one_object_give_one_answer(
     renderer: Renderer, instruments: list[Instrument], plane_scene: PlaneScene
 ) -> None:
     _, scalpel, forceps = instruments
-    fs, masks = plane_scene(renderer, scalpel, T_SCALPEL, 1)
-    est = Estimator(instruments, renderer, detect=False)
-    out = est.estimate(fs, _labelled(fs, masks, scalpel, forceps))
-    by_obj = {a.obj_id: a for a in out.answers}
+    out, by_obj, _ = _on_the_scalpels_masks(renderer, instruments, plane_scene, scalpel, forceps)
     assert by_obj[scalpel.obj_id].status == AnswerStatus.OK
     rejected = by_obj[forceps.obj_id]
     assert rejected.status == AnswerStatus.REJECTED
