@@ -33,10 +33,12 @@ from toolsight.pose.acceptance import (
 from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.pose.types import CoarseEstimate, PoseResult, PoseStatus
 from toolsight.pose.verify import (
+    FrameSetObservation,
     PosedInstance,
     PoseEvidence,
     Verification,
     VerificationConfig,
+    observe_frameset,
     verify_poses,
 )
 from toolsight.render.base import Renderer, RenderItem
@@ -179,9 +181,11 @@ class Estimator:
         posed = self.pipeline.select(instances)
         coarse = [self.pipeline.coarse_instance(frameset, inst) for inst in posed]
         gate = [1.0] * len(posed)
+        # the images' side of the verification, shared by the coarse gate and the final check
+        seen = observe_frameset(frameset, self.config.verification) if self.config.verify else None
         if self.config.verify and self.config.coarse_gate > 0:
             gate = coarse_confidence(
-                self.renderer, frameset, self.instruments, posed, coarse, self.config
+                self.renderer, frameset, self.instruments, posed, coarse, self.config, seen
             )
         poses = [
             self.pipeline.refine_instance(frameset, inst, c)
@@ -193,7 +197,7 @@ class Estimator:
         verified = None
         if self.config.verify:
             verified = verify_answers(
-                self.renderer, frameset, self.instruments, posed, poses, self.config
+                self.renderer, frameset, self.instruments, posed, poses, self.config, seen
             )
             poses = verified.poses
         t3 = time.perf_counter()
@@ -222,9 +226,11 @@ def verify_instance_poses(
     instruments: Mapping[int, Instrument],
     poses: Sequence[tuple[Instance3D, np.ndarray]],
     config: EstimatorConfig,
+    observation: FrameSetObservation | None = None,
 ) -> Verification:
     """`verify_poses` of (instance, T_world_from_obj (4, 4) mm) pairs: each instrument's render
-    key, the instance's masklets, whether the model is textured."""
+    key, the instance's masklets, whether the model is textured (`observation`: see
+    `verify_poses`)."""
     items = []
     for inst, T in poses:
         ins = instruments[inst.obj_id]
@@ -236,7 +242,7 @@ def verify_instance_poses(
                 is_textured(ins.render_mesh, ins.mesh_hash),
             )
         )
-    return verify_poses(renderer, frameset, items, config.verification)
+    return verify_poses(renderer, frameset, items, config.verification, observation)
 
 
 def coarse_confidence(
@@ -246,9 +252,10 @@ def coarse_confidence(
     posed: Sequence[Instance3D],
     coarse: Sequence[CoarseEstimate],
     config: EstimatorConfig,
+    observation: FrameSetObservation | None = None,
 ) -> list[float]:
     """The verified confidence of each instance's coarse pose (0 without one), for
-    `EstimatorConfig.coarse_gate`."""
+    `EstimatorConfig.coarse_gate` (`observation`: see `verify_poses`)."""
     finite = [i for i, c in enumerate(coarse) if c.ok]
     out = [0.0] * len(coarse)
     if not finite:
@@ -259,6 +266,7 @@ def coarse_confidence(
         instruments,
         [(posed[i], coarse[i].T_world_from_obj) for i in finite],
         config,
+        observation,
     )
     for k, i in enumerate(finite):
         c = coarse[i]
@@ -329,11 +337,12 @@ def verify_answers(
     posed: Sequence[Instance3D],
     poses: Sequence[PoseResult],
     config: EstimatorConfig,
+    observation: FrameSetObservation | None = None,
 ) -> VerifiedPoses:
     """Verify `poses` (of the instances `posed`, aligned) against `frameset`, decide which are
     `ok` (`accept_poses`) and render the `ok` ones' visible masks. The renderer must hold each
     instrument's mesh under `toolsight.pose.pipeline` render keys (a `PosePipeline` uploads
-    them)."""
+    them; `observation`: see `verify_poses`)."""
     if len(posed) != len(poses):
         raise ValueError(f"{len(posed)} instances but {len(poses)} poses")
     finite = [i for i, p in enumerate(poses) if np.all(np.isfinite(p.T_world_from_obj))]
@@ -343,6 +352,7 @@ def verify_answers(
         instruments,
         [(posed[i], poses[i].T_world_from_obj) for i in finite],
         config,
+        observation,
     )
     accepted = accept_poses(
         [poses[i] for i in finite],

@@ -223,8 +223,9 @@ def model_view(
     if len(s) == 0 or out.normals is None:
         return ModelView(empty3, np.zeros((0, 2)), mask, (left, top), gate, *(empty3,) * 3)
     px, py = s.pix[:, 0], s.pix[:, 1]
-    z = np.asarray(out.depth, dtype=np.float64)[py, px]
-    N_c = np.asarray(out.normals, dtype=np.float64)[py, px]
+    # read the contour pixels, then widen (not the whole crop)
+    z = np.asarray(out.depth)[py, px].astype(np.float64)
+    N_c = np.asarray(out.normals)[py, px].astype(np.float64)
     uv_full = s.uv + np.array([left, top], dtype=np.float64)
     X_c = (np.hstack([uv_full, np.ones((len(s), 1))]) @ np.linalg.inv(K).T) * z[:, None]
     keep = (z > 0) & _in_image(cam, _distorted_pixels(cam, X_c), 1)
@@ -265,7 +266,7 @@ def _depth_pairs(
         return empty3, empty3, empty3
     sel = even_subsample(ys.size, 4 * cfg.max_depth_points)
     ys, xs = ys[sel], xs[sel]
-    z = np.asarray(out.depth, dtype=np.float64)[ys, xs]
+    z = np.asarray(out.depth)[ys, xs].astype(np.float64)
     uv = np.stack([xs + left, ys + top], axis=1).astype(np.float64)
     X_c = (np.hstack([uv, np.ones((uv.shape[0], 1))]) @ np.linalg.inv(ov.K).T) * z[:, None]
     pix = _distorted_pixels(ov.camera, X_c)
@@ -278,7 +279,7 @@ def _depth_pairs(
     if idx.size == 0:
         return empty3, empty3, empty3
     P_c = ov.camera.backproject(pix[idx].astype(np.float64), d_obs[idx])
-    N_c = np.asarray(out.normals, dtype=np.float64)[ys[idx], xs[idx]]
+    N_c = np.asarray(out.normals)[ys[idx], xs[idx]].astype(np.float64)
     return transform_points(T_oc, X_c[idx]), P_c, N_c @ T_oc[:3, :3].T
 
 

@@ -296,21 +296,62 @@ class Verification:
     overlap: np.ndarray
 
 
+@dataclass(frozen=True, eq=False)
+class FrameSetObservation:
+    """The pose-independent part of `verify_poses` on one frame set: each view's undistorted
+    grey image, edge-distance maps and depth at the verification scale (`observe_frameset`).
+    Several `verify_poses` calls on the same frame set and config can share one.
+
+    Attributes:
+        cam_ids: the frame set's views, in order.
+        config: the settings it was made with.
+    """
+
+    cam_ids: tuple[int, ...]
+    config: VerificationConfig
+    views: tuple[_ObservedView, ...]
+
+
+def observe_frameset(
+    frameset: FrameSet, config: VerificationConfig | None = None
+) -> FrameSetObservation:
+    """What `verify_poses` needs of `frameset`'s images, whatever the poses."""
+    cfg = config or VerificationConfig()
+    return FrameSetObservation(
+        tuple(v.cam_id for v in frameset.views),
+        cfg,
+        tuple(_observe(v, cfg) for v in frameset.views),
+    )
+
+
 def verify_poses(
     renderer: Renderer,
     frameset: FrameSet,
     poses: Sequence[PosedInstance],
     config: VerificationConfig | None = None,
+    observation: FrameSetObservation | None = None,
 ) -> Verification:
     """Image evidence for each of `poses` (every one an occluder of the others), in order, and
     how much their renders overlap.
 
     Renders each pose once per view at `config.scale` (depth and mask only); a pose whose model
-    projects into no view gets `n_seeing` 0 and nan figures.
+    projects into no view gets `n_seeing` 0 and nan figures. `observation`: `observe_frameset`
+    of this frame set with this config, when the caller verifies it more than once (made here
+    otherwise).
+
+    Raises:
+        ValueError: `observation` was made of other views or with another config.
     """
     cfg = config or VerificationConfig()
+    if observation is None:
+        observation = observe_frameset(frameset, cfg)
+    elif observation.cam_ids != tuple(v.cam_id for v in frameset.views) or (
+        observation.config != cfg
+    ):
+        raise ValueError("observation: made of other views or with another config")
     n = len(poses)
-    observed, renders, overlap = _render_all(renderer, frameset, poses, cfg)
+    observed = list(observation.views)
+    renders, overlap = _render_all(renderer, frameset, observed, poses, cfg)
     # poses at one place are alternatives, not objects in front of each other: only the
     # others occlude
     occluders = [
@@ -333,16 +374,16 @@ def verify_poses(
 def _render_all(
     renderer: Renderer,
     frameset: FrameSet,
+    observed: Sequence[_ObservedView],
     poses: Sequence[PosedInstance],
     cfg: VerificationConfig,
-) -> tuple[list[_ObservedView], list[list[RenderOutput]], np.ndarray]:
-    """Each view's observation at `cfg.scale`, each pose's render in each view, and the
+) -> tuple[list[list[RenderOutput]], np.ndarray]:
+    """Each pose's render in each view (at its observation's camera, `cfg.scale`), and the
     (P, P) median render overlap of every pair of poses (see `Verification.overlap`)."""
     n = len(poses)
-    observed, renders = [], []
+    renders = []
     pair_overlaps: dict[tuple[int, int], list[float]] = {}
-    for view in frameset.views:
-        ov = _observe(view, cfg)
+    for view, ov in zip(frameset.views, observed, strict=True):
         T_cw = view.camera.T_cam_from_world
         rs = [
             renderer.render(
@@ -359,12 +400,11 @@ def _render_all(
                 if areas[i] >= cfg.min_visible_px and areas[j] >= cfg.min_visible_px:
                     inter = int(np.count_nonzero(rs[i].mask & rs[j].mask))
                     pair_overlaps.setdefault((i, j), []).append(inter / min(areas[i], areas[j]))
-        observed.append(ov)
         renders.append(rs)
     overlap = np.zeros((n, n))
     for (i, j), vals in pair_overlaps.items():
         overlap[i, j] = overlap[j, i] = float(np.median(vals))
-    return observed, renders, overlap
+    return renders, overlap
 
 
 def _view_evidence(
@@ -427,10 +467,12 @@ def _pose_evidence(views: dict[int, ViewEvidence], cfg: VerificationConfig) -> P
 
 
 __all__ = [
+    "FrameSetObservation",
     "PoseEvidence",
     "PosedInstance",
     "VerificationConfig",
     "Verification",
     "ViewEvidence",
+    "observe_frameset",
     "verify_poses",
 ]
