@@ -23,7 +23,7 @@ import json
 import os
 import tempfile
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -101,6 +101,32 @@ class SparseModel:
     surface_xyz: np.ndarray
     surface_normal: np.ndarray
     surface_valid: np.ndarray
+    _rows: dict[tuple[bool, int], tuple[np.ndarray, np.ndarray]] = field(
+        default_factory=dict, init=False, repr=False
+    )
+
+    def rows(self, surface: bool, n_max: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per viewpoint, at most `n_max` of its contour (or surface) points spread evenly:
+        (V, n, 8) float64 contour rows (xyz, normal, fg_mm, bg_mm) or (V, n, 6) surface rows
+        (xyz, normal), and their (V, n) bool validity (packed once per setting: tracking
+        takes a few viewpoints' rows every round)."""
+        key = (surface, n_max)
+        got = self._rows.get(key)
+        if got is None:
+            if surface:
+                valid, parts = self.surface_valid, (self.surface_xyz, self.surface_normal)
+            else:
+                valid = self.contour_valid
+                parts = (
+                    self.contour_xyz,
+                    self.contour_normal,
+                    self.fg_mm[..., None],
+                    self.bg_mm[..., None],
+                )
+            cols = spread_indices(valid.shape[1], n_max)
+            packed = np.concatenate([a[:, cols].astype(np.float64) for a in parts], axis=2)
+            got = self._rows[key] = (packed, valid[:, cols])
+        return got
 
     def view_index(self, T_cam_from_obj: np.ndarray) -> int:
         """The viewpoint nearest to the camera's direction seen from the object."""
@@ -121,6 +147,13 @@ class SparseModel:
         "surface_normal",
         "surface_valid",
     )
+
+
+def spread_indices(n: int, n_max: int) -> np.ndarray:
+    """Indices (min(n, n_max),) spread evenly over range(n)."""
+    if n <= n_max:
+        return np.arange(n)
+    return np.floor(np.arange(n_max) * (n / n_max)).astype(np.intp)
 
 
 def _run_length(

@@ -20,14 +20,14 @@ or far from the prediction are left out, as are those occluded.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from toolsight.config_checks import check_at_least, check_positive, check_range
-from toolsight.geometry.se3 import make_T, rotation_exp
+from toolsight.geometry.se3 import rotation_exp
 from toolsight.tracking.sparse_model import SparseModel
 
 if TYPE_CHECKING:
@@ -388,14 +388,16 @@ class _Contour:
     bg_px: np.ndarray  # (N,) background extent outwards, px
 
     def take(self, sel: np.ndarray) -> _Contour:
-        return _Contour(*(getattr(self, f.name)[sel] for f in fields(self)))
-
-
-def _columns(n: int, n_max: int) -> np.ndarray:
-    """Indices (min(n, n_max),) spread evenly over range(n)."""
-    if n <= n_max:
-        return np.arange(n)
-    return np.floor(np.arange(n_max) * (n / n_max)).astype(np.intp)
+        return _Contour(
+            self.ci[sel],
+            self.cam[sel],
+            self.P[sel],
+            self.uv[sel],
+            self.n[sel],
+            self.z[sel],
+            self.fg_px[sel],
+            self.bg_px[sel],
+        )
 
 
 def _model_rows(
@@ -404,27 +406,22 @@ def _model_rows(
     use: np.ndarray,
     n_max: int,
     surface: bool,
-) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Virtual camera index (M,) and the models' per-point arrays (M, ...) of the valid
-    contour (or surface) points of each virtual camera's viewpoint, at most `n_max` each."""
+) -> tuple[np.ndarray, np.ndarray]:
+    """Virtual camera index (M,) and the models' packed rows (M, 8) (or (M, 6) of surface
+    points; `SparseModel.rows`) of the valid points of each virtual camera's viewpoint, at
+    most `n_max` each."""
     C = len(views) // len(models)
     cis: list[np.ndarray] = []
-    cols_out: list[list[np.ndarray]] = []
+    rows: list[np.ndarray] = []
     for k, m in enumerate(models):
-        arrays: tuple[np.ndarray, ...]
-        if surface:
-            valid_all, arrays = m.surface_valid, (m.surface_xyz, m.surface_normal)
-        else:
-            valid_all = m.contour_valid
-            arrays = (m.contour_xyz, m.contour_normal, m.fg_mm, m.bg_mm)
-        cols = _columns(valid_all.shape[1], n_max)
-        v2 = views[k * C : (k + 1) * C, None], cols[None, :]
-        valid = valid_all[v2] & use[k * C : (k + 1) * C, None]
+        packed, valid_all = m.rows(surface, n_max)
+        vk = views[k * C : (k + 1) * C]
+        valid = valid_all[vk] & use[k * C : (k + 1) * C, None]
         cis.append(np.nonzero(valid)[0] + k * C)
-        cols_out.append([a[v2][valid] for a in arrays])
+        rows.append(packed[vk][valid])
     if len(models) == 1:
-        return cis[0], cols_out[0]
-    return np.concatenate(cis), [np.concatenate(a) for a in zip(*cols_out, strict=True)]
+        return cis[0], rows[0]
+    return np.concatenate(cis), np.concatenate(rows)
 
 
 def _contour(
@@ -437,9 +434,9 @@ def _contour(
 ) -> _Contour:
     """Contour points of the K tracks' viewpoints (`T_co`, `views`, `use`: per virtual camera,
     (K C, 4, 4) / (K C,) / (K C,) bool)."""
-    ci, (P, N, fg, bg) = _model_rows(models, views, use, max_lines, surface=False)
+    ci, rows = _model_rows(models, views, use, max_lines, surface=False)
     cam = ci % len(fs.cam_ids)
-    P, N = P.astype(np.float64), N.astype(np.float64)
+    P, N, fg, bg = rows[:, :3], rows[:, 3:6], rows[:, 6], rows[:, 7]
     X = _to_cam(T_co, ci, P)
     n3 = np.einsum("nij,nj->ni", T_co[ci, :3, :3], N)
     n2 = n3[:, :2]
@@ -501,12 +498,12 @@ def _posterior(
     on both sides near the origin, a posterior narrow enough)."""
     known = ~np.isnan(p)
     pc = np.clip(np.where(known, p, 0.5), cfg.p_clip, 1.0 - cfg.p_clip)
-    lf = np.where(known, np.log(pc), 0.0)
-    lb = np.where(known, np.log1p(-pc), 0.0)
     n, S = p.shape
+    # log-likelihood of the contour before sample s: the object samples' log P(object) before
+    # it plus the background's log P(background) from it on; up to a constant per line, the
+    # sum of the log-odds log(P / (1 - P)) before s (0 where unknown: P = 0.5)
     ll = np.zeros((n, S + 1))
-    np.cumsum(lf, axis=1, out=ll[:, 1:])
-    ll[:, :S] += np.cumsum(lb[:, ::-1], axis=1)[:, ::-1]
+    np.cumsum(np.log(pc / (1.0 - pc)), axis=1, out=ll[:, 1:])
     ll -= ll.max(axis=1, keepdims=True)
     post = np.exp(ll)
     post /= post.sum(axis=1, keepdims=True)
@@ -533,25 +530,34 @@ def _near_score(p: np.ndarray, offs: np.ndarray, within: float) -> np.ndarray:
     return 0.5 * (si + so)
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (N, 3) arrays (`np.cross` without its axis handling)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def _jacobian(
-    T_co: np.ndarray,
+    R_co: np.ndarray,
     K: np.ndarray,
-    ci: np.ndarray,
     cam: np.ndarray,
     P: np.ndarray,
     n: np.ndarray,
     X: np.ndarray,
 ) -> np.ndarray:
     """(N, 6) d(n . uv) / d(omega, v) for object-frame perturbations exp(omega, v) of the
-    contour points P (X = their camera-frame positions; `ci` virtual, `cam` real cameras)."""
+    contour points P (R_co: (N, 3, 3) their cameras' rotations, X = their camera-frame
+    positions, `cam` real camera index)."""
     x, y, z = X[:, 0], X[:, 1], X[:, 2]
     fx, fy = K[cam, 0, 0], K[cam, 1, 1]
     a = np.stack(
         [n[:, 0] * fx / z, n[:, 1] * fy / z, -(n[:, 0] * fx * x + n[:, 1] * fy * y) / (z * z)],
         axis=1,
     )
-    b = np.einsum("nji,nj->ni", T_co[ci, :3, :3], a)  # R_co^T a
-    return np.concatenate([np.cross(P, b), b], axis=1)
+    b = np.einsum("nji,nj->ni", R_co, a)  # R_co^T a
+    return np.concatenate([_cross(P, b), b], axis=1)
 
 
 @dataclass
@@ -560,6 +566,7 @@ class _Depth:
     Q: np.ndarray  # (M, 3) object-frame surface points used
     QN: np.ndarray  # (M, 3) their object-frame normals
     q: np.ndarray  # (M, 3) measured points, camera frame
+    J: np.ndarray  # (M, 6) d(residual) / d(omega, v): (Q x QN, QN)
     # per track (K,), at `figure_depth_tol_mm`: points with a measured, unoccluded depth; of
     # those, measured behind the model; within the tolerance
     n_seen: np.ndarray
@@ -578,9 +585,9 @@ def _depth_points(
 ) -> _Depth:
     assert fs.depth is not None
     C = len(fs.cam_ids)
-    ci, (Q, QN) = _model_rows(models, views, np.ones(len(views), bool), cfg.max_points, True)
+    ci, rows = _model_rows(models, views, np.ones(len(views), bool), cfg.max_points, True)
     cam = ci % C
-    Q, QN = Q.astype(np.float64), QN.astype(np.float64)
+    Q, QN = rows[:, :3], rows[:, 3:]
     X = _to_cam(T_co, ci, Q)
     uv = _project(fs.K, cam, X)
     xi, yi = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
@@ -610,11 +617,13 @@ def _depth_points(
     qy = (yi - k[:, 1, 2]) / k[:, 1, 1] * d
     q = np.stack([qx, qy, d], axis=1)
     inst = ci // C
+    Qu, QNu = Q[use], QN[use]
     return _Depth(
         ci[use],
-        Q[use],
-        QN[use],
+        Qu,
+        QNu,
         q[use],
+        np.concatenate([_cross(Qu, QNu), QNu], axis=1),
         np.bincount(inst[f_seen], minlength=len(models)),
         np.bincount(inst[f_behind], minlength=len(models)),
         np.bincount(inst[f_seen & ~f_behind], minlength=len(models)),
@@ -638,6 +647,42 @@ def _accumulate(
         if b > a:
             H[k] += Jw[a:b].T @ J[a:b]
             g[k] -= Jw[a:b].T @ r[a:b]
+
+
+def _normal_equations(
+    fs: FrameStack,
+    T: np.ndarray,
+    c: _Contour,
+    mu: np.ndarray,
+    w_line: np.ndarray,
+    lb: np.ndarray,
+    dep: _Depth | None,
+    db: np.ndarray,
+    wd: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per track (K, 6, 6) / (K, 6) Gauss-Newton system at the poses `T` (K, 4, 4): the
+    lines' region residuals (weights `w_line`, rows of track k: lb[k]:lb[k + 1]) and the
+    depth points' point-to-plane residuals (weight `wd`, Huber at 2 sigma; rows db[k]:...)."""
+    K = len(T)
+    T_co = _camera_poses(fs, T)
+    H = np.zeros((K, 6, 6))
+    g = np.zeros((K, 6))
+    if len(c.P):
+        R = T_co[c.ci, :3, :3]
+        X = np.einsum("nij,nj->ni", R, c.P) + T_co[c.ci, :3, 3]
+        uv = _project(fs.K, c.cam, X)
+        r = np.sum((uv - c.uv) * c.n, axis=1) - mu
+        J = _jacobian(R, fs.K, c.cam, c.P, c.n, X)
+        _accumulate(H, g, lb, J, w_line, r)
+    if dep is not None and len(dep.Q):
+        R = T_co[dep.ci, :3, :3]
+        X = np.einsum("nij,nj->ni", R, dep.Q) + T_co[dep.ci, :3, 3]
+        nc = np.einsum("nij,nj->ni", R, dep.QN)
+        r = np.sum(nc * (X - dep.q), axis=1)
+        a = np.abs(r) * np.sqrt(wd)
+        w = wd * np.where(a > 2.0, 2.0 / np.maximum(a, 1e-9), 1.0)
+        _accumulate(H, g, db, dep.J, w, r)
+    return H, g
 
 
 def track_sparse(
@@ -695,31 +740,15 @@ def track_sparse_many(
         lb = np.searchsorted(c.ci // C, ks)
         if final:
             last = (c, mu, _near_score(p[usable], offs, max(cfg.score_px, rnd.stride_px)))
-        dep = None
+        dep, db = None, ks
         if fs.depth is not None:
             dep = _depth_points(models, fs, tin, T_co, views, rnd.depth_tol_mm, cfg)
             last_depth = dep
             db = np.searchsorted(dep.ci // C, ks)
+        # coarse rounds trust depth less: projective associations are loose there
+        wd = 1.0 / max(cfg.depth_sigma_mm, cfg.depth_sigma_frac * rnd.depth_tol_mm) ** 2
         for _ in range(rnd.steps):
-            T_co = _camera_poses(fs, T)
-            H = np.zeros((K, 6, 6))
-            g = np.zeros((K, 6))
-            if len(c.P):
-                X = _to_cam(T_co, c.ci, c.P)
-                uv = _project(fs.K, c.cam, X)
-                r = np.sum((uv - c.uv) * c.n, axis=1) - mu
-                J = _jacobian(T_co, fs.K, c.ci, c.cam, c.P, c.n, X)
-                _accumulate(H, g, lb, J, w_line, r)
-            if dep is not None and len(dep.Q):
-                # coarse rounds trust depth less: projective associations are loose there
-                wd = 1.0 / max(cfg.depth_sigma_mm, cfg.depth_sigma_frac * rnd.depth_tol_mm) ** 2
-                X = _to_cam(T_co, dep.ci, dep.Q)
-                nc = np.einsum("nij,nj->ni", T_co[dep.ci, :3, :3], dep.QN)
-                r = np.sum(nc * (X - dep.q), axis=1)
-                a = np.abs(r) * np.sqrt(wd)
-                w = wd * np.where(a > 2.0, 2.0 / np.maximum(a, 1e-9), 1.0)
-                J = np.concatenate([np.cross(dep.Q, dep.QN), dep.QN], axis=1)
-                _accumulate(H, g, db, J, w, r)
+            H, g = _normal_equations(fs, T, c, mu, w_line, lb, dep, db, wd)
             active = np.any(H.reshape(K, -1) != 0, axis=1)
             if not active.any():
                 break
@@ -727,8 +756,11 @@ def track_sparse_many(
                 delta = np.linalg.solve(H[active] + damp, g[active][..., None])[..., 0]
             except np.linalg.LinAlgError:
                 break
-            for j, d in zip(np.nonzero(active)[0], delta, strict=True):
-                T[j] = T[j] @ make_T(rotation_exp(d[:3]), d[3:])
+            step = np.zeros((len(delta), 4, 4))
+            step[:, :3, :3] = rotation_exp(delta[:, :3])
+            step[:, :3, 3] = delta[:, 3:]
+            step[:, 3, 3] = 1.0
+            T[active] = T[active] @ step
             if history is not None:
                 history.append(T[0].copy())
     out = []

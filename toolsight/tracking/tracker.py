@@ -93,7 +93,6 @@ from toolsight.tracking.sparse_tracking import (
     histograms,
     learn_histograms,
     occluder_maps,
-    track_sparse,
     track_sparse_many,
 )
 from toolsight.tracking.step import (
@@ -110,16 +109,12 @@ from toolsight.tracking.step import (
 
 __all__ = [
     "TRACKING_METHODS",
-    "FullEstimate",
     "SparseAcceptance",
     "TrackAcceptance",
-    "TrackPath",
     "TrackState",
-    "TrackUpdate",
     "Tracker",
     "TrackingConfig",
     "TrackingError",
-    "restarts_track",
 ]
 
 
@@ -589,38 +584,64 @@ class Tracker:
                 starts[k] = T_pred if T_c is None else T_c
         # all tracks' correspondence lines and depth points in one vectorised pass
         results = track_sparse_many(models, fs, tins, starts, sc, cfg.color_bins)
-        t_batch = (time.perf_counter() - t0) / len(tracks) - t_pred
-        out: list[TrackUpdate] = []
+        ups = [
+            self._judge_sparse(tr, res, T_pred, frameset)
+            for tr, res, T_pred in zip(tracks, results, preds, strict=True)
+        ]
+        if not sc.coarse_always:
+            self._retry_sparse(tracks, models, fs, tins, preds, results, ups, frameset)
+        t_refine = (time.perf_counter() - t0) / len(tracks) - t_pred
         lost: list[int] = []
-        for k, (tr, T_pred, model) in enumerate(zip(tracks, preds, models, strict=True)):
-            t1 = time.perf_counter() - t_batch
-            tin, res = tins[k], results[k]
-            upd = self._judge_sparse(tr, res, T_pred, frameset)
-            if upd.path != TrackPath.TRACKED and not sc.coarse_always:
-                # beyond the correspondence lines' reach? search, then once more
-                T_c = coarse_translation(
-                    model, fs, tin, T_pred, cfg.color_bins, sc.coarse_radius_px
-                )
-                if T_c is not None:
-                    res2 = track_sparse(model, fs, tin, T_c, sc, cfg.color_bins)
-                    upd2 = self._judge_sparse(tr, res2, T_pred, frameset)
-                    if upd2.path == TrackPath.TRACKED:
-                        upd, res = upd2, res2
-                    else:
-                        upd.message += f"; after a coarse search: {upd2.message}"
+        for k, (tr, upd, res) in enumerate(zip(tracks, ups, results, strict=True)):
             t2 = time.perf_counter()
-            upd.timings_s = {"predict": t_pred, "refine": t2 - t1}
+            upd.timings_s = {"predict": t_pred, "refine": t_refine}
             if upd.path == TrackPath.TRACKED:
                 tr.T_before, tr.T = tr.T, upd.T_world_from_obj.copy()
                 self._learn_sparse(tr, fs, tr.T, {}, first=False, samples=res.samples)
                 upd.timings_s["update"] = time.perf_counter() - t2
             else:
                 lost.append(k)
-            upd.timings_s["total"] = t_pred + time.perf_counter() - t1
-            out.append(upd)
+            upd.timings_s["total"] = t_pred + t_refine + time.perf_counter() - t2
         if lost:
-            self._run_fallback(frameset, [out[k] for k in lost], [tracks[k] for k in lost])
-        return out
+            self._run_fallback(frameset, [ups[k] for k in lost], [tracks[k] for k in lost])
+        return ups
+
+    def _retry_sparse(
+        self,
+        tracks: Sequence[_Track],
+        models: Sequence[SparseModel],
+        fs: FrameStack,
+        tins: Sequence[TrackInputs],
+        preds: Sequence[np.ndarray],
+        results: list[SparseTrackResult],
+        ups: list[TrackUpdate],
+        frameset: FrameSet,
+    ) -> None:
+        """The tracks whose step was not accepted, beyond the correspondence lines' reach?
+        Search (`coarse_translation`), then step once more, all retried tracks in one pass;
+        an accepted retry replaces the track's result and update in place."""
+        cfg, sc = self.config, self.config.sparse
+        retry, starts = [], []
+        for k, upd in enumerate(ups):
+            if upd.path == TrackPath.TRACKED:
+                continue
+            T_c = coarse_translation(
+                models[k], fs, tins[k], preds[k], cfg.color_bins, sc.coarse_radius_px
+            )
+            if T_c is not None:
+                retry.append(k)
+                starts.append(T_c)
+        if not retry:
+            return
+        again = track_sparse_many(
+            [models[k] for k in retry], fs, [tins[k] for k in retry], starts, sc, cfg.color_bins
+        )
+        for k, res2 in zip(retry, again, strict=True):
+            upd2 = self._judge_sparse(tracks[k], res2, preds[k], frameset)
+            if upd2.path == TrackPath.TRACKED:
+                ups[k], results[k] = upd2, res2
+            else:
+                ups[k].message += f"; after a coarse search: {upd2.message}"
 
     def _judge_sparse(
         self, tr: _Track, res: SparseTrackResult, T_pred: np.ndarray, frameset: FrameSet
