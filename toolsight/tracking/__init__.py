@@ -6,16 +6,15 @@ all cameras, no rendering in the loop); step.py holds the decisions of one track
 the tracker, dataset.py (which runs it over a BOP sequence) and the services' worker share.
 docs/architecture.md."""
 
-from toolsight.tracking.step import full_path_objs, path_counts, restarts_track
-from toolsight.tracking.tracker import (
+from toolsight.tracking.step import (
     FullEstimate,
-    Tracker,
-    TrackingConfig,
-    TrackingError,
     TrackPath,
-    TrackState,
     TrackUpdate,
+    full_path_objs,
+    path_counts,
+    restarts_track,
 )
+from toolsight.tracking.tracker import Tracker, TrackingConfig, TrackingError, TrackState
 
 __all__ = [
     "FullEstimate",
