@@ -155,11 +155,21 @@ def class_scores(query: np.ndarray, bank: TemplateBank, top_k: int = 5) -> np.nd
         s = sims[:, bank.offsets[c] : bank.offsets[c + 1]]
         V = bank.n_variants[c]
         if V > 1:  # best variant per template
-            s = s.reshape(len(q), -1, V).max(axis=2)
+            s = _best_variant(s.reshape(len(q), -1, V))
         k = min(int(top_k), s.shape[1])
         top = np.partition(s, s.shape[1] - k, axis=1)[:, s.shape[1] - k :]
         out[:, c] = top.mean(axis=1)
     return out
+
+
+def _best_variant(sims: np.ndarray) -> np.ndarray:
+    """(N, T, V) -> (N, T) max over the last axis, as V - 1 elementwise maxima of strided
+    slices (the same values as `.max(axis=2)`, ~10x faster: numpy reduces a short inner axis
+    one lane at a time)."""
+    best = sims[..., 0]
+    for j in range(1, sims.shape[-1]):
+        best = np.maximum(best, sims[..., j])
+    return best
 
 
 def _bbox_iou_matrix(a: Sequence[Masklet], b: Sequence[Masklet]) -> np.ndarray:

@@ -767,7 +767,8 @@ class ClassicalSession:
         pk = self._packed
         q = pk.mask_points[views]  # (Vs, M, 2)
         uv = np.stack([p.u, p.v], axis=-1)  # (n, Vs, P, 2)
-        d2 = (uv * uv).sum(axis=-1)[..., None, :] - 2.0 * np.matmul(q, np.swapaxes(uv, -1, -2))
+        sq = p.u * p.u + p.v * p.v  # = (uv * uv).sum(axis=-1), without a length-2 reduction
+        d2 = sq[..., None, :] - 2.0 * np.matmul(q, np.swapaxes(uv, -1, -2))
         nn = np.argmin(d2, axis=-1)  # (n, Vs, M)
 
         def pick(x: np.ndarray) -> np.ndarray:
