@@ -11,7 +11,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from tests.instruments.conftest import assert_atlas_mesh
+from tests.instruments.conftest import assert_atlas_mesh, assert_not_invariant
 from toolsight.instruments import (
     BUNDLED_GRIP_RGB,
     BUNDLED_NAMES,
@@ -194,9 +194,8 @@ def test_asymmetric_instruments_declare_no_symmetry(instruments: list[Instrument
     for inst in instruments:
         if inst.name in ("drill", "scalpel", "retractor", "awl"):
             assert not inst.info.is_symmetric, inst.name
-            S = np.diag([1.0, -1.0, -1.0])
-            d, _ = cKDTree(inst.vertices).query(inst.vertices @ S.T)
-            assert d.max() > 1.0, inst.name  # really not symmetric under the clamp symmetry
+            # really not symmetric under the clamps' symmetry
+            assert_not_invariant(inst, [np.diag([1.0, -1.0, -1.0])])
 
 
 def test_decimated_bundled_render_mesh_keeps_texture_and_parts() -> None:

@@ -8,10 +8,9 @@ import sys
 import numpy as np
 import pytest
 import trimesh
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from tests.instruments.conftest import assert_atlas_mesh
+from tests.instruments.conftest import AXIS_TURNS, assert_atlas_mesh, assert_not_invariant
 from toolsight.instruments import (
     ALL_NAMES,
     BUNDLED_GRIP_RGB,
@@ -186,17 +185,8 @@ def test_no_symmetry_is_declared_and_none_exists(name: str) -> None:
     inst = bundled_instrument(name)
     assert not inst.info.is_symmetric
     assert inst.symmetries().shape == (1, 4, 4)
-    v = inst.vertices
-    tree = cKDTree(v)
-    candidates = [
-        Rotation.from_rotvec(axis * angle).as_matrix()
-        for axis in np.eye(3)
-        for angle in (np.pi / 2, np.pi)
-    ]
-    candidates.append(Rotation.from_rotvec([1.0, 0.0, 0.0]).as_matrix())  # 1 rad about x
-    for R in candidates:
-        d, _ = tree.query(v @ R.T)
-        assert d.max() > 1.0, (name, np.round(R, 3))  # the shape itself is not invariant
+    one_rad_about_x = Rotation.from_rotvec([1.0, 0.0, 0.0]).as_matrix()
+    assert_not_invariant(inst, (*AXIS_TURNS, one_rad_about_x))
 
 
 def test_decimated_held_out_render_mesh_keeps_texture_and_parts() -> None:

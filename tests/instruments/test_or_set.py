@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
+from tests.instruments.conftest import AXIS_TURNS, assert_not_invariant
 from toolsight.instruments import ALL_NAMES, PART_NAMES, Instrument
 from toolsight.instruments.or_set import (
     OR_FIRST_OBJ_ID,
@@ -118,16 +118,10 @@ def test_declared_symmetries_are_exact_and_others_absent(name: str) -> None:
     else:
         assert not inst.info.is_symmetric
         assert inst.symmetries().shape == (1, 4, 4)
-    candidates = [
-        Rotation.from_rotvec(axis * angle).as_matrix()
-        for axis in np.eye(3)
-        for angle in (np.pi / 2, np.pi)
-    ]
-    for R in candidates:
-        if name in SYMMETRIC and np.allclose(R, _R_X_PI[:3, :3], atol=1e-9):
-            continue
-        d, _ = tree.query(v @ R.T)
-        assert d.max() > 1.0, (name, np.round(R, 3))
+    declared = _R_X_PI[:3, :3] if name in SYMMETRIC else None
+    assert_not_invariant(
+        inst, [R for R in AXIS_TURNS if declared is None or not np.allclose(R, declared, atol=1e-9)]
+    )
 
 
 def test_scene_look_adds_reflections_to_the_steel_only() -> None:
