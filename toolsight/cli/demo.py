@@ -127,15 +127,7 @@ def _estimate(
         print(f"[demo] estimating poses ({what})")
         if args.masks == "pipeline":
             prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
-        writer = OverlayWriter(
-            dataset,
-            renderer,
-            overlay_dir,
-            pipe_cfg.contour,
-            names=names,
-            coarse=True,
-            min_mask_px=pipe_cfg.min_mask_px,
-        )
+        writer = OverlayWriter(dataset, renderer, overlay_dir, pipe_cfg, names=names, coarse=True)
         result = predict_with_bar(
             dataset,
             renderer,

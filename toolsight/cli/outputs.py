@@ -12,21 +12,22 @@ from toolsight.cli.common import CliError
 
 if TYPE_CHECKING:
     from toolsight.data.bop import BopMultiViewDataset
+    from toolsight.pose.pipeline import PipelineConfig
 
 
 class OverlayWriter:
     """`predict_dataset` `on_sample` callback: overlays of each sample into a directory
-    (`sample_RRR_III.png` mosaic + `sample_RRR_III_camC.png` per view)."""
+    (`sample_RRR_III.png` mosaic + `sample_RRR_III_camC.png` per view), drawn with the contour
+    settings and the smallest mask of the pipeline's `config`."""
 
     def __init__(
         self,
         dataset: BopMultiViewDataset,
         renderer: Any,
         out_dir: Path,
-        contour_config: Any,
+        config: PipelineConfig,
         names: dict[int, str] | None = None,
         coarse: bool = False,
-        min_mask_px: int = 20,
     ) -> None:
         from toolsight.predict import load_dataset_instruments
 
@@ -35,10 +36,10 @@ class OverlayWriter:
         self.infos = {ins.obj_id: ins.info for ins in instruments}
         self.renderer = renderer
         self.out_dir = out_dir
-        self.contour_config = contour_config
+        self.contour_config = config.contour
         self.names = names
         self.coarse = coarse
-        self.min_mask_px = min_mask_px
+        self.min_mask_px = config.min_mask_px
         self.written: list[Path] = []
 
     def __call__(self, result: Any, frameset: Any, instances: Any) -> None:

@@ -103,12 +103,7 @@ def run(args: argparse.Namespace) -> int:
     with sample_session(args) as (dataset, renderer):
         if args.viz:
             writer = OverlayWriter(
-                dataset,
-                renderer,
-                Path(args.viz),
-                config.contour,
-                coarse=args.viz_coarse,
-                min_mask_px=config.min_mask_px,
+                dataset, renderer, Path(args.viz), config, coarse=args.viz_coarse
             )
         wrote = "wrote the 3D view of {frames} frame sets to {path}"
         with rerun_recording(dataset, args.rerun, wrote) as recorder:
