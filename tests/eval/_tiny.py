@@ -98,41 +98,26 @@ def write_box_and_cylinder(
             ]
         )
         for t in range(n_instants):
-            for c, (poses, visib) in _write_instant(w, rec, t, meshes, hide).items():
+            rot = {BOX: [0.2, 0.1 * t, 0.3], CYL: [1.2, 0.3, 0.1 * t]}
+            at = {BOX: [-30.0 + 5 * t, 0.0, 0.0], CYL: [35.0, -10.0 * t, 10.0]}
+            T_w = {o: make_T(rotation_exp(np.array(rot[o])), np.array(at[o])) for o in (BOX, CYL)}
+            for c, cam in tiny_cameras().items():
+                amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
+                visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
+                hide(t, c, visib)
+                poses = [(o, cam.T_cam_from_world @ T_w[o]) for o in (BOX, CYL)]
+                w.add_image(
+                    scene_id_of(rec, c),
+                    t,
+                    cam,
+                    np.zeros((H, W, 3), np.uint8),
+                    None,
+                    time_us=100_000 * t + 1000 * c,
+                    gt=poses,
+                    masks=amodal,
+                    masks_visib=visib,
+                )
                 out[(scene_id_of(rec, c), t)] = (poses, visib)
-    return out
-
-
-def _write_instant(
-    w: BopMultiViewWriter,
-    rec: int,
-    t: int,
-    meshes: dict[int, trimesh.Trimesh],
-    hide: Callable[[int, int, list[np.ndarray]], None],
-) -> dict[int, tuple[list[tuple[int, np.ndarray]], list[np.ndarray]]]:
-    """Instant `t` in every view; (GT poses, visible masks) per cam_id."""
-    T_w = {
-        BOX: make_T(rotation_exp(np.array([0.2, 0.1 * t, 0.3])), np.array([-30.0 + 5 * t, 0, 0])),
-        CYL: make_T(rotation_exp(np.array([1.2, 0.3, 0.1 * t])), np.array([35.0, -10.0 * t, 10])),
-    }
-    out = {}
-    for c, cam in tiny_cameras().items():
-        amodal = [hull_mask(cam, T_w[o], meshes[o]) for o in (BOX, CYL)]
-        visib = [amodal[0] & ~amodal[1], amodal[1].copy()]
-        hide(t, c, visib)
-        poses = [(o, cam.T_cam_from_world @ T_w[o]) for o in (BOX, CYL)]
-        w.add_image(
-            scene_id_of(rec, c),
-            t,
-            cam,
-            np.zeros((H, W, 3), np.uint8),
-            None,
-            time_us=100_000 * t + 1000 * c,
-            gt=poses,
-            masks=amodal,
-            masks_visib=visib,
-        )
-        out[c] = (poses, visib)
     return out
 
 
