@@ -3,7 +3,9 @@
 Every part is a superellipse cross-section swept along a 3D path (a tube, a flat bar, a blade,
 a ring), closed with caps, with texture coordinates in millimetres: u along the cross-section
 perimeter, v along the path ("turned" parts use a constant u so their colour depends on v only,
-which keeps a surface of revolution rotationally symmetric in appearance too).
+which keeps a surface of revolution rotationally symmetric in appearance too). Common parts
+have their own helpers (`turned`, `y_strip`, `z_pin`, sections from `semi_axes` / `taper_mm`);
+`instrument_from_build` makes an `Instrument` of a builder's placed parts.
 """
 
 from __future__ import annotations
