@@ -1,14 +1,17 @@
 """Real infrastructure for service tests (docs/architecture.md code rule 12): a private
 redis-server and uvicorn/worker subprocesses on free loopback ports, each with its own log
 file. Tests get them through fixtures: `run_stack` starts the whole stack, and the classes are
-fixtures too, for a test that starts processes of its own; plain helpers (`model_zip`) are
-imported from here."""
+fixtures too, for a test that starts processes of its own; plain helpers (`model_zip`,
+`frameset_parts`, `stop_process`, the in-process gateway's `in_process_gateway`) are imported
+from here."""
 
 from __future__ import annotations
 
 import io
+import json
 import os
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -20,11 +23,17 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import cv2
 import httpx
+import numpy as np
 import pytest
 import redis
+from fastapi.testclient import TestClient
 
+from services.common.model_store import ModelStore
+from services.common.settings import Settings
 from toolsight.data.bop import BopMultiViewDataset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -34,6 +43,25 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def env_of(pid: int) -> dict[str, str]:
+    """The environment a running process was started with (Linux `/proc/<pid>/environ`)."""
+    raw = Path(f"/proc/{pid}/environ").read_bytes()
+    pairs = (item.split(b"=", 1) for item in raw.split(b"\0") if b"=" in item)
+    return {k.decode(): v.decode() for k, v in pairs}
+
+
+def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 60) -> None:
+    """SIGTERM `proc` if it still runs, and SIGKILL it if it has not exited `timeout_s` later."""
+    if proc.poll() is not None:
+        return
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
 
 
 class RedisServer:
@@ -86,12 +114,7 @@ class RedisServer:
         self.start()
 
     def stop(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(5)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait(5)
+        stop_process(self.proc, 5)
 
 
 #: The stage apps behind the gateway (`services.<name>.app`), in the order they are started.
@@ -226,6 +249,92 @@ def model_zip(dataset: BopMultiViewDataset, obj_id: int) -> bytes:
     return buf.getvalue()
 
 
+def frameset_parts(
+    dataset: BopMultiViewDataset, depth: bool = True
+) -> tuple[list[dict[str, Any]], dict[str, tuple[str, bytes]]]:
+    """The `views` of a `POST /v1/estimate` request for the dataset's only multi-view sample,
+    in BOP's camera fields (`K`, `cam_R_w2c`, `cam_t_w2c`, `depth_scale`, `timestamp_us`), and
+    its image parts as stored: `rgb_<cam_id>`, and with `depth` also `depth_<cam_id>`."""
+    (sample,) = dataset.multiview_samples()
+    views, files = [], {}
+    for cam_id, (scene_id, im_id) in sorted(sample.images.items()):
+        sc = json.loads((dataset.scene_dir(scene_id) / "scene_camera.json").read_text())
+        e = sc[str(im_id)]
+        views.append(
+            {
+                "cam_id": cam_id,
+                "K": e["cam_K"],
+                "cam_R_w2c": e["cam_R_w2c"],
+                "cam_t_w2c": e["cam_t_w2c"],
+                "depth_scale": e["depth_scale"],
+                "timestamp_us": e["time_us"],
+            }
+        )
+        images = {"rgb": dataset.rgb_path(scene_id, im_id)}
+        if depth:
+            images["depth"] = dataset.depth_path(scene_id, im_id)
+        for kind, path in images.items():
+            assert path is not None, (kind, scene_id, im_id)
+            files[f"{kind}_{cam_id}"] = (path.name, path.read_bytes())
+    return views, files
+
+
+def png(img: np.ndarray) -> bytes:
+    """`img` encoded as a PNG file."""
+    ok, buf = cv2.imencode(".png", img)
+    assert ok
+    return bytes(buf.tobytes())
+
+
+def box_obj(size: float = 100.0) -> bytes:
+    """A closed box mesh (OBJ text), `size` x `size / 4` x `size / 8` file units."""
+    import trimesh
+
+    mesh = trimesh.creation.box(extents=(size, size / 4, size / 8))
+    return str(mesh.export(file_type="obj")).encode()
+
+
+def add_ready(
+    store: ModelStore, data: bytes, name: str = "tool", filename: str = "tool.obj"
+) -> str:
+    """The id of a new instrument (mesh `data`, mm) in `store`, marked ready (no templates
+    rendered: enough for a gateway that only queues)."""
+    meta = store.create(filename=filename, data=data, name=name, units="mm")
+    store.update(meta["id"], status="ready", progress=1.0)
+    return str(meta["id"])
+
+
+@dataclass
+class InProcessGateway:
+    """The gateway app in a TestClient, its settings, the id of its ready instrument and a
+    client of its Redis."""
+
+    client: TestClient
+    settings: Settings
+    ready_id: str
+    redis: redis.Redis
+
+    def keys(self) -> list[bytes]:
+        """The gateway's Redis keys (its namespace), sorted."""
+        return sorted(self.redis.keys(f"{self.settings.namespace}:*"))
+
+
+@contextmanager
+def in_process_gateway(
+    settings: Settings, before_start: Callable[[ModelStore], None] | None = None
+) -> Iterator[InProcessGateway]:
+    """The gateway of `settings` in a TestClient (its lifespan run) with a ready 100 mm box
+    `tool` in its model store; `before_start(store)` adds more before the app starts."""
+    from services.gateway.app import create_app
+
+    store = ModelStore(settings.model_store)
+    ready_id = add_ready(store, box_obj())
+    if before_start is not None:
+        before_start(store)
+    with TestClient(create_app(settings)) as c:
+        yield InProcessGateway(c, settings, ready_id, redis.Redis.from_url(settings.redis_url))
+
+
 @dataclass
 class LiveStack:
     """A stack started by `run_stack`: its processes, URLs, Redis namespace and model store."""
@@ -259,6 +368,25 @@ def redis_server() -> Iterator[RedisServer]:
 def namespace() -> str:
     """A Redis namespace unique to the test."""
     return f"test-{uuid.uuid4().hex[:10]}"
+
+
+GatewaySettings = Callable[..., Settings]
+
+
+@pytest.fixture
+def gateway_settings(redis_server: RedisServer, namespace: str, tmp_path: Path) -> GatewaySettings:
+    """`gateway_settings(**fields)`: the `Settings` of a gateway on `redis_server` in the test's
+    namespace with its model store at `tmp_path / "store"` (`fields` set the others)."""
+
+    def make(**fields: Any) -> Settings:
+        return Settings(
+            redis_url=redis_server.url,
+            namespace=namespace,
+            model_store=tmp_path / "store",
+            **fields,
+        )
+
+    return make
 
 
 @pytest.fixture(scope="session", name="free_port")

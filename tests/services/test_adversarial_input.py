@@ -10,71 +10,32 @@ import json
 import socket
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
-import cv2
 import httpx
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
-from services.common.model_store import ModelStore
-from services.common.settings import Settings
+from tests.services.conftest import InProcessGateway, box_obj, in_process_gateway, png
 
 if TYPE_CHECKING:
-    from tests.services.conftest import Processes, RedisServer
+    from tests.services.conftest import GatewaySettings, Processes, RedisServer
 
 W, H = 64, 48
 DEEP = 10_000
 
 
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return buf.tobytes()
-
-
-def _box_obj(size: float = 100.0) -> bytes:
-    import trimesh
-
-    return trimesh.creation.box(extents=(size, size / 4, size / 8)).export(file_type="obj").encode()
-
-
-@dataclass
-class Gateway:
-    client: TestClient
-    settings: Settings
-    ready_id: str
-    redis: Any
-
-    def keys(self) -> list[bytes]:
-        return sorted(self.redis.keys(f"{self.settings.namespace}:*"))
-
-
 @pytest.fixture
-def gateway(redis_server: RedisServer, namespace: str, tmp_path: Path) -> Iterator[Gateway]:
-    from services.gateway.app import create_app
-
+def gateway(gateway_settings: GatewaySettings, tmp_path: Path) -> Iterator[InProcessGateway]:
     models = tmp_path / "models"
     models.mkdir()
-    s = Settings(
-        redis_url=redis_server.url,
-        namespace=namespace,
-        model_store=tmp_path / "store",
-        models_dir=models,
-        max_mesh_bytes=2_000_000,
-    )
-    store = ModelStore(s.model_store)
-    ready = store.create(filename="tool.obj", data=_box_obj(), name="tool", units="mm")
-    store.update(ready["id"], status="ready", progress=1.0)
-    with TestClient(create_app(s)) as c:
-        yield Gateway(c, s, ready["id"], redis_server.client())
+    with in_process_gateway(gateway_settings(models_dir=models, max_mesh_bytes=2_000_000)) as gw:
+        yield gw
 
 
-def _request(gw: Gateway) -> dict[str, Any]:
+def _request(gw: InProcessGateway) -> dict[str, Any]:
     K = [[50.0, 0.0, W / 2], [0.0, 50.0, H / 2], [0.0, 0.0, 1.0]]
     return {
         "views": [{"cam_id": 0, "K": K, "T_cam_from_world": np.eye(4).tolist()}],
@@ -84,9 +45,9 @@ def _request(gw: Gateway) -> dict[str, Any]:
 
 def _files(depth: np.ndarray | None = None) -> dict[str, tuple[str, bytes]]:
     rgb = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    out = {"rgb_0": ("0.png", _png(rgb))}
+    out = {"rgb_0": ("0.png", png(rgb))}
     if depth is not None:
-        out["depth_0"] = ("0d.png", _png(depth))
+        out["depth_0"] = ("0d.png", png(depth))
     return out
 
 
@@ -103,7 +64,7 @@ def _check_error(r: Any, status: int, field: str) -> dict[str, Any]:
     return dict(detail)
 
 
-def _estimate(gw: Gateway, req: Any, files: Any = None, **kw: Any) -> Any:
+def _estimate(gw: InProcessGateway, req: Any, files: Any = None, **kw: Any) -> Any:
     body = req if isinstance(req, str) else json.dumps(req)
     return gw.client.post("/v1/jobs/estimate", data={"request": body}, files=files, **kw)
 
@@ -139,7 +100,7 @@ ESTIMATE_CASES: list[tuple[str, str, Any, str]] = [
     ("name", "path", "value", "field"), ESTIMATE_CASES, ids=[c[0] for c in ESTIMATE_CASES]
 )
 def test_estimate_values_are_refused_at_submit(
-    gateway: Gateway, name: str, path: str, value: Any, field: str
+    gateway: InProcessGateway, name: str, path: str, value: Any, field: str
 ) -> None:
     r = _estimate(gateway, _set(_request(gateway), path, value), _files())
     detail = _check_error(r, 422, field)
@@ -148,13 +109,13 @@ def test_estimate_values_are_refused_at_submit(
     assert gateway.keys() == []
 
 
-def test_backend_refusal_names_the_backend(gateway: Gateway) -> None:
+def test_backend_refusal_names_the_backend(gateway: InProcessGateway) -> None:
     req = _set(_request(gateway), "options.backends", {"proposer": "sam2"})
     detail = _check_error(_estimate(gateway, req, _files()), 422, "options.backends.proposer")
     assert "'sam2' is not available on this deployment" in detail["message"], detail
 
 
-def test_deep_and_huge_json_parts_are_4xx(gateway: Gateway) -> None:
+def test_deep_and_huge_json_parts_are_4xx(gateway: InProcessGateway) -> None:
     _check_error(_estimate(gateway, _deep(), _files()), 422, "request")
     deep_in_field = json.dumps(_request(gateway))[:-1] + ', "job_id": ' + _deep() + "}"
     _check_error(_estimate(gateway, deep_in_field, _files()), 422, "request")
@@ -163,13 +124,13 @@ def test_deep_and_huge_json_parts_are_4xx(gateway: Gateway) -> None:
     r = gateway.client.post(
         "/v1/instruments",
         data={"metadata": _deep()},
-        files={"mesh": ("t.obj", _box_obj())},
+        files={"mesh": ("t.obj", box_obj())},
     )
     _check_error(r, 422, "metadata")
     assert gateway.keys() == []
 
 
-def test_huge_job_ids_are_not_echoed(gateway: Gateway) -> None:
+def test_huge_job_ids_are_not_echoed(gateway: InProcessGateway) -> None:
     huge = "a b" * 200_000
     detail = _check_error(
         _estimate(gateway, {**_request(gateway), "job_id": huge}, _files()), 422, "job_id"
@@ -181,14 +142,14 @@ def test_huge_job_ids_are_not_echoed(gateway: Gateway) -> None:
     assert r.status_code == 422 and len(r.content) < 2000, r.text[:300]
 
 
-def test_a_duplicated_request_part_is_refused(gateway: Gateway) -> None:
+def test_a_duplicated_request_part_is_refused(gateway: InProcessGateway) -> None:
     body = json.dumps(_request(gateway))
     r = gateway.client.post("/v1/jobs/estimate", data={"request": [body, body]}, files=_files())
     _check_error(r, 422, "request")
     assert gateway.keys() == []
 
 
-def test_8bit_depth_is_refused_even_without_use_depth(gateway: Gateway) -> None:
+def test_8bit_depth_is_refused_even_without_use_depth(gateway: InProcessGateway) -> None:
     req = _set(_request(gateway), "options.use_depth", False)
     r = _estimate(gateway, req, _files(depth=np.zeros((H, W), np.uint8)))
     detail = _check_error(r, 422, "depth_0")
@@ -198,7 +159,7 @@ def test_8bit_depth_is_refused_even_without_use_depth(gateway: Gateway) -> None:
 # -- idempotency -------------------------------------------------------------------------------
 
 
-def test_an_idempotency_key_is_bound_to_its_request(gateway: Gateway) -> None:
+def test_an_idempotency_key_is_bound_to_its_request(gateway: InProcessGateway) -> None:
     req = {**_request(gateway), "job_id": "idem-1"}
     first = _estimate(gateway, req, _files())
     assert first.status_code == 202, first.text
@@ -256,21 +217,21 @@ REGISTER_CASES: list[tuple[str, dict[str, Any], str]] = [
     ("name", "extra", "field"), REGISTER_CASES, ids=[c[0] for c in REGISTER_CASES]
 )
 def test_registration_values_are_refused(
-    gateway: Gateway, name: str, extra: dict[str, Any], field: str
+    gateway: InProcessGateway, name: str, extra: dict[str, Any], field: str
 ) -> None:
     meta = {"name": "t", "units": "mm", **extra}
     r = gateway.client.post(
         "/v1/instruments",
         data={"metadata": json.dumps(meta)},
-        files={"mesh": ("t.obj", _box_obj())},
+        files={"mesh": ("t.obj", box_obj())},
     )
     _check_error(r, 422, field)
     assert len(gateway.client.get("/v1/instruments").json()) == 1
 
 
-def test_registration_parts_sent_twice_are_refused(gateway: Gateway) -> None:
+def test_registration_parts_sent_twice_are_refused(gateway: InProcessGateway) -> None:
     meta = json.dumps({"name": "t", "units": "mm"})
-    mesh = ("t.obj", _box_obj())
+    mesh = ("t.obj", box_obj())
     r = gateway.client.post(
         "/v1/instruments", data={"metadata": meta}, files=[("mesh", mesh), ("mesh", mesh)]
     )
@@ -280,7 +241,7 @@ def test_registration_parts_sent_twice_are_refused(gateway: Gateway) -> None:
     )
     _check_error(r, 422, "metadata")
     r = gateway.client.post(
-        "/v1/instruments", data={"metadata": meta}, files={"mesh": ("a\x1bb.obj", _box_obj())}
+        "/v1/instruments", data={"metadata": meta}, files={"mesh": ("a\x1bb.obj", box_obj())}
     )
     _check_error(r, 422, "mesh")
     assert len(gateway.client.get("/v1/instruments").json()) == 1
@@ -358,7 +319,7 @@ def test_a_chunked_mesh_upload_is_cut_off_at_the_limit(
         procs.stop()
 
 
-def test_query_parameter_errors_have_the_documented_shape(gateway: Gateway) -> None:
+def test_query_parameter_errors_have_the_documented_shape(gateway: InProcessGateway) -> None:
     for query in ("limit=-1", "limit=abc", f"limit={2**70}"):
         detail = _check_error(gateway.client.get(f"/v1/jobs?{query}"), 422, "limit")
         assert set(detail) >= {"field", "message"}
@@ -387,7 +348,7 @@ def _server_error(r: Any) -> bool:
     return r.status_code >= 500 and not (r.status_code == 503 and "retry-after" in r.headers)
 
 
-def test_every_route_answers_adversarial_values_without_5xx(gateway: Gateway) -> None:
+def test_every_route_answers_adversarial_values_without_5xx(gateway: InProcessGateway) -> None:
     doc = gateway.client.get("/openapi.json").json()
     failures = []
     calls = 0
@@ -422,11 +383,11 @@ def test_every_route_answers_adversarial_values_without_5xx(gateway: Gateway) ->
     assert failures == [], failures
 
 
-def test_obj_ids_stay_within_bop_digits(gateway: Gateway) -> None:
+def test_obj_ids_stay_within_bop_digits(gateway: InProcessGateway) -> None:
     """After obj_id 999999 the next free id is a small one, never 1000000 (BOP names model files
     with 6 digits)."""
     meta = {"name": "top", "units": "mm", "obj_id": 999_999}
-    mesh = ("t.obj", _box_obj())
+    mesh = ("t.obj", box_obj())
     r = gateway.client.post(
         "/v1/instruments", data={"metadata": json.dumps(meta)}, files={"mesh": mesh}
     )

@@ -27,15 +27,10 @@ from services.launch import (
     redis_reachable,
     service_ports,
 )
+from tests.services.conftest import env_of, free_port, stop_process
 
 ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs redis-server")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _alive(pid: int) -> bool:
@@ -49,12 +44,6 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
-
-
-def _env_of(pid: int) -> dict[str, str]:
-    raw = Path(f"/proc/{pid}/environ").read_bytes()
-    pairs = (item.split(b"=", 1) for item in raw.split(b"\0") if b"=" in item)
-    return {k.decode(): v.decode() for k, v in pairs}
 
 
 def _launch(args: list[str], env: dict[str, str] | None = None) -> subprocess.Popen[str]:
@@ -127,7 +116,7 @@ def test_busy_port_is_reported_with_the_service_name(tmp_path: Path) -> None:
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     """`toolsight serve` with its own Redis (none at that port yet) and 2 proposals replicas."""
     tmp = tmp_path_factory.mktemp("serve")
-    redis_port = _free_port()
+    redis_port = free_port()
     redis_url = f"redis://127.0.0.1:{redis_port}/0"
     assert not redis_reachable(redis_url)
     ready_file = tmp / "ready.json"
@@ -164,13 +153,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     try:
         yield info
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_process(proc)
 
 
 def test_stack_starts_redis_every_service_and_both_workers(stack: dict[str, Any]) -> None:
@@ -199,7 +182,7 @@ def test_replica_urls_reach_every_process(stack: dict[str, Any]) -> None:
     ]
     expected = ",".join(stack["services"]["proposals"])
     for name, pid in stack["pids"].items():
-        env = _env_of(pid)
+        env = env_of(pid)
         assert env["TOOLSIGHT_PROPOSALS_URL"] == expected, name
         assert env["TOOLSIGHT_REDIS_URL"] == stack["redis_url"], name
         assert env["TOOLSIGHT_NAMESPACE"] == stack["namespace"], name
@@ -226,7 +209,7 @@ def test_a_crashing_service_is_named_with_its_log_tail(tmp_path: Path) -> None:
     proc = _launch(
         ["--port-base", "auto", "--data-dir", str(tmp_path), "--model-store", str(tmp_path)],
         env={
-            "TOOLSIGHT_REDIS_URL": f"redis://127.0.0.1:{_free_port()}/0",
+            "TOOLSIGHT_REDIS_URL": f"redis://127.0.0.1:{free_port()}/0",
             "TOOLSIGHT_TEMPLATE_VIEWS": "7",  # refused by Settings: every service exits
         },
     )
@@ -249,7 +232,7 @@ def test_readiness_timeout_names_the_service(tmp_path: Path) -> None:
             "--ready-timeout",
             "0.2",  # far less than a Python service needs to import
         ],
-        env={"TOOLSIGHT_REDIS_URL": f"redis://127.0.0.1:{_free_port()}/0"},
+        env={"TOOLSIGHT_REDIS_URL": f"redis://127.0.0.1:{free_port()}/0"},
     )
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, out + err

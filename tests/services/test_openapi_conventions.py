@@ -8,7 +8,6 @@ from __future__ import annotations
 import json
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -18,22 +17,15 @@ from scipy.spatial.transform import Rotation
 
 from services.common.auth import PUBLIC_PATHS, required_scope
 from services.common.model_store import ModelStore
-from services.common.settings import Settings
 from services.gateway.openapi import ROUTE_ERRORS
 from services.gateway.schemas import pose_model
+from tests.services.conftest import add_ready, box_obj
 from toolsight.client import Camera, Client
 
 if TYPE_CHECKING:
-    from tests.services.conftest import RedisServer
+    from tests.services.conftest import GatewaySettings
 
 KEY = "admin+estimate-key-0123456789"
-
-
-def _box_obj(size: float) -> bytes:
-    import trimesh
-
-    mesh = trimesh.creation.box(extents=(size, size / 4, size / 8))
-    return str(mesh.export(file_type="obj")).encode()
 
 
 @dataclass
@@ -44,23 +36,12 @@ class Gateway:
 
 
 @pytest.fixture
-def gateway(redis_server: RedisServer, namespace: str, tmp_path: Path) -> Iterator[Gateway]:
+def gateway(gateway_settings: GatewaySettings) -> Iterator[Gateway]:
     from services.gateway.app import create_app
 
-    s = Settings(
-        redis_url=redis_server.url,
-        namespace=namespace,
-        model_store=tmp_path / "store",
-        api_keys=f"admin+estimate:{KEY}",
-    )
+    s = gateway_settings(api_keys=f"admin+estimate:{KEY}")
     store = ModelStore(s.model_store)
-    ids = []
-    for i in range(5):
-        meta = store.create(
-            filename="t.obj", data=_box_obj(60.0 + 10 * i), name=f"t{i}", units="mm"
-        )
-        store.update(meta["id"], status="ready", progress=1.0)
-        ids.append(meta["id"])
+    ids = [add_ready(store, box_obj(60.0 + 10 * i), f"t{i}", "t.obj") for i in range(5)]
     with TestClient(create_app(s)) as http:
         client = Client(str(http.base_url), api_key=KEY, transport=http._transport)
         yield Gateway(http, client, ids)
@@ -124,7 +105,7 @@ def test_202_answers_document_and_send_location(gateway: Gateway, doc: dict[str,
     r = gateway.http.post(
         "/v1/instruments",
         headers={"Authorization": f"Bearer {KEY}"},
-        files={"mesh": ("box.obj", _box_obj(90.0), "text/plain")},
+        files={"mesh": ("box.obj", box_obj(90.0), "text/plain")},
         data={"metadata": json.dumps({"name": "box", "units": "mm"})},
     )
     assert r.status_code == 202, r.text

@@ -30,7 +30,7 @@ from tests.calibration.test_check_and_online import (
     _frame_set,
     _targets,
 )
-from tests.conftest import require_gl
+from tests.conftest import renderer_with
 from toolsight.calibration.check import check_cameras
 from toolsight.calibration.corrections import correction_errors
 from toolsight.calibration.online import RigCalibration
@@ -38,19 +38,17 @@ from toolsight.calibration.self_calibration import CalibrationTarget
 from toolsight.calibration.targets import calibration_targets
 from toolsight.data.synth.rig import make_rig_camera
 from toolsight.geometry.camera import Camera
-from toolsight.render import create_renderer
 from toolsight.render.base import Renderer
 
 
 @pytest.fixture(scope="module")
 def renderer() -> Iterator[Renderer]:
-    require_gl()
-    r = create_renderer("egl")
-    for obj_id, ins in INSTRUMENTS.items():
-        r.add_mesh(KEYS[obj_id], ins.render_mesh)
-        r.add_mesh(ins.render_key, ins.render_mesh)  # the key the stored targets name
-    yield r
-    r.release()
+    meshes = {KEYS[o]: ins.render_mesh for o, ins in INSTRUMENTS.items()}
+    meshes |= {
+        ins.render_key: ins.render_mesh for ins in INSTRUMENTS.values()
+    }  # stored targets' keys
+    with renderer_with(meshes) as r:
+        yield r
 
 
 def _camera_dict(c: int, cam: Camera) -> dict[str, Any]:

@@ -12,7 +12,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -28,23 +27,12 @@ import pytest
 import redis
 
 from services.common.model_store import ModelStore
+from tests.services.conftest import env_of, free_port, stop_process
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = "admin+estimate:" + "k" * 32
 HEADERS = {"Authorization": "Bearer " + "k" * 32}
 pytestmark = pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs redis-server")
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _env_of(pid: int) -> dict[str, str]:
-    raw = Path(f"/proc/{pid}/environ").read_bytes()
-    pairs = (item.split(b"=", 1) for item in raw.split(b"\0") if b"=" in item)
-    return {k.decode(): v.decode() for k, v in pairs}
 
 
 def _until(what: str, check: Callable[[], Any], timeout_s: float, period_s: float = 0.2) -> Any:
@@ -94,13 +82,7 @@ class Serve:
         return self.err_path.read_text(errors="replace")
 
     def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+        stop_process(self.proc)
         self.err.close()
         return int(self.proc.returncode)
 
@@ -115,7 +97,7 @@ def serve(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     mesh = trimesh.creation.box(extents=(100, 25, 12)).export(file_type="obj").encode()
     meta = store.create(filename="t.obj", data=mesh, name="t", units="mm")
     store.update(meta["id"], status="ready", progress=1.0)
-    redis_url = f"redis://127.0.0.1:{_free_port()}/0"
+    redis_url = f"redis://127.0.0.1:{free_port()}/0"
     args = [
         "--port-base", "auto",
         "--data-dir", str(tmp / "data"),
@@ -157,9 +139,9 @@ def _readyz(state: dict[str, Any]) -> httpx.Response:
 
 def test_stages_refuse_calls_without_the_internal_token(serve: dict[str, Any]) -> None:
     info = serve["serve"].info
-    token = _env_of(info["pids"]["proposals-0"])["TOOLSIGHT_INTERNAL_TOKEN"]
+    token = env_of(info["pids"]["proposals-0"])["TOOLSIGHT_INTERNAL_TOKEN"]
     assert len(token) >= 32
-    assert _env_of(info["pids"]["worker-0"])["TOOLSIGHT_INTERNAL_TOKEN"] == token
+    assert env_of(info["pids"]["worker-0"])["TOOLSIGHT_INTERNAL_TOKEN"] == token
     assert (
         "TOOLSIGHT_INTERNAL_TOKEN" not in os.environ
         or os.environ["TOOLSIGHT_INTERNAL_TOKEN"] != token
@@ -277,7 +259,7 @@ def test_the_serve_run_redis_is_restarted(serve: dict[str, Any]) -> None:
 
 def test_a_stack_started_right_after_stop_comes_up(serve: dict[str, Any]) -> None:
     first: Serve = serve["serve"]
-    token = _env_of(first.info["pids"]["proposals-0"])["TOOLSIGHT_INTERNAL_TOKEN"]
+    token = env_of(first.info["pids"]["proposals-0"])["TOOLSIGHT_INTERNAL_TOKEN"]
     # traffic first, so the ports have TIME-WAIT connections
     for _ in range(20):
         httpx.get(first.info["gateway"] + "/healthz", timeout=5)
@@ -289,7 +271,7 @@ def test_a_stack_started_right_after_stop_comes_up(serve: dict[str, Any]) -> Non
     assert second.info["port_base"] == first.info["port_base"]
     assert "ports already in use" not in second.log()
     assert time.monotonic() - t0 < 240
-    assert _env_of(second.info["pids"]["proposals-0"])["TOOLSIGHT_INTERNAL_TOKEN"] != token
+    assert env_of(second.info["pids"]["proposals-0"])["TOOLSIGHT_INTERNAL_TOKEN"] != token
 
 
 def test_an_external_redis_is_waited_for(

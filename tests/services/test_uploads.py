@@ -18,10 +18,8 @@ import pytest
 import trimesh
 from fastapi.testclient import TestClient
 
-from services.common.settings import Settings
-
 if TYPE_CHECKING:
-    from tests.services.conftest import RedisServer
+    from tests.services.conftest import GatewaySettings
 
 MAX_BYTES = 4 * 1024 * 1024
 MAX_FACES = 500
@@ -48,16 +46,10 @@ class Gateway:
 
 
 @pytest.fixture
-def gateway(redis_server: RedisServer, namespace: str, tmp_path: Path) -> Iterator[Gateway]:
+def gateway(gateway_settings: GatewaySettings) -> Iterator[Gateway]:
     from services.gateway.app import create_app
 
-    s = Settings(
-        redis_url=redis_server.url,
-        namespace=namespace,
-        model_store=tmp_path / "store",
-        max_mesh_bytes=MAX_BYTES,
-        max_mesh_faces=MAX_FACES,
-    )
+    s = gateway_settings(max_mesh_bytes=MAX_BYTES, max_mesh_faces=MAX_FACES)
     with TestClient(create_app(s)) as c:
         yield Gateway(c, s.model_store)
 

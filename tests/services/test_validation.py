@@ -9,30 +9,22 @@ import copy
 import json
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 import pytest
-from fastapi.testclient import TestClient
 
 from services.common.model_store import ModelStore
-from services.common.settings import Settings
+from tests.services.conftest import InProcessGateway, box_obj, in_process_gateway, png
 
 if TYPE_CHECKING:
-    from tests.services.conftest import RedisServer
+    from tests.services.conftest import GatewaySettings
 
 W, H = 64, 48
 LIMITS = {"max_views": 3, "max_pixels_per_view": 100 * 100, "max_request_bytes": 200_000}
 
 Files = dict[str, tuple[str, bytes]]
-
-
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return buf.tobytes()
 
 
 def _jpeg(img: np.ndarray) -> bytes:
@@ -45,42 +37,28 @@ def _rgb(w: int = W, h: int = H, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 255, (h, w, 3), dtype=np.uint8)
 
 
-def _box_obj(size: float) -> bytes:
-    """A closed box mesh (OBJ text), `size` file units on each side."""
-    import trimesh
-
-    return trimesh.creation.box(extents=(size, size / 4, size / 8)).export(file_type="obj").encode()
-
-
 @dataclass
-class Gateway:
-    client: TestClient
-    settings: Settings
-    store: ModelStore
-    ready_id: str
-    pending_id: str
-    redis: Any
+class Gateway(InProcessGateway):
+    """The in-process gateway with its model store and a registration still pending."""
 
-    def keys(self) -> list[bytes]:
-        return sorted(self.redis.keys(f"{self.settings.namespace}:*"))
+    store: ModelStore
+    pending_id: str
 
     def store_entries(self) -> list[str]:
         return sorted(p.name for p in self.store.instruments_dir.iterdir())
 
 
 @pytest.fixture
-def gateway(redis_server: RedisServer, namespace: str, tmp_path: Path) -> Iterator[Gateway]:
-    from services.gateway.app import create_app
+def gateway(gateway_settings: GatewaySettings) -> Iterator[Gateway]:
+    pending: list[str] = []
 
-    s = Settings(
-        redis_url=redis_server.url, namespace=namespace, model_store=tmp_path / "store", **LIMITS
-    )
-    store = ModelStore(s.model_store)
-    ready = store.create(filename="tool.obj", data=_box_obj(100.0), name="tool", units="mm")
-    store.update(ready["id"], status="ready", progress=1.0)
-    pending = store.create(filename="other.obj", data=_box_obj(80.0), name="other", units="mm")
-    with TestClient(create_app(s)) as c:
-        yield Gateway(c, s, store, ready["id"], pending["id"], redis_server.client())
+    def add_pending(store: ModelStore) -> None:
+        meta = store.create(filename="other.obj", data=box_obj(80.0), name="other", units="mm")
+        pending.append(meta["id"])
+
+    with in_process_gateway(gateway_settings(**LIMITS), add_pending) as gw:
+        store = ModelStore(gw.settings.model_store)
+        yield Gateway(gw.client, gw.settings, gw.ready_id, gw.redis, store, pending[0])
 
 
 def _valid(gw: Gateway) -> tuple[dict[str, Any], Files]:
@@ -103,8 +81,8 @@ def _valid(gw: Gateway) -> tuple[dict[str, Any], Files]:
     ]
     depth = np.full((H, W), 5000, np.uint16)
     files = {
-        "rgb_0": ("0.png", _png(_rgb(seed=0))),
-        "depth_0": ("0d.png", _png(depth)),
+        "rgb_0": ("0.png", png(_rgb(seed=0))),
+        "depth_0": ("0d.png", png(depth)),
         "rgb_1": ("1.jpg", _jpeg(_rgb(seed=1))),
     }
     req = {"views": views, "options": {"instrument_ids": [gw.ready_id]}}
@@ -155,7 +133,7 @@ def _more_views(n: int) -> Case:
 
 
 def _png_bad_crc() -> bytes:
-    data = bytearray(_png(_rgb()))
+    data = bytearray(png(_rgb()))
     data[len(data) // 2] ^= 0xFF  # inside IDAT: its CRC no longer matches
     return bytes(data)
 
@@ -169,7 +147,7 @@ BIG = _rgb(128, 96)  # 12288 px > 100 x 100
 CASES: list[tuple[str, Case, int, str]] = [
     # calibration entries vs images
     ("image missing for a view", _file("rgb_1", None), 422, "views[1].rgb"),
-    ("image without a view", _file("rgb_7", _png(_rgb())), 422, "files"),
+    ("image without a view", _file("rgb_7", png(_rgb())), 422, "files"),
     ("depth part named but not sent", _set("views.1.depth", "d1"), 422, "views[1].depth"),
     ("duplicate cam_id", _set("views.1.cam_id", 0), 422, "views"),
     # intrinsics
@@ -220,13 +198,13 @@ CASES: list[tuple[str, Case, int, str]] = [
     # corrupt images
     ("rgb not an image", _file("rgb_0", b"GIF89a not a png"), 422, "rgb_0"),
     ("rgb empty", _file("rgb_0", b""), 422, "rgb_0"),
-    ("png truncated", _file("rgb_0", _png(_rgb())[:-200]), 422, "rgb_0"),
+    ("png truncated", _file("rgb_0", png(_rgb())[:-200]), 422, "rgb_0"),
     ("png bad CRC", _file("rgb_0", _png_bad_crc()), 422, "rgb_0"),
     ("jpeg truncated", _file("rgb_1", _jpeg(_rgb())[:-300]), 422, "rgb_1"),
     # depth
-    ("depth 8-bit", _file("depth_0", _png(np.zeros((H, W), np.uint8))), 422, "depth_0"),
-    ("depth 3-channel", _file("depth_0", _png(np.zeros((H, W, 3), np.uint16))), 422, "depth_0"),
-    ("depth wrong shape", _file("depth_0", _png(np.zeros((H, W + 2), np.uint16))), 422, "depth_0"),
+    ("depth 8-bit", _file("depth_0", png(np.zeros((H, W), np.uint8))), 422, "depth_0"),
+    ("depth 3-channel", _file("depth_0", png(np.zeros((H, W, 3), np.uint16))), 422, "depth_0"),
+    ("depth wrong shape", _file("depth_0", png(np.zeros((H, W + 2), np.uint16))), 422, "depth_0"),
     ("depth as jpeg", _file("depth_0", _jpeg(_rgb())), 422, "depth_0"),
     # instruments
     ("unknown instrument", _instruments("unknown"), 404, "options.instrument_ids"),
@@ -240,7 +218,7 @@ CASES: list[tuple[str, Case, int, str]] = [
     # limits (413)
     ("too many views", _more_views(4), 413, "request.views"),
     ("too many pixels", _file("rgb_1", _jpeg(BIG)), 413, "rgb_1"),
-    ("too many bytes", _file("rgb_1", _png(_rgb(300, 300))), 413, "body"),
+    ("too many bytes", _file("rgb_1", png(_rgb(300, 300))), 413, "body"),
     # request syntax
     ("bad job id", _set("job_id", "a b/c"), 422, "job_id"),
     ("unknown backend", _set("options.backends", {"coarse": "magic"}), 422, "backends.coarse"),
