@@ -101,11 +101,12 @@ def grouping_line(dataset: BopMultiViewDataset, args: argparse.Namespace) -> str
 
 
 def prebuild_templates(
-    dataset: BopMultiViewDataset, renderer: Any, cache_dir: str | None, quiet: bool
+    dataset: BopMultiViewDataset, renderer: Any, args: argparse.Namespace
 ) -> None:
-    """Build (or load) every instrument's detection templates into the on-disk cache with a
-    progress bar, so that the detector then only loads them. No-op without a cache."""
-    if cache_dir is None:
+    """With `--masks pipeline`: build (or load) every instrument's detection templates into the
+    --template-cache with a progress bar (none with --quiet), so that the detector then only
+    loads them. No-op with GT masks or without a cache."""
+    if args.masks != "pipeline" or args.template_cache is None:
         return
     from toolsight.detection.descriptors import create_descriptor
     from toolsight.detection.pipeline import DetectionConfig
@@ -114,9 +115,9 @@ def prebuild_templates(
 
     cfg = DetectionConfig()
     descriptor = create_descriptor(cfg.descriptor, **cfg.backend_kwargs.get(cfg.descriptor, {}))
-    cache = TemplateCache(cache_dir)
+    cache = TemplateCache(args.template_cache)
     instruments = load_dataset_instruments(dataset)
-    bar = progress_bar("templates", total=len(instruments), quiet=quiet)
+    bar = progress_bar("templates", total=len(instruments), quiet=args.quiet)
     try:
         for ins in instruments:
             cache.get_or_build(ins, renderer, cfg.templates, descriptor)
@@ -133,8 +134,7 @@ def sample_session(args: argparse.Namespace) -> Iterator[tuple[BopMultiViewDatas
     dataset = open_dataset(args.dataset, args.split, args.rig)
     print(grouping_line(dataset, args))
     with egl_renderer() as renderer, user_errors(ValueError):
-        if args.masks == "pipeline":
-            prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
+        prebuild_templates(dataset, renderer, args)
         yield dataset, renderer
 
 

@@ -125,8 +125,7 @@ def _estimate(
     with egl_renderer() as renderer, rerun_recording(dataset, args.rerun, wrote, names) as recorder:
         what = "GT modal masks as detections" if args.masks == "gt" else "detection pipeline"
         print(f"[demo] estimating poses ({what})")
-        if args.masks == "pipeline":
-            prebuild_templates(dataset, renderer, args.template_cache, args.quiet)
+        prebuild_templates(dataset, renderer, args)
         writer = OverlayWriter(dataset, renderer, overlay_dir, pipe_cfg, names=names, coarse=True)
         result = predict_with_bar(
             dataset,
