@@ -14,7 +14,7 @@ from services.common.http import StageClient, StageError
 from services.common.rig_calibration import calibration_info
 from services.common.rig_store import RigStore, UnknownRigError
 from services.gateway.rig_schemas import RigCalibrationInfo
-from services.refinement.calibrate import CalibrateRequest, CalibrateResponse
+from services.refinement.calibrate import CALIBRATE, CalibrateRequest
 
 if TYPE_CHECKING:
     from services.worker.context import JobRun
@@ -31,9 +31,7 @@ def rig_update(
     rig_id = job.rig_id
     verified = full.verified
     body = CalibrateRequest(
-        job_id=run.job_id,
-        frameset_key=run.frameset_key,
-        instrument_ids=run.ids,
+        **run.stage_fields(),
         rig_id=rig_id,
         instances=list(full.payloads) if verified is not None else [],
         poses=list(verified.poses) if verified is not None else [],
@@ -41,7 +39,7 @@ def rig_update(
     )
     info: RigCalibrationInfo | None
     try:
-        resp = refinement.post("/v1/calibrate", body, CalibrateResponse, run.job_id, run.left())
+        resp = refinement.call(CALIBRATE, body, run.job_id, run.left())
         info = RigCalibrationInfo.model_validate(resp.calibration)
         run.timings["calibration_compute"] = resp.seconds
     except StageError as e:

@@ -14,10 +14,10 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
-from services.common.app import REPLICA, ServiceContext, StageRoute, stage_app_factory
+from services.common.app import ServiceContext, StageRoute, stage_app_factory, stage_timing
 from services.common.backends import StageBackend, detection_config
 from services.common.codec import instance_to_payload, masklet_from_payload
-from services.common.stage_api import AssociateRequest, AssociateResponse
+from services.common.stage_api import ASSOCIATE, AssociateRequest, AssociateResponse
 from toolsight.detection.descriptors import create_descriptor
 from toolsight.detection.descriptors.base import Descriptor
 from toolsight.detection.pipeline import DetectionConfig, associate_views
@@ -79,17 +79,11 @@ class _Backend(StageBackend):
             scored, frameset, diameters, lengths, config.association, req.use_depth
         )
         return AssociateResponse(
-            instances=[instance_to_payload(i) for i in instances],
-            seconds=time.perf_counter() - t0,
-            replica=REPLICA,
+            instances=[instance_to_payload(i) for i in instances], **stage_timing(t0)
         )
 
 
-ROUTES = [
-    StageRoute(
-        "/v1/associate", "associate", AssociateRequest, AssociateResponse, _Backend.associate
-    )
-]
+ROUTES = [StageRoute(ASSOCIATE, "associate", _Backend.associate)]
 create_app = stage_app_factory(
     "association", "Multi-view association of scored masklets into 3D instances.", _Backend, ROUTES
 )

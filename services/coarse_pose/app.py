@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import time
 
-from services.common.app import REPLICA, ServiceContext, StageRoute, stage_app_factory
+from services.common.app import ServiceContext, StageRoute, stage_app_factory, stage_timing
 from services.common.backends import StageBackend
 from services.common.codec import coarse_to_payload, instance_from_payload
-from services.common.stage_api import CoarseRequest, CoarseResponse
+from services.common.stage_api import COARSE, CoarseRequest, CoarseResponse
 
 
 class _Backend(StageBackend):
@@ -26,12 +26,10 @@ class _Backend(StageBackend):
         instance = instance_from_payload(req.instance)
         pipe = self.stages.pose_pipeline(req.instrument_ids, instance.obj_id, req.options)
         coarse = pipe.coarse_instance(frameset, instance)
-        return CoarseResponse(
-            coarse=coarse_to_payload(coarse), seconds=time.perf_counter() - t0, replica=REPLICA
-        )
+        return CoarseResponse(coarse=coarse_to_payload(coarse), **stage_timing(t0))
 
 
-ROUTES = [StageRoute("/v1/coarse", "coarse", CoarseRequest, CoarseResponse, _Backend.coarse)]
+ROUTES = [StageRoute(COARSE, "coarse", _Backend.coarse)]
 create_app = stage_app_factory(
     "coarse_pose", "Multi-view coarse pose of one 3D instance.", _Backend, ROUTES
 )

@@ -18,14 +18,14 @@ from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import AbstractAsyncContextManager, asynccontextmanager
 from dataclasses import dataclass
-from typing import Any, Protocol, TypeVar
+from typing import Any, Protocol, TypedDict, TypeVar
 
 import redis
 from fastapi import FastAPI, HTTPException, Request, Response
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
 
 from services.common.auth import install_internal_token
+from services.common.http import Endpoint
 from services.common.logs import configure_logging, job_id_var
 from services.common.metrics import ServiceMetrics, install_metrics, keep_metrics_outermost
 from services.common.redact import redact_paths
@@ -35,6 +35,18 @@ T = TypeVar("T")
 
 #: Identifies this process in stage responses (which replica served a call).
 REPLICA = f"{socket.gethostname()}:{os.getpid()}"
+
+
+class StageTiming(TypedDict):
+    """The fields every stage answer ends with (`XResponse(..., **stage_timing(t0))`)."""
+
+    seconds: float
+    replica: str
+
+
+def stage_timing(t0: float) -> StageTiming:
+    """A stage answer's compute seconds since `t0` (`time.perf_counter()`) and this replica."""
+    return StageTiming(seconds=time.perf_counter() - t0, replica=REPLICA)
 
 
 def redis_client(settings: Settings) -> redis.Redis:
@@ -247,17 +259,15 @@ class StageRoute:
     (`run_stage`).
 
     Attributes:
-        path: e.g. "/v1/associate".
+        endpoint: its path (e.g. "/v1/associate") and the body's and the answer's pydantic
+            models (`services.common.stage_api.ASSOCIATE`, ...).
         name: the endpoint's name (its OpenAPI operationId is derived from it).
-        request, response: the body's and the answer's pydantic models.
         call: (backend, request body) -> response, e.g. an unbound method of the backend class.
         doc: the endpoint's description in the OpenAPI document (None: none).
     """
 
-    path: str
+    endpoint: Endpoint[Any, Any]
     name: str
-    request: type[BaseModel]
-    response: type[BaseModel]
     call: Callable[[Any, Any], Any]
     doc: str | None = None
 
@@ -275,15 +285,15 @@ def add_stage_route(app: FastAPI, route: StageRoute) -> None:
     endpoint.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
         [
             inspect.Parameter(
-                "req", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=route.request
+                "req", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=route.endpoint.request
             ),
             inspect.Parameter(
                 "request", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=Request
             ),
         ],
-        return_annotation=route.response,
+        return_annotation=route.endpoint.response,
     )
-    app.post(route.path, response_model=route.response, tags=["stage"])(endpoint)
+    app.post(route.endpoint.path, response_model=route.endpoint.response, tags=["stage"])(endpoint)
 
 
 class AppFactory(Protocol):

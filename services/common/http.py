@@ -7,12 +7,24 @@ from __future__ import annotations
 import itertools
 import threading
 import time
-from typing import Any, TypeVar
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
 
 import httpx
 from pydantic import BaseModel
 
+Q = TypeVar("Q", bound=BaseModel)
 R = TypeVar("R", bound=BaseModel)
+
+
+@dataclass(frozen=True)
+class Endpoint(Generic[Q, R]):
+    """One `POST` endpoint of a stage service: its path, the body's model and the answer's
+    (the stage app serves it, `StageClient.call` calls it)."""
+
+    path: str
+    request: type[Q]
+    response: type[R]
 
 
 class StageError(RuntimeError):
@@ -102,3 +114,9 @@ class StageClient:
             time.sleep(pause)
             pause = min(pause * 2, 1.0)
         raise StageError(self.stage, 503, f"no replica reachable ({self.urls}): {last}")
+
+    def call(
+        self, endpoint: Endpoint[Q, R], body: Q, job_id: str = "", timeout_s: float | None = None
+    ) -> R:
+        """`post` of `body` to `endpoint` -> its answer model."""
+        return self.post(endpoint.path, body, endpoint.response, job_id, timeout_s)

@@ -14,6 +14,7 @@ from services.common.codec import (
     Payload,
     PosePayload,
 )
+from services.common.http import Endpoint
 from services.common.tracks import CamMask, TrackPayload, TrackStart, TrackUpdatePayload
 from toolsight.pose.pipeline import PipelineConfig
 
@@ -177,3 +178,13 @@ class TrackResponse(Payload):
     tracks: list[TrackPayload] = Field(description="the tracks after the update and starts")
     seconds: float
     replica: str
+
+
+#: The stage endpoints (the refinement's `/v1/calibrate` is `services.refinement.calibrate`).
+PROPOSE = Endpoint("/v1/propose", ProposeRequest, ProposeResponse)
+ASSOCIATE = Endpoint("/v1/associate", AssociateRequest, AssociateResponse)
+COARSE = Endpoint("/v1/coarse", CoarseRequest, CoarseResponse)
+REFINE = Endpoint("/v1/refine", RefineRequest, RefineResponse)
+GATE = Endpoint("/v1/gate", GateRequest, GateResponse)
+VERIFY = Endpoint("/v1/verify", VerifyRequest, VerifyResponse)
+TRACK = Endpoint("/v1/track", TrackRequest, TrackResponse)

@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import time
 
-from services.common.app import REPLICA, ServiceContext, StageRoute, stage_app_factory
+from services.common.app import ServiceContext, StageRoute, stage_app_factory, stage_timing
 from services.common.backends import StageBackend
 from services.common.codec import masklet_to_payload
-from services.common.stage_api import ProposeRequest, ProposeResponse
+from services.common.stage_api import PROPOSE, ProposeRequest, ProposeResponse
 
 
 class _Backend(StageBackend):
@@ -31,12 +31,11 @@ class _Backend(StageBackend):
         return ProposeResponse(
             cam_id=req.cam_id,
             masklets=[masklet_to_payload(m) for m in masklets],
-            seconds=time.perf_counter() - t0,
-            replica=REPLICA,
+            **stage_timing(t0),
         )
 
 
-ROUTES = [StageRoute("/v1/propose", "propose", ProposeRequest, ProposeResponse, _Backend.propose)]
+ROUTES = [StageRoute(PROPOSE, "propose", _Backend.propose)]
 create_app = stage_app_factory(
     "proposals", "Masklet proposals, descriptors and CNOS scoring of one view.", _Backend, ROUTES
 )

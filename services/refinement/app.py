@@ -14,18 +14,9 @@ from __future__ import annotations
 from typing import Any
 
 from services.common.app import REPLICA, StageRoute, stage_app_factory
-from services.common.stage_api import (
-    GateRequest,
-    GateResponse,
-    RefineRequest,
-    RefineResponse,
-    TrackRequest,
-    TrackResponse,
-    VerifyRequest,
-    VerifyResponse,
-)
+from services.common.stage_api import GATE, REFINE, TRACK, VERIFY
 from services.refinement.backend import RefinementBackend
-from services.refinement.calibrate import CalibrateRequest, CalibrateResponse, calibrate
+from services.refinement.calibrate import CALIBRATE, CalibrateRequest, calibrate
 
 
 def _calibrate(backend: RefinementBackend, req: CalibrateRequest) -> Any:
@@ -34,36 +25,28 @@ def _calibrate(backend: RefinementBackend, req: CalibrateRequest) -> Any:
 
 _B = RefinementBackend
 ROUTES = [
-    StageRoute("/v1/refine", "refine", RefineRequest, RefineResponse, _B.refine),
+    StageRoute(REFINE, "refine", _B.refine),
     StageRoute(
-        "/v1/gate",
+        GATE,
         "gate",
-        GateRequest,
-        GateResponse,
         _B.gate,
         "The coarse gate: verify the coarse poses; instances below `gate` skip refinement.",
     ),
     StageRoute(
-        "/v1/verify",
+        VERIFY,
         "verify",
-        VerifyRequest,
-        VerifyResponse,
         _B.verify,
         "The verified status, confidence and rendered masks of a frame set's final poses.",
     ),
     StageRoute(
-        "/v1/track",
+        TRACK,
         "track",
-        TrackRequest,
-        TrackResponse,
         _B.track,
         "Tracking mode: one tracked update of the request's tracks and/or (re)starts.",
     ),
     StageRoute(
-        "/v1/calibrate",
+        CALIBRATE,
         "calibrate_rig",
-        CalibrateRequest,
-        CalibrateResponse,
         _calibrate,
         "Add a frame set's verified poses to a rig's calibration (services/refinement/\n"
         "calibrate.py).",

@@ -8,7 +8,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, TypeVar
 
-from services.common.app import REPLICA, ServiceContext
+from services.common.app import REPLICA, ServiceContext, stage_timing
 from services.common.backends import StageBackend, pipeline_config
 from services.common.codec import (
     CamPose,
@@ -83,9 +83,7 @@ class RefinementBackend(StageBackend):
         instance = instance_from_payload(req.instance)
         pipe = self.stages.pose_pipeline(req.instrument_ids, instance.obj_id, req.options)
         pose = pipe.refine_instance(frameset, instance, coarse_from_payload(req.coarse))
-        return RefineResponse(
-            pose=pose_to_payload(pose), seconds=time.perf_counter() - t0, replica=REPLICA
-        )
+        return RefineResponse(pose=pose_to_payload(pose), **stage_timing(t0))
 
     def pose_instruments(
         self, req: StageRequest, obj_ids: set[int], opts: PoseOptions
@@ -135,8 +133,7 @@ class RefinementBackend(StageBackend):
         return GateResponse(
             confidences=conf,
             gate=config.coarse_gate,
-            seconds=time.perf_counter() - t0,
-            replica=REPLICA,
+            **stage_timing(t0),
         )
 
     def verify(self, req: VerifyRequest) -> VerifyResponse:
@@ -148,8 +145,7 @@ class RefinementBackend(StageBackend):
                 [CamMask(cam_id=c, mask=encode_mask(m)) for c, m in sorted(ms.items())]
                 for ms in out.masks
             ],
-            seconds=time.perf_counter() - t0,
-            replica=REPLICA,
+            **stage_timing(t0),
         )
 
     def track(self, req: TrackRequest) -> TrackResponse:

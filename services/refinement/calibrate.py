@@ -24,6 +24,7 @@ from services.common.codec import (
     instance_from_payload,
     pose_from_payload,
 )
+from services.common.http import Endpoint
 from services.common.rig_calibration import add_frame_set, calibration_info, stored_instrument_ids
 from services.common.rig_store import RigStore
 from services.common.stage_api import PoseOptions, StageRequest
@@ -52,6 +53,9 @@ class CalibrateResponse(Payload):
     calibration: dict[str, Any] = Field(description="the rig's `RigCalibrationInfo` after it")
     seconds: float
     replica: str
+
+
+CALIBRATE = Endpoint("/v1/calibrate", CalibrateRequest, CalibrateResponse)
 
 
 def calibrate(backend: RefinementBackend, req: CalibrateRequest, replica: str) -> CalibrateResponse:

@@ -18,15 +18,21 @@ from pydantic import BaseModel
 
 from services.common.auth import internal_headers
 from services.common.codec import InstancePayload, coarse_from_payload, pose_to_payload
-from services.common.http import StageClient, StageError
+from services.common.http import Endpoint, StageClient, StageError
 from services.common.settings import Settings
 from services.common.stage_api import (
+    ASSOCIATE,
+    COARSE,
+    GATE,
+    PROPOSE,
+    REFINE,
+    TRACK,
+    VERIFY,
     AssociateRequest,
     AssociateResponse,
     CoarseRequest,
     CoarseResponse,
     GateRequest,
-    GateResponse,
     ProposeRequest,
     ProposeResponse,
     RefineRequest,
@@ -41,6 +47,7 @@ from services.common.tracks import TrackPayload, TrackStart
 from services.worker.context import JobRun
 
 T = TypeVar("T")
+Q = TypeVar("Q", bound=BaseModel)
 R = TypeVar("R", bound=BaseModel)
 
 #: the coarse and refined pose of one instance (a gated one: its `gated_pose`, not refined).
@@ -72,8 +79,8 @@ class StageCalls:
         budget = run.left()
         futs = [
             self.submit(
-                self.proposals.post,
-                "/v1/propose",
+                self.proposals.call,
+                PROPOSE,
                 ProposeRequest(
                     **run.stage_fields(),
                     cam_id=c,
@@ -81,7 +88,6 @@ class StageCalls:
                     descriptor=opts.descriptor,
                     use_depth=opts.use_depth,
                 ),
-                ProposeResponse,
                 run.job_id,
                 budget,
             )
@@ -97,7 +103,7 @@ class StageCalls:
             use_depth=opts.use_depth,
             views=[ViewMasklets(cam_id=p.cam_id, masklets=p.masklets) for p in proposed],
         )
-        assoc = _post(self.association, "/v1/associate", associate, AssociateResponse, run)
+        assoc = _post(self.association, ASSOCIATE, associate, run)
         run.timings["association"] = time.perf_counter() - t0
         run.timings["proposals_compute"] = sum(p.seconds for p in proposed)
         run.timings["association_compute"] = assoc.seconds
@@ -136,7 +142,7 @@ class StageCalls:
 
     def _coarse(self, run: JobRun, p: InstancePayload) -> CoarseResponse:
         req = CoarseRequest(**run.stage_fields(), instance=p, options=run.job.options.pose)
-        return _post(self.coarse, "/v1/coarse", req, CoarseResponse, run)
+        return _post(self.coarse, COARSE, req, run)
 
     def _gate(
         self, run: JobRun, payloads: Sequence[InstancePayload], coarse: list[CoarseResponse]
@@ -149,16 +155,16 @@ class StageCalls:
             coarse=[c.coarse for c in coarse],
             options=run.job.options.pose,
         )
-        gate = _post(self.refinement, "/v1/gate", req, GateResponse, run)
+        gate = _post(self.refinement, GATE, req, run)
         if len(gate.confidences) != len(coarse):
-            raise _misaligned("/v1/gate", f"{len(gate.confidences)} confidences", len(coarse))
+            raise _misaligned(GATE.path, f"{len(gate.confidences)} confidences", len(coarse))
         _timed(run, "gate", t1, gate.seconds)
         return gate.confidences, gate.gate
 
     def _refine(self, run: JobRun, p: InstancePayload, c: CoarseResponse) -> RefineResponse:
         opts = run.job.options.pose
         req = RefineRequest(**run.stage_fields(), instance=p, coarse=c.coarse, options=opts)
-        return _post(self.refinement, "/v1/refine", req, RefineResponse, run)
+        return _post(self.refinement, REFINE, req, run)
 
     def verify(
         self, run: JobRun, payloads: Sequence[InstancePayload], posed: Sequence[Posed]
@@ -172,10 +178,10 @@ class StageCalls:
             poses=[r.pose for _, r in posed],
             options=run.job.options.pose,
         )
-        resp = _post(self.refinement, "/v1/verify", req, VerifyResponse, run)
+        resp = _post(self.refinement, VERIFY, req, run)
         if len(resp.poses) != len(payloads) or len(resp.masks) != len(payloads):
             answered = f"{len(resp.poses)} poses and {len(resp.masks)} mask sets"
-            raise _misaligned("/v1/verify", answered, len(payloads))
+            raise _misaligned(VERIFY.path, answered, len(payloads))
         _timed(run, "verification", t0, resp.seconds)
         return resp
 
@@ -195,16 +201,16 @@ class StageCalls:
             start=start or [],
             use_depth=run.job.options.use_depth,
         )
-        return _post(self.refinement, "/v1/track", req, TrackResponse, run)
+        return _post(self.refinement, TRACK, req, run)
 
     def close(self) -> None:
         self.pool.shutdown(wait=False)
 
 
-def _post(stage: StageClient, path: str, body: BaseModel, response: type[R], run: JobRun) -> R:
-    """`stage.post` of one stage request of `run`, capped by the job's deadline (`run.left()`,
+def _post(stage: StageClient, endpoint: Endpoint[Q, R], body: Q, run: JobRun) -> R:
+    """`stage.call` of one stage request of `run`, capped by the job's deadline (`run.left()`,
     which raises `JobAborted` first when the job is cancelled or past it)."""
-    return stage.post(path, body, response, run.job_id, run.left())
+    return stage.call(endpoint, body, run.job_id, run.left())
 
 
 def _misaligned(path: str, answered: str, instances: int) -> StageError:
