@@ -6,6 +6,7 @@ tests/services/test_light_client.py."""
 from __future__ import annotations
 
 import asyncio
+import inspect
 import json
 import subprocess
 import sys
@@ -309,6 +310,34 @@ def test_async_twin_retries_and_types_the_answer() -> None:
     assert calls[0].headers["idempotency-key"] == calls[1].headers["idempotency-key"]
     T = result.pose("a1")
     assert T is not None and T.shape == (4, 4)
+
+
+def test_async_twin_polls_with_its_sleep_and_has_the_same_methods() -> None:
+    statuses = iter(["rendering", "ready"])
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        body = {"id": "i1", "name": "tool", "obj_id": 1, "status": next(statuses)}
+        return httpx.Response(200, json=body)
+
+    waits: list[float] = []
+
+    async def sleep(s: float) -> None:
+        waits.append(s)
+
+    async def main() -> list[Any]:
+        transport = httpx.MockTransport(handler)
+        async with AsyncClient("http://gw", transport=transport, sleep=sleep) as c:
+            return await c.wait_ready("i1", poll_s=0.25)
+
+    (ready,) = asyncio.run(main())
+    assert ready.status == "ready" and waits == [0.25]
+    for name in ("send", "register", "wait_ready", "estimate", "submit_parts", "wait_job"):
+        sync_method, async_method = getattr(Client, name), getattr(AsyncClient, name)
+        assert inspect.signature(async_method) == inspect.signature(sync_method)
+        assert async_method.__doc__ == sync_method.__doc__ and sync_method.__doc__
+        assert inspect.iscoroutinefunction(async_method)
+    bound = inspect.signature(Client("http://gw").wait_job)
+    assert list(bound.parameters) == ["job_id", "timeout_s", "poll_s"]
 
 
 def test_bad_input_names_the_argument(tmp_path: Path) -> None:
