@@ -324,6 +324,7 @@ class _Track:
     T: np.ndarray  # (4, 4) last accepted pose, mm
     T_before: np.ndarray | None  # the accepted pose of the frame before, for the velocity
     models: dict[int, _ColourModel] = field(default_factory=dict)
+    coarse_first: bool = False  # "sparse": the last step came from a coarse search: start there
 
 
 @dataclass
@@ -575,13 +576,15 @@ class Tracker:
         t_pred = (time.perf_counter() - t0) / len(tracks)
         sc = cfg.sparse
         tins = [self._inputs(tr, fs, occ[k]) for k, tr in enumerate(tracks)]
+        # a track that the last frame found only by a coarse search starts from one
+        coarse = [sc.coarse_always or tr.coarse_first for tr in tracks]
         starts = list(preds)
-        if sc.coarse_always:
-            for k, (model, tin, T_pred) in enumerate(zip(models, tins, preds, strict=True)):
-                T_c = coarse_translation(
-                    model, fs, tin, T_pred, cfg.color_bins, sc.coarse_radius_px
-                )
-                starts[k] = T_pred if T_c is None else T_c
+        for k in np.nonzero(coarse)[0]:
+            T_c = coarse_translation(
+                models[k], fs, tins[k], preds[k], cfg.color_bins, sc.coarse_radius_px
+            )
+            coarse[k] = T_c is not None
+            starts[k] = preds[k] if T_c is None else T_c
         # all tracks' correspondence lines and depth points in one vectorised pass
         results = track_sparse_many(models, fs, tins, starts, sc, cfg.color_bins)
         ups = [
@@ -589,7 +592,7 @@ class Tracker:
             for tr, res, T_pred in zip(tracks, results, preds, strict=True)
         ]
         if not sc.coarse_always:
-            self._retry_sparse(tracks, models, fs, tins, preds, results, ups, frameset)
+            self._retry_sparse(tracks, models, fs, tins, preds, coarse, results, ups, frameset)
         t_refine = (time.perf_counter() - t0) / len(tracks) - t_pred
         lost: list[int] = []
         for k, (tr, upd, res) in enumerate(zip(tracks, ups, results, strict=True)):
@@ -613,20 +616,29 @@ class Tracker:
         fs: FrameStack,
         tins: Sequence[TrackInputs],
         preds: Sequence[np.ndarray],
+        coarse: Sequence[bool],
         results: list[SparseTrackResult],
         ups: list[TrackUpdate],
         frameset: FrameSet,
     ) -> None:
-        """The tracks whose step was not accepted, beyond the correspondence lines' reach?
-        Search (`coarse_translation`), then step once more, all retried tracks in one pass;
-        an accepted retry replaces the track's result and update in place."""
+        """Step once more the tracks whose step was not accepted, all in one pass, from the
+        other start: beyond the correspondence lines' reach, the coarse search's
+        (`coarse_translation`); after a coarse start (`coarse[k]`), the prediction. An
+        accepted retry replaces the track's result and update in place; each track's
+        `coarse_first` follows where its accepted step started."""
         cfg, sc = self.config, self.config.sparse
         retry, starts = [], []
         for k, upd in enumerate(ups):
             if upd.path == TrackPath.TRACKED:
+                tracks[k].coarse_first = coarse[k]
                 continue
-            T_c = coarse_translation(
-                models[k], fs, tins[k], preds[k], cfg.color_bins, sc.coarse_radius_px
+            tracks[k].coarse_first = False
+            T_c = (
+                preds[k]
+                if coarse[k]
+                else coarse_translation(
+                    models[k], fs, tins[k], preds[k], cfg.color_bins, sc.coarse_radius_px
+                )
             )
             if T_c is not None:
                 retry.append(k)
@@ -640,8 +652,10 @@ class Tracker:
             upd2 = self._judge_sparse(tracks[k], res2, preds[k], frameset)
             if upd2.path == TrackPath.TRACKED:
                 ups[k], results[k] = upd2, res2
+                tracks[k].coarse_first = not coarse[k]
             else:
-                ups[k].message += f"; after a coarse search: {upd2.message}"
+                search = "the prediction" if coarse[k] else "a coarse search"
+                ups[k].message += f"; after {search}: {upd2.message}"
 
     def _judge_sparse(
         self, tr: _Track, res: SparseTrackResult, T_pred: np.ndarray, frameset: FrameSet
