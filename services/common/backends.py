@@ -11,7 +11,9 @@ from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import Any, Protocol, TypeVar
+
+import redis
 
 from services.common.frames import FrameStore
 from services.common.model_store import ModelStore, UnknownInstrumentError
@@ -22,9 +24,6 @@ from toolsight.detection.templates import TemplateConfig
 from toolsight.instruments import Instrument
 from toolsight.pose.pipeline import PipelineConfig, PosePipeline
 from toolsight.render import Renderer, create_renderer
-
-if TYPE_CHECKING:
-    from services.common.app import ServiceContext
 
 _WEIGHTED = {"sam2", "dinov2", "foundationpose"}
 
@@ -147,11 +146,18 @@ def _cached(
     return value
 
 
+class StageContext(Protocol):
+    """What a stage backend is built from (`services.common.app.ServiceContext`)."""
+
+    settings: Settings
+    redis: redis.Redis
+
+
 class StageBackend:
     """The base of a stage service's backend (`ctx.backend`, its `init`): the core objects
     (`stages`) and the frame store (`frames`) every stage computes with."""
 
-    def __init__(self, ctx: ServiceContext) -> None:
+    def __init__(self, ctx: StageContext) -> None:
         s = ctx.settings
         self.stages = StageBackends(s)
         self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)
