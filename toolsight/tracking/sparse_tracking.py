@@ -406,10 +406,15 @@ def _model_rows(
     use: np.ndarray,
     n_max: int,
     surface: bool,
+    cache: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Virtual camera index (M,) and the models' packed rows (M, 8) (or (M, 6) of surface
     points; `SparseModel.rows`) of the valid points of each virtual camera's viewpoint, at
-    most `n_max` each."""
+    most `n_max` each. `cache` (one step's: the same models, `use` and `n_max`) keeps them
+    by viewpoints: the rounds of a step mostly keep theirs."""
+    key = (surface, views.tobytes())
+    if cache is not None and key in cache:
+        return cache[key]
     C = len(views) // len(models)
     cis: list[np.ndarray] = []
     rows: list[np.ndarray] = []
@@ -419,9 +424,10 @@ def _model_rows(
         valid = valid_all[vk] & use[k * C : (k + 1) * C, None]
         cis.append(np.nonzero(valid)[0] + k * C)
         rows.append(packed[vk][valid])
-    if len(models) == 1:
-        return cis[0], rows[0]
-    return np.concatenate(cis), np.concatenate(rows)
+    out = (cis[0], rows[0]) if len(models) == 1 else (np.concatenate(cis), np.concatenate(rows))
+    if cache is not None:
+        cache[key] = out
+    return out
 
 
 def _contour(
@@ -431,10 +437,11 @@ def _contour(
     views: np.ndarray,
     use: np.ndarray,
     max_lines: int,
+    cache: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> _Contour:
     """Contour points of the K tracks' viewpoints (`T_co`, `views`, `use`: per virtual camera,
-    (K C, 4, 4) / (K C,) / (K C,) bool)."""
-    ci, rows = _model_rows(models, views, use, max_lines, surface=False)
+    (K C, 4, 4) / (K C,) / (K C,) bool; `cache`: `_model_rows`')."""
+    ci, rows = _model_rows(models, views, use, max_lines, False, cache)
     cam = ci % len(fs.cam_ids)
     P, N, fg, bg = rows[:, :3], rows[:, 3:6], rows[:, 6], rows[:, 7]
     X = _to_cam(T_co, ci, P)
@@ -582,10 +589,12 @@ def _depth_points(
     views: np.ndarray,
     tol_mm: float,
     cfg: SparseTrackConfig,
+    cache: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> _Depth:
     assert fs.depth is not None
     C = len(fs.cam_ids)
-    ci, rows = _model_rows(models, views, np.ones(len(views), bool), cfg.max_points, True)
+    use = np.ones(len(views), bool)
+    ci, rows = _model_rows(models, views, use, cfg.max_points, True, cache)
     cam = ci % C
     Q, QN = rows[:, :3], rows[:, 3:]
     X = _to_cam(T_co, ci, Q)
@@ -724,12 +733,13 @@ def track_sparse_many(
     learn: tuple[_Contour, np.ndarray, np.ndarray, np.ndarray] | None = None
     n_proj = np.zeros(K, np.int64)
     ks = np.arange(K + 1)
+    rows: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] = {}
     for i_round, rnd in enumerate(cfg.rounds):
         final = i_round == len(cfg.rounds) - 1
         offs = _sample_offsets(rnd.stride_px, rnd.half_samples)
         T_co = _camera_poses(fs, T)
         views = _views_many(models, T_co)
-        c = _contour(models, fs, T_co, views, tin.has_colour, cfg.max_lines)
+        c = _contour(models, fs, T_co, views, tin.has_colour, cfg.max_lines, rows)
         n_proj = np.bincount(c.ci // C, minlength=K)
         p, b = _line_samples(fs, tin, c, offs, cfg, bins)
         mu, var, usable = _posterior(p, rnd.stride_px, rnd.half_samples, cfg)
@@ -742,7 +752,7 @@ def track_sparse_many(
             last = (c, mu, _near_score(p[usable], offs, max(cfg.score_px, rnd.stride_px)))
         dep, db = None, ks
         if fs.depth is not None:
-            dep = _depth_points(models, fs, tin, T_co, views, rnd.depth_tol_mm, cfg)
+            dep = _depth_points(models, fs, tin, T_co, views, rnd.depth_tol_mm, cfg, rows)
             last_depth = dep
             db = np.searchsorted(dep.ci // C, ks)
         # coarse rounds trust depth less: projective associations are loose there
