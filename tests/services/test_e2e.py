@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,14 +25,16 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.services.conftest import model_zip
+from tests.conftest import uncluttered
+from tests.services.conftest import frameset_parts, model_zip
 from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import SynthConfig, generate_dataset
+from toolsight.data.synth import generate_dataset
 from toolsight.eval.coco_results import decode_rle
 from toolsight.render.base import Renderer
 from toolsight.versions import library_versions
 
 if TYPE_CHECKING:
+    from services.common.codec import InstancePayload
     from tests.services.conftest import Processes, RedisServer, RunStack
     from toolsight.estimator import FrameSetEstimate
     from toolsight.pose.pipeline import PipelineConfig
@@ -55,17 +57,7 @@ class Stack:
 
 def _make_dataset(out: Path) -> BopMultiViewDataset:
     """A 5-view synthetic scene with two registered instruments (scalpel, forceps)."""
-    cfg = SynthConfig(
-        recordings=1,
-        frames=1,
-        seed=3,
-        instruments=("scalpel", "forceps"),
-        instruments_per_frame=(2, 2),
-        distractors=(0, 0),
-        poles=(0, 0),
-        occluders=(0, 0),
-    )
-    generate_dataset(out, cfg)
+    generate_dataset(out, uncluttered(("scalpel", "forceps"), seed=3))
     return BopMultiViewDataset(out)
 
 
@@ -132,25 +124,7 @@ def _register_all(stack: Stack) -> dict[int, str]:
 def _request_parts(
     dataset: BopMultiViewDataset, extra: dict[str, Any] | None = None
 ) -> tuple[dict[str, Any], dict[str, tuple[str, bytes]]]:
-    (sample,) = dataset.multiview_samples()
-    views, files = [], {}
-    for cam_id, (scene_id, im_id) in sorted(sample.images.items()):
-        sc = json.loads((dataset.scene_dir(scene_id) / "scene_camera.json").read_text())
-        e = sc[str(im_id)]
-        views.append(
-            {
-                "cam_id": cam_id,
-                "K": e["cam_K"],
-                "cam_R_w2c": e["cam_R_w2c"],
-                "cam_t_w2c": e["cam_t_w2c"],
-                "depth_scale": e["depth_scale"],
-                "timestamp_us": e["time_us"],
-            }
-        )
-        rgb, depth = dataset.rgb_path(scene_id, im_id), dataset.depth_path(scene_id, im_id)
-        assert rgb is not None and depth is not None
-        files[f"rgb_{cam_id}"] = (rgb.name, rgb.read_bytes())
-        files[f"depth_{cam_id}"] = (depth.name, depth.read_bytes())
+    views, files = frameset_parts(dataset)
     return {"views": views, **(extra or {})}, files
 
 
@@ -319,18 +293,57 @@ def test_a_frame_set_showing_nothing_answers_absent_or_rejected(stack: Stack) ->
     assert all(g["status"] == "rejected" for g in out["instances"])
 
 
-def test_verify_refuses_a_bad_payload_with_422(stack: Stack) -> None:
-    from services.common.codec import PosePayload, encode_array, instance_to_payload
-    from services.common.stage_api import VerifyRequest
+def _one_instance(obj_id: int) -> InstancePayload:
+    """The payload of one instance of `obj_id` seen in camera 0 (a 20 x 10 px mask)."""
+    from services.common.codec import instance_to_payload
     from toolsight.detection.types import Instance3D, Masklet
 
-    ids = _register_all(stack)
-    obj = min(ids)
     mask = np.zeros((48, 64), bool)
     mask[10:20, 10:30] = True
-    inst = Instance3D(obj, np.zeros(3), 0.5, {0: Masklet.from_mask(0, mask)})
+    inst = Instance3D(obj_id, np.zeros(3), 0.5, {0: Masklet.from_mask(0, mask)})
+    return instance_to_payload(inst)
+
+
+def _stage_request(ids: dict[int, str], **fields: Any) -> dict[str, Any]:
+    """The fields of a well-formed request of a refinement stage route for
+    `_one_instance(min(ids))`, of a frame set never stored; `fields`: the route's own (its
+    poses)."""
+    instances = [_one_instance(min(ids))]
+    return {
+        "frameset_key": uuid.uuid4().hex,
+        "instrument_ids": list(ids.values()),
+        "instances": instances,
+        **fields,
+    }
+
+
+def _assert_poses_must_align(
+    post: Callable[[dict[str, Any]], httpx.Response], body: dict[str, Any], key: str, noun: str
+) -> None:
+    """422 naming the problem for: no `key`, none of them, or one of another obj_id."""
+    obj = body["instances"][0]["obj_id"]
+    r = post({k: v for k, v in body.items() if k != key})  # a missing field
+    assert r.status_code == 422 and key in r.text, r.text
+    r = post({**body, key: []})  # not aligned with the instances
+    assert r.status_code == 422 and f"1 instances but 0 {noun}" in r.text, r.text
+    r = post({**body, key: [{**body[key][0], "obj_id": obj + 100}]})
+    assert r.status_code == 422 and f"instances[0].obj_id {obj} != {key}[0].obj_id" in r.text
+
+
+def _refinement_post(stack: Stack, route: str) -> Callable[[dict[str, Any]], httpx.Response]:
+    def post(body: dict[str, Any]) -> httpx.Response:
+        return httpx.post(f"{stack.refinement}/v1/{route}", json=body, timeout=30)
+
+    return post
+
+
+def test_verify_refuses_a_bad_payload_with_422(stack: Stack) -> None:
+    from services.common.codec import PosePayload, encode_array
+    from services.common.stage_api import VerifyRequest
+
+    ids = _register_all(stack)
     pose = PosePayload(
-        obj_id=obj,
+        obj_id=min(ids),
         T_world_from_obj=encode_array(np.eye(4)),
         T_cam_from_obj=[],
         coarse_score=0.5,
@@ -340,23 +353,10 @@ def test_verify_refuses_a_bad_payload_with_422(stack: Stack) -> None:
         n_views=1,
         status="ok",
     )
-    good = VerifyRequest(
-        frameset_key=uuid.uuid4().hex,  # well formed, never stored
-        instrument_ids=list(ids.values()),
-        instances=[instance_to_payload(inst)],
-        poses=[pose],
-    )
-
-    def post(body: dict[str, Any]) -> httpx.Response:
-        return httpx.post(stack.refinement + "/v1/verify", json=body, timeout=30)
-
+    good = VerifyRequest(**_stage_request(ids, poses=[pose]))
+    post = _refinement_post(stack, "verify")
     body = json.loads(good.model_dump_json())
-    r = post({k: v for k, v in body.items() if k != "poses"})  # a missing field
-    assert r.status_code == 422 and "poses" in r.text, r.text
-    r = post({**body, "poses": []})  # not aligned with the instances
-    assert r.status_code == 422 and "1 instances but 0 poses" in r.text, r.text
-    r = post({**body, "poses": [{**body["poses"][0], "obj_id": obj + 100}]})
-    assert r.status_code == 422 and f"instances[0].obj_id {obj} != poses[0].obj_id" in r.text
+    _assert_poses_must_align(post, body, "poses", "poses")
     r = post({**body, "poses": [{**body["poses"][0], "status": "fine"}]})
     assert r.status_code == 422, r.text
     r = post({**body, "frameset_key": "../x"})
@@ -390,18 +390,13 @@ def test_instruments_not_ready_are_left_out_with_the_reason(stack: Stack) -> Non
 
 
 def test_gate_rejects_bad_payloads_with_422(stack: Stack) -> None:
-    from services.common.codec import coarse_to_payload, instance_to_payload
+    from services.common.codec import coarse_to_payload
     from services.common.stage_api import GateRequest
-    from toolsight.detection.types import Instance3D, Masklet
     from toolsight.pose.types import CoarseEstimate
 
     ids = _register_all(stack)
-    obj = min(ids)
-    mask = np.zeros((48, 64), bool)
-    mask[10:20, 10:30] = True
-    inst = Instance3D(obj, np.zeros(3), 0.5, {0: Masklet.from_mask(0, mask)})
     coarse = CoarseEstimate(
-        obj_id=obj,
+        obj_id=min(ids),
         T_world_from_obj=np.eye(4),
         score=0.5,
         runner_up_margin=0.1,
@@ -411,23 +406,10 @@ def test_gate_rejects_bad_payloads_with_422(stack: Stack) -> None:
         n_views=1,
         seconds=0.01,
     )
-    good = GateRequest(
-        frameset_key=uuid.uuid4().hex,  # well formed, never stored
-        instrument_ids=list(ids.values()),
-        instances=[instance_to_payload(inst)],
-        coarse=[coarse_to_payload(coarse)],
-    )
-
-    def post(body: dict[str, Any]) -> httpx.Response:
-        return httpx.post(stack.refinement + "/v1/gate", json=body, timeout=30)
-
+    good = GateRequest(**_stage_request(ids, coarse=[coarse_to_payload(coarse)]))
+    post = _refinement_post(stack, "gate")
     body = json.loads(good.model_dump_json())
-    r = post({k: v for k, v in body.items() if k != "coarse"})  # a missing field
-    assert r.status_code == 422 and "coarse" in r.text, r.text
-    r = post({**body, "coarse": []})  # not aligned with the instances
-    assert r.status_code == 422 and "1 instances but 0 coarse poses" in r.text, r.text
-    r = post({**body, "coarse": [{**body["coarse"][0], "obj_id": obj + 100}]})
-    assert r.status_code == 422 and f"instances[0].obj_id {obj} != coarse[0].obj_id" in r.text
+    _assert_poses_must_align(post, body, "coarse", "coarse poses")
     r = post(body)  # well formed, but its frame set is not stored
     assert r.status_code == 410, r.text
 
