@@ -383,7 +383,7 @@ class _Contour:
     P: np.ndarray  # (N, 3) object frame
     uv: np.ndarray  # (N, 2) px
     n: np.ndarray  # (N, 2) unit outward image normal
-    z: np.ndarray  # (N,) camera depth, mm
+    X: np.ndarray  # (N, 3) camera frame, mm (at the pose the points were projected at)
     fg_px: np.ndarray  # (N,) object extent inwards, px
     bg_px: np.ndarray  # (N,) background extent outwards, px
 
@@ -394,7 +394,7 @@ class _Contour:
             self.P[sel],
             self.uv[sel],
             self.n[sel],
-            self.z[sel],
+            self.X[sel],
             self.fg_px[sel],
             self.bg_px[sel],
         )
@@ -457,7 +457,7 @@ def _contour(
         P[k],
         uv[k],
         n2[k] / nn[k, None],
-        X[k, 2],
+        X[k],
         (fg * f_over_z)[k],
         (bg * f_over_z)[k],
     )
@@ -485,14 +485,14 @@ def _line_samples(
     p = np.take(tin.p_object, c.ci[:, None] * nb + b)
     if fs.depth is not None:
         d = _gather(fs.depth, c.ci, C, flat, 0.0)
-        info &= ~((d > 0) & (d < c.z[:, None] - cfg.occlusion_mm))
+        info &= ~((d > 0) & (d < c.X[:, 2, None] - cfg.occlusion_mm))
     if tin.occluder_z is not None:
         oz, cell = tin.occluder_z, tin.occluder_cell
         _, oh, ow = oz.shape
         cells = (c.ci[:, None] * oh + np.minimum(yc // cell, oh - 1)) * ow + np.minimum(
             xc // cell, ow - 1
         )
-        info &= ~(np.take(oz, cells) < c.z[:, None] - 0.5 * cfg.occlusion_mm)
+        info &= ~(np.take(oz, cells) < c.X[:, 2, None] - 0.5 * cfg.occlusion_mm)
     p[~info] = np.nan
     return p, b
 
@@ -573,6 +573,7 @@ class _Depth:
     Q: np.ndarray  # (M, 3) object-frame surface points used
     QN: np.ndarray  # (M, 3) their object-frame normals
     q: np.ndarray  # (M, 3) measured points, camera frame
+    X: np.ndarray  # (M, 3) the surface points, camera frame (at the round's start)
     J: np.ndarray  # (M, 6) d(residual) / d(omega, v): (Q x QN, QN)
     # per track (K,), at `figure_depth_tol_mm`: points with a measured, unoccluded depth; of
     # those, measured behind the model; within the tolerance
@@ -632,6 +633,7 @@ def _depth_points(
         Qu,
         QNu,
         q[use],
+        X[use],
         np.concatenate([_cross(Qu, QNu), QNu], axis=1),
         np.bincount(inst[f_seen], minlength=len(models)),
         np.bincount(inst[f_behind], minlength=len(models)),
@@ -668,24 +670,28 @@ def _normal_equations(
     dep: _Depth | None,
     db: np.ndarray,
     wd: float,
+    fresh: bool,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per track (K, 6, 6) / (K, 6) Gauss-Newton system at the poses `T` (K, 4, 4): the
     lines' region residuals (weights `w_line`, rows of track k: lb[k]:lb[k + 1]) and the
-    depth points' point-to-plane residuals (weight `wd`, Huber at 2 sigma; rows db[k]:...)."""
+    depth points' point-to-plane residuals (weight `wd`, Huber at 2 sigma; rows db[k]:...).
+    `fresh`: `T` are the poses `c` and `dep` were projected at (their camera points hold)."""
     K = len(T)
     T_co = _camera_poses(fs, T)
     H = np.zeros((K, 6, 6))
     g = np.zeros((K, 6))
     if len(c.P):
         R = T_co[c.ci, :3, :3]
-        X = np.einsum("nij,nj->ni", R, c.P) + T_co[c.ci, :3, 3]
-        uv = _project(fs.K, c.cam, X)
-        r = np.sum((uv - c.uv) * c.n, axis=1) - mu
+        if fresh:
+            X, r = c.X, -mu
+        else:
+            X = np.einsum("nij,nj->ni", R, c.P) + T_co[c.ci, :3, 3]
+            r = np.sum((_project(fs.K, c.cam, X) - c.uv) * c.n, axis=1) - mu
         J = _jacobian(R, fs.K, c.cam, c.P, c.n, X)
         _accumulate(H, g, lb, J, w_line, r)
     if dep is not None and len(dep.Q):
         R = T_co[dep.ci, :3, :3]
-        X = np.einsum("nij,nj->ni", R, dep.Q) + T_co[dep.ci, :3, 3]
+        X = dep.X if fresh else np.einsum("nij,nj->ni", R, dep.Q) + T_co[dep.ci, :3, 3]
         nc = np.einsum("nij,nj->ni", R, dep.QN)
         r = np.sum(nc * (X - dep.q), axis=1)
         a = np.abs(r) * np.sqrt(wd)
@@ -757,8 +763,8 @@ def track_sparse_many(
             db = np.searchsorted(dep.ci // C, ks)
         # coarse rounds trust depth less: projective associations are loose there
         wd = 1.0 / max(cfg.depth_sigma_mm, cfg.depth_sigma_frac * rnd.depth_tol_mm) ** 2
-        for _ in range(rnd.steps):
-            H, g = _normal_equations(fs, T, c, mu, w_line, lb, dep, db, wd)
+        for i_step in range(rnd.steps):
+            H, g = _normal_equations(fs, T, c, mu, w_line, lb, dep, db, wd, i_step == 0)
             active = np.any(H.reshape(K, -1) != 0, axis=1)
             if not active.any():
                 break
