@@ -271,12 +271,7 @@ class Problem:
         g[:, 1] = n0 * (self.s * iz) + n1 * (self.fy * iz)
         g[:, 2] = n0 * (-(self.fx * xn + self.s * yn) * iz) + n1 * (-self.fy * yn * iz)
         b = -np.einsum("pi,pij->pj", g, self.R_cw)
-        J = np.empty((iz.shape[0], 6))
-        J[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
-        J[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
-        J[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-        J[:, 3:] = b
-        return J
+        return np.hstack([_cross(a, b), b])
 
 
 def robust(
