@@ -24,9 +24,10 @@ from typing import TYPE_CHECKING, Any
 import httpx
 import pytest
 
-from tests.services.conftest import model_zip
+from tests.conftest import uncluttered
+from tests.services.conftest import frameset_parts, model_zip
 from toolsight.data.bop import BopMultiViewDataset
-from toolsight.data.synth import SynthConfig, generate_dataset
+from toolsight.data.synth import generate_dataset
 
 if TYPE_CHECKING:
     from tests.services.conftest import Processes, RedisServer
@@ -95,19 +96,7 @@ def stack(
         procs.worker("services.templates.worker")
         procs.worker("services.worker")
         out = tmp_path_factory.mktemp("scene")
-        cfg = SynthConfig(
-            recordings=1,
-            frames=1,
-            seed=5,
-            width=320,
-            height=240,
-            cameras=(0, 1, 3),
-            instruments=("scalpel",),
-            instruments_per_frame=(1, 1),
-            distractors=(0, 0),
-            poles=(0, 0),
-            occluders=(0, 0),
-        )
+        cfg = uncluttered(("scalpel",), seed=5, width=320, height=240, cameras=(0, 1, 3))
         generate_dataset(out, cfg)
         procs.wait_ready(urls)
         st = Stack(urls[0], procs, redis, ns, BopMultiViewDataset(out), ports)
@@ -147,23 +136,7 @@ def _wait_ready(st: Stack, iid: str, timeout_s: float = 120) -> None:
 
 
 def _parts(st: Stack, **extra: Any) -> tuple[dict[str, str], dict[str, tuple[str, bytes]]]:
-    (sample,) = st.dataset.multiview_samples()
-    views, files = [], {}
-    for cam_id, (scene_id, im_id) in sorted(sample.images.items()):
-        e = json.loads((st.dataset.scene_dir(scene_id) / "scene_camera.json").read_text())
-        e = e[str(im_id)]
-        views.append(
-            {
-                "cam_id": cam_id,
-                "K": e["cam_K"],
-                "cam_R_w2c": e["cam_R_w2c"],
-                "cam_t_w2c": e["cam_t_w2c"],
-                "depth_scale": e["depth_scale"],
-            }
-        )
-        rgb = st.dataset.rgb_path(scene_id, im_id)
-        assert rgb is not None
-        files[f"rgb_{cam_id}"] = (rgb.name, rgb.read_bytes())
+    views, files = frameset_parts(st.dataset, depth=False)
     req = {"views": views, "options": {"instrument_ids": [st.instrument_id]}, **extra}
     return {"request": json.dumps(req)}, files
 

@@ -14,32 +14,24 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from services.client import GatewayClient, estimate_parts
-from services.common.model_store import ModelStore
 from services.common.settings import Settings
+from tests.services.conftest import InProcessGateway, in_process_gateway, png
 from toolsight.rig.rig_file import Rig, rig_to_dict
 
 if TYPE_CHECKING:
     from tests.conftest import TwoToolSequence
-    from tests.services.conftest import RedisServer, RunStack
+    from tests.services.conftest import GatewaySettings, RedisServer, RunStack
 
 W, H = 64, 48
 K = [[50.0, 0.0, W / 2], [0.0, 50.0, H / 2], [0.0, 0.0, 1.0]]
-
-
-def _png(img: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(".png", img)
-    assert ok
-    return buf.tobytes()
 
 
 def _camera(cam_id: int, **kw: Any) -> dict[str, Any]:
@@ -48,34 +40,17 @@ def _camera(cam_id: int, **kw: Any) -> dict[str, Any]:
     return {"cam_id": cam_id, "K": K, "width": W, "height": H, "T_cam_from_world": T.tolist(), **kw}
 
 
-@dataclass
-class Gateway:
-    client: TestClient
-    settings: Settings
-    ready_id: str
-    redis: Any
-
-
 @pytest.fixture
-def gateway(redis_server: RedisServer, namespace: str, tmp_path: Path) -> Iterator[Gateway]:
-    import trimesh
-
-    from services.gateway.app import create_app
-
-    s = Settings(redis_url=redis_server.url, namespace=namespace, model_store=tmp_path / "store")
-    store = ModelStore(s.model_store)
-    box = trimesh.creation.box(extents=(100, 25, 12)).export(file_type="obj").encode()
-    ready = store.create(filename="tool.obj", data=box, name="tool", units="mm")
-    store.update(ready["id"], status="ready", progress=1.0)
-    with TestClient(create_app(s)) as c:
-        yield Gateway(c, s, ready["id"], redis_server.client())
+def gateway(gateway_settings: GatewaySettings) -> Iterator[InProcessGateway]:
+    with in_process_gateway(gateway_settings()) as gw:
+        yield gw
 
 
-def _create(gw: Gateway, body: dict[str, Any]) -> Any:
+def _create(gw: InProcessGateway, body: dict[str, Any]) -> Any:
     return gw.client.post("/v1/rigs", json=body)
 
 
-def test_rig_crud_pages_reset_and_metric(gateway: Gateway) -> None:
+def test_rig_crud_pages_reset_and_metric(gateway: InProcessGateway) -> None:
     c = gateway.client
     ids = []
     for k in range(3):
@@ -115,7 +90,7 @@ def test_rig_crud_pages_reset_and_metric(gateway: Gateway) -> None:
     assert len(c.get("/v1/rigs").json()) == 2
 
 
-def test_rig_from_a_rig_file(gateway: Gateway) -> None:
+def test_rig_from_a_rig_file(gateway: InProcessGateway) -> None:
     from toolsight.geometry.camera import Camera
 
     cams = {c: Camera(np.asarray(K), W, H, np.eye(4)) for c in (3, 5)}
@@ -147,7 +122,7 @@ BAD_RIGS: list[tuple[str, dict[str, Any], str]] = [
 
 @pytest.mark.parametrize(("name", "body", "field"), BAD_RIGS, ids=[b[0] for b in BAD_RIGS])
 def test_bad_rig_is_a_422_naming_the_field(
-    gateway: Gateway, name: str, body: dict[str, Any], field: str
+    gateway: InProcessGateway, name: str, body: dict[str, Any], field: str
 ) -> None:
     r = gateway.client.post(
         "/v1/rigs",
@@ -161,17 +136,19 @@ def test_bad_rig_is_a_422_naming_the_field(
     assert gateway.client.get("/v1/rigs").json() == []
 
 
-def _estimate_parts(gw: Gateway, rig_id: str | None) -> tuple[dict[str, Any], dict[str, Any]]:
+def _estimate_parts(
+    gw: InProcessGateway, rig_id: str | None
+) -> tuple[dict[str, Any], dict[str, Any]]:
     views = [{"cam_id": 0}, {"cam_id": 1}]
     rgb = np.random.default_rng(0).integers(0, 255, (H, W, 3), dtype=np.uint8)
-    files = {f"rgb_{c}": (f"{c}.png", _png(rgb)) for c in (0, 1)}
+    files = {f"rgb_{c}": (f"{c}.png", png(rgb)) for c in (0, 1)}
     req: dict[str, Any] = {"views": views, "options": {"instrument_ids": [gw.ready_id]}}
     if rig_id is not None:
         req["rig_id"] = rig_id
     return req, files
 
 
-def test_estimate_with_a_rig_id(gateway: Gateway) -> None:
+def test_estimate_with_a_rig_id(gateway: InProcessGateway) -> None:
     c = gateway.client
     rig_id = _create(gateway, {"cameras": [_camera(0), _camera(1), _camera(2)]}).json()["id"]
 
@@ -192,7 +169,7 @@ def test_estimate_with_a_rig_id(gateway: Gateway) -> None:
         ("cam not in rig", lambda r, f: r["views"][1].update(cam_id=7), 422, "views[1].cam_id"),
         (
             "size not the rig's",
-            lambda r, f: f.update(rgb_1=("1.png", _png(np.zeros((H, W + 2, 3), np.uint8)))),
+            lambda r, f: f.update(rgb_1=("1.png", png(np.zeros((H, W + 2, 3), np.uint8)))),
             422,
             "views[1].width",
         ),
