@@ -27,7 +27,6 @@ import cv2
 import numpy as np
 
 from toolsight.config_checks import check_at_least, check_positive, check_range
-from toolsight.geometry.se3 import rotation_exp
 from toolsight.tracking.sparse_model import SparseModel
 
 if TYPE_CHECKING:
@@ -660,6 +659,24 @@ def _accumulate(
             g[k] -= Jw[a:b].T @ r[a:b]
 
 
+def _se3_steps(delta: np.ndarray) -> np.ndarray:
+    """(A, 4, 4) transforms of (A, 6) steps (omega rad, v mm): Rodrigues' rotation of omega
+    (`rotation_exp` without scipy's per-call cost, 8 calls per step), translation v."""
+    w = delta[:, :3]
+    theta = np.linalg.norm(w, axis=1)
+    small = theta < 1e-12
+    a = np.where(small, 1.0, np.sin(theta) / np.where(small, 1.0, theta))
+    b = np.where(small, 0.5, (1.0 - np.cos(theta)) / np.where(small, 1.0, theta) ** 2)
+    W = np.zeros((len(w), 3, 3))
+    W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    out = np.zeros((len(w), 4, 4))
+    out[:, :3, :3] = np.eye(3) + a[:, None, None] * W + b[:, None, None] * (W @ W)
+    out[:, :3, 3] = delta[:, 3:]
+    out[:, 3, 3] = 1.0
+    return out
+
+
 def _normal_equations(
     fs: FrameStack,
     T: np.ndarray,
@@ -772,11 +789,7 @@ def track_sparse_many(
                 delta = np.linalg.solve(H[active] + damp, g[active][..., None])[..., 0]
             except np.linalg.LinAlgError:
                 break
-            step = np.zeros((len(delta), 4, 4))
-            step[:, :3, :3] = rotation_exp(delta[:, :3])
-            step[:, :3, 3] = delta[:, 3:]
-            step[:, 3, 3] = 1.0
-            T[active] = T[active] @ step
+            T[active] = T[active] @ _se3_steps(delta)
             if history is not None:
                 history.append(T[0].copy())
     out = []
@@ -845,6 +858,8 @@ def occluder_maps(
     """Per track k: (C, h, w) float32 nearest depth of all *other* tracks per cell of `cell`
     pixels (their nearest viewpoints' surface and contour points at `poses`, splatted and
     dilated by one cell; inf = none), or None when there is no other track."""
+    if len(models) == 1:
+        return [None]
     C = len(fs.cam_ids)
     W, H = fs.max_size
     h, w = -(-H // cell), -(-W // cell)
@@ -935,6 +950,8 @@ def coarse_translation(
     views = _view_indices(model, T_co)
     s = step_px
     rows, rhs, wts = [], [], []
+    pc = np.clip(tin.p_object, 0.05, 0.95)
+    logodds_of_bin = np.log(pc / (1.0 - pc)).astype(np.float32)
     for k in range(len(fs.cam_ids)):
         if not tin.has_colour[k]:
             continue
@@ -955,9 +972,7 @@ def coarse_translation(
         x1, y1 = hi[0] + radius_px, hi[1] + radius_px
         if x0 < 0 or y0 < 0 or x1 > W or y1 > H:
             continue  # near the border: a shifted template would leave the image
-        img = fs.rgb[k][y0:y1:s, x0:x1:s]
-        p = np.clip(tin.p_object[k][colour_bins(img, bins)], 0.05, 0.95)
-        logodds = np.log(p / (1.0 - p)).astype(np.float32)
+        logodds = logodds_of_bin[k][colour_bins(fs.rgb[k][y0:y1:s, x0:x1:s], bins)]
         th, tw = -(-(hi[1] - lo[1]) // s), -(-(hi[0] - lo[0]) // s)
         tmpl = np.zeros((th, tw), np.float32)
         tx = np.clip(((uv[:, 0] - lo[0]) / s).astype(int), 0, tw - 1)
@@ -968,9 +983,11 @@ def coarse_translation(
             continue
         resp = cv2.matchTemplate(logodds, tmpl, cv2.TM_CCORR)
         _, best, _, (bx, by) = cv2.minMaxLoc(resp)
-        spread = float(resp.std())
+        mean, std = cv2.meanStdDev(resp)
+        spread = float(std[0, 0])
         cy, cx = (resp.shape[0] - 1) / 2, (resp.shape[1] - 1) / 2
-        if spread <= 0 or (best - float(resp.mean())) / spread < 2.0:
+        peak = (best - float(mean[0, 0])) / spread if spread > 0 else 0.0
+        if peak < 2.0:
             continue
         du, dv = (bx - cx) * s, (by - cy) * s
         # d(uv of the object centre) / d(world translation)
@@ -981,7 +998,7 @@ def coarse_translation(
         )
         rows.append(Jp @ fs.T_cam_from_world[k, :3, :3])
         rhs.append([du, dv])
-        wts.append((best - float(resp.mean())) / spread)
+        wts.append(peak)
     if len(rows) < 2:
         return None
     A = np.concatenate([r * np.sqrt(w) for r, w in zip(rows, wts, strict=True)])
