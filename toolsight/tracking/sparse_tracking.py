@@ -405,28 +405,30 @@ def _model_rows(
     use: np.ndarray,
     n_max: int,
     surface: bool,
-    cache: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
+    cache: dict[tuple[bool, int, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Virtual camera index (M,) and the models' packed rows (M, 8) (or (M, 6) of surface
     points; `SparseModel.rows`) of the valid points of each virtual camera's viewpoint, at
-    most `n_max` each. `cache` (one step's: the same models, `use` and `n_max`) keeps them
-    by viewpoints: the rounds of a step mostly keep theirs."""
-    key = (surface, views.tobytes())
-    if cache is not None and key in cache:
-        return cache[key]
+    most `n_max` each. `cache` (one step's: the same models, `use` and `n_max`) keeps each
+    track's by its viewpoints: the rounds of a step mostly keep them."""
     C = len(views) // len(models)
     cis: list[np.ndarray] = []
     rows: list[np.ndarray] = []
     for k, m in enumerate(models):
-        packed, valid_all = m.rows(surface, n_max)
         vk = views[k * C : (k + 1) * C]
-        valid = valid_all[vk] & use[k * C : (k + 1) * C, None]
-        cis.append(np.nonzero(valid)[0] + k * C)
-        rows.append(packed[vk][valid])
-    out = (cis[0], rows[0]) if len(models) == 1 else (np.concatenate(cis), np.concatenate(rows))
-    if cache is not None:
-        cache[key] = out
-    return out
+        key = (surface, k, vk.tobytes())
+        got = None if cache is None else cache.get(key)
+        if got is None:
+            packed, valid_all = m.rows(surface, n_max)
+            valid = valid_all[vk] & use[k * C : (k + 1) * C, None]
+            got = (np.nonzero(valid)[0] + k * C, packed[vk][valid])
+            if cache is not None:
+                cache[key] = got
+        cis.append(got[0])
+        rows.append(got[1])
+    if len(models) == 1:
+        return cis[0], rows[0]
+    return np.concatenate(cis), np.concatenate(rows)
 
 
 def _contour(
@@ -436,7 +438,7 @@ def _contour(
     views: np.ndarray,
     use: np.ndarray,
     max_lines: int,
-    cache: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
+    cache: dict[tuple[bool, int, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> _Contour:
     """Contour points of the K tracks' viewpoints (`T_co`, `views`, `use`: per virtual camera,
     (K C, 4, 4) / (K C,) / (K C,) bool; `cache`: `_model_rows`')."""
@@ -589,7 +591,7 @@ def _depth_points(
     views: np.ndarray,
     tol_mm: float,
     cfg: SparseTrackConfig,
-    cache: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
+    cache: dict[tuple[bool, int, bytes], tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> _Depth:
     assert fs.depth is not None
     C = len(fs.cam_ids)
@@ -756,7 +758,7 @@ def track_sparse_many(
     learn: tuple[_Contour, np.ndarray, np.ndarray, np.ndarray] | None = None
     n_proj = np.zeros(K, np.int64)
     ks = np.arange(K + 1)
-    rows: dict[tuple[bool, bytes], tuple[np.ndarray, np.ndarray]] = {}
+    rows: dict[tuple[bool, int, bytes], tuple[np.ndarray, np.ndarray]] = {}
     for i_round, rnd in enumerate(cfg.rounds):
         final = i_round == len(cfg.rounds) - 1
         offs = _sample_offsets(rnd.stride_px, rnd.half_samples)
