@@ -113,6 +113,7 @@ class SparseModel:
         key = (surface, n_max)
         got = self._rows.get(key)
         if got is None:
+            parts: tuple[np.ndarray, ...]
             if surface:
                 valid, parts = self.surface_valid, (self.surface_xyz, self.surface_normal)
             else:

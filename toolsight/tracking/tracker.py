@@ -579,7 +579,7 @@ class Tracker:
         # a track that the last frame found only by a coarse search starts from one
         coarse = [sc.coarse_always or tr.coarse_first for tr in tracks]
         starts = list(preds)
-        for k in np.nonzero(coarse)[0]:
+        for k in [i for i, c in enumerate(coarse) if c]:
             T_c = coarse_translation(
                 models[k], fs, tins[k], preds[k], cfg.color_bins, sc.coarse_radius_px
             )
