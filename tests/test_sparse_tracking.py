@@ -23,6 +23,7 @@ from toolsight.tracking.sparse_model import SparseModelConfig, SparseModelStore
 from toolsight.tracking.sparse_tracking import (
     SparseTrackConfig,
     TrackInputs,
+    _se3_steps,
     frameset_stack,
     learn_histograms,
     track_sparse,
@@ -269,3 +270,16 @@ def test_many_tracks_in_one_pass_equal_separate_steps(
     assert many[1].n_lines < many[0].n_lines and many[2].n_views == 4
     with pytest.raises(ValueError, match="same"):
         track_sparse_many([model], s1, tins, starts, cfg, bins)
+
+
+def test_solver_steps_equal_the_reference_exponential() -> None:
+    """The solver's batched step transforms (Rodrigues, all tracks at once) against
+    `make_T(rotation_exp(omega), v)`, from no rotation to half a turn."""
+    rng = np.random.default_rng(7)
+    delta = np.concatenate([rng.normal(size=(6, 3)), rng.normal(size=(6, 3)) * 5.0], axis=1)
+    delta[:, :3] *= np.array([0.0, 1e-13, 1e-6, 0.01, 0.5, np.pi])[:, None] / np.maximum(
+        np.linalg.norm(delta[:, :3], axis=1, keepdims=True), 1e-300
+    )
+    got = _se3_steps(delta)
+    for d, T in zip(delta, got, strict=True):
+        np.testing.assert_allclose(T, make_T(rotation_exp(d[:3]), d[3:]), atol=1e-12)

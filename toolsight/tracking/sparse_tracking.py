@@ -98,8 +98,9 @@ class SparseTrackConfig:
         max_lines, max_points: per camera, at most this many contour / surface points.
         occluder_cell_px: cell size of the other instruments' occlusion maps, pixels.
         score_px: the final quality looks this far to either side of the contour, pixels.
-        coarse_always: start every step with `coarse_translation` (else only a retry after
-            a step that was not accepted runs it).
+        coarse_always: start every step with `coarse_translation` (else only a track that
+            the last frame found by a coarse search starts there, and a step that was not
+            accepted is retried once from the other start).
         coarse_radius_px: its search radius, pixels.
     """
 
