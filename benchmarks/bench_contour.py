@@ -30,7 +30,7 @@ from _procs import machine_info
 from toolsight.data.synth.rig import make_rig_camera
 from toolsight.data.synth.sensor import DepthNoise, apply_depth_sensor
 from toolsight.eval.pose_errors import adds
-from toolsight.geometry.se3 import make_T, random_rotation, rotation_exp
+from toolsight.geometry.se3 import make_T, perturbed, random_rotation
 from toolsight.instruments.bundled import bundled_instruments
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.contour import ContourRefineConfig, refine_contour
@@ -50,16 +50,6 @@ class Scene:
     views_ss3: list[PoseView]  # the same with 3x3-supersampled "any subsample" masks (synth GT)
 
 
-def perturb(T: np.ndarray, rng: np.random.Generator, deg: float, mm: float) -> np.ndarray:
-    """Rotate by `deg` about a random axis through the object origin, shift by `mm`."""
-    ax = rng.normal(size=3)
-    d = rng.normal(size=3)
-    out = T.copy()
-    out[:3, :3] = rotation_exp(ax / np.linalg.norm(ax) * np.radians(deg)) @ T[:3, :3]
-    out[:3, 3] += d / np.linalg.norm(d) * mm
-    return out
-
-
 def make_scene(
     renderer: Renderer, instrument: Instrument, rng: np.random.Generator, deg: float, mm: float
 ) -> Scene:
@@ -76,7 +66,7 @@ def make_scene(
         big = renderer.render(item, cam.crop(0, 0, 3 * 640, 3 * 480, scale=3.0), rgb=False)
         ss3 = np.asarray(big.mask.reshape(480, 3, 640, 3).any(axis=(1, 3)), dtype=bool)
         views_ss3.append(PoseView(cam_id, cam, ss3, None, None))
-    return Scene(instrument, T_wo, perturb(T_wo, rng, deg, mm), views, views_ss3)
+    return Scene(instrument, T_wo, perturbed(T_wo, rng, deg, mm), views, views_ss3)
 
 
 def run(poses: int, seed: int, deg: float, mm: float, config: ContourRefineConfig) -> dict:

@@ -9,6 +9,7 @@ from toolsight.geometry.se3 import (
     inverse,
     look_at,
     make_T,
+    perturbed,
     project_to_so3,
     random_rotation,
     rotation_angle_deg,
@@ -30,6 +31,19 @@ def test_random_rotation_is_proper(seed: int) -> None:
     R = random_rotation(np.random.default_rng(seed))
     assert np.isclose(np.linalg.det(R), 1.0)
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+
+
+@settings(max_examples=50, deadline=None)
+@given(seeds, st.floats(0.0, 170.0), st.floats(0.0, 100.0))
+def test_perturbed_moves_by_exactly_the_given_angle_and_distance(
+    seed: int, deg: float, mm: float
+) -> None:
+    rng = np.random.default_rng(seed)
+    T = _random_T(rng)
+    P = perturbed(T, rng, deg, mm)
+    assert np.isclose(rotation_angle_deg(P[:3, :3], T[:3, :3]), deg, atol=1e-5)
+    assert np.isclose(np.linalg.norm(P[:3, 3] - T[:3, 3]), mm, atol=1e-9)
+    np.testing.assert_allclose(P[3], [0, 0, 0, 1])
 
 
 @settings(max_examples=50, deadline=None)

@@ -21,6 +21,7 @@ from toolsight.geometry.se3 import (
     inverse,
     look_at,
     make_T,
+    perturbed,
     random_rotation,
     rotation_exp,
     transform_points,
@@ -54,17 +55,6 @@ CAMS = rig()
 def info_of(mesh: trimesh.Trimesh) -> ModelInfo:
     lo, hi = mesh.bounds
     return ModelInfo(float(np.linalg.norm(hi - lo)), tuple(lo), tuple(hi - lo))
-
-
-def perturb(T: np.ndarray, rng: np.random.Generator, deg: float, mm: float) -> np.ndarray:
-    """T with its rotation turned by `deg` about a random axis through the object origin and
-    its translation moved by `mm` in a random direction (world frame)."""
-    ax = rng.normal(size=3)
-    d = rng.normal(size=3)
-    out = T.copy()
-    out[:3, :3] = rotation_exp(ax / np.linalg.norm(ax) * np.radians(deg)) @ T[:3, :3]
-    out[:3, 3] += d / np.linalg.norm(d) * mm
-    return out
 
 
 @functools.lru_cache(maxsize=4)
@@ -137,7 +127,7 @@ def random_case(
     rng = np.random.default_rng(seed)
     T_gt = make_T(random_rotation(rng), rng.uniform(-30.0, 30.0, 3))
     views = observe(renderer, inst.name, T_gt, view_ids=view_ids)
-    return T_gt, perturb(T_gt, rng, deg, mm), views
+    return T_gt, perturbed(T_gt, rng, deg, mm), views
 
 
 def refine(
@@ -223,7 +213,7 @@ def test_hopeless_start_is_reported(renderer: Renderer, instruments: dict[str, I
     T0_bad = T_gt.copy()
     T0_bad[:3, :3] = T_gt[:3, :3] @ rotation_exp(np.pi * thin)
     bad = refine(renderer, inst, views, T0_bad)
-    far = refine(renderer, inst, views, perturb(T_gt, np.random.default_rng(1), 60.0, 40.0))
+    far = refine(renderer, inst, views, perturbed(T_gt, np.random.default_rng(1), 60.0, 40.0))
     pts = model_points(inst)
     assert adds(good.T_world_from_obj, T_gt, pts) < 0.5
     assert adds(bad.T_world_from_obj, T_gt, pts) > 5.0
@@ -256,7 +246,7 @@ def _occluded_box_scene(
     occ = renderer.render(
         [RenderItem("plate", cam.T_cam_from_world @ T_occ, 1)], cam, rgb=False
     ).mask
-    return T_gt, perturb(T_gt, rng, 5.0, 10.0), [views[0], views[2]], occ
+    return T_gt, perturbed(T_gt, rng, 5.0, 10.0), [views[0], views[2]], occ
 
 
 def test_occlusion_filter_drops_occluder_edge_points_and_helps(renderer: Renderer) -> None:
@@ -299,7 +289,7 @@ def test_distorted_cameras(renderer: Renderer, instruments: dict[str, Instrument
     rng = np.random.default_rng(500)
     T_gt = make_T(random_rotation(rng), rng.uniform(-30.0, 30.0, 3))
     views = observe(renderer, inst.name, T_gt, cams)
-    res = refine(renderer, inst, views, perturb(T_gt, rng, 5.0, 10.0))
+    res = refine(renderer, inst, views, perturbed(T_gt, rng, 5.0, 10.0))
     assert adds(res.T_world_from_obj, T_gt, model_points(inst)) < 0.5
     assert res.mean_mask_iou > 0.9
 
@@ -311,7 +301,7 @@ def test_depth_term_is_optional_and_consistent(
     rng = np.random.default_rng(600)
     T_gt = make_T(random_rotation(rng), rng.uniform(-30.0, 30.0, 3))
     views = observe(renderer, inst.name, T_gt, with_depth=True)
-    T0 = perturb(T_gt, rng, 5.0, 10.0)
+    T0 = perturbed(T_gt, rng, 5.0, 10.0)
     pts = model_points(inst)
     rgb_only = refine(renderer, inst, [PoseView(v.cam_id, v.camera, v.mask) for v in views], T0)
     with_depth = refine(renderer, inst, views, T0, depth_weight=0.3)

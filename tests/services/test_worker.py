@@ -14,7 +14,7 @@ import pytest
 from services.common.http import StageError
 from services.common.jobs import EstimateJob, JobOptions, JobPayloadError
 from services.common.metrics import ServiceMetrics
-from services.common.queue import JobQueue
+from services.common.queue import Delivery, JobQueue
 from services.common.settings import Settings
 from services.common.stage_api import PoseOptions
 from services.gateway.schemas import EstimateResult
@@ -64,6 +64,21 @@ def _setup(redis_server: RedisServer, ns: str, idle_ms: int) -> tuple[JobQueue, 
     return q, s
 
 
+def _one_job(
+    redis_server: RedisServer, ns: str, job_id: str, idle_ms: int, payload: dict[str, Any]
+) -> tuple[JobQueue, Settings, Delivery]:
+    """A queue holding one submitted job, read by consumer "w"."""
+    q, s = _setup(redis_server, ns, idle_ms)
+    q.submit(job_id, "estimate", payload)
+    (d,) = q.read("w", block_ms=100)
+    return q, s, d
+
+
+def _handle(q: JobQueue, runner: _Runner, d: Delivery, consumer: str, s: Settings) -> str:
+    """`handle` with the test runner in place of the worker's."""
+    return handle(q, runner, d, consumer, s, ServiceMetrics("w"))  # type: ignore[arg-type]
+
+
 def test_dead_consumers_job_is_reclaimed_and_done_once(
     redis_server: RedisServer, namespace: str
 ) -> None:
@@ -74,7 +89,7 @@ def test_dead_consumers_job_is_reclaimed_and_done_once(
     runner = _Runner()
     time.sleep(0.15)
     (d2,) = q.read("alive", block_ms=10)
-    assert handle(q, runner, d2, "alive", s, ServiceMetrics("w")) == "done"  # type: ignore[arg-type]
+    assert _handle(q, runner, d2, "alive", s) == "done"
     rec = q.job("job-a")
     assert rec is not None and rec["status"] == "done" and rec["processed_by"] == ["alive"]
     assert rec["attempts"] == 2 and runner.ran == ["job-a"]
@@ -82,18 +97,16 @@ def test_dead_consumers_job_is_reclaimed_and_done_once(
     # a late duplicate delivery of the finished job is acked without running it again
     q.r.xadd(q.stream, {"v": "1", "job_id": "job-a", "kind": "estimate"})
     (d3,) = q.read("alive", block_ms=100)
-    assert handle(q, runner, d3, "alive", s, ServiceMetrics("w")) == "skipped"  # type: ignore[arg-type]
+    assert _handle(q, runner, d3, "alive", s) == "skipped"
     assert runner.ran == ["job-a"] and q.pending_count() == 0
 
 
 def test_stage_error_fails_the_job_with_its_status(
     redis_server: RedisServer, namespace: str
 ) -> None:
-    q, s = _setup(redis_server, namespace, idle_ms=60000)
-    q.submit("job-b", "estimate", _payload())
-    (d,) = q.read("w", block_ms=100)
+    q, s, d = _one_job(redis_server, namespace, "job-b", 60000, _payload())
     runner = _Runner(StageError("proposals", 409, "instrument ins_x is rendering"))
-    assert handle(q, runner, d, "w", s, ServiceMetrics("w")) == "failed"  # type: ignore[arg-type]
+    assert _handle(q, runner, d, "w", s) == "failed"
     rec = q.job("job-b")
     assert rec is not None and rec["status"] == "failed" and rec["error_code"] == "409"
     assert "rendering" in rec["error"] and q.pending_count() == 0
@@ -109,7 +122,7 @@ def test_job_past_max_attempts_is_given_up(redis_server: RedisServer, namespace:
     time.sleep(0.08)
     (d,) = q.read("c", block_ms=100)
     runner = _Runner()
-    assert handle(q, runner, d, "c", s, ServiceMetrics("w")) == "failed"  # type: ignore[arg-type]
+    assert _handle(q, runner, d, "c", s) == "failed"
     rec = q.job("job-c")
     assert rec is not None and rec["status"] == "failed" and "gave up" in rec["error"]
     assert runner.ran == []
@@ -139,11 +152,9 @@ def test_select_instances_keeps_the_best_per_class_above_the_threshold() -> None
 
 
 def test_unreadable_job_payload_fails_the_job(redis_server: RedisServer, namespace: str) -> None:
-    q, s = _setup(redis_server, namespace, idle_ms=60000)
-    q.submit("job-d", "estimate", {"v": 1, "frameset_key": "x"})
-    (d,) = q.read("w", block_ms=100)
+    q, s, d = _one_job(redis_server, namespace, "job-d", 60000, {"v": 1, "frameset_key": "x"})
     runner = _Runner()
-    assert handle(q, runner, d, "w", s, ServiceMetrics("w")) == "failed"  # type: ignore[arg-type]
+    assert _handle(q, runner, d, "w", s) == "failed"
     rec = q.job("job-d")
     assert rec is not None and rec["status"] == "failed" and rec["error_code"] == "500"
     assert "JobPayloadError" in rec["error"] and "instrument_ids" in rec["error"]

@@ -66,6 +66,18 @@ def random_rotation(rng: np.random.Generator, n: int | None = None) -> np.ndarra
     return R[0] if n is None else R
 
 
+def perturbed(T: np.ndarray, rng: np.random.Generator, deg: float, mm: float) -> np.ndarray:
+    """(4, 4) `T` with its rotation turned by exactly `deg` about a random axis through the
+    frame's origin and its translation moved by exactly `mm` in a random direction (in the
+    frame `T` maps into): a test or benchmark start pose at a known distance."""
+    axis = rng.normal(size=3)
+    step = rng.normal(size=3)
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[:3, :3] = rotation_exp(axis / np.linalg.norm(axis) * np.radians(deg)) @ out[:3, :3]
+    out[:3, 3] += step / np.linalg.norm(step) * mm
+    return out
+
+
 def rotation_angle_deg(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     """Geodesic angle between rotations (..., 3, 3), in degrees."""
     R_rel = np.einsum("...ji,...jk->...ik", np.asarray(R_a), np.asarray(R_b))
