@@ -46,6 +46,7 @@ from toolsight.models.onnx_session import (
     find_model_file,
     load_session_any,
 )
+from toolsight.suppression import greedy_keep
 
 IMAGE_SIZE = 1024
 LOW_RES = 256
@@ -235,14 +236,7 @@ def box_nms(boxes: np.ndarray, scores: np.ndarray, iou_thresh: float) -> np.ndar
     if iou_thresh >= 1.0 or len(order) == 0:
         return order
     iou = box_iou(np.asarray(boxes)[order])
-    keep: list[int] = []
-    suppressed = np.zeros(len(order), dtype=bool)
-    for i in range(len(order)):
-        if suppressed[i]:
-            continue
-        keep.append(i)
-        suppressed |= iou[i] > iou_thresh
-    return order[np.asarray(keep, dtype=np.int64)]
+    return order[greedy_keep(iou > iou_thresh)]
 
 
 def remove_small_regions(mask: np.ndarray, area_thresh: int, mode: str) -> tuple[np.ndarray, bool]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from toolsight.geometry.rotations import rotation_hypotheses
+from toolsight.suppression import greedy_keep
 
 
 def _check_rotations(Rs: np.ndarray, name: str) -> np.ndarray:
@@ -77,16 +78,7 @@ def dedup_rotations(
     Rs = _check_rotations(Rs, "Rs")
     if not threshold_deg > 0:
         raise ValueError(f"threshold_deg must be > 0, got {threshold_deg}")
-    D = symmetric_angle_matrix_deg(Rs, Rs, symmetries)
-    close = D < threshold_deg
-    kept: list[int] = []
-    removed = np.zeros(len(Rs), dtype=bool)
-    for i in range(len(Rs)):
-        if removed[i]:
-            continue
-        kept.append(i)
-        removed |= close[i]
-    return np.asarray(kept, dtype=np.int64)
+    return greedy_keep(symmetric_angle_matrix_deg(Rs, Rs, symmetries) < threshold_deg)
 
 
 def rotation_hypotheses_dedup(
