@@ -33,7 +33,6 @@ from toolsight.config_checks import check_range
 from toolsight.detection.descriptors.base import (
     Descriptor,
     MaskedCrop,
-    cut_square,
     describe_template_variants,
     square_window,
 )
@@ -41,6 +40,7 @@ from toolsight.geometry.camera import Camera
 from toolsight.geometry.rotations import R_cam_from_obj_looking_at, icosphere_directions
 from toolsight.instruments.instrument import Instrument
 from toolsight.render.base import Light, Renderer, RenderItem, RenderOutput
+from toolsight.windows import cut_window
 
 #: Bump when the template rendering / file layout changes (invalidates every cache entry).
 TEMPLATE_FORMAT_VERSION = 2
@@ -201,12 +201,12 @@ def _cut_template(
     if out.rgb is None:
         raise ValueError("the renderer returned no RGB pass for a template render")
     interp = cv2.INTER_AREA if side > S else cv2.INTER_LINEAR
-    rgb = cv2.resize(cut_square(out.rgb, left, top, side), (S, S), interpolation=interp)
+    rgb = cv2.resize(cut_window(out.rgb, left, top, side, side), (S, S), interpolation=interp)
     m = cv2.resize(
-        cut_square(mask.astype(np.float32), left, top, side), (S, S), interpolation=interp
+        cut_window(mask.astype(np.float32), left, top, side, side), (S, S), interpolation=interp
     )
     # depth: average of the valid depths under each output pixel, 0 outside the mask
-    d_win = cut_square(out.depth.astype(np.float32), left, top, side)
+    d_win = cut_window(out.depth.astype(np.float32), left, top, side, side)
     valid = (d_win > 0).astype(np.float32)
     num = cv2.resize(d_win * valid, (S, S), interpolation=interp)
     den = cv2.resize(valid, (S, S), interpolation=interp)

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from toolsight.geometry.camera import Camera
+from toolsight.windows import cut_window
 
 
 @dataclass(frozen=True, eq=False)
@@ -119,18 +120,6 @@ def square_window(bbox_xywh: tuple[int, int, int, int], margin: float) -> tuple[
     return int(np.floor(cx - side / 2.0)), int(np.floor(cy - side / 2.0)), side
 
 
-def cut_square(image: np.ndarray, left: int, top: int, side: int) -> np.ndarray:
-    """The window [left, left+side) x [top, top+side) of `image` (H, W[, C]), zero-padded where
-    it leaves the image."""
-    h, w = image.shape[:2]
-    out = np.zeros((side, side) + image.shape[2:], dtype=image.dtype)
-    x0, y0 = max(left, 0), max(top, 0)
-    x1, y1 = min(left + side, w), min(top + side, h)
-    if x1 > x0 and y1 > y0:
-        out[y0 - top : y1 - top, x0 - left : x1 - left] = image[y0:y1, x0:x1]
-    return out
-
-
 def crop_masklet(
     view_rgb: np.ndarray,
     masklet_mask: np.ndarray,
@@ -180,8 +169,8 @@ def crop_masklet(
     x0, y0 = int(xs.min()) + bx, int(ys.min()) + by
     bbox = (x0, y0, int(xs.max()) + bx - x0 + 1, int(ys.max()) + by - y0 + 1)
     left, top, side = square_window(bbox, margin)
-    rgb_win = cut_square(rgb, left, top, side)
-    mask_win = cut_square(mask, left, top, side).view(np.uint8)  # bool -> 0/1, no full copy
+    rgb_win = cut_window(rgb, left, top, side, side)
+    mask_win = cut_window(mask, left, top, side, side).view(np.uint8)  # bool -> 0/1, no full copy
     S = int(crop_size)
     interp = cv2.INTER_AREA if side > S else cv2.INTER_LINEAR
     rgb_c = cv2.resize(rgb_win, (S, S), interpolation=interp)

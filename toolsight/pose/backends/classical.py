@@ -38,6 +38,7 @@ from toolsight.instruments.instrument import Instrument
 from toolsight.pose.backends.base import RefineOutput
 from toolsight.pose.types import PoseView
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
+from toolsight.windows import cut_window
 
 
 @dataclass(frozen=True)
@@ -246,17 +247,6 @@ class _ViewData:
     area_px: float  # mask area in full-image pixels
 
 
-def _crop(img: np.ndarray, left: int, top: int, W: int, H: int) -> np.ndarray:
-    """Window [left, left + W) x [top, top + H) of `img`, zero outside the image."""
-    h, w = img.shape[:2]
-    out = np.zeros((H, W) + img.shape[2:], dtype=img.dtype)
-    x0, y0 = max(left, 0), max(top, 0)
-    x1, y1 = min(left + W, w), min(top + H, h)
-    if x1 > x0 and y1 > y0:
-        out[y0 - top : y1 - top, x0 - left : x1 - left] = img[y0:y1, x0:x1]
-    return out
-
-
 def _aligned_empty(shape: tuple[int, ...], dtype: type, align: int = 64) -> np.ndarray:
     """Uninitialised C-contiguous array whose data starts at a multiple of `align` bytes."""
     dt = np.dtype(dtype)
@@ -312,7 +302,7 @@ def _prepare_view(view: PoseView, cfg: ClassicalBackendConfig, use_depth: bool) 
     # projections beyond the crop; pixels outside the image count as "could be the object"
     dpad = max(16, max(h, w) // 2)
     Lb, Tb, Wb, Hb = left - dpad * k, top - dpad * k, W + 2 * dpad * k, H + 2 * dpad * k
-    big: np.ndarray = _crop(mask, Lb, Tb, Wb, Hb).astype(np.float32)
+    big: np.ndarray = cut_window(mask, Lb, Tb, Wb, Hb).astype(np.float32)
     in_img: np.ndarray = np.zeros((Hb, Wb), np.float32)
     in_img[max(0, -Tb) : max(0, mask.shape[0] - Tb), max(0, -Lb) : max(0, mask.shape[1] - Lb)] = 1
     if k > 1:
@@ -392,7 +382,7 @@ def _view_depth(
     xs, ys = xs[::stepd] + x, ys[::stepd] + y
     z = depth[ys, xs].astype(np.float64)
     depth_points = np.stack([(xs - K[0, 2]) / K[0, 0] * z, (ys - K[1, 2]) / K[1, 1] * z, z], axis=1)
-    dfull = np.where(_crop(mask, left, top, W, H), _crop(depth, left, top, W, H), 0.0)
+    dfull = np.where(cut_window(mask, left, top, W, H), cut_window(depth, left, top, W, H), 0.0)
     depth_c = dfull[k // 2 :: k, k // 2 :: k][:h, :w].astype(np.float32)
     depth_c[~mask_c] = 0.0
     return depth_c, depth_points
