@@ -31,7 +31,7 @@ from toolsight.models.foundationpose import (
 )
 from toolsight.models.onnx_session import ModelContractError, ModelFileError
 from toolsight.models.standins import write_foundationpose_standins
-from toolsight.pose.backends import create_coarse_backend
+from toolsight.pose.backends import SessionInputs, create_coarse_backend
 from toolsight.pose.coarse import CoarsePoseConfig, CoarsePoseEstimator
 from toolsight.pose.types import PoseView
 from toolsight.render import RenderItem, create_renderer
@@ -305,7 +305,7 @@ def test_pose_backend_through_the_registry(scene: dict[str, Any], fp_dirs: dict[
     views = scene["views"]
     backend = create_coarse_backend("foundationpose", models_dir=fp_dirs["isaac"])
     assert backend.name == "foundationpose"
-    session = backend.open_session(scene["renderer"], "box", inst, views, True)
+    session = backend.open_session(SessionInputs(scene["renderer"], "box", inst, views, True))
     assert session.n_views == 2 and session.prescore(np.zeros((1, 2, 4, 4))) is None
     T_gt = views[1].camera.T_cam_from_world @ scene["T_world"]
     T0 = T_gt.copy()
@@ -320,9 +320,9 @@ def test_pose_backend_through_the_registry(scene: dict[str, Any], fp_dirs: dict[
     ).shape == (1, 2)
     no_depth = [PoseView(v.cam_id, v.camera, v.mask, v.rgb, None) for v in views]
     with pytest.raises(ValueError, match="needs RGB and depth"):
-        backend.open_session(scene["renderer"], "box", inst, no_depth, True)
+        backend.open_session(SessionInputs(scene["renderer"], "box", inst, no_depth, True))
     with pytest.raises(ValueError, match="needs depth"):
-        backend.open_session(scene["renderer"], "box", inst, views, False)
+        backend.open_session(SessionInputs(scene["renderer"], "box", inst, views, False))
 
 
 def test_coarse_driver_runs_with_the_foundationpose_backend(

@@ -27,6 +27,7 @@ from toolsight.instruments.bundled import bundled_instrument
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.backends import (
     RefineOutput,
+    SessionInputs,
     available_coarse_backends,
     create_coarse_backend,
 )
@@ -334,8 +335,9 @@ class _IdentityBackend:
         self.refined: list[int] = []
         self.scored: list[tuple[int, ...]] = []
 
-    def open_session(self, renderer, mesh_key, instrument, views, use_depth):  # type: ignore[no-untyped-def]
+    def open_session(self, inputs: SessionInputs):  # type: ignore[no-untyped-def]
         backend = self
+        views = inputs.views
 
         class Session:
             n_views = len(views)

@@ -36,6 +36,7 @@ from toolsight.pose.backends import (
     CoarseBackend,
     CoarseSession,
     RefineOutput,
+    SessionInputs,
     check_coarse_backend,
     create_coarse_backend,
 )
@@ -461,7 +462,7 @@ class CoarsePoseEstimator:
         if cfg.recenter:
             self._recenter(T_hyp, used, c, instrument, centroid, model_pts)
         session = self.backend.open_session(
-            self.renderer, mesh_key, instrument, used, self.use_depth
+            SessionInputs(self.renderer, mesh_key, instrument, used, self.use_depth)
         )
         t1 = time.perf_counter()
         timings["prepare"] = t1 - t_start

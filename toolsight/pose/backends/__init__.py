@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from toolsight.pose.backends.base import CoarseBackend, CoarseSession, RefineOutput
+from toolsight.pose.backends.base import CoarseBackend, CoarseSession, RefineOutput, SessionInputs
 from toolsight.registry import BackendUnavailableError, Registry, lazy_factory
 
 
@@ -83,6 +83,7 @@ __all__ = [
     "CoarseBackendUnavailableError",
     "CoarseSession",
     "RefineOutput",
+    "SessionInputs",
     "available_coarse_backends",
     "check_coarse_backend",
     "create_coarse_backend",

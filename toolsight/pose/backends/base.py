@@ -35,6 +35,31 @@ class RefineOutput:
     information: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class SessionInputs:
+    """What a coarse backend prepares for one instance (`CoarseBackend.open_session`).
+
+    Attributes:
+        renderer: the renderer the session renders with; the backend uploads
+            `instrument.render_mesh` under `mesh_key` when the renderer lacks it.
+        mesh_key: the instrument's render key (`Instrument.render_key`).
+        instrument: the instrument posed.
+        views: the views that see the instance (masks, optional RGB / depth).
+        use_depth: use the views' depth where there is depth.
+    """
+
+    renderer: Renderer
+    mesh_key: str
+    instrument: Instrument
+    views: Sequence[PoseView]
+    use_depth: bool
+
+    def upload_mesh(self) -> None:
+        """Add the instrument's mesh to the renderer under `mesh_key` unless it is there."""
+        if not self.renderer.has_mesh(self.mesh_key):
+            self.renderer.add_mesh(self.mesh_key, self.instrument.render_mesh)
+
+
 class CoarseSession(Protocol):
     """Per-instance state of a backend (crops, distance maps, observed point clouds, ...)."""
 
@@ -59,16 +84,9 @@ class CoarseBackend(Protocol):
 
     name: str
 
-    def open_session(
-        self,
-        renderer: Renderer,
-        mesh_key: str,
-        instrument: Instrument,
-        views: Sequence[PoseView],
-        use_depth: bool,
-    ) -> CoarseSession:
+    def open_session(self, inputs: SessionInputs) -> CoarseSession:
         """Prepare the views of one instance (masks, optional RGB / depth) for refinement."""
         ...
 
 
-__all__ = ["CoarseBackend", "CoarseSession", "RefineOutput"]
+__all__ = ["CoarseBackend", "CoarseSession", "RefineOutput", "SessionInputs"]

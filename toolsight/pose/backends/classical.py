@@ -25,7 +25,6 @@ Three levels of cost, used by `toolsight.pose.coarse` in that order:
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -35,7 +34,7 @@ from toolsight.config_checks import check_at_least, check_fraction, check_positi
 from toolsight.geometry.camera import Camera
 from toolsight.geometry.se3 import rotation_exp
 from toolsight.instruments.instrument import Instrument
-from toolsight.pose.backends.base import RefineOutput
+from toolsight.pose.backends.base import RefineOutput, SessionInputs
 from toolsight.pose.types import PoseView
 from toolsight.render.base import Renderer, RenderItem, RenderOutput
 from toolsight.windows import cut_window
@@ -452,20 +451,13 @@ class ClassicalBackend:
             self._models.popitem(last=False)
         return m
 
-    def open_session(
-        self,
-        renderer: Renderer,
-        mesh_key: str,
-        instrument: Instrument,
-        views: Sequence[PoseView],
-        use_depth: bool,
-    ) -> ClassicalSession:
-        """Prepare the views (crops, distance transforms, depth points); registers
-        `instrument.render_mesh` under `mesh_key` when the renderer lacks it."""
-        if not renderer.has_mesh(mesh_key):
-            renderer.add_mesh(mesh_key, instrument.render_mesh)
-        data = [_prepare_view(v, self.config, use_depth) for v in views]
-        return ClassicalSession(self.config, renderer, mesh_key, self.model(instrument), data)
+    def open_session(self, inputs: SessionInputs) -> ClassicalSession:
+        """Prepare the views (crops, distance transforms, depth points); uploads the mesh
+        (`SessionInputs.upload_mesh`)."""
+        inputs.upload_mesh()
+        data = [_prepare_view(v, self.config, inputs.use_depth) for v in inputs.views]
+        model = self.model(inputs.instrument)
+        return ClassicalSession(self.config, inputs.renderer, inputs.mesh_key, model, data)
 
 
 @dataclass

@@ -14,14 +14,12 @@ driver's default `score_k` only scores the first few when there is no pre-score)
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
-from toolsight.instruments.instrument import Instrument
 from toolsight.models.foundationpose import (
     FoundationPoseConfig,
     FoundationPoseRefiner,
@@ -29,8 +27,7 @@ from toolsight.models.foundationpose import (
     FPObservation,
     prepare_observation,
 )
-from toolsight.pose.backends.base import RefineOutput
-from toolsight.pose.types import PoseView
+from toolsight.pose.backends.base import RefineOutput, SessionInputs
 from toolsight.render.base import Renderer
 
 if TYPE_CHECKING:
@@ -83,27 +80,20 @@ class FoundationPoseBackend:
         self.refiner = load(FoundationPoseRefiner, refiner_path)
         self.scorer = load(FoundationPoseScorer, scorer_path)
 
-    def open_session(
-        self,
-        renderer: Renderer,
-        mesh_key: str,
-        instrument: Instrument,
-        views: Sequence[PoseView],
-        use_depth: bool,
-    ) -> FoundationPoseSession:
+    def open_session(self, inputs: SessionInputs) -> FoundationPoseSession:
         """Prepare the views (undistortion, depth filtering, back-projection).
 
         Raises:
             ValueError: `use_depth` is False or a view lacks RGB or depth (FoundationPose
             compares RGB and XYZ maps).
         """
-        if not use_depth:
+        if not inputs.use_depth:
             raise ValueError(
                 "the 'foundationpose' backend needs depth (use_depth=False was requested); "
                 "use the 'classical' backend for RGB-only pose"
             )
         obs: list[FPObservation] = []
-        for v in views:
+        for v in inputs.views:
             if v.rgb is None or v.depth is None:
                 raise ValueError(
                     f"view {v.cam_id}: the 'foundationpose' backend needs RGB and depth in "
@@ -111,11 +101,12 @@ class FoundationPoseBackend:
                     f"depth={'ok' if v.depth is not None else 'missing'})"
                 )
             obs.append(prepare_observation(v.camera, v.rgb, v.depth, self.config))
-        if not renderer.has_mesh(mesh_key):
-            renderer.add_mesh(mesh_key, instrument.render_mesh)
-        lo, hi = np.asarray(instrument.render_mesh.bounds, dtype=np.float64)
+        inputs.upload_mesh()
+        mesh = inputs.instrument.render_mesh
+        lo, hi = np.asarray(mesh.bounds, dtype=np.float64)
+        diameter = float(inputs.instrument.diameter)
         return FoundationPoseSession(
-            self, renderer, mesh_key, float(instrument.diameter), (lo + hi) / 2.0, obs
+            self, inputs.renderer, inputs.mesh_key, diameter, (lo + hi) / 2.0, obs
         )
 
 
