@@ -117,6 +117,11 @@ def _instance_record(p: PoseResult, names: Mapping[int, str]) -> dict[str, Any]:
         "message": p.message,
         "score": _finite_or_none(p.final_score),
         "confidence": _finite_or_none(p.confidence),
+        "image_confidence": _finite_or_none(p.verification.get("image_confidence", math.nan)),
+        "expected_error_mm": _finite_or_none(p.expected_error_mm),
+        "residual_px": {
+            str(c): _finite_or_none(r) for c, r in sorted(p.contour_residual_px.items())
+        },
         "n_views": int(p.n_views),
         "T_world_from_obj": pose_record(p.T_world_from_obj) if finite else None,
         "T_cam_from_obj": {
@@ -155,7 +160,10 @@ def poses_document(run: PredictionRun, names: Mapping[int, str] | None = None) -
     not finite (no usable view) is null. `answers` gives one entry per registered instrument:
     `ok` (`instance` indexes `instances`), `rejected` (posed, not verified; `reason`) or
     `absent` (not detected); `confidence` is the verified probability that a pose is right
-    (null when it was not verified). `T_cam_from_obj` has one entry per camera of the sample
+    (null when it was not verified), lowered by the contour residuals: `image_confidence` is
+    the image verification's alone, `expected_error_mm` the position error the residuals
+    imply and `residual_px` the per-camera median contour residuals
+    (`toolsight.pose.residual_error`). `T_cam_from_obj` has one entry per camera of the sample
     (string cam_id keys); `images` maps cam_id -> [scene_id, im_id] of the BOP dataset.
     `calibration_check` lists per camera its residual against the fused poses (px), the
     other cameras' median and whether it is `flagged` (`toolsight.calibration.check`). With

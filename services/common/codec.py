@@ -266,6 +266,11 @@ class PosePayload(Payload):
     verification: dict[str, float] = Field(
         default_factory=dict, description="the verification figures behind `confidence`"
     )
+    expected_error_mm: float = Field(
+        default_factory=lambda: float("nan"),
+        description="expected position error from the contour residuals, mm "
+        "(`toolsight.pose.residual_error`); NaN: not refined",
+    )
 
 
 def pose_to_payload(p: PoseResult) -> PosePayload:
@@ -286,6 +291,7 @@ def pose_to_payload(p: PoseResult) -> PosePayload:
         timings_s={k: float(v) for k, v in p.timings_s.items()},
         confidence=float(p.confidence),
         verification={k: float(v) for k, v in p.verification.items()},
+        expected_error_mm=float(p.expected_error_mm),
     )
 
 
@@ -304,4 +310,5 @@ def pose_from_payload(p: PosePayload) -> PoseResult:
         timings_s=dict(p.timings_s),
         confidence=float(p.confidence),
         verification=dict(p.verification),
+        expected_error_mm=float(p.expected_error_mm),
     )

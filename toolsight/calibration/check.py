@@ -26,6 +26,7 @@ from toolsight.config_checks import check_at_least, check_range
 from toolsight.instruments.instrument import Instrument
 from toolsight.pose.contour import refine_contour
 from toolsight.pose.contour_config import ContourRefineConfig
+from toolsight.pose.residual_error import expected_error_mm
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
 from toolsight.render.base import Renderer
 
@@ -169,6 +170,7 @@ def refuse_with_weights(
                 T_world_from_obj=ref.T_world_from_obj,
                 T_cam_from_obj=dict(sorted(T_cam.items())),
                 contour_residual_px=dict(ref.residual_px),
+                expected_error_mm=expected_error_mm(ref.residual_px, T_cam, wv),
             )
         )
     return out

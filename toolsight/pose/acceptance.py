@@ -17,6 +17,7 @@ from enum import Enum
 
 import numpy as np
 
+from toolsight.pose.residual_error import residual_factor
 from toolsight.pose.types import PoseResult, PoseStatus
 from toolsight.pose.verify import PoseEvidence
 
@@ -75,6 +76,12 @@ class VerifiedAcceptance:
         min_seeing: a pose seen (rendered, visible) in fewer views is rejected.
         one_per_instrument: at most one `ok` pose per instrument (the most confident); a
             registered instrument is one physical object on the table.
+        residual_free_mm, residual_scale_mm: the reported confidence is the image model's times
+            `residual_factor(PoseResult.expected_error_mm, free, scale)`: 1 up to `free` mm of
+            expected error from the contour residuals, exp(-(e - free) / scale) above
+            (`toolsight.pose.residual_error`; scale inf: the image model's alone).
+        residual_status: the factor also decides `ok` (False: `ok` by the image model's
+            confidence, the factor lowers only the reported figure).
     """
 
     depth_weights: tuple[float, ...] = (-7.468, 1.958, -0.741, 3.62, 1.838, 1.22, 3.546, 0.245)
@@ -86,6 +93,9 @@ class VerifiedAcceptance:
     max_overlap: float = 0.5
     min_seeing: int = 1
     one_per_instrument: bool = True
+    residual_free_mm: float = 0.0
+    residual_scale_mm: float = float("inf")
+    residual_status: bool = False
 
     def __post_init__(self) -> None:
         for name, depth, app in (
@@ -99,6 +109,10 @@ class VerifiedAcceptance:
                 raise ValueError(f"{name} needs {n} values, got {len(getattr(self, name))}")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
+        if not self.residual_free_mm >= 0:
+            raise ValueError(f"residual_free_mm must be >= 0, got {self.residual_free_mm}")
+        if not self.residual_scale_mm > 0:
+            raise ValueError(f"residual_scale_mm must be > 0, got {self.residual_scale_mm}")
 
     def weights(self, with_depth: bool, with_appearance: bool) -> tuple[float, ...]:
         """(w0, w for each of `feature_names(with_depth, with_appearance)`)."""
@@ -171,8 +185,12 @@ def accept_poses(
         c, with_depth = (0.0, False)
         if p.status != PoseStatus.REJECTED and ev.n_seeing >= acc.min_seeing:
             c, with_depth = confidence(p, ev, n_views, acc)
+        figures = {**ev.as_dict(), "model": 1.0 if with_depth else 0.0, "image_confidence": c}
+        c_status = c
+        c = c * residual_factor(p.expected_error_mm, acc.residual_free_mm, acc.residual_scale_mm)
+        if acc.residual_status:
+            c_status = c
         conf[i] = c
-        figures = {**ev.as_dict(), "model": 1.0 if with_depth else 0.0}
         if p.status == PoseStatus.REJECTED:
             out.append(replace(p, confidence=0.0, verification=figures))
         elif ev.n_seeing < acc.min_seeing:
@@ -182,7 +200,7 @@ def accept_poses(
                     p, status=PoseStatus.REJECTED, message=msg, confidence=0.0, verification=figures
                 )
             )
-        elif c >= acc.min_confidence:
+        elif c_status >= acc.min_confidence:
             out.append(
                 replace(p, status=PoseStatus.OK, message="", confidence=c, verification=figures)
             )
@@ -191,7 +209,7 @@ def accept_poses(
                 replace(
                     p,
                     status=PoseStatus.REJECTED,
-                    message=_reason(ev, c, acc),
+                    message=_reason(ev, c_status, acc),
                     confidence=c,
                     verification=figures,
                 )

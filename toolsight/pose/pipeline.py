@@ -23,6 +23,7 @@ from toolsight.instruments.instrument import Instrument
 from toolsight.pose.axis_center import model_axis_extent
 from toolsight.pose.coarse import CoarsePoseConfig, CoarsePoseEstimator
 from toolsight.pose.contour import ContourRefineConfig, ContourRefineResult, refine_contour
+from toolsight.pose.residual_error import expected_error_mm
 from toolsight.pose.types import CoarseEstimate, PoseResult, PoseStatus, PoseView
 from toolsight.render.base import Renderer
 
@@ -421,10 +422,11 @@ class PosePipeline:
                     f"(max {acc.max_residual_px}), stop: {ref.stop_reason}"
                 )
         t2 = time.perf_counter()
+        T_cam = {v.cam_id: v.camera.T_cam_from_world @ T for v in frameset.views}
         return PoseResult(
             obj_id=ins.obj_id,
             T_world_from_obj=T,
-            T_cam_from_obj={v.cam_id: v.camera.T_cam_from_world @ T for v in frameset.views},
+            T_cam_from_obj=T_cam,
             coarse_score=float(coarse.score),
             final_score=float(final_score),
             score_margin=float(coarse.runner_up_margin),
@@ -434,6 +436,7 @@ class PosePipeline:
             message=message,
             candidate=chosen,
             n_refined=n_refined,
+            expected_error_mm=expected_error_mm(residual, T_cam, views),
             timings_s={
                 "coarse": coarse.seconds,
                 "refine": t2 - t1,

@@ -40,7 +40,11 @@ class PoseResult:
         n_refined: contour refinements run for this instance (0 without refinement).
         confidence: probability that the pose is right from the image verification
             (`toolsight.pose.acceptance`), nan when it was not verified.
-        verification: the verification figures behind `confidence` (`PoseEvidence.as_dict`).
+        verification: the verification figures behind `confidence` (`PoseEvidence.as_dict`;
+            `image_confidence` is the verified confidence before the residual factor).
+        expected_error_mm: expected position error from the contour residuals (residual x
+            depth / focal length, RMS over the views, `toolsight.pose.residual_error`), mm;
+            nan when not refined.
     """
 
     obj_id: int
@@ -59,6 +63,7 @@ class PoseResult:
     n_refined: int = 0
     confidence: float = float("nan")
     verification: dict[str, float] = field(default_factory=dict)
+    expected_error_mm: float = float("nan")
 
 
 @dataclass(frozen=True)
