@@ -284,8 +284,15 @@ class InstanceResult(_Model):
         None,
         description="probability in [0, 1] that the pose is right: path full = the image "
         "verification's calibrated confidence (`toolsight.pose.acceptance`; figures in "
-        "`diagnostics.verification`); path tracked = mask coverage x matched contour fraction "
-        "of the tracked refinement",
+        "`diagnostics.verification`, lowered by the contour residuals: "
+        "`diagnostics.verification.image_confidence` is the image verification's alone); "
+        "path tracked = mask coverage x matched contour fraction of the tracked refinement",
+    )
+    expected_error_mm: float | None = Field(
+        None,
+        description="path full: expected position error from the contour residuals (residual "
+        "x depth / focal length, RMS over the views, `toolsight.pose.residual_error`), mm; "
+        "None when not refined or on the tracked path",
     )
 
 

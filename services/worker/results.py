@@ -70,6 +70,7 @@ def full_result(
         timings_s={k2: float(v) for k2, v in pose.timings_s.items()},
         path="full",
         confidence=_num(pose.confidence),
+        expected_error_mm=_num(pose.expected_error_mm),
     )
 
 
