@@ -76,12 +76,16 @@ class VerifiedAcceptance:
         min_seeing: a pose seen (rendered, visible) in fewer views is rejected.
         one_per_instrument: at most one `ok` pose per instrument (the most confident); a
             registered instrument is one physical object on the table.
-        residual_free_mm, residual_scale_mm: the reported confidence is the image model's times
-            `residual_factor(PoseResult.expected_error_mm, free, scale)`: 1 up to `free` mm of
-            expected error from the contour residuals, exp(-(e - free) / scale) above
-            (`toolsight.pose.residual_error`; scale inf: the image model's alone).
-        residual_status: the factor also decides `ok` (False: `ok` by the image model's
-            confidence, the factor lowers only the reported figure).
+        residual_free_mm, residual_scale_mm: the reported confidence is the image model's
+            lowered by q = `residual_factor(PoseResult.expected_error_mm, free, scale)` (1 up
+            to `free` mm of expected error from the contour residuals, exp(-(e - free) /
+            scale) above; `toolsight.pose.residual_error`; scale inf: the image model's
+            alone), see `reported_confidence`. `ok` stays the image model's decision: a pose
+            2 mm off is still the right instrument at the right place (ADD(-S) < 0.1 d).
+            1.0 mm and 0.5 mm were chosen on tuning seed 41 (GT masks, clean and `--real-rig`
+            pooled: best Spearman between confidence and ADD(-S), -0.67 -> -0.85, of a grid
+            `benchmarks/confidence_residuals.py --tune`; docs/calibration.md, "Honest
+            confidence").
     """
 
     depth_weights: tuple[float, ...] = (-7.468, 1.958, -0.741, 3.62, 1.838, 1.22, 3.546, 0.245)
@@ -93,9 +97,8 @@ class VerifiedAcceptance:
     max_overlap: float = 0.5
     min_seeing: int = 1
     one_per_instrument: bool = True
-    residual_free_mm: float = 0.0
-    residual_scale_mm: float = float("inf")
-    residual_status: bool = False
+    residual_free_mm: float = 1.0
+    residual_scale_mm: float = 0.5
 
     def __post_init__(self) -> None:
         for name, depth, app in (
@@ -156,6 +159,15 @@ def confidence(
     return float(1.0 / (1.0 + np.exp(-z))), with_depth
 
 
+def reported_confidence(image_confidence: float, error_mm: float, acc: VerifiedAcceptance) -> float:
+    """The image model's confidence c lowered by the residual factor q of `error_mm`
+    (`VerifiedAcceptance.residual_free_mm`): m + (c - m) q at or above m = `min_confidence`
+    (an `ok` pose stays at or above m), c q below."""
+    q = residual_factor(error_mm, acc.residual_free_mm, acc.residual_scale_mm)
+    m, c = acc.min_confidence, image_confidence
+    return m + (c - m) * q if c >= m else c * q
+
+
 def _reason(ev: PoseEvidence, conf: float, acc: VerifiedAcceptance) -> str:
     return (
         f"verification: confidence {conf:.2f} < {acc.min_confidence} (depth agreement "
@@ -186,10 +198,7 @@ def accept_poses(
         if p.status != PoseStatus.REJECTED and ev.n_seeing >= acc.min_seeing:
             c, with_depth = confidence(p, ev, n_views, acc)
         figures = {**ev.as_dict(), "model": 1.0 if with_depth else 0.0, "image_confidence": c}
-        c_status = c
-        c = c * residual_factor(p.expected_error_mm, acc.residual_free_mm, acc.residual_scale_mm)
-        if acc.residual_status:
-            c_status = c
+        c_status, c = c, reported_confidence(c, p.expected_error_mm, acc)
         conf[i] = c
         if p.status == PoseStatus.REJECTED:
             out.append(replace(p, confidence=0.0, verification=figures))
@@ -287,4 +296,5 @@ __all__ = [
     "answers",
     "confidence",
     "features",
+    "reported_confidence",
 ]
