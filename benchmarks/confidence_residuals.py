@@ -6,7 +6,8 @@
 Per run (a `toolsight predict --masks gt --out RESULTS.csv --poses-json POSES.json` of
 DATASET) and over the evaluated targets with an estimate (`toolsight eval`'s targets): the
 Spearman correlation between a confidence and the target's ADD(-S) error, the mean confidence
-of targets with ADD(-S) < 0.5 mm and > 1.5 mm, and the instrument-level `ok` answers'
+of targets with ADD(-S) below / above each `--bins LO,HI` pair (default 0.5,1.5 mm), the mean
+confidence overall, and the instrument-level `ok` answers'
 precision / recall / F1 (`toolsight eval`). Confidences: the
 reported one (`confidence`), the image verification's alone (`image_confidence`) and
 `reported_confidence(image_confidence, expected_error_mm)` with --free / --scale as
@@ -83,11 +84,20 @@ def load_run(spec: str) -> Run:
     return Run(Path(json_path).stem, ds, ests, rows, by_key)
 
 
-def figures(add: np.ndarray, conf: np.ndarray) -> tuple[float, float, float]:
-    """(Spearman(conf, ADD(-S)), mean conf of ADD(-S) < 0.5 mm, of > 1.5 mm)."""
+BINS: list[tuple[float, float]] = [(0.5, 1.5)]
+
+
+def _mean(x: np.ndarray) -> str:
+    return f"{float(x.mean()):.3f} (n {x.size})" if x.size else "- (n 0)"
+
+
+def figures(add: np.ndarray, conf: np.ndarray) -> tuple[float, str]:
+    """(Spearman(conf, ADD(-S)), a line: mean conf overall and below / above each of `BINS`)."""
     rho = float(spearmanr(conf, add).statistic) if len(add) > 2 else math.nan
-    lo, hi = conf[add < 0.5], conf[add > 1.5]
-    return rho, float(lo.mean()) if lo.size else math.nan, float(hi.mean()) if hi.size else math.nan
+    parts = [f"mean conf {_mean(conf)}"]
+    for lo, hi in BINS:
+        parts.append(f"<{lo} mm {_mean(conf[add < lo])} >{hi} mm {_mean(conf[add > hi])}")
+    return rho, "  ".join(parts)
 
 
 def rescored(run: Run, free: float, scale: float) -> np.ndarray:
@@ -105,7 +115,10 @@ def main() -> None:
     ap.add_argument("--tune", action="store_true")
     ap.add_argument("--free", type=float, default=0.0)
     ap.add_argument("--scale", type=float, default=math.inf)
+    ap.add_argument("--bins", action="append", help="LO,HI mm (repeat; default 0.5,1.5)")
     args = ap.parse_args()
+    if args.bins:
+        BINS[:] = [(float(a), float(b)) for a, b in (x.split(",") for x in args.bins)]
     runs = [load_run(s) for s in args.run]
     add_all = np.concatenate([[r.add_mm for r in u.rows] for u in runs])
     if args.tune:
@@ -131,26 +144,21 @@ def main() -> None:
                 np.concatenate([rescored(u, args.free, args.scale) for u in runs]),
             ),
         ):
-            rho, lo, hi = figures(add_all, conf)
-            print(
-                f"pooled {label:24s} Spearman {rho:+.3f}  mean conf <0.5 mm {lo:.3f}  "
-                f">1.5 mm {hi:.3f}"
-            )
+            rho, line = figures(add_all, conf)
+            print(f"pooled {label:24s} Spearman {rho:+.3f}  {line}")
     for u in runs:
         add = np.array([r.add_mm for r in u.rows])
         print(
             f"{u.name}: {len(add)} targets, median ADD(-S) {np.median(add):.2f} mm, "
-            f"{int((add < 0.5).sum())} < 0.5 mm, {int((add > 1.5).sum())} > 1.5 mm"
+            f"range {add.min():.2f}-{add.max():.2f} mm"
         )
         for label, conf in (
             ("confidence", np.array([r.confidence for r in u.rows])),
             ("image_confidence", np.array([r.image_confidence for r in u.rows])),
             (f"rescored({args.free}, {args.scale})", rescored(u, args.free, args.scale)),
         ):
-            rho, lo, hi = figures(add, conf)
-            print(
-                f"  {label:24s} Spearman {rho:+.3f}  mean conf <0.5 mm {lo:.3f}  >1.5 mm {hi:.3f}"
-            )
+            rho, line = figures(add, conf)
+            print(f"  {label:24s} Spearman {rho:+.3f}  {line}")
         ee = np.array([r.expected_error_mm for r in u.rows])
         fin = np.isfinite(ee)
         print(

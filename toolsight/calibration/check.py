@@ -141,8 +141,9 @@ def refuse_with_weights(
         config: the contour refinement settings the poses were refined with.
 
     Returns:
-        New `PoseResult`s (pose, per-camera poses and residuals replaced; status, confidence
-        and verification kept: the pose moved by a fraction of a millimetre).
+        New `PoseResult`s (pose, per-camera poses, residuals and `expected_error_mm` replaced;
+        status, confidence and verification kept: the pose moved by a fraction of a
+        millimetre, and the confidence stays lowered by the first fusion's disagreement).
     """
     out = []
     for p, vs in zip(poses, views, strict=True):
