@@ -9,6 +9,7 @@ bop_toolkit is not installable here; `_bop_load_bop_results`, `_bop_check_bop_re
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -114,6 +115,13 @@ def _run() -> PredictionRun:
         poses.append(
             PoseResult(obj_id, T, {c: T_cw[c] @ T for c in T_cw}, 0.5, 0.8, 0.1, {}, 2, status)
         )
+    poses[0] = replace(
+        poses[0],
+        confidence=0.6,
+        verification={"image_confidence": 0.9},
+        contour_residual_px={0: 0.4, 1: 2.5},
+        expected_error_mm=1.8,
+    )
     nan = np.full((4, 4), np.nan)
     poses.append(
         PoseResult(7, nan, {0: nan, 1: nan}, np.nan, np.nan, np.nan, {}, 0, PoseStatus.REJECTED)
@@ -201,6 +209,14 @@ def test_poses_json_document(tmp_path: Path) -> None:
         "rejected",
     )
     assert rej["T_world_from_obj"] is None and rej["score"] is None
+    # the residuals behind the reported confidence; null where there are none
+    assert (ok["confidence"], ok["image_confidence"], ok["expected_error_mm"]) == (0.6, 0.9, 1.8)
+    assert ok["residual_px"] == {"0": 0.4, "1": 2.5}
+    assert (rej["expected_error_mm"], rej["image_confidence"], rej["residual_px"]) == (
+        None,
+        None,
+        {},
+    )
     p = run.samples[0].poses[0]
     assert np.allclose(ok["T_world_from_obj"]["matrix_4x4_mm"], p.T_world_from_obj)
     for c in (0, 1):
