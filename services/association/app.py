@@ -4,7 +4,8 @@ on the scored masklets of every view of a frame set, as `Detector.associate_view
 The association needs only each instrument's diameter and the median apparent length of its
 templates (`TemplateSet.median_length_mm`): no proposer and no template bank is built; the
 descriptor (named by the request, e.g. the DINOv2 ONNX model) is created on first use, only to
-find the instruments' template sets in the cache (built there on a miss, as the detector would).
+find the instruments' template sets in the cache (built there on a miss, as the detector would);
+the EGL renderer is opened only for such a miss.
 """
 
 from __future__ import annotations
@@ -28,6 +29,9 @@ _SIZES_KEPT = 16
 
 
 class _Backend(StageBackend):
+    #: the renderer is needed only to build a template set missing from the cache
+    lazy_renderer = True
+
     def __init__(self, ctx: ServiceContext) -> None:
         super().__init__(ctx)
         self._descriptors: dict[str, Descriptor] = {}

@@ -74,14 +74,29 @@ def pipeline_config(options: PoseOptions, models_dir: Path | str | None = None) 
 
 class StageBackends:
     """One renderer (this thread's GL context), the model store, and LRU caches of detectors
-    and pose pipelines keyed by their instruments and settings. Use from one thread."""
+    and pose pipelines keyed by their instruments and settings. Use from one thread.
 
-    def __init__(self, settings: Settings, renderer: Renderer | None = None) -> None:
+    The EGL renderer is opened at construction (a stage that cannot render is not ready),
+    unless `lazy_renderer`: then on first use (the association stage renders only to build
+    missing template sets)."""
+
+    def __init__(
+        self, settings: Settings, renderer: Renderer | None = None, *, lazy_renderer: bool = False
+    ) -> None:
         self.settings = settings
         self.store = ModelStore(settings.model_store)
-        self.renderer = renderer if renderer is not None else create_renderer("egl")
+        self._renderer = renderer
+        if renderer is None and not lazy_renderer:
+            self._renderer = create_renderer("egl")
         self._detectors: OrderedDict[tuple[Any, ...], Detector] = OrderedDict()
         self._poses: OrderedDict[tuple[Any, ...], PosePipeline] = OrderedDict()
+
+    @property
+    def renderer(self) -> Renderer:
+        """The stage's renderer (opened here on first use when constructed lazily)."""
+        if self._renderer is None:
+            self._renderer = create_renderer("egl")
+        return self._renderer
 
     def instruments(self, instrument_ids: Sequence[str]) -> list[tuple[dict[str, Any], Instrument]]:
         """(meta, Instrument) of each id, in the given order; all must be ready."""
@@ -155,9 +170,12 @@ class StageContext(Protocol):
 
 class StageBackend:
     """The base of a stage service's backend (`ctx.backend`, its `init`): the core objects
-    (`stages`) and the frame store (`frames`) every stage computes with."""
+    (`stages`) and the frame store (`frames`) every stage computes with. A stage that renders
+    only now and then sets `lazy_renderer` (see `StageBackends`)."""
+
+    lazy_renderer = False
 
     def __init__(self, ctx: StageContext) -> None:
         s = ctx.settings
-        self.stages = StageBackends(s)
+        self.stages = StageBackends(s, lazy_renderer=self.lazy_renderer)
         self.frames = FrameStore(ctx.redis, s.namespace, s.frame_ttl_s)

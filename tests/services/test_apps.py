@@ -68,3 +68,17 @@ def test_readiness_follows_redis(
         assert 'toolsight_http_requests_total{code="200",method="GET"' in text
         r = c.post("/v1/estimate", data={"request": "{}"}, files={"rgb_0": ("a.png", b"x")})
         assert r.status_code == 422 and r.json()["detail"]["field"] == "request.views"
+
+
+def test_association_opens_no_renderer_until_a_template_set_is_missing(tmp_path: Path) -> None:
+    """The association stage renders only to build a missing template set: no EGL context at
+    startup; the other stages open theirs at startup (not ready when they cannot render)."""
+    from types import SimpleNamespace
+
+    from services.association.app import _Backend as Association
+    from services.common.backends import StageBackend
+
+    ctx = SimpleNamespace(settings=Settings(model_store=tmp_path), redis=None)
+    assert Association.lazy_renderer and not StageBackend.lazy_renderer
+    backend = Association(ctx)  # type: ignore[arg-type]
+    assert backend.stages._renderer is None
