@@ -11,7 +11,7 @@ confidence overall, and the instrument-level `ok` answers'
 precision / recall / F1 (`toolsight eval`). Confidences: the
 reported one (`confidence`), the image verification's alone (`image_confidence`) and
 `reported_confidence(image_confidence, expected_error_mm)` with --free / --scale as
-`VerifiedAcceptance.residual_free_mm` / `residual_scale_mm` (offline, from the poses JSON).
+`VerifiedAcceptance.residual = ResidualDiscount(free, scale)` (offline, from the poses JSON).
 `--tune` searches (free, scale) over a grid for the best Spearman over the pooled targets of
 all runs (clean and real-rig together): give it tuning seeds (< 100) only.
 """
@@ -32,6 +32,7 @@ from toolsight.eval.answers import evaluate_answers
 from toolsight.eval.bop_results import PoseEstimate, read_bop_csv
 from toolsight.eval.evaluate import evaluate_poses
 from toolsight.pose.acceptance import VerifiedAcceptance, reported_confidence
+from toolsight.pose.residual_error import ResidualDiscount
 
 
 @dataclass(frozen=True)
@@ -101,9 +102,9 @@ def figures(add: np.ndarray, conf: np.ndarray) -> tuple[float, str]:
 
 
 def rescored(run: Run, free: float, scale: float) -> np.ndarray:
-    """The targets' `reported_confidence` with residual_free_mm / residual_scale_mm = free /
-    scale, from their image confidence and expected error."""
-    acc = VerifiedAcceptance(residual_free_mm=free, residual_scale_mm=scale)
+    """The targets' `reported_confidence` with `ResidualDiscount(free, scale)`, from their image
+    confidence and expected error."""
+    acc = VerifiedAcceptance(residual=ResidualDiscount(free, scale))
     return np.array(
         [reported_confidence(r.image_confidence, r.expected_error_mm, acc) for r in run.rows]
     )

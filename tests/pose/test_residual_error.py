@@ -19,7 +19,7 @@ from toolsight.geometry.se3 import make_T, rotation_exp
 from toolsight.instruments.bundled import bundled_instrument
 from toolsight.pose.acceptance import VerifiedAcceptance, reported_confidence
 from toolsight.pose.pipeline import instances_from_labelled_masks
-from toolsight.pose.residual_error import expected_error_mm, residual_factor
+from toolsight.pose.residual_error import ResidualDiscount, expected_error_mm
 from toolsight.pose.types import PoseResult, PoseStatus, PoseView
 from toolsight.render.base import Renderer
 
@@ -48,15 +48,18 @@ def test_expected_error_is_the_weighted_rms_of_residual_times_depth_over_focal()
 
 
 def test_the_factor_lowers_the_confidence_above_the_free_error_and_keeps_ok_above_m() -> None:
-    acc = VerifiedAcceptance(residual_free_mm=1.0, residual_scale_mm=0.5)
-    assert residual_factor(0.9, 1.0, 0.5) == 1.0 and residual_factor(math.nan, 1.0, 0.5) == 1.0
-    assert residual_factor(1.5, 1.0, 0.5) == pytest.approx(math.exp(-1.0))
+    discount = ResidualDiscount(free_mm=1.0, scale_mm=0.5)
+    acc = VerifiedAcceptance(residual=discount)
+    assert discount.factor(0.9) == 1.0 and discount.factor(math.nan) == 1.0
+    assert discount.factor(1.5) == pytest.approx(math.exp(-1.0))
     cs = [reported_confidence(0.95, e, acc) for e in (0.5, 1.0, 1.5, 2.0, 4.0)]
     assert cs[0] == cs[1] == 0.95 and all(a > b for a, b in zip(cs[1:], cs[2:], strict=False))
     assert all(c >= acc.min_confidence for c in cs)  # an ok pose stays ok
     assert reported_confidence(0.4, 2.0, acc) == pytest.approx(0.4 * math.exp(-2.0))
-    with pytest.raises(ValueError, match="residual_scale_mm"):
-        VerifiedAcceptance(residual_scale_mm=0.0)
+    with pytest.raises(ValueError, match="scale_mm"):
+        ResidualDiscount(scale_mm=0.0)
+    with pytest.raises(ValueError, match="free_mm"):
+        ResidualDiscount(free_mm=-1.0)
 
 
 def _shifted(fs: FrameSet, cam_id: int, t_mm: np.ndarray) -> FrameSet:
@@ -90,7 +93,7 @@ def test_a_camera_written_millimetres_off_lowers_the_confidence(
     # camera 2 written 5 mm off: the fused pose fits it by ~3.6 px, the others by < 0.3 px
     off = pose_of(_shifted(fs, 2, np.array([4.0, -3.0, 0.0])))
     assert exact.status == PoseStatus.OK and off.status == PoseStatus.OK
-    assert exact.expected_error_mm < VerifiedAcceptance().residual_free_mm
+    assert exact.expected_error_mm < VerifiedAcceptance().residual.free_mm
     assert exact.confidence == exact.verification["image_confidence"]
     assert off.expected_error_mm > exact.expected_error_mm + 0.5
     assert off.confidence < exact.confidence - 0.1

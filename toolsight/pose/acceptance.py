@@ -12,12 +12,12 @@ per physical object, and gives every registered instrument one answer per frame 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import numpy as np
 
-from toolsight.pose.residual_error import residual_factor
+from toolsight.pose.residual_error import ResidualDiscount
 from toolsight.pose.types import PoseResult, PoseStatus
 from toolsight.pose.verify import PoseEvidence
 
@@ -76,16 +76,10 @@ class VerifiedAcceptance:
         min_seeing: a pose seen (rendered, visible) in fewer views is rejected.
         one_per_instrument: at most one `ok` pose per instrument (the most confident); a
             registered instrument is one physical object on the table.
-        residual_free_mm, residual_scale_mm: the reported confidence is the image model's
-            lowered by q = `residual_factor(PoseResult.expected_error_mm, free, scale)` (1 up
-            to `free` mm of expected error from the contour residuals, exp(-(e - free) /
-            scale) above; `toolsight.pose.residual_error`; scale inf: the image model's
-            alone), see `reported_confidence`. `ok` stays the image model's decision: a pose
-            2 mm off is still the right instrument at the right place (ADD(-S) < 0.1 d).
-            1.0 mm and 0.5 mm were chosen on tuning seed 41 (GT masks, clean and `--real-rig`
-            pooled: best Spearman between confidence and ADD(-S), -0.67 -> -0.85, of a grid
-            `benchmarks/confidence_residuals.py --tune`; docs/calibration.md, "Honest
-            confidence").
+        residual: how the expected error from the contour residuals
+            (`PoseResult.expected_error_mm`) lowers the reported confidence
+            (`ResidualDiscount`, `reported_confidence`). `ok` stays the image model's decision:
+            a pose 2 mm off is still the right instrument at the right place (ADD(-S) < 0.1 d).
     """
 
     depth_weights: tuple[float, ...] = (-7.468, 1.958, -0.741, 3.62, 1.838, 1.22, 3.546, 0.245)
@@ -97,8 +91,7 @@ class VerifiedAcceptance:
     max_overlap: float = 0.5
     min_seeing: int = 1
     one_per_instrument: bool = True
-    residual_free_mm: float = 1.0
-    residual_scale_mm: float = 0.5
+    residual: ResidualDiscount = field(default_factory=ResidualDiscount)
 
     def __post_init__(self) -> None:
         for name, depth, app in (
@@ -112,10 +105,6 @@ class VerifiedAcceptance:
                 raise ValueError(f"{name} needs {n} values, got {len(getattr(self, name))}")
         if not 0 <= self.min_confidence <= 1:
             raise ValueError(f"min_confidence must be in [0, 1], got {self.min_confidence}")
-        if not self.residual_free_mm >= 0:
-            raise ValueError(f"residual_free_mm must be >= 0, got {self.residual_free_mm}")
-        if not self.residual_scale_mm > 0:
-            raise ValueError(f"residual_scale_mm must be > 0, got {self.residual_scale_mm}")
 
     def weights(self, with_depth: bool, with_appearance: bool) -> tuple[float, ...]:
         """(w0, w for each of `feature_names(with_depth, with_appearance)`)."""
@@ -161,9 +150,9 @@ def confidence(
 
 def reported_confidence(image_confidence: float, error_mm: float, acc: VerifiedAcceptance) -> float:
     """The image model's confidence c lowered by the residual factor q of `error_mm`
-    (`VerifiedAcceptance.residual_free_mm`): m + (c - m) q at or above m = `min_confidence`
+    (`VerifiedAcceptance.residual`): m + (c - m) q at or above m = `min_confidence`
     (an `ok` pose stays at or above m), c q below."""
-    q = residual_factor(error_mm, acc.residual_free_mm, acc.residual_scale_mm)
+    q = acc.residual.factor(error_mm)
     m, c = acc.min_confidence, image_confidence
     return m + (c - m) * q if c >= m else c * q
 

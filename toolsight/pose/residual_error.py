@@ -7,17 +7,19 @@ calibration.md) produces: the views then disagree and the fused pose fits none o
 exactly. The contour refinement leaves that disagreement in its per-view residuals
 (`PoseResult.contour_residual_px`, the median |point-to-line distance| of the matched contour
 points, px). Converted to the object's depth plane (residual x depth / focal length) it is an
-expected position error in mm, and `residual_factor` turns it into the factor by which the
-verified confidence is lowered.
+expected position error in mm, and `ResidualDiscount.factor` turns it into the factor by which
+the verified confidence is lowered.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
+from toolsight.config_checks import check_at_least, check_positive
 from toolsight.pose.types import PoseView
 
 
@@ -53,13 +55,34 @@ def expected_error_mm(
     return math.sqrt(num / den) if den > 0 else math.nan
 
 
-def residual_factor(error_mm: float, free_mm: float, scale_mm: float) -> float:
-    """Factor in (0, 1] on the verified confidence: 1 up to `free_mm` of expected error (what
-    an exact rig and model leave), then exp(-(error - free_mm) / scale_mm); 1 for nan (no
-    residual: not refined)."""
-    if not math.isfinite(error_mm):
-        return 1.0
-    return math.exp(-max(0.0, error_mm - free_mm) / scale_mm)
+@dataclass(frozen=True)
+class ResidualDiscount:
+    """How the expected error lowers the verified confidence (`toolsight.pose.acceptance.
+    reported_confidence`).
+
+    Attributes:
+        free_mm: expected error an exact rig and model leave: no discount up to it, mm.
+        scale_mm: above it the factor is exp(-(error - free_mm) / scale_mm), mm (inf: no
+            discount).
+
+    1.0 mm and 0.5 mm were chosen on tuning seed 41 (GT masks, clean and `--real-rig` pooled:
+    the best Spearman correlation between confidence and ADD(-S), -0.67 -> -0.85, on a grid of
+    `benchmarks/confidence_residuals.py --tune`; docs/calibration.md, "Honest confidence").
+    """
+
+    free_mm: float = 1.0
+    scale_mm: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_at_least(self, 0.0, "free_mm")
+        check_positive(self, "scale_mm")
+
+    def factor(self, error_mm: float) -> float:
+        """Factor in (0, 1] on the verified confidence: 1 up to `free_mm`, then
+        exp(-(error - free_mm) / scale_mm); 1 for nan (no residual: not refined)."""
+        if not math.isfinite(error_mm):
+            return 1.0
+        return math.exp(-max(0.0, error_mm - self.free_mm) / self.scale_mm)
 
 
-__all__ = ["expected_error_mm", "residual_factor"]
+__all__ = ["ResidualDiscount", "expected_error_mm"]
